@@ -1,0 +1,1 @@
+"""Input/output: bags (rosbags), PointCloud2 decoding, disdrometer logs, session manifests."""

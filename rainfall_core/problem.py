@@ -1,0 +1,253 @@
+"""The regression problem file: windowed feature vectors and rain-rate targets.
+
+This is the contract between the feature pipeline (which writes it), the model (which trains on
+it) and everything that evaluates. Two formats:
+
+- ``.npz`` with ``X_train`` (N, F), ``y_train`` (N,), ``X_val`` (M, F), ``y_val`` (M,),
+  ``feature_names`` (F,), optional ``t_train``/``t_val`` (window centre, s) and
+  ``source_train``/``source_val`` (name of the recording each window came from).
+  Loaded with ``allow_pickle=False``: object arrays are refused.
+- ``.csv`` with one column per feature, ``rain_rate`` (mm/h) and an optional ``split`` column
+  (``train``/``val``; rows without it are training rows). Optional ``t`` and ``source`` columns.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rainfall_core.errors import DataError
+from rainfall_core.fileio import atomic_open
+
+_SPLITS = ("train", "val")
+
+
+@dataclass(frozen=True)
+class RegressionProblem:
+    """Feature vectors and targets for the training and validation splits.
+
+    Attributes:
+        X_train: (N, F) float64 features.
+        y_train: (N,) float64 rain rate, mm/h, >= 0.
+        X_val: (M, F) float64 features (M may be 0).
+        y_val: (M,) float64 rain rate, mm/h.
+        feature_names: F names, in column order.
+        t_train, t_val: window centre times (s) or None.
+        source_train, source_val: recording name of each window or None.
+    """
+
+    X_train: np.ndarray
+    y_train: np.ndarray
+    X_val: np.ndarray
+    y_val: np.ndarray
+    feature_names: tuple[str, ...]
+    t_train: np.ndarray | None = None
+    t_val: np.ndarray | None = None
+    source_train: np.ndarray | None = None
+    source_val: np.ndarray | None = None
+    origin: str = field(default="<memory>", compare=False)
+
+    def __post_init__(self) -> None:
+        validate_problem(self)
+
+    @property
+    def n_features(self) -> int:
+        return len(self.feature_names)
+
+    def split(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(X, y) of ``"train"`` or ``"val"``."""
+        if name == "train":
+            return self.X_train, self.y_train
+        if name == "val":
+            return self.X_val, self.y_val
+        raise ValueError(f"unknown split {name!r}")
+
+
+def validate_problem(p: RegressionProblem) -> None:
+    """Check shapes, finiteness and target signs; raise :class:`DataError` naming the problem."""
+    where = p.origin
+    names = p.feature_names
+    if len(names) == 0:
+        raise DataError(f"{where}: no feature columns")
+    if len(set(names)) != len(names):
+        raise DataError(f"{where}: duplicate feature names {list(names)}")
+    for split in _SPLITS:
+        X = getattr(p, f"X_{split}")
+        y = getattr(p, f"y_{split}")
+        if X.ndim != 2 or X.shape[1] != len(names):
+            raise DataError(f"{where}: X_{split} has shape {X.shape}, expected (N, {len(names)})")
+        if y.ndim != 1 or y.shape[0] != X.shape[0]:
+            raise DataError(f"{where}: y_{split} has shape {y.shape}, expected ({X.shape[0]},)")
+        if not np.all(np.isfinite(X)):
+            row, col = np.argwhere(~np.isfinite(X))[0]
+            raise DataError(f"{where}: X_{split} has a non-finite value (row {row}, feature '{names[col]}')")
+        if not np.all(np.isfinite(y)):
+            raise DataError(f"{where}: y_{split} has a non-finite value (row {int(np.argmax(~np.isfinite(y)))})")
+        if np.any(y < 0):
+            raise DataError(f"{where}: y_{split} has a negative rain rate (row {int(np.argmax(y < 0))}: {y[y < 0][0]})")
+        for extra in ("t", "source"):
+            arr = getattr(p, f"{extra}_{split}")
+            if arr is not None and arr.shape != y.shape:
+                raise DataError(f"{where}: {extra}_{split} has shape {arr.shape}, expected {y.shape}")
+    if p.X_train.shape[0] == 0:
+        raise DataError(f"{where}: the training split is empty")
+
+
+def make_problem(X_train, y_train, X_val, y_val, feature_names, *, t_train=None, t_val=None,
+                 source_train=None, source_val=None, origin: str = "<memory>") -> RegressionProblem:
+    """Build a validated problem from array-likes (copied to float64 / str arrays)."""
+    def f64(a, name):
+        try:
+            return np.asarray(a, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise DataError(f"{origin}: {name} is not numeric") from None
+
+    def opt(a, kind):
+        if a is None:
+            return None
+        return np.asarray(a, dtype=np.float64) if kind == "t" else np.asarray(a).astype(str)
+
+    X_val_arr = f64(X_val, "X_val")
+    if X_val_arr.size == 0:
+        X_val_arr = X_val_arr.reshape(0, len(feature_names))
+    return RegressionProblem(
+        X_train=f64(X_train, "X_train"), y_train=f64(y_train, "y_train"),
+        X_val=X_val_arr, y_val=f64(y_val, "y_val").reshape(-1),
+        feature_names=tuple(str(n) for n in feature_names),
+        t_train=opt(t_train, "t"), t_val=opt(t_val, "t"),
+        source_train=opt(source_train, "s"), source_val=opt(source_val, "s"),
+        origin=origin,
+    )
+
+
+def save_problem(problem: RegressionProblem, path: str | os.PathLike[str]) -> None:
+    """Write ``problem`` as ``.npz`` (atomically). ``.csv`` paths are written as CSV."""
+    path = Path(path)
+    if path.suffix.lower() == ".csv":
+        _save_csv(problem, path)
+        return
+    arrays: dict[str, np.ndarray] = {
+        "X_train": problem.X_train, "y_train": problem.y_train,
+        "X_val": problem.X_val, "y_val": problem.y_val,
+        "feature_names": np.asarray(problem.feature_names, dtype=str),
+    }
+    for split in _SPLITS:
+        for extra in ("t", "source"):
+            arr = getattr(problem, f"{extra}_{split}")
+            if arr is not None:
+                arrays[f"{extra}_{split}"] = arr if extra == "t" else np.asarray(arr, dtype=str)
+    with atomic_open(path, "wb") as handle:
+        np.savez_compressed(handle, **arrays)
+
+
+def load_problem(path: str | os.PathLike[str]) -> RegressionProblem:
+    """Read a problem from ``.npz`` or ``.csv``; malformed files raise :class:`DataError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: problem file not found")
+    if path.suffix.lower() == ".csv":
+        return _load_csv(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [k for k in ("X_train", "y_train", "X_val", "y_val", "feature_names") if k not in data]
+            if missing:
+                raise DataError(f"{path}: missing array(s) {', '.join(missing)}")
+            arrays = {k: data[k] for k in data.files}
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        raise DataError(f"{path}: not a readable .npz problem file ({exc})") from None
+    except ValueError as exc:  # object arrays need pickle: refused
+        raise DataError(f"{path}: unsupported array content ({exc})") from None
+    return make_problem(
+        arrays["X_train"], arrays["y_train"], arrays["X_val"], arrays["y_val"], arrays["feature_names"],
+        t_train=arrays.get("t_train"), t_val=arrays.get("t_val"),
+        source_train=arrays.get("source_train"), source_val=arrays.get("source_val"),
+        origin=str(path),
+    )
+
+
+def _load_csv(path: Path) -> RegressionProblem:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise DataError(f"{path}: not a UTF-8 text file") from None
+    reader = csv.reader(io.StringIO(text))
+    try:
+        header = [h.strip() for h in next(reader)]
+    except StopIteration:
+        raise DataError(f"{path}: empty CSV file") from None
+    if "rain_rate" not in header:
+        raise DataError(f"{path}: no 'rain_rate' column (columns: {', '.join(header)})")
+    special = {"rain_rate", "split", "t", "source"}
+    feature_cols = [i for i, h in enumerate(header) if h not in special]
+    if not feature_cols:
+        raise DataError(f"{path}: no feature columns besides {', '.join(sorted(special & set(header)))}")
+    idx = {h: i for i, h in enumerate(header)}
+    rows: dict[str, dict[str, list]] = {s: {"X": [], "y": [], "t": [], "source": []} for s in _SPLITS}
+    for line_no, row in enumerate(reader, start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != len(header):
+            raise DataError(f"{path}:{line_no}: {len(row)} fields, header has {len(header)}")
+        split = row[idx["split"]].strip().lower() if "split" in idx else "train"
+        if split == "":
+            split = "train"
+        if split not in _SPLITS:
+            raise DataError(f"{path}:{line_no}: split must be 'train' or 'val', got '{row[idx['split']]}'")
+        try:
+            feats = [float(row[i]) for i in feature_cols]
+            y = float(row[idx["rain_rate"]])
+            t = float(row[idx["t"]]) if "t" in idx else math.nan
+        except ValueError:
+            raise DataError(f"{path}:{line_no}: non-numeric value") from None
+        if not all(math.isfinite(v) for v in feats) or not math.isfinite(y):
+            raise DataError(f"{path}:{line_no}: non-finite value")
+        if y < 0:
+            raise DataError(f"{path}:{line_no}: negative rain rate {y}")
+        bucket = rows[split]
+        bucket["X"].append(feats)
+        bucket["y"].append(y)
+        bucket["t"].append(t)
+        bucket["source"].append(row[idx["source"]] if "source" in idx else "")
+    names = [header[i] for i in feature_cols]
+    F = len(names)
+
+    def arr(split):
+        b = rows[split]
+        return np.asarray(b["X"], dtype=np.float64).reshape(-1, F), np.asarray(b["y"], dtype=np.float64)
+
+    (Xt, yt), (Xv, yv) = arr("train"), arr("val")
+    has_t, has_s = "t" in idx, "source" in idx
+    return make_problem(
+        Xt, yt, Xv, yv, names,
+        t_train=rows["train"]["t"] if has_t else None, t_val=rows["val"]["t"] if has_t else None,
+        source_train=rows["train"]["source"] if has_s else None,
+        source_val=rows["val"]["source"] if has_s else None,
+        origin=str(path),
+    )
+
+
+def _save_csv(problem: RegressionProblem, path: Path) -> None:
+    has_t = problem.t_train is not None
+    has_s = problem.source_train is not None
+    header = list(problem.feature_names) + ["rain_rate", "split"] + (["t"] if has_t else []) + (["source"] if has_s else [])
+    with atomic_open(path, "w") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(header)
+        for split in _SPLITS:
+            X, y = problem.split(split)
+            t = getattr(problem, f"t_{split}")
+            s = getattr(problem, f"source_{split}")
+            for i in range(len(y)):
+                row = [repr(float(v)) for v in X[i]] + [repr(float(y[i])), split]
+                if has_t:
+                    row.append(repr(float(t[i])) if t is not None else "")
+                if has_s:
+                    row.append(str(s[i]) if s is not None else "")
+                writer.writerow(row)
