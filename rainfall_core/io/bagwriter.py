@@ -1,0 +1,208 @@
+"""Write bags with rosbags: ROS 2 MCAP, ROS 2 sqlite3 or ROS 1 ``.bag``.
+
+Used by the simulator (its sessions) and by the tests (bags of known content). Messages are
+serialized and handed to the rosbags writer one at a time, which flushes ~1 MiB chunks, so memory
+stays bounded however long the recording.
+
+The bag appears at ``path`` only when the writer is closed without an error: it is written inside a
+hidden temporary folder beside ``path`` and moved into place at the end (a ROS 2 bag folder keeps
+its own name, so the folder that holds it is the temporary one). A failure leaves nothing behind.
+
+Example::
+
+    with BagWriter(out / "run1", fmt="mcap") as bag:
+        bag.write_cloud("/lidar/points", cloud, stamp_ns=t_ns, frame_id="lidar")
+        bag.write_odometry("/ego/odom", t_ns, pos=(1.0, 0.0, 0.0), quat_xyzw=(0, 0, 0, 1))
+        bag.write_float("/disdrometer/rain_rate", t_ns, 12.5)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+
+from rainfall_core.errors import BagError
+from rainfall_core.io.pointcloud2 import encode_pointcloud2, make_header
+from rainfall_core.io.rostypes import ros1_typestore, ros2_typestore
+
+FORMATS = ("mcap", "sqlite3", "ros1")
+
+MSG_POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+MSG_ODOMETRY = "nav_msgs/msg/Odometry"
+MSG_TF = "tf2_msgs/msg/TFMessage"
+MSG_FLOAT64 = "std_msgs/msg/Float64"
+
+
+class BagWriter:
+    """Context manager writing one bag.
+
+    Args:
+        path: the bag to create: a folder for ``mcap``/``sqlite3``, a file ending in ``.bag`` for
+            ``ros1``. Must not exist.
+        fmt: ``"mcap"`` (default), ``"sqlite3"`` or ``"ros1"``.
+
+    Every ``write_*`` takes the stamp in integer nanoseconds since the unix epoch; it is used for
+    both the header stamp and the bag (log) time. One topic holds one message type.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], fmt: str = "mcap") -> None:
+        if fmt not in FORMATS:
+            raise BagError(f"{path}: unknown bag format '{fmt}' (choose one of {', '.join(FORMATS)})")
+        self.path = Path(path)
+        self.fmt = fmt
+        if fmt == "ros1" and self.path.suffix != ".bag":
+            raise BagError(f"{self.path}: a ROS 1 bag file name must end in .bag")
+        if self.path.exists():
+            raise BagError(f"{self.path}: exists already, not overwriting")
+        self.typestore = ros1_typestore() if fmt == "ros1" else ros2_typestore()
+        self._tmpdir: Path | None = None
+        self._writer: Any = None
+        self._conns: dict[str, Any] = {}
+        self._types: dict[str, str] = {}
+        self.counts: dict[str, int] = {}
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def open(self) -> BagWriter:
+        """Create the temporary bag and open the rosbags writer."""
+        if self._writer is not None:
+            raise BagError(f"{self.path}: writer already open")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmpdir = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", suffix=".partial", dir=self.path.parent))
+        target = self._tmpdir / self.path.name
+        if self.fmt == "ros1":
+            from rosbags.rosbag1 import Writer as Writer1
+
+            self._writer = Writer1(target)
+        else:
+            from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+
+            plugin = StoragePlugin.MCAP if self.fmt == "mcap" else StoragePlugin.SQLITE3
+            self._writer = Writer2(target, version=9, storage_plugin=plugin)
+        self._writer.open()
+        return self
+
+    def close(self) -> None:
+        """Finish the bag (indices, metadata) and move it to ``path``."""
+        if self._writer is None:
+            return
+        writer, self._writer = self._writer, None
+        try:
+            writer.close()
+            if self.path.exists():
+                raise BagError(f"{self.path}: appeared while writing, not overwriting")
+            os.replace(self._tmpdir / self.path.name, self.path)
+        finally:
+            self._cleanup()
+
+    def abort(self) -> None:
+        """Drop everything written so far."""
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            with contextlib.suppress(Exception):
+                writer.close()
+        self._cleanup()
+
+    def _cleanup(self) -> None:
+        if self._tmpdir is not None:
+            shutil.rmtree(self._tmpdir, ignore_errors=True)
+            self._tmpdir = None
+
+    def __enter__(self) -> BagWriter:
+        return self.open()
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+    # -- messages --------------------------------------------------------------------------------
+    def _connection(self, topic: str, msgtype: str) -> Any:
+        if self._writer is None:
+            raise BagError(f"{self.path}: writer is not open")
+        conn = self._conns.get(topic)
+        if conn is None:
+            conn = self._writer.add_connection(topic, msgtype, typestore=self.typestore)
+            self._conns[topic] = conn
+            self._types[topic] = msgtype
+            self.counts[topic] = 0
+        elif self._types[topic] != msgtype:
+            raise BagError(f"{self.path}: topic {topic} holds {self._types[topic]}, cannot write {msgtype}")
+        return conn
+
+    def write_message(self, topic: str, msgtype: str, msg: Any, stamp_ns: int) -> None:
+        """Serialize ``msg`` (a message object of this writer's typestore) and write it."""
+        conn = self._connection(topic, msgtype)
+        if self.fmt == "ros1":
+            data = self.typestore.serialize_ros1(msg, msgtype)
+        else:
+            data = self.typestore.serialize_cdr(msg, msgtype)
+        self._writer.write(conn, int(stamp_ns), data)
+        self.counts[topic] += 1
+
+    def write_cloud(self, topic: str, points: np.ndarray | Mapping[str, np.ndarray], stamp_ns: int,
+                    frame_id: str = "lidar", **layout: Any) -> None:
+        """Write a ``sensor_msgs/PointCloud2``; ``points`` as for :func:`encode_pointcloud2`.
+
+        Extra keyword arguments (``big_endian``, ``point_step``, ``row_padding``, ``height``) set
+        the byte layout, for tests of the decoder.
+        """
+        msg = encode_pointcloud2(points, stamp_ns=stamp_ns, frame_id=frame_id, typestore=self.typestore, **layout)
+        self.write_message(topic, MSG_POINTCLOUD2, msg, stamp_ns)
+
+    def write_odometry(self, topic: str, stamp_ns: int, pos: Sequence[float], quat_xyzw: Sequence[float],
+                       frame_id: str = "map", child_frame_id: str = "base_link", *,
+                       linear_velocity: Sequence[float] = (0.0, 0.0, 0.0),
+                       angular_velocity: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
+        """Write a ``nav_msgs/Odometry``: pose of ``child_frame_id`` in ``frame_id`` (m, unit quaternion)."""
+        t = self.typestore.types
+        pose = t["geometry_msgs/msg/Pose"](position=_point(t, pos), orientation=_quat(t, quat_xyzw))
+        twist = t["geometry_msgs/msg/Twist"](linear=_vec(t, linear_velocity), angular=_vec(t, angular_velocity))
+        msg = t[MSG_ODOMETRY](
+            header=make_header(self.typestore, stamp_ns, frame_id), child_frame_id=child_frame_id,
+            pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+            twist=t["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=np.zeros(36)))
+        self.write_message(topic, MSG_ODOMETRY, msg, stamp_ns)
+
+    def write_tf(self, topic: str, stamp_ns: int, frame_id: str, child_frame_id: str, pos: Sequence[float],
+                 quat_xyzw: Sequence[float]) -> None:
+        """Write a ``tf2_msgs/TFMessage`` with one transform: ``child_frame_id`` in ``frame_id``."""
+        self.write_transforms(topic, stamp_ns, [(frame_id, child_frame_id, pos, quat_xyzw)])
+
+    def write_transforms(self, topic: str, stamp_ns: int,
+                         transforms: Sequence[tuple[str, str, Sequence[float], Sequence[float]]]) -> None:
+        """Write a ``tf2_msgs/TFMessage`` of several ``(frame_id, child_frame_id, pos, quat_xyzw)``."""
+        t = self.typestore.types
+        items = [t["geometry_msgs/msg/TransformStamped"](
+            header=make_header(self.typestore, stamp_ns, parent), child_frame_id=child,
+            transform=t["geometry_msgs/msg/Transform"](translation=_vec(t, pos), rotation=_quat(t, quat)))
+            for parent, child, pos, quat in transforms]
+        self.write_message(topic, MSG_TF, t[MSG_TF](transforms=items), stamp_ns)
+
+    def write_float(self, topic: str, stamp_ns: int, value: float) -> None:
+        """Write a ``std_msgs/Float64`` (e.g. a disdrometer rain rate in mm/h)."""
+        self.write_message(topic, MSG_FLOAT64, self.typestore.types[MSG_FLOAT64](data=float(value)), stamp_ns)
+
+
+def _vec(t: Mapping[str, Any], v: Sequence[float]) -> Any:
+    x, y, z = (float(a) for a in v)
+    return t["geometry_msgs/msg/Vector3"](x=x, y=y, z=z)
+
+
+def _point(t: Mapping[str, Any], v: Sequence[float]) -> Any:
+    x, y, z = (float(a) for a in v)
+    return t["geometry_msgs/msg/Point"](x=x, y=y, z=z)
+
+
+def _quat(t: Mapping[str, Any], q: Sequence[float]) -> Any:
+    x, y, z, w = (float(a) for a in q)
+    return t["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w)
