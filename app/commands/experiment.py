@@ -1,0 +1,54 @@
+"""`rainfall experiment CONFIG --out DIR`: run the paper's parameter studies (Table I, Figs. 1, 5-7).
+
+The config is validated completely (session or preset, every sweep value) before any long work
+starts; then the session is simulated once into a cache (or the user's session is read), features
+are built and shared between runs, one model per configuration is trained and evaluated, and
+results.json, table.md and figures/*.html are written into DIR.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "experiment", help="reproduce the paper's studies: tree depth, sampling duration, crop box, uncertainty filter",
+        description="Run an experiment config (e.g. sample_configs/experiments_primary.toml): "
+                    "Table I as table.md, every number in results.json, figures as self-contained HTML.")
+    p.add_argument("config", type=Path, help="experiment TOML")
+    p.add_argument("--out", type=Path, required=True, help="output folder (must not exist or be empty)")
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    p.add_argument("--cache-dir", type=Path, default=None,
+                   help="where simulated sessions are kept (overrides [session].cache_dir)")
+    p.add_argument("--png", action="store_true",
+                   help="also write PNG copies of the figures (headless chromium; skipped if absent)")
+    p.add_argument("--check", action="store_true", help="validate the config and exit")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from rainfall_core.errors import OutputExistsError
+    from rainfall_core.experiments import load_experiment_config, run_experiment
+    from rainfall_core.experiments.runner import plan
+
+    out: Path = args.out
+    # Refuse an occupied output folder before the (long) work, not after it.
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.force:
+        raise OutputExistsError(f"{out}: exists and is not empty (use --force to replace it)")
+    cfg = load_experiment_config(args.config, cache_dir=args.cache_dir)
+    feature_sets, trained_by = plan(cfg)
+    n_runs = len(cfg.runs)
+    n_models = len(set(trained_by.values()))
+    if not args.quiet or args.check:
+        print(f"{cfg.path}: {len(cfg.sweeps)} sweep(s), {n_runs} configurations, {n_models} models to train, "
+              f"{len(feature_sets)} feature set(s)", file=sys.stderr)
+    if args.check:
+        return 0
+    results = run_experiment(cfg, out, progress=not args.quiet, force=args.force, png=args.png)
+    print(f"wrote {out / 'results.json'}, {out / 'table.md'} and {len(results['figures']['files'])} figures "
+          f"in {out / 'figures'} ({results['timing']['total_s'] / 60:.1f} min)")
+    return 0

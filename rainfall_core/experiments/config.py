@@ -1,0 +1,593 @@
+"""Experiment configs: TOML -> frozen dataclasses, validated before any long work starts.
+
+An experiment names a session (an existing session directory, or a simulator preset plus a
+seed), static model and dataset parameters, and one or more sweeps, each varying one parameter
+(the rows of the paper's Table I). Example::
+
+    name = "primary"
+    title = "Primary experiment set"
+
+    [session]
+    preset = "sim_primary.toml"   # simulator preset (relative to this file, then sample_configs/)
+    seed = 1
+    # dir = "/data/facility-2026"  # ... or an existing session directory (not both)
+    # cache_dir = "/tmp/sessions"  # where simulated sessions are kept between runs
+
+    [model]                        # static model parameters (a sweep may vary one of them)
+    depth = 2
+    threshold_preset = "primary"   # model.default_thresholds(depth, preset) ...
+    [model.thresholds]             # ... unless given explicitly per depth (level order)
+    3 = [112.7, 47.0, 197.0, 21.2, 77.5, 152.5, 246.2]
+
+    [features]                     # static dataset parameters
+    duration_s = 10.0
+    crop_size_m = 10.0
+    step_s = 1.0
+    platforms = ["stationary", "moving"]
+
+    [evaluation]
+    cutoffs = [0.25, 0.10]
+    calibration_bins = 10
+
+    [report]
+    paper_reference = "table1"     # compare with Table I, the secondary set (Fig. 7), or "none"
+    # which run the uncertainty-filter figure (Fig. 6, row 3) shows:
+    baseline_sweep = "duration"
+    baseline_value = 15.0
+
+    [[sweeps]]
+    name = "crop"
+    title = "Crop box experiments"
+    parameter = "crop_size_m"
+    values = [10.0, 15.0, 20.0]
+    platforms = ["stationary"]     # a sweep may override any static parameter
+
+Everything that can be checked without simulating or reading the whole session is checked by
+:func:`load_experiment_config`: unknown keys and parameters, missing sessions and presets, depths
+without thresholds, crop boxes larger than the scene, durations longer than a usable segment or a
+validation range, platforms the session does not have. Each message names the file and the key.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from rainfall_core.config import Section, load_toml
+from rainfall_core.errors import ConfigError, RainfallError
+from rainfall_core.io.session import PLATFORMS, is_session_dir, load_session
+
+# Sample configs ship next to the package; presets named in a config are looked up there too.
+SAMPLE_CONFIGS = Path(__file__).resolve().parents[2] / "sample_configs"
+
+MODEL_PARAMETERS = ("depth", "degree", "max_iter", "tol", "seed")
+DATASET_PARAMETERS = ("duration_s", "crop_size_m", "step_s", "noise", "platforms")
+SWEEPABLE = ("depth", "degree", "duration_s", "crop_size_m", "step_s", "noise")
+PAPER_REFERENCES = ("table1", "secondary", "none")
+NOISE_MODES = ("none", "label", "background", "map")
+MAX_DEPTH = 6
+
+# The ground-truth filter drops 10 disdrometer readings (0.1 Hz) at each end of a segment.
+DEFAULT_TRIM_S = 100.0
+
+
+@dataclass(frozen=True)
+class SessionSpec:
+    """Where the data comes from: ``dir`` (an existing session) or ``preset`` + ``seed``.
+
+    ``cache_dir`` holds simulated sessions so that a second run re-uses them.
+    """
+
+    dir: Path | None
+    preset: Path | None
+    seed: int | None
+    cache_dir: Path
+
+    @property
+    def simulated(self) -> bool:
+        return self.preset is not None
+
+    def cache_key(self) -> str:
+        """Folder name of the simulated session: preset name, seed and a hash of the preset text."""
+        assert self.preset is not None
+        digest = hashlib.sha256(self.preset.read_bytes()).hexdigest()[:12]
+        return f"{self.preset.stem}-seed{self.seed}-{digest}"
+
+
+@dataclass(frozen=True)
+class ModelParams:
+    """Model parameters of one run; ``thresholds`` are resolved for ``depth`` (level order)."""
+
+    depth: int
+    thresholds: tuple[float, ...]
+    degree: int = 2
+    max_iter: int = 1000
+    tol: float = 1e-6
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class DatasetParams:
+    """Dataset parameters of one run. ``noise`` None means the session's default."""
+
+    duration_s: float
+    crop_size_m: float
+    step_s: float
+    noise: str | None
+    platforms: tuple[str, ...]
+
+    def features_key(self) -> tuple:
+        """Runs with equal keys train on the same regression problem."""
+        return (round(self.duration_s, 6), round(self.crop_size_m, 6), round(self.step_s, 6),
+                self.noise, self.platforms)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One configuration: a value of a sweep's parameter with every other parameter static."""
+
+    sweep: str
+    parameter: str
+    value: Any
+    label: str
+    model: ModelParams
+    dataset: DatasetParams
+
+    @property
+    def run_id(self) -> str:
+        """A file-name safe id, e.g. ``depth-2`` or ``crop-15m``."""
+        return f"{self.sweep}-{_slug(self.label)}"
+
+    def model_key(self) -> tuple:
+        """Runs with equal keys give identical results (training is seeded): train once."""
+        return (self.dataset.features_key(), self.model)
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    name: str
+    title: str
+    parameter: str
+    values: tuple[Any, ...]
+    runs: tuple[RunSpec, ...]
+
+    def static_description(self) -> str:
+        """The sweep's static parameters in the words of Table I's header rows."""
+        run = self.runs[0]
+        parts = []
+        plat = run.dataset.platforms
+        parts.append("All data" if set(plat) == set(PLATFORMS) else
+                     f"{' and '.join(p.capitalize() for p in plat)} data only")
+        if self.parameter != "depth":
+            parts.append(f"tree depth: {run.model.depth}")
+        if self.parameter != "duration_s":
+            parts.append(f"sampling duration: {_num(run.dataset.duration_s)} s")
+        if self.parameter != "crop_size_m":
+            parts.append(f"crop box: {_num(run.dataset.crop_size_m)} m")
+        return ", ".join(parts)
+
+
+@dataclass(frozen=True)
+class SessionLimits:
+    """What the session (or the preset that will make it) allows; used to check sweep values.
+
+    Attributes:
+        platforms: platform of each recording, by recording name.
+        usable_segment_s: usable length (after ground-truth trimming) of each segment, by
+            recording name.
+        validation_s: length of each validation range, by recording name.
+        scene_extent_m: side of the largest square around the sensor that lies inside the
+            scene (None if unknown).
+        frame_rate_hz: lidar frame rate.
+        source: how the limits were found (for messages).
+    """
+
+    platforms: dict[str, str]
+    usable_segment_s: dict[str, tuple[float, ...]]
+    validation_s: dict[str, tuple[float, ...]]
+    scene_extent_m: float | None
+    frame_rate_hz: float
+    source: str
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """A parsed and validated experiment config."""
+
+    path: Path
+    name: str
+    title: str
+    session: SessionSpec
+    sweeps: tuple[SweepSpec, ...]
+    cutoffs: tuple[float, ...]
+    calibration_bins: int
+    baseline_sweep: str | None
+    baseline_value: Any
+    paper_reference: str
+    timing_points: tuple[int, ...]
+    timing_repeats: int
+    limits: SessionLimits | None = field(default=None, compare=False)
+
+    @property
+    def runs(self) -> tuple[RunSpec, ...]:
+        return tuple(r for s in self.sweeps for r in s.runs)
+
+    def sweep(self, name: str) -> SweepSpec:
+        for s in self.sweeps:
+            if s.name == name:
+                return s
+        raise KeyError(name)
+
+
+def load_experiment_config(path: str | os.PathLike[str], *, cache_dir: str | os.PathLike[str] | None = None,
+                           check_session: bool = True) -> ExperimentConfig:
+    """Parse and validate an experiment config.
+
+    Args:
+        path: the TOML file.
+        cache_dir: overrides ``[session].cache_dir`` (where simulated sessions are kept).
+        check_session: also inspect the session (or preset) and check every sweep value against
+            it. Only tests of the pure parsing switch this off.
+    Raises:
+        ConfigError naming the file and the key at fault.
+    """
+    path = Path(path)
+    raw = Section(load_toml(path), str(path))
+    name = raw.str("name", path.stem)
+    title = raw.str("title", name)
+    session = _session_spec(raw.sub("session", required=True), path, cache_dir)
+
+    model_sec = raw.sub("model")
+    threshold_preset = model_sec.str("threshold_preset", "primary")
+    explicit = _explicit_thresholds(model_sec.sub("thresholds"))
+    static_model = {
+        "depth": model_sec.int("depth", 2, minimum=0, maximum=MAX_DEPTH),
+        "degree": model_sec.int("degree", 2, minimum=1, maximum=4),
+        "max_iter": model_sec.int("max_iter", 1000, minimum=1),
+        "tol": model_sec.float("tol", 1e-6, positive=True),
+        "seed": model_sec.int("seed", 0, minimum=0),
+    }
+    model_sec.reject_unknown()
+
+    feat = raw.sub("features")
+    static_data = {
+        "duration_s": feat.float("duration_s", 10.0, positive=True),
+        "crop_size_m": feat.float("crop_size_m", 10.0, positive=True),
+        "step_s": feat.float("step_s", 1.0, positive=True),
+        "noise": feat.str("noise", None, choices=NOISE_MODES) if feat.has("noise") else None,
+        "platforms": _platforms(feat, "platforms", PLATFORMS),
+    }
+    feat.reject_unknown()
+
+    ev = raw.sub("evaluation")
+    cutoffs = ev.floats("cutoffs", (0.25, 0.10), positive=True)
+    for c in cutoffs:
+        if not c < 1:
+            raise ConfigError(f"{ev.where}: every value of 'cutoffs' must be < 1, got {list(cutoffs)}")
+    bins = ev.int("calibration_bins", 10, minimum=2, maximum=100)
+    ev.reject_unknown()
+
+    timing = raw.sub("timing")
+    timing_points = tuple(int(v) for v in timing.floats("frame_points", (524, 2093), positive=True))
+    timing_repeats = timing.int("repeats", 5, minimum=1, maximum=1000)
+    timing.reject_unknown()
+
+    sweeps = []
+    for sec in raw.subs("sweeps", required=True):
+        sweeps.append(_sweep(sec, static_model, static_data, explicit, threshold_preset))
+    if not sweeps:
+        raise ConfigError(f"{path}: no [[sweeps]]")
+    names = [s.name for s in sweeps]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{path}: duplicate sweep names {names}")
+
+    rep = raw.sub("report")
+    paper_reference = rep.str("paper_reference", "table1", choices=PAPER_REFERENCES)
+    baseline_sweep = rep.str("baseline_sweep", None)
+    baseline_value = rep.table.get("baseline_value")
+    rep._seen.add("baseline_value")
+    rep.reject_unknown()
+    if baseline_sweep is not None:
+        if baseline_sweep not in names:
+            raise ConfigError(f"{rep.where}: 'baseline_sweep' names unknown sweep '{baseline_sweep}' "
+                              f"(sweeps: {', '.join(names)})")
+        sweep = sweeps[names.index(baseline_sweep)]
+        if baseline_value is None or not any(_same(baseline_value, v) for v in sweep.values):
+            raise ConfigError(f"{rep.where}: 'baseline_value' must be one of the values of sweep "
+                              f"'{baseline_sweep}' ({', '.join(str(v) for v in sweep.values)}), got {baseline_value!r}")
+    elif baseline_value is not None:
+        raise ConfigError(f"{rep.where}: 'baseline_value' needs 'baseline_sweep'")
+    raw.reject_unknown()
+
+    cfg = ExperimentConfig(path=path, name=name, title=title, session=session, sweeps=tuple(sweeps),
+                           cutoffs=cutoffs, calibration_bins=bins, baseline_sweep=baseline_sweep,
+                           baseline_value=baseline_value, paper_reference=paper_reference,
+                           timing_points=timing_points,
+                           timing_repeats=timing_repeats)
+    if check_session:
+        limits = session_limits(session)
+        check_runs(cfg, limits)
+        cfg = replace(cfg, limits=limits)
+    return cfg
+
+
+# ----------------------------------------------------------------------------------- parsing
+
+def _session_spec(sec: Section, path: Path, cache_override: str | os.PathLike[str] | None) -> SessionSpec:
+    dir_value = sec.str("dir", None)
+    preset_value = sec.str("preset", None)
+    seed = sec.int("seed", None, minimum=0)
+    cache_value = sec.str("cache_dir", None)
+    sec.reject_unknown()
+    if (dir_value is None) == (preset_value is None):
+        raise ConfigError(f"{sec.where}: give exactly one of 'dir' (an existing session directory) "
+                          "or 'preset' (a simulator preset, with 'seed')")
+    base = path.resolve().parent
+    if cache_override is not None:
+        cache_dir = Path(cache_override)
+    elif cache_value is not None:
+        cache_dir = _relative(cache_value, base)
+    else:
+        cache_dir = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "lidar-rainfall" / "sessions"
+    if dir_value is not None:
+        if seed is not None:
+            raise ConfigError(f"{sec.where}: 'seed' only applies to a simulator 'preset', not to 'dir'")
+        d = _relative(dir_value, base)
+        if not d.exists():
+            raise ConfigError(f"{sec.where}: session directory '{dir_value}' not found (looked at {d})")
+        if not is_session_dir(d):
+            raise ConfigError(f"{sec.where}: '{dir_value}' is not a session directory (no session.toml in {d})")
+        return SessionSpec(dir=d, preset=None, seed=None, cache_dir=cache_dir)
+    if seed is None:
+        raise ConfigError(f"{sec.where}: a simulator 'preset' needs a 'seed' (an integer)")
+    candidates = list(dict.fromkeys([_relative(preset_value, base), SAMPLE_CONFIGS / preset_value]))
+    for cand in candidates:
+        if cand.is_file():
+            return SessionSpec(dir=None, preset=cand.resolve(), seed=seed, cache_dir=cache_dir)
+    raise ConfigError(f"{sec.where}: simulator preset '{preset_value}' not found "
+                      f"(looked at {', '.join(str(c) for c in candidates)})")
+
+
+def _relative(value: str, base: Path) -> Path:
+    p = Path(value).expanduser()
+    return p if p.is_absolute() else base / p
+
+
+def _explicit_thresholds(sec: Section) -> dict[int, tuple[float, ...]]:
+    out: dict[int, tuple[float, ...]] = {}
+    for key in list(sec.table):
+        try:
+            depth = int(key)
+        except ValueError:
+            raise ConfigError(f"{sec.where}: keys must be tree depths (1..{MAX_DEPTH}), got '{key}'") from None
+        if not 1 <= depth <= MAX_DEPTH:
+            raise ConfigError(f"{sec.where}: keys must be tree depths (1..{MAX_DEPTH}), got '{key}'")
+        values = sec.floats(key, positive=True)
+        if len(values) != 2 ** depth - 1:
+            raise ConfigError(f"{sec.where}: depth {depth} needs {2 ** depth - 1} thresholds (level order), "
+                              f"got {len(values)}")
+        out[depth] = values
+    sec.reject_unknown()
+    return out
+
+
+def resolve_thresholds(depth: int, explicit: dict[int, tuple[float, ...]], preset: str,
+                       where: str) -> tuple[float, ...]:
+    """Thresholds of a depth-``depth`` tree: explicit ones, else the model's defaults."""
+    if depth == 0:
+        return ()
+    if depth in explicit:
+        return explicit[depth]
+    from rainfall_core.model import default_thresholds
+
+    try:
+        values = tuple(float(v) for v in default_thresholds(depth, preset=preset))
+    except (RainfallError, ValueError, KeyError) as exc:
+        raise ConfigError(f"{where}: no thresholds for depth {depth} (threshold_preset '{preset}': {exc}); "
+                          f"give them in [model.thresholds] as {depth} = [...]") from None
+    return values
+
+
+def _platforms(sec: Section, key: str, default: tuple[str, ...]) -> tuple[str, ...]:
+    values = sec.strs(key, default)
+    if not values:
+        raise ConfigError(f"{sec.where}: '{key}' must name at least one platform ({', '.join(PLATFORMS)})")
+    for v in values:
+        if v not in PLATFORMS:
+            raise ConfigError(f"{sec.where}: '{key}' must hold platforms {', '.join(PLATFORMS)}; got '{v}'")
+    return tuple(sorted(set(values), key=PLATFORMS.index))
+
+
+def _sweep(sec: Section, static_model: dict, static_data: dict, explicit: dict, preset: str) -> SweepSpec:
+    name = sec.str("name")
+    if not name or not all(c.isalnum() or c in "-_" for c in name):
+        raise ConfigError(f"{sec.where}: 'name' must be letters, digits, '-' or '_', got '{name}'")
+    title = sec.str("title", name)
+    parameter = sec.str("parameter")
+    if parameter not in SWEEPABLE:
+        known = ", ".join(SWEEPABLE)
+        raise ConfigError(f"{sec.where}: unknown parameter '{parameter}' (known: {known})")
+    raw_values = sec._get("values", None)
+    if not isinstance(raw_values, list) or not raw_values:
+        raise ConfigError(f"{sec.where}: 'values' must be a non-empty array")
+    values = tuple(_sweep_value(sec.where, parameter, v, i) for i, v in enumerate(raw_values))
+    if len(set(values)) != len(values):
+        raise ConfigError(f"{sec.where}: 'values' holds duplicates {list(values)}")
+
+    model = dict(static_model)
+    data = dict(static_data)
+    for key in MODEL_PARAMETERS + DATASET_PARAMETERS:
+        if not sec.has(key):
+            continue
+        if key == parameter:
+            raise ConfigError(f"{sec.where}: '{key}' is the swept parameter; give it in 'values' only")
+        target = model if key in MODEL_PARAMETERS else data
+        if key == "platforms":
+            target[key] = _platforms(sec, key, PLATFORMS)
+        else:
+            target[key] = _sweep_value(sec.where, key, sec._get(key, None), None)
+    sec.reject_unknown()
+
+    runs = []
+    for v in values:
+        m = dict(model)
+        d = dict(data)
+        (m if parameter in MODEL_PARAMETERS else d)[parameter] = v
+        thresholds = resolve_thresholds(m["depth"], explicit, preset, f"{sec.where}: {parameter} = {v}")
+        runs.append(RunSpec(sweep=name, parameter=parameter, value=v, label=value_label(parameter, v),
+                            model=ModelParams(thresholds=thresholds, **m), dataset=DatasetParams(**d)))
+    return SweepSpec(name=name, title=title, parameter=parameter, values=values, runs=tuple(runs))
+
+
+def _sweep_value(where: str, parameter: str, value: Any, index: int | None) -> Any:
+    key = parameter if index is None else f"values[{index}]"
+    if parameter in ("depth", "degree", "max_iter", "seed"):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: '{key}' of {parameter} must be an integer, got {value!r}")
+        limits = {"depth": (0, MAX_DEPTH), "degree": (1, 4), "max_iter": (1, 10**7), "seed": (0, 2**63)}[parameter]
+        if not limits[0] <= value <= limits[1]:
+            raise ConfigError(f"{where}: '{key}' of {parameter} must be in {limits[0]}..{limits[1]}, got {value}")
+        return value
+    if parameter == "noise":
+        if value not in NOISE_MODES:
+            raise ConfigError(f"{where}: '{key}' of noise must be one of {', '.join(NOISE_MODES)}, got {value!r}")
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{where}: '{key}' of {parameter} must be a number, got {value!r}")
+    if not value > 0:
+        raise ConfigError(f"{where}: '{key}' of {parameter} must be > 0, got {value}")
+    return float(value)
+
+
+def value_label(parameter: str, value: Any) -> str:
+    """The column heading of a value, as in Table I."""
+    if parameter == "depth":
+        return "Depth 0 (single expert)" if value == 0 else f"Depth {value}"
+    if parameter == "duration_s":
+        return f"{_num(value)} s"
+    if parameter == "crop_size_m":
+        return f"{_num(value)} m"
+    if parameter == "step_s":
+        return f"step {_num(value)} s"
+    return f"{parameter} {value}"
+
+
+def _num(v: float) -> str:
+    return f"{v:g}"
+
+
+def _slug(text: str) -> str:
+    out = "".join(c if c.isalnum() else "-" for c in text.lower().split("(")[0].strip())
+    while "--" in out:
+        out = out.replace("--", "-")
+    return out.strip("-")
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        return math.isclose(float(a), float(b))
+    return a == b
+
+
+# --------------------------------------------------------------------------- session checks
+
+def session_limits(spec: SessionSpec) -> SessionLimits:
+    """Inspect the session directory, or the preset that will make it, without long work."""
+    if spec.simulated:
+        cached = spec.cache_dir / spec.cache_key()
+        if is_session_dir(cached):
+            return limits_from_session(load_session(cached))
+        return limits_from_preset(spec.preset)
+    return limits_from_session(load_session(spec.dir), read_scene=True)
+
+
+def limits_from_session(session, *, read_scene: bool = False, trim_s: float = DEFAULT_TRIM_S) -> SessionLimits:
+    """Limits of a loaded :class:`~rainfall_core.io.session.Session`.
+
+    With ``read_scene`` the scene extent is taken from the first cloud of each recording (one
+    message per bag): the smaller of its x and y spans.
+    """
+    platforms = {r.name: r.platform for r in session.recordings}
+    usable = {r.name: tuple(max(0.0, s.duration_s - 2 * trim_s) for s in session.segments_of(r.name))
+              for r in session.recordings}
+    validation = {r.name: tuple(v.duration_s for v in session.validation_of(r.name)) for r in session.recordings}
+    extent = _scene_extent_from_bags(session) if read_scene else _scene_extent_from_manifest(session)
+    return SessionLimits(platforms=platforms, usable_segment_s=usable, validation_s=validation,
+                         scene_extent_m=extent, frame_rate_hz=session.frame_rate_hz,
+                         source=str(session.root))
+
+
+def _scene_extent_from_manifest(session) -> float | None:
+    value = session.feature_defaults.get("scene_extent_m")
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+
+
+def _scene_extent_from_bags(session) -> float | None:
+    """Smallest x/y span of the first cloud of any recording (m), or None if unreadable."""
+    try:
+        from rainfall_core.io.bags import iter_clouds
+    except ImportError:
+        return _scene_extent_from_manifest(session)
+    spans = []
+    for rec in session.recordings:
+        try:
+            frame = next(iter(iter_clouds(rec.bag, session.topics.cloud)), None)
+        except RainfallError as exc:
+            raise ConfigError(f"{session.root}: cannot read recording '{rec.name}': {exc}") from None
+        if frame is None or len(frame.points) == 0:
+            continue
+        x = frame.points["x"]
+        y = frame.points["y"]
+        spans.append(min(float(x.max() - x.min()), float(y.max() - y.min())))
+    return min(spans) if spans else _scene_extent_from_manifest(session)
+
+
+def limits_from_preset(preset_path: Path, *, trim_s: float = DEFAULT_TRIM_S) -> SessionLimits:
+    """Limits of the session a simulator preset will make (the preset is validated too)."""
+    from rainfall_core.simulation import load_preset
+
+    preset = load_preset(preset_path)
+    return _limits_of_preset(preset, str(preset_path), trim_s)
+
+
+def _limits_of_preset(preset, source: str, trim_s: float) -> SessionLimits:
+    # Filled in against the simulator's SimPreset (see limits_from_preset).
+    raise NotImplementedError
+
+
+def check_runs(cfg: ExperimentConfig, limits: SessionLimits) -> None:
+    """Check that every run can be built from the session; raise ConfigError naming the sweep."""
+    for sweep in cfg.sweeps:
+        where = f"{cfg.path} [[sweeps]] '{sweep.name}'"
+        for run in sweep.runs:
+            d = run.dataset
+            recs = [r for r, p in limits.platforms.items() if p in d.platforms]
+            if not recs:
+                have = ", ".join(sorted(set(limits.platforms.values()))) or "none"
+                raise ConfigError(f"{where}: no {' or '.join(d.platforms)} recordings in the session "
+                                  f"{limits.source} (it has: {have})")
+            if limits.scene_extent_m is not None and d.crop_size_m > limits.scene_extent_m:
+                raise ConfigError(f"{where}: crop box of {d.crop_size_m:g} m is larger than the scene "
+                                  f"({limits.scene_extent_m:.1f} m across, {limits.source})")
+            frames = d.duration_s * limits.frame_rate_hz
+            if abs(frames - round(frames)) > 1e-6 or round(frames) < 2:
+                raise ConfigError(f"{where}: duration_s = {d.duration_s:g} is not a whole number (>= 2) "
+                                  f"of frames at {limits.frame_rate_hz:g} Hz")
+            steps = d.step_s * limits.frame_rate_hz
+            if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
+                raise ConfigError(f"{where}: step_s = {d.step_s:g} is not a whole number of frames "
+                                  f"at {limits.frame_rate_hz:g} Hz")
+            longest = max((u for r in recs for u in limits.usable_segment_s[r]), default=0.0)
+            if d.duration_s > longest:
+                raise ConfigError(f"{where}: duration_s = {d.duration_s:g} s is longer than every usable "
+                                  f"segment (longest {longest:g} s after trimming {DEFAULT_TRIM_S:g} s "
+                                  f"at each end, {limits.source})")
+            val = [v for r in recs for v in limits.validation_s[r]]
+            if val and d.duration_s > max(val):
+                raise ConfigError(f"{where}: duration_s = {d.duration_s:g} s is longer than every "
+                                  f"validation range (longest {max(val):g} s, {limits.source}): "
+                                  "no validation windows could be built")

@@ -1,0 +1,217 @@
+"""Experiment reports: ``results.json`` (every number of every configuration) and ``table.md``.
+
+``table.md`` is laid out as the paper's Table I: one block per sweep, headed by the sweep's
+static parameters; one column per value; rows RMSE (train, val) and, for each error-probability
+cutoff, the RMSE of the predictions below it with the share of samples kept in brackets. A
+timing table follows, and, where the paper has the same configuration, the paper's numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from rainfall_core.fileio import atomic_write_text
+
+RESULTS_FORMAT = "lidar-rainfall-experiment"
+RESULTS_VERSION = 1
+
+# Table I and Sec. V of the paper (real data from the NIED facility), for comparison only.
+# Cells: [rmse, retention] (retention None where the paper gives only an RMSE); None = "-".
+_D = "depth"
+PAPER_TABLE: dict[str, Any] = {
+    "source": "Karlsson et al., Probabilistic Rainfall Estimation from Automotive Lidar, Table I / Fig. 7",
+    "sweeps": {
+        "depth": {
+            0: {"rmse": {"train": 4.63, "val": 4.32}, "0.25": {"train": [None, 0.0], "val": [None, 0.0]},
+                "0.1": {"train": [None, 0.0], "val": [None, 0.0]}},
+            1: {"rmse": {"train": 2.86, "val": 4.27}, "0.25": {"train": [2.75, 0.962], "val": [4.18, 0.955]},
+                "0.1": {"train": [0.707, 0.449], "val": [0.28, 0.50]}},
+            2: {"rmse": {"train": 3.33, "val": 3.53}, "0.25": {"train": [2.53, 0.931], "val": [3.53, 1.0]},
+                "0.1": {"train": [0.872, 0.50], "val": [0.265, 0.50]}},
+            3: {"rmse": {"train": 2.91, "val": 3.57}, "0.25": {"train": [2.45, 0.917], "val": [3.57, 1.0]},
+                "0.1": {"train": [1.24, 0.453], "val": [0.911, 0.409]}},
+            4: {"rmse": {"train": 4.01, "val": 6.41}, "0.25": {"train": [2.10, 0.661], "val": [5.80, 0.864]},
+                "0.1": {"train": [1.63, 0.514], "val": [4.18, 0.545]}},
+        },
+        "duration_s": {
+            5.0: {"rmse": {"train": 4.41, "val": 3.07}, "0.25": {"train": [3.05, 0.812], "val": [2.58, 0.86]},
+                  "0.1": {"train": [1.18, 0.475], "val": [0.346, 0.453]}},
+            10.0: {"rmse": {"train": 3.33, "val": 3.53}, "0.25": {"train": [2.53, 0.931], "val": [3.53, 1.0]},
+                   "0.1": {"train": [0.872, 0.50], "val": [0.265, 0.50]}},
+            15.0: {"rmse": {"train": 2.89, "val": 3.60}, "0.25": {"train": [2.42, 0.955], "val": [3.60, 1.0]},
+                   "0.1": {"train": [0.656, 0.50], "val": [0.265, 0.50]}},
+        },
+        "crop_size_m": {
+            10.0: {"rmse": {"train": 2.55, "val": 4.24}, "0.25": {"train": [2.37, 0.964], "val": [2.37, 1.0]},
+                   "0.1": {"train": [0.600, 0.50], "val": [0.224, 0.50]}},
+            15.0: {"rmse": {"train": 2.35, "val": 5.54}, "0.25": {"train": [2.12, 0.979], "val": [5.54, 1.0]},
+                   "0.1": {"train": [1.78, 0.847], "val": [5.54, 1.0]}},
+            20.0: {"rmse": {"train": 1.91, "val": 6.13}, "0.25": {"train": [1.88, 0.992], "val": [6.12, 1.0]},
+                   "0.1": {"train": [1.85, 0.877], "val": [6.12, 1.0]}},
+        },
+    },
+    # Fig. 7: secondary set (VLP-32C, depth 3, 10 s, 10 m); the paper gives no RMSE of all samples.
+    "secondary": {"0.25": {"train": [2.02, 0.885]}, "0.1": {"train": [1.92, 0.744]}},
+    "timing": {"frame_features_s": {"524": 0.035, "2093": 0.43}, "inference_s": 0.0073},
+}
+
+
+def paper_cells(parameter: str, value: Any, *, secondary: bool = False) -> dict[str, Any] | None:
+    """The paper's Table I cells for one configuration, or None if the paper has none."""
+    if secondary:
+        return PAPER_TABLE["secondary"]
+    table = PAPER_TABLE["sweeps"].get(parameter)
+    if table is None:
+        return None
+    for k, v in table.items():
+        if math.isclose(float(k), float(value)):
+            return v
+    return None
+
+
+def write_results(results: dict[str, Any], out_dir: Path) -> None:
+    """Write ``results.json`` and ``table.md`` into ``out_dir`` (atomically)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out_dir / "results.json", json.dumps(_json_keys(results), indent=1, allow_nan=False) + "\n")
+    atomic_write_text(out_dir / "table.md", render_table_md(results))
+
+
+def _json_keys(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _json_keys(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_keys(v) for v in obj]
+    return obj
+
+
+# ----------------------------------------------------------------------------------- formatting
+
+def fmt_rmse(v: float | None) -> str:
+    """Three significant digits as in Table I (4.63, 0.707); "–" when there is nothing to show."""
+    if v is None:
+        return "–"
+    if v == 0:
+        return "0"
+    digits = max(0, 2 - int(math.floor(math.log10(abs(v)))))
+    return f"{v:.{digits}f}"
+
+
+def fmt_retention(r: float | None) -> str:
+    if r is None:
+        return "–"
+    pct = 100 * r
+    return "100 %" if pct >= 99.95 else f"{pct:.1f} %"
+
+
+def fmt_cell(rmse: float | None, retention: float | None) -> str:
+    """``2.53 (93.1 %)``; ``– (0 %)`` when no prediction is below the cutoff."""
+    if retention is not None and retention == 0:
+        return "– (0 %)"
+    return f"{fmt_rmse(rmse)} ({fmt_retention(retention)})"
+
+
+def table_rows(results: dict[str, Any], run_ids: list[str]) -> list[tuple[str, str, list[str]]]:
+    """(metric, split, cells) rows of one Table I block for ``run_ids``."""
+    rows: list[tuple[str, str, list[str]]] = []
+    splits = (("train", "Train"), ("val", "Val."))
+    for i, (split, name) in enumerate(splits):
+        cells = [fmt_rmse(results["runs"][r]["metrics"][split]["rmse"]) for r in run_ids]
+        rows.append(("RMSE [mm/h]" if i == 0 else "", name, cells))
+    for c in results["cutoffs"]:
+        key = f"{c:g}"
+        for i, (split, name) in enumerate(splits):
+            cells = []
+            for r in run_ids:
+                m = results["runs"][r]["metrics"][split]
+                cell = m["cutoffs"][key]
+                cells.append("–" if not m["n"] else fmt_cell(cell["rmse"], cell["retention"]))
+            rows.append((f"< {100 * c:g} % error prob." if i == 0 else "", name, cells))
+    return rows
+
+
+def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return lines
+
+
+def render_table_md(results: dict[str, Any]) -> str:
+    """Markdown of Table I for ``results`` (ours), the paper's where it has the configuration,
+    and the timing table."""
+    lines = [f"# {results['title']}", ""]
+    sess = results["session"]
+    origin = (f"simulated session `{Path(sess['dir']).name}` (preset {Path(sess['preset']).name}, seed {sess['seed']})"
+              if sess.get("simulated") else f"session `{sess['dir']}`")
+    lines += [f"Data: {origin}, sensor {sess.get('sensor', '?')}. RMSE in mm/h; in brackets the share of "
+              "samples kept below the error-probability cutoff.", ""]
+    reference = results.get("paper_reference", "table1")
+    for sweep in results["sweeps"]:
+        runs = sweep["runs"]
+        labels = [results["runs"][r]["label"] for r in runs]
+        lines += [f"## {sweep['title']} | {sweep['static']}", ""]
+        body = [[m, s, *cells] for m, s, cells in table_rows(results, runs)]
+        lines += _md_table(["Metric", "Split", *labels], body)
+        n = [f"{results['runs'][r]['n_train']}/{results['runs'][r]['n_val']}" for r in runs]
+        lines += [f"| Samples | train/val | {' | '.join(n)} |", ""]
+        paper = ([] if reference == "none" else
+                 [paper_cells(sweep["parameter"], results["runs"][r]["value"], secondary=reference == "secondary")
+                  for r in runs])
+        if any(p is not None for p in paper):
+            which = "Fig. 7, secondary set" if reference == "secondary" else "Table I"
+            lines += [f"Paper (real data, {which}):", ""]
+            lines += _md_table(["Metric", "Split", *labels], _paper_rows(paper, results["cutoffs"]))
+            lines.append("")
+    lines += ["## Timing", ""]
+    lines += _md_table(["Measurement", "Ours", "Paper"], [list(r) for r in timing_rows(results)])
+    lines.append("")
+    return "\n".join(lines)
+
+
+def _paper_rows(paper: list[dict | None], cutoffs: list[float]) -> list[list[str]]:
+    rows = []
+    for i, (split, name) in enumerate((("train", "Train"), ("val", "Val."))):
+        rows.append(["RMSE [mm/h]" if i == 0 else "", name,
+                     *[fmt_rmse(p["rmse"][split]) if p and "rmse" in p and split in p["rmse"] else "–" for p in paper]])
+    for c in cutoffs:
+        key = f"{c:g}"
+        for i, (split, name) in enumerate((("train", "Train"), ("val", "Val."))):
+            cells = []
+            for p in paper:
+                cell = p.get(key, {}).get(split) if p else None
+                cells.append(fmt_cell(cell[0], cell[1]) if cell else "–")
+            rows.append([f"< {100 * c:g} % error prob." if i == 0 else "", name, *cells])
+    return rows
+
+
+def timing_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """(measurement, ours, paper) rows of the timing table."""
+    t = results["timing"]
+    paper = PAPER_TABLE["timing"]
+    rows = []
+    for ff in t.get("frame_features", []):
+        ref = paper["frame_features_s"].get(str(ff["points"]))
+        rows.append((f"Per-frame features, {ff['points']} points", _ms(ff["seconds_median"]),
+                     _ms(ref) if ref is not None else "–"))
+    inf = t.get("inference", {})
+    if "seconds_per_sample_single" in inf:
+        rows.append(("Inference per sample (one at a time)", _ms(inf["seconds_per_sample_single"]), _ms(paper["inference_s"])))
+        rows.append(("Inference per sample (batch)", _ms(inf["seconds_per_sample_batch"]), "–"))
+    sf = t.get("session_features", {})
+    if sf:
+        frames = f", {sf['frames']} frames" if sf.get("frames") else ""
+        rows.append((f"Whole-session features ({sf['crop_size_m']:g} m box{frames})", f"{sf['seconds']:.1f} s", "–"))
+    if t.get("simulate_s"):
+        rows.append(("Simulating the session", f"{t['simulate_s']:.0f} s", "–"))
+    trains = [r["timing"]["train_s"] for r in results["runs"].values() if r.get("same_as") is None]
+    if trains:
+        rows.append((f"Training ({len(trains)} models)", f"{sum(trains):.1f} s total, max {max(trains):.1f} s", "–"))
+    if "total_s" in t:
+        rows.append(("Whole experiment", f"{t['total_s'] / 60:.1f} min", "–"))
+    return rows
+
+
+def _ms(seconds: float) -> str:
+    return f"{1000 * seconds:.3g} ms"

@@ -1,0 +1,596 @@
+"""Run an experiment: session -> shared features -> models -> evaluation -> results, with progress.
+
+Work is shared wherever two runs need the same thing:
+
+- a simulated session is written once into ``cache_dir`` (keyed by preset text and seed) and
+  re-used by later experiments;
+- the feature pipeline caches per-frame feature tables per recording, crop box and noise mode,
+  so the sampling-duration sweep computes each frame once;
+- runs with the same dataset parameters share one regression problem (built once in memory);
+- runs with identical dataset and model parameters (e.g. depth 2 / 10 s / 10 m appears in the
+  depth and the duration sweeps) are trained once; the copy records ``same_as``.
+
+Outputs are written into a temporary folder beside ``out_dir`` and renamed at the end, so an
+interrupted run leaves nothing half-written.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rainfall_core.errors import DataError, OutputExistsError
+from rainfall_core.experiments.config import DatasetParams, ExperimentConfig, RunSpec
+from rainfall_core.io.session import Session, is_session_dir, load_session
+from rainfall_core.problem import RegressionProblem, make_problem
+
+COMPLETE_MARKER = ".simulation-complete"
+
+
+@dataclass
+class RunOutcome:
+    """Everything measured for one run (JSON-able through :meth:`to_json`)."""
+
+    spec: RunSpec
+    same_as: str | None
+    n_train: int
+    n_val: int
+    metrics: dict[str, Any]
+    evaluate: dict[str, Any]
+    retention: dict[str, Any]
+    calibration: dict[str, Any]
+    samples: dict[str, dict[str, list]]
+    timing: dict[str, float]
+    model_summary: dict[str, Any]
+
+    def to_json(self) -> dict[str, Any]:
+        s = self.spec
+        return {
+            "run_id": s.run_id, "sweep": s.sweep, "parameter": s.parameter, "value": s.value,
+            "label": s.label, "same_as": self.same_as,
+            "model": asdict(s.model), "dataset": asdict(s.dataset),
+            "n_train": self.n_train, "n_val": self.n_val,
+            "metrics": self.metrics, "evaluate": self.evaluate, "retention": self.retention,
+            "calibration": self.calibration, "model_summary": self.model_summary,
+            "timing": self.timing, "samples": self.samples,
+        }
+
+
+class Progress:
+    """Stage messages and bars on stderr (tqdm), or nothing when disabled."""
+
+    def __init__(self, enabled: bool, total_stages: int) -> None:
+        self.enabled = enabled
+        self.total = total_stages
+        self.done = 0
+        self.t0 = time.perf_counter()
+
+    def stage(self, text: str) -> None:
+        self.done += 1
+        if self.enabled:
+            from tqdm import tqdm
+
+            tqdm.write(f"[{self.done}/{self.total}] {text}  (elapsed {time.perf_counter() - self.t0:.0f} s)",
+                       file=sys.stderr)
+
+    def note(self, text: str) -> None:
+        if self.enabled:
+            from tqdm import tqdm
+
+            tqdm.write(f"      {text}", file=sys.stderr)
+
+
+# ------------------------------------------------------------------------------------ session
+
+def ensure_session(cfg: ExperimentConfig, *, progress: bool = True) -> tuple[Session, dict[str, Any]]:
+    """The experiment's session: the user's directory, or the preset simulated once into the cache.
+
+    Returns the session and a description (simulated or not, seconds spent simulating).
+    """
+    spec = cfg.session
+    if not spec.simulated:
+        return load_session(spec.dir), {"simulated": False, "dir": str(spec.dir), "simulate_s": 0.0}
+    target = spec.cache_dir / spec.cache_key()
+    info: dict[str, Any] = {"simulated": True, "preset": str(spec.preset), "seed": spec.seed,
+                            "dir": str(target), "reused": True, "simulate_s": 0.0}
+    if is_session_dir(target) and (target / COMPLETE_MARKER).is_file():
+        return load_session(target), info
+    from rainfall_core.simulation import load_preset, simulate_session
+
+    preset = load_preset(spec.preset)
+    spec.cache_dir.mkdir(parents=True, exist_ok=True)
+    # Simulate beside the target and rename: a killed simulation never looks like a cached one.
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=spec.cache_dir))
+    t0 = time.perf_counter()
+    try:
+        simulate_session(preset, tmp, seed=spec.seed, progress=progress)
+        (tmp / COMPLETE_MARKER).write_text(f"{spec.preset}\nseed {spec.seed}\n", encoding="utf-8")
+        if target.exists():
+            shutil.rmtree(target)
+        os.replace(tmp, target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    info.update(reused=False, simulate_s=time.perf_counter() - t0)
+    return load_session(target), info
+
+
+# ----------------------------------------------------------------------------------- features
+
+def dataset_config(session: Session, params: DatasetParams):
+    """The feature pipeline's DatasetConfig for ``params`` on ``session``."""
+    from rainfall_core.pipeline import DatasetConfig
+
+    overrides: dict[str, Any] = {"duration_s": params.duration_s, "crop_size_m": params.crop_size_m,
+                                 "step_s": params.step_s}
+    if params.noise is not None:
+        overrides["noise"] = params.noise
+    recordings = tuple(r.name for r in session.recordings if r.platform in params.platforms)
+    return DatasetConfig.from_session(session, recordings=recordings, **overrides)
+
+
+def restrict_to_platforms(problem: RegressionProblem, session: Session,
+                          platforms: tuple[str, ...]) -> RegressionProblem:
+    """Keep only the windows of recordings on ``platforms`` (uses the problem's source arrays)."""
+    keep = {r.name for r in session.recordings if r.platform in platforms}
+    if keep == {r.name for r in session.recordings}:
+        return problem
+    if problem.source_train is None:
+        raise DataError("the feature pipeline gave no recording names (source_train); "
+                        "cannot restrict the data to " + " and ".join(platforms) + " recordings")
+    mt = np.isin(problem.source_train, sorted(keep))
+    mv = np.isin(problem.source_val, sorted(keep)) if problem.source_val is not None else np.ones(len(problem.y_val), bool)
+
+    def pick(a, m):
+        return None if a is None else a[m]
+
+    return make_problem(problem.X_train[mt], problem.y_train[mt], problem.X_val[mv], problem.y_val[mv],
+                        problem.feature_names, t_train=pick(problem.t_train, mt), t_val=pick(problem.t_val, mv),
+                        source_train=pick(problem.source_train, mt), source_val=pick(problem.source_val, mv),
+                        origin=f"{problem.origin} ({'+'.join(platforms)})")
+
+
+def build_dataset(session: Session, params: DatasetParams, *, progress: bool) -> RegressionProblem:
+    """Regression problem of ``params`` (frame tables come from the pipeline's cache)."""
+    from rainfall_core.pipeline import build_problem
+
+    problem = build_problem(dataset_config(session, params), progress=progress)
+    return restrict_to_platforms(problem, session, params.platforms)
+
+
+# ----------------------------------------------------------------------------------- training
+
+def train_model(spec: RunSpec, problem: RegressionProblem, *, progress: bool):
+    """Fit the run's mixture of experts on the training split."""
+    from rainfall_core.model import MixtureOfExperts
+
+    m = spec.model
+    model = MixtureOfExperts(depth=m.depth, thresholds=list(m.thresholds),
+                             degree=m.degree, max_iter=m.max_iter, tol=m.tol, seed=m.seed)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(desc=f"train {spec.run_id}", unit="node", file=sys.stderr, leave=False)
+    try:
+        model.fit(problem.X_train, problem.y_train, feature_names=list(problem.feature_names),
+                  progress=_fit_callback(bar) if bar is not None else None)
+    finally:
+        if bar is not None:
+            bar.close()
+    return model
+
+
+def _fit_callback(bar) -> Callable[..., None]:
+    """Adapter from the model's progress callback to a tqdm bar (tolerant of its arguments)."""
+    def cb(*args: Any, **kwargs: Any) -> None:
+        done = kwargs.get("done", args[0] if args and isinstance(args[0], int) else None)
+        total = kwargs.get("total", args[1] if len(args) > 1 and isinstance(args[1], int) else None)
+        if total is not None and bar.total != total:
+            bar.total = total
+        if done is not None:
+            bar.n = done
+            bar.refresh()
+        else:
+            bar.update(1)
+    return cb
+
+
+# --------------------------------------------------------------------------------- evaluation
+
+def split_metrics(y: np.ndarray, pred: np.ndarray, err: np.ndarray, cutoffs: tuple[float, ...]) -> dict[str, Any]:
+    """RMSE of all samples and of those below each error-probability cutoff (Table I's cells)."""
+    from rainfall_core.evaluation import filter_by_error_prob, rmse
+
+    out: dict[str, Any] = {"n": int(len(y)), "rmse": _f(rmse(y, pred)) if len(y) else None,
+                           "mean_error_prob": _f(float(np.mean(err))) if len(y) else None, "cutoffs": {}}
+    for c in cutoffs:
+        if len(y) == 0:
+            out["cutoffs"][cutoff_key(c)] = {"rmse": None, "retention": None, "n_kept": 0}
+            continue
+        r = filter_by_error_prob(y, pred, err, c)
+        out["cutoffs"][cutoff_key(c)] = {"rmse": _f(r.rmse) if r.n_kept else None,
+                                         "retention": _f(r.retention), "n_kept": int(r.n_kept)}
+    return out
+
+
+def cutoff_key(c: float) -> str:
+    return f"{c:g}"
+
+
+def retention_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray) -> dict[str, list]:
+    """RMSE of the samples kept vs the fraction kept, as error-probability cutoffs vary."""
+    from rainfall_core.evaluation import retention_curve
+
+    if len(y) == 0:
+        return {"cutoffs": [], "rmse": [], "retention": []}
+    c = retention_curve(y, pred, err)
+    return {"cutoffs": _list(c.cutoffs), "rmse": _list(c.rmse), "retention": _list(c.retention)}
+
+
+def calibration_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, bins: int) -> dict[str, Any]:
+    """Predicted error probability per bin vs the observed fraction of targets outside the window."""
+    from rainfall_core.evaluation import calibration_table
+
+    if len(y) == 0:
+        return {"bins": []}
+    table = calibration_table(y, pred, err, bins=bins)
+    return _jsonable(table)
+
+
+# ------------------------------------------------------------------------------------- timing
+
+def frame_feature_timing(crop_size_m: float, n_points: tuple[int, ...], *, repeats: int,
+                         rng: np.random.Generator) -> list[dict[str, float]]:
+    """Seconds per frame for the per-frame features at ``n_points`` points (uniform in the box).
+
+    Uniform points are used because the MST dominates and its cost depends on the number of
+    points, not on where they are; the paper quotes 524 (moderate) and 2093 (dense) points.
+    """
+    from rainfall_core.features import FRAME_FEATURES, MstNormalizer, frame_features
+    from rainfall_core.preprocess import CropBox
+
+    box = CropBox(size_m=crop_size_m)
+    normalizer = MstNormalizer.for_box(box)
+    out = []
+    for n in n_points:
+        pts = np.zeros(n, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f4")])
+        half = crop_size_m / 2
+        pts["x"] = rng.uniform(-half, half, n)
+        pts["y"] = rng.uniform(-half, half, n)
+        pts["z"] = rng.uniform(box.z_min_m, box.z_max_m, n)
+        pts["intensity"] = rng.uniform(0, 10, n)
+        frame_features(pts, box, normalizer, FRAME_FEATURES)  # warm-up (imports, first table use)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            frame_features(pts, box, normalizer, FRAME_FEATURES)
+            times.append(time.perf_counter() - t0)
+        out.append({"points": int(n), "seconds_median": float(np.median(times)), "seconds_min": float(min(times)),
+                    "repeats": int(repeats)})
+    return out
+
+
+def inference_timing(model, X: np.ndarray, *, max_samples: int = 200) -> dict[str, float]:
+    """Seconds per sample, one sample at a time (as a live system would) and in one batch."""
+    X = X[:max_samples]
+    if len(X) == 0:
+        return {}
+    model.predict(X[:1])
+    t0 = time.perf_counter()
+    for i in range(len(X)):
+        model.predict(X[i:i + 1])
+    single = (time.perf_counter() - t0) / len(X)
+    t0 = time.perf_counter()
+    model.predict(X)
+    batch = (time.perf_counter() - t0) / len(X)
+    return {"seconds_per_sample_single": single, "seconds_per_sample_batch": batch, "samples": int(len(X))}
+
+
+def session_frame_count(session: Session, params: DatasetParams) -> int | None:
+    """Number of lidar frames the pipeline computed features for (from its cached tables)."""
+    try:
+        from rainfall_core.pipeline import frame_table
+    except ImportError:
+        return None
+    cfg = dataset_config(session, params)
+    total = 0
+    for rec in session.recordings:
+        if rec.platform in params.platforms:
+            total += len(frame_table(session, rec, cfg).t_s)
+    return total
+
+
+# ----------------------------------------------------------------------------------------- run
+
+def plan(cfg: ExperimentConfig) -> tuple[list[tuple], dict[tuple, str]]:
+    """Distinct feature sets (in first-use order) and, per model key, the run that trains it."""
+    feature_keys: list[tuple] = []
+    trained_by: dict[tuple, str] = {}
+    for run in cfg.runs:
+        fk = run.dataset.features_key()
+        if fk not in feature_keys:
+            feature_keys.append(fk)
+        trained_by.setdefault(run.model_key(), run.run_id)
+    return feature_keys, trained_by
+
+
+def run_experiment(cfg: ExperimentConfig, out_dir: str | os.PathLike[str], *, progress: bool = True,
+                   force: bool = False, png: bool = False) -> dict[str, Any]:
+    """Run every sweep of ``cfg`` and write results.json, table.md and figures into ``out_dir``.
+
+    Args:
+        cfg: a validated config (:func:`~rainfall_core.experiments.config.load_experiment_config`).
+        out_dir: output folder; must not exist (or be empty) unless ``force``.
+        progress: stage messages and bars on stderr.
+        force: replace an existing ``out_dir``.
+        png: also write PNG next to each HTML figure (headless chromium; skipped if absent).
+    Returns:
+        The results dictionary that was written as results.json.
+    """
+    from rainfall_core.experiments import figures, report
+
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise OutputExistsError(f"{out}: exists and is not a folder")
+    if out.exists() and any(out.iterdir()) and not force:
+        raise OutputExistsError(f"{out}: folder exists and is not empty (use --force to replace it)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    try:
+        results = _run(cfg, tmp, progress=progress)
+        report.write_results(results, tmp)
+        fig_info = figures.write_figures(results, tmp / "figures", png=png)
+        results["figures"] = fig_info
+        report.write_results(results, tmp)  # again, now listing the figures
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return results
+
+
+def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
+    t_start = time.perf_counter()
+    feature_keys, trained_by = plan(cfg)
+    n_models = len(set(trained_by.values()))
+    prog = Progress(progress, 1 + len(feature_keys) + n_models + 1)
+
+    prog.stage("session: " + (f"simulating {cfg.session.preset.name} (seed {cfg.session.seed})"
+                              if cfg.session.simulated else f"loading {cfg.session.dir}"))
+    session, session_info = ensure_session(cfg, progress=progress)
+    if session_info.get("simulated"):
+        prog.note(("re-used cached session " if session_info["reused"] else
+                   f"simulated in {session_info['simulate_s']:.0f} s into ") + session_info["dir"])
+
+    problems: dict[tuple, RegressionProblem] = {}
+    feature_timing: list[dict[str, Any]] = []
+    first_params: dict[tuple, DatasetParams] = {}
+    for run in cfg.runs:
+        first_params.setdefault(run.dataset.features_key(), run.dataset)
+    for fk in feature_keys:
+        params = first_params[fk]
+        prog.stage(f"features: {params.duration_s:g} s windows, {params.crop_size_m:g} m box, "
+                   f"{'+'.join(params.platforms)}")
+        t0 = time.perf_counter()
+        problems[fk] = build_dataset(session, params, progress=progress)
+        dt = time.perf_counter() - t0
+        p = problems[fk]
+        feature_timing.append({"dataset": asdict(params), "seconds": dt, "n_train": int(len(p.y_train)),
+                               "n_val": int(len(p.y_val))})
+        prog.note(f"{len(p.y_train)} training and {len(p.y_val)} validation windows in {dt:.1f} s")
+        if len(p.y_val) == 0:
+            prog.note("warning: no validation windows for this configuration")
+
+    outcomes: dict[str, RunOutcome] = {}
+    models: dict[str, Any] = {}
+    by_key: dict[tuple, RunOutcome] = {}
+    models_dir = out / "models"
+    for run in cfg.runs:
+        key = run.model_key()
+        if key in by_key:
+            first = by_key[key]
+            outcomes[run.run_id] = RunOutcome(**{**first.__dict__, "spec": run, "same_as": first.spec.run_id})
+            continue
+        prog.stage(f"model {run.run_id}: depth {run.model.depth}, {run.dataset.duration_s:g} s, "
+                   f"{run.dataset.crop_size_m:g} m")
+        problem = problems[run.dataset.features_key()]
+        outcome, model = _train_and_evaluate(run, problem, cfg, progress=progress)
+        prog.note(_summary_line(outcome, cfg.cutoffs))
+        _save_model(model, run, models_dir / f"{run.run_id}.model")
+        outcomes[run.run_id] = outcome
+        models[run.run_id] = model
+        by_key[key] = outcome
+
+    prog.stage("timing measurements")
+    timing = _timing(cfg, session, models, problems, feature_timing, session_info)
+    timing["total_s"] = time.perf_counter() - t_start
+    prog.note(f"total {timing['total_s']:.0f} s")
+
+    from rainfall_core.experiments.report import PAPER_TABLE, RESULTS_FORMAT, RESULTS_VERSION
+
+    return {
+        "format": RESULTS_FORMAT, "version": RESULTS_VERSION,
+        "name": cfg.name, "title": cfg.title, "config": str(cfg.path),
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "session": {**session_info, "name": session.name, "sensor": session.sensor,
+                    "recordings": [{"name": r.name, "platform": r.platform} for r in session.recordings]},
+        "cutoffs": list(cfg.cutoffs),
+        "paper_reference": cfg.paper_reference,
+        "baseline": _baseline(cfg, outcomes),
+        "sweeps": [{"name": s.name, "title": s.title, "parameter": s.parameter, "values": list(s.values),
+                    "static": s.static_description(), "runs": [r.run_id for r in s.runs]} for s in cfg.sweeps],
+        "runs": {rid: o.to_json() for rid, o in outcomes.items()},
+        "timing": timing,
+        "paper": PAPER_TABLE,
+    }
+
+
+def _train_and_evaluate(run: RunSpec, problem: RegressionProblem, cfg: ExperimentConfig, *,
+                        progress: bool) -> tuple[RunOutcome, Any]:
+    from rainfall_core.evaluation import evaluate
+
+    t0 = time.perf_counter()
+    model = train_model(run, problem, progress=progress)
+    train_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    preds = {}
+    for split in ("train", "val"):
+        X, y = problem.split(split)
+        if len(y):
+            pred, err = model.predict(X)
+        else:
+            pred, err = np.zeros(0), np.zeros(0)
+        preds[split] = (y, np.asarray(pred, float), np.asarray(err, float))
+    predict_s = time.perf_counter() - t0
+    try:
+        ev = _jsonable(evaluate(model, problem, cutoffs=cfg.cutoffs))
+    except DataError:
+        ev = {}
+    samples = {}
+    for split, (y, pred, err) in preds.items():
+        t = problem.t_train if split == "train" else problem.t_val
+        src = problem.source_train if split == "train" else problem.source_val
+        samples[split] = {"y": _list(y, 4), "pred": _list(pred, 4), "err": _list(err, 5),
+                          "t": _list(t, 2) if t is not None else None,
+                          "source": [str(s) for s in src] if src is not None else None}
+    outcome = RunOutcome(
+        spec=run, same_as=None, n_train=int(len(problem.y_train)), n_val=int(len(problem.y_val)),
+        metrics={split: split_metrics(*preds[split], cfg.cutoffs) for split in preds},
+        evaluate=ev,
+        retention={split: retention_json(*preds[split]) for split in preds},
+        calibration={split: calibration_json(*preds[split], bins=cfg.calibration_bins) for split in preds},
+        samples=samples,
+        timing={"train_s": train_s, "predict_s": predict_s},
+        model_summary=_model_summary(model),
+    )
+    return outcome, model
+
+
+def _model_summary(model) -> dict[str, Any]:
+    out: dict[str, Any] = {"depth": int(getattr(model, "depth", 0))}
+    for attr in ("thresholds_", "expert_ranges_", "gate_alive_", "expert_alive_", "training_metrics_"):
+        if hasattr(model, attr):
+            out[attr.rstrip("_")] = _jsonable(getattr(model, attr))
+    return out
+
+
+def _save_model(model, run: RunSpec, path: Path) -> None:
+    from rainfall_core.model import save_model
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_model(model, path, extra={"experiment_run": run.run_id, "dataset": asdict(run.dataset)})
+
+
+def _summary_line(o: RunOutcome, cutoffs: tuple[float, ...]) -> str:
+    def fmt(split: str) -> str:
+        m = o.metrics[split]
+        if not m["n"]:
+            return f"{split}: no samples"
+        parts = [f"{split} RMSE {m['rmse']:.2f}"]
+        for c in cutoffs:
+            cell = m["cutoffs"][cutoff_key(c)]
+            r = "-" if cell["rmse"] is None else f"{cell['rmse']:.2f}"
+            parts.append(f"<{c:.0%} {r} ({cell['retention']:.1%})")
+        return " ".join(parts)
+    return f"{fmt('train')}; {fmt('val')}; trained in {o.timing['train_s']:.1f} s"
+
+
+def _baseline(cfg: ExperimentConfig, outcomes: dict[str, RunOutcome]) -> str | None:
+    """Run shown in the uncertainty-filter figure: the configured one, else the best below 25 %."""
+    if cfg.baseline_sweep is not None:
+        from rainfall_core.experiments.config import _same
+
+        for run in cfg.sweep(cfg.baseline_sweep).runs:
+            if _same(run.value, cfg.baseline_value):
+                return run.run_id
+    best, best_rmse = None, float("inf")
+    first_cut = cutoff_key(cfg.cutoffs[0])
+    for rid, o in outcomes.items():
+        r = o.metrics["train"]["cutoffs"][first_cut]["rmse"]
+        if r is not None and r < best_rmse:
+            best, best_rmse = rid, r
+    return best
+
+
+def _timing(cfg: ExperimentConfig, session: Session, models: dict[str, Any], problems: dict[tuple, RegressionProblem],
+            feature_timing: list[dict[str, Any]], session_info: dict[str, Any]) -> dict[str, Any]:
+    rng = np.random.default_rng(0)
+    first = cfg.runs[0].dataset
+    out: dict[str, Any] = {"simulate_s": session_info.get("simulate_s", 0.0), "feature_builds": feature_timing}
+    out["frame_features"] = frame_feature_timing(first.crop_size_m, cfg.timing_points,
+                                                 repeats=cfg.timing_repeats, rng=rng)
+    # Inference: the model of the baseline depth-2 style run (first trained run as fallback).
+    rid = next(iter(models))
+    for cand in models:
+        if models[cand].depth == 2:
+            rid = cand
+            break
+    model = models[rid]
+    problem = next(p for p in problems.values() if p.n_features == len(getattr(model, "feature_names_", p.feature_names)))
+    out["inference"] = {"run_id": rid, **inference_timing(model, problem.X_train)}
+    # Whole-session features: the first feature build computed every frame of its recordings.
+    build = feature_timing[0]
+    n_frames = session_frame_count(session, first)
+    out["session_features"] = {"seconds": build["seconds"], "frames": n_frames,
+                               "seconds_per_frame": (build["seconds"] / n_frames) if n_frames else None,
+                               "crop_size_m": first.crop_size_m,
+                               "note": "first feature build of the run; 0 frames computed if the "
+                                       "pipeline's frame cache was already warm"}
+    return out
+
+
+# ------------------------------------------------------------------------------------ helpers
+
+def _f(v: Any) -> float | None:
+    v = float(v)
+    return v if np.isfinite(v) else None
+
+
+def _list(a: Any, digits: int | None = None) -> list:
+    arr = np.asarray(a, dtype=float).reshape(-1)
+    if digits is not None:
+        arr = np.round(arr, digits)
+    return [float(v) if np.isfinite(v) else None for v in arr]
+
+
+def _jsonable(obj: Any) -> Any:
+    """Convert numpy scalars/arrays, dataclasses, named tuples and NaN to JSON-able values."""
+    if obj is None or isinstance(obj, (bool, str)):
+        return obj
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return _f(obj)
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind in "biuf":
+            return _jsonable(obj.tolist())
+        return [str(v) for v in obj.reshape(-1)]
+    if hasattr(obj, "_asdict"):
+        return _jsonable(obj._asdict())
+    if hasattr(obj, "__dataclass_fields__"):
+        return _jsonable({k: getattr(obj, k) for k in obj.__dataclass_fields__})
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    with contextlib.suppress(TypeError, ValueError):
+        return _f(obj)
+    return str(obj)
+
+
+__all__ = ["run_experiment", "ensure_session", "plan", "split_metrics", "frame_feature_timing",
+           "inference_timing"]

@@ -1,0 +1,175 @@
+"""Experiment config parsing and validation: every bad input gets a message naming what is wrong."""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from rainfall_core.errors import ConfigError
+from rainfall_core.experiments.config import (
+    SessionLimits,
+    check_runs,
+    load_experiment_config,
+)
+from rainfall_core.experiments.runner import plan
+
+THRESHOLDS = """
+[model.thresholds]
+1 = [20.0]
+2 = [20.0, 10.0, 40.0]
+3 = [20.0, 10.0, 40.0, 5.0, 15.0, 30.0, 60.0]
+"""
+
+BASE = """
+name = "t"
+[session]
+preset = "preset.toml"
+seed = 3
+[model]
+depth = 2
+""" + THRESHOLDS + """
+[features]
+duration_s = 10.0
+crop_size_m = 10.0
+"""
+
+SWEEPS = """
+[[sweeps]]
+name = "depth"
+parameter = "depth"
+values = [0, 1, 2, 3]
+
+[[sweeps]]
+name = "duration"
+parameter = "duration_s"
+values = [5.0, 10.0, 15.0]
+
+[[sweeps]]
+name = "crop"
+parameter = "crop_size_m"
+values = [10.0, 15.0, 20.0]
+platforms = ["stationary"]
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "exp.toml") -> Path:
+    (tmp_path / "preset.toml").write_text("# stands in for a simulator preset\n")
+    p = tmp_path / name
+    p.write_text(textwrap.dedent(text))
+    return p
+
+
+def load(tmp_path: Path, text: str):
+    return load_experiment_config(write(tmp_path, text), check_session=False)
+
+
+def limits(**kw) -> SessionLimits:
+    args = dict(platforms={"stationary": "stationary", "moving": "moving"},
+                usable_segment_s={"stationary": (400.0, 400.0), "moving": (100.0,)},
+                validation_s={"stationary": (20.0,), "moving": (20.0,)},
+                scene_extent_m=30.0, frame_rate_hz=10.0, source="<test session>")
+    args.update(kw)
+    return SessionLimits(**args)
+
+
+def test_parses_sweeps_into_runs_with_static_parameters(tmp_path):
+    cfg = load(tmp_path, BASE + SWEEPS)
+    assert [s.name for s in cfg.sweeps] == ["depth", "duration", "crop"]
+    depth = cfg.sweep("depth")
+    assert [r.model.depth for r in depth.runs] == [0, 1, 2, 3]
+    assert depth.runs[0].model.thresholds == ()
+    assert depth.runs[2].model.thresholds == (20.0, 10.0, 40.0)
+    assert all(r.dataset.duration_s == 10.0 and r.dataset.crop_size_m == 10.0 for r in depth.runs)
+    crop = cfg.sweep("crop")
+    assert [r.dataset.crop_size_m for r in crop.runs] == [10.0, 15.0, 20.0]
+    assert all(r.dataset.platforms == ("stationary",) and r.model.depth == 2 for r in crop.runs)
+    assert [r.label for r in cfg.sweep("duration").runs] == ["5 s", "10 s", "15 s"]
+    assert depth.runs[0].label == "Depth 0 (single expert)"
+    assert cfg.sweep("crop").static_description() == "Stationary data only, tree depth: 2, sampling duration: 10 s"
+    assert depth.static_description() == "All data, sampling duration: 10 s, crop box: 10 m"
+
+
+def test_plan_shares_features_and_identical_models(tmp_path):
+    cfg = load(tmp_path, BASE + SWEEPS)
+    feature_sets, trained_by = plan(cfg)
+    # depth sweep and duration 10 s share all-data 10 s / 10 m; crop runs are stationary-only.
+    assert len(feature_sets) == 1 + 2 + 3
+    # depth-2 and duration-10-s are the same configuration: trained once, by the first.
+    assert len(cfg.runs) == 10 and len(set(trained_by.values())) == 9
+    dup = next(r for r in cfg.runs if r.run_id == "duration-10-s")
+    assert trained_by[dup.model_key()] == "depth-depth-2"
+
+
+@pytest.mark.parametrize("extra, message", [
+    ("[[sweeps]]\nname = \"x\"\nparameter = \"tree_size\"\nvalues = [1]\n", "unknown parameter 'tree_size'"),
+    ("[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = [1]\ncolour = 3\n", "unknown key(s) colour"),
+    ("[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = []\n", "'values' must be a non-empty array"),
+    ("[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = [1, 1]\n", "duplicates"),
+    ("[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = [1.5]\n", "must be an integer"),
+    ("[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = [9]\n", "must be in 0..6"),
+    ("[[sweeps]]\nname = \"x\"\nparameter = \"crop_size_m\"\nvalues = [-5.0]\n", "must be > 0"),
+    ("[[sweeps]]\nname = \"x\"\nparameter = \"noise\"\nvalues = [\"magic\"]\n", "noise must be one of"),
+    ("[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = [1]\ndepth = 2\n", "'depth' is the swept parameter"),
+    ("[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = [1]\nplatforms = [\"boat\"]\n", "got 'boat'"),
+])
+def test_bad_sweeps_are_named(tmp_path, extra, message):
+    with pytest.raises(ConfigError) as exc:
+        load(tmp_path, BASE + extra)
+    assert message in str(exc.value)
+    assert "exp.toml" in str(exc.value)
+
+
+def test_depth_without_thresholds_names_the_table(tmp_path):
+    text = BASE + "[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = [4]\n"
+    with pytest.raises(ConfigError, match=r"\[model.thresholds\]"):
+        load(tmp_path, text.replace('[model]\n', '[model]\nthreshold_preset = "nonexistent"\n'))
+
+
+@pytest.mark.parametrize("text, message", [
+    (BASE.replace("depth = 2\n", "depth = 2\nlearning_rate = 0.1\n", 1) + SWEEPS, "unknown key(s) learning_rate"),
+    (BASE + "speed = 3\n" + SWEEPS, "unknown key(s) speed"),
+    (BASE.replace("duration_s = 10.0", "duration_s = \"long\"") + SWEEPS, "'duration_s' must be a number"),
+    (BASE, "missing key 'sweeps'"),
+    (BASE + SWEEPS + SWEEPS, "duplicate sweep names"),
+    (BASE.replace("2 = [20.0, 10.0, 40.0]", "2 = [20.0, 10.0]") + SWEEPS, "depth 2 needs 3 thresholds"),
+    (BASE + "[evaluation]\ncutoffs = [1.5]\n" + SWEEPS, "'cutoffs' must be < 1"),
+    (BASE + "[report]\nbaseline_sweep = \"nope\"\n" + SWEEPS, "unknown sweep 'nope'"),
+    (BASE + "[report]\nbaseline_sweep = \"duration\"\nbaseline_value = 7.0\n" + SWEEPS, "'baseline_value' must be one of"),
+])
+def test_bad_keys_are_named(tmp_path, text, message):
+    with pytest.raises(ConfigError) as exc:
+        load(tmp_path, text)
+    assert message in str(exc.value)
+
+
+@pytest.mark.parametrize("session, message", [
+    ('[session]\ndir = "no/such/session"\n', "session directory 'no/such/session' not found"),
+    ('[session]\npreset = "missing.toml"\nseed = 1\n', "simulator preset 'missing.toml' not found"),
+    ('[session]\npreset = "preset.toml"\n', "needs a 'seed'"),
+    ('[session]\ndir = "."\npreset = "preset.toml"\nseed = 1\n', "exactly one of 'dir'"),
+    ('[session]\ndir = "."\n', "not a session directory"),
+    ('[session]\nbag = "x"\n', "unknown key(s) bag"),
+])
+def test_bad_sessions_are_named(tmp_path, session, message):
+    text = BASE.replace('[session]\npreset = "preset.toml"\nseed = 3\n', session) + SWEEPS
+    with pytest.raises(ConfigError) as exc:
+        load(tmp_path, text)
+    assert message in str(exc.value)
+
+
+def test_sweep_values_checked_against_the_session(tmp_path):
+    cfg = load(tmp_path, BASE + SWEEPS)
+    check_runs(cfg, limits())  # all buildable
+    with pytest.raises(ConfigError, match=r"'crop'.*crop box of 20 m is larger than the scene \(18.0 m across"):
+        check_runs(cfg, limits(scene_extent_m=18.0))
+    with pytest.raises(ConfigError, match=r"'duration'.*duration_s = 15 s is longer than every usable segment"):
+        check_runs(cfg, limits(usable_segment_s={"stationary": (12.0,), "moving": (12.0,)}))
+    with pytest.raises(ConfigError, match=r"duration_s = 15 s is longer than every validation range"):
+        check_runs(cfg, limits(validation_s={"stationary": (12.0,), "moving": (12.0,)}))
+    with pytest.raises(ConfigError, match=r"'crop'.*no stationary recordings in the session"):
+        check_runs(cfg, limits(platforms={"moving": "moving"}, usable_segment_s={"moving": (100.0,)},
+                               validation_s={"moving": (20.0,)}))
+    with pytest.raises(ConfigError, match=r"duration_s = 10 is not a whole number \(>= 2\) of frames at 0.15 Hz"):
+        check_runs(cfg, limits(frame_rate_hz=0.15))
