@@ -1,0 +1,97 @@
+"""The inspector's HTTP service: FastAPI app factory.
+
+``create_app(state)`` returns an app serving
+
+- the JSON API under ``/api`` (OpenAPI at ``/docs``), one router per resource: sessions, frames,
+  features, predict, models (+ jobs), filter, evaluation points;
+- the web page at ``/`` (``static/``) and plotly.js at ``/vendor/plotly.min.js`` (from the
+  installed plotly package; nothing is loaded from the internet).
+
+Errors: unknown ids give 404, paths outside the session folders 403, invalid requests 422 with a
+message naming the field, bodies above ``max_body_bytes`` 413.
+"""
+
+from __future__ import annotations
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from app.server import schemas
+from app.server.deps import StateDep
+from app.server.limits import BodySizeLimit
+from app.server.routers import features, filter as filter_router, frames, models, points, predict, sessions
+from app.server.static_files import plotly_js_path, static_dir
+from app.state import ForbiddenPathError, InspectorState, UnknownIdError
+from rainfall_core import __version__
+from rainfall_core.errors import RainfallError
+
+#: Largest request body accepted (1000 feature vectors of 9 values are ~200 kB of JSON).
+DEFAULT_MAX_BODY_BYTES = 2 * 1024 * 1024
+
+
+def _readable(exc: RequestValidationError) -> str:
+    """One line per problem: ``body.depth: Input should be less than or equal to 5``."""
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(x) for x in err.get("loc", ()) if x != "body") or "body"
+        msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+        parts.append(f"{loc}: {msg}")
+    return "; ".join(parts)
+
+
+def create_app(state: InspectorState, *, viser_port: int | None = None,
+               max_body_bytes: int = DEFAULT_MAX_BODY_BYTES) -> FastAPI:
+    """The FastAPI app over ``state``; ``viser_port`` is where the page finds the 3D view."""
+    app = FastAPI(title="lidar-rainfall inspector", version=__version__,
+                  description="Rain noise, mixture-of-experts posteriors, training and the uncertainty filter.")
+    app.state.inspector = state
+    app.state.viser_port = viser_port
+
+    @app.exception_handler(UnknownIdError)
+    async def _not_found(request: Request, exc: UnknownIdError) -> JSONResponse:
+        return JSONResponse(status_code=404, content={"detail": str(exc)})
+
+    @app.exception_handler(ForbiddenPathError)
+    async def _forbidden(request: Request, exc: ForbiddenPathError) -> JSONResponse:
+        return JSONResponse(status_code=403, content={"detail": str(exc)})
+
+    @app.exception_handler(RainfallError)
+    async def _invalid(request: Request, exc: RainfallError) -> JSONResponse:
+        return JSONResponse(status_code=422, content={"detail": str(exc)})
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        return JSONResponse(status_code=422, content={"detail": _readable(exc)})
+
+    for module in (sessions, frames, features, predict, models, filter_router, points):
+        app.include_router(module.router)
+
+    @app.get("/api/health", tags=["service"], summary="Liveness")
+    def health() -> dict:
+        return {"status": "ok", "version": __version__}
+
+    @app.get("/api/config", response_model=schemas.ConfigResponse, tags=["service"],
+             summary="What the page needs to start: viser port, active model, sessions")
+    def config(state: StateDep) -> schemas.ConfigResponse:
+        from rainfall_core.model import default_thresholds
+
+        return schemas.ConfigResponse(
+            viser_port=app.state.viser_port, active_model_id=state.active_model_id, session_ids=state.session_ids,
+            default_thresholds_mmh={str(d): [float(h) for h in default_thresholds(d)] for d in range(0, 5)})
+
+    root = static_dir()
+    plotly_js = plotly_js_path()
+
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        return FileResponse(root / "index.html", media_type="text/html")
+
+    @app.get("/vendor/plotly.min.js", include_in_schema=False)
+    def plotly() -> FileResponse:
+        return FileResponse(plotly_js, media_type="text/javascript", headers={"Cache-Control": "max-age=86400"})
+
+    app.mount("/static", StaticFiles(directory=root), name="static")
+    app.add_middleware(BodySizeLimit, max_bytes=max_body_bytes)
+    return app

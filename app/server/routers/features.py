@@ -1,0 +1,40 @@
+"""``/api/sessions/{id}/recordings/{name}/features``: the window features of a recording."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from fastapi import APIRouter, Query
+
+from app.server import schemas
+from app.server.convert import floats, optional_floats, settings_model
+from app.server.deps import StateDep
+from app.state import DatasetSettings, InspectorState
+
+router = APIRouter(prefix="/api/sessions/{session_id}/recordings/{recording}/features", tags=["features"])
+
+
+def settings_query(state: InspectorState, session_id: str, *, crop_size_m: float | None = None,
+                   duration_s: float | None = None, noise: str | None = None) -> DatasetSettings:
+    """The session's current dataset settings with the query's overrides, validated."""
+    base = state.default_settings(session_id)
+    s = replace(base, crop_size_m=base.crop_size_m if crop_size_m is None else float(crop_size_m),
+                duration_s=base.duration_s if duration_s is None else float(duration_s),
+                noise=base.noise if noise is None else noise)
+    return state.validate_settings(s)
+
+
+@router.get("", response_model=schemas.WindowFeatures, summary="Window features of one recording")
+def get_features(session_id: str, recording: str, state: StateDep,
+                 crop_size_m: float | None = Query(None, gt=0, le=100),
+                 duration_s: float | None = Query(None, gt=0, le=120),
+                 noise: schemas.NoiseMode | None = None) -> schemas.WindowFeatures:
+    settings = settings_query(state, session_id, crop_size_m=crop_size_m, duration_s=duration_s, noise=noise)
+    state.recording(session_id, recording)
+    tl = state.timeline(settings, recording, model_id=None)
+    from rainfall_core.features import window_feature_names
+
+    names = list(window_feature_names(list(state.frame_table(settings, recording).names)))
+    return schemas.WindowFeatures(session_id=session_id, recording=recording, settings=settings_model(settings),
+                                  feature_names=names, t_s=floats(tl.window_t_s),
+                                  X=[floats(r) for r in tl.X], target_mmh=optional_floats(tl.target_mmh))

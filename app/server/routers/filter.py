@@ -1,0 +1,33 @@
+"""``/api/models/{id}/filter``: the uncertainty filter (drop predictions above an error probability)."""
+
+from __future__ import annotations
+
+import math
+
+from fastapi import APIRouter, Query
+
+from app.server import schemas
+from app.server.convert import floats, optional_floats
+from app.server.deps import StateDep
+from app.server.routers.models import resolve_model_id
+
+router = APIRouter(prefix="/api/models/{model_id}/filter", tags=["filter"])
+
+
+@router.get("", response_model=schemas.FilterResponse, summary="RMSE and retention at one cutoff")
+def filter_at(model_id: str, state: StateDep, cutoff: float = Query(0.25, ge=0.0, le=1.0),
+              split: schemas.Split = "val") -> schemas.FilterResponse:
+    entry = state.model(resolve_model_id(state, model_id))
+    r = state.filter_at(cutoff, split=split, model_id=entry.id)
+    rmse = float(r.rmse)
+    return schemas.FilterResponse(model_id=entry.id, split=split, cutoff=cutoff,
+                                  rmse_mmh=rmse if math.isfinite(rmse) else None,
+                                  retention=float(r.retention), n_kept=int(r.n_kept), n=int(r.n))
+
+
+@router.get("/curve", response_model=schemas.CurveResponse, summary="RMSE and retention over all cutoffs")
+def filter_curve(model_id: str, state: StateDep, split: schemas.Split = "val") -> schemas.CurveResponse:
+    entry = state.model(resolve_model_id(state, model_id))
+    c = state.filter_curve(split=split, model_id=entry.id)
+    return schemas.CurveResponse(model_id=entry.id, split=split, cutoffs=floats(c.cutoffs),
+                                 rmse_mmh=optional_floats(c.rmse), retention=floats(c.retention))

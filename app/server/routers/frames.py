@@ -1,0 +1,50 @@
+"""``/api/sessions/{id}/recordings/{name}/frames``: the noise points of each frame."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from fastapi import APIRouter, Query
+
+from app.server import schemas
+from app.server.convert import floats, settings_model
+from app.server.deps import StateDep
+from app.server.routers.features import settings_query
+from app.state import UnknownIdError
+
+router = APIRouter(prefix="/api/sessions/{session_id}/recordings/{recording}/frames", tags=["frames"])
+
+
+@router.get("", response_model=schemas.FrameList, summary="Frame times and noise point counts")
+def list_frames(session_id: str, recording: str, state: StateDep,
+                crop_size_m: float | None = Query(None, gt=0, le=100),
+                noise: schemas.NoiseMode | None = None) -> schemas.FrameList:
+    settings = settings_query(state, session_id, crop_size_m=crop_size_m, noise=noise)
+    frames = state.noise_frames(settings, recording)
+    return schemas.FrameList(session_id=session_id, recording=recording, settings=settings_model(settings),
+                             count=len(frames), t_s=[float(f.t_s) for f in frames],
+                             n_points=[int(len(f.points)) for f in frames])
+
+
+@router.get("/{index}", response_model=schemas.FramePoints, summary="Points of one frame")
+def get_frame(session_id: str, recording: str, index: int, state: StateDep,
+              kind: Literal["noise", "raw"] = "noise",
+              decimate: int = Query(1, ge=1, le=1000, description="keep every n-th point"),
+              max_points: int = Query(200_000, ge=1, le=2_000_000, description="cap after decimation"),
+              crop_size_m: float | None = Query(None, gt=0, le=100),
+              noise: schemas.NoiseMode | None = None) -> schemas.FramePoints:
+    settings = settings_query(state, session_id, crop_size_m=crop_size_m, noise=noise)
+    frames = state.noise_frames(settings, recording)
+    if not 0 <= index < len(frames):
+        raise UnknownIdError(f"recording '{recording}' has frames 0..{len(frames) - 1}, not {index}")
+    t_s = float(frames[index].t_s)
+    points = frames[index].points if kind == "noise" else state.raw_frame(session_id, recording, t_s)
+    n = int(len(points))
+    step = max(decimate, int(np.ceil(n / max_points)) if n > max_points else 1)
+    sel = points[::step]
+    names = sel.dtype.names or ()
+    intensity = sel["intensity"] if "intensity" in names else np.zeros(len(sel))
+    return schemas.FramePoints(session_id=session_id, recording=recording, index=index, t_s=t_s, kind=kind,
+                               n_points=n, x_m=floats(sel["x"]), y_m=floats(sel["y"]), z_m=floats(sel["z"]),
+                               intensity=floats(intensity))

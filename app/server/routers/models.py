@@ -1,0 +1,95 @@
+"""``/api/models`` and ``/api/jobs``: trained models, background training, model files.
+
+Training runs on the state's training thread; ``POST /api/models`` answers 202 with the job at
+once and ``GET /api/jobs/{id}`` reports its progress. A failed job keeps its error message and the
+active model keeps serving.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from fastapi import APIRouter, status
+
+from app.server import schemas
+from app.server.convert import job_info, model_info
+from app.server.deps import StateDep
+from app.state import DatasetSettings, InspectorState, TrainSpec, level_order_thresholds
+from rainfall_core.errors import DataError
+
+router = APIRouter(tags=["models"])
+
+
+def resolve_model_id(state: InspectorState, model_id: str) -> str | None:
+    """``active`` names the active model."""
+    return None if model_id == "active" else model_id
+
+
+def train_spec(state: InspectorState, req: schemas.TrainRequest) -> TrainSpec:
+    """Turn a request into a validated :class:`TrainSpec` (DataError names the field at fault)."""
+    if req.thresholds is None:
+        from rainfall_core.model import default_thresholds
+
+        thresholds = tuple(float(h) for h in default_thresholds(req.depth))
+    else:
+        thresholds = level_order_thresholds(req.thresholds, req.depth)
+    sid = req.session_id
+    if sid is None and state.session_ids:
+        sid = state.session_ids[0]
+    if sid is None:
+        if any(v is not None for v in (req.crop_size_m, req.duration_s, req.noise)):
+            raise DataError("crop_size_m, duration_s and noise need a session: this service has none")
+        settings = DatasetSettings(None)
+    else:
+        base = state.default_settings(sid)
+        settings = replace(base,
+                           crop_size_m=base.crop_size_m if req.crop_size_m is None else req.crop_size_m,
+                           duration_s=base.duration_s if req.duration_s is None else req.duration_s,
+                           noise=base.noise if req.noise is None else req.noise)
+    state.validate_settings(settings)
+    return TrainSpec(depth=req.depth, thresholds=thresholds, settings=settings, name=req.name)
+
+
+@router.get("/api/models", response_model=list[schemas.ModelInfo], summary="List the models")
+def list_models(state: StateDep) -> list[schemas.ModelInfo]:
+    return [model_info(state, e) for e in state.models()]
+
+
+@router.post("/api/models", response_model=schemas.JobInfo, status_code=status.HTTP_202_ACCEPTED,
+             summary="Train a model in the background (returns the job)")
+def train_model(req: schemas.TrainRequest, state: StateDep) -> schemas.JobInfo:
+    job = state.submit_training(train_spec(state, req), activate=req.activate)
+    return job_info(job)
+
+
+@router.post("/api/models/import", response_model=schemas.ModelInfo, summary="Load a model file of a session")
+def import_model(req: schemas.ImportModelRequest, state: StateDep) -> schemas.ModelInfo:
+    entry = state.load_model_file(req.session_id, req.path, activate=req.activate)
+    return model_info(state, entry)
+
+
+@router.get("/api/models/{model_id}", response_model=schemas.ModelInfo, summary="One model ('active' allowed)")
+def get_model(model_id: str, state: StateDep) -> schemas.ModelInfo:
+    return model_info(state, state.model(resolve_model_id(state, model_id)))
+
+
+@router.get("/api/models/{model_id}/metrics", summary="RMSE and filter metrics on train and val")
+def get_metrics(model_id: str, state: StateDep) -> dict:
+    return model_info(state, state.model(resolve_model_id(state, model_id))).metrics
+
+
+@router.post("/api/models/{model_id}/activate", response_model=schemas.ModelInfo,
+             summary="Make a model the one the viewer and predict use by default")
+def activate_model(model_id: str, state: StateDep) -> schemas.ModelInfo:
+    entry = state.activate(model_id)
+    return model_info(state, entry)
+
+
+@router.get("/api/jobs", response_model=list[schemas.JobInfo], summary="List the training jobs")
+def list_jobs(state: StateDep) -> list[schemas.JobInfo]:
+    return [job_info(j) for j in state.jobs()]
+
+
+@router.get("/api/jobs/{job_id}", response_model=schemas.JobInfo, summary="Progress or error of a job")
+def get_job(job_id: str, state: StateDep) -> schemas.JobInfo:
+    return job_info(state.job(job_id))

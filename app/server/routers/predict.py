@@ -1,0 +1,38 @@
+"""``/api/predict``: the full posterior of one or many feature vectors."""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import APIRouter
+
+from app.server import schemas
+from app.server.convert import floats
+from app.server.deps import StateDep
+from app.state import pdf_grid
+from rainfall_core.errors import DataError
+
+router = APIRouter(prefix="/api/predict", tags=["predict"])
+
+
+@router.post("", response_model=schemas.PredictResponse,
+             summary="Gate probabilities, expert Gaussians, pdf, prediction and error probability")
+def predict(req: schemas.PredictRequest, state: StateDep) -> schemas.PredictResponse:
+    entry = state.model(req.model_id)
+    names = [str(n) for n in (getattr(entry.model, "feature_names_", None) or [])]
+    X = np.asarray(req.features, dtype=float)
+    if names and X.shape[1] != len(names):
+        raise DataError(f"features: model '{entry.id}' takes {len(names)} features "
+                        f"({', '.join(names)}), got vectors of length {X.shape[1]}")
+    post = entry.model.posterior(X)
+    grid = pdf = None
+    if req.grid_points:
+        g = pdf_grid(entry.model, req.grid_points)
+        grid, pdf = floats(g), np.asarray(post.pdf(g), dtype=float).round(8).tolist()
+    return schemas.PredictResponse(
+        model_id=entry.id, feature_names=names, thresholds_mmh=floats(entry.thresholds),
+        prediction_mmh=floats(post.prediction), error_prob=floats(post.error_prob),
+        window_lo_mmh=floats(post.window_lo), window_hi_mmh=floats(post.window_hi), mean_mmh=floats(post.mean), std_mmh=floats(post.std),
+        gate_probs=np.asarray(post.gate_probs, float).tolist(),
+        expert_weights=np.asarray(post.expert_weights, float).tolist(),
+        expert_means_mmh=np.asarray(post.expert_means, float).tolist(),
+        expert_stds_mmh=np.asarray(post.expert_stds, float).tolist(), grid_mmh=grid, pdf=pdf)

@@ -1,0 +1,47 @@
+"""``/api/sessions``: the configured session folders."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from app.server import schemas
+from app.server.convert import settings_model
+from app.server.deps import StateDep
+from app.state import InspectorState
+
+router = APIRouter(prefix="/api/sessions", tags=["sessions"])
+MODEL_SUFFIXES = (".rfm", ".json", ".npz")
+
+
+def session_info(state: InspectorState, sid: str) -> schemas.SessionInfo:
+    s = state.session(sid)
+
+    def seg(x) -> schemas.SegmentInfo:
+        return schemas.SegmentInfo(recording=x.recording, name=x.name, start_s=x.start_s, end_s=x.end_s,
+                                   nominal_rate_mmh=x.nominal_rate_mmh)
+
+    recordings = []
+    for r in s.recordings:
+        segs = s.segments_of(r.name)
+        recordings.append(schemas.RecordingInfo(
+            name=r.name, platform=r.platform, start_s=min((g.start_s for g in segs), default=None),
+            end_s=max((g.end_s for g in segs), default=None)))
+    root = s.root
+    # Model files live beside session.toml (``model.rfm``) or in ``models/``; bags are never listed.
+    found = [p for p in root.glob("model*") if p.suffix in MODEL_SUFFIXES]
+    found += [p for p in (root / "models").glob("*") if p.suffix in MODEL_SUFFIXES]
+    model_files = sorted(p.relative_to(root).as_posix() for p in found if p.is_file())
+    return schemas.SessionInfo(
+        id=sid, name=s.name, sensor=s.sensor, frame_rate_hz=s.frame_rate_hz, recordings=recordings,
+        segments=[seg(x) for x in s.segments], validation=[seg(x) for x in s.validation],
+        feature_defaults=settings_model(state.default_settings(sid)), model_files=model_files)
+
+
+@router.get("", response_model=list[schemas.SessionInfo], summary="List the configured sessions")
+def list_sessions(state: StateDep) -> list[schemas.SessionInfo]:
+    return [session_info(state, sid) for sid in state.session_ids]
+
+
+@router.get("/{session_id}", response_model=schemas.SessionInfo, summary="One session: recordings, segments")
+def get_session(session_id: str, state: StateDep) -> schemas.SessionInfo:
+    return session_info(state, session_id)

@@ -1,0 +1,214 @@
+"""Pydantic request and response models of the inspector API (they are its OpenAPI schema).
+
+Units are in the field names (``_mmh`` rain rate in mm/h, ``_s`` seconds, ``_m`` metres).
+Arrays are JSON lists; per-sample arrays of many samples are returned column-wise (one list per
+quantity, one entry per sample) so that 1000 predictions stay one compact response.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+#: Most feature vectors one predict request may carry.
+MAX_PREDICT_ROWS = 10_000
+Split = Literal["train", "val", "all"]
+NoiseMode = Literal["none", "label", "background", "map"]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# ---- sessions, frames, features ------------------------------------------------------------
+
+class RecordingInfo(BaseModel):
+    name: str
+    platform: str
+    start_s: float | None = Field(None, description="first segment start, s (unix time)")
+    end_s: float | None = Field(None, description="last segment end, s (unix time)")
+
+
+class SegmentInfo(BaseModel):
+    recording: str
+    name: str
+    start_s: float
+    end_s: float
+    nominal_rate_mmh: float | None = None
+
+
+class DatasetSettingsModel(BaseModel):
+    session_id: str | None
+    crop_size_m: float
+    duration_s: float
+    noise: str
+
+
+class SessionInfo(BaseModel):
+    id: str
+    name: str
+    sensor: str
+    frame_rate_hz: float
+    recordings: list[RecordingInfo]
+    segments: list[SegmentInfo]
+    validation: list[SegmentInfo]
+    feature_defaults: DatasetSettingsModel
+    model_files: list[str] = Field(description="model files inside the session folder (relative paths)")
+
+
+class FrameList(BaseModel):
+    session_id: str
+    recording: str
+    settings: DatasetSettingsModel
+    count: int
+    t_s: list[float]
+    n_points: list[int] = Field(description="noise points per frame inside the crop box")
+
+
+class FramePoints(BaseModel):
+    session_id: str
+    recording: str
+    index: int
+    t_s: float
+    kind: Literal["noise", "raw"]
+    n_points: int = Field(description="points in the frame before decimation")
+    x_m: list[float]
+    y_m: list[float]
+    z_m: list[float]
+    intensity: list[float]
+
+
+class WindowFeatures(BaseModel):
+    session_id: str
+    recording: str
+    settings: DatasetSettingsModel
+    feature_names: list[str]
+    t_s: list[float] = Field(description="window centre times, s")
+    X: list[list[float]]
+    target_mmh: list[float | None] = Field(description="window target; null where the ground truth is trimmed")
+
+
+# ---- prediction ----------------------------------------------------------------------------
+
+class PredictRequest(_Strict):
+    features: list[list[float]] = Field(
+        ..., min_length=1, max_length=MAX_PREDICT_ROWS,
+        description="feature vectors, one per row, in the model's feature order")
+    model_id: str | None = Field(None, description="model to use; the active model if omitted")
+    grid_points: int = Field(0, ge=0, le=2000, description="if > 0: also return the pdf on this many grid points")
+
+    @field_validator("features")
+    @classmethod
+    def _finite(cls, rows: list[list[float]]) -> list[list[float]]:
+        widths = {len(r) for r in rows}
+        if len(widths) != 1:
+            raise ValueError(f"every feature vector must have the same length, got lengths {sorted(widths)}")
+        for i, r in enumerate(rows):
+            if not all(math.isfinite(v) for v in r):
+                raise ValueError(f"row {i} has a non-finite value")
+        return rows
+
+
+class PredictResponse(BaseModel):
+    model_id: str
+    feature_names: list[str]
+    thresholds_mmh: list[float] = Field(description="gate thresholds, level order")
+    prediction_mmh: list[float]
+    error_prob: list[float]
+    window_lo_mmh: list[float] = Field(description="lower end of the +-max(5 %, 5 mm/h) window")
+    window_hi_mmh: list[float]
+    mean_mmh: list[float]
+    std_mmh: list[float]
+    gate_probs: list[list[float]] = Field(description="(N, K): p(y >= h_k) per gate, level order")
+    expert_weights: list[list[float]] = Field(description="(N, M), rows sum to 1")
+    expert_means_mmh: list[list[float]]
+    expert_stds_mmh: list[list[float]]
+    grid_mmh: list[float] | None = None
+    pdf: list[list[float]] | None = Field(None, description="(N, G) mixture pdf on grid_mmh, 1/(mm/h)")
+
+
+# ---- models and jobs -----------------------------------------------------------------------
+
+class TrainRequest(_Strict):
+    depth: int = Field(2, ge=0, le=5, description="gate tree depth (2**depth experts)")
+    thresholds: list[float] | None = Field(
+        None, max_length=31,
+        description="2**depth - 1 thresholds in mm/h, any order (arranged into the tree); default: primary preset")
+    session_id: str | None = None
+    crop_size_m: float | None = Field(None, gt=0, le=100)
+    duration_s: float | None = Field(None, gt=0, le=120)
+    noise: NoiseMode | None = None
+    name: str = Field("", max_length=80)
+    activate: bool = Field(False, description="make the trained model active when done")
+
+
+class ImportModelRequest(_Strict):
+    session_id: str
+    path: str = Field(..., min_length=1, max_length=400, description="model file, relative to the session folder")
+    activate: bool = False
+
+
+class ModelInfo(BaseModel):
+    id: str
+    name: str
+    active: bool
+    source: str
+    depth: int
+    thresholds_mmh: list[float]
+    feature_names: list[str]
+    dataset: DatasetSettingsModel
+    created_s: float
+    train_time_s: float | None
+    metrics: dict
+
+
+class JobInfo(BaseModel):
+    id: str
+    status: Literal["queued", "running", "done", "failed"]
+    progress: float
+    stage: str
+    error: str | None
+    model_id: str | None
+    depth: int
+    thresholds_mmh: list[float]
+    dataset: DatasetSettingsModel
+    created_s: float
+    finished_s: float | None
+
+
+# ---- uncertainty filter and evaluation points ----------------------------------------------
+
+class FilterResponse(BaseModel):
+    model_id: str
+    split: Split
+    cutoff: float
+    rmse_mmh: float | None = Field(description="RMSE of the kept predictions; null if none is kept")
+    retention: float
+    n_kept: int
+    n: int
+
+
+class CurveResponse(BaseModel):
+    model_id: str
+    split: Split
+    cutoffs: list[float]
+    rmse_mmh: list[float | None]
+    retention: list[float]
+
+
+class PointsResponse(BaseModel):
+    model_id: str
+    target_mmh: list[float]
+    prediction_mmh: list[float]
+    error_prob: list[float]
+    split: list[Literal["train", "val"]]
+    t_s: list[float] | None
+
+
+class ConfigResponse(BaseModel):
+    viser_port: int | None
+    active_model_id: str | None
+    session_ids: list[str]
+    default_thresholds_mmh: dict[str, list[float]] = Field(description="primary preset per depth")

@@ -1,0 +1,736 @@
+"""The session state shared by the FastAPI service and the viser viewer.
+
+One :class:`InspectorState` per process holds everything both front ends look at:
+
+- the configured sessions (only files inside their folders are ever read),
+- the regression problems (window features) built from them, cached per dataset setting,
+- the trained models and which one is *active* (the one the viewer and ``/api/predict`` use by
+  default), with their evaluation on the training and validation windows,
+- the training jobs (run one at a time on a background thread, with progress; a failed job keeps
+  its error message and leaves the active model untouched),
+- per-recording *timelines*: the window features of a whole recording, the active model's
+  posterior for every window and the disdrometer trace, which the viewer's panels follow.
+
+Everything is computed lazily and cached; all public methods are thread-safe (the API's worker
+threads, the training thread and the viewer's playback thread call them concurrently).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import re
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rainfall_core.errors import DataError, RainfallError
+from rainfall_core.io.session import Session
+from rainfall_core.problem import RegressionProblem
+
+#: Name of the model stored with a session (`rainfall serve` reuses it; `rainfall demo` writes it).
+SESSION_MODEL_NAME = "model.rfm"
+NOISE_MODES = ("none", "label", "background", "map")
+MAX_DEPTH = 5
+#: Grid points of the mixture pdf in API responses and panels (over the model support).
+PDF_GRID_POINTS = 400
+
+
+class UnknownIdError(RainfallError):
+    """A session, recording, model, job or frame id that does not exist (the API answers 404)."""
+
+
+class ForbiddenPathError(RainfallError):
+    """A path outside every configured session folder (the API answers 403)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Settings and records
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DatasetSettings:
+    """What the window features of a dataset depend on (the cache key of problems and timelines).
+
+    Attributes:
+        session_id: the session the windows come from, or None for a problem given directly.
+        crop_size_m: side of the square crop box around the sensor, m.
+        duration_s: sampling duration of one window, s.
+        noise: noise extraction mode (``none | label | background | map``).
+    """
+
+    session_id: str | None
+    crop_size_m: float = 10.0
+    duration_s: float = 10.0
+    noise: str = "none"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"session_id": self.session_id, "crop_size_m": self.crop_size_m,
+                "duration_s": self.duration_s, "noise": self.noise}
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    """A training request: tree depth, thresholds (level order, mm/h) and the dataset."""
+
+    depth: int
+    thresholds: tuple[float, ...]
+    settings: DatasetSettings
+    name: str = ""
+    degree: int = 2
+
+
+@dataclass
+class ModelEntry:
+    """A model the service knows: its id, how it was made and its metrics."""
+
+    id: str
+    name: str
+    model: Any  # rainfall_core.model.MixtureOfExperts
+    settings: DatasetSettings
+    source: str  # "trained" | "file" | "session"
+    created_s: float
+    train_time_s: float | None = None
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def depth(self) -> int:
+        return int(self.model.depth)
+
+    @property
+    def thresholds(self) -> tuple[float, ...]:
+        return tuple(float(h) for h in self.model.thresholds_)
+
+
+@dataclass
+class TrainingJob:
+    """A background training run. ``status``: queued | running | done | failed."""
+
+    id: str
+    spec: TrainSpec
+    status: str = "queued"
+    progress: float = 0.0
+    stage: str = "queued"
+    error: str | None = None
+    model_id: str | None = None
+    created_s: float = field(default_factory=time.time)
+    finished_s: float | None = None
+    future: Future | None = field(default=None, repr=False)
+
+
+@dataclass(frozen=True)
+class EvaluationPoints:
+    """Target, prediction and error probability of every window of a model's dataset.
+
+    Arrays (N,): ``target_mmh``, ``prediction_mmh``, ``error_prob``; ``split`` holds "train"/"val".
+    """
+
+    target_mmh: np.ndarray
+    prediction_mmh: np.ndarray
+    error_prob: np.ndarray
+    split: np.ndarray
+    t_s: np.ndarray | None
+
+    def select(self, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(target, prediction, error_prob) of ``"train"``, ``"val"`` or ``"all"``."""
+        if split == "all":
+            return self.target_mmh, self.prediction_mmh, self.error_prob
+        keep = self.split == split
+        return self.target_mmh[keep], self.prediction_mmh[keep], self.error_prob[keep]
+
+
+@dataclass(frozen=True)
+class Timeline:
+    """Window features of one recording and the posterior of one model for every window.
+
+    Shapes: F frames, N windows, K gates, M experts, G pdf grid points.
+
+    Attributes:
+        frame_t_s: (F,) frame times, s.
+        window_t_s: (N,) window centre times; ``window_end_s`` (N,) the time the window is complete.
+        X: (N, D) window features; ``target_mmh`` (N,) window targets (NaN where invalid).
+        prediction_mmh, error_prob, mean_mmh, std_mmh, band_lo_mmh, band_hi_mmh: (N,); the band is
+            the 5 %..95 % quantile range of the mixture; window_lo_mmh, window_hi_mmh (N,) the
+            +-max(5 %, 5 mm/h) window of the prediction the error probability is measured on.
+        gate_probs: (N, K); expert_weights, expert_means, expert_stds: (N, M).
+        disdro_t_s, disdro_raw_mmh: the raw disdrometer trace; disdro_filtered_mmh: filtered
+            (NaN where trimmed).
+    """
+
+    session_id: str
+    recording: str
+    settings: DatasetSettings
+    model_id: str | None
+    frame_t_s: np.ndarray
+    window_t_s: np.ndarray
+    window_end_s: np.ndarray
+    X: np.ndarray
+    target_mmh: np.ndarray
+    prediction_mmh: np.ndarray
+    error_prob: np.ndarray
+    window_lo_mmh: np.ndarray
+    window_hi_mmh: np.ndarray
+    mean_mmh: np.ndarray
+    std_mmh: np.ndarray
+    band_lo_mmh: np.ndarray
+    band_hi_mmh: np.ndarray
+    gate_probs: np.ndarray
+    expert_weights: np.ndarray
+    expert_means: np.ndarray
+    expert_stds: np.ndarray
+    disdro_t_s: np.ndarray
+    disdro_raw_mmh: np.ndarray
+    disdro_filtered_mmh: np.ndarray
+
+    def window_at(self, t_s: float) -> int | None:
+        """Index of the newest window complete at time ``t_s`` (None before the first one)."""
+        i = int(np.searchsorted(self.window_end_s, t_s, side="right")) - 1
+        return i if i >= 0 else None
+
+
+# --------------------------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------------------------
+
+
+def slug(text: str) -> str:
+    """A URL-safe id made of ``[a-z0-9_-]``."""
+    s = re.sub(r"[^a-z0-9_-]+", "-", text.lower()).strip("-")
+    return s or "session"
+
+
+def level_order_thresholds(values: Sequence[float], depth: int) -> tuple[float, ...]:
+    """Arrange ``2**depth - 1`` distinct thresholds (any order) into the gate tree's level order.
+
+    The gate tree is a complete binary search tree: the root holds the median, its left subtree
+    the lower half. Raises :class:`DataError` if the count does not fit the depth, a value is not
+    finite and positive, or two values are equal.
+    """
+    n_needed = 2 ** depth - 1
+    vals = [float(v) for v in values]
+    if len(vals) != n_needed:
+        raise DataError(f"thresholds: a tree of depth {depth} needs {n_needed} thresholds, got {len(vals)}")
+    if any(not math.isfinite(v) or v <= 0 for v in vals):
+        raise DataError(f"thresholds: every threshold must be a finite rain rate > 0 mm/h, got {vals}")
+    s = sorted(vals)
+    if any(a == b for a, b in zip(s, s[1:])):
+        raise DataError(f"thresholds: duplicate threshold in {vals}")
+    out: list[float] = []
+    ranges = [(0, len(s))]
+    while ranges:
+        nxt = []
+        for lo, hi in ranges:
+            if lo >= hi:
+                continue
+            mid = (lo + hi) // 2
+            out.append(s[mid])
+            nxt += [(lo, mid), (mid + 1, hi)]
+        ranges = nxt
+    return tuple(out)
+
+
+def _new_ids(prefix: str) -> Callable[[], str]:
+    counter = itertools.count(1)
+    return lambda: f"{prefix}{next(counter)}"
+
+
+# --------------------------------------------------------------------------------------------
+# The state
+# --------------------------------------------------------------------------------------------
+
+
+class InspectorState:
+    """Sessions, datasets, models, jobs and timelines shared by the API and the viewer.
+
+    Args:
+        sessions: the session folders the service may read (ids are slugs of their names).
+        problem: optionally a regression problem given directly (no session): models can be
+            trained and evaluated on it, but it has no frames or timelines.
+        progress: show tqdm progress on stderr for long work (feature building).
+    """
+
+    def __init__(self, sessions: Sequence[Session] = (), *, problem: RegressionProblem | None = None,
+                 progress: bool = False) -> None:
+        self._lock = threading.RLock()
+        self._sessions: dict[str, Session] = {}
+        for s in sessions:
+            sid, n = slug(s.name), 2
+            while sid in self._sessions:
+                sid, n = f"{slug(s.name)}-{n}", n + 1
+            self._sessions[sid] = s
+        self.progress = progress
+        self._problems: dict[DatasetSettings, RegressionProblem] = {}
+        self._problem_locks: dict[DatasetSettings, threading.Lock] = {}
+        if problem is not None:
+            self._problems[DatasetSettings(None)] = problem
+        self._models: dict[str, ModelEntry] = {}
+        self._active_model_id: str | None = None
+        self._jobs: dict[str, TrainingJob] = {}
+        self._eval_cache: dict[str, EvaluationPoints] = {}
+        self._timelines: OrderedDict[tuple, Timeline] = OrderedDict()
+        self._frames: OrderedDict[tuple, list] = OrderedDict()
+        self._frame_tables: dict[tuple, Any] = {}
+        self._disdro: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._next_model_id = _new_ids("m")
+        self._next_job_id = _new_ids("j")
+        # One training at a time: the machine is small and training is CPU bound.
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rainfall-train")
+        self._active_listeners: list[Callable[[str | None], None]] = []
+        self._settings_overrides: dict[str, DatasetSettings] = {}
+
+    # ---- sessions ---------------------------------------------------------------------------
+
+    @property
+    def session_ids(self) -> list[str]:
+        return list(self._sessions)
+
+    def session(self, session_id: str) -> Session:
+        try:
+            return self._sessions[session_id]
+        except KeyError:
+            raise UnknownIdError(f"unknown session '{session_id}' (known: {', '.join(self._sessions) or 'none'})") from None
+
+    def recording(self, session_id: str, name: str):
+        session = self.session(session_id)
+        for rec in session.recordings:
+            if rec.name == name:
+                return rec
+        raise UnknownIdError(f"session '{session_id}' has no recording '{name}' "
+                             f"(recordings: {', '.join(r.name for r in session.recordings)})")
+
+    def resolve_in_session(self, session_id: str, relative: str) -> Path:
+        """The absolute path of ``relative`` inside the session folder; anything that escapes it
+        (``..``, absolute paths, symlinks pointing out) raises :class:`ForbiddenPathError`."""
+        root = self.session(session_id).root.resolve()
+        rel = Path(relative)
+        if rel.is_absolute() or not relative or "\x00" in relative:
+            raise ForbiddenPathError(f"path '{relative}' must be relative to the session folder")
+        target = (root / rel).resolve()
+        if not target.is_relative_to(root):
+            raise ForbiddenPathError(f"path '{relative}' lies outside the session folder")
+        return target
+
+    def default_settings(self, session_id: str | None = None) -> DatasetSettings:
+        """The dataset settings used when a request does not say: the session's ``[features]``
+        defaults, or the settings the viewer last switched to."""
+        if session_id is None:
+            if not self._sessions:
+                return DatasetSettings(None)
+            session_id = next(iter(self._sessions))
+        with self._lock:
+            if session_id in self._settings_overrides:
+                return self._settings_overrides[session_id]
+        fd = self.session(session_id).feature_defaults
+        return DatasetSettings(session_id, crop_size_m=float(fd.get("crop_size_m", 10.0)),
+                               duration_s=float(fd.get("duration_s", 10.0)), noise=str(fd.get("noise", "none")))
+
+    def validate_settings(self, settings: DatasetSettings) -> DatasetSettings:
+        """Check a dataset setting; raise :class:`DataError` / :class:`UnknownIdError` naming the field."""
+        if settings.session_id is None:
+            if DatasetSettings(None) not in self._problems:
+                raise DataError("no session is configured: give session_id")
+            if settings != DatasetSettings(None):
+                raise DataError("crop_size_m, duration_s and noise can only change for a session dataset")
+            return settings
+        session = self.session(settings.session_id)
+        if settings.noise not in NOISE_MODES:
+            raise DataError(f"noise must be one of {', '.join(NOISE_MODES)}, got '{settings.noise}'")
+        if not 1.0 <= settings.crop_size_m <= 100.0:
+            raise DataError(f"crop_size_m must be within 1..100 m, got {settings.crop_size_m}")
+        frames = settings.duration_s * session.frame_rate_hz
+        if not 0.5 <= settings.duration_s <= 120.0 or abs(frames - round(frames)) > 1e-6:
+            raise DataError(f"duration_s must be within 0.5..120 s and a whole number of frames, got {settings.duration_s}")
+        return settings
+
+    # ---- datasets (window features) ---------------------------------------------------------
+
+    def _dataset_config(self, settings: DatasetSettings):
+        from rainfall_core.pipeline import DatasetConfig
+
+        session = self.session(settings.session_id)  # type: ignore[arg-type]
+        return DatasetConfig.from_session(session, crop_size_m=settings.crop_size_m,
+                                          duration_s=settings.duration_s, noise=settings.noise)
+
+    def problem(self, settings: DatasetSettings) -> RegressionProblem:
+        """The regression problem of ``settings`` (built from the session's bags once, then cached)."""
+        settings = self.validate_settings(settings)
+        with self._lock:
+            if settings in self._problems:
+                return self._problems[settings]
+            lock = self._problem_locks.setdefault(settings, threading.Lock())
+        with lock:  # two requests for the same dataset build it once
+            with self._lock:
+                if settings in self._problems:
+                    return self._problems[settings]
+            from rainfall_core.pipeline import build_problem
+
+            problem = build_problem(self._dataset_config(settings), progress=self.progress)
+            with self._lock:
+                self._problems[settings] = problem
+            return problem
+
+    def store_problem(self, settings: DatasetSettings, problem: RegressionProblem) -> None:
+        """Register a problem built elsewhere (e.g. by `rainfall demo`) under ``settings``."""
+        with self._lock:
+            self._problems[settings] = problem
+
+    # ---- models -----------------------------------------------------------------------------
+
+    def add_model(self, model: Any, *, settings: DatasetSettings, name: str = "", source: str = "trained",
+                  train_time_s: float | None = None, activate: bool | None = None) -> ModelEntry:
+        """Register a fitted model, evaluate it on its dataset and (by default: if it is the first)
+        make it active."""
+        metrics: dict[str, Any] = {}
+        problem = self._problems.get(settings)
+        if problem is not None:
+            from rainfall_core.evaluation import evaluate
+
+            metrics = evaluate(model, problem)
+        with self._lock:
+            mid = self._next_model_id()
+            entry = ModelEntry(id=mid, name=name or mid, model=model, settings=settings, source=source,
+                               created_s=time.time(), train_time_s=train_time_s, metrics=metrics)
+            self._models[mid] = entry
+            make_active = self._active_model_id is None if activate is None else activate
+        if make_active:
+            self.activate(mid)
+        return entry
+
+    def models(self) -> list[ModelEntry]:
+        with self._lock:
+            return list(self._models.values())
+
+    def model(self, model_id: str | None = None) -> ModelEntry:
+        """The model ``model_id`` (the active one if None)."""
+        with self._lock:
+            if model_id is None:
+                model_id = self._active_model_id
+                if model_id is None:
+                    raise UnknownIdError("no model is loaded yet")
+            try:
+                return self._models[model_id]
+            except KeyError:
+                raise UnknownIdError(f"unknown model '{model_id}' (known: {', '.join(self._models) or 'none'})") from None
+
+    @property
+    def active_model_id(self) -> str | None:
+        return self._active_model_id
+
+    def activate(self, model_id: str) -> ModelEntry:
+        entry = self.model(model_id)
+        with self._lock:
+            self._active_model_id = entry.id
+            listeners = list(self._active_listeners)
+        for cb in listeners:
+            cb(entry.id)
+        return entry
+
+    def on_active_model_changed(self, callback: Callable[[str | None], None]) -> None:
+        """Call ``callback(model_id)`` whenever another model becomes active (the viewer listens)."""
+        with self._lock:
+            self._active_listeners.append(callback)
+
+    def load_model_file(self, session_id: str, relative: str, *, activate: bool = False) -> ModelEntry:
+        """Load a model file from inside a session folder (``relative`` to it)."""
+        from rainfall_core.model import load_model, read_model_metadata
+
+        path = self.resolve_in_session(session_id, relative)
+        if not path.is_file():
+            raise UnknownIdError(f"session '{session_id}' has no model file '{relative}'")
+        model = load_model(path)
+        extra = read_model_metadata(path).get("extra", {})
+        settings = self._settings_from_extra(session_id, extra)
+        return self.add_model(model, settings=settings, name=relative, source="file", activate=activate)
+
+    def _settings_from_extra(self, session_id: str, extra: dict) -> DatasetSettings:
+        base = self.default_settings(session_id)
+        ds = extra.get("dataset", {}) if isinstance(extra, dict) else {}
+        try:
+            return replace(base, crop_size_m=float(ds.get("crop_size_m", base.crop_size_m)),
+                           duration_s=float(ds.get("duration_s", base.duration_s)),
+                           noise=str(ds.get("noise", base.noise)))
+        except (TypeError, ValueError):
+            return base
+
+    # ---- training ---------------------------------------------------------------------------
+
+    def train(self, spec: TrainSpec, *, progress: Callable[[float, str], None] | None = None,
+              activate: bool | None = None) -> ModelEntry:
+        """Build (or reuse) the dataset, fit a model and register it; runs in the calling thread."""
+        from rainfall_core.model import MixtureOfExperts
+
+        report = progress or (lambda fraction, stage: None)
+        report(0.0, "building features")
+        problem = self.problem(spec.settings)
+        report(0.1, "training")
+        model = MixtureOfExperts(depth=spec.depth, thresholds=list(spec.thresholds), degree=spec.degree)
+        t0 = time.perf_counter()
+        model.fit(problem.X_train, problem.y_train, feature_names=list(problem.feature_names),
+                  progress=_FitProgress(lambda f, stage: report(0.1 + 0.8 * f, stage)))
+        train_time_s = time.perf_counter() - t0
+        report(0.9, "evaluating")
+        entry = self.add_model(model, settings=spec.settings, name=spec.name, source="trained",
+                               train_time_s=train_time_s, activate=activate)
+        report(1.0, "done")
+        return entry
+
+    def submit_training(self, spec: TrainSpec, *, activate: bool = False) -> TrainingJob:
+        """Queue ``spec`` on the training thread and return its job at once."""
+        self.validate_settings(spec.settings)
+        with self._lock:
+            job = TrainingJob(id=self._next_job_id(), spec=spec)
+            self._jobs[job.id] = job
+        job.future = self._executor.submit(self._run_job, job, activate)
+        return job
+
+    def _run_job(self, job: TrainingJob, activate: bool) -> None:
+        def report(fraction: float, stage: str) -> None:
+            job.progress = max(job.progress, min(1.0, float(fraction)))
+            job.stage = stage
+
+        job.status = "running"
+        try:
+            entry = self.train(job.spec, progress=report, activate=activate)
+        except Exception as exc:  # noqa: BLE001 - any failure is reported; the service keeps running
+            job.error = str(exc) if isinstance(exc, RainfallError) else f"{type(exc).__name__}: {exc}"
+            job.stage = "failed"
+            job.status = "failed"
+        else:
+            job.model_id = entry.id
+            job.status = "done"
+        finally:
+            job.finished_s = time.time()
+
+    def job(self, job_id: str) -> TrainingJob:
+        with self._lock:
+            try:
+                return self._jobs[job_id]
+            except KeyError:
+                raise UnknownIdError(f"unknown job '{job_id}'") from None
+
+    def jobs(self) -> list[TrainingJob]:
+        with self._lock:
+            return list(self._jobs.values())
+
+    # ---- evaluation -------------------------------------------------------------------------
+
+    def evaluation_points(self, model_id: str | None = None) -> EvaluationPoints:
+        """Predictions of a model on every training and validation window of its dataset."""
+        entry = self.model(model_id)
+        with self._lock:
+            if entry.id in self._eval_cache:
+                return self._eval_cache[entry.id]
+        problem = self.problem(entry.settings)
+        X = np.vstack([problem.X_train, problem.X_val])
+        pred, err = entry.model.predict(X)
+        t = None
+        if problem.t_train is not None and problem.t_val is not None:
+            t = np.concatenate([problem.t_train, problem.t_val])
+        points = EvaluationPoints(
+            target_mmh=np.concatenate([problem.y_train, problem.y_val]),
+            prediction_mmh=np.asarray(pred, dtype=float), error_prob=np.asarray(err, dtype=float),
+            split=np.array(["train"] * len(problem.y_train) + ["val"] * len(problem.y_val)), t_s=t)
+        with self._lock:
+            self._eval_cache[entry.id] = points
+        return points
+
+    def filter_at(self, cutoff: float, *, split: str = "val", model_id: str | None = None):
+        """RMSE and retention of the predictions whose error probability is below ``cutoff``."""
+        from rainfall_core.evaluation import filter_by_error_prob
+
+        y, pred, err = self.evaluation_points(model_id).select(split)
+        return filter_by_error_prob(y, pred, err, cutoff)
+
+    def filter_curve(self, *, split: str = "val", model_id: str | None = None):
+        from rainfall_core.evaluation import retention_curve
+
+        y, pred, err = self.evaluation_points(model_id).select(split)
+        return retention_curve(y, pred, err)
+
+    # ---- frames and timelines ---------------------------------------------------------------
+
+    def _cache_put(self, cache: OrderedDict, key: tuple, value: Any, limit: int) -> None:
+        cache[key] = value
+        cache.move_to_end(key)
+        while len(cache) > limit:
+            cache.popitem(last=False)
+
+    def frame_table(self, settings: DatasetSettings, recording: str):
+        """Per-frame features of one recording (the pipeline caches them on disk too)."""
+        key = (settings, recording)
+        with self._lock:
+            if key in self._frame_tables:
+                return self._frame_tables[key]
+        from rainfall_core.pipeline import frame_table
+
+        session = self.session(settings.session_id)  # type: ignore[arg-type]
+        table = frame_table(session, session.recording(recording), self._dataset_config(settings))
+        with self._lock:
+            self._frame_tables[key] = table
+        return table
+
+    def noise_frames(self, settings: DatasetSettings, recording: str) -> list:
+        """Cropped noise points of every frame of ``recording`` (list of ``Frame(t_s, points)``)."""
+        self.recording(settings.session_id, recording)  # type: ignore[arg-type]
+        key = (settings.session_id, settings.crop_size_m, settings.noise, recording)
+        with self._lock:
+            if key in self._frames:
+                self._frames.move_to_end(key)
+                return self._frames[key]
+        from rainfall_core.pipeline import noise_frames
+
+        session = self.session(settings.session_id)  # type: ignore[arg-type]
+        frames = noise_frames(session, session.recording(recording), self._dataset_config(settings))
+        with self._lock:
+            self._cache_put(self._frames, key, frames, limit=4)
+        return frames
+
+    def raw_frame(self, session_id: str, recording: str, t_s: float) -> np.ndarray:
+        """The raw cloud (structured array) of the frame nearest ``t_s``."""
+        from rainfall_core.io.bags import iter_clouds
+
+        session = self.session(session_id)
+        rec = self.recording(session_id, recording)
+        half = 0.5 / session.frame_rate_hz
+        for frame in iter_clouds(rec.bag, session.topics.cloud, start_s=t_s - half, stop_s=t_s + half):
+            return frame.points
+        raise UnknownIdError(f"recording '{recording}' has no frame at t = {t_s:.3f} s")
+
+    def disdrometer(self, session_id: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(t_s, raw_mmh, filtered_mmh) of the session's disdrometer (filtered is NaN where trimmed)."""
+        with self._lock:
+            if session_id in self._disdro:
+                return self._disdro[session_id]
+        from rainfall_core.preprocess import filter_ground_truth
+
+        session = self.session(session_id)
+        if session.disdrometer.csv is not None:
+            from rainfall_core.io.disdrometer import read_disdrometer_csv
+
+            t, rate = read_disdrometer_csv(session.disdrometer.csv, session.disdrometer.time_column,
+                                           session.disdrometer.rate_column)
+        else:
+            from rainfall_core.io.bags import read_float_topic
+
+            ts, rs = [], []
+            for rec in session.recordings:
+                try:
+                    a, b = read_float_topic(rec.bag, session.topics.disdrometer)
+                except RainfallError:
+                    continue
+                ts.append(a)
+                rs.append(b)
+            t, rate = np.concatenate(ts), np.concatenate(rs)
+            order = np.argsort(t)
+            t, rate = t[order], rate[order]
+        t = np.asarray(t, dtype=float)
+        rate = np.asarray(rate, dtype=float)
+        gt = filter_ground_truth(t, rate, session.segments)
+        filtered, valid = gt.at(t)
+        filtered = np.where(valid, filtered, np.nan)
+        out = (t, rate, np.asarray(filtered, dtype=float))
+        with self._lock:
+            self._disdro[session_id] = out
+        return out
+
+    def timeline(self, settings: DatasetSettings, recording: str, model_id: str | None = None) -> Timeline:
+        """Window features of ``recording`` and the posterior of a model (the active one) for each."""
+        from rainfall_core.features import window_features
+
+        settings = self.validate_settings(settings)
+        entry = self.model(model_id) if (model_id or self._active_model_id) else None
+        key = (settings, recording, entry.id if entry else None)
+        with self._lock:
+            if key in self._timelines:
+                self._timelines.move_to_end(key)
+                return self._timelines[key]
+        session = self.session(settings.session_id)  # type: ignore[arg-type]
+        table = self.frame_table(settings, recording)
+        frames_per_window = int(round(settings.duration_s * session.frame_rate_hz))
+        step = max(1, int(round(session.frame_rate_hz)))  # consecutive windows 1 s apart
+        target = np.where(np.asarray(table.valid, bool), np.asarray(table.rate_mmh, float), np.nan)
+        X, y, t = window_features(np.asarray(table.values, float), np.asarray(table.t_s, float), target,
+                                  frames_per_window=frames_per_window, step_frames=step)
+        X = np.asarray(X, dtype=float)
+        n = len(t)
+        half = 0.5 * settings.duration_s
+        if entry is not None and n:
+            post = entry.model.posterior(X)
+            lo, hi = mixture_quantiles(post, (0.05, 0.95), support_mmh=post.support)
+            arrays = dict(prediction_mmh=post.prediction, error_prob=post.error_prob,
+                          window_lo_mmh=post.window_lo, window_hi_mmh=post.window_hi, mean_mmh=post.mean,
+                          std_mmh=post.std, band_lo_mmh=lo, band_hi_mmh=hi, gate_probs=post.gate_probs,
+                          expert_weights=post.expert_weights, expert_means=post.expert_means,
+                          expert_stds=post.expert_stds)
+        else:
+            nan = np.full(n, np.nan)
+            arrays = dict(prediction_mmh=nan, error_prob=nan, window_lo_mmh=nan, window_hi_mmh=nan, mean_mmh=nan, std_mmh=nan, band_lo_mmh=nan,
+                          band_hi_mmh=nan, gate_probs=np.zeros((n, 0)), expert_weights=np.zeros((n, 0)),
+                          expert_means=np.zeros((n, 0)), expert_stds=np.zeros((n, 0)))
+        d_t, d_raw, d_filt = self.disdrometer(settings.session_id)  # type: ignore[arg-type]
+        rec_t = np.asarray(table.t_s, float)
+        if len(rec_t):
+            inside = (d_t >= rec_t[0] - 60.0) & (d_t <= rec_t[-1] + 60.0)
+            d_t, d_raw, d_filt = d_t[inside], d_raw[inside], d_filt[inside]
+        tl = Timeline(session_id=settings.session_id, recording=recording, settings=settings,  # type: ignore[arg-type]
+                      model_id=entry.id if entry else None, frame_t_s=rec_t,
+                      window_t_s=np.asarray(t, float), window_end_s=np.asarray(t, float) + half, X=X,
+                      target_mmh=np.asarray(y, float),
+                      **{k: np.asarray(v, dtype=float) for k, v in arrays.items()},
+                      disdro_t_s=d_t, disdro_raw_mmh=d_raw, disdro_filtered_mmh=d_filt)
+        with self._lock:
+            self._cache_put(self._timelines, key, tl, limit=8)
+        return tl
+
+    def set_view_settings(self, settings: DatasetSettings) -> None:
+        """Remember the crop box / noise mode the viewer switched to (new defaults for its session)."""
+        settings = self.validate_settings(settings)
+        with self._lock:
+            self._settings_overrides[settings.session_id] = settings  # type: ignore[index]
+
+    def close(self) -> None:
+        """Stop the training thread (waits for a running job)."""
+        self._executor.shutdown(wait=True, cancel_futures=True)
+
+
+def pdf_grid(model: Any, n_points: int = PDF_GRID_POINTS) -> np.ndarray:
+    """(G,) evenly spaced rain rates over the model's support, mm/h."""
+    lo, hi = _support(model)
+    return np.linspace(lo, hi, n_points)
+
+
+def mixture_quantiles(posterior: Any, qs: Sequence[float], *, support_mmh: tuple[float, float],
+                      n_points: int = 1600) -> tuple[np.ndarray, ...]:
+    """Quantiles of each sample's mixture, from its pdf on a grid over the support.
+
+    Returns one (N,) array per entry of ``qs`` (mm/h).
+    """
+    grid = np.linspace(support_mmh[0], support_mmh[1], n_points)
+    pdf = np.asarray(posterior.pdf(grid), dtype=float)  # (N, G)
+    cdf = np.cumsum(pdf, axis=1)
+    total = cdf[:, -1:]
+    cdf = cdf / np.where(total > 0, total, 1.0)
+    return tuple(grid[np.minimum((cdf < q).sum(axis=1), n_points - 1)] for q in qs)
+
+
+def _support(model: Any) -> tuple[float, float]:
+    support = getattr(model, "support", (0.0, 400.0))
+    return float(support[0]), float(support[1])
+
+
+class _FitProgress:
+    """Adapter from the model's ``progress(done, total, message)`` to a job's (fraction, stage)."""
+
+    def __init__(self, report: Callable[[float, str], None]) -> None:
+        self._report = report
+
+    def __call__(self, done: int, total: int, message: str = "") -> None:
+        self._report(float(done) / max(1, int(total)), message or "training")

@@ -1,0 +1,179 @@
+"""Plotly figures of the viewer's live panels, built from a :class:`app.state.Timeline`.
+
+Each builder takes the timeline and the index of the current window (None before the first
+complete window) and returns a ``plotly.graph_objects.Figure``; the viewer assigns it to a
+``gui.add_plotly`` handle. They are plain functions so tests can check what a panel shows.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import plotly.graph_objects as go
+
+from app.state import Timeline
+
+_LAYOUT = dict(margin=dict(l=38, r=8, t=28, b=32), font=dict(size=10), showlegend=False,
+               paper_bgcolor="rgba(0,0,0,0)", plot_bgcolor="rgba(0,0,0,0)")
+_EXPERT_COLORS = ("#1f77b4", "#2ca02c", "#ff7f0e", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
+                  "#bcbd22", "#17becf")
+
+
+def _empty(title: str, note: str) -> go.Figure:
+    fig = go.Figure(layout=dict(title=dict(text=title, font=dict(size=11)), **_LAYOUT))
+    fig.add_annotation(text=note, showarrow=False, x=0.5, y=0.5, xref="paper", yref="paper")
+    fig.update_xaxes(visible=False)
+    fig.update_yaxes(visible=False)
+    return fig
+
+
+def tree_layout(depth: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Positions of the gate tree: gates (K,2) in level order, experts (M,2) left to right,
+    and the parent of every gate (K,) and expert (M,) as a gate index (-1 for the root).
+
+    x is the in-order position (experts at 0..M-1), y the level (root at the top).
+    """
+    n_gates = 2 ** depth - 1
+    n_experts = 2 ** depth
+    gates = np.zeros((n_gates, 2))
+    gate_parent = np.full(n_gates, -1)
+    for k in range(n_gates):
+        level = int(np.floor(np.log2(k + 1)))
+        pos = k + 1 - 2 ** level
+        span = n_experts / 2 ** level
+        gates[k] = (pos * span + span / 2 - 0.5, depth - level)
+        if k:
+            gate_parent[k] = (k - 1) // 2
+    experts = np.column_stack([np.arange(n_experts, dtype=float), np.zeros(n_experts)])
+    # Expert m hangs under the last-level gate whose subtree covers it (no gate at depth 0).
+    first_leaf_gate = 2 ** (depth - 1) - 1 if depth else 0
+    expert_parent = np.array([first_leaf_gate + m // 2 if depth else -1 for m in range(n_experts)])
+    return gates, experts, gate_parent, expert_parent
+
+
+def gates_figure(tl: Timeline, index: int | None, thresholds_mmh: Sequence[float]) -> go.Figure:
+    """The gate probabilities p(y >= h_k) of the current window drawn as the tree, each gate
+    labelled with its threshold; leaves show each expert's weight and range."""
+    if index is None or tl.gate_probs.shape[1] == 0 and tl.expert_weights.shape[1] == 0:
+        return _empty("Gate probabilities", "waiting for the first complete window")
+    k = tl.gate_probs.shape[1]
+    depth = int(round(np.log2(k + 1)))
+    gates, experts, gate_parent, expert_parent = tree_layout(depth)
+    p = tl.gate_probs[index]
+    w = tl.expert_weights[index]
+    fig = go.Figure(layout=dict(title=dict(text="Gate probabilities p(y ≥ h)", font=dict(size=11)), **_LAYOUT))
+    ex, ey = [], []
+    for g in range(k):
+        if gate_parent[g] >= 0:
+            ex += [gates[gate_parent[g], 0], gates[g, 0], None]
+            ey += [gates[gate_parent[g], 1], gates[g, 1], None]
+    for m in range(len(experts)):
+        if expert_parent[m] >= 0:
+            ex += [gates[expert_parent[m], 0], experts[m, 0], None]
+            ey += [gates[expert_parent[m], 1], experts[m, 1], None]
+    fig.add_trace(go.Scatter(x=ex, y=ey, mode="lines", line=dict(color="#999", width=1), hoverinfo="skip"))
+    sorted_h = np.sort(np.asarray(thresholds_mmh, float))
+    bounds = np.concatenate([[0.0], sorted_h, [np.inf]])
+    if k:
+        fig.add_trace(go.Scatter(
+            x=gates[:, 0], y=gates[:, 1], mode="markers+text",
+            marker=dict(size=30, color=p, cmin=0, cmax=1, colorscale="RdBu_r", line=dict(color="#333", width=1)),
+            text=[f"{pi:.2f}" for pi in p], textposition="middle center", textfont=dict(size=9, color="black"),
+            hovertext=[f"gate {g + 1}: h = {thresholds_mmh[g]:g} mm/h, p(y ≥ h) = {p[g]:.3f}" for g in range(k)],
+            hoverinfo="text"))
+        for g in range(k):
+            fig.add_annotation(x=gates[g, 0], y=gates[g, 1] + 0.33, text=f"h={thresholds_mmh[g]:g}",
+                               showarrow=False, font=dict(size=9))
+    fig.add_trace(go.Bar(x=experts[:, 0], y=0.7 * w, base=-0.85, width=0.5,
+                         marker_color=[_EXPERT_COLORS[m % len(_EXPERT_COLORS)] for m in range(len(w))],
+                         hovertext=[f"expert {m + 1}: weight {w[m]:.3f}" for m in range(len(w))], hoverinfo="text"))
+    for m in range(len(w)):
+        hi = "∞" if not np.isfinite(bounds[m + 1]) else f"{bounds[m + 1]:g}"
+        fig.add_annotation(x=experts[m, 0], y=-1.1, text=f"e{m + 1} {w[m]:.2f}<br>[{bounds[m]:g},{hi})",
+                           showarrow=False, font=dict(size=8))
+    fig.update_xaxes(visible=False, range=[-0.7, len(experts) - 0.3])
+    fig.update_yaxes(visible=False, range=[-1.45, depth + 0.6])
+    return fig
+
+
+def mixture_figure(tl: Timeline, index: int | None, *, grid_mmh: np.ndarray, support_mmh: tuple[float, float],
+                   pdfs: np.ndarray | None) -> go.Figure:
+    """The mixture pdf of the current window with each expert's weighted Gaussian (dashed), the
+    prediction, its +- window (shaded) and the target.
+
+    ``pdfs``: (M, G) weighted component densities of this window on ``grid_mmh``.
+    """
+    if index is None or pdfs is None:
+        return _empty("Mixture pdf", "waiting for the first complete window")
+    pred, err = tl.prediction_mmh[index], tl.error_prob[index]
+    total = pdfs.sum(axis=0)
+    # Show the part of the support where the mixture lives, not all of 0..400 mm/h.
+    alive = np.flatnonzero(total > total.max() * 1e-3) if total.max() > 0 else np.array([0, len(grid_mmh) - 1])
+    x_hi = min(support_mmh[1], max(grid_mmh[alive[-1]] * 1.15, pred * 1.5, 20.0))
+    fig = go.Figure(layout=dict(title=dict(text="Mixture pdf and experts", font=dict(size=11)), **_LAYOUT))
+    lo, hi = _window(tl, index, pred)
+    fig.add_vrect(x0=lo, x1=hi, fillcolor="#ffd54f", opacity=0.35, line_width=0)
+    for m in range(pdfs.shape[0]):
+        if tl.expert_weights[index, m] > 1e-4:
+            fig.add_trace(go.Scatter(x=grid_mmh, y=pdfs[m], mode="lines",
+                                     line=dict(color=_EXPERT_COLORS[m % len(_EXPERT_COLORS)], width=1, dash="dash"),
+                                     name=f"e{m + 1}"))
+    fig.add_trace(go.Scatter(x=grid_mmh, y=total, mode="lines", line=dict(color="black", width=2), name="mixture"))
+    fig.add_vline(x=pred, line=dict(color="#c62828", width=2))
+    target = tl.target_mmh[index]
+    if np.isfinite(target):
+        fig.add_vline(x=target, line=dict(color="#2e7d32", width=1, dash="dot"))
+    fig.add_annotation(x=pred, y=1.0, yref="paper", text=f"{pred:.1f} mm/h, P(err)={err:.0%}", showarrow=False,
+                       xanchor="left", font=dict(size=9, color="#c62828"))
+    fig.update_xaxes(range=[support_mmh[0], x_hi], title=dict(text="rain rate (mm/h)", font=dict(size=9)))
+    fig.update_yaxes(title=dict(text="pdf", font=dict(size=9)))
+    return fig
+
+
+def _window(tl: Timeline, index: int, pred: float) -> tuple[float, float]:
+    return float(tl.window_lo_mmh[index]), float(tl.window_hi_mmh[index])
+
+
+def trace_figure(tl: Timeline, index: int | None, t_now_s: float) -> go.Figure:
+    """Disdrometer raw (dots) and filtered (line), the predicted rain with its 5-95 % band over
+    time, and a cursor at the current time. Times relative to the recording start, s."""
+    t0 = float(tl.frame_t_s[0]) if len(tl.frame_t_s) else 0.0
+    fig = go.Figure(layout=dict(title=dict(text="Rain rate over time", font=dict(size=11)), **_LAYOUT))
+    tw = tl.window_end_s - t0
+    if len(tw) and np.any(np.isfinite(tl.prediction_mmh)):
+        fig.add_trace(go.Scatter(x=np.concatenate([tw, tw[::-1]]),
+                                 y=np.concatenate([tl.band_hi_mmh, tl.band_lo_mmh[::-1]]),
+                                 fill="toself", fillcolor="rgba(198,40,40,0.18)", line=dict(width=0),
+                                 hoverinfo="skip", name="5-95 %"))
+        fig.add_trace(go.Scatter(x=tw, y=tl.prediction_mmh, mode="lines", line=dict(color="#c62828", width=1.5),
+                                 name="predicted"))
+    fig.add_trace(go.Scatter(x=tl.disdro_t_s - t0, y=tl.disdro_raw_mmh, mode="markers",
+                             marker=dict(size=4, color="#1f77b4"), name="disdrometer raw"))
+    fig.add_trace(go.Scatter(x=tl.disdro_t_s - t0, y=tl.disdro_filtered_mmh, mode="lines",
+                             line=dict(color="#ff7f0e", width=2), name="filtered", connectgaps=False))
+    fig.add_vline(x=t_now_s - t0, line=dict(color="black", width=1.5))
+    if index is not None:
+        fig.add_trace(go.Scatter(x=[tw[index]], y=[tl.prediction_mmh[index]], mode="markers",
+                                 marker=dict(size=8, color="#c62828", line=dict(color="black", width=1))))
+    span = max(float(tl.frame_t_s[-1] - t0) if len(tl.frame_t_s) else 1.0, 1.0)
+    fig.update_xaxes(range=[-0.02 * span, 1.02 * span], title=dict(text="time in recording (s)", font=dict(size=9)))
+    fig.update_yaxes(title=dict(text="mm/h", font=dict(size=9)), rangemode="tozero")
+    fig.update_layout(showlegend=True, legend=dict(orientation="h", y=-0.35, font=dict(size=8)))
+    return fig
+
+
+def prediction_markdown(tl: Timeline, index: int | None, t_now_s: float) -> str:
+    """The prediction, its +- window, error probability and the window's target as markdown."""
+    t0 = float(tl.frame_t_s[0]) if len(tl.frame_t_s) else 0.0
+    head = f"**t = {t_now_s - t0:7.1f} s**"
+    if index is None:
+        return head + "  \nno complete window yet"
+    if not np.isfinite(tl.prediction_mmh[index]):
+        return head + "  \nno model loaded"
+    pred = tl.prediction_mmh[index]
+    lo, hi = _window(tl, index, pred)
+    target = tl.target_mmh[index]
+    tgt = f"{target:.1f} mm/h" if np.isfinite(target) else "n/a (trimmed)"
+    return (f"{head}  \n**Prediction {pred:.1f} mm/h** (window {lo:.1f}–{hi:.1f})  \n"
+            f"error probability **{tl.error_prob[index]:.0%}** · disdrometer {tgt}")

@@ -1,0 +1,50 @@
+"""Geometry and colours of the 3D view: intensity colours, crop box edges, the vehicle."""
+
+from __future__ import annotations
+
+import colorsys
+
+import numpy as np
+
+#: Hue of the highest intensity of a scan: 0 is red, 0.8 purple (the paper's Fig. 2 scale).
+_PURPLE_HUE = 0.8
+_LUT_SIZE = 256
+_LUT = (np.array([colorsys.hsv_to_rgb(h, 1.0, 1.0) for h in np.linspace(0.0, _PURPLE_HUE, _LUT_SIZE)]) * 255
+        ).astype(np.uint8)
+
+#: Vehicle body relative to the roof-mounted sensor (m): length, width, height and the centre.
+VEHICLE_DIMENSIONS_M = (4.6, 1.9, 1.45)
+VEHICLE_CENTER_M = (-0.4, 0.0, -1.2)
+SENSOR_HEIGHT_M = 1.95
+
+
+def intensity_colors(intensity: np.ndarray) -> np.ndarray:
+    """(N,) intensities -> (N, 3) uint8 colours, scaled per scan from red at the minimum to
+    purple at the maximum (a scan of equal intensities is all red)."""
+    v = np.asarray(intensity, dtype=np.float32)
+    if v.size == 0:
+        return np.zeros((0, 3), np.uint8)
+    lo, hi = float(v.min()), float(v.max())
+    if hi <= lo:
+        return np.broadcast_to(_LUT[0], (v.size, 3)).copy()
+    idx = ((v - lo) * ((_LUT_SIZE - 1) / (hi - lo))).astype(np.intp)
+    return _LUT[idx]
+
+
+def box_edges(size_m: float, z_min_m: float, z_max_m: float) -> np.ndarray:
+    """The 12 edges of the crop box centred on the sensor: (12, 2, 3) segment end points, m."""
+    h = 0.5 * size_m
+    corners = np.array([[x, y, z] for z in (z_min_m, z_max_m) for y in (-h, h) for x in (-h, h)], dtype=np.float32)
+    pairs = [(0, 1), (2, 3), (0, 2), (1, 3), (4, 5), (6, 7), (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7)]
+    return np.stack([corners[[a, b]] for a, b in pairs])
+
+
+def xyz(points: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 positions of a structured point array with fields x, y, z."""
+    if points.dtype.names is None:
+        return np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    out = np.empty((len(points), 3), dtype=np.float32)
+    out[:, 0] = points["x"]
+    out[:, 1] = points["y"]
+    out[:, 2] = points["z"]
+    return out

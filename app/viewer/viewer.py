@@ -1,0 +1,396 @@
+"""The viser 3D view of a session with playback and live model panels.
+
+What it shows (all in the sensor frame, x forward, y left, z up; camera top-down):
+
+- the current frame's rain noise points inside the crop box, coloured by intensity from red at
+  the scan's minimum to purple at its maximum (the paper's Fig. 2);
+- optionally the raw cloud of the frame, dimmed grey (the static scene);
+- the crop box as a wireframe, the sensor (axes) and the vehicle body (translucent);
+- side panels, in step with playback: the prediction with its +- window and error probability,
+  the gate probabilities laid out as the tree, the mixture pdf with each expert's weighted
+  Gaussian, and the disdrometer trace (raw, filtered) with the predicted rain, its 5-95 % band
+  and a cursor at the current time.
+
+Playback: play/pause, speed, a time slider, single-frame steps and *follow live* (real-time 1x
+playback that keeps the newest frame on screen and starts over at the end of the recording, for
+demos). Changing the crop box size or the noise extraction re-runs the features of the recording
+on screen (the state caches them).
+
+All scene and GUI updates go through one lock, so the playback thread, GUI callbacks and the
+state's model-change notifications never interleave half an update.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import viser
+
+from app.state import DatasetSettings, InspectorState, NOISE_MODES, Timeline, pdf_grid
+from app.viewer import panels
+from app.viewer.scene import (SENSOR_HEIGHT_M, VEHICLE_CENTER_M, VEHICLE_DIMENSIONS_M, box_edges,
+                              intensity_colors, xyz)
+
+SPEEDS = ("0.25", "0.5", "1", "2", "4", "8")
+#: Most often the plotly panels are re-sent during fast playback (their JSON is ~10-50 kB each).
+PANEL_MIN_INTERVAL_S = 0.25
+#: Most raw (static) points drawn per frame.
+MAX_STATIC_POINTS = 60_000
+CROP_Z_RANGE_M = (-1.0, 4.0)
+
+
+class InspectorViewer:
+    """A viser server over ``state`` showing one recording of one session.
+
+    Args:
+        state: the shared inspector state.
+        session_id: the session to show (default: the first one).
+        recording: the recording to start with (default: the first one).
+        host, port: where viser listens (127.0.0.1 unless told otherwise).
+        start_playing: start playback at once.
+    """
+
+    def __init__(self, state: InspectorState, *, session_id: str | None = None, recording: str | None = None,
+                 host: str = "127.0.0.1", port: int = 8080, start_playing: bool = False) -> None:
+        self.state = state
+        self.session_id = session_id or state.session_ids[0]
+        session = state.session(self.session_id)
+        self.recording = recording or session.recordings[0].name
+        self.settings: DatasetSettings = state.default_settings(self.session_id)
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self.index = 0
+        self.playing = start_playing
+        self.speed = 1.0
+        self.follow_live = False
+        self.show_static = False
+        self.window_index: int | None = None
+        self.panel_updates = 0
+        self._last_panel_s = 0.0
+        self._panel_pending = False
+        self._setting_slider = False
+        self._static_cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
+        self.server.gui.set_panel_label("lidar-rainfall inspector")
+        self._build_scene()
+        self._build_gui()
+        self._load_recording()
+        state.on_active_model_changed(lambda _mid: self._reload_timeline())
+        self._thread = threading.Thread(target=self._playback_loop, name="rainfall-playback", daemon=True)
+        self._thread.start()
+
+    # ---- set-up -----------------------------------------------------------------------------
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    def _build_scene(self) -> None:
+        scene = self.server.scene
+        scene.set_up_direction("+z")
+        cam = self.server.initial_camera
+        cam.position = (0.0, 0.0, 2.4 * self.settings.crop_size_m + 8.0)
+        cam.look_at = (0.0, 0.0, 0.0)
+        cam.up = (1.0, 0.0, 0.0)  # x (forward) points up on the screen
+        scene.add_grid("/ground", width=60.0, height=60.0, cell_size=1.0, section_size=5.0,
+                       position=(0.0, 0.0, -SENSOR_HEIGHT_M), cell_color=(225, 225, 225),
+                       section_color=(190, 190, 190))
+        self.vehicle = scene.add_box("/vehicle", color=(70, 90, 120), dimensions=VEHICLE_DIMENSIONS_M,
+                                     position=VEHICLE_CENTER_M, opacity=0.35, cast_shadow=False,
+                                     receive_shadow=False)
+        self.sensor = scene.add_frame("/sensor", axes_length=0.6, axes_radius=0.04, origin_radius=0.12)
+        self.crop_box = scene.add_line_segments("/crop_box", self._box_points(), colors=(30, 30, 30),
+                                                thickness=2.0, thickness_units="screen")
+        self.static_points = scene.add_point_cloud("/static", np.zeros((1, 3), np.float32), colors=(150, 150, 150),
+                                                   point_size=0.04, point_shading="flat", visible=False)
+        self.noise_points = scene.add_point_cloud("/noise", np.zeros((1, 3), np.float32), colors=(255, 0, 0),
+                                                  point_size=0.09, point_shading="flat", precision="float32")
+
+    def _box_points(self) -> np.ndarray:
+        return box_edges(self.settings.crop_size_m, *CROP_Z_RANGE_M)
+
+    def _build_gui(self) -> None:
+        gui = self.server.gui
+        session = self.state.session(self.session_id)
+        with gui.add_folder("Playback"):
+            self.status_md = gui.add_markdown("loading…")
+            self.play_button = gui.add_button("Play" if not self.playing else "Pause", icon=viser.Icon.PLAYER_PLAY)
+            self.step_buttons = gui.add_button_group("Step", options=("◀ frame", "frame ▶"))
+            self.time_slider = gui.add_slider("Time (s)", min=0.0, max=1.0, step=0.1, initial_value=0.0)
+            self.speed_dropdown = gui.add_dropdown("Speed", options=SPEEDS, initial_value="1")
+            self.follow_checkbox = gui.add_checkbox("Follow live", initial_value=False,
+                                                    hint="real-time playback showing the newest frame")
+        with gui.add_folder("View"):
+            self.recording_dropdown = gui.add_dropdown("Recording", options=tuple(r.name for r in session.recordings),
+                                                       initial_value=self.recording)
+            self.crop_slider = gui.add_slider("Crop box (m)", min=4.0, max=40.0, step=1.0,
+                                              initial_value=float(self.settings.crop_size_m))
+            modes = NOISE_MODES if session.map_file is not None else tuple(m for m in NOISE_MODES if m != "map")
+            self.noise_dropdown = gui.add_dropdown("Noise extraction", options=modes,
+                                                   initial_value=self.settings.noise if self.settings.noise in modes
+                                                   else modes[0])
+            self.static_checkbox = gui.add_checkbox("Static points (dimmed)", initial_value=False)
+            self.point_size_slider = gui.add_slider("Point size", min=0.02, max=0.3, step=0.01, initial_value=0.09)
+            self.busy = gui.add_progress_bar(0.0, visible=False, animated=True)
+        with gui.add_folder("Model"):
+            self.prediction_md = gui.add_markdown("")
+            config = {"displayModeBar": False, "staticPlot": False}
+            self.gates_plot = gui.add_plotly(panels._empty("Gate probabilities", "…"), aspect=1.35, config=config)
+            self.mixture_plot = gui.add_plotly(panels._empty("Mixture pdf", "…"), aspect=1.5, config=config)
+            self.trace_plot = gui.add_plotly(panels._empty("Rain rate over time", "…"), aspect=1.25, config=config)
+
+        @self.play_button.on_click
+        def _(_: Any) -> None:
+            self.set_playing(not self.playing)
+
+        @self.step_buttons.on_click
+        def _(event: Any) -> None:
+            self.step(-1 if event.target.value.startswith("◀") else 1)
+
+        @self.time_slider.on_update
+        def _(_: Any) -> None:
+            if not self._setting_slider:
+                self.seek(self._t0 + float(self.time_slider.value))
+
+        @self.speed_dropdown.on_update
+        def _(_: Any) -> None:
+            self.speed = float(self.speed_dropdown.value)
+
+        @self.follow_checkbox.on_update
+        def _(_: Any) -> None:
+            self.set_follow_live(bool(self.follow_checkbox.value))
+
+        @self.recording_dropdown.on_update
+        def _(_: Any) -> None:
+            self.set_recording(str(self.recording_dropdown.value))
+
+        @self.crop_slider.on_update
+        def _(_: Any) -> None:
+            self.set_settings(crop_size_m=float(self.crop_slider.value))
+
+        @self.noise_dropdown.on_update
+        def _(_: Any) -> None:
+            self.set_settings(noise=str(self.noise_dropdown.value))
+
+        @self.static_checkbox.on_update
+        def _(_: Any) -> None:
+            with self._lock:
+                self.show_static = bool(self.static_checkbox.value)
+                self.static_points.visible = self.show_static
+                self._show_frame(self.index, force_panels=False)
+
+        @self.point_size_slider.on_update
+        def _(_: Any) -> None:
+            self.noise_points.point_size = float(self.point_size_slider.value)
+
+    # ---- data -------------------------------------------------------------------------------
+
+    def _load_recording(self) -> None:
+        """(Re)load frames and the timeline of the current recording and settings."""
+        with self._lock:
+            self.busy.visible = True
+            self.status_md.content = f"computing features of **{self.recording}** (crop {self.settings.crop_size_m:g} m, " \
+                                     f"noise {self.settings.noise})…"
+            try:
+                self.frames = self.state.noise_frames(self.settings, self.recording)
+                self.timeline: Timeline = self.state.timeline(self.settings, self.recording)
+                self._frame_t = np.array([float(f.t_s) for f in self.frames])
+                self._t0 = float(self._frame_t[0]) if len(self._frame_t) else 0.0
+                self._refresh_model_cache()
+                span = float(self._frame_t[-1] - self._t0) if len(self._frame_t) > 1 else 1.0
+                self._setting_slider = True
+                try:
+                    self.time_slider.max = max(span, 0.1)
+                finally:
+                    self._setting_slider = False
+                self.index = min(self.index, max(0, len(self.frames) - 1))
+                self._static_cache.clear()
+                self.crop_box.points = self._box_points()
+                self._show_frame(self.index, force_panels=True)
+            finally:
+                self.busy.visible = False
+
+    def _refresh_model_cache(self) -> None:
+        entry = self.state.model() if self.state.active_model_id else None
+        self._thresholds = entry.thresholds if entry else ()
+        if entry is not None:
+            self._grid = pdf_grid(entry.model)
+            self._support = tuple(float(v) for v in getattr(entry.model, "support", (0.0, 400.0)))
+        else:
+            self._grid, self._support = np.linspace(0.0, 400.0, 10), (0.0, 400.0)
+
+    def _reload_timeline(self) -> None:
+        with self._lock:
+            self.timeline = self.state.timeline(self.settings, self.recording)
+            self._refresh_model_cache()
+            self._show_frame(self.index, force_panels=True)
+
+    def set_recording(self, name: str) -> None:
+        """Show another recording of the session (from its start)."""
+        self.state.recording(self.session_id, name)
+        with self._lock:
+            if name == self.recording:
+                return
+            self.recording = name
+            self.index = 0
+            self._load_recording()
+
+    def set_settings(self, *, crop_size_m: float | None = None, noise: str | None = None) -> None:
+        """Change the crop box size and/or the noise extraction; re-runs the features on screen."""
+        with self._lock:
+            new = replace(self.settings,
+                          crop_size_m=self.settings.crop_size_m if crop_size_m is None else float(crop_size_m),
+                          noise=self.settings.noise if noise is None else noise)
+            if new == self.settings:
+                return
+            self.state.validate_settings(new)
+            self.settings = new
+            self.state.set_view_settings(new)
+            self._load_recording()
+
+    # ---- playback ---------------------------------------------------------------------------
+
+    def set_playing(self, playing: bool) -> None:
+        with self._lock:
+            self.playing = playing
+            self.play_button.label = "Pause" if playing else "Play"
+            self.play_button.icon = viser.Icon.PLAYER_PAUSE if playing else viser.Icon.PLAYER_PLAY
+        self._wake.set()
+
+    def set_follow_live(self, follow: bool) -> None:
+        with self._lock:
+            self.follow_live = follow
+            self.speed_dropdown.disabled = follow
+            self.time_slider.disabled = follow
+            if follow:
+                self.speed = 1.0
+                self.speed_dropdown.value = "1"
+                self.set_playing(True)
+        self._wake.set()
+
+    def step(self, n: int) -> None:
+        """Move ``n`` frames (negative: back) and update the scene and the panels at once."""
+        with self._lock:
+            if not self.frames:
+                return
+            self._show_frame(int(np.clip(self.index + n, 0, len(self.frames) - 1)), force_panels=True)
+
+    def seek(self, t_s: float) -> None:
+        """Show the frame nearest ``t_s`` (absolute time, s)."""
+        with self._lock:
+            if not self.frames:
+                return
+            i = int(np.clip(np.searchsorted(self._frame_t, t_s), 0, len(self.frames) - 1))
+            if i > 0 and abs(self._frame_t[i - 1] - t_s) < abs(self._frame_t[i] - t_s):
+                i -= 1
+            self._show_frame(i, force_panels=True)
+
+    def _playback_loop(self) -> None:
+        while not self._stop.is_set():
+            if not self.playing or len(self.frames) < 2:
+                self._wake.wait(0.2)
+                self._wake.clear()
+                if self._panel_pending:
+                    with self._lock:
+                        self._update_panels()
+                continue
+            with self._lock:
+                i = self.index
+                nxt = i + 1 if i + 1 < len(self.frames) else 0
+                dt = (self._frame_t[nxt] - self._frame_t[i]) if nxt else 1.0 / self.state.session(self.session_id).frame_rate_hz
+                speed = 1.0 if self.follow_live else self.speed
+            deadline = time.perf_counter() + max(dt, 1e-3) / speed
+            try:
+                with self._lock:
+                    if self.playing:
+                        self._show_frame(nxt, force_panels=False)
+            except Exception as exc:  # noqa: BLE001 - keep the server alive; show what went wrong
+                self.status_md.content = f"playback stopped: {type(exc).__name__}: {exc}"
+                self.playing = False
+            self._wake.wait(max(0.0, deadline - time.perf_counter()))
+            self._wake.clear()
+
+    # ---- drawing ----------------------------------------------------------------------------
+
+    def _show_frame(self, i: int, *, force_panels: bool) -> None:
+        """Draw frame ``i`` (caller holds the lock) and update the panels when its window changed."""
+        self.index = i
+        if not self.frames:
+            self.status_md.content = f"recording **{self.recording}** has no frames"
+            return
+        frame = self.frames[i]
+        pts = frame.points
+        with self.server.atomic():
+            if len(pts):
+                self.noise_points.points = xyz(pts)
+                self.noise_points.colors = intensity_colors(pts["intensity"] if "intensity" in (pts.dtype.names or ())
+                                                            else np.zeros(len(pts)))
+            else:
+                self.noise_points.points = np.zeros((1, 3), np.float32) + np.float32(1e4)  # out of view
+                self.noise_points.colors = np.zeros((1, 3), np.uint8)
+            if self.show_static:
+                self._draw_static(i, float(frame.t_s))
+        t = float(frame.t_s)
+        self._setting_slider = True
+        try:
+            self.time_slider.value = round(t - self._t0, 1)
+        finally:
+            self._setting_slider = False
+        self.status_md.content = (f"**{self.recording}** · frame {i + 1}/{len(self.frames)} · t = {t - self._t0:.1f} s · "
+                                  f"{len(pts)} noise points · crop {self.settings.crop_size_m:g} m · "
+                                  f"noise {self.settings.noise}")
+        w = self.timeline.window_at(t)
+        if w != self.window_index or force_panels:
+            self.window_index = w
+            self._panel_pending = True
+        if self._panel_pending:
+            now = time.perf_counter()
+            if force_panels or now - self._last_panel_s >= PANEL_MIN_INTERVAL_S:
+                self._update_panels()
+
+    def _draw_static(self, i: int, t_s: float) -> None:
+        key = (self.recording, i)
+        if key not in self._static_cache:
+            raw = self.state.raw_frame(self.session_id, self.recording, t_s)
+            if len(raw) > MAX_STATIC_POINTS:
+                raw = raw[:: int(np.ceil(len(raw) / MAX_STATIC_POINTS))]
+            if len(self._static_cache) > 64:
+                self._static_cache.clear()
+            self._static_cache[key] = (xyz(raw), np.full((len(raw), 3), 150, np.uint8))
+        p, c = self._static_cache[key]
+        if len(p):
+            self.static_points.points = p
+            self.static_points.colors = c
+
+    def _update_panels(self) -> None:
+        """Re-send the prediction text and the three plotly panels for the current window."""
+        tl, w = self.timeline, self.window_index
+        t = float(self._frame_t[self.index]) if len(self._frame_t) else 0.0
+        self.prediction_md.content = panels.prediction_markdown(tl, w, t)
+        pdfs = None
+        if w is not None and self.state.active_model_id is not None and tl.model_id is not None:
+            post = self.state.model(tl.model_id).model.posterior(tl.X[w:w + 1])
+            pdfs = np.asarray(post.component_pdfs(self._grid), float)[0]
+        self.gates_plot.figure = panels.gates_figure(tl, w, self._thresholds)
+        self.mixture_plot.figure = panels.mixture_figure(tl, w, grid_mmh=self._grid, support_mmh=self._support,
+                                                         pdfs=pdfs)
+        self.trace_plot.figure = panels.trace_figure(tl, w, t)
+        self._panel_pending = False
+        self._last_panel_s = time.perf_counter()
+        self.panel_updates += 1
+
+    # ---- shutdown ---------------------------------------------------------------------------
+
+    def stop(self) -> None:
+        """Stop playback and the viser server."""
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=5)
+        self.server.stop()

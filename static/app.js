@@ -1,0 +1,363 @@
+// lidar-rainfall inspector page: threshold editor, model comparison, uncertainty-filter explorer,
+// and the embedded viser 3D view. Plain JS over the JSON API (/docs); plotly.js is served by the
+// app from the installed plotly package.
+"use strict";
+
+const ui = {};            // DOM elements by id
+const page = {
+  config: null, session: null, models: [], depth: 2, thresholds: [],
+  compare: new Set(), filterModel: null, points: new Map(), scatterFor: null,
+};
+const BOUND_REL = 0.05, BOUND_FLOOR_MMH = 2.5;   // Fig. 1 error bounds: +-max(5 %, 2.5 mm/h)
+
+// ---------------------------------------------------------------------------------- helpers
+async function api(path, options = {}) {
+  const opts = { headers: { "Content-Type": "application/json" }, ...options };
+  const resp = await fetch(path, opts);
+  const body = await resp.json().catch(() => ({}));
+  if (!resp.ok) {
+    const err = new Error(body.detail || `${resp.status} ${resp.statusText}`);
+    err.status = resp.status;
+    throw err;
+  }
+  return body;
+}
+
+function toast(message) {
+  ui.toast.textContent = message;
+  ui.toast.hidden = false;
+  clearTimeout(toast.timer);
+  toast.timer = setTimeout(() => { ui.toast.hidden = true; }, 6000);
+}
+
+const fmt = (v, digits = 2) => (v === null || v === undefined || Number.isNaN(v)) ? "–" : Number(v).toFixed(digits);
+const needed = depth => 2 ** depth - 1;
+function debounce(fn, ms) { let t; return (...a) => { clearTimeout(t); t = setTimeout(() => fn(...a), ms); }; }
+
+// ------------------------------------------------------------------------ threshold editor
+function setThresholds(values) {
+  page.thresholds = [...new Set(values.map(Number).filter(v => Number.isFinite(v) && v > 0))].sort((a, b) => a - b);
+  renderThresholds();
+}
+
+function barScale() {
+  const top = Math.max(80, 1.25 * (page.thresholds.at(-1) || 0));
+  return { top, x: v => 10 + (580 * v) / top, v: x => ((x - 10) * top) / 580 };
+}
+
+function renderThresholds() {
+  const s = barScale(), svg = ui["threshold-bar"];
+  const ns = "http://www.w3.org/2000/svg";
+  svg.replaceChildren();
+  const el = (tag, attrs, text) => {
+    const e = document.createElementNS(ns, tag);
+    for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
+    if (text !== undefined) e.textContent = text;
+    svg.appendChild(e);
+    return e;
+  };
+  el("line", { x1: 10, x2: 590, y1: 40, y2: 40, stroke: "#888" });
+  const step = s.top > 200 ? 50 : s.top > 100 ? 20 : 10;
+  for (let v = 0; v <= s.top; v += step) {
+    el("line", { x1: s.x(v), x2: s.x(v), y1: 37, y2: 43, stroke: "#888" });
+    el("text", { x: s.x(v), y: 56, "font-size": 9, "text-anchor": "middle", fill: "#666" }, v);
+  }
+  page.thresholds.forEach((h, i) => {
+    const g = el("g", { class: "marker", "data-index": i });
+    const line = document.createElementNS(ns, "line");
+    Object.entries({ x1: s.x(h), x2: s.x(h), y1: 12, y2: 40, stroke: "#1565c0", "stroke-width": 2 })
+      .forEach(([k, v]) => line.setAttribute(k, v));
+    const dot = document.createElementNS(ns, "circle");
+    Object.entries({ cx: s.x(h), cy: 12, r: 6, fill: "#1565c0" }).forEach(([k, v]) => dot.setAttribute(k, v));
+    const label = document.createElementNS(ns, "text");
+    Object.entries({ x: s.x(h) + 8, y: 16, "font-size": 10, fill: "#1565c0" }).forEach(([k, v]) => label.setAttribute(k, v));
+    label.textContent = `${h}`;
+    g.append(line, dot, label);
+    g.addEventListener("pointerdown", ev => startDrag(ev, i));
+  });
+
+  ui["threshold-list"].replaceChildren(...page.thresholds.map((h, i) => {
+    const li = document.createElement("li");
+    const input = document.createElement("input");
+    Object.assign(input, { type: "number", min: "0.1", step: "0.5", value: h, className: "threshold-value" });
+    input.dataset.index = i;
+    input.addEventListener("change", () => {
+      const next = [...page.thresholds];
+      next[i] = Number(input.value);
+      setThresholds(next);
+    });
+    const rm = document.createElement("button");
+    Object.assign(rm, { type: "button", textContent: "×", title: "remove", className: "remove-threshold" });
+    rm.addEventListener("click", () => setThresholds(page.thresholds.filter((_, j) => j !== i)));
+    li.append(input, " mm/h", rm);
+    return li;
+  }));
+  const n = needed(page.depth), have = page.thresholds.length;
+  ui["threshold-note"].textContent = have === n ? "" :
+    `depth ${page.depth} needs ${n} threshold${n === 1 ? "" : "s"}, ${have} given: ${have > n ? "remove" : "add"} ${Math.abs(n - have)}`;
+  ui.retrain.disabled = have !== n;
+}
+
+function startDrag(ev, i) {
+  ev.preventDefault();
+  ev.stopPropagation();
+  const svg = ui["threshold-bar"], s = barScale();
+  const toValue = e => {
+    const r = svg.getBoundingClientRect();
+    return Math.max(0.5, Math.round(s.v(((e.clientX - r.left) / r.width) * 600) * 2) / 2);
+  };
+  const move = e => { page.thresholds[i] = toValue(e); renderThresholdsDuringDrag(i); };
+  const up = e => {
+    window.removeEventListener("pointermove", move);
+    window.removeEventListener("pointerup", up);
+    page.thresholds[i] = toValue(e);
+    setThresholds(page.thresholds);
+  };
+  window.addEventListener("pointermove", move);
+  window.addEventListener("pointerup", up);
+}
+
+function renderThresholdsDuringDrag(i) {
+  const s = barScale(), g = ui["threshold-bar"].querySelector(`g[data-index="${i}"]`);
+  if (!g) return;
+  const [line, dot, label] = g.children, h = page.thresholds[i];
+  line.setAttribute("x1", s.x(h)); line.setAttribute("x2", s.x(h));
+  dot.setAttribute("cx", s.x(h)); label.setAttribute("x", s.x(h) + 8); label.textContent = `${h}`;
+}
+
+function addThresholdFromBar(ev) {
+  if (ev.target.closest(".marker")) return;
+  const r = ui["threshold-bar"].getBoundingClientRect(), s = barScale();
+  const v = Math.round(s.v(((ev.clientX - r.left) / r.width) * 600) * 2) / 2;
+  if (v > 0) setThresholds([...page.thresholds, v]);
+}
+
+function loadDefaults() {
+  const d = page.config.default_thresholds_mmh[String(page.depth)] || [];
+  setThresholds(d);
+}
+
+async function retrain() {
+  const body = { depth: page.depth, thresholds: page.thresholds, name: ui["model-name"].value.trim(),
+                 activate: ui["activate-new"].checked };
+  if (page.session) {
+    body.crop_size_m = Number(ui.crop.value);
+    body.duration_s = Number(ui.duration.value);
+  }
+  ui.retrain.disabled = true;
+  ui.job.hidden = false;
+  ui["job-status"].textContent = "submitting…";
+  ui["job-progress"].value = 0;
+  const before = page.filterModel;
+  try {
+    let job = await api("/api/models", { method: "POST", body: JSON.stringify(body) });
+    while (job.status === "queued" || job.status === "running") {
+      ui["job-progress"].value = job.progress;
+      ui["job-status"].textContent = `${job.id}: ${job.stage} (${Math.round(100 * job.progress)} %)`;
+      await new Promise(r => setTimeout(r, 250));
+      job = await api(`/api/jobs/${job.id}`);
+    }
+    ui["job-progress"].value = job.progress;
+    if (job.status === "failed") {
+      ui["job-status"].textContent = `${job.id} failed: ${job.error} (the previous model keeps serving)`;
+      toast(`training failed: ${job.error}`);
+      return;
+    }
+    ui["job-status"].textContent = `${job.id} done: model ${job.model_id}`;
+    page.compare = new Set([before, job.model_id].filter(Boolean));
+    await loadModels();
+  } catch (e) {
+    ui["job-status"].textContent = `error: ${e.message}`;
+    toast(e.message);
+  } finally {
+    renderThresholds();
+  }
+}
+
+// -------------------------------------------------------------------------------- models
+function valRmse(m) {
+  const v = m.metrics && (m.metrics.val || m.metrics.train);
+  return v ? v.rmse : null;
+}
+
+async function loadModels() {
+  page.models = await api("/api/models");
+  const active = page.models.find(m => m.active);
+  ui["active-model"].textContent = active ? `${active.id} ${active.name !== active.id ? "(" + active.name + ")" : ""}` : "none";
+  if (!page.filterModel && active) page.filterModel = active.id;
+  if (page.compare.size === 0 && active) page.compare.add(active.id);
+  const tbody = ui["models-table"].querySelector("tbody");
+  tbody.replaceChildren(...page.models.map(m => {
+    const tr = document.createElement("tr");
+    tr.dataset.model = m.id;
+    if (m.active) tr.className = "active";
+    tr.innerHTML = `<td><input type="checkbox" class="compare-box" ${page.compare.has(m.id) ? "checked" : ""}></td>
+      <td>${m.id}</td><td>${escapeHtml(m.name)}</td><td>${m.depth}</td><td>${m.thresholds_mmh.join(", ")}</td>
+      <td>${fmt(valRmse(m))}</td><td>${fmt(m.train_time_s, 2)}</td>
+      <td>${m.active ? "●" : `<button type="button" class="activate">activate</button>`}</td>`;
+    tr.querySelector(".compare-box").addEventListener("change", e => {
+      if (e.target.checked) page.compare.add(m.id); else page.compare.delete(m.id);
+      renderCompare();
+    });
+    const act = tr.querySelector(".activate");
+    if (act) act.addEventListener("click", async () => { await api(`/api/models/${m.id}/activate`, { method: "POST" }); await loadModels(); });
+    return tr;
+  }));
+  ui["filter-model"].replaceChildren(...page.models.map(m => new Option(`${m.id} · depth ${m.depth} · [${m.thresholds_mmh.join(", ")}]`, m.id)));
+  ui["filter-model"].value = page.filterModel;
+  await Promise.all([renderCompare(), refreshFilter(true)]);
+}
+
+function escapeHtml(s) {
+  return String(s).replace(/[&<>"']/g, c => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
+}
+
+async function renderCompare() {
+  const cutoff = Number(ui.cutoff.value), split = ui.split.value;
+  const ids = page.models.map(m => m.id).filter(id => page.compare.has(id));
+  const cols = await Promise.all(ids.map(async id => {
+    const m = page.models.find(x => x.id === id);
+    const [f, all] = await Promise.all([
+      api(`/api/models/${id}/filter?cutoff=${cutoff}&split=${split}`),
+      api(`/api/models/${id}/filter?cutoff=1&split=${split}`),
+    ]);
+    const div = document.createElement("div");
+    div.className = "model-col";
+    div.dataset.model = id;
+    div.innerHTML = `<h3>${id} · ${escapeHtml(m.name)}</h3><dl>
+      <dt>depth</dt><dd>${m.depth}</dd>
+      <dt>thresholds</dt><dd>${m.thresholds_mmh.join(", ")}</dd>
+      <dt>RMSE (${split}, all)</dt><dd class="rmse-all">${fmt(all.rmse_mmh)} mm/h</dd>
+      <dt>RMSE below ${cutoff}</dt><dd class="rmse-cut">${fmt(f.rmse_mmh)} mm/h</dd>
+      <dt>retention</dt><dd class="retention">${fmt(100 * f.retention, 1)} %</dd>
+      <dt>train time</dt><dd>${fmt(m.train_time_s, 2)} s</dd></dl>`;
+    return div;
+  }));
+  ui.compare.replaceChildren(...cols);
+}
+
+// --------------------------------------------------------------------- filter explorer
+async function points(id) {
+  if (!page.points.has(id)) page.points.set(id, await api(`/api/models/${id}/points`));
+  return page.points.get(id);
+}
+
+async function refreshFilter(rebuild = false) {
+  const id = page.filterModel;
+  if (!id) return;
+  const cutoff = Number(ui.cutoff.value), split = ui.split.value;
+  ui["cutoff-value"].textContent = cutoff.toFixed(2);
+  const [f, all] = await Promise.all([
+    api(`/api/models/${id}/filter?cutoff=${cutoff}&split=${split}`),
+    api(`/api/models/${id}/filter?cutoff=1&split=${split}`),
+  ]);
+  ui.rmse.textContent = fmt(f.rmse_mmh);
+  ui.retention.textContent = fmt(100 * f.retention, 1);
+  ui.kept.textContent = `${f.n_kept} / ${f.n}`;
+  ui["rmse-all"].textContent = fmt(all.rmse_mmh);
+  const key = `${id}/${split}`;
+  if (rebuild || page.scatterFor !== key) {
+    page.scatterFor = key;
+    await drawScatter(id, split, cutoff);
+    await drawCurve(id, split, cutoff);
+  } else {
+    restyleScatter(cutoff);
+    Plotly.relayout(ui.curve, { "shapes[0].x0": cutoff, "shapes[0].x1": cutoff });
+  }
+}
+
+async function drawScatter(id, split, cutoff) {
+  const p = await points(id);
+  const idx = p.split.map((s, i) => i).filter(i => split === "all" || p.split[i] === split);
+  page.scatterIdx = idx;
+  page.scatterErr = idx.map(i => p.error_prob[i]);
+  const x = idx.map(i => p.target_mmh[i]), y = idx.map(i => p.prediction_mmh[i]);
+  const top = Math.max(10, ...x, ...y) * 1.05;
+  const line = [0, top];
+  const dense = Array.from({ length: 60 }, (_, k) => (top * k) / 59);
+  const traces = [
+    { x: line, y: line, mode: "lines", line: { color: "#444", width: 1 }, name: "y = x", hoverinfo: "skip" },
+    { x: dense, y: dense.map(v => v + Math.max(BOUND_REL * v, BOUND_FLOOR_MMH)), mode: "lines",
+      line: { color: "#444", width: 1, dash: "dot" }, name: "±max(5 %, 2.5 mm/h)", hoverinfo: "skip" },
+    { x: dense, y: dense.map(v => v - Math.max(BOUND_REL * v, BOUND_FLOOR_MMH)), mode: "lines",
+      line: { color: "#444", width: 1, dash: "dot" }, showlegend: false, hoverinfo: "skip" },
+    { x, y, mode: "markers", type: "scattergl", name: "windows",
+      text: idx.map(i => `${p.split[i]}: target ${p.target_mmh[i].toFixed(1)}, pred ${p.prediction_mmh[i].toFixed(1)}, P(err) ${p.error_prob[i].toFixed(2)}`),
+      hoverinfo: "text",
+      marker: { size: 7, color: page.scatterErr, cmin: 0, cmax: 1, colorscale: "Viridis",
+                colorbar: { title: { text: "error prob." }, thickness: 12 },
+                line: { color: idx.map(i => p.split[i] === "val" ? "red" : "rgba(0,0,0,0)"), width: 1.5 },
+                opacity: opacities(cutoff) } },
+  ];
+  await Plotly.react(ui.scatter, traces, {
+    margin: { l: 50, r: 10, t: 30, b: 45 }, title: { text: "Prediction vs target (validation outlined red)", font: { size: 13 } },
+    xaxis: { title: { text: "target rain rate (mm/h)" }, range: [0, top] },
+    yaxis: { title: { text: "predicted rain rate (mm/h)" }, range: [0, top] },
+    legend: { x: 0.01, y: 0.99, bgcolor: "rgba(255,255,255,0.7)" },
+  }, { displaylogo: false, responsive: true });
+}
+
+function opacities(cutoff) { return page.scatterErr.map(e => (e < cutoff ? 0.95 : 0.12)); }
+function restyleScatter(cutoff) { Plotly.restyle(ui.scatter, { "marker.opacity": [opacities(cutoff)] }, [3]); }
+
+async function drawCurve(id, split, cutoff) {
+  const c = await api(`/api/models/${id}/filter/curve?split=${split}`);
+  await Plotly.react(ui.curve, [
+    { x: c.cutoffs, y: c.rmse_mmh, mode: "lines", name: "RMSE (mm/h)", line: { color: "#c62828" } },
+    { x: c.cutoffs, y: c.retention.map(r => 100 * r), mode: "lines", name: "retention (%)", yaxis: "y2", line: { color: "#1565c0" } },
+  ], {
+    margin: { l: 50, r: 50, t: 30, b: 45 }, title: { text: "Filter curve", font: { size: 13 } },
+    xaxis: { title: { text: "error-probability cutoff" }, range: [0, 1] },
+    yaxis: { title: { text: "RMSE (mm/h)" }, rangemode: "tozero" },
+    yaxis2: { title: { text: "retention (%)" }, overlaying: "y", side: "right", range: [0, 101] },
+    shapes: [{ type: "line", x0: cutoff, x1: cutoff, y0: 0, y1: 1, yref: "paper", line: { color: "#333", dash: "dash" } }],
+    legend: { orientation: "h", y: -0.25 },
+  }, { displaylogo: false, responsive: true });
+}
+
+// ------------------------------------------------------------------------------- start-up
+async function init() {
+  for (const el of document.querySelectorAll("[id]")) ui[el.id] = el;
+  try {
+    page.config = await api("/api/config");
+    const sessions = await api("/api/sessions");
+    page.session = sessions[0] || null;
+    if (page.session) {
+      ui["session-name"].textContent = `session ${page.session.name} · ${page.session.sensor}`;
+      ui.crop.value = page.session.feature_defaults.crop_size_m;
+      ui.duration.value = page.session.feature_defaults.duration_s;
+    } else {
+      ui.crop.disabled = ui.duration.disabled = true;
+    }
+    if (page.config.viser_port) {
+      const url = `${location.protocol}//${location.hostname}:${page.config.viser_port}/`;
+      ui.viewer.src = url;
+      ui["viewer-link"].href = url;
+    } else {
+      ui["viewer-card"].hidden = true;
+    }
+    await loadModels();
+    const active = page.models.find(m => m.active);
+    if (active) { page.depth = active.depth; ui.depth.value = String(active.depth); setThresholds(active.thresholds_mmh); }
+    else loadDefaults();
+  } catch (e) {
+    toast(`could not load: ${e.message}`);
+  }
+  ui.depth.addEventListener("change", () => { page.depth = Number(ui.depth.value); loadDefaults(); });
+  ui.defaults.addEventListener("click", loadDefaults);
+  ui["add-threshold"].addEventListener("click", () => {
+    const v = Number(ui["new-threshold"].value);
+    if (!(v > 0)) { toast("a threshold is a rain rate > 0 mm/h"); return; }
+    setThresholds([...page.thresholds, v]);
+    ui["new-threshold"].value = "";
+  });
+  ui["threshold-bar"].addEventListener("click", addThresholdFromBar);
+  ui.retrain.addEventListener("click", retrain);
+  const onCutoff = debounce(() => Promise.all([refreshFilter(), renderCompare()]).catch(e => toast(e.message)), 40);
+  ui.cutoff.addEventListener("input", onCutoff);
+  ui.split.addEventListener("change", () => Promise.all([refreshFilter(true), renderCompare()]).catch(e => toast(e.message)));
+  ui["filter-model"].addEventListener("change", () => { page.filterModel = ui["filter-model"].value; refreshFilter(true).catch(e => toast(e.message)); });
+  document.body.dataset.ready = "1";
+}
+
+document.addEventListener("DOMContentLoaded", init);
