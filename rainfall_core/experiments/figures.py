@@ -32,7 +32,7 @@ from rainfall_core.fileio import atomic_write_text
 
 BOUND_REL = 0.05
 BOUND_FLOOR_MMH = 2.5
-COLORSCALE = "Turbo"
+COLORSCALE = "Viridis"
 CHROMIUM_CANDIDATES = ("/usr/bin/chromium", "chromium", "chromium-browser", "google-chrome")
 
 

@@ -118,7 +118,8 @@ def table_rows(results: dict[str, Any], run_ids: list[str]) -> list[tuple[str, s
     rows: list[tuple[str, str, list[str]]] = []
     splits = (("train", "Train"), ("val", "Val."))
     for i, (split, name) in enumerate(splits):
-        cells = [fmt_rmse(results["runs"][r]["metrics"][split]["rmse"]) for r in run_ids]
+        cells = [fmt_rmse(m["rmse"]) if m["n"] else "–"
+                 for m in (results["runs"][r]["metrics"][split] for r in run_ids)]
         rows.append(("RMSE [mm/h]" if i == 0 else "", name, cells))
     for c in results["cutoffs"]:
         key = f"{c:g}"

@@ -1,0 +1,111 @@
+"""table.md is laid out as the paper's Table I; numbers are formatted as the paper prints them."""
+
+from __future__ import annotations
+
+import json
+
+from rainfall_core.experiments.report import (
+    fmt_cell,
+    fmt_rmse,
+    paper_cells,
+    render_table_md,
+    write_results,
+)
+
+
+def cell(rmse, retention, n_kept):
+    return {"rmse": rmse, "retention": retention, "n_kept": n_kept}
+
+
+def run(label, value, train, val, parameter="depth"):
+    """A run entry with hand-written metrics: train/val = (rmse, cell25, cell10, n)."""
+    def split(m):
+        rmse, c25, c10, n = m
+        return {"n": n, "rmse": rmse, "mean_error_prob": 0.2, "cutoffs": {"0.25": cell(*c25), "0.1": cell(*c10)}}
+    return {"label": label, "value": value, "parameter": parameter, "same_as": None,
+            "n_train": train[3], "n_val": val[3], "metrics": {"train": split(train), "val": split(val)},
+            "timing": {"train_s": 1.5}}
+
+
+def results():
+    return {
+        "name": "t", "title": "Test set", "cutoffs": [0.25, 0.1], "paper_reference": "table1",
+        "session": {"simulated": True, "dir": "/c/sim_primary-seed1-abc", "preset": "/x/sim_primary.toml",
+                    "seed": 1, "sensor": "vls128"},
+        "sweeps": [
+            {"name": "depth", "title": "Tree depth experiments", "parameter": "depth",
+             "static": "All data, sampling duration: 10 s, crop box: 10 m", "runs": ["d0", "d1"]},
+            {"name": "crop", "title": "Crop box experiments", "parameter": "crop_size_m",
+             "static": "Stationary data only, tree depth: 2, sampling duration: 10 s", "runs": ["c12"]},
+        ],
+        "runs": {
+            "d0": run("Depth 0 (single expert)", 0, (4.634, (None, 0.0, 0), (None, 0.0, 0), 900),
+                      (4.32, (None, 0.0, 0), (None, 0.0, 0), 60)),
+            "d1": run("Depth 1", 1, (2.861, (2.75, 0.962, 866), (0.7071, 0.449, 404), 900),
+                      (4.27, (4.18, 0.955, 57), (0.28, 0.5, 30), 60)),
+            "c12": run("12 m", 12.0, (1.0, (0.9, 1.0, 300), (0.5, 0.5, 150), 300),
+                       (0.0, (None, 0.0, 0), (None, 0.0, 0), 0), parameter="crop_size_m"),
+        },
+        "timing": {"frame_features": [{"points": 524, "seconds_median": 0.0021},
+                                      {"points": 2093, "seconds_median": 0.0105}],
+                   "inference": {"seconds_per_sample_single": 0.0012, "seconds_per_sample_batch": 0.00002},
+                   "session_features": {"seconds": 95.0, "frames": 27000, "crop_size_m": 10.0},
+                   "simulate_s": 300.0, "total_s": 900.0},
+    }
+
+
+def test_number_formats_follow_table_one():
+    assert fmt_rmse(4.634) == "4.63"
+    assert fmt_rmse(0.7071) == "0.707"
+    assert fmt_rmse(0.2649) == "0.265"
+    assert fmt_rmse(12.34) == "12.3"
+    assert fmt_rmse(None) == "–"
+    assert fmt_cell(2.53, 0.931) == "2.53 (93.1 %)"
+    assert fmt_cell(3.53, 1.0) == "3.53 (100 %)"
+    assert fmt_cell(None, 0.0) == "– (0 %)"
+
+
+def test_table_layout_matches_table_one():
+    md = render_table_md(results())
+    lines = md.splitlines()
+    i = lines.index("## Tree depth experiments | All data, sampling duration: 10 s, crop box: 10 m")
+    assert lines[i + 2] == "| Metric | Split | Depth 0 (single expert) | Depth 1 |"
+    assert lines[i + 3] == "|---|---|---|---|"
+    assert lines[i + 4] == "| RMSE [mm/h] | Train | 4.63 | 2.86 |"
+    assert lines[i + 5] == "|  | Val. | 4.32 | 4.27 |"
+    assert lines[i + 6] == "| < 25 % error prob. | Train | – (0 %) | 2.75 (96.2 %) |"
+    assert lines[i + 7] == "|  | Val. | – (0 %) | 4.18 (95.5 %) |"
+    assert lines[i + 8] == "| < 10 % error prob. | Train | – (0 %) | 0.707 (44.9 %) |"
+    assert lines[i + 9] == "|  | Val. | – (0 %) | 0.280 (50.0 %) |"
+    assert lines[i + 10] == "| Samples | train/val | 900/60 | 900/60 |"
+    # The paper's numbers for the same configurations follow the block.
+    j = lines.index("Paper (real data, Table I):", i)
+    assert lines[j + 4] == "| RMSE [mm/h] | Train | 4.63 | 2.86 |"
+    assert lines[j + 6] == "| < 25 % error prob. | Train | – (0 %) | 2.75 (96.2 %) |"
+    # A crop box the paper did not test has no paper block; an empty validation split shows "–".
+    k = lines.index("## Crop box experiments | Stationary data only, tree depth: 2, sampling duration: 10 s")
+    assert lines[k + 5] == "|  | Val. | – |"
+    assert lines[k + 7] == "|  | Val. | – |"
+    assert "Paper (real data" not in "\n".join(lines[k:lines.index("## Timing")])
+    # Timing table: ours next to the paper's.
+    assert "| Per-frame features, 524 points | 2.1 ms | 35 ms |" in lines
+    assert "| Per-frame features, 2093 points | 10.5 ms | 430 ms |" in lines
+    assert "| Inference per sample (one at a time) | 1.2 ms | 7.3 ms |" in lines
+    assert "| Whole-session features (10 m box, 27000 frames) | 95.0 s | – |" in lines
+    assert "| Whole experiment | 15.0 min | – |" in lines
+
+
+def test_paper_cells_lookup():
+    assert paper_cells("duration_s", 15)["0.25"]["train"] == [2.42, 0.955]
+    assert paper_cells("depth", 2)["rmse"] == {"train": 3.33, "val": 3.53}
+    assert paper_cells("crop_size_m", 12.0) is None
+    assert paper_cells("depth", 3, secondary=True)["0.25"]["train"] == [2.02, 0.885]
+
+
+def test_write_results_is_strict_json(tmp_path):
+    r = results()
+    write_results(r, tmp_path)
+    back = json.loads((tmp_path / "results.json").read_text())
+    assert back["runs"]["d1"]["metrics"]["train"]["cutoffs"]["0.25"]["rmse"] == 2.75
+    assert (tmp_path / "table.md").read_text() == render_table_md(r)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp files left
