@@ -1,0 +1,322 @@
+"""The 1-D mixture of Gaussians an expert tree outputs, on a bounded support.
+
+Each expert m gives N(mu_m, sigma_m^2); the mixture is sum_m P_m N_m(y) / Z_m on the support
+[lo, hi] (mm/h), where Z_m is the mass of component m on the support, so each component is
+renormalized there (rain rates are never negative).
+
+Prediction and error probability (model-notes.md): every local maximum of the mixture pdf on the
+support is a candidate, including a maximum at an edge of the support (a mixture that decreases
+from 0 mm/h); its mass is the integral over the window +-max(rel * y, floor) around it, shifted to
+lie inside the support; the prediction is the candidate with the largest mass and the error
+probability is 1 - that mass. Masses come from normal CDFs.
+
+The modes are found directly in 1-D, vectorized over samples: from each component mean (clipped
+to the support) a safeguarded Newton iteration (a step is taken only where the pdf is concave,
+else the heteroscedastic mean-shift step, which never lowers the pdf; a step that lowered the pdf
+is replaced by the mean-shift step) runs to convergence; the two support edges are candidates when
+the pdf's slope points out of the support. No grid is evaluated.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import log_ndtr, ndtr
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+# Below this a component's mass on the support is computed in log space (direct CDF differences
+# would underflow: it happens once a mean lies ~35 standard deviations outside the support).
+_TINY = 1e-280
+
+
+def log_interval_prob(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """log(Phi(b) - Phi(a)) for standardized bounds a <= b, accurate far in the tails."""
+    a, b = np.broadcast_arrays(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64))
+    flip = a > 0
+    lo = np.where(flip, -b, a)
+    hi = np.where(flip, -a, b)
+    out = np.empty(lo.shape)
+    tail = hi <= 0
+    if np.any(tail):
+        lh, ll = log_ndtr(hi[tail]), log_ndtr(lo[tail])
+        with np.errstate(divide="ignore"):
+            out[tail] = lh + np.log1p(-np.exp(ll - lh))
+    mid = ~tail
+    if np.any(mid):
+        with np.errstate(divide="ignore"):
+            out[mid] = np.log(ndtr(hi[mid]) - ndtr(lo[mid]))
+    return out
+
+
+def interval_prob(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Phi(b) - Phi(a) (a <= b), mirrored so that right tails keep their relative accuracy."""
+    flip = a > 0
+    return np.where(flip, ndtr(-a) - ndtr(-b), ndtr(b) - ndtr(a))
+
+
+def support_log_mass(means: np.ndarray, stds: np.ndarray, support: tuple[float, float]) -> np.ndarray:
+    """log Z_m: log of each component's mass on the support, same shape as ``means``."""
+    lo, hi = support
+    return log_interval_prob((lo - means) / stds, (hi - means) / stds)
+
+
+def window_bounds(center: np.ndarray, *, rel: float, floor: float,
+                  support: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The +-max(rel * y, floor) window around ``center``, shifted to lie inside the support.
+
+    At 1 mm/h with floor 5 the window is 0..10, not -4..6 clipped to 0..6. A window wider than
+    the support is the whole support.
+    """
+    lo_s, hi_s = support
+    c = np.asarray(center, dtype=np.float64)
+    half = np.maximum(rel * np.abs(c), floor)
+    lo = c - half
+    hi = c + half
+    below = lo < lo_s
+    lo = np.where(below, lo_s, lo)
+    hi = np.where(below, lo_s + 2.0 * half, hi)
+    above = hi > hi_s
+    hi = np.where(above, hi_s, hi)
+    lo = np.where(above, hi_s - 2.0 * half, lo)
+    return np.maximum(lo, lo_s), np.minimum(hi, hi_s)
+
+
+def window_mass(lo: np.ndarray, hi: np.ndarray, weights: np.ndarray, means: np.ndarray, stds: np.ndarray,
+                log_z: np.ndarray) -> np.ndarray:
+    """Mixture mass in [lo, hi].
+
+    Args:
+        lo, hi: (...,) window bounds (inside the support).
+        weights, means, stds, log_z: (..., M) component weights, parameters and log support mass.
+    Returns:
+        (...,) mass in [0, 1].
+    """
+    a = (lo[..., None] - means) / stds
+    b = (hi[..., None] - means) / stds
+    z = np.exp(log_z)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = interval_prob(a, b) / z
+    tiny = z < _TINY
+    if np.any(tiny):
+        frac = np.where(tiny, 0.0, frac)
+        frac[tiny] = np.exp(log_interval_prob(a[tiny], b[tiny]) - np.broadcast_to(log_z, a.shape)[tiny])
+    frac = np.clip(frac, 0.0, 1.0)
+    return np.clip(np.sum(weights * frac, axis=-1), 0.0, 1.0)
+
+
+def component_pdfs(grid: np.ndarray, weights: np.ndarray, means: np.ndarray, stds: np.ndarray,
+                   support: tuple[float, float], log_z: np.ndarray | None = None) -> np.ndarray:
+    """Weighted, support-renormalized component densities.
+
+    Args:
+        grid: (G,) rain rates, mm/h.
+        weights, means, stds: (N, M).
+    Returns:
+        (N, M, G) densities in 1/(mm/h); zero outside the support.
+    """
+    grid = np.asarray(grid, dtype=np.float64)
+    if log_z is None:
+        log_z = support_log_mass(means, stds, support)
+    z = (grid[None, None, :] - means[..., None]) / stds[..., None]
+    logpdf = -0.5 * z * z - np.log(stds)[..., None] - _LOG_SQRT_2PI - log_z[..., None]
+    with np.errstate(divide="ignore"):
+        out = np.exp(logpdf + np.log(weights)[..., None])
+    inside = (grid >= support[0]) & (grid <= support[1])
+    return np.where(inside[None, None, :], out, 0.0)
+
+
+def truncated_moments(weights: np.ndarray, means: np.ndarray, stds: np.ndarray, log_z: np.ndarray,
+                      support: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std of the support-renormalized mixture: (N, M) inputs -> ((N,), (N,))."""
+    lo, hi = support
+    alpha = (lo - means) / stds
+    beta = (hi - means) / stds
+    log_pa = -0.5 * alpha * alpha - _LOG_SQRT_2PI - log_z
+    log_pb = -0.5 * beta * beta - _LOG_SQRT_2PI - log_z
+    ra, rb = np.exp(log_pa), np.exp(log_pb)
+    # alpha*phi(alpha): the support bounds are finite, so no inf * 0 here.
+    d1 = ra - rb
+    d2 = alpha * ra - beta * rb
+    m_c = means + stds * d1
+    v_c = np.maximum(stds * stds * (1.0 + d2 - d1 * d1), 0.0)
+    m_c = np.clip(m_c, lo, hi)
+    mean = np.sum(weights * m_c, axis=-1)
+    second = np.sum(weights * (v_c + m_c * m_c), axis=-1)
+    return mean, np.sqrt(np.maximum(second - mean * mean, 0.0))
+
+
+@dataclass(frozen=True)
+class MixtureSummary:
+    """Prediction-related results for N mixtures with C candidate modes each.
+
+    Attributes:
+        prediction: (N,) mm/h.  error_prob: (N,) in [0, 1].
+        window_lo, window_hi: (N,) the prediction's window.
+        candidates: (N, C) candidate positions (mm/h), sorted per row.
+        candidate_mass: (N, C) windowed mass of each candidate (0 where not valid).
+        candidate_valid: (N, C) bool: a distinct local maximum (duplicates marked False).
+        mean, std: (N,) moments of the support-renormalized mixture.
+    """
+
+    prediction: np.ndarray
+    error_prob: np.ndarray
+    window_lo: np.ndarray
+    window_hi: np.ndarray
+    candidates: np.ndarray
+    candidate_mass: np.ndarray
+    candidate_valid: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+
+
+def _derivatives(y: np.ndarray, c: np.ndarray, means: np.ndarray, inv_var: np.ndarray):
+    """Slope and curvature terms of the mixture pdf at points y (A,), mixtures given as (M, A).
+
+    The component axis comes first: reductions over a short leading axis are elementwise
+    operations over A, much faster than reductions along a short last axis.
+
+    With r_m = exp(c_m - (y - mu_m)^2 / (2 sigma_m^2) - mx), c_m = ln(w_m / Z_m) - ln sigma_m, and
+    p(y) proportional to exp(mx) sum r: returns (logp, g, h, s) where g = sum r (mu - y)/sigma^2 is
+    proportional to p'(y), h = sum r ((y-mu)^2/sigma^2 - 1)/sigma^2 to p''(y), and s = sum r/sigma^2
+    is the mean-shift denominator (the common factor exp(mx) dropped from g, h, s).
+    """
+    diff = means - y
+    logr = c - 0.5 * diff * diff * inv_var
+    mx = logr.max(axis=0)
+    r = np.exp(logr - mx)
+    ri = r * inv_var
+    s = ri.sum(axis=0)
+    rid = ri * diff
+    g = rid.sum(axis=0)
+    h = (rid * diff * inv_var).sum(axis=0) - s
+    logp = mx + np.log(r.sum(axis=0))
+    return logp, g, h, s
+
+
+#: Components lighter than this (relative to the heaviest) start no mode search: whatever bump
+#: they make holds a negligible mass and cannot be the prediction.
+_MIN_START_WEIGHT = 1e-9
+
+
+def find_modes(weights: np.ndarray, means: np.ndarray, stds: np.ndarray, support: tuple[float, float], *,
+               log_z: np.ndarray | None = None, max_iter: int = 200,
+               xtol: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
+    """Local maxima of the support-renormalized mixture pdf.
+
+    Args:
+        weights, means, stds: (N, M); rows of weights sum to 1 (zero weights allowed).
+        support: (lo, hi) mm/h.
+    Returns:
+        candidates (N, M + 2) sorted per row, valid (N, M + 2) bool: a distinct local maximum
+        (an edge counts when the pdf's slope points out of the support). Every row has at least
+        one valid candidate.
+    """
+    lo_s, hi_s = support
+    N, M = weights.shape
+    if log_z is None:
+        log_z = support_log_mass(means, stds, support)
+    with np.errstate(divide="ignore"):
+        c_all = np.log(weights) - log_z - np.log(stds)  # -inf for dead components
+    iv_all = 1.0 / (stds * stds)
+    start = np.clip(means, lo_s, hi_s)
+    searched = weights > _MIN_START_WEIGHT * np.max(weights, axis=1, keepdims=True)
+    # Unsearched slots become duplicates of the heaviest component's start (merged later).
+    heaviest = np.take_along_axis(start, np.argmax(weights, axis=1)[:, None], axis=1)
+    final = np.where(searched, start, heaviest)
+    pos = np.flatnonzero(searched.reshape(-1))  # flat (row, slot) index of each search
+    row = pos // M
+    y = start.reshape(-1)[pos].copy()
+    # Component-major (M, A) working arrays, see _derivatives.
+    c, mu, iv = c_all[row].T.copy(), means[row].T.copy(), iv_all[row].T.copy()
+    prev_logp = np.full(y.size, -np.inf)
+    prev_ms = y.copy()
+    boost = np.ones(y.size)
+    flat_final = final.reshape(-1)
+    for _ in range(max_iter):
+        if y.size == 0:
+            break
+        logp, g, h, s = _derivatives(y, c, mu, iv)
+        # Safeguard: a step that lowered the pdf is replaced by the mean-shift step taken from the
+        # same previous point (an ascent step: it maximizes the EM bound of the pdf).
+        worse = logp < prev_logp - 1e-12 * np.abs(prev_logp)
+        ms = np.clip(y + g / s, lo_s, hi_s)
+        concave = h < 0
+        # Where the pdf is concave, Newton; elsewhere (a flat shoulder, where mean-shift crawls)
+        # a mean-shift step stretched by a factor that doubles while the steps keep succeeding.
+        boost = np.where(worse | concave, 1.0, np.minimum(boost * 2.0, 1e6))
+        nt = np.where(concave, y - g / np.where(concave, h, -1.0), y + boost * (g / s))
+        prop = np.where(worse, prev_ms, np.clip(nt, lo_s, hi_s))
+        done = (np.abs(prop - y) <= xtol * np.maximum(1.0, np.abs(y))) & ~worse
+        prev_logp = np.where(worse, prev_logp, logp)
+        prev_ms = np.where(worse, prev_ms, ms)
+        y = prop
+        flat_final[pos] = y  # converged entries keep their last value
+        n_done = int(np.count_nonzero(done))
+        if n_done:
+            if n_done == y.size:
+                break
+            # Compaction copies the working set; do it only when it pays off.
+            if n_done * 8 >= y.size or y.size < 4096:
+                keep = ~done
+                y, c, mu, iv = y[keep], c[:, keep], mu[:, keep], iv[:, keep]
+                prev_logp, prev_ms, pos, boost = prev_logp[keep], prev_ms[keep], pos[keep], boost[keep]
+    cand = np.concatenate([final, np.full((N, 1), lo_s), np.full((N, 1), hi_s)], axis=1)
+    # Validity at every candidate from the slope and curvature there.
+    C = M + 2
+    rows = np.repeat(np.arange(N), C)
+    logp, g, h, s = _derivatives(cand.reshape(-1), c_all[rows].T, means[rows].T, iv_all[rows].T)
+    g, h, s, logp = (v.reshape(N, C) for v in (g, h, s, logp))
+    at_lo = cand <= lo_s
+    at_hi = cand >= hi_s
+    interior = ~at_lo & ~at_hi
+    # Interior: a stationary point (mean-shift step below 1e-6 of the support) that is not a
+    # minimum; edges: the slope points out of the support.
+    valid = (interior & (h <= 0) & (np.abs(g) <= 1e-6 * (hi_s - lo_s) * s)) | (at_lo & (g <= 0)) | (at_hi & (g >= 0))
+    # A search stopped by the iteration cap on a very flat top may fail the slope test; every
+    # row keeps at least its highest point.
+    none = ~np.any(valid, axis=1)
+    if np.any(none):
+        valid[np.flatnonzero(none), np.argmax(logp[none], axis=1)] = True
+    order = np.argsort(cand, axis=1, kind="stable")
+    cand = np.take_along_axis(cand, order, axis=1)
+    valid = np.take_along_axis(valid, order, axis=1)
+    # Merge duplicates: a candidate within tolerance of an earlier valid one is not distinct.
+    tol = 1e-6 * np.maximum(1.0, np.abs(cand))
+    for j in range(1, C):
+        dup = np.any(valid[:, :j] & (np.abs(cand[:, :j] - cand[:, j : j + 1]) <= tol[:, j : j + 1]), axis=1)
+        valid[:, j] &= ~dup
+    return cand, valid
+
+
+def summarize(weights: np.ndarray, means: np.ndarray, stds: np.ndarray, *, support: tuple[float, float],
+              window_rel: float, window_floor: float) -> MixtureSummary:
+    """Prediction, error probability, candidates and moments of N mixtures (see module docstring).
+
+    Args:
+        weights, means, stds: (N, M) expert weights (rows sum to 1), means and stds (mm/h).
+    """
+    weights = np.asarray(weights, dtype=np.float64)
+    means = np.asarray(means, dtype=np.float64)
+    stds = np.asarray(stds, dtype=np.float64)
+    N, M = weights.shape
+    log_z = support_log_mass(means, stds, support)
+    cand, valid = find_modes(weights, means, stds, support, log_z=log_z)
+    C = cand.shape[1]
+    mass = np.zeros((N, C))
+    r_idx, c_idx = np.nonzero(valid)
+    centers = cand[r_idx, c_idx]
+    lo, hi = window_bounds(centers, rel=window_rel, floor=window_floor, support=support)
+    mass[r_idx, c_idx] = window_mass(lo, hi, weights[r_idx], means[r_idx], stds[r_idx], log_z[r_idx])
+    score = np.where(valid, mass, -1.0)
+    best = np.argmax(score, axis=1)
+    rows = np.arange(N)
+    prediction = cand[rows, best]
+    best_mass = mass[rows, best]
+    wlo, whi = window_bounds(prediction, rel=window_rel, floor=window_floor, support=support)
+    mean, std = truncated_moments(weights, means, stds, log_z, support)
+    return MixtureSummary(
+        prediction=prediction, error_prob=np.clip(1.0 - best_mass, 0.0, 1.0), window_lo=wlo, window_hi=whi,
+        candidates=cand, candidate_mass=mass, candidate_valid=valid, mean=mean, std=std,
+    )
