@@ -447,10 +447,12 @@ class InspectorState:
             raise UnknownIdError(f"session '{session_id}' has no model file '{relative}'")
         model = load_model(path)
         extra = read_model_metadata(path).get("extra", {})
-        settings = self._settings_from_extra(session_id, extra)
+        settings = self.settings_from_model_extra(session_id, extra)
         return self.add_model(model, settings=settings, name=relative, source="file", activate=activate)
 
-    def _settings_from_extra(self, session_id: str, extra: dict) -> DatasetSettings:
+    def settings_from_model_extra(self, session_id: str, extra: dict) -> DatasetSettings:
+        """The dataset settings a model file says it was trained on (its ``extra["dataset"]``),
+        falling back to the session's defaults for what it does not say."""
         base = self.default_settings(session_id)
         ds = extra.get("dataset", {}) if isinstance(extra, dict) else {}
         try:

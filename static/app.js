@@ -217,17 +217,14 @@ async function renderCompare() {
   const ids = page.models.map(m => m.id).filter(id => page.compare.has(id));
   const cols = await Promise.all(ids.map(async id => {
     const m = page.models.find(x => x.id === id);
-    const [f, all] = await Promise.all([
-      api(`/api/models/${id}/filter?cutoff=${cutoff}&split=${split}`),
-      api(`/api/models/${id}/filter?cutoff=1&split=${split}`),
-    ]);
+    const f = await api(`/api/models/${id}/filter?cutoff=${cutoff}&split=${split}`);
     const div = document.createElement("div");
     div.className = "model-col";
     div.dataset.model = id;
     div.innerHTML = `<h3>${id} · ${escapeHtml(m.name)}</h3><dl>
       <dt>depth</dt><dd>${m.depth}</dd>
       <dt>thresholds</dt><dd>${m.thresholds_mmh.join(", ")}</dd>
-      <dt>RMSE (${split}, all)</dt><dd class="rmse-all">${fmt(all.rmse_mmh)} mm/h</dd>
+      <dt>RMSE (${split}, all)</dt><dd class="rmse-all">${fmt(f.rmse_all_mmh)} mm/h</dd>
       <dt>RMSE below ${cutoff}</dt><dd class="rmse-cut">${fmt(f.rmse_mmh)} mm/h</dd>
       <dt>retention</dt><dd class="retention">${fmt(100 * f.retention, 1)} %</dd>
       <dt>train time</dt><dd>${fmt(m.train_time_s, 2)} s</dd></dl>`;
@@ -247,14 +244,11 @@ async function refreshFilter(rebuild = false) {
   if (!id) return;
   const cutoff = Number(ui.cutoff.value), split = ui.split.value;
   ui["cutoff-value"].textContent = cutoff.toFixed(2);
-  const [f, all] = await Promise.all([
-    api(`/api/models/${id}/filter?cutoff=${cutoff}&split=${split}`),
-    api(`/api/models/${id}/filter?cutoff=1&split=${split}`),
-  ]);
+  const f = await api(`/api/models/${id}/filter?cutoff=${cutoff}&split=${split}`);
   ui.rmse.textContent = fmt(f.rmse_mmh);
   ui.retention.textContent = fmt(100 * f.retention, 1);
   ui.kept.textContent = `${f.n_kept} / ${f.n}`;
-  ui["rmse-all"].textContent = fmt(all.rmse_mmh);
+  ui["rmse-all"].textContent = fmt(f.rmse_all_mmh);
   const key = `${id}/${split}`;
   if (rebuild || page.scatterFor !== key) {
     page.scatterFor = key;

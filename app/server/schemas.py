@@ -185,6 +185,7 @@ class FilterResponse(BaseModel):
     split: Split
     cutoff: float
     rmse_mmh: float | None = Field(description="RMSE of the kept predictions; null if none is kept")
+    rmse_all_mmh: float = Field(description="RMSE of every prediction of the split (no filter)")
     retention: float
     n_kept: int
     n: int

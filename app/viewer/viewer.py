@@ -96,7 +96,9 @@ class InspectorViewer:
         scene = self.server.scene
         scene.set_up_direction("+z")
         cam = self.server.initial_camera
-        cam.position = (0.0, 0.0, 2.4 * self.settings.crop_size_m + 8.0)
+        # A narrow field of view from high up: close to an orthographic top-down map.
+        cam.fov = 0.5
+        cam.position = (0.0, 0.0, max(25.0, 4.0 * self.settings.crop_size_m))
         cam.look_at = (0.0, 0.0, 0.0)
         cam.up = (1.0, 0.0, 0.0)  # x (forward) points up on the screen
         scene.add_grid("/ground", width=60.0, height=60.0, cell_size=1.0, section_size=5.0,

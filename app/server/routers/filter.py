@@ -10,6 +10,7 @@ from app.server import schemas
 from app.server.convert import floats, optional_floats
 from app.server.deps import StateDep
 from app.server.routers.models import resolve_model_id
+from rainfall_core.evaluation import rmse
 
 router = APIRouter(prefix="/api/models/{model_id}/filter", tags=["filter"])
 
@@ -19,9 +20,11 @@ def filter_at(model_id: str, state: StateDep, cutoff: float = Query(0.25, ge=0.0
               split: schemas.Split = "val") -> schemas.FilterResponse:
     entry = state.model(resolve_model_id(state, model_id))
     r = state.filter_at(cutoff, split=split, model_id=entry.id)
-    rmse = float(r.rmse)
+    y, pred, _ = state.evaluation_points(entry.id).select(split)
+    rmse_kept = float(r.rmse)
     return schemas.FilterResponse(model_id=entry.id, split=split, cutoff=cutoff,
-                                  rmse_mmh=rmse if math.isfinite(rmse) else None,
+                                  rmse_mmh=rmse_kept if math.isfinite(rmse_kept) else None,
+                                  rmse_all_mmh=rmse(y, pred),
                                   retention=float(r.retention), n_kept=int(r.n_kept), n=int(r.n))
 
 

@@ -1,0 +1,111 @@
+"""``rainfall demo``: simulate the demo session, build its features, train the default model, serve.
+
+Runs offline on a fresh machine. The simulated session is kept in the user cache folder
+(``$XDG_CACHE_HOME/lidar-rainfall/demo-session``, by default ``~/.cache/lidar-rainfall/...``) and
+reused on the next run once it is complete; ``--fresh`` simulates it again. ``--no-serve`` stops
+after preparing (session, features, model), ``--exit-after SECONDS`` serves for that long: both
+are for scripted checks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+from app.commands.serve import add_server_options, prepare_state, serve_state
+from rainfall_core.errors import ConfigError
+from rainfall_core.fileio import atomic_write_text
+
+DEMO_PRESET = "sim_demo.toml"
+DEMO_DIR_NAME = "demo-session"
+#: Written last into the cached session: its presence means the simulation finished.
+COMPLETE_MARKER = ".demo-complete"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("demo", help="simulate a demo session, train the default model and serve the inspector",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_server_options(p)
+    p.add_argument("--cache-dir", metavar="DIR", help="where the demo session is kept (default: the user cache folder)")
+    p.add_argument("--preset", metavar="TOML", help=f"simulator preset (default: sample_configs/{DEMO_PRESET})")
+    p.add_argument("--fresh", action="store_true", help="simulate the session again even if it is cached")
+    p.add_argument("--no-serve", action="store_true", help="prepare session, features and model, then exit")
+    p.set_defaults(func=run)
+
+
+def cache_root() -> Path:
+    """``$XDG_CACHE_HOME/lidar-rainfall`` or ``~/.cache/lidar-rainfall``."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "lidar-rainfall"
+
+
+def demo_preset_path() -> Path:
+    """The demo preset: the source tree's ``sample_configs/`` (checkout, editable install), or the
+    copy installed under ``<prefix>/share/lidar-rainfall/sample_configs`` or shipped with the simulator."""
+    here = Path(__file__).resolve()
+    candidates = [here.parents[2] / "sample_configs" / DEMO_PRESET,
+                  Path(sys.prefix) / "share" / "lidar-rainfall" / "sample_configs" / DEMO_PRESET]
+    try:
+        import rainfall_core.simulation as sim
+
+        candidates.append(Path(sim.__file__).resolve().parent / "presets" / DEMO_PRESET)
+    except ImportError:
+        pass
+    for c in candidates:
+        if c.is_file():
+            return c
+    raise ConfigError(f"demo preset {DEMO_PRESET} not found; looked in: " + ", ".join(str(c) for c in candidates)
+                      + " (give --preset)")
+
+
+def ensure_demo_session(cache_dir: Path, preset_path: Path, *, fresh: bool = False) -> Path:
+    """The cached demo session folder, simulated now if missing, incomplete, stale or ``fresh``.
+
+    The session is simulated into a temporary folder beside the target and renamed into place,
+    so an interrupted run never leaves a half-written session that looks complete.
+    """
+    from rainfall_core.simulation import load_preset, simulate_session
+
+    target = cache_dir / DEMO_DIR_NAME
+    digest = hashlib.sha256(preset_path.read_bytes()).hexdigest()
+    marker = target / COMPLETE_MARKER
+    if not fresh and marker.is_file() and marker.read_text(encoding="utf-8").strip() == digest:
+        print(f"rainfall: using the cached demo session {target}", file=sys.stderr)
+        return target
+    preset = load_preset(preset_path)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{DEMO_DIR_NAME}.", dir=cache_dir))
+    try:
+        print(f"rainfall: simulating the demo session ({preset_path.name}) into {target}", file=sys.stderr)
+        out = tmp / "session"
+        simulate_session(preset, out, progress=True)
+        atomic_write_text(out / COMPLETE_MARKER, digest + "\n")
+        if target.exists():
+            shutil.rmtree(target)
+        os.replace(out, target)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
+def run(args: argparse.Namespace) -> int:
+    cache_dir = Path(args.cache_dir) if args.cache_dir else cache_root()
+    preset = Path(args.preset) if args.preset else demo_preset_path()
+    if not preset.is_file():
+        raise ConfigError(f"{preset}: preset file not found")
+    session_dir = ensure_demo_session(cache_dir, preset, fresh=args.fresh)
+    state, entry = prepare_state(session_dir)
+    val = (entry.metrics or {}).get("val", {})
+    if isinstance(val, dict) and "rmse" in val:
+        print(f"rainfall: model {entry.id}: validation RMSE {val['rmse']:.2f} mm/h", file=sys.stderr)
+    if args.no_serve:
+        print(f"demo session ready: {session_dir}")
+        state.close()
+        return 0
+    return serve_state(state, host=args.host, port=args.port, viser_port=args.viser_port,
+                       exit_after_s=args.exit_after)

@@ -1,0 +1,149 @@
+"""``rainfall serve SESSION``: the inspector (FastAPI page + API and the viser 3D view) in one process.
+
+Without ``--model`` the model stored with the session (``SESSION/model.rfm``) is used; if there is
+none, the default model (depth 2, the paper's primary thresholds) is trained from the session's
+features first, with progress on stderr, and stored there for the next start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+from rainfall_core.errors import ConfigError
+
+DEFAULT_HOST = "127.0.0.1"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("serve", help="serve the inspector (web page, API, 3D view) for a session",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("session", metavar="SESSION", help="session directory (holds session.toml)")
+    add_server_options(p)
+    p.add_argument("--model", metavar="MODEL", help="model file (.rfm) to serve instead of the session's")
+    p.set_defaults(func=run)
+
+
+def add_server_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by ``serve`` and ``demo``."""
+    p.add_argument("--port", type=int, default=8000, help="port of the web page and API (default 8000)")
+    p.add_argument("--viser-port", type=int, default=8080, help="port of the viser 3D view (default 8080)")
+    p.add_argument("--host", default=DEFAULT_HOST,
+                   help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 exposes it)")
+    p.add_argument("--exit-after", type=float, default=None, metavar="SECONDS",
+                   help="stop the servers after this many seconds (for scripted checks)")
+
+
+def _check_port(host: str, port: int, option: str) -> None:
+    if not 1 <= port <= 65535:
+        raise ConfigError(f"{option} must be within 1..65535, got {port}")
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise ConfigError(f"cannot listen on {host}:{port} ({exc.strerror}); choose another {option}") from None
+
+
+def prepare_state(session_dir: str | Path, *, model_path: str | Path | None = None, progress: bool = True):
+    """Load the session and a model into a fresh :class:`app.state.InspectorState`.
+
+    The model is ``model_path``, else the session's ``model.rfm``, else the default model trained
+    now (and saved as the session's ``model.rfm`` when the folder is writable).
+    Returns ``(state, model_entry)``.
+    """
+    from app.state import SESSION_MODEL_NAME, InspectorState, TrainSpec
+    from rainfall_core.io.session import load_session
+    from rainfall_core.model import default_thresholds, load_model, read_model_metadata, save_model
+
+    session = load_session(session_dir)
+    state = InspectorState([session], progress=progress)
+    sid = state.session_ids[0]
+    stored = session.root / SESSION_MODEL_NAME
+    path = Path(model_path) if model_path is not None else (stored if stored.is_file() else None)
+    if path is not None:
+        if not path.is_file():
+            raise ConfigError(f"{path}: model file not found")
+        model = load_model(path)
+        settings = state.settings_from_model_extra(sid, read_model_metadata(path).get("extra", {}))
+        _log(f"model {path} (depth {model.depth}, thresholds {list(model.thresholds_)})")
+        _log(f"building features ({_describe(settings)})")
+        state.problem(settings)
+        entry = state.add_model(model, settings=settings, name=path.name, source="file", activate=True)
+        return state, entry
+    settings = state.default_settings(sid)
+    spec = TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=settings, name="default")
+    _log(f"no model stored with the session: training the default model (depth 2, thresholds "
+         f"{list(spec.thresholds)}) on {_describe(settings)}")
+    entry = state.train(spec, progress=_stage_printer(), activate=True)
+    try:
+        save_model(entry.model, stored, extra={"dataset": settings.as_dict(), "source": "rainfall serve"})
+        _log(f"stored the model as {stored}")
+    except OSError as exc:
+        _log(f"could not store the model in the session folder ({exc.strerror}); it is used for this run only")
+    return state, entry
+
+
+def _describe(settings) -> str:
+    return f"crop box {settings.crop_size_m:g} m, {settings.duration_s:g} s windows, noise '{settings.noise}'"
+
+
+def _log(message: str) -> None:
+    print(f"rainfall: {message}", file=sys.stderr, flush=True)
+
+
+def _stage_printer():
+    """A progress callback printing each new stage once (the feature pipeline draws its own tqdm bars)."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=100, desc="default model", unit="%", file=sys.stderr, leave=False)
+
+    def report(fraction: float, stage: str) -> None:
+        bar.set_postfix_str(stage[:40])
+        bar.n = int(round(100 * fraction))
+        bar.refresh()
+        if fraction >= 1.0:
+            bar.close()
+
+    return report
+
+
+def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: float | None = None) -> int:
+    """Run the viser viewer and uvicorn over ``state`` until interrupted (or ``exit_after_s``)."""
+    import uvicorn
+
+    from app.server import create_app
+    from app.viewer import InspectorViewer
+
+    _check_port(host, port, "--port")
+    _check_port(host, viser_port, "--viser-port")
+    viewer = InspectorViewer(state, host=host, port=viser_port)
+    try:
+        app = create_app(state, viser_port=viewer.port)
+        server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False))
+        shown = "localhost" if host in ("127.0.0.1", "0.0.0.0", "::") else host
+        print(f"inspector page: http://{shown}:{port}/", flush=True)
+        print(f"3D view (viser): http://{shown}:{viewer.port}/", flush=True)
+        print(f"API docs:        http://{shown}:{port}/docs", flush=True)
+        if host not in ("127.0.0.1", "localhost", "::1"):
+            _log(f"listening on {host}: reachable from other machines")
+        if exit_after_s is not None:
+            def stop_later() -> None:
+                time.sleep(max(0.0, exit_after_s))
+                server.should_exit = True
+
+            threading.Thread(target=stop_later, daemon=True).start()
+        server.run()
+    finally:
+        viewer.stop()
+        state.close()
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    state, _ = prepare_state(args.session, model_path=args.model)
+    return serve_state(state, host=args.host, port=args.port, viser_port=args.viser_port,
+                       exit_after_s=args.exit_after)

@@ -1,0 +1,179 @@
+"""The viser viewer over the simulated session: what a connected client receives (point cloud of a
+frame, panel updates as playback moves), crop box changes, disconnects, colours and panels."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from app.state import InspectorState, TrainSpec
+from app.viewer import InspectorViewer
+from app.viewer.panels import gates_figure, tree_layout
+from app.viewer.probe import ViserTestClient
+from app.viewer.scene import box_edges, intensity_colors, xyz
+from rainfall_core.io.session import load_session
+from rainfall_core.model import default_thresholds
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def state(sim_session_dir) -> InspectorState:
+    s = InspectorState([load_session(sim_session_dir)])
+    s.train(TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=s.default_settings()), activate=True)
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def viewer(state: InspectorState) -> InspectorViewer:
+    v = InspectorViewer(state, port=free_port())
+    yield v
+    v.stop()
+
+
+@pytest.fixture()
+def client(viewer: InspectorViewer) -> ViserTestClient:
+    c = ViserTestClient(viewer.port)
+    yield c
+    c.close()
+
+
+def _frame_in_next_window(viewer: InspectorViewer) -> int:
+    """Index of a later frame whose complete window differs from the current one (with points)."""
+    tl = viewer.timeline
+    now = tl.window_at(float(viewer.frames[viewer.index].t_s))
+    for i in range(viewer.index + 1, len(viewer.frames)):
+        w = tl.window_at(float(viewer.frames[i].t_s))
+        if w is not None and w != now and len(viewer.frames[i].points):
+            return i
+    raise AssertionError("the simulated recording is too short for two windows")
+
+
+def _noise_update(m: dict) -> bool:
+    return m.get("type") == "SceneNodeUpdateMessage" and m.get("name") == "/noise" and "points" in m["updates"]
+
+
+def test_client_receives_the_point_cloud_of_a_frame(viewer: InspectorViewer, client: ViserTestClient) -> None:
+    viewer.set_playing(False)
+    client.wait_for(lambda m: m.get("type") == "PointCloudMessage" and m.get("name") == "/noise")
+    target = _frame_in_next_window(viewer)
+    start = client.count()
+    viewer.step(target - viewer.index)
+    msg = client.wait_for(_noise_update, start=start)
+    received = np.asarray(msg["updates"]["points"], dtype=np.float32).reshape(-1, 3)
+    np.testing.assert_allclose(received, xyz(viewer.frames[target].points), atol=1e-5)
+    msg = client.wait_for(lambda m: m.get("name") == "/noise" and "colors" in m.get("updates", {}), start=start)
+    colors = np.asarray(msg["updates"]["colors"], dtype=np.uint8).reshape(-1, 3)
+    np.testing.assert_array_equal(colors, intensity_colors(viewer.frames[target].points["intensity"]))
+
+
+def test_panels_update_when_playback_moves(viewer: InspectorViewer, client: ViserTestClient, state: InspectorState) -> None:
+    viewer.set_playing(False)
+    gates_uuid = viewer.gates_plot._impl.uuid
+    trace_uuid = viewer.trace_plot._impl.uuid
+    target = _frame_in_next_window(viewer)
+    updates_before = viewer.panel_updates
+    start = client.count()
+    viewer.step(target - viewer.index)
+    assert viewer.panel_updates > updates_before
+    w = viewer.window_index
+    gate_msg = client.wait_for(lambda m: m.get("type") == "GuiUpdateMessage" and m.get("uuid") == gates_uuid
+                               and "_plotly_json_str" in m["updates"], start=start)
+    fig = json.loads(gate_msg["updates"]["_plotly_json_str"])
+    markers = next(t for t in fig["data"] if t.get("mode") == "markers+text")
+    np.testing.assert_allclose(markers["marker"]["color"], viewer.timeline.gate_probs[w], atol=1e-9)
+    labels = [a["text"] for a in fig["layout"]["annotations"]]
+    for h in state.model().thresholds:
+        assert f"h={h:g}" in labels
+    trace_msg = client.wait_for(lambda m: m.get("type") == "GuiUpdateMessage" and m.get("uuid") == trace_uuid
+                                and "_plotly_json_str" in m["updates"], start=start)
+    cursor = json.loads(trace_msg["updates"]["_plotly_json_str"])["layout"]["shapes"][0]
+    t_rel = float(viewer.frames[target].t_s) - float(viewer.frames[0].t_s)
+    assert cursor["x0"] == pytest.approx(t_rel)
+    pred = viewer.timeline.prediction_mmh[w]
+    assert f"{pred:.1f} mm/h" in viewer.prediction_md.content
+
+
+def test_playback_advances_and_survives_a_client_disconnecting(viewer: InspectorViewer, client: ViserTestClient) -> None:
+    viewer.step(-viewer.index)
+    viewer.speed = 8.0
+    viewer.set_playing(True)
+    try:
+        other = ViserTestClient(viewer.port)
+        other.wait_for(lambda m: m.get("type") == "PointCloudMessage")
+        other.close()  # gone mid-playback
+        start = client.count()
+        first = viewer.index
+        client.wait_for(_noise_update, start=start)
+        deadline = time.monotonic() + 10
+        while viewer.index == first and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert viewer.index != first
+        later = client.count()
+        client.wait_for(_noise_update, start=later)  # still streaming to the remaining client
+        assert viewer._thread.is_alive()
+    finally:
+        viewer.set_playing(False)
+        viewer.speed = 1.0
+
+
+def test_crop_box_change_reruns_the_features_on_screen(viewer: InspectorViewer, client: ViserTestClient) -> None:
+    viewer.set_playing(False)
+    original = viewer.settings.crop_size_m
+    start = client.count()
+    try:
+        viewer.set_settings(crop_size_m=6.0)
+        assert viewer.timeline.settings.crop_size_m == 6.0
+        for f in viewer.frames:
+            if len(f.points):
+                assert np.abs(f.points["x"]).max() <= 3.0 + 1e-6 and np.abs(f.points["y"]).max() <= 3.0 + 1e-6
+        msg = client.wait_for(lambda m: m.get("name") == "/crop_box" and "points" in m.get("updates", {}), start=start)
+        assert np.abs(np.asarray(msg["updates"]["points"])).reshape(-1, 3)[:, :2].max() == pytest.approx(3.0)
+    finally:
+        viewer.set_settings(crop_size_m=original)
+    assert viewer.timeline.settings.crop_size_m == original
+
+
+def test_activating_another_model_refreshes_the_timeline(viewer: InspectorViewer, state: InspectorState) -> None:
+    first = state.active_model_id
+    other = state.train(TrainSpec(depth=1, thresholds=(20.0,), settings=state.default_settings()), activate=True)
+    try:
+        assert viewer.timeline.model_id == other.id
+        assert viewer.timeline.gate_probs.shape[1] == 1
+    finally:
+        state.activate(first)
+    assert viewer.timeline.model_id == first
+
+
+def test_intensity_colours_run_from_red_to_purple_per_scan() -> None:
+    c = intensity_colors(np.array([5.0, 10.0, 15.0]))
+    assert tuple(c[0]) == (255, 0, 0)
+    r, g, b = (int(v) for v in c[-1])
+    assert b == 255 and r > 100 and g == 0  # purple
+    np.testing.assert_array_equal(intensity_colors(np.array([3.0, 4.0])), intensity_colors(np.array([30.0, 40.0])))
+    assert intensity_colors(np.array([7.0, 7.0])).tolist() == [[255, 0, 0], [255, 0, 0]]
+
+
+def test_crop_box_edges_and_tree_layout() -> None:
+    e = box_edges(10.0, -1.0, 4.0)
+    assert e.shape == (12, 2, 3)
+    assert np.abs(e[..., :2]).max() == 5.0 and e[..., 2].min() == -1.0 and e[..., 2].max() == 4.0
+    lengths = np.linalg.norm(e[:, 1] - e[:, 0], axis=1)
+    assert sorted(lengths.round(6).tolist()) == [5.0] * 4 + [10.0] * 8
+    gates, experts, gate_parent, expert_parent = tree_layout(2)
+    assert gates[0, 0] == pytest.approx(1.5) and gate_parent.tolist() == [-1, 0, 0]
+    assert expert_parent.tolist() == [1, 1, 2, 2] and experts[:, 0].tolist() == [0, 1, 2, 3]
+
+
+def test_gates_figure_before_the_first_window(viewer: InspectorViewer) -> None:
+    fig = gates_figure(viewer.timeline, None, (20.0, 10.0, 40.0))
+    assert "waiting" in fig.layout.annotations[0].text
