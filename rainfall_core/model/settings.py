@@ -47,7 +47,7 @@ class ModelConfig:
     support_mmh: tuple[float, float] = (0.0, 400.0)
     window_rel: float = 0.05
     window_floor_mmh: float = 5.0
-    source: str = "<defaults>"
+    source: str = "built-in primary settings"
 
     def thresholds_for(self, depth: int) -> tuple[float, ...]:
         """Thresholds for ``depth`` from the config; ConfigError if it has none."""

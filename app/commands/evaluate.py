@@ -1,0 +1,73 @@
+"""`rainfall evaluate MODEL PROBLEM [--json]`: RMSE, and RMSE with retention below each
+error-probability cutoff (0.25, 0.10), for the train and validation splits."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "evaluate", help="RMSE and uncertainty-filtered RMSE/retention of a model on a problem file",
+        description="Evaluate MODEL on both splits of PROBLEM: RMSE of all samples and of the samples whose "
+                    "error probability is below each cutoff, with the fraction kept.")
+    p.add_argument("model", type=Path, help="model file written by `rainfall train`")
+    p.add_argument("problem", type=Path, help="regression problem file (.npz or .csv) with the model's features")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.add_argument("--cutoffs", default="0.25,0.10", help="comma-separated error-probability cutoffs (default 0.25,0.10)")
+    p.set_defaults(func=run)
+
+
+def parse_cutoffs(text: str) -> tuple[float, ...]:
+    from rainfall_core.errors import ConfigError
+
+    out = []
+    for part in text.split(","):
+        try:
+            c = float(part)
+        except ValueError:
+            raise ConfigError(f"--cutoffs: '{part.strip()}' is not a number") from None
+        if not 0.0 < c <= 1.0:
+            raise ConfigError(f"--cutoffs: {c} is not in (0, 1]")
+        out.append(c)
+    return tuple(out)
+
+
+def run(args: argparse.Namespace) -> int:
+    from rainfall_core.evaluation import evaluate
+    from rainfall_core.model import load_model
+    from rainfall_core.problem import load_problem
+
+    cutoffs = parse_cutoffs(args.cutoffs)
+    model = load_model(args.model)
+    problem = load_problem(args.problem)
+    result = evaluate(model, problem, cutoffs=cutoffs)
+    if args.json:
+        print(json.dumps({"model_file": str(args.model), "problem": str(args.problem), **result}, allow_nan=False))
+        return 0
+    print(format_table(result, cutoffs))
+    return 0
+
+
+def format_table(result: dict[str, Any], cutoffs: tuple[float, ...]) -> str:
+    """The evaluation as a small text table (one row per split)."""
+    head = ["split", "n", "RMSE mm/h", "mean err.p"] + [f"< {c:g}: RMSE (kept)" for c in cutoffs]
+    rows = [head]
+    for split in ("train", "val"):
+        r = result[split]
+        if r is None:
+            rows.append([split, "0", "(empty split)", ""] + [""] * len(cutoffs))
+            continue
+        cells = [split, str(r["n"]), f"{r['rmse']:.3f}", f"{r['mean_error_prob']:.3f}"]
+        for f in r["cutoffs"]:
+            value = "-" if f["rmse"] is None else f"{f['rmse']:.3f}"
+            cells.append(f"{value} ({100 * f['retention']:.1f} %)")
+        rows.append(cells)
+    widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
+    lines = ["  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in rows]
+    m = result["model"]
+    lines.insert(0, f"depth {m['depth']}, thresholds {', '.join(f'{h:g}' for h in m['thresholds']) or 'none'} mm/h")
+    return "\n".join(lines)
