@@ -1,0 +1,249 @@
+"""Rain: drop size distributions, extinction, and the detectable-drop process of one beam.
+
+Units: drop diameter ``D`` in mm, number densities in m^-3 mm^-1, ranges in m, rates in mm/h.
+
+Physics (``physics-notes.md``):
+
+* Drop size distribution: Marshall-Palmer ``N(D) = N0 exp(-Lambda D)``, ``N0 = 8000``,
+  ``Lambda = 4.1 R^-0.21``; or a gamma (Ulbrich) ``N(D) = N0 D^mu exp(-Lambda D)`` with
+  ``N0 = 6e4 exp(3.2 mu)`` (m^-3 cm^-1-mu) and ``Lambda`` solved so the rate integral
+  ``R = 6 pi 1e-4 int v(D) D^3 N(D) dD`` (Atlas fall speed) gives ``R``. Cut at ``D_max``.
+* Extinction (geometric optics, efficiency 2): ``alpha = int 2 (pi D^2 / 4) N(D) dD``;
+  two-way transmission ``T(r) = exp(-2 alpha r)``.
+* A drop at range ``r`` in a Gaussian beam, at squared radial offset ``q = 2 s^2 / w^2`` from the
+  axis, returns ``P = 2 P0 exp(-q)`` with
+  ``P0 = eta * R_F * D^2 / (b_h b_v) * T(r) O(r) / r^2`` (Fresnel reflectance ``R_F`` of water,
+  covered beam fraction ``D^2 / (b_h b_v)``, beam widths ``b`` growing with divergence,
+  near-field overlap ``O``). ``eta = 1/4`` converts the specular sphere echo (spread over 4 pi)
+  to the Lambertian units in which the detector threshold is defined. The drop is detected when
+  ``P`` exceeds the threshold, i.e. when ``q < Q(D, r) = ln(2 P0 / P_th)``.
+* Drops are a Poisson process in space, independent frame to frame (they fall 0.2-0.9 m in
+  100 ms). Uniform offsets in the beam's cross-section make ``q`` uniform with area element
+  ``A(r) dq`` (``A = pi b_h b_v / 4``), so the detectable drops along one beam form a Poisson
+  process with intensity ``A(r) int N(D) Q(D, r)+ dD`` per metre. :class:`DetectionTable`
+  tabulates that once per rate; sampling a frame draws only the detectable drops (a few thousand
+  instead of tens of millions), their ranges by inverse CDF and their diameters from the
+  conditional distribution at that range.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy.optimize import brentq
+
+from rainfall_core.errors import ConfigError
+from rainfall_core.simulation.sensors import SensorModel
+
+WATER_INDEX = 1.33
+FRESNEL_WATER = ((WATER_INDEX - 1.0) / (WATER_INDEX + 1.0)) ** 2  # ~0.020 at normal incidence
+DSD_KINDS = ("marshall-palmer", "gamma")
+
+
+def fall_speed_mps(d_mm: np.ndarray) -> np.ndarray:
+    """Terminal fall speed (m/s) of drops of diameter ``d_mm`` (Atlas et al. 1973), >= 0."""
+    return np.maximum(9.65 - 10.3 * np.exp(-0.6 * np.asarray(d_mm, dtype=float)), 0.0)
+
+
+@dataclass(frozen=True)
+class DropSizeDistribution:
+    """A truncated drop size distribution at one rain rate.
+
+    Attributes:
+        kind: ``marshall-palmer`` or ``gamma``.
+        rate_mmh: the rain rate it represents.
+        n0: intercept (m^-3 mm^-1-mu).
+        mu: shape (0 for Marshall-Palmer).
+        lam_per_mm: slope Lambda (mm^-1).
+        d_max_mm: largest drop (distribution cut there).
+    """
+
+    kind: str
+    rate_mmh: float
+    n0: float
+    mu: float
+    lam_per_mm: float
+    d_max_mm: float
+
+    def density(self, d_mm: np.ndarray) -> np.ndarray:
+        """N(D) in m^-3 mm^-1 (0 beyond ``d_max_mm``)."""
+        d = np.asarray(d_mm, dtype=float)
+        out = self.n0 * np.power(d, self.mu) * np.exp(-self.lam_per_mm * d)
+        return np.where((d >= 0) & (d <= self.d_max_mm), out, 0.0)
+
+    def _grid(self, n: int = 2000) -> np.ndarray:
+        return np.linspace(0.0, self.d_max_mm, n)
+
+    def total_per_m3(self) -> float:
+        """Drops per cubic metre."""
+        d = self._grid()
+        return float(np.trapezoid(self.density(d), d))
+
+    def extinction_per_m(self) -> float:
+        """Extinction coefficient alpha (m^-1): sum of twice the geometric cross-sections."""
+        d = self._grid()
+        return float(np.trapezoid(2.0 * np.pi * (d * 1e-3) ** 2 / 4.0 * self.density(d), d))
+
+    def implied_rate_mmh(self) -> float:
+        """The rain rate this distribution carries (mm/h), from the fall-speed integral."""
+        d = self._grid()
+        return float(6.0 * np.pi * 1e-4 * np.trapezoid(fall_speed_mps(d) * d ** 3 * self.density(d), d))
+
+    def mean_diameter_mm(self) -> float:
+        d = self._grid()
+        n = self.density(d)
+        return float(np.trapezoid(d * n, d) / np.trapezoid(n, d))
+
+
+def make_dsd(kind: str, rate_mmh: float, *, mu: float = 2.0, d_max_mm: float = 6.0) -> DropSizeDistribution:
+    """The drop size distribution of ``kind`` at ``rate_mmh`` (> 0)."""
+    if not rate_mmh > 0:
+        raise ConfigError(f"rain rate must be > 0 mm/h for a drop size distribution, got {rate_mmh}")
+    if kind == "marshall-palmer":
+        return DropSizeDistribution(kind, float(rate_mmh), 8000.0, 0.0, 4.1 * rate_mmh ** -0.21, d_max_mm)
+    if kind == "gamma":
+        return _gamma_dsd(float(rate_mmh), float(mu), float(d_max_mm))
+    raise ConfigError(f"unknown drop size distribution '{kind}' (known: {', '.join(DSD_KINDS)})")
+
+
+@lru_cache(maxsize=4096)
+def _gamma_dsd(rate_mmh: float, mu: float, d_max_mm: float) -> DropSizeDistribution:
+    # Ulbrich (1983): N0 = 6e4 exp(3.2 mu) m^-3 cm^(-1-mu); converted to mm^(-1-mu).
+    n0 = 6.0e4 * math.exp(3.2 * mu) * 10.0 ** (-1.0 - mu)
+
+    def excess(lam: float) -> float:
+        return DropSizeDistribution("gamma", rate_mmh, n0, mu, lam, d_max_mm).implied_rate_mmh() - rate_mmh
+
+    lam = brentq(excess, 0.05, 200.0, xtol=1e-9)
+    return DropSizeDistribution("gamma", rate_mmh, n0, mu, float(lam), d_max_mm)
+
+
+class DetectionTable:
+    """The detectable-drop process of one beam at one rain rate, tabulated on a range grid.
+
+    Args:
+        sensor: the lidar (beam geometry, overlap, threshold).
+        dsd: drop size distribution at the rate.
+        backscatter_efficiency: ``eta`` of the module docstring.
+        max_range_m: farthest range tabulated (detectable drops beyond are negligible).
+        n_range, n_diam: grid sizes.
+
+    Attributes:
+        range_m (R,), cum_per_beam (R,): expected detectable drops per beam closer than each range.
+        alpha_per_m: extinction coefficient.
+    """
+
+    def __init__(self, sensor: SensorModel, dsd: DropSizeDistribution, *, backscatter_efficiency: float = 0.25,
+                 max_range_m: float = 25.0, n_range: int = 600, n_diam: int = 240) -> None:
+        self.sensor = sensor
+        self.dsd = dsd
+        self.eta = float(backscatter_efficiency)
+        self.alpha_per_m = dsd.extinction_per_m()
+        r = np.linspace(sensor.min_range_m, max(max_range_m, sensor.min_range_m + 1.0), n_range)
+        d = np.linspace(0.0, dsd.d_max_mm, n_diam + 1)
+        dc = 0.5 * (d[1:] + d[:-1])  # cell centres
+        self.range_m = r
+        self.diam_edges_mm = d
+        q = self.q_max(dc[None, :], r[:, None])  # (R, Dn)
+        area = np.pi * np.prod(sensor.beam_widths_m(r), axis=0) / 4.0  # (R,)
+        per_cell = dsd.density(dc)[None, :] * q * np.diff(d)[None, :]  # drops m^-3 per unit q, per D cell
+        dens_r = area * per_cell.sum(axis=1)  # detectable drops per metre of beam
+        self.density_per_m = dens_r
+        self.cum_per_beam = np.concatenate([[0.0], np.cumsum(0.5 * (dens_r[1:] + dens_r[:-1]) * np.diff(r))])
+        row = per_cell.sum(axis=1, keepdims=True)
+        cdf = np.cumsum(per_cell, axis=1) / np.where(row > 0, row, 1.0)
+        cdf[row[:, 0] <= 0] = np.linspace(0, 1, n_diam + 1)[1:]  # unused rows: any monotone table
+        self._cdf = np.concatenate([np.zeros((len(r), 1)), cdf], axis=1)  # (R, Dn+1) over edges
+        # Row-offset flattening turns per-row inverse-CDF lookups into one searchsorted.
+        self._cdf_flat = (self._cdf + np.arange(len(r))[:, None] * 2.0).reshape(-1)
+
+    @property
+    def per_beam(self) -> float:
+        """Expected detectable drops in one unobstructed beam (up to the table's end)."""
+        return float(self.cum_per_beam[-1])
+
+    def p0(self, d_mm: np.ndarray, range_m: np.ndarray) -> np.ndarray:
+        """On-axis top-hat power ``P0`` of drops ``d_mm`` at ``range_m`` (broadcast shapes)."""
+        bh, bv = self.sensor.beam_widths_m(range_m)
+        trans = np.exp(-2.0 * self.alpha_per_m * range_m) * self.sensor.overlap(range_m)
+        return self.eta * FRESNEL_WATER * (d_mm * 1e-3) ** 2 / (bh * bv) * trans / range_m ** 2
+
+    def q_max(self, d_mm: np.ndarray, range_m: np.ndarray) -> np.ndarray:
+        """Detectable squared offset ``Q = ln(2 P0 / P_th)``, clipped at 0."""
+        with np.errstate(divide="ignore"):
+            return np.maximum(np.log(2.0 * self.p0(d_mm, range_m) / self.sensor.threshold), 0.0)
+
+    def sample(self, rng: np.random.Generator, n_beams: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Draw one frame's detectable drops over ``n_beams`` unobstructed beams.
+
+        Returns:
+            beam (n,) int64, range_m (n,), diameter_mm (n,), power (n,) (received, > threshold).
+            Obstruction (a drop behind a wall) is applied by the caller, who knows the scene.
+        """
+        n = int(rng.poisson(self.per_beam * n_beams))
+        beam = rng.integers(0, n_beams, size=n)
+        u = rng.random(n) * self.per_beam
+        rng_m = np.interp(u, self.cum_per_beam, self.range_m)
+        row = np.clip(np.searchsorted(self.range_m, rng_m), 0, len(self.range_m) - 1)
+        v = rng.random(n)
+        flat = np.searchsorted(self._cdf_flat, v + row * 2.0, side="right") - 1
+        ncol = self._cdf.shape[1]
+        col = np.clip(flat - row * ncol, 0, ncol - 2)
+        lo = self._cdf[row, col]
+        hi = self._cdf[row, col + 1]
+        frac = np.where(hi > lo, (v - lo) / np.where(hi > lo, hi - lo, 1.0), 0.5)
+        d = self.diam_edges_mm[col] + np.clip(frac, 0.0, 1.0) * (self.diam_edges_mm[col + 1] - self.diam_edges_mm[col])
+        qmax = self.q_max(d, rng_m)
+        q = rng.random(n) * qmax
+        power = 2.0 * self.p0(d, rng_m) * np.exp(-q)
+        # Cell-level discretization can put a drop a hair under the threshold: keep the process exact.
+        ok = power > self.sensor.threshold
+        return beam[ok], rng_m[ok], d[ok], power[ok]
+
+
+class TableCache:
+    """Detection tables per rain rate, quantized to ``step_rel`` so a fluctuating rate reuses them."""
+
+    def __init__(self, sensor: SensorModel, *, dsd_kind: str = "marshall-palmer", mu: float = 2.0,
+                 d_max_mm: float = 6.0, backscatter_efficiency: float = 0.25, step_rel: float = 0.005) -> None:
+        self.sensor = sensor
+        self.dsd_kind = dsd_kind
+        self.mu = mu
+        self.d_max_mm = d_max_mm
+        self.eta = backscatter_efficiency
+        self.step_rel = step_rel
+        self._tables: dict[int, DetectionTable] = {}
+
+    def key(self, rate_mmh: float) -> int:
+        return int(round(math.log(max(rate_mmh, 1e-3)) / math.log1p(self.step_rel)))
+
+    def get(self, rate_mmh: float) -> DetectionTable | None:
+        """The table for ``rate_mmh`` (None when it does not rain)."""
+        if rate_mmh <= 1e-3:
+            return None
+        k = self.key(rate_mmh)
+        table = self._tables.get(k)
+        if table is None:
+            q_rate = math.exp(k * math.log1p(self.step_rel))
+            dsd = make_dsd(self.dsd_kind, q_rate, mu=self.mu, d_max_mm=self.d_max_mm)
+            table = DetectionTable(self.sensor, dsd, backscatter_efficiency=self.eta)
+            if len(self._tables) > 512:
+                self._tables.clear()
+            self._tables[k] = table
+        return table
+
+
+def wet_reflectivity(rho: np.ndarray, cos_inc: np.ndarray, rate_mmh: float, *, wet_loss: float = 0.3,
+                     wet_gloss: float = 1.0, saturation_mmh: float = 10.0) -> np.ndarray:
+    """Effective diffuse reflectivity times cos(incidence) of a wetted surface.
+
+    A water film absorbs part of the light (``wet_loss`` at full wetness) and makes the surface
+    more specular, which sends less light back at grazing incidence (``cos^(1 + wet_gloss w)``).
+    Wetness ``w = 1 - exp(-R / saturation_mmh)`` saturates in moderate rain; 0 when dry.
+    """
+    w = -math.expm1(-max(rate_mmh, 0.0) / saturation_mmh)
+    c = np.clip(cos_inc, 0.0, 1.0)
+    return rho * (1.0 - wet_loss * w) * np.power(c, 1.0 + wet_gloss * w)

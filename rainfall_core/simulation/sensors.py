@@ -1,0 +1,165 @@
+"""Lidar sensor models: per-laser angles from factory tables plus the optics and detector.
+
+The per-laser elevation and azimuth offset come from the packaged JSON tables
+(``simulation/sensors/*.json``, factory calibrations of the Velodyne VLS-128 and VLP-32C). The
+rest are datasheet-class values from ``physics-notes.md``; every one can be overridden from a
+preset's ``[sensor]`` table.
+
+Beams of one frame are ordered firing-major: beam ``b`` is firing ``b // L`` of laser ``b % L``
+(L lasers), so a frame has ``B = azimuth_steps * L`` beams (230,400 for the VLS-128).
+
+Received power model (relative units, see ``rain.py``): an extended diffuse target of
+reflectivity ``rho`` at range ``r`` returns ``rho * cos(incidence) * T(r) * O(r) / r**2`` with
+two-way rain transmission ``T`` and the receiver's near-field overlap ``O``; a return is registered
+when that exceeds ``threshold``. The threshold is set from the range at which a 10 % target
+is still detected: ``threshold = 0.1 / range_10pct_m**2``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from functools import cached_property
+from importlib import resources
+
+import numpy as np
+
+from rainfall_core.config import Section
+from rainfall_core.errors import ConfigError
+
+SENSOR_NAMES = ("vls128", "vlp32c")
+RETURN_MODES = ("strongest", "last", "dual")
+
+
+@dataclass(frozen=True, eq=False)
+class SensorModel:
+    """A spinning multi-beam lidar.
+
+    Attributes:
+        name: preset name (``vls128`` or ``vlp32c``).
+        elevation_rad: (L,) vertical angle of each laser.
+        azimuth_offset_rad: (L,) horizontal firing offset of each laser.
+        azimuth_steps: firings per laser per revolution (1800 = 0.2 deg at 10 Hz).
+        frame_rate_hz: revolutions per second.
+        min_range_m: blind zone; echoes closer than this are not reported.
+        max_range_m: echoes beyond this are not reported.
+        aperture_m: beam diameter at the exit window.
+        divergence_h_rad, divergence_v_rad: full beam divergence (horizontal, vertical).
+        range_10pct_m: range at which a 10 % diffuse target is at the detection threshold.
+        overlap_range_m: scale of the receiver's near-field overlap ``O(r) = 1 - exp(-(r/r_o)^2)``
+            (biaxial optics see little of the beam close to the window); 0 disables it.
+        range_noise_m: range noise (1 sigma) of a strong return; grows as the SNR falls.
+        intensity_scale: reported intensity per unit of range-compensated reflectivity
+            (100 = Velodyne's 0-100 diffuse scale); clipped to 0..255.
+        return_mode: ``strongest``, ``last`` or ``dual`` (strongest and last).
+        distance_resolution_m: range quantization of reported points.
+    """
+
+    name: str
+    elevation_rad: np.ndarray
+    azimuth_offset_rad: np.ndarray
+    azimuth_steps: int = 1800
+    frame_rate_hz: float = 10.0
+    min_range_m: float = 1.0
+    max_range_m: float = 245.0
+    aperture_m: float = 0.010
+    divergence_h_rad: float = 3.0e-3
+    divergence_v_rad: float = 1.5e-3
+    range_10pct_m: float = 66.0
+    overlap_range_m: float = 3.0
+    range_noise_m: float = 0.02
+    intensity_scale: float = 100.0
+    return_mode: str = "dual"
+    distance_resolution_m: float = 0.004
+
+    @property
+    def n_lasers(self) -> int:
+        return int(self.elevation_rad.shape[0])
+
+    @property
+    def n_beams(self) -> int:
+        return self.n_lasers * self.azimuth_steps
+
+    @property
+    def threshold(self) -> float:
+        """Detector threshold in the relative power units of the module docstring."""
+        return 0.1 / self.range_10pct_m ** 2
+
+    def beam_widths_m(self, range_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Horizontal and vertical beam diameter (m) at ``range_m`` (any shape)."""
+        return self.aperture_m + self.divergence_h_rad * range_m, self.aperture_m + self.divergence_v_rad * range_m
+
+    def overlap(self, range_m: np.ndarray) -> np.ndarray:
+        """Near-field overlap factor in [0, 1] at ``range_m``."""
+        if self.overlap_range_m <= 0:
+            return np.ones_like(np.asarray(range_m, dtype=float))
+        return -np.expm1(-(np.asarray(range_m, dtype=float) / self.overlap_range_m) ** 2)
+
+    @cached_property
+    def _beam_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        steps = np.arange(self.azimuth_steps)
+        base = 2.0 * np.pi * steps / self.azimuth_steps
+        az = (base[:, None] + self.azimuth_offset_rad[None, :]).reshape(-1)
+        el = np.broadcast_to(self.elevation_rad[None, :], (self.azimuth_steps, self.n_lasers)).reshape(-1)
+        ce = np.cos(el)
+        dirs = np.stack([ce * np.cos(az), ce * np.sin(az), np.sin(el)], axis=1)
+        ring = np.broadcast_to(np.argsort(np.argsort(self.elevation_rad)).astype(np.uint16)[None, :],
+                               (self.azimuth_steps, self.n_lasers)).reshape(-1).copy()
+        return dirs, ring, np.mod(az, 2.0 * np.pi)
+
+    def beam_directions(self) -> np.ndarray:
+        """(B, 3) unit vectors of every beam in the sensor frame (x forward, y left, z up)."""
+        return self._beam_table[0]
+
+    def beam_rings(self) -> np.ndarray:
+        """(B,) uint16 ring number (0 = lowest laser), as Velodyne drivers publish it."""
+        return self._beam_table[1]
+
+    def beam_azimuths(self) -> np.ndarray:
+        """(B,) azimuth of each beam in [0, 2 pi)."""
+        return self._beam_table[2]
+
+
+_FLOAT_KEYS = ("frame_rate_hz", "min_range_m", "max_range_m", "aperture_m", "divergence_h_rad",
+               "divergence_v_rad", "range_10pct_m", "range_noise_m", "intensity_scale",
+               "distance_resolution_m")
+
+
+def _table(name: str) -> dict:
+    text = resources.files("rainfall_core.simulation").joinpath("sensors").joinpath(f"{name}.json").read_text("utf-8")
+    return json.loads(text)
+
+
+def load_sensor(name: str, section: Section | None = None) -> SensorModel:
+    """The sensor preset ``name`` with the overrides of a preset's ``[sensor]`` table.
+
+    Raises :class:`ConfigError` for an unknown sensor or an invalid override.
+    """
+    if name not in SENSOR_NAMES:
+        raise ConfigError(f"unknown sensor '{name}' (known: {', '.join(SENSOR_NAMES)})")
+    tab = _table(name)
+    el = np.asarray(tab["elevation_rad"], dtype=float)
+    az = np.asarray(tab["azimuth_offset_rad"], dtype=float)
+    # Datasheet differences: the VLP-32C reaches a little less far.
+    defaults: dict = {"distance_resolution_m": float(tab.get("distance_resolution_m", 0.004))}
+    if name == "vlp32c":
+        defaults.update(max_range_m=200.0, range_10pct_m=60.0)
+    model = SensorModel(name=name, elevation_rad=el, azimuth_offset_rad=az, **defaults)
+    if section is None:
+        return model
+    changes: dict = {}
+    for key in _FLOAT_KEYS:
+        if section.has(key):
+            changes[key] = section.float(key, positive=True)
+    if section.has("overlap_range_m"):
+        changes["overlap_range_m"] = section.float("overlap_range_m", minimum=0.0)
+    if section.has("azimuth_steps"):
+        changes["azimuth_steps"] = section.int("azimuth_steps", minimum=36, maximum=7200)
+    if section.has("return_mode"):
+        changes["return_mode"] = section.str("return_mode", choices=RETURN_MODES)
+    section.reject_unknown()
+    model = dataclasses.replace(model, **changes)
+    if not model.max_range_m > model.min_range_m:
+        raise ConfigError(f"{section.where}: max_range_m must exceed min_range_m")
+    return model

@@ -1,0 +1,265 @@
+"""Simulate a whole facility session and write it as a session directory.
+
+Layout written (``out_dir`` must not exist or be empty; everything is written into a hidden
+temporary folder beside it and renamed at the end, so a failure leaves nothing)::
+
+    out_dir/
+      session.toml          manifest (rainfall_core.io.session)
+      disdrometer.csv       time,rain_rate_mmh at 0.1 Hz over the whole session
+      bags/<recording>      one bag per recording (ROS 2 folder, or <recording>.bag for ROS 1)
+
+Topics per bag: ``/lidar/rain_noise`` (rain points only), ``/lidar/points`` (raw cloud with the
+label field, only when ``[output] raw_cloud`` is not ``none``), ``/ego/odom``
+(nav_msgs/Odometry), ``/tf`` (map -> base_link -> lidar), ``/disdrometer/rain_rate``
+(std_msgs/Float64, mm/h, the readings that fall inside the recording).
+
+Frames are generated and written one at a time, so memory stays bounded. Randomness comes from
+one ``numpy.random.SeedSequence(seed)``: the rate fluctuation, the disdrometer and each
+recording have their own child stream, so a seed reproduces the session bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rainfall_core.errors import ConfigError, OutputExistsError
+from rainfall_core.io.session import (DisdrometerSource, Recording, Segment, Session, Topics, load_session,
+                                      write_session_manifest)
+from rainfall_core.simulation.disdrometer import RATE_COLUMN, TIME_COLUMN, disdrometer_log, write_disdrometer_csv
+from rainfall_core.simulation.frame import POINT_DTYPE, FrameSimulator
+from rainfall_core.simulation.preset import RecordingSpec, SimPreset
+from rainfall_core.simulation.scene import make_scene
+from rainfall_core.simulation.schedule import RateSchedule, TimedSegment
+from rainfall_core.simulation.trajectory import FigureOfEight, Stationary
+
+TOPIC_RAW = "/lidar/points"
+TOPIC_NOISE = "/lidar/rain_noise"
+TOPIC_ODOM = "/ego/odom"
+TOPIC_TF = "/tf"
+TOPIC_DISDROMETER = "/disdrometer/rain_rate"
+FRAME_LIDAR = "lidar"
+FRAME_BASE = "base_link"
+FRAME_MAP = "map"
+MESSAGE_OVERHEAD_BYTES = 400  # header, field table, bag record
+
+
+@dataclass(frozen=True)
+class RecordingPlan:
+    """A recording on the session clock: its segments (unix seconds) and frame count."""
+
+    spec: RecordingSpec
+    segments: tuple[TimedSegment, ...]
+
+    @property
+    def drive_start_s(self) -> float:
+        return self.segments[0].settle_start_s
+
+
+def plan_session(preset: SimPreset) -> list[RecordingPlan]:
+    """Lay the recordings and their segments out on the session clock."""
+    plans = []
+    cursor = preset.start_time_s
+    for rec in preset.recordings:
+        rec_start = cursor
+        prev_end = rec_start
+        segs = []
+        for i, s in enumerate(rec.segments):
+            start = prev_end + rec.settle_s if s.start_offset_s is None else rec_start + s.start_offset_s
+            settle_start = max(start - rec.settle_s, prev_end)
+            end = start + s.duration_s
+            rate_txt = f"{s.rate_mmh:g}"
+            segs.append(TimedSegment(recording=rec.name, name=f"{rec.name}-{rate_txt}" if _unique_rate(rec, i) else
+                                     f"{rec.name}-{i + 1}-{rate_txt}", rate_mmh=s.rate_mmh,
+                                     settle_start_s=settle_start, start_s=start, end_s=end))
+            prev_end = end
+        plans.append(RecordingPlan(spec=rec, segments=tuple(segs)))
+        cursor = prev_end + preset.gap_s
+    return plans
+
+
+def _unique_rate(rec: RecordingSpec, i: int) -> bool:
+    return sum(1 for s in rec.segments if s.rate_mmh == rec.segments[i].rate_mmh) == 1
+
+
+def frame_times(seg: TimedSegment, frame_rate_hz: float) -> np.ndarray:
+    """Frame stamps (unix s) of a segment: ``start + k / f`` for every full frame period."""
+    n = int(math.floor((seg.end_s - seg.start_s) * frame_rate_hz + 1e-9))
+    return seg.start_s + np.arange(n) / frame_rate_hz
+
+
+def estimate_bytes(preset: SimPreset, sim: FrameSimulator | None = None) -> dict[str, int]:
+    """Expected size of the session's bags, per part (rain-noise cloud, raw cloud, other).
+
+    Rain points come from the detection tables (expected detectable drops per frame); solid raw
+    points from one cast of the raw beam set at the start pose of each recording.
+    """
+    if sim is None:
+        sim = FrameSimulator(preset.sensor, make_scene(preset.scene), rain=preset.rain, raw=preset.raw)
+    item = POINT_DTYPE.itemsize
+    noise = raw = other = 0
+    f = preset.sensor.frame_rate_hz
+    for rec in preset.recordings:
+        pose = _trajectory(rec).pose(0.0)
+        for s in rec.segments:
+            n = int(math.floor(s.duration_s * f))
+            t = sim.tables.get(s.rate_mmh)
+            pts = 0.0 if t is None else t.per_beam * preset.sensor.n_beams
+            if preset.raw.noise_topic:
+                noise += int(n * (pts * item + MESSAGE_OVERHEAD_BYTES))
+            if preset.raw.mode != "none":
+                solids = sim.raw_solid_points(pose, s.rate_mmh)
+                raw += int(n * ((solids + pts) * item + MESSAGE_OVERHEAD_BYTES))
+            other += n * 1000
+    return {"noise": noise, "raw": raw, "other": other, "total": noise + raw + other}
+
+
+def _trajectory(spec: RecordingSpec) -> FigureOfEight | Stationary:
+    if spec.platform == "moving":
+        return FigureOfEight(half_length_m=spec.half_length_m, half_width_m=spec.half_width_m, speed_mps=spec.speed_mps)
+    return Stationary()
+
+
+def _check_out_dir(out: Path) -> None:
+    if out.exists():
+        if not out.is_dir():
+            raise OutputExistsError(f"{out}: exists and is not a folder")
+        if any(out.iterdir()):
+            raise OutputExistsError(f"{out}: output folder is not empty; choose a new one")
+
+
+def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed: int | None = None,
+                     fmt: str | None = None, progress: bool = True) -> Session:
+    """Simulate ``preset`` and write the session directory ``out_dir``.
+
+    Args:
+        preset: a loaded preset (see :func:`rainfall_core.simulation.load_preset`).
+        out_dir: the session folder to create (must not exist or be empty).
+        seed: overrides the preset's seed.
+        fmt: ``mcap``, ``sqlite3`` or ``ros1``; overrides the preset's format.
+        progress: print the size estimate and a tqdm bar on stderr.
+
+    Returns:
+        The written session, as :func:`rainfall_core.io.session.load_session` reads it back.
+    """
+    from rainfall_core.io.bagwriter import BagWriter
+
+    if seed is not None or fmt is not None:
+        preset = preset.with_overrides(seed=seed, fmt=fmt)
+    out = Path(out_dir).absolute()
+    _check_out_dir(out)
+    plans = plan_session(preset)
+    all_segs = [s for p in plans for s in p.segments]
+    sensor = preset.sensor
+    f_hz = sensor.frame_rate_hz
+    n_frames = sum(len(frame_times(s, f_hz)) for s in all_segs)
+    if n_frames == 0:
+        raise ConfigError(f"{preset.source or preset.name}: the segments are shorter than one frame")
+    scene = make_scene(preset.scene)
+    sim = FrameSimulator(sensor, scene, rain=preset.rain, raw=preset.raw)
+    if progress:
+        est = estimate_bytes(preset, sim)
+        mb = 1024 * 1024
+        print(f"rainfall simulate: {n_frames} frames ({n_frames / f_hz / 60:.1f} min of data, "
+              f"{len(plans)} recording(s)); expected size about {est['total'] / mb:.0f} MB "
+              f"(rain-noise cloud {est['noise'] / mb:.0f} MB, raw cloud {est['raw'] / mb:.0f} MB)",
+              file=sys.stderr, flush=True)
+
+    root_seq = np.random.SeedSequence(preset.seed)
+    seq_sched, seq_disdro, *seq_recs = root_seq.spawn(2 + len(plans))
+    schedule = RateSchedule(all_segs, np.random.default_rng(seq_sched), transition_s=preset.transition_s,
+                            fluctuation_rel=preset.fluctuation.fluctuation_rel,
+                            fluctuation_time_s=preset.fluctuation.fluctuation_time_s)
+    log_t, log_rate = disdrometer_log(preset.disdrometer, schedule, all_segs[0].settle_start_s, all_segs[-1].end_s,
+                                      np.random.default_rng(seq_disdro))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    bar = None
+    try:
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=n_frames, unit="frame", desc="simulate", file=sys.stderr, dynamic_ncols=True)
+        recordings = []
+        for plan, seq in zip(plans, seq_recs):
+            bag_rel = Path("bags") / (plan.spec.name + (".bag" if preset.fmt == "ros1" else ""))
+            with BagWriter(tmp / bag_rel, fmt=preset.fmt) as bag:
+                _write_recording(bag, plan, sim, schedule, np.random.default_rng(seq), log_t, log_rate, f_hz,
+                                 scene.sensor_mount_m, raw=preset.raw.mode != "none",
+                                 noise=preset.raw.noise_topic, bar=bar)
+            recordings.append(Recording(name=plan.spec.name, bag=tmp / bag_rel, platform=plan.spec.platform))
+        write_disdrometer_csv(tmp / "disdrometer.csv", log_t, log_rate)
+        segments, validation = [], []
+        for s in all_segs:
+            segments.append(Segment(recording=s.recording, start_s=s.start_s, end_s=s.end_s, name=s.name,
+                                    nominal_rate_mmh=s.rate_mmh))
+            # Validation: a range from the middle of each constant-rate segment (at most half of it).
+            half = min(preset.validation_s, (s.end_s - s.start_s) / 2.0) / 2.0
+            mid = 0.5 * (s.start_s + s.end_s)
+            validation.append(Segment(recording=s.recording, start_s=mid - half, end_s=mid + half,
+                                      name=f"{s.name}-validation"))
+        has_raw = preset.raw.mode != "none"
+        session = Session(root=tmp, name=preset.name, sensor=sensor.name, frame_rate_hz=f_hz,
+                          topics=Topics(cloud=TOPIC_RAW if has_raw else TOPIC_NOISE,
+                                        noise=TOPIC_NOISE if preset.raw.noise_topic else None,
+                                        odometry=TOPIC_ODOM, disdrometer=TOPIC_DISDROMETER),
+                          disdrometer=DisdrometerSource(csv=tmp / "disdrometer.csv", time_column=TIME_COLUMN,
+                                                        rate_column=RATE_COLUMN),
+                          recordings=tuple(recordings),
+                          segments=tuple(segments), validation=tuple(validation),
+                          # The rain-only topic needs no extraction; without it the raw cloud's labels do.
+                          feature_defaults={"noise": "none" if preset.raw.noise_topic else "label"})
+        write_session_manifest(session)
+        if out.exists():
+            out.rmdir()  # checked empty above
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    return load_session(out)
+
+
+def _write_recording(bag, plan: RecordingPlan, sim: FrameSimulator, schedule: RateSchedule,
+                     rng: np.random.Generator, log_t: np.ndarray, log_rate: np.ndarray, f_hz: float,
+                     mount: tuple[float, float, float], *, raw: bool, noise: bool, bar) -> None:
+    spec = plan.spec
+    traj = _trajectory(spec)
+    rec_start = plan.segments[0].start_s
+    rec_end = plan.segments[-1].end_s
+    in_rec = (log_t >= rec_start) & (log_t <= rec_end)
+    d_t, d_rate = log_t[in_rec], log_rate[in_rec]
+    k = 0
+    for seg in plan.segments:
+        times = frame_times(seg, f_hz)
+        rates = schedule.rate(times)
+        for t, rate in zip(times, rates):
+            stamp = int(round(t * 1e9))
+            while k < len(d_t) and d_t[k] <= t:
+                bag.write_float(TOPIC_DISDROMETER, int(round(d_t[k] * 1e9)), float(d_rate[k]))
+                k += 1
+            pose = traj.pose(t - plan.drive_start_s)
+            frame = sim.frame(rng, float(rate), pose)
+            quat = pose.quaternion_xyzw()
+            bag.write_odometry(TOPIC_ODOM, stamp, pose.position_m, quat, FRAME_MAP, FRAME_BASE,
+                               linear_velocity=pose.body_velocity(), angular_velocity=(0.0, 0.0, pose.yaw_rate_rps))
+            bag.write_transforms(TOPIC_TF, stamp, [(FRAME_MAP, FRAME_BASE, pose.position_m, quat),
+                                                   (FRAME_BASE, FRAME_LIDAR, mount, (0.0, 0.0, 0.0, 1.0))])
+            if noise:
+                bag.write_cloud(TOPIC_NOISE, frame.noise, stamp_ns=stamp, frame_id=FRAME_LIDAR)
+            if raw:
+                bag.write_cloud(TOPIC_RAW, frame.raw, stamp_ns=stamp, frame_id=FRAME_LIDAR)
+            if bar is not None:
+                bar.update(1)
+    while k < len(d_t):
+        bag.write_float(TOPIC_DISDROMETER, int(round(d_t[k] * 1e9)), float(d_rate[k]))
+        k += 1
