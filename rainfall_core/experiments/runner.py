@@ -239,14 +239,27 @@ def retention_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray) -> dict[str
     return {"cutoffs": _list(c.cutoffs), "rmse": _list(c.rmse), "retention": _list(c.retention)}
 
 
-def calibration_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, bins: int) -> dict[str, Any]:
-    """Predicted error probability per bin vs the observed fraction of targets outside the window."""
+def calibration_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, bins: int, window_rel: float = 0.05,
+                     window_floor_mmh: float = 5.0, support: tuple[float, float] = (0.0, 400.0)) -> dict[str, Any]:
+    """Predicted error probability per bin vs the observed fraction of targets outside the window.
+
+    The window is the model's own (+-max(window_rel * prediction, window_floor_mmh), shifted
+    into the support), so a calibrated model has observed == predicted in every bin.
+
+    Returns:
+        ``{"window": {...}, "bins": [{"lo", "hi", "count", "mean_error_prob", "observed_outside"}]}``;
+        rates are None for empty bins.
+    """
     from rainfall_core.evaluation import calibration_table
 
+    window = {"rel": window_rel, "floor_mmh": window_floor_mmh, "support": list(support)}
     if len(y) == 0:
-        return {"bins": []}
-    table = calibration_table(y, pred, err, bins=bins)
-    return _jsonable(table)
+        return {"window": window, "bins": []}
+    rows = calibration_table(y, pred, err, bins=bins, window_rel=window_rel, window_floor_mmh=window_floor_mmh,
+                             support=support)
+    return {"window": window,
+            "bins": [{"lo": r.lo, "hi": r.hi, "count": r.n, "mean_error_prob": _f(r.mean_error_prob),
+                      "observed_outside": _f(r.observed_miss_rate)} for r in rows]}
 
 
 # ------------------------------------------------------------------------------------- timing
@@ -472,7 +485,9 @@ def _train_and_evaluate(run: RunSpec, problem: RegressionProblem, cfg: Experimen
         metrics={split: split_metrics(*preds[split], cfg.cutoffs) for split in preds},
         evaluate=ev,
         retention={split: retention_json(*preds[split]) for split in preds},
-        calibration={split: calibration_json(*preds[split], bins=cfg.calibration_bins) for split in preds},
+        calibration={split: calibration_json(*preds[split], bins=cfg.calibration_bins, window_rel=model.window_rel,
+                                             window_floor_mmh=model.window_floor_mmh, support=model.support)
+                     for split in preds},
         samples=samples,
         timing={"train_s": train_s, "predict_s": predict_s},
         model_summary=_model_summary(model),

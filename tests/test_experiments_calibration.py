@@ -1,0 +1,56 @@
+"""The calibration numbers of an experiment, against a case computed by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rainfall_core.experiments.figures import calibration_points
+from rainfall_core.experiments.runner import calibration_json, split_metrics
+
+
+def test_calibration_against_hand_computed_case():
+    # Windows (+-max(5 %, 5 mm/h) around the prediction, shifted into [0, 400]):
+    #   pred 10 -> [5, 15]; 50 -> [45, 55]; 100 -> [95, 105]; 200 -> [190, 210]; 1 -> [0, 10].
+    pred = np.array([10.0, 10.0, 50.0, 100.0, 200.0, 1.0, 1.0])
+    y = np.array([14.0, 16.0, 44.0, 104.0, 209.0, 9.0, 11.0])
+    #             in    out   out   in     in     in   out   (9 is inside only thanks to the shift)
+    err = np.array([0.1, 0.2, 0.3, 0.4, 0.45, 0.9, 0.8])
+    cal = calibration_json(y, pred, err, bins=4)
+    bins = cal["bins"]
+    assert [b["count"] for b in bins] == [2, 3, 0, 2]
+    assert [b["lo"] for b in bins] == [0.0, 0.25, 0.5, 0.75]
+    assert bins[0]["mean_error_prob"] == pytest.approx(0.15)
+    assert bins[0]["observed_outside"] == pytest.approx(0.5)
+    assert bins[1]["mean_error_prob"] == pytest.approx((0.3 + 0.4 + 0.45) / 3)
+    assert bins[1]["observed_outside"] == pytest.approx(1 / 3)
+    assert bins[2]["mean_error_prob"] is None and bins[2]["observed_outside"] is None
+    assert bins[3]["mean_error_prob"] == pytest.approx(0.85)
+    assert bins[3]["observed_outside"] == pytest.approx(0.5)
+    # the figure plots the non-empty bins only
+    p, o, n = calibration_points(cal)
+    assert p.tolist() == pytest.approx([0.15, 1.15 / 3, 0.85]) and o.tolist() == pytest.approx([0.5, 1 / 3, 0.5])
+    assert n.tolist() == [2, 3, 2]
+
+
+def test_calibration_follows_the_model_window():
+    pred = np.array([100.0, 100.0])
+    y = np.array([104.0, 107.0])
+    err = np.array([0.5, 0.5])
+    assert calibration_json(y, pred, err, bins=2)["bins"][1]["observed_outside"] == pytest.approx(0.5)
+    wide = calibration_json(y, pred, err, bins=2, window_floor_mmh=8.0)
+    assert wide["bins"][1]["observed_outside"] == 0.0
+    assert wide["window"]["floor_mmh"] == 8.0
+
+
+def test_split_metrics_cells():
+    y = np.array([10.0, 20.0, 30.0, 40.0])
+    pred = np.array([11.0, 22.0, 33.0, 44.0])
+    err = np.array([0.05, 0.2, 0.3, 0.9])
+    m = split_metrics(y, pred, err, (0.25, 0.1))
+    assert m["n"] == 4
+    assert m["rmse"] == pytest.approx(np.sqrt((1 + 4 + 9 + 16) / 4))
+    assert m["cutoffs"]["0.25"] == {"rmse": pytest.approx(np.sqrt(5 / 2)), "retention": 0.5, "n_kept": 2}
+    assert m["cutoffs"]["0.1"] == {"rmse": pytest.approx(1.0), "retention": 0.25, "n_kept": 1}
+    none = split_metrics(y, pred, np.ones(4), (0.25,))
+    assert none["cutoffs"]["0.25"] == {"rmse": None, "retention": 0.0, "n_kept": 0}
