@@ -173,3 +173,22 @@ def test_sweep_values_checked_against_the_session(tmp_path):
                                validation_s={"moving": (20.0,)}))
     with pytest.raises(ConfigError, match=r"duration_s = 10 is not a whole number \(>= 2\) of frames at 0.15 Hz"):
         check_runs(cfg, limits(frame_rate_hz=0.15))
+
+
+def test_preset_limits_come_from_the_simulator_preset(tmp_path):
+    """With a real preset (sim_demo: rain hall 72 x 48 m, 90 s segments, 2 s disdrometer) the
+    checks run before anything is simulated."""
+    def cfg(sweep):
+        p = tmp_path / "demo.toml"
+        p.write_text('name = "d"\n[session]\npreset = "sim_demo.toml"\nseed = 1\n'
+                     f'cache_dir = "{tmp_path / "cache"}"\n' + sweep)
+        return p
+    ok = load_experiment_config(cfg('[[sweeps]]\nname = "c"\nparameter = "crop_size_m"\nvalues = [10.0, 20.0]\n'))
+    assert ok.limits.scene_extent_m == 48.0 and ok.limits.trim_s == 20.0
+    assert ok.limits.usable_segment_s["stationary"] == (50.0, 50.0, 50.0)
+    with pytest.raises(ConfigError, match=r"crop box of 50 m is larger than the scene \(48.0 m across, preset"):
+        load_experiment_config(cfg('[[sweeps]]\nname = "c"\nparameter = "crop_size_m"\nvalues = [10.0, 50.0]\n'))
+    with pytest.raises(ConfigError, match=r"duration_s = 60 s is longer than every usable segment \(longest 50 s "
+                                          r"after trimming 20 s"):
+        load_experiment_config(cfg('[[sweeps]]\nname = "t"\nparameter = "duration_s"\nvalues = [10.0, 60.0]\n'))
+    assert not (tmp_path / "cache").exists()  # nothing simulated

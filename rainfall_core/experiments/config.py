@@ -71,8 +71,10 @@ PAPER_REFERENCES = ("table1", "secondary", "none")
 NOISE_MODES = ("none", "label", "background", "map")
 MAX_DEPTH = 6
 
-# The ground-truth filter drops 10 disdrometer readings (0.1 Hz) at each end of a segment.
-DEFAULT_TRIM_S = 100.0
+# The ground-truth filter drops 10 disdrometer readings at each end of a segment (100 s at the
+# Parsivel's 0.1 Hz).
+TRIM_READINGS = 10
+DEFAULT_INTERVAL_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -184,6 +186,7 @@ class SessionLimits:
             scene (None if unknown).
         frame_rate_hz: lidar frame rate.
         source: how the limits were found (for messages).
+        trim_s: ground truth trimmed at each end of a segment.
     """
 
     platforms: dict[str, str]
@@ -192,6 +195,7 @@ class SessionLimits:
     scene_extent_m: float | None
     frame_rate_hz: float
     source: str
+    trim_s: float = TRIM_READINGS * DEFAULT_INTERVAL_S
 
 
 @dataclass(frozen=True)
@@ -505,12 +509,14 @@ def session_limits(spec: SessionSpec) -> SessionLimits:
     return limits_from_session(load_session(spec.dir), read_scene=True)
 
 
-def limits_from_session(session, *, read_scene: bool = False, trim_s: float = DEFAULT_TRIM_S) -> SessionLimits:
+def limits_from_session(session, *, read_scene: bool = False) -> SessionLimits:
     """Limits of a loaded :class:`~rainfall_core.io.session.Session`.
 
     With ``read_scene`` the scene extent is taken from the first cloud of each recording (one
-    message per bag): the smaller of its x and y spans.
+    message per bag): the smaller of its x and y spans. The ground-truth trim is 10 readings at
+    the disdrometer's interval (median spacing of the CSV log; 10 s if there is none).
     """
+    trim_s = TRIM_READINGS * _disdrometer_interval_s(session)
     platforms = {r.name: r.platform for r in session.recordings}
     usable = {r.name: tuple(max(0.0, s.duration_s - 2 * trim_s) for s in session.segments_of(r.name))
               for r in session.recordings}
@@ -518,7 +524,27 @@ def limits_from_session(session, *, read_scene: bool = False, trim_s: float = DE
     extent = _scene_extent_from_bags(session) if read_scene else _scene_extent_from_manifest(session)
     return SessionLimits(platforms=platforms, usable_segment_s=usable, validation_s=validation,
                          scene_extent_m=extent, frame_rate_hz=session.frame_rate_hz,
-                         source=str(session.root))
+                         source=str(session.root), trim_s=trim_s)
+
+
+def _disdrometer_interval_s(session) -> float:
+    """Median spacing of the disdrometer log (s), DEFAULT_INTERVAL_S if it cannot be read cheaply."""
+    csv = session.disdrometer.csv
+    if csv is None:
+        return DEFAULT_INTERVAL_S
+    try:
+        from rainfall_core.io.disdrometer import read_disdrometer_csv
+
+        t, _ = read_disdrometer_csv(csv, session.disdrometer.time_column, session.disdrometer.rate_column)
+    except ImportError:
+        return DEFAULT_INTERVAL_S
+    except RainfallError as exc:
+        raise ConfigError(f"{session.root}: cannot read the disdrometer log: {exc}") from None
+    import numpy as np
+
+    dt = np.diff(np.sort(np.asarray(t, dtype=float)))
+    dt = dt[dt > 0]
+    return float(np.median(dt)) if dt.size else DEFAULT_INTERVAL_S
 
 
 def _scene_extent_from_manifest(session) -> float | None:
@@ -546,17 +572,29 @@ def _scene_extent_from_bags(session) -> float | None:
     return min(spans) if spans else _scene_extent_from_manifest(session)
 
 
-def limits_from_preset(preset_path: Path, *, trim_s: float = DEFAULT_TRIM_S) -> SessionLimits:
+def limits_from_preset(preset_path: Path) -> SessionLimits:
     """Limits of the session a simulator preset will make (the preset is validated too)."""
     from rainfall_core.simulation import load_preset
 
     preset = load_preset(preset_path)
-    return _limits_of_preset(preset, str(preset_path), trim_s)
+    return _limits_of_preset(preset, str(preset_path), TRIM_READINGS * float(preset.disdrometer.interval_s))
 
 
 def _limits_of_preset(preset, source: str, trim_s: float) -> SessionLimits:
-    # Filled in against the simulator's SimPreset (see limits_from_preset).
-    raise NotImplementedError
+    """Limits of the session ``preset`` will make: its recordings, segments and scene."""
+    from rainfall_core.simulation.scene import Box, make_scene
+
+    platforms = {r.name: r.platform for r in preset.recordings}
+    usable = {r.name: tuple(max(0.0, s.duration_s - 2 * trim_s) for s in r.segments) for r in preset.recordings}
+    validation = {r.name: tuple(min(preset.validation_s, s.duration_s) for s in r.segments) if preset.validation_s > 0
+                  else () for r in preset.recordings}
+    # The scene is bounded by an enclosing hollow box (the rain hall); an open road is unbounded.
+    scene = make_scene(preset.scene)
+    spans = [min(b.hi[0] - b.lo[0], b.hi[1] - b.lo[1]) for b in scene.world if isinstance(b, Box) and b.hollow]
+    return SessionLimits(platforms=platforms, usable_segment_s=usable, validation_s=validation,
+                         scene_extent_m=min(spans) if spans else None,
+                         frame_rate_hz=float(preset.sensor.frame_rate_hz), source=f"preset {source}",
+                         trim_s=trim_s)
 
 
 def check_runs(cfg: ExperimentConfig, limits: SessionLimits) -> None:
@@ -584,7 +622,7 @@ def check_runs(cfg: ExperimentConfig, limits: SessionLimits) -> None:
             longest = max((u for r in recs for u in limits.usable_segment_s[r]), default=0.0)
             if d.duration_s > longest:
                 raise ConfigError(f"{where}: duration_s = {d.duration_s:g} s is longer than every usable "
-                                  f"segment (longest {longest:g} s after trimming {DEFAULT_TRIM_S:g} s "
+                                  f"segment (longest {longest:g} s after trimming {limits.trim_s:g} s "
                                   f"at each end, {limits.source})")
             val = [v for r in recs for v in limits.validation_s[r]]
             if val and d.duration_s > max(val):
