@@ -1,0 +1,128 @@
+"""Windowed statistics: mean and standard deviation of each per-frame feature over J frames.
+
+A window is J consecutive usable frames (J = sampling duration x frame rate; the paper uses 5, 10
+and 15 s at 10 Hz); consecutive windows start ``step_frames`` apart (1 s by default). A window
+never spans an unusable frame (no ground truth), a change of group (segment or split) or a gap in
+time larger than ``max_gap_s``; windows start at the first frame of each such run.
+
+Each frame's features are computed once; window sums come from cumulative sums over the run, so
+the cost is O(frames x features) whatever the window length and step. Standard deviations are
+population ones (ddof = 0), as ``numpy.std``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from rainfall_core.errors import DataError
+
+
+def window_feature_names(names: Sequence[str]) -> tuple[str, ...]:
+    """``mean_<f>, std_<f>`` for each per-frame feature, in order (model-notes.md)."""
+    out: list[str] = []
+    for n in names:
+        out += [f"mean_{n}", f"std_{n}"]
+    return tuple(out)
+
+
+@dataclass(frozen=True, eq=False)
+class Windows:
+    """Window features of one recording.
+
+    Attributes:
+        X: (N, 2K) ``[mean_f1, std_f1, mean_f2, ...]``.
+        y: (N,) mean target over the window's frames (mm/h).
+        t_s: (N,) window centre (mean of its first and last frame times).
+        start: (N,) index of each window's first frame.
+        group: (N,) group label of each window's frames.
+    """
+
+    X: np.ndarray
+    y: np.ndarray
+    t_s: np.ndarray
+    start: np.ndarray
+    group: np.ndarray
+
+
+def _runs(usable: np.ndarray, group: np.ndarray, t: np.ndarray, max_gap_s: float | None) -> list[tuple[int, int]]:
+    """[start, end) of maximal runs of usable frames with one group and no time gap."""
+    n = len(usable)
+    brk = np.ones(n + 1, bool)
+    if n > 1:
+        brk[1:n] = (group[1:] != group[:-1]) | (usable[1:] != usable[:-1])
+        if max_gap_s is not None:
+            brk[1:n] |= np.diff(t) > max_gap_s
+    edges = np.flatnonzero(brk)
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if usable[a]]
+
+
+def compute_windows(values: np.ndarray, t_s: np.ndarray, target: np.ndarray, *, frames_per_window: int,
+                    step_frames: int, valid: np.ndarray | None = None, group: np.ndarray | None = None,
+                    max_gap_s: float | None = None) -> Windows:
+    """All windows of a frame table (see the module docstring).
+
+    Args:
+        values: (F, K) per-frame features.
+        t_s: (F,) frame times, increasing.
+        target: (F,) per-frame target (interpolated rain rate, mm/h); NaN marks an unusable frame.
+        frames_per_window: J >= 1.
+        step_frames: >= 1.
+        valid: (F,) bool, frames that may be used (default: finite target).
+        group: (F,) int labels; a window lies within one label (e.g. segment x split).
+        max_gap_s: break runs where consecutive frames are further apart (default: 1.5 x the
+            median frame interval).
+    """
+    values = np.asarray(values, dtype=np.float64)
+    t = np.asarray(t_s, dtype=np.float64)
+    y = np.asarray(target, dtype=np.float64)
+    F = len(t)
+    if values.ndim != 2 or values.shape[0] != F or y.shape != (F,):
+        raise DataError(f"window_features: values {values.shape}, times {t.shape} and target {y.shape} disagree")
+    J, S = int(frames_per_window), int(step_frames)
+    if J < 1 or S < 1:
+        raise DataError(f"window_features: frames_per_window ({J}) and step_frames ({S}) must be >= 1")
+    usable = np.isfinite(y) & np.all(np.isfinite(values), axis=1)
+    if valid is not None:
+        usable &= np.asarray(valid, bool)
+    grp = np.zeros(F, np.int64) if group is None else np.asarray(group, np.int64)
+    if max_gap_s is None and F > 1:
+        max_gap_s = 1.5 * float(np.median(np.diff(t)))
+    K = values.shape[1]
+    Xs, ys, ts, starts, groups = [], [], [], [], []
+    for a, b in _runs(usable, grp, t, max_gap_s):
+        if b - a < J:
+            continue
+        seg = values[a:b]
+        shift = seg.mean(axis=0)  # centring keeps the cumulative sums of squares well conditioned
+        c = seg - shift
+        c1 = np.vstack([np.zeros((1, K)), np.cumsum(c, axis=0)])
+        c2 = np.vstack([np.zeros((1, K)), np.cumsum(c * c, axis=0)])
+        cy = np.concatenate([[0.0], np.cumsum(y[a:b])])
+        s = np.arange(0, b - a - J + 1, S)
+        m_c = (c1[s + J] - c1[s]) / J
+        var = np.maximum((c2[s + J] - c2[s]) / J - m_c * m_c, 0.0)
+        X = np.empty((len(s), 2 * K))
+        X[:, 0::2] = m_c + shift
+        X[:, 1::2] = np.sqrt(var)
+        Xs.append(X)
+        ys.append((cy[s + J] - cy[s]) / J)
+        ts.append(0.5 * (t[a + s] + t[a + s + J - 1]))
+        starts.append(a + s)
+        groups.append(grp[a + s])
+    if not Xs:
+        return Windows(X=np.zeros((0, 2 * K)), y=np.zeros(0), t_s=np.zeros(0), start=np.zeros(0, np.int64),
+                       group=np.zeros(0, np.int64))
+    return Windows(X=np.vstack(Xs), y=np.concatenate(ys), t_s=np.concatenate(ts),
+                   start=np.concatenate(starts).astype(np.int64), group=np.concatenate(groups).astype(np.int64))
+
+
+def window_features(frame_values: np.ndarray, frame_t: np.ndarray, target: np.ndarray, *, frames_per_window: int,
+                    step_frames: int, valid: np.ndarray | None = None, group: np.ndarray | None = None,
+                    max_gap_s: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(X (N, 2K), y (N,), t (N,))`` of :func:`compute_windows`."""
+    w = compute_windows(frame_values, frame_t, target, frames_per_window=frames_per_window, step_frames=step_frames,
+                        valid=valid, group=group, max_gap_s=max_gap_s)
+    return w.X, w.y, w.t_s

@@ -1,0 +1,296 @@
+"""Reading bags with rosbags: ROS 1 ``.bag`` files and ROS 2 bag folders (sqlite3 or MCAP).
+
+A bag path is a ROS 1 file ending in ``.bag``, a ROS 2 bag folder (holding ``metadata.yaml``), or
+the ``.db3``/``.mcap`` file inside such a folder. Message definitions come from the bag itself,
+with the ROS 2 Humble / ROS 1 Noetic definitions as fallback.
+
+Every failure is a :class:`~rainfall_core.errors.BagError` naming the bag, and the topic and
+message where it happened: a missing, truncated or corrupt bag, an unknown topic (the message
+lists the topics the bag has), a topic of the wrong type, a message that does not decode.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rainfall_core.errors import BagError, DataError, RainfallError
+from rainfall_core.io.pointcloud2 import Bounds, decode_pointcloud2, field_layout, stamp_to_ns
+from rainfall_core.io.poses import PoseTrack
+from rainfall_core.io.rostypes import ros1_typestore, ros2_typestore
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+NUMERIC_TYPES = ("std_msgs/msg/Float64", "std_msgs/msg/Float32", "std_msgs/msg/Int32", "std_msgs/msg/UInt32",
+                 "std_msgs/msg/Int16", "std_msgs/msg/UInt16", "std_msgs/msg/Int64", "std_msgs/msg/UInt64")
+POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped",
+              "geometry_msgs/msg/PoseWithCovarianceStamped", "tf2_msgs/msg/TFMessage")
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One lidar frame: time (unix s, from header.stamp; bag time if the stamp is zero), points."""
+
+    t_s: float
+    points: np.ndarray
+    index: int = 0
+    bag_time_ns: int = 0
+    message_points: int = -1  # height x width of the message (before cropping and dropping non-finite)
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    name: str
+    msgtype: str
+    count: int
+    cloud_layout: dict[str, Any] | None = None  # fields, point_step, size of the first cloud
+
+
+@dataclass(frozen=True)
+class BagInfo:
+    path: Path
+    storage: str  # ros1 | sqlite3 | mcap
+    start_s: float
+    end_s: float
+    message_count: int
+    topics: tuple[TopicInfo, ...] = field(default_factory=tuple)
+
+    @property
+    def duration_s(self) -> float:
+        return self.end_s - self.start_s
+
+    def topic(self, name: str) -> TopicInfo:
+        for t in self.topics:
+            if t.name == name:
+                return t
+        raise BagError(f"{self.path}: no topic {name} (topics: {_topic_list(self.topics)})")
+
+
+def _topic_list(topics: Any) -> str:
+    items = [(t.name, t.msgtype) for t in topics] if not isinstance(topics, dict) else \
+        [(k, v.msgtype) for k, v in topics.items()]
+    return ", ".join(f"{n} [{t}]" for n, t in sorted(items)) or "none"
+
+
+def _resolve(path: str | Path) -> tuple[Path, str]:
+    p = Path(path)
+    if not p.exists():
+        raise BagError(f"{p}: bag not found")
+    if p.is_file() and p.suffix in (".db3", ".mcap") and (p.parent / "metadata.yaml").is_file():
+        p = p.parent
+    if p.is_file():
+        if p.suffix != ".bag":
+            raise BagError(f"{p}: not a bag (a ROS 1 file ends in .bag; a ROS 2 bag is a folder with metadata.yaml)")
+        return p, "ros1"
+    if not (p / "metadata.yaml").is_file():
+        raise BagError(f"{p}: not a ROS 2 bag folder (no metadata.yaml)")
+    storage = "mcap" if any(p.glob("*.mcap")) else "sqlite3"
+    return p, storage
+
+
+@contextlib.contextmanager
+def open_bag(path: str | Path) -> Iterator[Any]:
+    """An open ``rosbags.highlevel.AnyReader`` of ``path``; read errors become :class:`BagError`."""
+    from rosbags.highlevel import AnyReader
+
+    p, storage = _resolve(path)
+    default = ros1_typestore() if storage == "ros1" else ros2_typestore()
+    try:
+        reader = AnyReader([p], default_typestore=default)
+        reader.open()
+    except RainfallError:
+        raise
+    except Exception as exc:  # rosbags raises its own types, struct/yaml/sqlite errors on corrupt files
+        raise BagError(f"{p}: cannot read bag: {_reason(exc)}") from None
+    try:
+        yield reader
+    finally:
+        with contextlib.suppress(Exception):
+            reader.close()
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc) or type(exc).__name__
+    return text if len(text) < 300 else text[:300] + "..."
+
+
+def _connections(reader: Any, path: Path, topic: str, expected: tuple[str, ...]) -> list[Any]:
+    conns = [c for c in reader.connections if c.topic == topic]
+    if not conns:
+        raise BagError(f"{path}: no topic {topic} (topics: {_topic_list(reader.topics)})")
+    types = sorted({c.msgtype for c in conns})
+    bad = [t for t in types if t not in expected]
+    if bad:
+        raise BagError(f"{path}: topic {topic} is {', '.join(bad)}, expected {' or '.join(expected)}")
+    return conns
+
+
+def _messages(reader: Any, path: Path, topic: str, conns: list[Any], start_ns: int | None = None,
+              stop_ns: int | None = None) -> Iterator[tuple[int, int, Any]]:
+    """(index, bag time ns, decoded message) of ``topic``; failures name the message."""
+    i = -1
+    try:
+        for i, (conn, t_ns, raw) in enumerate(reader.messages(connections=conns, start=start_ns, stop=stop_ns)):
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+            except Exception as exc:
+                raise BagError(f"{path}: topic {topic} message #{i} (bag time {t_ns / 1e9:.3f} s) "
+                               f"does not decode: {_reason(exc)}") from None
+            yield i, int(t_ns), msg
+    except RainfallError:
+        raise
+    except (Exception, struct.error) as exc:
+        raise BagError(f"{path}: topic {topic}: bag is truncated or corrupt after message #{i}: "
+                       f"{_reason(exc)}") from None
+
+
+def inspect_bag(path: str | Path) -> BagInfo:
+    """Topics (type, message count), time range and the PointCloud2 layout of each cloud topic."""
+    p, storage = _resolve(path)
+    with open_bag(p) as reader:
+        topics = []
+        for name, info in sorted(reader.topics.items()):
+            layout = None
+            if info.msgtype == POINTCLOUD2 and info.msgcount:
+                for _, t_ns, msg in _messages(reader, p, name, list(info.connections)):
+                    layout = {"fields": field_layout(msg), "point_step": int(msg.point_step),
+                              "row_step": int(msg.row_step), "height": int(msg.height), "width": int(msg.width),
+                              "is_bigendian": bool(msg.is_bigendian), "frame_id": str(msg.header.frame_id)}
+                    break
+            topics.append(TopicInfo(name=name, msgtype=str(info.msgtype), count=int(info.msgcount),
+                                    cloud_layout=layout))
+        count = int(reader.message_count)
+        start = reader.start_time / 1e9 if count else 0.0
+        end = reader.end_time / 1e9 if count else 0.0
+    return BagInfo(path=p, storage=storage, start_s=start, end_s=end, message_count=count, topics=tuple(topics))
+
+
+def _ns(t_s: float | None) -> int | None:
+    return None if t_s is None else int(round(t_s * 1e9))
+
+
+def iter_clouds(path: str | Path, topic: str, start_s: float | None = None, stop_s: float | None = None, *,
+                bounds: Bounds | None = None, label_field: str = "label") -> Iterator[Frame]:
+    """Decode the PointCloud2 messages of ``topic`` in bag-time order.
+
+    Args:
+        path: the bag.
+        topic: a ``sensor_msgs/PointCloud2`` topic.
+        start_s, stop_s: only messages with bag time in ``[start_s, stop_s)`` (unix s).
+        bounds: crop while decoding (see :func:`decode_pointcloud2`).
+        label_field: name of the per-point class field.
+
+    Yields:
+        :class:`Frame` with ``t_s`` from ``header.stamp`` (the bag time if the stamp is zero) and
+        the decoded points (non-finite points dropped).
+    """
+    p, _ = _resolve(path)
+    with open_bag(p) as reader:
+        conns = _connections(reader, p, topic, (POINTCLOUD2,))
+        for i, t_ns, msg in _messages(reader, p, topic, conns, _ns(start_s), _ns(stop_s)):
+            stamp = stamp_to_ns(msg.header.stamp)
+            where = f"{p} topic {topic} message #{i}"
+            yield Frame(t_s=(stamp if stamp > 0 else t_ns) / 1e9,
+                        points=decode_pointcloud2(msg, where=where, bounds=bounds, label_field=label_field),
+                        index=i, bag_time_ns=t_ns, message_points=int(msg.height) * int(msg.width))
+
+
+def cloud_times(path: str | Path, topic: str) -> np.ndarray:
+    """(F,) int64 bag times (ns) of the messages of a PointCloud2 topic, in order (no decoding)."""
+    p, _ = _resolve(path)
+    with open_bag(p) as reader:
+        conns = _connections(reader, p, topic, (POINTCLOUD2,))
+        try:
+            return np.fromiter((t for _, t, _ in reader.messages(connections=conns)), dtype=np.int64)
+        except Exception as exc:
+            raise BagError(f"{p}: topic {topic}: bag is truncated or corrupt: {_reason(exc)}") from None
+
+
+def read_cloud_at(path: str | Path, topic: str, bag_time_ns: int, *, bounds: Bounds | None = None,
+                  label_field: str = "label") -> Frame:
+    """The cloud of ``topic`` logged at ``bag_time_ns`` (random access through the bag index)."""
+    for frame in _clouds_between(path, topic, bag_time_ns, bounds, label_field):
+        return frame
+    raise BagError(f"{path}: topic {topic} has no message at bag time {bag_time_ns / 1e9:.6f} s")
+
+
+def _clouds_between(path: str | Path, topic: str, t_ns: int, bounds: Bounds | None,
+                    label_field: str) -> Iterator[Frame]:
+    p, _ = _resolve(path)
+    with open_bag(p) as reader:
+        conns = _connections(reader, p, topic, (POINTCLOUD2,))
+        for i, log_ns, msg in _messages(reader, p, topic, conns, int(t_ns), int(t_ns) + 1):
+            stamp = stamp_to_ns(msg.header.stamp)
+            yield Frame(t_s=(stamp if stamp > 0 else log_ns) / 1e9,
+                        points=decode_pointcloud2(msg, where=f"{p} topic {topic} at {log_ns}", bounds=bounds,
+                                                  label_field=label_field), index=i, bag_time_ns=log_ns,
+                        message_points=int(msg.height) * int(msg.width))
+
+
+def read_float_topic(path: str | Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
+    """(t_s, values) of a numeric topic (``std_msgs/Float64`` etc., e.g. the disdrometer rate).
+
+    Times are the bag times (these messages have no header). Raises :class:`DataError` for a
+    non-finite value and :class:`BagError` for an empty topic.
+    """
+    p, _ = _resolve(path)
+    with open_bag(p) as reader:
+        conns = _connections(reader, p, topic, NUMERIC_TYPES)
+        ts, vs = [], []
+        for i, t_ns, msg in _messages(reader, p, topic, conns):
+            v = float(msg.data)
+            if not np.isfinite(v):
+                raise DataError(f"{p}: topic {topic} message #{i} (bag time {t_ns / 1e9:.3f} s) has value {v}")
+            ts.append(t_ns / 1e9)
+            vs.append(v)
+    if not ts:
+        raise BagError(f"{p}: topic {topic} has no messages")
+    return np.asarray(ts, dtype=np.float64), np.asarray(vs, dtype=np.float64)
+
+
+def read_poses(path: str | Path, topic: str, *, child_frame: str | None = None) -> PoseTrack:
+    """The pose track of ``topic``: ``nav_msgs/Odometry``, ``geometry_msgs/PoseStamped``,
+    ``PoseWithCovarianceStamped`` or ``tf2_msgs/TFMessage``.
+
+    For a tf topic, ``child_frame`` picks the transform (needed when the topic carries several);
+    times come from the header stamps.
+    """
+    p, _ = _resolve(path)
+    ts, pos, quat = [], [], []
+    frame_id, child = "", child_frame or ""
+    with open_bag(p) as reader:
+        conns = _connections(reader, p, topic, POSE_TYPES)
+        children: set[str] = set()
+        for i, t_ns, msg in _messages(reader, p, topic, conns):
+            if hasattr(msg, "transforms"):
+                for tr in msg.transforms:
+                    children.add(tr.child_frame_id)
+                    if child_frame is None and len(children) > 1:
+                        raise BagError(f"{p}: tf topic {topic} has transforms to several frames "
+                                       f"({', '.join(sorted(children))}); name the child frame")
+                    if child_frame is not None and tr.child_frame_id != child_frame:
+                        continue
+                    tt, r = tr.transform.translation, tr.transform.rotation
+                    ts.append(stamp_to_ns(tr.header.stamp) or t_ns)
+                    pos.append((tt.x, tt.y, tt.z))
+                    quat.append((r.x, r.y, r.z, r.w))
+                    frame_id, child = tr.header.frame_id, tr.child_frame_id
+                continue
+            pose = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
+            ts.append(stamp_to_ns(msg.header.stamp) or t_ns)
+            pos.append((pose.position.x, pose.position.y, pose.position.z))
+            o = pose.orientation
+            quat.append((o.x, o.y, o.z, o.w))
+            frame_id = msg.header.frame_id
+            child = getattr(msg, "child_frame_id", child)
+    if not ts:
+        extra = f" for child frame {child_frame}" if child_frame else ""
+        raise BagError(f"{p}: topic {topic} has no poses{extra}")
+    return PoseTrack.from_samples(np.asarray(ts, dtype=np.float64) / 1e9, np.asarray(pos, dtype=np.float64),
+                                  np.asarray(quat, dtype=np.float64), frame_id=frame_id, child_frame_id=child,
+                                  where=f"{p} topic {topic}")

@@ -1,0 +1,554 @@
+"""From a session (bags + disdrometer + manifest) to the regression problem file.
+
+Flow per recording: decode each PointCloud2 of the noise (or raw) topic, cropping while decoding
+-> rain-noise extraction -> per-frame features (each frame once) -> frame table, cached on disk
+-> ground truth at the frame times -> windows (mean/std over J frames) split into training and
+validation windows. Recordings are processed in parallel: local processes by default, a Dask
+distributed cluster when given a scheduler address; results are identical to a serial run
+because every recording is computed independently and assembled in manifest order.
+
+Frame-table cache: ``<user cache>/frames/<recording>-<hash>.npz``, the hash covering the bag's
+identity (path, file sizes and modification times), the topic, the crop box, the noise settings
+(and map file and pose topic for ``map``), the feature names and the MST normalizer version.
+Changing the sampling duration or step never recomputes frame features.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rainfall_core.config import Section
+from rainfall_core.errors import BagError, ConfigError, DataError
+from rainfall_core.features.frame import FRAME_FEATURES, check_feature_names, frame_features
+from rainfall_core.features.normalizer import SEED as MST_SEED
+from rainfall_core.features.normalizer import TABLE_VERSION as MST_VERSION
+from rainfall_core.features.normalizer import MstNormalizer, cache_root
+from rainfall_core.features.windows import compute_windows, window_feature_names
+from rainfall_core.fileio import atomic_open
+from rainfall_core.io.bags import Frame, iter_clouds, read_float_topic, read_poses
+from rainfall_core.io.disdrometer import read_disdrometer_csv
+from rainfall_core.io.poses import PoseTrack
+from rainfall_core.io.session import MANIFEST_NAME, Recording, Session, load_session
+from rainfall_core.preprocess.crop import CropBox
+from rainfall_core.preprocess.ground_truth import filter_ground_truth
+from rainfall_core.preprocess.noise import (NOISE_MODES, BackgroundModel, MapFilter, NoiseSettings, extract_label,
+                                            load_map_cloud)
+from rainfall_core.problem import RegressionProblem, make_problem
+
+CACHE_VERSION = 1
+SPLIT_TRAIN, SPLIT_VAL = 0, 1
+
+#: Keys of ``[features]`` (manifest or dataset config) and of the overrides.
+FEATURE_KEYS = ("noise", "crop_size_m", "z_min_m", "z_max_m", "duration_s", "step_s", "frame_features",
+                "rain_labels", "label_field", "voxel_m", "static_fraction", "map_distance_m", "workers", "cache",
+                "recordings")
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """Everything that defines a regression problem built from a session.
+
+    Attributes:
+        session: the parsed manifest (bags, topics, segments, validation ranges).
+        recordings: names of the recordings to use, in order.
+        box: the crop box.
+        duration_s: sampling duration of a window (s); J = duration_s x frame rate.
+        step_s: distance between consecutive window starts (s).
+        noise: noise extraction settings.
+        frame_features: per-frame feature names (window features are mean/std of each).
+        workers: parallel processes (None: one per recording, at most the CPU count).
+        cache: use the on-disk frame-table cache.
+        cache_dir: where it lives (None: the user cache folder).
+    """
+
+    session: Session
+    recordings: tuple[str, ...]
+    box: CropBox = CropBox()
+    duration_s: float = 10.0
+    step_s: float = 1.0
+    noise: NoiseSettings = NoiseSettings()
+    frame_features: tuple[str, ...] = FRAME_FEATURES
+    workers: int | None = None
+    cache: bool = True
+    cache_dir: Path | None = field(default=None, compare=False)
+
+    @property
+    def frames_per_window(self) -> int:
+        return _whole_frames(self.duration_s, self.session.frame_rate_hz, "duration_s")
+
+    @property
+    def step_frames(self) -> int:
+        return _whole_frames(self.step_s, self.session.frame_rate_hz, "step_s")
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        """Window feature names: ``mean_<f>, std_<f>`` per per-frame feature."""
+        return window_feature_names(self.frame_features)
+
+    @classmethod
+    def from_session(cls, session: Session, *, recordings: Sequence[str] | None = None,
+                     **overrides: Any) -> DatasetConfig:
+        """The session's ``[features]`` defaults, with ``overrides`` (None values ignored) on top."""
+        table = dict(session.feature_defaults)
+        table.update({k: v for k, v in overrides.items() if v is not None})
+        if recordings is not None:
+            table["recordings"] = list(recordings)
+        return _parse(session, table, f"{session.root / MANIFEST_NAME} [features]")
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], **overrides: Any) -> DatasetConfig:
+        """From a session directory or a dataset config TOML (the manifest format), plus overrides."""
+        return cls.from_session(load_session(path), **overrides)
+
+
+def _whole_frames(seconds: float, rate_hz: float, key: str) -> int:
+    frames = seconds * rate_hz
+    if abs(frames - round(frames)) > 1e-6 or round(frames) < 1:
+        raise ConfigError(f"{key} = {seconds} s is not a whole number (>= 1) of frames at {rate_hz} Hz")
+    return int(round(frames))
+
+
+def _parse(session: Session, table: dict[str, Any], where: str) -> DatasetConfig:
+    sec = Section(table, where)
+    # Keys some writers add for their own use (e.g. the simulator's scene size): read, not used here.
+    sec._seen.update(k for k in table if k.startswith("x_") or k in ("scene_extent_m",))
+    names = [r.name for r in session.recordings]
+    recs = tuple(sec.strs("recordings", names))
+    unknown = [r for r in recs if r not in names]
+    if unknown:
+        raise ConfigError(f"{where}: unknown recording(s) {', '.join(unknown)} (known: {', '.join(names)})")
+    if not recs:
+        raise ConfigError(f"{where}: no recordings selected")
+    box = CropBox(size_m=sec.float("crop_size_m", 10.0, positive=True), z_min_m=sec.float("z_min_m", -1.0),
+                  z_max_m=sec.float("z_max_m", 4.0))
+    noise = NoiseSettings(mode=sec.str("noise", "none", choices=NOISE_MODES),
+                          rain_labels=tuple(int(v) for v in sec.floats("rain_labels", (1,))),
+                          label_field=sec.str("label_field", "label"),
+                          voxel_m=sec.float("voxel_m", 0.2, positive=True),
+                          static_fraction=sec.float("static_fraction", 0.5, minimum=0.0, maximum=1.0),
+                          map_distance_m=sec.float("map_distance_m", 0.2, positive=True))
+    frame_names = check_feature_names(sec.strs("frame_features", FRAME_FEATURES), where=f"{where} frame_features")
+    workers = sec.int("workers", None, minimum=1)
+    cfg = DatasetConfig(session=session, recordings=recs, box=box,
+                        duration_s=sec.float("duration_s", 10.0, positive=True),
+                        step_s=sec.float("step_s", 1.0, positive=True), noise=noise, frame_features=frame_names,
+                        workers=workers, cache=sec.bool("cache", True))
+    sec.reject_unknown()
+    cfg.frames_per_window, cfg.step_frames  # noqa: B018  (validate now, not deep inside a worker)
+    return cfg
+
+
+# ---------------------------------------------------------------------------------- frame table
+
+@dataclass(frozen=True, eq=False)
+class FrameTable:
+    """Per-frame features and ground truth of one recording.
+
+    Attributes:
+        recording: recording name.
+        t_s: (F,) frame times (unix s).
+        values: (F, K) per-frame features, columns ``names``.
+        names: per-frame feature names.
+        rate_mmh: (F,) ground truth at each frame (0 where not valid).
+        valid: (F,) frame lies in a kept part of a segment.
+        segment: (F,) index of the kept segment piece, -1 outside.
+        split: (F,) 0 training, 1 validation.
+        n_points: (F,) noise points per frame after cropping and extraction.
+    """
+
+    recording: str
+    t_s: np.ndarray
+    values: np.ndarray
+    names: tuple[str, ...]
+    rate_mmh: np.ndarray
+    valid: np.ndarray
+    segment: np.ndarray
+    split: np.ndarray
+    n_points: np.ndarray
+
+
+def _source_topic(session: Session, noise: NoiseSettings) -> str:
+    if noise.mode == "none":
+        return session.topics.noise or session.topics.cloud
+    return session.topics.cloud
+
+
+def _file_identity(path: Path) -> list:
+    if path.is_file():
+        files = [path]
+    else:
+        files = sorted(p for p in path.rglob("*") if p.is_file())
+    out = []
+    for f in files:
+        st = f.stat()
+        out.append([str(f.resolve()), st.st_size, st.st_mtime_ns])
+    return out
+
+
+def _cache_key(session: Session, rec: Recording, cfg: DatasetConfig) -> str:
+    noise = cfg.noise
+    ident: dict[str, Any] = {
+        "version": CACHE_VERSION, "bag": _file_identity(rec.bag), "topic": _source_topic(session, noise),
+        "box": [cfg.box.size_m, cfg.box.z_min_m, cfg.box.z_max_m], "noise": noise.key,
+        "features": list(cfg.frame_features), "mst": [MST_VERSION, MST_SEED],
+    }
+    if noise.mode == "map":
+        ident["map"] = _file_identity(session.map_file) if session.map_file else None
+        ident["poses"] = session.topics.odometry
+    if noise.mode == "background":
+        ident["platform"] = rec.platform
+    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:20]
+
+
+def _cache_path(session: Session, rec: Recording, cfg: DatasetConfig, kind: str = "frames") -> Path:
+    root = cfg.cache_dir if cfg.cache_dir is not None else cache_root()
+    safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in rec.name)
+    return root / kind / f"{safe}-{_cache_key(session, rec, cfg)}.npz"
+
+
+def _noise_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *,
+                     progress: bool) -> Callable[[Frame], np.ndarray]:
+    """A function frame -> its rain-noise points (the frame is already cropped)."""
+    noise = cfg.noise
+    where = f"recording '{rec.name}' ({rec.bag})"
+    if noise.mode == "none":
+        return lambda f: f.points
+    if noise.mode == "label":
+        return lambda f: extract_label(f.points, noise.rain_labels,
+                                       where=f"{rec.bag} topic {session.topics.cloud} message #{f.index}")
+    if noise.mode == "background":
+        if rec.platform != "stationary":
+            raise ConfigError(f"{where}: noise mode 'background' needs a stationary platform; this recording "
+                              f"is '{rec.platform}' (use 'map', 'label' or 'none')")
+        model = _background_model(session, rec, cfg, progress=progress)
+        return lambda f: model.remove(f.points)
+    # map
+    if session.map_file is None:
+        raise ConfigError(f"{session.root / MANIFEST_NAME}: noise mode 'map' needs a static map cloud "
+                          "('map = \"file.npy\"' in the manifest)")
+    if session.topics.odometry:
+        poses = read_poses(rec.bag, session.topics.odometry)
+    elif rec.platform == "stationary":
+        poses = PoseTrack.identity()
+    else:
+        raise ConfigError(f"{where}: noise mode 'map' on a moving platform needs [topics].odometry "
+                          "(nav_msgs/Odometry, PoseStamped or tf)")
+    filt = MapFilter(load_map_cloud(session.map_file), noise.map_distance_m, poses)
+    return lambda f: filt.remove(f.points, f.t_s)
+
+
+def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, progress: bool) -> BackgroundModel:
+    """Occupancy pass over the recording (cached on disk like frame tables)."""
+    noise, box = cfg.noise, cfg.box
+    path = _cache_path(session, rec, cfg, kind="background")
+    if cfg.cache and path.is_file():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                static, frames = z["static"], int(z["frames"])
+            model = BackgroundModel.from_static(box, noise.voxel_m, noise.static_fraction, static, frames)
+            if model.static.shape == (model.grid.size,):
+                return model
+        except (OSError, ValueError, KeyError):
+            pass
+    model = BackgroundModel(box, noise.voxel_m, noise.static_fraction)
+    for f in _progress(iter_clouds(rec.bag, session.topics.cloud, bounds=box.bounds, label_field=noise.label_field),
+                       progress, f"{rec.name}: background"):
+        model.add(f.points)
+    if model.frames == 0:
+        raise BagError(f"{rec.bag}: topic {session.topics.cloud} has no messages")
+    model.finish()
+    if cfg.cache:
+        with atomic_open(path, "wb") as h:
+            np.savez(h, static=model.static, frames=np.int64(model.frames))
+    return model
+
+
+def _progress(it: Iterator[Frame], enabled: bool, desc: str) -> Iterator[Frame]:
+    if not enabled:
+        yield from it
+        return
+    from tqdm import tqdm
+
+    with tqdm(it, desc=desc, unit="frame", file=sys.stderr, dynamic_ncols=True, leave=False) as bar:
+        yield from bar
+
+
+def iter_noise_frames(session: Session, recording: Recording | str, cfg: DatasetConfig, *,
+                      progress: bool = False) -> Iterator[Frame]:
+    """Cropped rain-noise points of each frame of ``recording``, streamed (bounded memory)."""
+    rec = session.recording(recording) if isinstance(recording, str) else recording
+    topic = _source_topic(session, cfg.noise)
+    extract = _noise_extractor(session, rec, cfg, progress=progress)
+    any_points = False
+    count = 0
+    for f in _progress(iter_clouds(rec.bag, topic, bounds=cfg.box.bounds, label_field=cfg.noise.label_field),
+                       progress, f"{rec.name}: features"):
+        count += 1
+        any_points |= f.message_points > 0
+        yield replace(f, points=extract(f))
+    if count == 0:
+        raise BagError(f"{rec.bag}: topic {topic} has no messages")
+    if not any_points:
+        raise BagError(f"{rec.bag}: topic {topic}: all {count} clouds are empty (0 points)")
+
+
+def noise_frames(session: Session, recording: Recording | str, cfg: DatasetConfig) -> list[Frame]:
+    """All frames of ``recording`` as ``Frame(t_s, points)``: the cropped noise points (for the viewer).
+
+    Loads the whole recording: meant for short recordings. For one frame use :func:`noise_frame`.
+    """
+    return list(iter_noise_frames(session, recording, cfg))
+
+
+def noise_frame(session: Session, recording: Recording | str, cfg: DatasetConfig, index: int) -> Frame:
+    """Frame ``index`` of ``recording`` (cropped noise points), read through the bag index."""
+    from rainfall_core.io.bags import cloud_times, read_cloud_at
+
+    rec = session.recording(recording) if isinstance(recording, str) else recording
+    topic = _source_topic(session, cfg.noise)
+    times = cloud_times(rec.bag, topic)
+    if not 0 <= index < len(times):
+        raise DataError(f"recording '{rec.name}' has frames 0..{len(times) - 1}, not {index}")
+    f = read_cloud_at(rec.bag, topic, int(times[index]), bounds=cfg.box.bounds, label_field=cfg.noise.label_field)
+    f = replace(f, index=index)
+    return replace(f, points=_noise_extractor(session, rec, cfg, progress=False)(f))
+
+
+def compute_frame_features(session: Session, recording: str, cfg: DatasetConfig, *,
+                           progress: bool = False) -> dict[str, np.ndarray]:
+    """Per-frame features of one recording, uncached: ``{"t_s", "values", "n_points"}``.
+
+    A plain function of picklable arguments, so it runs in a worker process or on a Dask worker.
+    """
+    rec = session.recording(recording)
+    normalizer = MstNormalizer.for_box(cfg.box)
+    ts, rows, counts = [], [], []
+    for f in iter_noise_frames(session, rec, cfg, progress=progress):
+        ts.append(f.t_s)
+        rows.append(frame_features(f.points, cfg.box, normalizer, cfg.frame_features))
+        counts.append(len(f.points))
+    t = np.asarray(ts, dtype=np.float64)
+    values = np.asarray(rows, dtype=np.float64).reshape(len(ts), len(cfg.frame_features))
+    order = np.argsort(t, kind="stable")  # bag order is log time; features are indexed by stamp time
+    return {"t_s": t[order], "values": values[order], "n_points": np.asarray(counts, dtype=np.int64)[order]}
+
+
+def _load_cached(path: Path, n_features: int) -> dict[str, np.ndarray] | None:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            out = {k: z[k] for k in ("t_s", "values", "n_points")}
+    except (OSError, ValueError, KeyError, EOFError):
+        return None
+    F = len(out["t_s"])
+    if out["values"].shape != (F, n_features) or out["n_points"].shape != (F,):
+        return None
+    return out
+
+
+def cached_frame_features(session: Session, recording: str, cfg: DatasetConfig, *,
+                          progress: bool = False) -> dict[str, np.ndarray]:
+    """:func:`compute_frame_features` through the disk cache."""
+    rec = session.recording(recording)
+    path = _cache_path(session, rec, cfg)
+    if cfg.cache and path.is_file():
+        hit = _load_cached(path, len(cfg.frame_features))
+        if hit is not None:
+            return hit
+    arrays = compute_frame_features(session, recording, cfg, progress=progress)
+    if cfg.cache:
+        _store(path, arrays)
+    return arrays
+
+
+def _store(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    try:
+        with atomic_open(path, "wb") as h:
+            np.savez(h, **arrays)
+    except OSError:
+        pass  # a read-only cache only costs time
+
+
+def ground_truth_for(session: Session, rec: Recording) -> tuple[np.ndarray, np.ndarray, str]:
+    """(t_s, rate_mmh, source name) of the disdrometer for ``rec``: the CSV if given, else the topic."""
+    d = session.disdrometer
+    if d.csv is not None:
+        t, r = read_disdrometer_csv(d.csv, d.time_column, d.rate_column)
+        return t, r, str(d.csv)
+    t, r = read_float_topic(rec.bag, session.topics.disdrometer)
+    if np.any(np.diff(t) <= 0):
+        k = int(np.argmax(np.diff(t) <= 0)) + 1
+        raise BagError(f"{rec.bag}: topic {session.topics.disdrometer} message #{k}: time does not increase "
+                       "(duplicate or unsorted disdrometer messages)")
+    return t, r, f"{rec.bag} topic {session.topics.disdrometer}"
+
+
+def _table(session: Session, rec: Recording, cfg: DatasetConfig, arrays: dict[str, np.ndarray]) -> FrameTable:
+    t = arrays["t_s"]
+    gt_t, gt_r, source = ground_truth_for(session, rec)
+    segments = session.segments_of(rec.name)
+    gt = filter_ground_truth(gt_t, gt_r, segments, where=source)
+    rate, valid = gt.at(t)
+    if not valid.any():
+        ranges = ", ".join(f"{a:.1f}..{b:.1f}" for a, b in gt.kept_ranges_s)
+        span = f"{t[0]:.1f}..{t[-1]:.1f} s" if len(t) else "no frames"
+        raise DataError(f"{source}: no time overlap with the lidar frames of recording '{rec.name}' "
+                        f"(frames {span}; ground truth kept for {ranges} s)")
+    split = np.zeros(len(t), np.int64)
+    for v in session.validation_of(rec.name):
+        split[(t >= v.start_s) & (t <= v.end_s)] = SPLIT_VAL
+    return FrameTable(recording=rec.name, t_s=t, values=arrays["values"], names=cfg.frame_features,
+                      rate_mmh=rate, valid=valid, segment=gt.segment_index(t), split=split,
+                      n_points=arrays["n_points"])
+
+
+def frame_table(session: Session, recording: Recording | str, cfg: DatasetConfig, *,
+                progress: bool = False) -> FrameTable:
+    """The frame table of one recording (features from the disk cache when possible)."""
+    rec = session.recording(recording) if isinstance(recording, str) else recording
+    return _table(session, rec, cfg, cached_frame_features(session, rec.name, cfg, progress=progress))
+
+
+# ------------------------------------------------------------------------------------- problem
+
+def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers: int | None
+                 ) -> dict[str, dict[str, np.ndarray]]:
+    """Frame features of every selected recording: cache hits first, the rest in parallel."""
+    session = cfg.session
+    out: dict[str, dict[str, np.ndarray]] = {}
+    todo = []
+    for name in cfg.recordings:
+        rec = session.recording(name)
+        path = _cache_path(session, rec, cfg)
+        hit = _load_cached(path, len(cfg.frame_features)) if cfg.cache and path.is_file() else None
+        if hit is not None:
+            out[name] = hit
+        else:
+            todo.append(name)
+    if not todo:
+        return out
+    n_workers = workers or cfg.workers or min(len(todo), os.cpu_count() or 1)
+    if scheduler is not None:
+        results = _run_dask(cfg, todo, scheduler, progress=progress)
+    elif n_workers <= 1 or len(todo) == 1:
+        results = {name: compute_frame_features(session, name, cfg, progress=progress) for name in todo}
+    else:
+        results = _run_processes(cfg, todo, n_workers, progress=progress)
+    for name in todo:
+        if cfg.cache:
+            _store(_cache_path(session, session.recording(name), cfg), results[name])
+        out[name] = results[name]
+    return out
+
+
+def _bar(total: int, progress: bool, desc: str) -> Any:
+    if not progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="recording", file=sys.stderr, dynamic_ncols=True)
+
+
+def _run_processes(cfg: DatasetConfig, names: list[str], n_workers: int, *, progress: bool
+                   ) -> dict[str, dict[str, np.ndarray]]:
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    # spawn: safe beside threads (the web service), and the same in every OS.
+    bar = _bar(len(names), progress, "features")
+    results = {}
+    try:
+        with ProcessPoolExecutor(max_workers=min(n_workers, len(names)), mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(compute_frame_features, cfg.session, n, cfg): n for n in names}
+            for fut in as_completed(futures):
+                results[futures[fut]] = fut.result()
+                if bar is not None:
+                    bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return results
+
+
+def _run_dask(cfg: DatasetConfig, names: list[str], scheduler: Any, *, progress: bool
+              ) -> dict[str, dict[str, np.ndarray]]:
+    """Run on a Dask cluster. ``scheduler``: an address (``tcp://host:port``) or a ``distributed.Client``.
+
+    The workers must see the bags at the same paths (a shared file system).
+    """
+    from distributed import Client, as_completed
+
+    own = not isinstance(scheduler, Client)
+    if own:
+        try:
+            client = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise ConfigError(f"cannot connect to the Dask scheduler {scheduler}: {exc}") from None
+    else:
+        client = scheduler
+    bar = _bar(len(names), progress, "features (dask)")
+    try:
+        futures = {client.submit(compute_frame_features, cfg.session, n, cfg, pure=False, key=f"features-{n}-"
+                                 f"{_cache_key(cfg.session, cfg.session.recording(n), cfg)}"): n for n in names}
+        results = {}
+        for fut in as_completed(list(futures)):
+            results[futures[fut]] = fut.result()
+            if bar is not None:
+                bar.update(1)
+        return results
+    finally:
+        if bar is not None:
+            bar.close()
+        if own:
+            client.close()
+
+
+def build_problem(cfg: DatasetConfig, *, progress: bool = True, scheduler: Any = None,
+                  workers: int | None = None) -> RegressionProblem:
+    """The regression problem of ``cfg``.
+
+    Training windows come from the segments outside the validation ranges; validation windows
+    only from inside them; no window spans both. Window rows are in manifest recording order,
+    then time order.
+    """
+    arrays = _compute_all(cfg, progress=progress, scheduler=scheduler, workers=workers)
+    session = cfg.session
+    J, S = cfg.frames_per_window, cfg.step_frames
+    parts: dict[int, dict[str, list]] = {s: {"X": [], "y": [], "t": [], "src": []} for s in (SPLIT_TRAIN, SPLIT_VAL)}
+    for name in cfg.recordings:
+        table = _table(session, session.recording(name), cfg, arrays[name])
+        target = np.where(table.valid, table.rate_mmh, np.nan)
+        group = table.segment * 2 + table.split
+        w = compute_windows(table.values, table.t_s, target, frames_per_window=J, step_frames=S, group=group,
+                            max_gap_s=1.5 / session.frame_rate_hz)
+        split = w.group % 2
+        for s in (SPLIT_TRAIN, SPLIT_VAL):
+            m = split == s
+            parts[s]["X"].append(w.X[m])
+            parts[s]["y"].append(w.y[m])
+            parts[s]["t"].append(w.t_s[m])
+            parts[s]["src"].append(np.full(int(m.sum()), name))
+    names = cfg.feature_names
+
+    def cat(s: int, k: str) -> np.ndarray:
+        a = parts[s][k]
+        if k == "X":
+            return np.vstack(a) if a else np.zeros((0, len(names)))
+        return np.concatenate(a) if a else np.zeros(0)
+
+    if len(cat(SPLIT_TRAIN, "y")) == 0:
+        raise DataError(f"{session.root}: no training window of {cfg.duration_s} s fits in the kept parts of "
+                        f"the segments of {', '.join(cfg.recordings)} (segments too short for the duration, or "
+                        "covered by validation ranges?)")
+    return make_problem(cat(SPLIT_TRAIN, "X"), cat(SPLIT_TRAIN, "y"), cat(SPLIT_VAL, "X"), cat(SPLIT_VAL, "y"), names,
+                        t_train=cat(SPLIT_TRAIN, "t"), t_val=cat(SPLIT_VAL, "t"),
+                        source_train=cat(SPLIT_TRAIN, "src").astype(str),
+                        source_val=cat(SPLIT_VAL, "src").astype(str), origin=str(session.root))

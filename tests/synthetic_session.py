@@ -1,0 +1,114 @@
+"""A small synthetic session written with rosbags, for the bag/feature pipeline tests.
+
+Scene (world frame = map frame): a floor grid at z = -0.9 m and a wall grid at x = 4 m (label 0,
+the same points every frame, so they are static), plus rain points uniform in the 10 m crop box
+(label 1) and a few far points outside it. The noise topic holds only the rain points. The
+sensor is at the origin (stationary) or moves along x at ``speed_mps`` (moving); the clouds are
+in the sensor frame and the odometry gives the sensor pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rainfall_core.io.bagwriter import BagWriter
+from rainfall_core.io.session import (DisdrometerSource, Recording, Segment, Session, Topics, load_session,
+                                      write_session_manifest)
+
+T0_S = 1_767_225_600.0
+CLOUD_DTYPE = np.dtype([("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f4"), ("ring", "u2"),
+                        ("return_type", "u1"), ("label", "u1")])
+
+
+@dataclass(frozen=True)
+class Spec:
+    rates_mmh: tuple[float, ...] = (10.0, 40.0)
+    segment_s: float = 40.0
+    frame_rate_hz: float = 5.0
+    disdro_hz: float = 1.0
+    validation_s: float = 8.0
+    fmt: str = "mcap"
+    platform: str = "stationary"
+    speed_mps: float = 0.0
+    disdro_in_bag: bool = False
+
+
+def static_world() -> np.ndarray:
+    """(S, 3) static structure in the world frame."""
+    g = np.arange(-6.0, 6.01, 0.5)
+    fx, fy = np.meshgrid(g, g)
+    floor = np.c_[fx.ravel(), fy.ravel(), np.full(fx.size, -0.9)]
+    wy, wz = np.meshgrid(g, np.arange(-0.5, 3.6, 0.5))
+    wall = np.c_[np.full(wy.size, 4.0), wy.ravel(), wz.ravel()]
+    return np.vstack([floor, wall])
+
+
+def rain_points(rng: np.random.Generator, rate: float) -> np.ndarray:
+    n = int(rng.poisson(4.0 * rate))
+    pts = np.zeros(n, CLOUD_DTYPE)
+    pts["x"] = rng.uniform(-5, 5, n)
+    pts["y"] = rng.uniform(-5, 5, n)
+    pts["z"] = rng.uniform(-1, 4, n)
+    pts["intensity"] = rng.uniform(0, 20, n) + 0.1 * rate
+    pts["ring"] = rng.integers(0, 128, n)
+    pts["label"] = 1
+    return pts
+
+
+def write_session(root: Path, spec: Spec = Spec(), seed: int = 7, *, name: str = "run") -> Session:
+    """Write bag + disdrometer.csv + session.toml under ``root``; return the loaded session."""
+    rng = np.random.default_rng(seed)
+    root.mkdir(parents=True, exist_ok=True)
+    bag_path = root / ("bag.bag" if spec.fmt == "ros1" else "bag")
+    static = static_world()
+    far = np.array([[30.0, 0, 0], [0, -25.0, 1.0], [0, 0, 12.0]])
+    dt = 1.0 / spec.frame_rate_hz
+    n_seg = len(spec.rates_mmh)
+    total_s = n_seg * spec.segment_s
+    n_frames = int(round(total_s * spec.frame_rate_hz))
+    disdro_t = T0_S + np.arange(0, total_s, 1.0 / spec.disdro_hz)
+    seg_idx = np.minimum(((disdro_t - T0_S) // spec.segment_s).astype(int), n_seg - 1)
+    disdro_r = np.asarray(spec.rates_mmh)[seg_idx] * (1 + 0.02 * rng.standard_normal(len(disdro_t)))
+    with BagWriter(bag_path, spec.fmt) as bag:
+        k = 0
+        for i in range(n_frames):
+            t = T0_S + i * dt
+            while spec.disdro_in_bag and k < len(disdro_t) and disdro_t[k] <= t:
+                bag.write_float("/disdrometer/rain_rate", int(round(disdro_t[k] * 1e9)), float(disdro_r[k]))
+                k += 1
+            rate = spec.rates_mmh[min(int((t - T0_S) // spec.segment_s), n_seg - 1)]
+            pose_x = spec.speed_mps * (t - T0_S)
+            rain = rain_points(rng, rate)
+            stat = np.zeros(len(static) + len(far), CLOUD_DTYPE)
+            world = np.vstack([static, far + [pose_x, 0, 0]])
+            stat["x"], stat["y"], stat["z"] = world[:, 0] - pose_x, world[:, 1], world[:, 2]
+            stat["intensity"] = 50.0
+            raw = np.concatenate([stat, rain])
+            stamp = int(round(t * 1e9))
+            bag.write_cloud("/lidar/points", raw, stamp, "base_link")
+            bag.write_cloud("/lidar/rain_noise", rain, stamp, "base_link")
+            bag.write_odometry("/ego/odom", stamp, (pose_x, 0.0, 0.0), (0, 0, 0, 1), "map", "base_link")
+    np.save(root / "map.npy", static)
+    lines = ["time,rain_rate_mmh"] + [f"{float(t)!r},{float(r)!r}" for t, r in zip(disdro_t, disdro_r)]
+    (root / "disdrometer.csv").write_text("\n".join(lines) + "\n")
+    segments, validation = [], []
+    for s in range(n_seg):
+        a, b = T0_S + s * spec.segment_s, T0_S + (s + 1) * spec.segment_s - 1e-3
+        segments.append(Segment(recording=name, start_s=a, end_s=b, name=f"seg{s}",
+                                nominal_rate_mmh=spec.rates_mmh[s]))
+        mid = 0.5 * (a + b)
+        if spec.validation_s > 0:
+            validation.append(Segment(recording=name, start_s=mid - spec.validation_s / 2,
+                                      end_s=mid + spec.validation_s / 2, name=f"seg{s}-val"))
+    session = Session(root=root, name="synthetic", sensor="test", frame_rate_hz=spec.frame_rate_hz,
+                      topics=Topics(cloud="/lidar/points", noise="/lidar/rain_noise", odometry="/ego/odom",
+                                    disdrometer="/disdrometer/rain_rate" if spec.disdro_in_bag else None),
+                      disdrometer=DisdrometerSource(csv=None if spec.disdro_in_bag else root / "disdrometer.csv"),
+                      recordings=(Recording(name=name, bag=bag_path, platform=spec.platform),),
+                      segments=tuple(segments), validation=tuple(validation),
+                      feature_defaults={"noise": "none", "duration_s": 2.0, "step_s": 1.0}, map_file=root / "map.npy")
+    write_session_manifest(session)
+    return load_session(root)
