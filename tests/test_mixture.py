@@ -1,0 +1,128 @@
+"""The mixture on the support: windows, masses, direct mode search vs dense-grid brute force."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.special import log_ndtr, ndtr
+
+from rainfall_core.model import mixture as mx
+
+SUPPORT = (0.0, 400.0)
+
+
+def _summ(w, mu, sd, **kw):
+    return mx.summarize(np.atleast_2d(w), np.atleast_2d(mu), np.atleast_2d(sd), support=SUPPORT,
+                        window_rel=kw.get("rel", 0.05), window_floor=kw.get("floor", 5.0))
+
+
+def _brute_force(w, mu, sd, grid):
+    """Dense grid: local maxima of the pdf (edges included), windowed masses by integrating the
+    pdf on the grid (trapezoid on a 0.002 mm/h grid), the largest mass wins."""
+    pdf = mx.component_pdfs(grid, w[None], mu[None], sd[None], SUPPORT)[0].sum(axis=0)
+    cdf = np.concatenate([[0.0], np.cumsum(0.5 * (pdf[1:] + pdf[:-1]) * np.diff(grid))])
+    left = np.r_[True, pdf[1:] >= pdf[:-1]]
+    right = np.r_[pdf[:-1] >= pdf[1:], True]
+    peaks = np.flatnonzero(left & right)
+    lo, hi = mx.window_bounds(grid[peaks], rel=0.05, floor=5.0, support=SUPPORT)
+    masses = np.interp(hi, grid, cdf) - np.interp(lo, grid, cdf)
+    order = np.argsort(masses)[::-1]
+    return grid[peaks], masses, order
+
+
+def _random_mixtures(rng, n):
+    M = 4
+    w = rng.dirichlet(np.full(M, 0.6), size=n)
+    mu = rng.uniform(-15, 90, (n, M))
+    sd = rng.uniform(0.7, 15, (n, M))
+    k = n // 4  # light rain: components near or below 0 (maxima at the edge)
+    mu[:k] = rng.uniform(-8, 8, (k, M))
+    sd[:k] = rng.uniform(0.7, 5, (k, M))
+    w[:5, 2:] = 0.0  # dead experts
+    w[:5] /= w[:5].sum(axis=1, keepdims=True)
+    return w, mu, sd
+
+
+def test_error_prob_and_prediction_match_dense_grid_brute_force(rng):
+    w, mu, sd = _random_mixtures(rng, 120)
+    s = mx.summarize(w, mu, sd, support=SUPPORT, window_rel=0.05, window_floor=5.0)
+    assert np.all((s.error_prob >= 0) & (s.error_prob <= 1))
+    grid = np.linspace(0.0, 400.0, 200001)
+    checked = 0
+    for i in range(len(w)):
+        pos, masses, order = _brute_force(w[i], mu[i], sd[i], grid)
+        if len(order) > 1 and masses[order[0]] - masses[order[1]] < 1e-3:
+            continue  # two maxima with (nearly) equal mass: either is a correct prediction
+        checked += 1
+        assert abs((1.0 - masses[order[0]]) - s.error_prob[i]) < 1e-4, i
+        assert abs(pos[order[0]] - s.prediction[i]) < 0.01, (i, pos[order[0]], s.prediction[i])
+    assert checked > 100
+
+
+def test_a_maximum_at_the_support_edge_counts():
+    # One component below 0: the pdf decreases from 0 mm/h (light rain).
+    s = _summ([1.0], [-2.0], [3.0])
+    assert s.prediction[0] == 0.0
+    assert (s.window_lo[0], s.window_hi[0]) == (0.0, 10.0)
+    z = ndtr((400 + 2) / 3) - ndtr(2 / 3)
+    expected = (ndtr((10 + 2) / 3) - ndtr(2 / 3)) / z
+    assert abs(s.error_prob[0] - (1 - expected)) < 1e-12
+    # and a mixture increasing towards the upper edge
+    s = _summ([1.0], [430.0], [20.0])
+    assert s.prediction[0] == 400.0
+
+
+def test_window_is_shifted_inside_the_support():
+    lo, hi = mx.window_bounds(np.array([1.0, 100.0, 398.0, 50.0]), rel=0.05, floor=5.0, support=SUPPORT)
+    assert np.allclose(lo, [0.0, 95.0, 400 - 2 * 19.9, 45.0])
+    assert np.allclose(hi, [10.0, 105.0, 400.0, 55.0])
+    lo, hi = mx.window_bounds(np.array([5.0]), rel=0.05, floor=500.0, support=SUPPORT)
+    assert (lo[0], hi[0]) == (0.0, 400.0)
+
+
+def test_components_are_renormalized_on_the_support():
+    grid = np.linspace(0, 400, 400001)
+    pdf = mx.component_pdfs(grid, np.array([[0.3, 0.7]]), np.array([[0.0, 390.0]]), np.array([[5.0, 20.0]]),
+                            SUPPORT)[0]
+    mass = np.trapezoid(pdf, grid, axis=1)
+    assert np.allclose(mass, [0.3, 0.7], atol=1e-6)
+    outside = mx.component_pdfs(np.array([-1.0, 401.0]), np.array([[1.0]]), np.array([[0.0]]), np.array([[5.0]]),
+                                SUPPORT)
+    assert np.all(outside == 0.0)
+
+
+def test_bimodal_mixture_picks_the_mode_with_more_window_mass():
+    # A narrow mode (all its 0.35 inside +-5 mm/h) vs a broad, heavier one (~0.09 inside +-5).
+    s = _summ([0.35, 0.65], [20.0, 60.0], [1.0, 30.0])
+    modes = s.candidates[0][s.candidate_valid[0]]
+    masses = s.candidate_mass[0][s.candidate_valid[0]]
+    assert len(modes) == 2
+    assert abs(s.prediction[0] - 20.0) < 0.5  # 0.35 within +-5 beats the broad mode's ~0.13
+    assert np.isclose(1 - s.error_prob[0], masses.max())
+
+
+def test_moments_of_the_truncated_mixture_match_numerical_integration():
+    w, mu, sd = np.array([[0.5, 0.5]]), np.array([[1.0, 30.0]]), np.array([[4.0, 10.0]])
+    s = mx.summarize(w, mu, sd, support=SUPPORT, window_rel=0.05, window_floor=5.0)
+    grid = np.linspace(0, 400, 400001)
+    pdf = mx.component_pdfs(grid, w, mu, sd, SUPPORT)[0].sum(axis=0)
+    m = np.trapezoid(pdf * grid, grid)
+    v = np.trapezoid(pdf * (grid - m) ** 2, grid)
+    assert abs(s.mean[0] - m) < 1e-6 and abs(s.std[0] - np.sqrt(v)) < 1e-6
+
+
+def test_far_tail_components_stay_finite():
+    s = _summ([0.5, 0.5], [-300.0, 900.0], [2.0, 3.0])
+    for v in (s.prediction, s.error_prob, s.mean, s.std, s.candidate_mass):
+        assert np.all(np.isfinite(v))
+    assert s.prediction[0] in (0.0, 400.0)
+    assert s.error_prob[0] < 0.51  # half the mass sits right at each edge
+
+
+def test_log_interval_prob_is_accurate_in_the_tails():
+    a, b = np.array([-1.0, 30.0, -40.0, 2.0]), np.array([1.0, 31.0, -39.0, 2.5])
+    got = mx.log_interval_prob(a, b)
+    ref0 = np.log(ndtr(1.0) - ndtr(-1.0))
+    ref1 = log_ndtr(-30.0) + np.log1p(-np.exp(log_ndtr(-31.0) - log_ndtr(-30.0)))
+    ref2 = log_ndtr(-39.0) + np.log1p(-np.exp(log_ndtr(-40.0) - log_ndtr(-39.0)))
+    ref3 = np.log(ndtr(-2.0) - ndtr(-2.5))
+    assert np.allclose(got, [ref0, ref1, ref2, ref3], rtol=1e-12)
