@@ -144,8 +144,15 @@ def _read(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         text = str(exc) or type(exc).__name__
         what = "corrupted (zip CRC check failed)" if "CRC" in text else "truncated or not a model file"
         raise ModelFileError(f"{path}: {what}: {text}") from None
+    odd = [k for k, v in contents.items() if not isinstance(v, np.ndarray)]
+    if odd:
+        raise ModelFileError(f"{path}: not a lidar-rainfall model file (entry '{odd[0]}' is not a numpy array)")
+    blob = contents.pop(_HEADER)
+    if blob.dtype != np.uint8 or blob.ndim != 1:
+        raise ModelFileError(f"{path}: not a lidar-rainfall model file (the header is {blob.dtype} {blob.shape}, "
+                             "expected UTF-8 bytes)")
     try:
-        header = json.loads(bytes(contents.pop(_HEADER).astype(np.uint8)).decode("utf-8"))
+        header = json.loads(bytes(blob).decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ModelFileError(f"{path}: the model header is not valid JSON (tampered or corrupted): {exc}") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:

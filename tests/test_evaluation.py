@@ -1,0 +1,91 @@
+"""Evaluation: RMSE, uncertainty filter, retention curve, calibration, per-split report."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from rainfall_core.errors import DataError
+from rainfall_core.evaluation import (calibration_table, check_features, evaluate, filter_by_error_prob,
+                                      retention_curve, rmse)
+from rainfall_core.model import MixtureOfExperts
+from rainfall_core.problem import make_problem
+
+
+def test_rmse():
+    assert rmse([1, 2, 3], [1, 2, 5]) == pytest.approx(math.sqrt(4 / 3))
+    with pytest.raises(DataError, match="empty"):
+        rmse([], [])
+    with pytest.raises(DataError, match="values"):
+        rmse([1, 2], [1])
+
+
+def test_filter_drops_error_prob_at_or_above_the_cutoff():
+    y = np.array([1.0, 2.0, 3.0, 4.0])
+    pred = np.array([1.0, 2.0, 13.0, 5.0])
+    err = np.array([0.01, 0.10, 0.9, 0.2])
+    r = filter_by_error_prob(y, pred, err, 0.10)
+    assert (r.n_kept, r.n, r.retention, r.rmse) == (1, 4, 0.25, 0.0)
+    r = filter_by_error_prob(y, pred, err, 0.25)
+    assert r.n_kept == 3 and r.rmse == pytest.approx(math.sqrt(1 / 3))
+    none = filter_by_error_prob(y, pred, err, 0.001)
+    assert none.n_kept == 0 and math.isnan(none.rmse) and none.to_dict()["rmse"] is None
+
+
+def test_retention_curve_matches_filtering_at_every_cutoff(rng):
+    y = rng.uniform(0, 50, 200)
+    pred = y + rng.normal(0, 3, 200)
+    err = np.round(rng.uniform(0, 1, 200), 2)  # ties on purpose
+    c = retention_curve(y, pred, err)
+    assert np.all(np.diff(c.cutoffs) > 0) and np.all(np.diff(c.retention) > 0)
+    assert c.retention[-1] == 1.0 and c.rmse[-1] == pytest.approx(rmse(y, pred))
+    for cut, r, keep in zip(c.cutoffs, c.rmse, c.retention):
+        sel = err <= cut
+        assert keep == pytest.approx(sel.mean())
+        assert r == pytest.approx(rmse(y[sel], pred[sel]))
+
+
+def test_calibration_table_recovers_a_calibrated_predictor(rng):
+    n = 20000
+    pred = rng.uniform(20, 60, n)
+    err = rng.uniform(0, 1, n)
+    miss = rng.random(n) < err  # a miss happens with exactly the stated probability
+    half = np.maximum(0.05 * pred, 5.0)
+    y = np.where(miss, pred + 3 * half, pred + rng.uniform(-0.9, 0.9, n) * half)
+    rows = calibration_table(y, pred, err, bins=5)
+    assert sum(r.n for r in rows) == n
+    for r in rows:
+        assert abs(r.observed_miss_rate - r.mean_error_prob) < 0.03, r
+
+
+def _problem(rng, n_val=60, names=("a", "b")):
+    y = rng.uniform(0.5, 60, 240 + n_val)
+    X = np.column_stack([y + rng.normal(0, 1, len(y)), rng.normal(size=len(y))])
+    return make_problem(X[:240], y[:240], X[240:], y[240:], list(names))
+
+
+def test_evaluate_reports_train_and_val_separately(rng):
+    p = _problem(rng)
+    model = MixtureOfExperts(1).fit(p.X_train, p.y_train, p.feature_names)
+    result = evaluate(model, p, curve=True)
+    json.dumps(result, allow_nan=False)
+    assert result["train"]["n"] == 240 and result["val"]["n"] == 60
+    pred, err = model.predict(p.X_val)
+    assert result["val"]["rmse"] == pytest.approx(rmse(p.y_val, pred))
+    assert [c["cutoff"] for c in result["val"]["cutoffs"]] == [0.25, 0.10]
+    assert result["val"]["cutoffs"][0]["retention"] == pytest.approx(np.mean(err < 0.25))
+    assert result["train"]["retention_curve"]["retention"][-1] == 1.0
+    empty_val = _problem(rng, n_val=0)
+    assert evaluate(model, empty_val)["val"] is None
+
+
+def test_features_must_match_the_model(rng):
+    p = _problem(rng)
+    model = MixtureOfExperts(1).fit(p.X_train, p.y_train, p.feature_names)
+    with pytest.raises(DataError, match="features differ.*missing b; unexpected c"):
+        check_features(model, _problem(rng, names=("a", "c")))
+    with pytest.raises(DataError, match="different order"):
+        evaluate(model, _problem(rng, names=("b", "a")))
