@@ -296,6 +296,9 @@ function restyleScatter(cutoff) { Plotly.restyle(ui.scatter, { "marker.opacity":
 
 async function drawCurve(id, split, cutoff) {
   const c = await api(`/api/models/${id}/filter/curve?split=${split}`);
+  if (c.cutoffs.at(-1) < 1) {  // past the largest error probability nothing changes: draw it to 1
+    c.cutoffs.push(1); c.rmse_mmh.push(c.rmse_mmh.at(-1)); c.retention.push(1);
+  }
   await Plotly.react(ui.curve, [
     { x: c.cutoffs, y: c.rmse_mmh, mode: "lines", name: "RMSE (mm/h)", line: { color: "#c62828" } },
     { x: c.cutoffs, y: c.retention.map(r => 100 * r), mode: "lines", name: "retention (%)", yaxis: "y2", line: { color: "#1565c0" } },

@@ -12,7 +12,8 @@ from app.state import DatasetSettings, InspectorState, ModelEntry, TrainingJob
 
 
 def floats(values: Iterable[float]) -> list[float]:
-    return [float(v) for v in values]
+    """Plain Python floats of a sequence or array (numpy's tolist is the fast path)."""
+    return np.asarray(values if isinstance(values, np.ndarray) else list(values), dtype=float).ravel().tolist()
 
 
 def optional_floats(values: Iterable[float]) -> list[float | None]:
