@@ -34,7 +34,7 @@ from rainfall_core.features.normalizer import TABLE_VERSION as MST_VERSION
 from rainfall_core.features.normalizer import MstNormalizer, cache_root
 from rainfall_core.features.windows import compute_windows, window_feature_names
 from rainfall_core.fileio import atomic_open
-from rainfall_core.io.bags import Frame, iter_clouds, read_float_topic, read_poses
+from rainfall_core.io.bags import Frame, iter_clouds, read_float_topic, read_poses, topic_message_count
 from rainfall_core.io.disdrometer import read_disdrometer_csv
 from rainfall_core.io.poses import PoseTrack
 from rainfall_core.io.session import MANIFEST_NAME, Recording, Session, load_session
@@ -260,8 +260,9 @@ def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, p
         except (OSError, ValueError, KeyError):
             pass
     model = BackgroundModel(box, noise.voxel_m, noise.static_fraction)
+    total = topic_message_count(rec.bag, session.topics.cloud) if progress else None
     for f in _progress(iter_clouds(rec.bag, session.topics.cloud, bounds=box.bounds, label_field=noise.label_field),
-                       progress, f"{rec.name}: background"):
+                       progress, f"{rec.name}: background", total):
         model.add(f.points)
     if model.frames == 0:
         raise BagError(f"{rec.bag}: topic {session.topics.cloud} has no messages")
@@ -272,13 +273,13 @@ def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, p
     return model
 
 
-def _progress(it: Iterator[Frame], enabled: bool, desc: str) -> Iterator[Frame]:
+def _progress(it: Iterator[Frame], enabled: bool, desc: str, total: int | None = None) -> Iterator[Frame]:
     if not enabled:
         yield from it
         return
     from tqdm import tqdm
 
-    with tqdm(it, desc=desc, unit="frame", file=sys.stderr, dynamic_ncols=True, leave=False) as bar:
+    with tqdm(it, desc=desc, unit="frame", total=total, file=sys.stderr, dynamic_ncols=True, leave=False) as bar:
         yield from bar
 
 
@@ -290,8 +291,9 @@ def iter_noise_frames(session: Session, recording: Recording | str, cfg: Dataset
     extract = _noise_extractor(session, rec, cfg, progress=progress)
     any_points = False
     count = 0
+    total = topic_message_count(rec.bag, topic) if progress else None
     for f in _progress(iter_clouds(rec.bag, topic, bounds=cfg.box.bounds, label_field=cfg.noise.label_field),
-                       progress, f"{rec.name}: features"):
+                       progress, f"{rec.name}: features", total):
         count += 1
         any_points |= f.message_points > 0
         yield replace(f, points=extract(f))

@@ -5,9 +5,11 @@ and 15 s at 10 Hz); consecutive windows start ``step_frames`` apart (1 s by defa
 never spans an unusable frame (no ground truth), a change of group (segment or split) or a gap in
 time larger than ``max_gap_s``; windows start at the first frame of each such run.
 
-Each frame's features are computed once; window sums come from cumulative sums over the run, so
-the cost is O(frames x features) whatever the window length and step. Standard deviations are
-population ones (ddof = 0), as ``numpy.std``.
+Each frame's features are computed once, in the frame table; a window is a strided view of that
+table, and its mean and standard deviation are reduced from the view in chunks (two-pass, so as
+exact as ``numpy.mean``/``numpy.std`` on the window's rows, unlike running sums, which lose
+digits when the spread is small against the mean). Standard deviations are population ones
+(ddof = 0).
 """
 
 from __future__ import annotations
@@ -95,23 +97,23 @@ def compute_windows(values: np.ndarray, t_s: np.ndarray, target: np.ndarray, *, 
     for a, b in _runs(usable, grp, t, max_gap_s):
         if b - a < J:
             continue
-        seg = values[a:b]
-        shift = seg.mean(axis=0)  # centring keeps the cumulative sums of squares well conditioned
-        c = seg - shift
-        c1 = np.vstack([np.zeros((1, K)), np.cumsum(c, axis=0)])
-        c2 = np.vstack([np.zeros((1, K)), np.cumsum(c * c, axis=0)])
-        cy = np.concatenate([[0.0], np.cumsum(y[a:b])])
-        s = np.arange(0, b - a - J + 1, S)
-        m_c = (c1[s + J] - c1[s]) / J
-        var = np.maximum((c2[s + J] - c2[s]) / J - m_c * m_c, 0.0)
-        X = np.empty((len(s), 2 * K))
-        X[:, 0::2] = m_c + shift
-        X[:, 1::2] = np.sqrt(var)
-        Xs.append(X)
-        ys.append((cy[s + J] - cy[s]) / J)
-        ts.append(0.5 * (t[a + s] + t[a + s + J - 1]))
-        starts.append(a + s)
-        groups.append(grp[a + s])
+        s = a + np.arange(0, b - a - J + 1, S)
+        # Windows are strided views of the frame table (no recomputation of frame features);
+        # chunks bound the temporary (windows x J x K) copy to ~16 MB.
+        view_v = np.lib.stride_tricks.sliding_window_view(values[a:b], J, axis=0)  # (n, K, J)
+        view_y = np.lib.stride_tricks.sliding_window_view(y[a:b], J)               # (n, J)
+        chunk = max(1, 2_000_000 // (J * K))
+        for c0 in range(0, len(s), chunk):
+            idx = s[c0:c0 + chunk] - a
+            win = view_v[idx]
+            X = np.empty((len(idx), 2 * K))
+            X[:, 0::2] = win.mean(axis=2)
+            X[:, 1::2] = win.std(axis=2)
+            Xs.append(X)
+            ys.append(view_y[idx].mean(axis=1))
+        ts.append(0.5 * (t[s] + t[s + J - 1]))
+        starts.append(s)
+        groups.append(grp[s])
     if not Xs:
         return Windows(X=np.zeros((0, 2 * K)), y=np.zeros(0), t_s=np.zeros(0), start=np.zeros(0, np.int64),
                        group=np.zeros(0, np.int64))

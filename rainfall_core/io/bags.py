@@ -200,6 +200,13 @@ def iter_clouds(path: str | Path, topic: str, start_s: float | None = None, stop
                         index=i, bag_time_ns=t_ns, message_points=int(msg.height) * int(msg.width))
 
 
+def topic_message_count(path: str | Path, topic: str) -> int:
+    """Number of messages of ``topic`` (0 if the bag does not have it), from the bag's index."""
+    with open_bag(path) as reader:
+        info = reader.topics.get(topic)
+        return int(info.msgcount) if info is not None else 0
+
+
 def cloud_times(path: str | Path, topic: str) -> np.ndarray:
     """(F,) int64 bag times (ns) of the messages of a PointCloud2 topic, in order (no decoding)."""
     p, _ = _resolve(path)

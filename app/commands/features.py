@@ -1,0 +1,59 @@
+"""`rainfall features CONFIG.toml|SESSION_DIR --out PROBLEM.npz`: bags -> regression problem file.
+
+The dataset is a session directory (its ``session.toml``) or a dataset config TOML in the same
+format; the flags override its ``[features]`` table. Frame features are cached per recording,
+so a second run with another duration or step only recomputes the windows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from rainfall_core.preprocess.noise import NOISE_MODES
+
+    p = subparsers.add_parser(
+        "features", help="build the regression problem (window features + rain rate) from bags",
+        description="Crop, extract rain noise, compute per-frame features (count, intensity, range, "
+                    "normalized MST) and their windowed mean/std; write PROBLEM.npz (or .csv).")
+    p.add_argument("dataset", type=Path, help="session directory or dataset config TOML")
+    p.add_argument("--out", type=Path, required=True, help="problem file to write (.npz or .csv)")
+    p.add_argument("--crop-size", type=float, default=None, metavar="M", help="crop box side in x/y (m)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="sampling duration of a window (s)")
+    p.add_argument("--step", type=float, default=None, metavar="S", help="distance between window starts (s)")
+    p.add_argument("--noise", choices=NOISE_MODES, default=None, help="rain-noise extraction mode")
+    p.add_argument("--recordings", default=None, help="comma-separated recording names (default: all)")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="run on a Dask distributed cluster (workers must see the bags at the same paths)")
+    p.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes")
+    p.add_argument("--no-cache", action="store_true", help="recompute frame features, ignore the cache")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from rainfall_core.errors import ConfigError, OutputExistsError
+    from rainfall_core.pipeline import DatasetConfig, build_problem
+    from rainfall_core.problem import save_problem
+
+    out: Path = args.out
+    if out.suffix.lower() not in (".npz", ".csv"):
+        raise ConfigError(f"--out {out}: the problem file must end in .npz or .csv")
+    if out.exists() and not args.force:
+        raise OutputExistsError(f"{out}: exists (use --force to overwrite)")
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    recordings = [r.strip() for r in args.recordings.split(",") if r.strip()] if args.recordings else None
+    cfg = DatasetConfig.load(args.dataset, crop_size_m=args.crop_size, duration_s=args.duration, step_s=args.step,
+                             noise=args.noise, recordings=recordings,
+                             cache=False if args.no_cache else None)
+    problem = build_problem(cfg, progress=not args.quiet, scheduler=args.scheduler, workers=args.workers)
+    save_problem(problem, out)
+    print(f"wrote {out}: {len(problem.y_train)} training and {len(problem.y_val)} validation windows, "
+          f"{problem.n_features} features ({', '.join(problem.feature_names)}); crop {cfg.box.size_m:g} m, "
+          f"{cfg.duration_s:g} s windows every {cfg.step_s:g} s, noise '{cfg.noise.mode}'", file=sys.stderr)
+    return 0

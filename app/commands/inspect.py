@@ -1,0 +1,77 @@
+"""`rainfall inspect BAG`: topics, types, message counts, time range and PointCloud2 layouts."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from datetime import datetime, timezone
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "inspect", help="list a bag's topics, message counts, time range and PointCloud2 field layout",
+        description="Read a ROS 1 .bag, a ROS 2 bag folder (sqlite3 or MCAP) or a session directory and "
+                    "print what it holds.")
+    p.add_argument("bag", type=Path, help="bag file/folder, or a session directory (every recording)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=run)
+
+
+def _iso(t_s: float) -> str:
+    return datetime.fromtimestamp(t_s, tz=timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def _describe(path: Path) -> dict:
+    from rainfall_core.io.bags import inspect_bag
+
+    info = inspect_bag(path)
+    return {"path": str(info.path), "storage": info.storage, "start_s": info.start_s, "end_s": info.end_s,
+            "duration_s": info.duration_s, "message_count": info.message_count,
+            "topics": [{"name": t.name, "type": t.msgtype, "count": t.count, "cloud_layout": t.cloud_layout}
+                       for t in info.topics]}
+
+
+def _print(d: dict) -> None:
+    print(f"{d['path']}  ({d['storage']})")
+    if d["message_count"]:
+        print(f"  time     {_iso(d['start_s'])} .. {_iso(d['end_s'])}  ({d['duration_s']:.3f} s, "
+              f"{d['message_count']} messages)")
+    else:
+        print("  no messages")
+    width = max([len(t["name"]) for t in d["topics"]] + [5])
+    twidth = max([len(t["type"]) for t in d["topics"]] + [4])
+    print(f"  {'topic':<{width}}  {'type':<{twidth}}  {'count':>8}")
+    for t in d["topics"]:
+        print(f"  {t['name']:<{width}}  {t['type']:<{twidth}}  {t['count']:>8}")
+    for t in d["topics"]:
+        lay = t["cloud_layout"]
+        if not lay:
+            continue
+        endian = "big-endian" if lay["is_bigendian"] else "little-endian"
+        print(f"  PointCloud2 {t['name']}: frame '{lay['frame_id']}', {lay['height']} x {lay['width']} points, "
+              f"point_step {lay['point_step']}, row_step {lay['row_step']}, {endian}")
+        for f in lay["fields"]:
+            count = f" x{f['count']}" if f["count"] != 1 else ""
+            print(f"    {f['name']:<14} offset {f['offset']:>3}  {f['datatype']}{count}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from rainfall_core.io.session import is_session_dir, load_session
+
+    path: Path = args.bag
+    if is_session_dir(path):
+        session = load_session(path)
+        items = [_describe(r.bag) | {"recording": r.name} for r in session.recordings]
+    else:
+        items = [_describe(path)]
+    if args.json:
+        print(json.dumps(items if len(items) > 1 else items[0], indent=2))
+        return 0
+    for i, d in enumerate(items):
+        if i:
+            print()
+        if "recording" in d:
+            print(f"recording '{d['recording']}':")
+        _print(d)
+    return 0
