@@ -98,8 +98,9 @@ def test_plan_shares_features_and_identical_models(tmp_path):
     assert len(feature_sets) == 1 + 2 + 3
     # depth-2 and duration-10-s are the same configuration: trained once, by the first.
     assert len(cfg.runs) == 10 and len(set(trained_by.values())) == 9
-    dup = next(r for r in cfg.runs if r.run_id == "duration-10-s")
-    assert trained_by[dup.model_key()] == "depth-depth-2"
+    dup = next(r for r in cfg.runs if r.run_id == "duration-10s")
+    assert trained_by[dup.model_key()] == "depth-2"
+    assert [r.run_id for r in cfg.sweep("crop").runs] == ["crop-10m", "crop-15m", "crop-20m"]
 
 
 @pytest.mark.parametrize("extra, message", [

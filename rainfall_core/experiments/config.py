@@ -141,8 +141,10 @@ class RunSpec:
 
     @property
     def run_id(self) -> str:
-        """A file-name safe id, e.g. ``depth-2`` or ``crop-15m``."""
-        return f"{self.sweep}-{_slug(self.label)}"
+        """A file-name safe id, e.g. ``depth-2``, ``duration-15s`` or ``crop-20m``."""
+        txt = f"{self.value:g}" if isinstance(self.value, float) else str(self.value)
+        unit = "s" if self.parameter.endswith("_s") else "m" if self.parameter.endswith("_m") else ""
+        return _slug(f"{self.sweep}-{txt}{unit}")
 
     def model_key(self) -> tuple:
         """Runs with equal keys give identical results (training is seeded): train once."""
@@ -502,9 +504,7 @@ def _same(a: Any, b: Any) -> bool:
 def session_limits(spec: SessionSpec) -> SessionLimits:
     """Inspect the session directory, or the preset that will make it, without long work."""
     if spec.simulated:
-        cached = spec.cache_dir / spec.cache_key()
-        if is_session_dir(cached):
-            return limits_from_session(load_session(cached))
+        # The preset defines the session completely (and its scene, which a manifest does not).
         return limits_from_preset(spec.preset)
     return limits_from_session(load_session(spec.dir), read_scene=True)
 

@@ -203,7 +203,13 @@ def timing_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
     sf = t.get("session_features", {})
     if sf:
         frames = f", {sf['frames']} frames" if sf.get("frames") else ""
-        rows.append((f"Whole-session features ({sf['crop_size_m']:g} m box{frames})", f"{sf['seconds']:.1f} s", "–"))
+        note = " (from the frame cache)" if sf.get("cached") else ""
+        rows.append((f"Whole-session features ({sf['crop_size_m']:g} m box{frames})",
+                     f"{sf['seconds']:.1f} s{note}", "–"))
+    if t.get("frame_tables_wall_s") is not None:
+        n = len(t.get("frame_tables", []))
+        rows.append((f"All frame tables of the experiment ({n} recording x crop box, parallel)",
+                     f"{t['frame_tables_wall_s']:.0f} s", "–"))
     if t.get("simulate_s"):
         rows.append(("Simulating the session", f"{t['simulate_s']:.0f} s", "–"))
     trains = [r["timing"]["train_s"] for r in results["runs"].values() if r.get("same_as") is None]

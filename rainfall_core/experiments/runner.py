@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import math
 import os
 import shutil
 import sys
@@ -311,32 +312,105 @@ def inference_timing(model, X: np.ndarray, *, max_samples: int = 200) -> dict[st
     return {"seconds_per_sample_single": single, "seconds_per_sample_batch": batch, "samples": int(len(X))}
 
 
-def session_frame_count(session: Session, params: DatasetParams) -> int | None:
-    """Number of lidar frames the pipeline computed features for (from its cached tables)."""
-    try:
-        from rainfall_core.pipeline import frame_table
-    except ImportError:
-        return None
-    cfg = dataset_config(session, params)
-    total = 0
-    for rec in session.recordings:
-        if rec.platform in params.platforms:
-            total += len(frame_table(session, rec, cfg).t_s)
-    return total
-
-
 # ----------------------------------------------------------------------------------------- run
 
-def plan(cfg: ExperimentConfig) -> tuple[list[tuple], dict[tuple, str]]:
+def dataset_key(params: DatasetParams, session: Session | None = None) -> tuple:
+    """Key of a regression problem: with a session, platforms resolve to recording names, so
+    "stationary only" on a session that has only stationary recordings shares "all data"."""
+    if session is None:
+        return params.features_key()
+    recs = tuple(r.name for r in session.recordings if r.platform in params.platforms)
+    return (round(params.duration_s, 6), round(params.crop_size_m, 6), round(params.step_s, 6), params.noise, recs)
+
+
+def run_key(run: RunSpec, session: Session | None = None) -> tuple:
+    """Runs with equal keys give identical results (training is seeded): train once."""
+    return (dataset_key(run.dataset, session), run.model)
+
+
+def plan(cfg: ExperimentConfig, session: Session | None = None) -> tuple[list[tuple], dict[tuple, str]]:
     """Distinct feature sets (in first-use order) and, per model key, the run that trains it."""
     feature_keys: list[tuple] = []
     trained_by: dict[tuple, str] = {}
     for run in cfg.runs:
-        fk = run.dataset.features_key()
+        fk = dataset_key(run.dataset, session)
         if fk not in feature_keys:
             feature_keys.append(fk)
-        trained_by.setdefault(run.model_key(), run.run_id)
+        trained_by.setdefault(run_key(run, session), run.run_id)
     return feature_keys, trained_by
+
+
+def frame_jobs(cfg: ExperimentConfig, session: Session) -> list[tuple[str, DatasetParams]]:
+    """Distinct (recording, dataset params) whose frame tables the runs need, largest first.
+
+    Frame tables depend on the recording, crop box and noise mode only (not on the sampling
+    duration), so one job per such combination covers every run.
+    """
+    seen: dict[tuple, tuple[str, DatasetParams]] = {}
+    for run in cfg.runs:
+        d = run.dataset
+        for rec in session.recordings:
+            if rec.platform in d.platforms:
+                seen.setdefault((rec.name, round(d.crop_size_m, 6), d.noise), (rec.name, d))
+    length = {r.name: sum(s.duration_s for s in session.segments_of(r.name)) for r in session.recordings}
+    # Longest-first keeps both cores busy to the end (bigger boxes hold more points per frame).
+    return sorted(seen.values(), key=lambda j: -(length[j[0]] * j[1].crop_size_m ** 2))
+
+
+def _frame_job(session: Session, recording: str, params: DatasetParams) -> dict[str, Any]:
+    """Worker: fill the pipeline's frame-table cache for one recording; summary only (small)."""
+    from rainfall_core.pipeline import cached_frame_features
+
+    t0 = time.perf_counter()
+    arrays = cached_frame_features(session, recording, dataset_config(session, params), progress=False)
+    n = arrays["n_points"]
+    return {"recording": recording, "crop_size_m": params.crop_size_m, "noise": params.noise,
+            "frames": int(len(n)), "seconds": time.perf_counter() - t0,
+            "mean_points": float(np.mean(n)) if len(n) else 0.0, "max_points": int(np.max(n)) if len(n) else 0}
+
+
+def prefetch_frames(cfg: ExperimentConfig, session: Session, *, workers: int | None = None,
+                    progress: bool = True) -> list[dict[str, Any]]:
+    """Compute every needed frame table once, in parallel over (recording, crop box) jobs.
+
+    The pipeline parallelises over the recordings of one build; the crop-box sweep builds
+    stationary-only problems (one recording each), which would leave a core idle. Running all
+    jobs of the experiment in one pool keeps both cores busy. Cached tables return at once.
+    """
+    jobs = frame_jobs(cfg, session)
+    n_workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc="frame features (recording x crop box)", unit="table", file=sys.stderr)
+    out: list[dict[str, Any]] = []
+    try:
+        if n_workers == 1:
+            for rec, params in jobs:
+                out.append(_frame_job(session, rec, params))
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(_job_text(out[-1]))
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context("spawn")) as pool:
+                futures = [pool.submit(_frame_job, session, rec, params) for rec, params in jobs]
+                for fut in as_completed(futures):
+                    out.append(fut.result())
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix_str(_job_text(out[-1]))
+    finally:
+        if bar is not None:
+            bar.close()
+    return out
+
+
+def _job_text(j: dict[str, Any]) -> str:
+    return f"{j['recording']} {j['crop_size_m']:g} m: {j['frames']} frames in {j['seconds']:.0f} s"
 
 
 def run_experiment(cfg: ExperimentConfig, out_dir: str | os.PathLike[str], *, progress: bool = True,
@@ -380,7 +454,7 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
     t_start = time.perf_counter()
     feature_keys, trained_by = plan(cfg)
     n_models = len(set(trained_by.values()))
-    prog = Progress(progress, 1 + len(feature_keys) + n_models + 1)
+    prog = Progress(progress, 2 + len(feature_keys) + n_models + 1)
 
     prog.stage("session: " + (f"simulating {cfg.session.preset.name} (seed {cfg.session.seed})"
                               if cfg.session.simulated else f"loading {cfg.session.dir}"))
@@ -388,15 +462,23 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
     if session_info.get("simulated"):
         prog.note(("re-used cached session " if session_info["reused"] else
                    f"simulated in {session_info['simulate_s']:.0f} s into ") + session_info["dir"])
+    feature_keys, trained_by = plan(cfg, session)
+    prog.total = 2 + len(feature_keys) + len(set(trained_by.values())) + 1
+
+    prog.stage(f"frame features: {len(frame_jobs(cfg, session))} (recording, crop box) tables")
+    t0 = time.perf_counter()
+    frame_timing = prefetch_frames(cfg, session, progress=progress)
+    prefetch_s = time.perf_counter() - t0
+    prog.note(f"frame tables ready in {prefetch_s:.0f} s")
 
     problems: dict[tuple, RegressionProblem] = {}
     feature_timing: list[dict[str, Any]] = []
     first_params: dict[tuple, DatasetParams] = {}
     for run in cfg.runs:
-        first_params.setdefault(run.dataset.features_key(), run.dataset)
+        first_params.setdefault(dataset_key(run.dataset, session), run.dataset)
     for fk in feature_keys:
         params = first_params[fk]
-        prog.stage(f"features: {params.duration_s:g} s windows, {params.crop_size_m:g} m box, "
+        prog.stage(f"windows: {params.duration_s:g} s, {params.crop_size_m:g} m box, "
                    f"{'+'.join(params.platforms)}")
         t0 = time.perf_counter()
         problems[fk] = build_dataset(session, params, progress=progress)
@@ -413,14 +495,14 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
     by_key: dict[tuple, RunOutcome] = {}
     models_dir = out / "models"
     for run in cfg.runs:
-        key = run.model_key()
+        key = run_key(run, session)
         if key in by_key:
             first = by_key[key]
             outcomes[run.run_id] = RunOutcome(**{**first.__dict__, "spec": run, "same_as": first.spec.run_id})
             continue
         prog.stage(f"model {run.run_id}: depth {run.model.depth}, {run.dataset.duration_s:g} s, "
                    f"{run.dataset.crop_size_m:g} m")
-        problem = problems[run.dataset.features_key()]
+        problem = problems[dataset_key(run.dataset, session)]
         outcome, model = _train_and_evaluate(run, problem, cfg, progress=progress)
         prog.note(_summary_line(outcome, cfg.cutoffs))
         _save_model(model, run, models_dir / f"{run.run_id}.model")
@@ -429,7 +511,9 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
         by_key[key] = outcome
 
     prog.stage("timing measurements")
-    timing = _timing(cfg, session, models, problems, feature_timing, session_info)
+    timing = _timing(cfg, models, problems, feature_timing, frame_timing, session_info)
+    timing["frame_tables"] = frame_timing
+    timing["frame_tables_wall_s"] = prefetch_s
     timing["total_s"] = time.perf_counter() - t_start
     prog.note(f"total {timing['total_s']:.0f} s")
 
@@ -541,8 +625,9 @@ def _baseline(cfg: ExperimentConfig, outcomes: dict[str, RunOutcome]) -> str | N
     return best
 
 
-def _timing(cfg: ExperimentConfig, session: Session, models: dict[str, Any], problems: dict[tuple, RegressionProblem],
-            feature_timing: list[dict[str, Any]], session_info: dict[str, Any]) -> dict[str, Any]:
+def _timing(cfg: ExperimentConfig, models: dict[str, Any], problems: dict[tuple, RegressionProblem],
+            feature_timing: list[dict[str, Any]], frame_timing: list[dict[str, Any]],
+            session_info: dict[str, Any]) -> dict[str, Any]:
     rng = np.random.default_rng(0)
     first = cfg.runs[0].dataset
     out: dict[str, Any] = {"simulate_s": session_info.get("simulate_s", 0.0), "feature_builds": feature_timing}
@@ -557,15 +642,22 @@ def _timing(cfg: ExperimentConfig, session: Session, models: dict[str, Any], pro
     model = models[rid]
     problem = next(p for p in problems.values() if p.n_features == len(getattr(model, "feature_names_", p.feature_names)))
     out["inference"] = {"run_id": rid, **inference_timing(model, problem.X_train)}
-    # Whole-session features: the first feature build computed every frame of its recordings.
-    build = feature_timing[0]
-    n_frames = session_frame_count(session, first)
-    out["session_features"] = {"seconds": build["seconds"], "frames": n_frames,
-                               "seconds_per_frame": (build["seconds"] / n_frames) if n_frames else None,
-                               "crop_size_m": first.crop_size_m,
-                               "note": "first feature build of the run; 0 frames computed if the "
-                                       "pipeline's frame cache was already warm"}
+    out["session_features"] = session_feature_timing(frame_timing, first)
     return out
+
+
+def session_feature_timing(frame_timing: list[dict[str, Any]], params: DatasetParams) -> dict[str, Any]:
+    """Feature time of the whole session at ``params``' crop box: the sum over its recordings of
+    the time to compute (or load) their frame tables, run one recording per core."""
+    jobs = [j for j in frame_timing if math.isclose(j["crop_size_m"], params.crop_size_m) and j["noise"] == params.noise]
+    frames = sum(j["frames"] for j in jobs)
+    seconds = sum(j["seconds"] for j in jobs)
+    per_frame = seconds / frames if frames else None
+    # Loading a cached table costs microseconds per frame; computing one costs milliseconds.
+    cached = per_frame is not None and per_frame < 1e-4
+    return {"seconds": seconds, "frames": frames, "seconds_per_frame": per_frame,
+            "crop_size_m": params.crop_size_m, "recordings": [j["recording"] for j in jobs], "cached": cached,
+            "mean_points": (sum(j["mean_points"] * j["frames"] for j in jobs) / frames) if frames else None}
 
 
 # ------------------------------------------------------------------------------------ helpers
