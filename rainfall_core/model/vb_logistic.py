@@ -21,6 +21,8 @@ from scipy.special import expit
 from rainfall_core.model import _gamma
 
 _LOG_2PI = math.log(2.0 * math.pi)
+# Cap of the over-relaxation factor of the local parameters (see VBLogisticRegression.fit).
+_MAX_OMEGA = 8.0
 
 
 def jj_lambda(xi: np.ndarray) -> np.ndarray:
@@ -89,14 +91,11 @@ class VBLogisticRegression:
         N, P = Phi.shape
         w = np.ones(N) if weights is None else np.asarray(weights, dtype=np.float64)
         r = Phi.T @ (w * (t - 0.5))
-        xi = np.full(N, float(xi_init))
         a_n = a0 + 0.5 * P
-        e_a = a0 / b0
-        b_n = b0
-        bounds: list[float] = []
-        converged = False
-        it = 0
-        for it in range(1, max_iter + 1):
+
+        def cycle(xi: np.ndarray, e_a: float):
+            """One coordinate-ascent sweep from (xi, E[alpha]): q(w), then q(alpha), then xi.
+            Returns the new (xi, E[alpha]), the lower bound there, and q(w)."""
             # q(w) given xi and E[alpha]: precision = L L^T (Cholesky), S = L^-T L^-1.
             B = Phi * np.sqrt(2.0 * w * jj_lambda(xi))[:, None]
             prec = B.T @ B
@@ -112,25 +111,54 @@ class VBLogisticRegression:
             log_det_s = -2.0 * float(np.sum(np.log(np.diag(L))))
             # q(alpha) given q(w)
             b_n = b0 + 0.5 * (mm + tr_s)
-            e_a = a_n / b_n
+            e_a_new = a_n / b_n
             eln_a = _gamma.expected_log(a_n, b_n)
             # xi given q(w): xi^2 = phi^T (S + m m^T) phi, all samples at once
             proj = Phi @ factor
             act = Phi @ m
-            xi = np.sqrt(np.einsum("ij,ij->i", proj, proj) + act * act)
+            xi_new = np.sqrt(np.einsum("ij,ij->i", proj, proj) + act * act)
             # After the xi update the quadratic term of the JJ bound vanishes.
-            data_term = float(np.sum(w * (log_sigmoid(xi) + (t - 0.5) * act - 0.5 * xi)))
+            data_term = float(np.sum(w * (log_sigmoid(xi_new) + (t - 0.5) * act - 0.5 * xi_new)))
             bound = (
                 data_term
-                + 0.5 * P * (eln_a - _LOG_2PI) - 0.5 * e_a * (mm + tr_s)
-                + _gamma.expected_log_prior(a0, b0, e_a, eln_a)
+                + 0.5 * P * (eln_a - _LOG_2PI) - 0.5 * e_a_new * (mm + tr_s)
+                + _gamma.expected_log_prior(a0, b0, e_a_new, eln_a)
                 + 0.5 * log_det_s + 0.5 * P * (1.0 + _LOG_2PI)
                 + _gamma.entropy(a_n, b_n)
             )
+            return xi_new, e_a_new, bound, m, factor, b_n
+
+        # Plain coordinate ascent converges linearly and, on nearly separable classes, slowly.
+        # Over-relaxation: the next sweep starts from x + omega * (F(x) - x) for the local
+        # parameters x = (xi, E[alpha]), omega doubling while the bound keeps rising; a sweep that
+        # lowers the bound is discarded and redone from the plain update (omega back to 1), so
+        # the recorded bounds never decrease and every accepted state is a valid q.
+        x_xi, x_ea = np.full(N, float(xi_init)), a0 / b0
+        omega = 1.0
+        bounds: list[float] = []
+        converged = False
+        plain: tuple[np.ndarray, float] | None = None
+        it = 0
+        state = None
+        for it in range(1, max_iter + 1):
+            f_xi, f_ea, bound, m, factor, b_n = cycle(x_xi, x_ea)
+            if bounds and bound < bounds[-1] and plain is not None:
+                x_xi, x_ea = plain  # reject the extrapolated start
+                omega = 1.0
+                plain = None
+                continue
+            state = (m, factor, b_n)
             bounds.append(bound)
             if len(bounds) > 1 and abs(bounds[-1] - bounds[-2]) < tol:
                 converged = True
                 break
+            plain = (f_xi, f_ea)
+            omega = min(2.0 * omega, _MAX_OMEGA) if len(bounds) > 1 else 1.0
+            x_xi = np.abs(x_xi + omega * (f_xi - x_xi))
+            x_ea = max(x_ea + omega * (f_ea - x_ea), 1e-3 * f_ea)
+            if omega == 1.0:
+                plain = None
+        m, factor, b_n = state  # type: ignore[misc]
         cov = factor @ factor.T
         return cls(mean=m, cov=cov, cov_factor=factor, a_n=a_n, b_n=b_n, n_iter=it, converged=converged,
                    bounds=bounds)
