@@ -11,7 +11,7 @@ seed), static model and dataset parameters, and one or more sweeps, each varying
     preset = "sim_primary.toml"   # simulator preset (relative to this file, then sample_configs/)
     seed = 1
     # dir = "/data/facility-2026"  # ... or an existing session directory (not both)
-    # cache_dir = "/tmp/sessions"  # where simulated sessions are kept between runs
+    # cache_dir = "/tmp/sessions"  # where simulated sessions are kept (default: <user cache>/sessions)
 
     [model]                        # static model parameters (a sweep may vary one of them)
     depth = 2
@@ -338,7 +338,9 @@ def _session_spec(sec: Section, path: Path, cache_override: str | os.PathLike[st
     elif cache_value is not None:
         cache_dir = _relative(cache_value, base)
     else:
-        cache_dir = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "lidar-rainfall" / "sessions"
+        from rainfall_core.features.normalizer import cache_root
+
+        cache_dir = cache_root() / "sessions"  # beside the frame-table cache (LIDAR_RAINFALL_CACHE)
     if dir_value is not None:
         if seed is not None:
             raise ConfigError(f"{sec.where}: 'seed' only applies to a simulator 'preset', not to 'dir'")
