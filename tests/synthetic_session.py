@@ -58,29 +58,22 @@ def rain_points(rng: np.random.Generator, rate: float) -> np.ndarray:
     return pts
 
 
-def write_session(root: Path, spec: Spec = Spec(), seed: int = 7, *, name: str = "run") -> Session:
-    """Write bag + disdrometer.csv + session.toml under ``root``; return the loaded session."""
-    rng = np.random.default_rng(seed)
-    root.mkdir(parents=True, exist_ok=True)
-    bag_path = root / ("bag.bag" if spec.fmt == "ros1" else "bag")
+def _write_bag(bag_path: Path, spec: Spec, rng: np.random.Generator, t0_s: float,
+               disdro_t: np.ndarray, disdro_r: np.ndarray) -> None:
     static = static_world()
     far = np.array([[30.0, 0, 0], [0, -25.0, 1.0], [0, 0, 12.0]])
     dt = 1.0 / spec.frame_rate_hz
     n_seg = len(spec.rates_mmh)
-    total_s = n_seg * spec.segment_s
-    n_frames = int(round(total_s * spec.frame_rate_hz))
-    disdro_t = T0_S + np.arange(0, total_s, 1.0 / spec.disdro_hz)
-    seg_idx = np.minimum(((disdro_t - T0_S) // spec.segment_s).astype(int), n_seg - 1)
-    disdro_r = np.asarray(spec.rates_mmh)[seg_idx] * (1 + 0.02 * rng.standard_normal(len(disdro_t)))
+    n_frames = int(round(n_seg * spec.segment_s * spec.frame_rate_hz))
     with BagWriter(bag_path, spec.fmt) as bag:
         k = 0
         for i in range(n_frames):
-            t = T0_S + i * dt
+            t = t0_s + i * dt
             while spec.disdro_in_bag and k < len(disdro_t) and disdro_t[k] <= t:
                 bag.write_float("/disdrometer/rain_rate", int(round(disdro_t[k] * 1e9)), float(disdro_r[k]))
                 k += 1
-            rate = spec.rates_mmh[min(int((t - T0_S) // spec.segment_s), n_seg - 1)]
-            pose_x = spec.speed_mps * (t - T0_S)
+            rate = spec.rates_mmh[min(int((t - t0_s) // spec.segment_s), n_seg - 1)]
+            pose_x = spec.speed_mps * (t - t0_s)
             rain = rain_points(rng, rate)
             stat = np.zeros(len(static) + len(far), CLOUD_DTYPE)
             world = np.vstack([static, far + [pose_x, 0, 0]])
@@ -91,24 +84,52 @@ def write_session(root: Path, spec: Spec = Spec(), seed: int = 7, *, name: str =
             bag.write_cloud("/lidar/points", raw, stamp, "base_link")
             bag.write_cloud("/lidar/rain_noise", rain, stamp, "base_link")
             bag.write_odometry("/ego/odom", stamp, (pose_x, 0.0, 0.0), (0, 0, 0, 1), "map", "base_link")
-    np.save(root / "map.npy", static)
-    lines = ["time,rain_rate_mmh"] + [f"{float(t)!r},{float(r)!r}" for t, r in zip(disdro_t, disdro_r)]
+
+
+def write_session(root: Path, spec: Spec | list[Spec] = Spec(), seed: int = 7, *, name: str = "run",
+                  csv_shift_s: float = 0.0) -> Session:
+    """Write bag(s) + disdrometer.csv + session.toml under ``root``; return the loaded session.
+
+    Several specs give several recordings (``run``, ``run2``, ...), one after the other in time.
+    ``csv_shift_s`` shifts the disdrometer log (to test a log with no overlap).
+    """
+    specs = [spec] if isinstance(spec, Spec) else list(spec)
+    rng = np.random.default_rng(seed)
+    root.mkdir(parents=True, exist_ok=True)
+    recordings, segments, validation = [], [], []
+    all_t, all_r = [], []
+    t0 = T0_S
+    for j, sp in enumerate(specs):
+        rec_name = name if j == 0 else f"{name}{j + 1}"
+        n_seg = len(sp.rates_mmh)
+        total_s = n_seg * sp.segment_s
+        disdro_t = t0 + np.arange(0, total_s, 1.0 / sp.disdro_hz)
+        seg_idx = np.minimum(((disdro_t - t0) // sp.segment_s).astype(int), n_seg - 1)
+        disdro_r = np.asarray(sp.rates_mmh)[seg_idx] * (1 + 0.02 * rng.standard_normal(len(disdro_t)))
+        bag_path = root / (f"{rec_name}.bag" if sp.fmt == "ros1" else rec_name)
+        _write_bag(bag_path, sp, rng, t0, disdro_t, disdro_r)
+        recordings.append(Recording(name=rec_name, bag=bag_path, platform=sp.platform))
+        for s in range(n_seg):
+            a, b = t0 + s * sp.segment_s, t0 + (s + 1) * sp.segment_s - 1e-3
+            segments.append(Segment(recording=rec_name, start_s=a, end_s=b, name=f"{rec_name}-seg{s}",
+                                    nominal_rate_mmh=sp.rates_mmh[s]))
+            mid = 0.5 * (a + b)
+            if sp.validation_s > 0:
+                validation.append(Segment(recording=rec_name, start_s=mid - sp.validation_s / 2,
+                                          end_s=mid + sp.validation_s / 2, name=f"{rec_name}-seg{s}-val"))
+        all_t.append(disdro_t)
+        all_r.append(disdro_r)
+        t0 += total_s + 30.0
+    np.save(root / "map.npy", static_world())
+    lines = ["time,rain_rate_mmh"] + [f"{float(t) + csv_shift_s!r},{float(r)!r}"
+                                      for t, r in zip(np.concatenate(all_t), np.concatenate(all_r))]
     (root / "disdrometer.csv").write_text("\n".join(lines) + "\n")
-    segments, validation = [], []
-    for s in range(n_seg):
-        a, b = T0_S + s * spec.segment_s, T0_S + (s + 1) * spec.segment_s - 1e-3
-        segments.append(Segment(recording=name, start_s=a, end_s=b, name=f"seg{s}",
-                                nominal_rate_mmh=spec.rates_mmh[s]))
-        mid = 0.5 * (a + b)
-        if spec.validation_s > 0:
-            validation.append(Segment(recording=name, start_s=mid - spec.validation_s / 2,
-                                      end_s=mid + spec.validation_s / 2, name=f"seg{s}-val"))
-    session = Session(root=root, name="synthetic", sensor="test", frame_rate_hz=spec.frame_rate_hz,
+    in_bag = specs[0].disdro_in_bag
+    session = Session(root=root, name="synthetic", sensor="test", frame_rate_hz=specs[0].frame_rate_hz,
                       topics=Topics(cloud="/lidar/points", noise="/lidar/rain_noise", odometry="/ego/odom",
-                                    disdrometer="/disdrometer/rain_rate" if spec.disdro_in_bag else None),
-                      disdrometer=DisdrometerSource(csv=None if spec.disdro_in_bag else root / "disdrometer.csv"),
-                      recordings=(Recording(name=name, bag=bag_path, platform=spec.platform),),
-                      segments=tuple(segments), validation=tuple(validation),
+                                    disdrometer="/disdrometer/rain_rate" if in_bag else None),
+                      disdrometer=DisdrometerSource(csv=None if in_bag else root / "disdrometer.csv"),
+                      recordings=tuple(recordings), segments=tuple(segments), validation=tuple(validation),
                       feature_defaults={"noise": "none", "duration_s": 2.0, "step_s": 1.0}, map_file=root / "map.npy")
     write_session_manifest(session)
     return load_session(root)
