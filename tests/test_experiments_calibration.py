@@ -54,3 +54,14 @@ def test_split_metrics_cells():
     assert m["cutoffs"]["0.1"] == {"rmse": pytest.approx(1.0), "retention": 0.25, "n_kept": 1}
     none = split_metrics(y, pred, np.ones(4), (0.25,))
     assert none["cutoffs"]["0.25"] == {"rmse": None, "retention": 0.0, "n_kept": 0}
+
+
+def test_calibration_summary_numbers():
+    pred = np.array([10.0, 10.0, 50.0, 100.0, 200.0, 1.0, 1.0])
+    y = np.array([14.0, 16.0, 44.0, 104.0, 209.0, 9.0, 11.0])
+    err = np.array([0.1, 0.2, 0.3, 0.4, 0.45, 0.9, 0.8])
+    cal = calibration_json(y, pred, err, bins=4)
+    # ECE = (2 |0.5 - 0.15| + 3 |1/3 - 1.15/3| + 2 |0.5 - 0.85|) / 7
+    assert cal["ece"] == pytest.approx((2 * 0.35 + 3 * (0.15 / 3) + 2 * 0.35) / 7)
+    assert cal["observed_outside"] == pytest.approx(3 / 7)
+    assert cal["mean_error_prob"] == pytest.approx(err.mean())

@@ -109,3 +109,23 @@ def test_write_results_is_strict_json(tmp_path):
     assert back["runs"]["d1"]["metrics"]["train"]["cutoffs"]["0.25"]["rmse"] == 2.75
     assert (tmp_path / "table.md").read_text() == render_table_md(r)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp files left
+
+
+def test_findings_are_computed_from_the_numbers():
+    from rainfall_core.experiments.report import findings
+
+    r = results()
+    r["runs"]["d1"]["calibration"] = {"train": {"ece": 0.04, "mean_error_prob": 0.2, "observed_outside": 0.22}}
+    r["runs"]["d0"]["calibration"] = {"train": {"ece": 0.3, "mean_error_prob": 0.8, "observed_outside": 0.5}}
+    r["baseline"] = "d1"
+    f = {x["finding"].split(" (")[0]: x for x in findings(r)}
+    assert f["tree depth >= 1 beats a single expert"]["holds"] is True
+    assert "Depth 0 (single expert): 4.63 (4.32); Depth 1: 2.86 (4.27)" == f["tree depth >= 1 beats a single expert"]["evidence"]
+    drop = next(x for x in findings(r) if x["finding"].startswith("dropping"))
+    # d0 keeps nothing below 25 %, d1 and c12 lower the RMSE while keeping most samples
+    assert drop["holds"] is False and drop["evidence"].startswith("2 of 3 configurations")
+    cal = next(x for x in findings(r) if "calibrated" in x["finding"])
+    assert cal["holds"] is False and "d1: mean predicted 0.20, observed outside 0.22, error 0.04" in cal["evidence"]
+    r["runs"]["d1"]["metrics"]["train"]["rmse"] = 5.0
+    assert next(x for x in findings(r) if x["finding"].startswith("tree depth"))["holds"] is False
+    assert "## Findings to check" in render_table_md(r)

@@ -165,6 +165,14 @@ def render_table_md(results: dict[str, Any]) -> str:
             lines += [f"Paper (real data, {which}):", ""]
             lines += _md_table(["Metric", "Split", *labels], _paper_rows(paper, results["cutoffs"]))
             lines.append("")
+    found = findings(results)
+    if found:
+        lines += ["## Findings to check", "",
+                  "Computed from the numbers above (training split; validation in brackets where it exists).", ""]
+        lines += _md_table(["Finding", "Holds here?", "Evidence"],
+                           [[f["finding"], {True: "yes", False: "no", None: "n/a"}[f["holds"]], f["evidence"]]
+                            for f in found])
+        lines.append("")
     lines += ["## Timing", ""]
     lines += _md_table(["Measurement", "Ours", "Paper"], [list(r) for r in timing_rows(results)])
     lines.append("")
@@ -222,3 +230,95 @@ def timing_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
 
 def _ms(seconds: float) -> str:
     return f"{1000 * seconds:.3g} ms"
+
+
+# ------------------------------------------------------------------------------------ findings
+
+# "Roughly calibrated": the bin-weighted mean |observed - predicted| miss rate is at most this.
+CALIBRATION_TOLERANCE = 0.10
+
+
+def _sweep_by_parameter(results: dict[str, Any], parameter: str) -> dict[str, Any] | None:
+    for s in results["sweeps"]:
+        if s["parameter"] == parameter and len(s["runs"]) > 1:
+            return s
+    return None
+
+
+def _rmse(results: dict[str, Any], rid: str, split: str = "train") -> float | None:
+    m = results["runs"][rid]["metrics"][split]
+    return m["rmse"] if m["n"] else None
+
+
+def _series(results: dict[str, Any], sweep: dict[str, Any]) -> str:
+    parts = []
+    for rid in sweep["runs"]:
+        run = results["runs"][rid]
+        val = _rmse(results, rid, "val")
+        parts.append(f"{run['label']}: {fmt_rmse(_rmse(results, rid))}" + (f" ({fmt_rmse(val)})" if val is not None else ""))
+    return "; ".join(parts)
+
+
+def _decreasing(values: list[float | None]) -> bool | None:
+    if any(v is None for v in values):
+        return None
+    return all(b < a for a, b in zip(values, values[1:]))
+
+
+def findings(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """The issue's "findings to check", evaluated on these results (nothing is tuned to them).
+
+    Returns:
+        one dict per finding that the results can speak to: ``finding``, ``holds`` (True, False
+        or None when undecidable) and ``evidence`` (the numbers).
+    """
+    out: list[dict[str, Any]] = []
+    depth = _sweep_by_parameter(results, "depth")
+    if depth is not None:
+        runs = {results["runs"][r]["value"]: r for r in depth["runs"]}
+        if 0 in runs and len(runs) > 1:
+            base = _rmse(results, runs[0])
+            deeper = {d: _rmse(results, r) for d, r in runs.items() if d >= 1}
+            holds = None if base is None or None in deeper.values() else all(v < base for v in deeper.values())
+            out.append({"finding": "tree depth >= 1 beats a single expert (RMSE)", "holds": holds,
+                        "evidence": _series(results, depth)})
+    cut = f"{results['cutoffs'][0]:g}"
+    kept, lowered, total = [], 0, 0
+    for rid, run in results["runs"].items():
+        if run.get("same_as"):
+            continue
+        m = run["metrics"]["train"]
+        cell = m["cutoffs"].get(cut)
+        if not m["n"] or cell is None:
+            continue
+        total += 1
+        if cell["rmse"] is not None and cell["rmse"] < m["rmse"] and cell["retention"] >= 0.5:
+            lowered += 1
+        kept.append(cell["retention"])
+    if total:
+        out.append({"finding": f"dropping predictions above {100 * float(cut):g} % error probability lowers RMSE "
+                               "while keeping most (>= 50 %) samples",
+                    "holds": lowered == total,
+                    "evidence": f"{lowered} of {total} configurations; kept {100 * min(kept):.1f}-{100 * max(kept):.1f} %"})
+    for parameter, text in (("duration_s", "longer sampling duration lowers RMSE"),
+                            ("crop_size_m", "a larger crop box lowers RMSE (stationary data)")):
+        sweep = _sweep_by_parameter(results, parameter)
+        if sweep is not None:
+            order = sorted(sweep["runs"], key=lambda r: results["runs"][r]["value"])
+            out.append({"finding": text, "holds": _decreasing([_rmse(results, r) for r in order]),
+                        "evidence": _series(results, {**sweep, "runs": order})})
+    eces = {rid: run.get("calibration", {}).get("train", {}).get("ece") for rid, run in results["runs"].items()
+            if not run.get("same_as")}
+    eces = {rid: v for rid, v in eces.items() if v is not None}
+    if eces:
+        base = results.get("baseline")
+        worst = max(eces, key=eces.get)
+        ref = base if base in eces else worst
+        cal = results["runs"][ref]["calibration"]["train"]
+        out.append({"finding": "the error probability is roughly calibrated (bin-weighted |observed - predicted| "
+                               f"<= {CALIBRATION_TOLERANCE:g})",
+                    "holds": all(v <= CALIBRATION_TOLERANCE for v in eces.values()),
+                    "evidence": f"{ref}: mean predicted {cal['mean_error_prob']:.2f}, observed outside "
+                                f"{cal['observed_outside']:.2f}, error {eces[ref]:.2f}; "
+                                f"all runs {min(eces.values()):.2f}-{max(eces.values()):.2f}"})
+    return out

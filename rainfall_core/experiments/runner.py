@@ -258,9 +258,18 @@ def calibration_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, bins: 
         return {"window": window, "bins": []}
     rows = calibration_table(y, pred, err, bins=bins, window_rel=window_rel, window_floor_mmh=window_floor_mmh,
                              support=support)
-    return {"window": window,
-            "bins": [{"lo": r.lo, "hi": r.hi, "count": r.n, "mean_error_prob": _f(r.mean_error_prob),
-                      "observed_outside": _f(r.observed_miss_rate)} for r in rows]}
+    bins_json = [{"lo": r.lo, "hi": r.hi, "count": r.n, "mean_error_prob": _f(r.mean_error_prob),
+                  "observed_outside": _f(r.observed_miss_rate)} for r in rows]
+    # Expected calibration error: |observed - predicted| per bin, weighted by the bin's share.
+    n = sum(r.n for r in rows)
+    ece = sum(r.n * abs(r.observed_miss_rate - r.mean_error_prob) for r in rows if r.n) / n
+    from rainfall_core.model.mixture import window_bounds
+
+    lo, hi = window_bounds(np.asarray(pred, float), rel=window_rel, floor=window_floor_mmh, support=support)
+    y = np.asarray(y, float)
+    outside = float(np.mean((y < lo) | (y > hi)))
+    return {"window": window, "bins": bins_json, "ece": float(ece),
+            "mean_error_prob": float(np.mean(err)), "observed_outside": outside}
 
 
 # ------------------------------------------------------------------------------------- timing
