@@ -173,7 +173,8 @@ class FrameSimulator:
         dry = rho * np.clip(hit.cos_inc, 0.0, 1.0)
         eff = np.where(self._wet[idx], wet, dry)
         with np.errstate(divide="ignore", invalid="ignore"):
-            p = eff * np.exp(-2.0 * alpha * r) * self.sensor.overlap(r) / r ** 2
+            p = (eff * np.exp(-2.0 * alpha * r) * self.sensor.overlap(r) * self.sensor.window_transmission(rate_mmh)
+                 / r ** 2)
         return np.where((hit.index >= 0) & np.isfinite(r), p, 0.0)
 
     def _noisy_range(self, rng: np.random.Generator, r: np.ndarray, power: np.ndarray) -> np.ndarray:

@@ -12,9 +12,9 @@ Physics (``physics-notes.md``):
   two-way transmission ``T(r) = exp(-2 alpha r)``.
 * A drop at range ``r`` in a Gaussian beam, at squared radial offset ``q = 2 s^2 / w^2`` from the
   axis, returns ``P = 2 P0 exp(-q)`` with
-  ``P0 = eta * R_F * D^2 / (b_h b_v) * T(r) O(r) / r^2`` (Fresnel reflectance ``R_F`` of water,
-  covered beam fraction ``D^2 / (b_h b_v)``, beam widths ``b`` growing with divergence,
-  near-field overlap ``O``). ``eta = 1/4`` converts the specular sphere echo (spread over 4 pi)
+  ``P0 = eta * R_F * D^2 / (b_h b_v) * T(r) W O(r) / r^2`` (Fresnel reflectance ``R_F`` of water,
+  covered beam fraction ``D^2 / (b_h b_v)``, beam widths ``b`` growing with divergence (more
+  through a wet window), wet-window transmission ``W``, near-field overlap ``O``). ``eta = 1/4`` converts the specular sphere echo (spread over 4 pi)
   to the Lambertian units in which the detector threshold is defined. The drop is detected when
   ``P`` exceeds the threshold, i.e. when ``q < Q(D, r) = ln(2 P0 / P_th)``.
 * Drops are a Poisson process in space, independent frame to frame (they fall 0.2-0.9 m in
@@ -142,13 +142,15 @@ class DetectionTable:
         self.dsd = dsd
         self.eta = float(backscatter_efficiency)
         self.alpha_per_m = dsd.extinction_per_m()
+        self.window = sensor.window_transmission(dsd.rate_mmh)
+        self.threshold = sensor.threshold
         r = np.linspace(sensor.min_range_m, max(max_range_m, sensor.min_range_m + 1.0), n_range)
         d = np.linspace(0.0, dsd.d_max_mm, n_diam + 1)
         dc = 0.5 * (d[1:] + d[:-1])  # cell centres
         self.range_m = r
         self.diam_edges_mm = d
         q = self.q_max(dc[None, :], r[:, None])  # (R, Dn)
-        area = np.pi * np.prod(sensor.beam_widths_m(r), axis=0) / 4.0  # (R,)
+        area = np.pi * np.prod(sensor.beam_widths_m(r, dsd.rate_mmh), axis=0) / 4.0  # (R,)
         per_cell = dsd.density(dc)[None, :] * q * np.diff(d)[None, :]  # drops m^-3 per unit q, per D cell
         dens_r = area * per_cell.sum(axis=1)  # detectable drops per metre of beam
         self.density_per_m = dens_r
@@ -167,14 +169,14 @@ class DetectionTable:
 
     def p0(self, d_mm: np.ndarray, range_m: np.ndarray) -> np.ndarray:
         """On-axis top-hat power ``P0`` of drops ``d_mm`` at ``range_m`` (broadcast shapes)."""
-        bh, bv = self.sensor.beam_widths_m(range_m)
-        trans = np.exp(-2.0 * self.alpha_per_m * range_m) * self.sensor.overlap(range_m)
+        bh, bv = self.sensor.beam_widths_m(range_m, self.dsd.rate_mmh)
+        trans = np.exp(-2.0 * self.alpha_per_m * range_m) * self.sensor.overlap(range_m) * self.window
         return self.eta * FRESNEL_WATER * (d_mm * 1e-3) ** 2 / (bh * bv) * trans / range_m ** 2
 
     def q_max(self, d_mm: np.ndarray, range_m: np.ndarray) -> np.ndarray:
         """Detectable squared offset ``Q = ln(2 P0 / P_th)``, clipped at 0."""
         with np.errstate(divide="ignore"):
-            return np.maximum(np.log(2.0 * self.p0(d_mm, range_m) / self.sensor.threshold), 0.0)
+            return np.maximum(np.log(2.0 * self.p0(d_mm, range_m) / self.threshold), 0.0)
 
     def sample(self, rng: np.random.Generator, n_beams: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Draw one frame's detectable drops over ``n_beams`` unobstructed beams.
@@ -200,7 +202,7 @@ class DetectionTable:
         q = rng.random(n) * qmax
         power = 2.0 * self.p0(d, rng_m) * np.exp(-q)
         # Cell-level discretization can put a drop a hair under the threshold: keep the process exact.
-        ok = power > self.sensor.threshold
+        ok = power > self.threshold
         return beam[ok], rng_m[ok], d[ok], power[ok]
 
 

@@ -10,8 +10,10 @@ Beams of one frame are ordered firing-major: beam ``b`` is firing ``b // L`` of 
 
 Received power model (relative units, see ``rain.py``): an extended diffuse target of
 reflectivity ``rho`` at range ``r`` returns ``rho * cos(incidence) * T(r) * O(r) / r**2`` with
-two-way rain transmission ``T`` and the receiver's near-field overlap ``O``; a return is registered
-when that exceeds ``threshold``. The threshold is set from the range at which a 10 % target
+two-way rain transmission ``T``, the wet exit window's transmission and the receiver's near-field
+overlap ``O``; a return is registered when that exceeds ``threshold``. Water on the window also
+spreads the beam, so in heavier rain drops far from the sensor are harder to see while the count
+near it still grows: the rain cloud's mean range and spread do not simply grow with the rate. The threshold is set from the range at which a 10 % target
 is still detected: ``threshold = 0.1 / range_10pct_m**2``.
 """
 
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
@@ -54,6 +57,10 @@ class SensorModel:
             (100 = Velodyne's 0-100 diffuse scale); clipped to 0..255.
         return_mode: ``strongest``, ``last`` or ``dual`` (strongest and last).
         distance_resolution_m: range quantization of reported points.
+        window_loss: two-way transmission lost through a fully wet exit window.
+        window_spread: relative growth of the beam divergence through a fully wet window (the
+            drops on the cover act as small lenses).
+        window_saturation_mmh: rain rate scale of the window's wetness ``1 - exp(-R / scale)``.
     """
 
     name: str
@@ -66,12 +73,15 @@ class SensorModel:
     aperture_m: float = 0.010
     divergence_h_rad: float = 3.0e-3
     divergence_v_rad: float = 1.5e-3
-    range_10pct_m: float = 66.0
+    range_10pct_m: float = 80.5
     overlap_range_m: float = 3.0
     range_noise_m: float = 0.02
     intensity_scale: float = 100.0
     return_mode: str = "dual"
     distance_resolution_m: float = 0.004
+    window_loss: float = 0.0
+    window_spread: float = 2.0
+    window_saturation_mmh: float = 30.0
 
     @property
     def n_lasers(self) -> int:
@@ -83,12 +93,26 @@ class SensorModel:
 
     @property
     def threshold(self) -> float:
-        """Detector threshold in the relative power units of the module docstring."""
+        """Detector threshold (clear air) in the relative power units of the module docstring."""
         return 0.1 / self.range_10pct_m ** 2
 
-    def beam_widths_m(self, range_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Horizontal and vertical beam diameter (m) at ``range_m`` (any shape)."""
-        return self.aperture_m + self.divergence_h_rad * range_m, self.aperture_m + self.divergence_v_rad * range_m
+    def window_wetness(self, rate_mmh: float) -> float:
+        """Wetness of the exit window in [0, 1): saturates with the rain rate."""
+        return -math.expm1(-max(rate_mmh, 0.0) / self.window_saturation_mmh)
+
+    def beam_widths_m(self, range_m: np.ndarray, rate_mmh: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Horizontal and vertical beam diameter (m) at ``range_m`` (any shape).
+
+        Water on the exit window acts as small lenses that spread the beam: the divergence grows
+        by ``1 + window_spread * wetness``.
+        """
+        k = 1.0 + self.window_spread * self.window_wetness(rate_mmh)
+        return (self.aperture_m + k * self.divergence_h_rad * range_m,
+                self.aperture_m + k * self.divergence_v_rad * range_m)
+
+    def window_transmission(self, rate_mmh: float) -> float:
+        """Two-way transmission of the wet exit window at ``rate_mmh`` (1 when dry)."""
+        return 1.0 - self.window_loss * self.window_wetness(rate_mmh)
 
     def overlap(self, range_m: np.ndarray) -> np.ndarray:
         """Near-field overlap factor in [0, 1] at ``range_m``."""
@@ -123,7 +147,7 @@ class SensorModel:
 
 _FLOAT_KEYS = ("frame_rate_hz", "min_range_m", "max_range_m", "aperture_m", "divergence_h_rad",
                "divergence_v_rad", "range_10pct_m", "range_noise_m", "intensity_scale",
-               "distance_resolution_m")
+               "distance_resolution_m", "window_saturation_mmh")
 
 
 def _table(name: str) -> dict:
@@ -144,7 +168,7 @@ def load_sensor(name: str, section: Section | None = None) -> SensorModel:
     # Datasheet differences: the VLP-32C reaches a little less far.
     defaults: dict = {"distance_resolution_m": float(tab.get("distance_resolution_m", 0.004))}
     if name == "vlp32c":
-        defaults.update(max_range_m=200.0, range_10pct_m=60.0)
+        defaults.update(max_range_m=200.0)
     model = SensorModel(name=name, elevation_rad=el, azimuth_offset_rad=az, **defaults)
     if section is None:
         return model
@@ -152,8 +176,11 @@ def load_sensor(name: str, section: Section | None = None) -> SensorModel:
     for key in _FLOAT_KEYS:
         if section.has(key):
             changes[key] = section.float(key, positive=True)
-    if section.has("overlap_range_m"):
-        changes["overlap_range_m"] = section.float("overlap_range_m", minimum=0.0)
+    for key in ("overlap_range_m", "window_spread"):
+        if section.has(key):
+            changes[key] = section.float(key, minimum=0.0)
+    if section.has("window_loss"):
+        changes["window_loss"] = section.float("window_loss", minimum=0.0, maximum=0.95)
     if section.has("azimuth_steps"):
         changes["azimuth_steps"] = section.int("azimuth_steps", minimum=36, maximum=7200)
     if section.has("return_mode"):
