@@ -126,3 +126,12 @@ def test_log_interval_prob_is_accurate_in_the_tails():
     ref2 = log_ndtr(-39.0) + np.log1p(-np.exp(log_ndtr(-40.0) - log_ndtr(-39.0)))
     ref3 = np.log(ndtr(-2.0) - ndtr(-2.5))
     assert np.allclose(got, [ref0, ref1, ref2, ref3], rtol=1e-12)
+
+
+def test_moments_of_components_much_wider_than_the_support():
+    s = _summ([0.5, 0.5], [200.0, 3e7], [5000.0, 1e9])
+    # both are practically uniform on [0, 400]
+    assert abs(s.mean[0] - 200.0) < 0.1
+    assert abs(s.std[0] - 400.0 / np.sqrt(12.0)) < 0.1
+    # a +-max(5 %, 5 mm/h) window holds at most 40 mm/h of a (near) uniform density
+    assert 0.9 - 1e-3 <= s.error_prob[0] <= 0.975 + 1e-3

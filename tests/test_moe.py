@@ -217,3 +217,14 @@ def test_posterior_rejects_bad_input(rng):
 def test_bad_settings_are_rejected(kwargs, match):
     with pytest.raises(ConfigError, match=match):
         MixtureOfExperts(**kwargs)
+
+
+def test_inputs_far_outside_the_training_data_give_finite_bounded_output(rng):
+    X, y = regime_data(rng, 200)
+    model = MixtureOfExperts(2).fit(X, y)
+    post = model.posterior(np.array([[1e6, -1e6], [-1e9, 1e9], [1e300, 0.0]]))
+    for name in ("prediction", "error_prob", "mean", "std", "expert_weights"):
+        assert np.all(np.isfinite(getattr(post, name))), name
+    assert np.all((post.prediction >= 0) & (post.prediction <= 400))
+    assert np.all(post.std <= 200.0) and np.all((post.mean >= 0) & (post.mean <= 400))
+    assert len(model.posterior(np.zeros((0, 2)))) == 0

@@ -35,6 +35,9 @@ def n_basis_terms(n_inputs: int, degree: int) -> int:
     return int(monomial_index(n_inputs, degree).shape[0])
 
 
+_Z_MAX = 1e6
+
+
 @dataclass(frozen=True)
 class PolynomialBasis:
     """A fitted polynomial basis.
@@ -95,7 +98,10 @@ class PolynomialBasis:
     def raw(self, X: np.ndarray) -> np.ndarray:
         """(N, F) inputs -> (N, P) monomials of the standardized inputs, before column scaling."""
         X = np.asarray(X, dtype=np.float64)
-        return _monomials((X - self.x_mean) / self.x_std, self.terms)
+        # A sample a million standard deviations out is meaningless anyway; clipping keeps its
+        # monomials finite (no inf/NaN downstream) for any finite input.
+        Z = np.clip((X - self.x_mean) / self.x_std, -_Z_MAX, _Z_MAX)
+        return _monomials(Z, self.terms)
 
     def fold(self, W: np.ndarray) -> np.ndarray:
         """Fold the column scaling into weights: ``transform(X) @ W == raw(X) @ fold(W)``.

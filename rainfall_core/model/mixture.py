@@ -140,8 +140,23 @@ def truncated_moments(weights: np.ndarray, means: np.ndarray, stds: np.ndarray, 
     d1 = ra - rb
     d2 = alpha * ra - beta * rb
     m_c = means + stds * d1
-    v_c = np.maximum(stds * stds * (1.0 + d2 - d1 * d1), 0.0)
+    v_c = stds * stds * (1.0 + d2 - d1 * d1)
+    # The closed form cancels catastrophically for a component much wider than the support (an
+    # expert extrapolating far outside its data); there the renormalized component is smooth on
+    # the support and Gauss-Legendre quadrature is accurate.
+    wide = stds > (hi - lo)
+    if np.any(wide):
+        nodes, gw = np.polynomial.legendre.leggauss(64)
+        u = 0.5 * (hi - lo) * (nodes + 1.0) + lo  # (Q,)
+        mu_w, sd_w = means[wide][:, None], stds[wide][:, None]
+        logd = -0.5 * ((u - mu_w) / sd_w) ** 2
+        dens = np.exp(logd - logd.max(axis=1, keepdims=True)) * gw
+        total = dens.sum(axis=1)
+        mq = (dens * u).sum(axis=1) / total
+        m_c[wide] = mq
+        v_c[wide] = (dens * (u - mq[:, None]) ** 2).sum(axis=1) / total
     m_c = np.clip(m_c, lo, hi)
+    v_c = np.clip(v_c, 0.0, 0.25 * (hi - lo) ** 2)  # no distribution on [lo, hi] has more
     mean = np.sum(weights * m_c, axis=-1)
     second = np.sum(weights * (v_c + m_c * m_c), axis=-1)
     return mean, np.sqrt(np.maximum(second - mean * mean, 0.0))

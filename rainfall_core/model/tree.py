@@ -157,5 +157,5 @@ def leaf_weights(gate_probs: np.ndarray, depth: int) -> np.ndarray:
     for level in range(depth):
         first = 2 ** level - 1
         p = gate_probs[:, first : first + 2 ** level]  # (N, 2^level), level order = left to right
-        w = np.stack([w * (1.0 - p), w * p], axis=2).reshape(N, -1)
+        w = np.stack([w * (1.0 - p), w * p], axis=2).reshape(N, 2 * p.shape[1])
     return w
