@@ -230,6 +230,9 @@ class FrameSimulator:
         kd = keep < n_d
         drop_idx, drop_rt = keep[kd], rtype[kd]
         r_noisy = self._noisy_range(rng, d_r[drop_idx], d_p[drop_idx])
+        # The sensor drops echoes whose measured range falls into its blind zone.
+        inside = r_noisy >= s.min_range_m
+        drop_idx, drop_rt, r_noisy = drop_idx[inside], drop_rt[inside], r_noisy[inside]
         noise = self._points(d_beam[drop_idx], r_noisy, self._intensity(d_p[drop_idx], d_r[drop_idx]), drop_rt,
                              np.full(len(drop_idx), LABEL_RAIN, dtype=np.uint8))
         raw = None

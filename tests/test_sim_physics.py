@@ -1,0 +1,164 @@
+"""Simulator building blocks: drop size distributions, extinction, the detectable-drop process,
+ray casting, return logic, wet surfaces, rate schedule and trajectories."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from rainfall_core.errors import ConfigError
+from rainfall_core.simulation.rain import DetectionTable, make_dsd, wet_reflectivity
+from rainfall_core.simulation.returns import RT_BOTH, RT_LAST, RT_SECOND, RT_STRONGEST, select_returns
+from rainfall_core.simulation.scene import Box, Cylinder, Plane, cast, distance_to, make_scene
+from rainfall_core.simulation.schedule import RateSchedule, TimedSegment
+from rainfall_core.simulation.sensors import load_sensor
+from rainfall_core.simulation.trajectory import FigureOfEight
+
+
+def test_marshall_palmer_concentration_and_extinction_match_the_literature() -> None:
+    d15, d50 = make_dsd("marshall-palmer", 15.0), make_dsd("marshall-palmer", 50.0)
+    # physics-notes: ~3400 m^-3 at 15 mm/h, ~4400 at 50; alpha ~2e-3 and ~4e-3 m^-1.
+    assert d15.total_per_m3() == pytest.approx(3400, rel=0.03)
+    assert d50.total_per_m3() == pytest.approx(4400, rel=0.03)
+    assert d15.extinction_per_m() == pytest.approx(math.pi * 8000 / d15.lam_per_mm ** 3 * 1e-6, rel=0.02)
+    assert 1.5e-3 < d15.extinction_per_m() < 2.5e-3 < 3.5e-3 < d50.extinction_per_m() < 5e-3
+    assert d50.mean_diameter_mm() > d15.mean_diameter_mm()
+
+
+def test_gamma_distribution_carries_the_requested_rate() -> None:
+    for rate in (5.0, 30.0, 160.0):
+        dsd = make_dsd("gamma", rate, mu=2.0)
+        assert dsd.implied_rate_mmh() == pytest.approx(rate, rel=1e-6)
+    assert make_dsd("gamma", 50.0).mean_diameter_mm() > make_dsd("gamma", 15.0).mean_diameter_mm()
+
+
+def test_bad_dsd_inputs_are_rejected() -> None:
+    with pytest.raises(ConfigError, match="unknown drop size distribution"):
+        make_dsd("lognormal", 10.0)
+    with pytest.raises(ConfigError, match="> 0"):
+        make_dsd("marshall-palmer", 0.0)
+
+
+def test_detectable_drops_are_a_poisson_process_with_the_tabulated_mean() -> None:
+    sensor = load_sensor("vls128")
+    table = DetectionTable(sensor, make_dsd("marshall-palmer", 30.0))
+    rng = np.random.default_rng(0)
+    n_beams = 50_000
+    counts = []
+    for _ in range(40):
+        beam, r, d, p = table.sample(rng, n_beams)
+        counts.append(len(beam))
+        assert np.all(p > sensor.threshold) and np.all(r >= sensor.min_range_m)
+        assert np.all((d > 0) & (d <= 6.0)) and np.all((beam >= 0) & (beam < n_beams))
+    expected = table.per_beam * n_beams
+    assert np.mean(counts) == pytest.approx(expected, rel=0.05)
+    # Poisson: variance equals the mean (within sampling error of 40 draws).
+    assert np.var(counts, ddof=1) == pytest.approx(expected, rel=0.6)
+
+
+def test_only_large_drops_are_seen_beyond_a_few_metres() -> None:
+    table = DetectionTable(load_sensor("vls128"), make_dsd("marshall-palmer", 50.0))
+    _, r, d, _ = table.sample(np.random.default_rng(1), 400_000)
+    near, far = d[r < 1.5], d[r > 3.0]
+    assert len(near) > 100 and len(far) > 20
+    assert far.mean() > near.mean() + 0.5
+    # The detection range is short: almost nothing beyond 6 m.
+    assert np.mean(r > 6.0) < 0.01
+
+
+def test_ray_casting_against_plane_box_hollow_box_and_cylinder() -> None:
+    dirs = np.array([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    origin = np.array([0.0, 0.0, 2.0])
+    prims = (Plane("floor", (0, 0, 0), (0, 0, 1)), Box("box", (5, -1, 0), (6, 1, 4)),
+             Cylinder("pole", 0.0, 3.0, 0.5, 0.0, 5.0), Box("room", (-10, -10, -1), (10, 10, 8), hollow=True))
+    hit = cast(prims, origin, dirs)
+    np.testing.assert_allclose(hit.range_m, [2.0, 5.0, 2.5, 10.0])
+    np.testing.assert_array_equal(hit.index, [0, 1, 2, 3])
+    np.testing.assert_allclose(hit.cos_inc, [1.0, 1.0, 1.0, 1.0])
+    # A ray grazing the floor at 30 degrees: cos(incidence) = sin(30 deg).
+    d = np.array([[math.cos(math.radians(30)), 0.0, -math.sin(math.radians(30))]])
+    h = cast(prims[:1], origin, d)
+    assert h.range_m[0] == pytest.approx(4.0) and h.cos_inc[0] == pytest.approx(0.5)
+    assert distance_to(prims[2], origin) == pytest.approx(2.5)
+    assert distance_to(prims[3], origin) == pytest.approx(3.0)
+
+
+def test_the_vehicle_blocks_steep_beams_and_the_hall_encloses_the_sensor() -> None:
+    sensor = load_sensor("vls128")
+    scene = make_scene("hall")
+    dirs = sensor.beam_directions()
+    mount = np.asarray(scene.sensor_mount_m)
+    ego = cast(scene.vehicle, mount, dirs)
+    world = cast(scene.world, mount, dirs)
+    assert np.all(np.isfinite(world.range_m))  # every beam ends on a surface of the hall
+    steep = dirs[:, 2] < -math.sin(math.radians(20))
+    assert np.all(np.isfinite(ego.range_m[steep])) and np.all(ego.range_m[steep] < 3.0)
+    assert not np.isfinite(ego.range_m[dirs[:, 2] > 0]).any()
+
+
+def test_return_modes() -> None:
+    # beam 0: weak drop at 2 m in front of a strong wall at 10 m; beam 1: two drops, no wall;
+    # beam 2: a single echo; beam 3: strong drop in front of a weak far target.
+    beam = np.array([0, 0, 1, 1, 2, 3, 3])
+    rng_m = np.array([2.0, 10.0, 1.5, 2.5, 4.0, 1.2, 30.0])
+    power = np.array([1.0, 5.0, 2.0, 1.5, 3.0, 9.0, 1.0])
+    keep, rt = select_returns(beam, rng_m, power, "strongest")
+    assert sorted(keep.tolist()) == [1, 2, 4, 5] and set(rt.tolist()) == {RT_STRONGEST}
+    keep, rt = select_returns(beam, rng_m, power, "last")
+    assert sorted(keep.tolist()) == [1, 3, 4, 6] and set(rt.tolist()) == {RT_LAST}
+    keep, rt = select_returns(beam, rng_m, power, "dual")
+    got = dict(zip(keep.tolist(), rt.tolist()))
+    # beam 0: the wall is strongest and last, the drop is kept as second strongest.
+    assert got[1] == RT_BOTH and got[0] == RT_SECOND
+    assert got[2] == RT_STRONGEST and got[3] == RT_LAST
+    assert got[4] == RT_BOTH
+    assert got[5] == RT_STRONGEST and got[6] == RT_LAST
+    assert len(got) == 7
+
+
+def test_wet_surfaces_reflect_less_and_least_at_grazing_incidence() -> None:
+    rho, cos = np.array([0.3, 0.3]), np.array([1.0, 0.1])
+    dry = wet_reflectivity(rho, cos, 0.0)
+    wet15, wet50 = wet_reflectivity(rho, cos, 15.0), wet_reflectivity(rho, cos, 50.0)
+    np.testing.assert_allclose(dry, rho * cos)
+    assert np.all(wet50 < wet15) and np.all(wet15 < dry)
+    assert wet50[1] / dry[1] < wet50[0] / dry[0]  # grazing returns lose more
+
+
+def _segments() -> list[TimedSegment]:
+    return [TimedSegment("r", "a", 15.0, 0.0, 0.0, 600.0), TimedSegment("r", "b", 50.0, 600.0, 600.0, 1200.0)]
+
+
+def test_schedule_ramps_between_set_points_and_fluctuates_around_them() -> None:
+    sched = RateSchedule(_segments(), np.random.default_rng(3), transition_s=60.0, fluctuation_rel=0.04,
+                         fluctuation_time_s=30.0)
+    assert sched.setpoint(0.0) == pytest.approx(0.0)
+    assert sched.setpoint(30.0) == pytest.approx(7.5)
+    assert sched.setpoint(300.0) == pytest.approx(15.0)
+    assert sched.setpoint(630.0) == pytest.approx(32.5)
+    assert sched.setpoint(1000.0) == pytest.approx(50.0)
+    t = np.arange(700.0, 1200.0, 1.0)
+    rel = sched.rate(t) / 50.0 - 1.0
+    assert 0.01 < rel.std() < 0.08 and abs(rel.mean()) < 0.04
+    # Correlated over its correlation time: neighbouring seconds are close.
+    assert np.corrcoef(rel[:-1], rel[1:])[0, 1] > 0.9
+    flat = RateSchedule(_segments(), np.random.default_rng(3), fluctuation_rel=0.0)
+    np.testing.assert_allclose(flat.rate(t), 50.0)
+
+
+def test_figure_of_eight_is_closed_and_driven_at_constant_speed() -> None:
+    traj = FigureOfEight(half_length_m=15.0, half_width_m=8.0, speed_mps=3.0)
+    lap_s = traj.lap_m / 3.0
+    t = np.linspace(0.0, lap_s, 2001)
+    xy = np.array([traj.pose(float(x)).position_m[:2] for x in t])
+    step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    assert step.std() / step.mean() < 0.02
+    np.testing.assert_allclose(xy[0], xy[-1], atol=1e-3)
+    assert xy[:, 0].max() == pytest.approx(15.0, abs=0.05) and np.abs(xy[:, 1]).max() < 8.0
+    # It crosses itself at the centre twice per lap: a figure of eight.
+    assert np.sum(np.linalg.norm(xy, axis=1) < 0.1) >= 2
+    pose = traj.pose(1.0)
+    assert np.linalg.norm(pose.velocity_mps) == pytest.approx(3.0)
+    assert pose.body_velocity()[0] == pytest.approx(3.0) and abs(pose.body_velocity()[1]) < 1e-9
