@@ -133,7 +133,7 @@ def _parse(session: Session, table: dict[str, Any], where: str) -> DatasetConfig
     noise = NoiseSettings(mode=sec.str("noise", "none", choices=NOISE_MODES),
                           rain_labels=tuple(int(v) for v in sec.floats("rain_labels", (1,))),
                           label_field=sec.str("label_field", "label"),
-                          voxel_m=sec.float("voxel_m", 0.2, positive=True),
+                          voxel_m=sec.float("voxel_m", 0.1, positive=True),
                           static_fraction=sec.float("static_fraction", 0.5, minimum=0.0, maximum=1.0),
                           map_distance_m=sec.float("map_distance_m", 0.2, positive=True))
     frame_names = check_feature_names(sec.strs("frame_features", FRAME_FEATURES), where=f"{where} frame_features")

@@ -177,3 +177,18 @@ def test_map_mode_without_a_map_file(tmp_path):
     s = dataclasses.replace(s, map_file=None)
     with pytest.raises(ConfigError, match="noise mode 'map' needs a static map cloud"):
         frame_table(s, "run", cfg_of(s, noise="map", cache=False))
+
+
+def test_the_sample_dataset_config_parses(tmp_path):
+    import shutil
+
+    src = Path(__file__).resolve().parents[1] / "sample_configs" / "dataset_example.toml"
+    shutil.copy(src, tmp_path / "dataset.toml")
+    (tmp_path / "bags" / "stationary").mkdir(parents=True)
+    (tmp_path / "bags" / "moving.bag").write_bytes(b"")
+    (tmp_path / "disdrometer.csv").write_text("time,rain_rate_mmh\n")
+    cfg = DatasetConfig.load(tmp_path / "dataset.toml", duration_s=15.0)
+    assert cfg.recordings == ("stationary", "moving") and cfg.frames_per_window == 150 and cfg.step_frames == 10
+    assert cfg.box.size_m == 10.0 and cfg.noise.mode == "none" and cfg.frame_features == ("count", "intensity",
+                                                                                             "range", "mst")
+    assert len(cfg.session.segments) == 3 and len(cfg.session.validation) == 2

@@ -55,10 +55,18 @@ def _boruvka_round(tree: cKDTree, p: np.ndarray, labels: np.ndarray, ncomp: int
     small = sizes <= _KNN_MAX - 1
     small[giant] = False
     ei, ej, ew = [], [], []
-    members = np.flatnonzero(small[labels])
-    if members.size:
-        k = int(sizes[small].max()) + 1  # self + up to s-1 comrades + the first foreigner
-        d, idx = tree.query(p[members], k=min(k, len(p)))
+    member_size = np.where(small[labels], sizes[labels], 0)
+    # One k-NN query per size class (k = next power of two >= size + 1): a point of a component of
+    # s points has its nearest foreign point among its s nearest neighbours (self excluded).
+    lo = 1
+    while lo <= _KNN_MAX - 1:
+        hi = 2 * lo
+        members = np.flatnonzero((member_size >= lo) & (member_size < hi))
+        lo = hi
+        if not members.size:
+            continue
+        k = min(hi + 1, len(p))
+        d, idx = tree.query(p[members], k=k)
         d, idx = d.reshape(len(members), -1), idx.reshape(len(members), -1)
         foreign = labels[idx] != labels[members][:, None]
         first = np.argmax(foreign, axis=1)

@@ -16,8 +16,11 @@ Four modes are offered; each has limits, documented here and in the README:
     ``static_fraction`` of the frames is static structure and every point in it is removed.
     Needs a first pass over the recording to count occupancy. Limits: the platform must not move
     (refused for recordings marked ``moving``); rain falling through a static voxel is removed
-    too (a small, rate-independent loss); an object that stands still for less than
-    ``static_fraction`` of the recording (a person, a parked car that leaves) is counted as rain.
+    too, and close to the sensor, where drop echoes are densest, a voxel can be occupied by rain in
+    most frames at high rates (on the simulator's VLS-128 session, 0.1 m voxels and a fraction of
+    0.5 lose ~10 % of the rain points and keep ~1 % as many static points; 0.2 m voxels lose over
+    half): use small voxels; an object that stands still for less than ``static_fraction`` of the
+    recording (a person, a parked car that leaves) is counted as rain.
 ``map``
     Moving platform. A static map cloud (``map`` in the manifest: ``.npy`` (P, 3) or structured
     with x/y/z, or a text file of x y z columns) and the sensor pose per frame (the odometry topic,
@@ -52,7 +55,7 @@ class NoiseSettings:
     mode: str = "none"
     rain_labels: tuple[int, ...] = (1,)
     label_field: str = "label"
-    voxel_m: float = 0.2
+    voxel_m: float = 0.1
     static_fraction: float = 0.5
     map_distance_m: float = 0.2
 
