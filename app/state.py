@@ -278,7 +278,8 @@ class InspectorState:
         self._timelines: OrderedDict[tuple, Timeline] = OrderedDict()
         self._frames: OrderedDict[tuple, list] = OrderedDict()
         self._frame_tables: dict[tuple, Any] = {}
-        self._disdro: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._disdro: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._raw_times: dict[tuple, np.ndarray] = {}
         self._next_model_id = _new_ids("m")
         self._next_job_id = _new_ids("j")
         # One training at a time: the machine is small and training is CPU bound.
@@ -595,57 +596,51 @@ class InspectorState:
             self._cache_put(self._frames, key, frames, limit=4)
         return frames
 
-    def raw_frame(self, session_id: str, recording: str, t_s: float) -> np.ndarray:
-        """The raw cloud (structured array) of the frame nearest ``t_s``."""
-        from rainfall_core.io.bags import iter_clouds
+    def raw_frame(self, session_id: str, recording: str, bag_time_ns: int) -> np.ndarray:
+        """The raw cloud (structured array) of ``recording`` logged nearest to ``bag_time_ns``."""
+        from rainfall_core.io.bags import cloud_times, read_cloud_at
 
         session = self.session(session_id)
         rec = self.recording(session_id, recording)
-        half = 0.5 / session.frame_rate_hz
-        for frame in iter_clouds(rec.bag, session.topics.cloud, start_s=t_s - half, stop_s=t_s + half):
-            return frame.points
-        raise UnknownIdError(f"recording '{recording}' has no frame at t = {t_s:.3f} s")
-
-    def disdrometer(self, session_id: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(t_s, raw_mmh, filtered_mmh) of the session's disdrometer (filtered is NaN where trimmed)."""
+        key = ("raw-times", session_id, recording)
         with self._lock:
-            if session_id in self._disdro:
-                return self._disdro[session_id]
+            times = self._raw_times.get(key)
+        if times is None:
+            times = cloud_times(rec.bag, session.topics.cloud)
+            with self._lock:
+                self._raw_times[key] = times
+        if len(times) == 0:
+            raise UnknownIdError(f"recording '{recording}' has no raw clouds on {session.topics.cloud}")
+        i = int(np.clip(np.searchsorted(times, bag_time_ns), 0, len(times) - 1))
+        if i > 0 and abs(int(times[i - 1]) - bag_time_ns) < abs(int(times[i]) - bag_time_ns):
+            i -= 1
+        return read_cloud_at(rec.bag, session.topics.cloud, int(times[i])).points
+
+    def disdrometer(self, session_id: str, recording: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(t_s, raw_mmh, filtered_mmh) of the disdrometer during ``recording`` (filtered: the
+        Savitzky-Golay filtered, trimmed ground truth; NaN where trimmed)."""
+        key = (session_id, recording)
+        with self._lock:
+            if key in self._disdro:
+                return self._disdro[key]
+        from rainfall_core.pipeline import ground_truth_for
         from rainfall_core.preprocess import filter_ground_truth
 
         session = self.session(session_id)
-        if session.disdrometer.csv is not None:
-            from rainfall_core.io.disdrometer import read_disdrometer_csv
-
-            t, rate = read_disdrometer_csv(session.disdrometer.csv, session.disdrometer.time_column,
-                                           session.disdrometer.rate_column)
-        else:
-            from rainfall_core.io.bags import read_float_topic
-
-            ts, rs = [], []
-            for rec in session.recordings:
-                try:
-                    a, b = read_float_topic(rec.bag, session.topics.disdrometer)
-                except RainfallError:
-                    continue
-                ts.append(a)
-                rs.append(b)
-            t, rate = np.concatenate(ts), np.concatenate(rs)
-            order = np.argsort(t)
-            t, rate = t[order], rate[order]
+        rec = self.recording(session_id, recording)
+        t, rate, source = ground_truth_for(session, rec)
         t = np.asarray(t, dtype=float)
         rate = np.asarray(rate, dtype=float)
-        gt = filter_ground_truth(t, rate, session.segments)
+        gt = filter_ground_truth(t, rate, session.segments_of(rec.name), where=source)
         filtered, valid = gt.at(t)
-        filtered = np.where(valid, filtered, np.nan)
-        out = (t, rate, np.asarray(filtered, dtype=float))
+        out = (t, rate, np.where(valid, filtered, np.nan))
         with self._lock:
-            self._disdro[session_id] = out
+            self._disdro[key] = out
         return out
 
     def timeline(self, settings: DatasetSettings, recording: str, model_id: str | None = None) -> Timeline:
         """Window features of ``recording`` and the posterior of a model (the active one) for each."""
-        from rainfall_core.features import window_features
+        from rainfall_core.features.windows import compute_windows
 
         settings = self.validate_settings(settings)
         entry = self.model(model_id) if (model_id or self._active_model_id) else None
@@ -654,16 +649,22 @@ class InspectorState:
             if key in self._timelines:
                 self._timelines.move_to_end(key)
                 return self._timelines[key]
-        session = self.session(settings.session_id)  # type: ignore[arg-type]
         table = self.frame_table(settings, recording)
-        frames_per_window = int(round(settings.duration_s * session.frame_rate_hz))
-        step = max(1, int(round(session.frame_rate_hz)))  # consecutive windows 1 s apart
-        target = np.where(np.asarray(table.valid, bool), np.asarray(table.rate_mmh, float), np.nan)
-        X, y, t = window_features(np.asarray(table.values, float), np.asarray(table.t_s, float), target,
-                                  frames_per_window=frames_per_window, step_frames=step)
-        X = np.asarray(X, dtype=float)
+        cfg = self._dataset_config(settings)
+        J = cfg.frames_per_window
+        frame_t = np.asarray(table.t_s, float)
+        # Windows over the whole recording (predictions also where the ground truth is trimmed);
+        # a window's target is the mean ground truth if all its frames have one, else NaN.
+        valid = np.asarray(table.valid, bool)
+        w = compute_windows(np.asarray(table.values, float), frame_t, np.zeros(len(frame_t)),
+                            frames_per_window=J, step_frames=cfg.step_frames)
+        X, t = np.asarray(w.X, dtype=float), w.t_s
+        c_rate = np.concatenate([[0.0], np.cumsum(np.where(valid, table.rate_mmh, 0.0))])
+        c_valid = np.concatenate([[0], np.cumsum(valid)])
+        s0 = w.start
+        y = np.where(c_valid[s0 + J] - c_valid[s0] == J, (c_rate[s0 + J] - c_rate[s0]) / J, np.nan)
+        window_end = frame_t[s0 + J - 1] if len(s0) else np.zeros(0)
         n = len(t)
-        half = 0.5 * settings.duration_s
         if entry is not None and n:
             post = entry.model.posterior(X)
             lo, hi = mixture_quantiles(post, (0.05, 0.95), support_mmh=post.support)
@@ -674,17 +675,16 @@ class InspectorState:
                           expert_stds=post.expert_stds)
         else:
             nan = np.full(n, np.nan)
-            arrays = dict(prediction_mmh=nan, error_prob=nan, window_lo_mmh=nan, window_hi_mmh=nan, mean_mmh=nan, std_mmh=nan, band_lo_mmh=nan,
-                          band_hi_mmh=nan, gate_probs=np.zeros((n, 0)), expert_weights=np.zeros((n, 0)),
+            arrays = dict(prediction_mmh=nan, error_prob=nan, window_lo_mmh=nan, window_hi_mmh=nan, mean_mmh=nan,
+                          std_mmh=nan, band_lo_mmh=nan, band_hi_mmh=nan, gate_probs=np.zeros((n, 0)), expert_weights=np.zeros((n, 0)),
                           expert_means=np.zeros((n, 0)), expert_stds=np.zeros((n, 0)))
-        d_t, d_raw, d_filt = self.disdrometer(settings.session_id)  # type: ignore[arg-type]
-        rec_t = np.asarray(table.t_s, float)
-        if len(rec_t):
-            inside = (d_t >= rec_t[0] - 60.0) & (d_t <= rec_t[-1] + 60.0)
+        d_t, d_raw, d_filt = self.disdrometer(settings.session_id, recording)  # type: ignore[arg-type]
+        if len(frame_t):
+            inside = (d_t >= frame_t[0] - 60.0) & (d_t <= frame_t[-1] + 60.0)
             d_t, d_raw, d_filt = d_t[inside], d_raw[inside], d_filt[inside]
         tl = Timeline(session_id=settings.session_id, recording=recording, settings=settings,  # type: ignore[arg-type]
-                      model_id=entry.id if entry else None, frame_t_s=rec_t,
-                      window_t_s=np.asarray(t, float), window_end_s=np.asarray(t, float) + half, X=X,
+                      model_id=entry.id if entry else None, frame_t_s=frame_t,
+                      window_t_s=np.asarray(t, float), window_end_s=np.asarray(window_end, float), X=X,
                       target_mmh=np.asarray(y, float),
                       **{k: np.asarray(v, dtype=float) for k, v in arrays.items()},
                       disdro_t_s=d_t, disdro_raw_mmh=d_raw, disdro_filtered_mmh=d_filt)

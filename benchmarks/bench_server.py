@@ -180,7 +180,7 @@ def bench_browsers(url: str, viser_url: str | None, n: int = 8) -> tuple[int, in
         for i, pg in enumerate(pages):
             try:
                 pg.wait_for_selector("body[data-ready='1']", timeout=120_000)
-                pg.wait_for_function("document.querySelector('#rmse').textContent !== '–'", timeout=120_000)
+                pg.wait_for_function("document.querySelector('#kept').textContent !== '–'", timeout=120_000)
                 if viser_url:
                     pg.frame_locator("#viewer").locator("canvas").first.wait_for(timeout=120_000)
                 ready += 1

@@ -291,7 +291,7 @@ async function drawScatter(id, split, cutoff) {
   }, { displaylogo: false, responsive: true });
 }
 
-function opacities(cutoff) { return page.scatterErr.map(e => (e < cutoff ? 0.95 : 0.12)); }
+function opacities(cutoff) { return page.scatterErr.map(e => (e < cutoff ? 0.95 : 0.3)); }
 function restyleScatter(cutoff) { Plotly.restyle(ui.scatter, { "marker.opacity": [opacities(cutoff)] }, [3]); }
 
 async function drawCurve(id, split, cutoff) {

@@ -76,7 +76,7 @@ def page(browser, served):
                                                                                       "data:", "blob:", "about:")) else None)
     pg.goto(served["url"])
     pg.wait_for_selector("body[data-ready='1']", timeout=30_000)
-    pg.wait_for_function("document.querySelector('#rmse').textContent !== '–'", timeout=30_000)
+    pg.wait_for_function("document.querySelector('#kept').textContent !== '–'", timeout=30_000)
     yield pg
     assert errors == [], errors
     assert external == [], f"the page loaded something from outside: {external}"

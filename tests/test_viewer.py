@@ -86,19 +86,27 @@ def test_panels_update_when_playback_moves(viewer: InspectorViewer, client: Vise
     viewer.step(target - viewer.index)
     assert viewer.panel_updates > updates_before
     w = viewer.window_index
-    gate_msg = client.wait_for(lambda m: m.get("type") == "GuiUpdateMessage" and m.get("uuid") == gates_uuid
-                               and "_plotly_json_str" in m["updates"], start=start)
-    fig = json.loads(gate_msg["updates"]["_plotly_json_str"])
-    markers = next(t for t in fig["data"] if t.get("mode") == "markers+text")
-    np.testing.assert_allclose(markers["marker"]["color"], viewer.timeline.gate_probs[w], atol=1e-9)
+    expect = viewer.timeline.gate_probs[w]
+    t_rel = float(viewer.frames[target].t_s) - float(viewer.frames[0].t_s)
+
+    def plot(m: dict, uuid: str) -> dict | None:
+        if m.get("type") == "GuiUpdateMessage" and m.get("uuid") == uuid and "_plotly_json_str" in m["updates"]:
+            return json.loads(m["updates"]["_plotly_json_str"])
+        return None
+
+    def gates_of_this_window(m: dict) -> bool:
+        fig = plot(m, gates_uuid)
+        markers = [t for t in fig["data"] if t.get("mode") == "markers+text"] if fig else []
+        return bool(markers) and np.allclose(markers[0]["marker"]["color"], expect, atol=1e-9)
+
+    # Messages of earlier updates may still be on their way: wait for the one of this window.
+    fig = json.loads(client.wait_for(gates_of_this_window, start=start)["updates"]["_plotly_json_str"])
     labels = [a["text"] for a in fig["layout"]["annotations"]]
     for h in state.model().thresholds:
         assert f"h={h:g}" in labels
-    trace_msg = client.wait_for(lambda m: m.get("type") == "GuiUpdateMessage" and m.get("uuid") == trace_uuid
-                                and "_plotly_json_str" in m["updates"], start=start)
-    cursor = json.loads(trace_msg["updates"]["_plotly_json_str"])["layout"]["shapes"][0]
-    t_rel = float(viewer.frames[target].t_s) - float(viewer.frames[0].t_s)
-    assert cursor["x0"] == pytest.approx(t_rel)
+    trace = client.wait_for(lambda m: (f := plot(m, trace_uuid)) is not None
+                            and f["layout"]["shapes"][0]["x0"] == pytest.approx(t_rel), start=start)
+    assert trace is not None
     pred = viewer.timeline.prediction_mmh[w]
     assert f"{pred:.1f} mm/h" in viewer.prediction_md.content
 

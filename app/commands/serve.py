@@ -96,13 +96,19 @@ def _log(message: str) -> None:
 
 
 def _stage_printer():
-    """A progress callback printing each new stage once (the feature pipeline draws its own tqdm bars)."""
+    """A progress callback for training: a tqdm bar on stderr, opened once the features are built
+    (the feature pipeline draws its own bars before that)."""
     from tqdm import tqdm
 
-    bar = tqdm(total=100, desc="default model", unit="%", file=sys.stderr, leave=False)
+    bar = None
 
     def report(fraction: float, stage: str) -> None:
-        bar.set_postfix_str(stage[:40])
+        nonlocal bar
+        if bar is None:
+            if stage == "building features":
+                return
+            bar = tqdm(total=100, desc="training", unit="%", file=sys.stderr, leave=False)
+        bar.set_postfix_str(stage[:40], refresh=False)
         bar.n = int(round(100 * fraction))
         bar.refresh()
         if fraction >= 1.0:

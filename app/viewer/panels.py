@@ -78,8 +78,10 @@ def gates_figure(tl: Timeline, index: int | None, thresholds_mmh: Sequence[float
     if k:
         fig.add_trace(go.Scatter(
             x=gates[:, 0], y=gates[:, 1], mode="markers+text",
-            marker=dict(size=30, color=p, cmin=0, cmax=1, colorscale="RdBu_r", line=dict(color="#333", width=1)),
-            text=[f"{pi:.2f}" for pi in p], textposition="middle center", textfont=dict(size=9, color="black"),
+            marker=dict(size=30, color=p.tolist(), cmin=0, cmax=1, colorscale="RdBu_r", line=dict(color="#333", width=1)),
+            text=[f"{pi:.2f}" for pi in p], textposition="middle center",
+            # White labels on the dark ends of the colour scale, black in the pale middle.
+            textfont=dict(size=9, color=["white" if abs(pi - 0.5) > 0.3 else "black" for pi in p]),
             hovertext=[f"gate {g + 1}: h = {thresholds_mmh[g]:g} mm/h, p(y ≥ h) = {p[g]:.3f}" for g in range(k)],
             hoverinfo="text"))
         for g in range(k):
@@ -157,8 +159,12 @@ def trace_figure(tl: Timeline, index: int | None, t_now_s: float) -> go.Figure:
         fig.add_trace(go.Scatter(x=[tw[index]], y=[tl.prediction_mmh[index]], mode="markers",
                                  marker=dict(size=8, color="#c62828", line=dict(color="black", width=1))))
     span = max(float(tl.frame_t_s[-1] - t0) if len(tl.frame_t_s) else 1.0, 1.0)
+    # Scale to the measured rain, not to the tails of very uncertain mixtures (the band may reach
+    # the top of the support where the model knows nothing).
+    measured = np.concatenate([tl.disdro_raw_mmh, tl.target_mmh[np.isfinite(tl.target_mmh)]])
+    y_top = max(20.0, 1.5 * float(np.nanmax(measured)) if measured.size else 20.0)
     fig.update_xaxes(range=[-0.02 * span, 1.02 * span], title=dict(text="time in recording (s)", font=dict(size=9)))
-    fig.update_yaxes(title=dict(text="mm/h", font=dict(size=9)), rangemode="tozero")
+    fig.update_yaxes(title=dict(text="mm/h", font=dict(size=9)), range=[0, y_top])
     fig.update_layout(showlegend=True, legend=dict(orientation="h", y=-0.35, font=dict(size=8)))
     return fig
 

@@ -75,6 +75,7 @@ class InspectorViewer:
         self._panel_pending = False
         self._setting_slider = False
         self._static_cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._first_load = True
 
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
@@ -113,7 +114,8 @@ class InspectorViewer:
         self.static_points = scene.add_point_cloud("/static", np.zeros((1, 3), np.float32), colors=(150, 150, 150),
                                                    point_size=0.04, point_shading="flat", visible=False)
         self.noise_points = scene.add_point_cloud("/noise", np.zeros((1, 3), np.float32), colors=(255, 0, 0),
-                                                  point_size=0.09, point_shading="flat", precision="float32")
+                                                  point_size=0.07, point_shape="circle", point_shading="flat",
+                                                  precision="float32")
 
     def _box_points(self) -> np.ndarray:
         return box_edges(self.settings.crop_size_m, *CROP_Z_RANGE_M)
@@ -139,7 +141,7 @@ class InspectorViewer:
                                                    initial_value=self.settings.noise if self.settings.noise in modes
                                                    else modes[0])
             self.static_checkbox = gui.add_checkbox("Static points (dimmed)", initial_value=False)
-            self.point_size_slider = gui.add_slider("Point size", min=0.02, max=0.3, step=0.01, initial_value=0.09)
+            self.point_size_slider = gui.add_slider("Point size (m)", min=0.02, max=0.3, step=0.01, initial_value=0.07)
             self.busy = gui.add_progress_bar(0.0, visible=False, animated=True)
         with gui.add_folder("Model"):
             self.prediction_md = gui.add_markdown("")
@@ -212,12 +214,24 @@ class InspectorViewer:
                     self.time_slider.max = max(span, 0.1)
                 finally:
                     self._setting_slider = False
+                if self._first_load:
+                    self.index = self._first_useful_frame()
+                    self._first_load = False
                 self.index = min(self.index, max(0, len(self.frames) - 1))
                 self._static_cache.clear()
                 self.crop_box.points = self._box_points()
                 self._show_frame(self.index, force_panels=True)
             finally:
                 self.busy.visible = False
+
+    def _first_useful_frame(self) -> int:
+        """Where playback starts: the end of the first window with ground truth, so that the
+        panels have something to show at once (recordings often start in a transition)."""
+        tl = self.timeline
+        ok = np.flatnonzero(np.isfinite(tl.target_mmh))
+        if not len(ok) or not len(self._frame_t):
+            return 0
+        return int(np.clip(np.searchsorted(self._frame_t, tl.window_end_s[ok[0]]), 0, len(self._frame_t) - 1))
 
     def _refresh_model_cache(self) -> None:
         entry = self.state.model() if self.state.active_model_id else None
@@ -338,7 +352,7 @@ class InspectorViewer:
                 self.noise_points.points = np.zeros((1, 3), np.float32) + np.float32(1e4)  # out of view
                 self.noise_points.colors = np.zeros((1, 3), np.uint8)
             if self.show_static:
-                self._draw_static(i, float(frame.t_s))
+                self._draw_static(i, int(frame.bag_time_ns))
         t = float(frame.t_s)
         self._setting_slider = True
         try:
@@ -357,10 +371,10 @@ class InspectorViewer:
             if force_panels or now - self._last_panel_s >= PANEL_MIN_INTERVAL_S:
                 self._update_panels()
 
-    def _draw_static(self, i: int, t_s: float) -> None:
+    def _draw_static(self, i: int, bag_time_ns: int) -> None:
         key = (self.recording, i)
         if key not in self._static_cache:
-            raw = self.state.raw_frame(self.session_id, self.recording, t_s)
+            raw = self.state.raw_frame(self.session_id, self.recording, bag_time_ns)
             if len(raw) > MAX_STATIC_POINTS:
                 raw = raw[:: int(np.ceil(len(raw) / MAX_STATIC_POINTS))]
             if len(self._static_cache) > 64:

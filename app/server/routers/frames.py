@@ -39,7 +39,8 @@ def get_frame(session_id: str, recording: str, index: int, state: StateDep,
     if not 0 <= index < len(frames):
         raise UnknownIdError(f"recording '{recording}' has frames 0..{len(frames) - 1}, not {index}")
     t_s = float(frames[index].t_s)
-    points = frames[index].points if kind == "noise" else state.raw_frame(session_id, recording, t_s)
+    points = frames[index].points if kind == "noise" else state.raw_frame(session_id, recording,
+                                                                            int(frames[index].bag_time_ns))
     n = int(len(points))
     step = max(decimate, int(np.ceil(n / max_points)) if n > max_points else 1)
     sel = points[::step]
