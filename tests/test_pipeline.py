@@ -192,3 +192,9 @@ def test_the_sample_dataset_config_parses(tmp_path):
     assert cfg.box.size_m == 10.0 and cfg.noise.mode == "none" and cfg.frame_features == ("count", "intensity",
                                                                                              "range", "mst")
     assert len(cfg.session.segments) == 3 and len(cfg.session.validation) == 2
+
+
+def test_a_topic_of_empty_clouds_is_reported(tmp_path):
+    s = write_session(tmp_path / "s", Spec(rates_mmh=(0.0, 0.0)))
+    with pytest.raises(Exception, match=r"topic /lidar/rain_noise: all 400 clouds are empty \(0 points\)"):
+        frame_table(s, "run", cfg_of(s, cache=False))
