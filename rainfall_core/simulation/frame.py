@@ -109,6 +109,7 @@ class FrameSimulator:
             steps = np.arange(sensor.azimuth_steps)[::k]
             self._raw_beams = (steps[:, None] * sensor.n_lasers + np.arange(sensor.n_lasers)[None, :]).reshape(-1)
         self._raw_cache: tuple[tuple[float, float, float], tuple[np.ndarray, Hit]] | None = None
+        self._all_cache: tuple[tuple[float, float, float], Hit] | None = None
 
     def raw_solid_points(self, pose: Pose, rate_mmh: float) -> int:
         """Solid points of the raw cloud at ``pose`` and ``rate_mmh`` (for size estimates)."""
@@ -140,6 +141,18 @@ class FrameSimulator:
         closer = ego.range_m < hit.range_m
         return Hit(np.where(closer, ego.range_m, hit.range_m), np.where(closer, ego.index, idx),
                    np.where(closer, ego.cos_inc, hit.cos_inc))
+
+    def _drop_beam_hits(self, beams: np.ndarray, pose: Pose) -> Hit:
+        """Hits of the beams holding drops. A parked vehicle casts every beam once and indexes the
+        result; a moving one casts just these beams (a few thousand) at this pose."""
+        if pose.velocity_mps.any() or pose.yaw_rate_rps:
+            return self._cast(beams, pose, self.rain_range_m + 1.0)
+        key = (float(pose.position_m[0]), float(pose.position_m[1]), float(pose.yaw_rad))
+        if self._all_cache is None or self._all_cache[0] != key:
+            everything = np.arange(self.sensor.n_beams)
+            self._all_cache = (key, self._cast(everything, pose, self.rain_range_m + 1.0))
+        h = self._all_cache[1]
+        return Hit(h.range_m[beams], h.index[beams], h.cos_inc[beams])
 
     def _raw_hits(self, pose: Pose) -> tuple[np.ndarray, Hit]:
         """The raw beam set and its hits at ``pose`` (cached while the vehicle is parked)."""
@@ -214,7 +227,7 @@ class FrameSimulator:
             d_beam = np.zeros(0, dtype=np.int64)
             d_r = d_p = np.zeros(0)
         ub, inv = np.unique(d_beam, return_inverse=True)
-        hit = self._cast(ub, pose, self.rain_range_m + 1.0)
+        hit = self._drop_beam_hits(ub, pose)
         # A drop exists only in front of the first surface (and inside the reported range).
         visible = (d_r < hit.range_m[inv]) & (d_r <= s.max_range_m)
         d_beam, d_r, d_p, inv = d_beam[visible], d_r[visible], d_p[visible], inv[visible]
