@@ -119,8 +119,9 @@ def _whole_frames(seconds: float, rate_hz: float, key: str) -> int:
 
 def _parse(session: Session, table: dict[str, Any], where: str) -> DatasetConfig:
     sec = Section(table, where)
-    # Keys some writers add for their own use (e.g. the simulator's scene size): read, not used here.
-    sec._seen.update(k for k in table if k.startswith("x_") or k in ("scene_extent_m",))
+    # ``scene_extent_m`` belongs to the experiments runner (the largest crop box a scene allows);
+    # it may sit in a manifest's [features] table and is not a feature option.
+    sec._seen.update(k for k in table if k == "scene_extent_m")
     names = [r.name for r in session.recordings]
     recs = tuple(sec.strs("recordings", names))
     unknown = [r for r in recs if r not in names]
@@ -463,10 +464,11 @@ def _run_processes(cfg: DatasetConfig, names: list[str], n_workers: int, *, prog
                    ) -> dict[str, dict[str, np.ndarray]]:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
 
     # spawn: safe beside threads (the web service), and the same in every OS.
     bar = _bar(len(names), progress, "features")
-    results = {}
+    results: dict[str, dict[str, np.ndarray]] = {}
     try:
         with ProcessPoolExecutor(max_workers=min(n_workers, len(names)), mp_context=mp.get_context("spawn")) as pool:
             futures = {pool.submit(compute_frame_features, cfg.session, n, cfg): n for n in names}
@@ -474,6 +476,13 @@ def _run_processes(cfg: DatasetConfig, names: list[str], n_workers: int, *, prog
                 results[futures[fut]] = fut.result()
                 if bar is not None:
                     bar.update(1)
+    except BrokenProcessPool:
+        # Worker processes could not start (e.g. a __main__ that spawn cannot re-import, as in an
+        # interactive session): the same computation, in this process.
+        print("rainfall: worker processes failed to start; computing serially", file=sys.stderr)
+        for n in names:
+            if n not in results:
+                results[n] = compute_frame_features(cfg.session, n, cfg, progress=progress)
     finally:
         if bar is not None:
             bar.close()
