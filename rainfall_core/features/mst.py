@@ -140,14 +140,18 @@ def _unique_emst(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         extra = True
         bi, bj, bw = _boruvka_round(tree, p, labels, ncomp)
         ei.append(bi); ej.append(bj); ew.append(bw)
-        g = coo_matrix((np.ones(sum(len(a) for a in ei)), (np.concatenate(ei), np.concatenate(ej))), shape=(n, n))
-        ncomp, labels = connected_components(g, directed=False)
+        # Relabel on the contracted graph (one node per component): far smaller than the cloud.
+        merged = coo_matrix((np.ones(len(bi)), (labels[bi], labels[bj])), shape=(ncomp, ncomp))
+        ncomp, relabel = connected_components(merged, directed=False)
+        labels = relabel[labels]
     i, j, w = np.concatenate(ei), np.concatenate(ej), np.concatenate(ew)
-    if extra:  # ties between Boruvka picks can close cycles: keep a spanning tree of them
+    if extra:
         lo, hi = np.minimum(i, j), np.maximum(i, j)
-        _, keep = np.unique(lo * n + hi, return_index=True)  # one entry per pair (coo would sum repeats)
-        t = minimum_spanning_tree(coo_matrix((w[keep], (lo[keep], hi[keep])), shape=(n, n))).tocoo()
-        i, j, w = t.row.astype(np.int64), t.col.astype(np.int64), t.data
+        _, keep = np.unique(lo * n + hi, return_index=True)  # two components may pick the same pair
+        i, j, w = lo[keep], hi[keep], w[keep]
+        if len(i) != n - 1:  # ties between Boruvka picks closed a cycle: keep a spanning tree of them
+            t = minimum_spanning_tree(coo_matrix((w, (i, j)), shape=(n, n))).tocoo()
+            i, j, w = t.row.astype(np.int64), t.col.astype(np.int64), t.data
     return i, j, w
 
 
