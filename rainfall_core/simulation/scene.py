@@ -201,7 +201,8 @@ def hall_scene() -> Scene:
     """An indoor rain hall like the NIED large-scale rainfall simulator.
 
     A 48 m x 72 m hall, 18 m high, concrete floor, steel roof trusses with the sprinkler grid,
-    pillars along the walls, and the disdrometer on a post 4 m ahead-right of the vehicle.
+    pillars along the walls, and the disdrometer on a post 6 m ahead and 6 m to the right of the
+    parked vehicle (clear of the figure-of-eight).
     """
     world: list[Primitive] = [
         Plane("floor", (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), reflectivity=0.25),
@@ -215,8 +216,8 @@ def hall_scene() -> Scene:
                                   reflectivity=0.3))
     # The sprinkler grid hangs from the trusses: a thin slab under the roof.
     world.append(Box("sprinkler-grid", (-36.0, -24.0, 13.8), (36.0, 24.0, 13.9), reflectivity=0.1))
-    world.append(Cylinder("disdrometer-post", 4.0, -3.0, 0.05, 0.0, 1.6, reflectivity=0.4))
-    world.append(Box("disdrometer-head", (3.7, -3.2, 1.6), (4.3, -2.8, 1.85), reflectivity=0.5, wettable=True))
+    world.append(Cylinder("disdrometer-post", 6.0, -6.0, 0.05, 0.0, 1.6, reflectivity=0.4))
+    world.append(Box("disdrometer-head", (5.7, -6.2, 1.6), (6.3, -5.8, 1.85), reflectivity=0.5, wettable=True))
     vehicle, mount = _vehicle()
     return Scene("hall", tuple(world), vehicle, mount, drive_area=(-20.0, 20.0, -12.0, 12.0))
 
