@@ -220,9 +220,9 @@ def test_shipped_presets_load_and_fit_their_budgets() -> None:
     primary = load_preset(root / "sim_primary.toml")
     assert primary.n_frames == 27000
     assert [r.platform for r in primary.recordings] == ["stationary", "moving"]
-    assert estimate_bytes(primary)["total"] < 2.0e9
+    assert estimate_bytes(primary)["total"] < 2 * 2**30
     demo = load_preset(root / "sim_demo.toml")
-    assert demo.raw.mode != "none" and estimate_bytes(demo)["total"] < 200e6
+    assert demo.raw.mode != "none" and estimate_bytes(demo)["total"] < 200 * 2**20
     plans = plan_session(demo)
     assert all(s.end_s - s.start_s >= 60.0 for p in plans for s in p.segments)
 

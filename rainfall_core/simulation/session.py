@@ -98,20 +98,23 @@ def frame_times(seg: TimedSegment, frame_rate_hz: float) -> np.ndarray:
 def estimate_bytes(preset: SimPreset, sim: FrameSimulator | None = None) -> dict[str, int]:
     """Expected size of the session's bags, per part (rain-noise cloud, raw cloud, other).
 
-    Rain points come from the detection tables (expected detectable drops per frame); solid raw
-    points from one cast of the raw beam set at the start pose of each recording.
+    Rain points come from the detection tables (expected detectable drops in front of the first
+    surface of every beam, at the start pose of each recording); solid raw points from one cast of
+    the raw beam set at that pose.
     """
     if sim is None:
         sim = FrameSimulator(preset.sensor, make_scene(preset.scene), rain=preset.rain, raw=preset.raw)
     item = POINT_DTYPE.itemsize
     noise = raw = other = 0
     f = preset.sensor.frame_rate_hz
+    every_beam = np.arange(preset.sensor.n_beams)
     for rec in preset.recordings:
         pose = _trajectory(rec).pose(0.0)
+        caps = sim._drop_beam_hits(every_beam, pose).range_m
         for s in rec.segments:
             n = int(math.floor(s.duration_s * f))
             t = sim.tables.get(s.rate_mmh)
-            pts = 0.0 if t is None else t.per_beam * preset.sensor.n_beams
+            pts = 0.0 if t is None else float(np.interp(caps, t.range_m, t.cum_per_beam).sum())
             if preset.raw.noise_topic:
                 noise += int(n * (pts * item + MESSAGE_OVERHEAD_BYTES))
             if preset.raw.mode != "none":
