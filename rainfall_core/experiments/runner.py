@@ -366,12 +366,15 @@ def frame_jobs(cfg: ExperimentConfig, session: Session) -> list[tuple[str, Datas
     return sorted(seen.values(), key=lambda j: -(length[j[0]] * j[1].crop_size_m ** 2))
 
 
-def _frame_job(session: Session, recording: str, params: DatasetParams) -> dict[str, Any]:
-    """Worker: fill the pipeline's frame-table cache for one recording; summary only (small)."""
+def _frame_job(session: Session, recording: str, params: DatasetParams, progress: bool = False) -> dict[str, Any]:
+    """Worker: fill the pipeline's frame-table cache for one recording; summary only (small).
+
+    With ``progress`` the pipeline's per-frame bar of this recording is shown (on stderr).
+    """
     from rainfall_core.pipeline import cached_frame_features
 
     t0 = time.perf_counter()
-    arrays = cached_frame_features(session, recording, dataset_config(session, params), progress=False)
+    arrays = cached_frame_features(session, recording, dataset_config(session, params), progress=progress)
     n = arrays["n_points"]
     return {"recording": recording, "crop_size_m": params.crop_size_m, "noise": params.noise,
             "frames": int(len(n)), "seconds": time.perf_counter() - t0,
@@ -397,7 +400,7 @@ def prefetch_frames(cfg: ExperimentConfig, session: Session, *, workers: int | N
     try:
         if n_workers == 1:
             for rec, params in jobs:
-                out.append(_frame_job(session, rec, params))
+                out.append(_frame_job(session, rec, params, progress))
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix_str(_job_text(out[-1]))
@@ -406,7 +409,8 @@ def prefetch_frames(cfg: ExperimentConfig, session: Session, *, workers: int | N
             from concurrent.futures import ProcessPoolExecutor, as_completed
 
             with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context("spawn")) as pool:
-                futures = [pool.submit(_frame_job, session, rec, params) for rec, params in jobs]
+                # Each worker shows its recording's per-frame bar; this bar counts finished tables.
+                futures = [pool.submit(_frame_job, session, rec, params, progress) for rec, params in jobs]
                 for fut in as_completed(futures):
                     out.append(fut.result())
                     if bar is not None:
@@ -461,9 +465,8 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | os.PathLike[str], *, pr
 
 def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
     t_start = time.perf_counter()
-    feature_keys, trained_by = plan(cfg)
-    n_models = len(set(trained_by.values()))
-    prog = Progress(progress, 2 + len(feature_keys) + n_models + 1)
+    feature_keys, _ = plan(cfg)
+    prog = Progress(progress, 2 + len(feature_keys) + 1 + 1)
 
     prog.stage("session: " + (f"simulating {cfg.session.preset.name} (seed {cfg.session.seed})"
                               if cfg.session.simulated else f"loading {cfg.session.dir}"))
@@ -472,7 +475,7 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
         prog.note(("re-used cached session " if session_info["reused"] else
                    f"simulated in {session_info['simulate_s']:.0f} s into ") + session_info["dir"])
     feature_keys, trained_by = plan(cfg, session)
-    prog.total = 2 + len(feature_keys) + len(set(trained_by.values())) + 1
+    prog.total = 2 + len(feature_keys) + 1 + 1
 
     prog.stage(f"frame features: {len(frame_jobs(cfg, session))} (recording, crop box) tables")
     t0 = time.perf_counter()
@@ -499,25 +502,26 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
         if len(p.y_val) == 0:
             prog.note("warning: no validation windows for this configuration")
 
+    # One training per distinct (problem, model) key; duplicates copy the first one's outcome.
+    first_run: dict[tuple, RunSpec] = {}
+    for run in cfg.runs:
+        first_run.setdefault(run_key(run, session), run)
+    jobs = [(run, problems[dataset_key(run.dataset, session)]) for run in first_run.values()]
+    prog.stage(f"training and evaluating {len(jobs)} models")
+    trained = train_all(jobs, cutoffs=cfg.cutoffs, bins=cfg.calibration_bins, progress=progress,
+                        note=prog.note)
+    models_dir = out / "models"
     outcomes: dict[str, RunOutcome] = {}
     models: dict[str, Any] = {}
-    by_key: dict[tuple, RunOutcome] = {}
-    models_dir = out / "models"
     for run in cfg.runs:
-        key = run_key(run, session)
-        if key in by_key:
-            first = by_key[key]
-            outcomes[run.run_id] = RunOutcome(**{**first.__dict__, "spec": run, "same_as": first.spec.run_id})
-            continue
-        prog.stage(f"model {run.run_id}: depth {run.model.depth}, {run.dataset.duration_s:g} s, "
-                   f"{run.dataset.crop_size_m:g} m")
-        problem = problems[dataset_key(run.dataset, session)]
-        outcome, model = _train_and_evaluate(run, problem, cfg, progress=progress)
-        prog.note(_summary_line(outcome, cfg.cutoffs))
-        _save_model(model, run, models_dir / f"{run.run_id}.model")
-        outcomes[run.run_id] = outcome
-        models[run.run_id] = model
-        by_key[key] = outcome
+        first = first_run[run_key(run, session)]
+        outcome, model = trained[first.run_id]
+        if first is run:
+            _save_model(model, run, models_dir / f"{run.run_id}.model")
+            outcomes[run.run_id] = outcome
+            models[run.run_id] = model
+        else:
+            outcomes[run.run_id] = RunOutcome(**{**outcome.__dict__, "spec": run, "same_as": first.run_id})
 
     prog.stage("timing measurements")
     timing = _timing(cfg, models, problems, feature_timing, frame_timing, session_info)
@@ -545,7 +549,66 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
     }
 
 
-def _train_and_evaluate(run: RunSpec, problem: RegressionProblem, cfg: ExperimentConfig, *,
+def _train_job(run: RunSpec, problem: RegressionProblem, cutoffs: tuple[float, ...],
+               bins: int) -> tuple[RunOutcome, Any]:
+    """Worker: train and evaluate one run (no progress bar: several run at once)."""
+    return _train_and_evaluate(run, problem, cutoffs=cutoffs, bins=bins, progress=False)
+
+
+def train_all(jobs: list[tuple[RunSpec, RegressionProblem]], *, cutoffs: tuple[float, ...], bins: int,
+              progress: bool, note: Callable[[str], None], workers: int | None = None
+              ) -> dict[str, tuple[RunOutcome, Any]]:
+    """Train and evaluate every job, one process per core (models are independent).
+
+    BLAS is limited to one thread per worker so that two workers do not fight over two cores.
+    Returns ``{run_id: (outcome, fitted model)}``.
+    """
+    n_workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+    out: dict[str, tuple[RunOutcome, Any]] = {}
+    if n_workers == 1:
+        for run, problem in jobs:
+            note(f"model {run.run_id}: depth {run.model.depth}, {run.dataset.duration_s:g} s, "
+                 f"{run.dataset.crop_size_m:g} m")
+            out[run.run_id] = _train_and_evaluate(run, problem, cutoffs=cutoffs, bins=bins, progress=progress)
+            note(f"{run.run_id}: " + _summary_line(out[run.run_id][0], cutoffs))
+        return out
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    # Deeper trees and bigger problems first, so that the last job to finish is a short one.
+    order = sorted(jobs, key=lambda j: -(2 ** j[0].model.depth) * len(j[1].y_train))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(order), desc="models", unit="model", file=sys.stderr)
+    saved = {k: os.environ.get(k) for k in _BLAS_THREAD_VARS}
+    os.environ.update({k: "1" for k in _BLAS_THREAD_VARS})
+    try:
+        with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(_train_job, run, problem, cutoffs, bins): run for run, problem in order}
+            for fut in as_completed(futures):
+                run = futures[fut]
+                out[run.run_id] = fut.result()
+                msg = f"{run.run_id}: " + _summary_line(out[run.run_id][0], cutoffs)
+                if bar is not None:
+                    bar.update(1)
+                    bar.write(f"      {msg}", file=sys.stderr)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        if bar is not None:
+            bar.close()
+    return out
+
+
+_BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _train_and_evaluate(run: RunSpec, problem: RegressionProblem, *, cutoffs: tuple[float, ...], bins: int,
                         progress: bool) -> tuple[RunOutcome, Any]:
     from rainfall_core.evaluation import evaluate
 
@@ -563,7 +626,7 @@ def _train_and_evaluate(run: RunSpec, problem: RegressionProblem, cfg: Experimen
         preds[split] = (y, np.asarray(pred, float), np.asarray(err, float))
     predict_s = time.perf_counter() - t0
     try:
-        ev = _jsonable(evaluate(model, problem, cutoffs=cfg.cutoffs))
+        ev = _jsonable(evaluate(model, problem, cutoffs=cutoffs))
     except DataError:
         ev = {}
     samples = {}
@@ -575,10 +638,10 @@ def _train_and_evaluate(run: RunSpec, problem: RegressionProblem, cfg: Experimen
                           "source": [str(s) for s in src] if src is not None else None}
     outcome = RunOutcome(
         spec=run, same_as=None, n_train=int(len(problem.y_train)), n_val=int(len(problem.y_val)),
-        metrics={split: split_metrics(*preds[split], cfg.cutoffs) for split in preds},
+        metrics={split: split_metrics(*preds[split], cutoffs) for split in preds},
         evaluate=ev,
         retention={split: retention_json(*preds[split]) for split in preds},
-        calibration={split: calibration_json(*preds[split], bins=cfg.calibration_bins, window_rel=model.window_rel,
+        calibration={split: calibration_json(*preds[split], bins=bins, window_rel=model.window_rel,
                                              window_floor_mmh=model.window_floor_mmh, support=model.support)
                      for split in preds},
         samples=samples,
