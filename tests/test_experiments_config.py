@@ -176,12 +176,31 @@ def test_sweep_values_checked_against_the_session(tmp_path):
         check_runs(cfg, limits(frame_rate_hz=0.15))
 
 
+PRESET_90S = """
+[simulation]
+name = "limits"
+sensor = "vls128"
+scene = "hall"
+[disdrometer]
+interval_s = 2.0
+[output]
+validation_s = 20.0
+[[recordings]]
+name = "stationary"
+platform = "stationary"
+rates_mmh = [15.0, 30.0, 50.0]
+segment_duration_s = 90.0
+"""
+
+
 def test_preset_limits_come_from_the_simulator_preset(tmp_path):
-    """With a real preset (sim_demo: rain hall 72 x 48 m, 90 s segments, 2 s disdrometer) the
+    """With a real simulator preset (rain hall 72 x 48 m, 90 s segments, 2 s disdrometer) the
     checks run before anything is simulated."""
+    (tmp_path / "p90.toml").write_text(PRESET_90S)
+
     def cfg(sweep):
         p = tmp_path / "demo.toml"
-        p.write_text('name = "d"\n[session]\npreset = "sim_demo.toml"\nseed = 1\n'
+        p.write_text('name = "d"\n[session]\npreset = "p90.toml"\nseed = 1\n'
                      f'cache_dir = "{tmp_path / "cache"}"\n' + sweep)
         return p
     ok = load_experiment_config(cfg('[[sweeps]]\nname = "c"\nparameter = "crop_size_m"\nvalues = [10.0, 20.0]\n'))
