@@ -16,7 +16,6 @@ Figures:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import shutil
 import statistics
 import sys

@@ -24,7 +24,7 @@ import numpy as np
 
 from rainfall_core.simulation.rain import TableCache, wet_reflectivity
 from rainfall_core.simulation.returns import select_returns, single_echo_type
-from rainfall_core.simulation.scene import LABEL_EGO, LABEL_RAIN, Hit, Scene, cast, distance_to
+from rainfall_core.simulation.scene import LABEL_RAIN, Hit, Scene, cast, distance_to
 from rainfall_core.simulation.sensors import SensorModel
 from rainfall_core.simulation.trajectory import Pose
 
@@ -282,6 +282,3 @@ class FrameSimulator:
             solids = solids[inside]
         return np.concatenate([solids, noise])
 
-
-__all__ = ["FrameSimulator", "FrameOutput", "RainOptions", "RawCloudOptions", "POINT_DTYPE", "RAW_MODES",
-           "LABEL_EGO"]

@@ -100,6 +100,8 @@ class RecordingSpec:
 
 @dataclass(frozen=True)
 class FluctuationOptions:
+    """The facility's rate fluctuation around its set point (see ``schedule.RateSchedule``)."""
+
     fluctuation_rel: float = 0.04
     fluctuation_time_s: float = 30.0
 

@@ -27,6 +27,7 @@ import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -39,6 +40,9 @@ from rainfall_core.simulation.preset import RecordingSpec, SimPreset
 from rainfall_core.simulation.scene import make_scene
 from rainfall_core.simulation.schedule import RateSchedule, TimedSegment
 from rainfall_core.simulation.trajectory import FigureOfEight, Stationary
+
+if TYPE_CHECKING:
+    from rainfall_core.io.bagwriter import BagWriter
 
 TOPIC_RAW = "/lidar/points"
 TOPIC_NOISE = "/lidar/rain_noise"
@@ -232,9 +236,10 @@ def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed
     return load_session(out)
 
 
-def _write_recording(bag, plan: RecordingPlan, sim: FrameSimulator, schedule: RateSchedule,
+def _write_recording(bag: BagWriter, plan: RecordingPlan, sim: FrameSimulator, schedule: RateSchedule,
                      rng: np.random.Generator, log_t: np.ndarray, log_rate: np.ndarray, f_hz: float,
-                     mount: tuple[float, float, float], *, raw: bool, noise: bool, bar) -> None:
+                     mount: tuple[float, float, float], *, raw: bool, noise: bool, bar: Any) -> None:
+    """Stream one recording's frames, poses and disdrometer readings into ``bag`` in time order."""
     spec = plan.spec
     traj = _trajectory(spec)
     rec_start = plan.segments[0].start_s
