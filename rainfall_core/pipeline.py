@@ -312,13 +312,19 @@ def noise_frames(session: Session, recording: Recording | str, cfg: DatasetConfi
     return list(iter_noise_frames(session, recording, cfg))
 
 
+_TIMES: dict[tuple[str, str, str], np.ndarray] = {}
+
+
 def noise_frame(session: Session, recording: Recording | str, cfg: DatasetConfig, index: int) -> Frame:
     """Frame ``index`` of ``recording`` (cropped noise points), read through the bag index."""
     from rainfall_core.io.bags import cloud_times, read_cloud_at
 
     rec = session.recording(recording) if isinstance(recording, str) else recording
     topic = _source_topic(session, cfg.noise)
-    times = cloud_times(rec.bag, topic)
+    key = (str(rec.bag), topic, json.dumps(_file_identity(rec.bag)))
+    times = _TIMES.get(key)
+    if times is None:  # one pass over the topic's index per bag version, then random access
+        times = _TIMES[key] = cloud_times(rec.bag, topic)
     if not 0 <= index < len(times):
         raise DataError(f"recording '{rec.name}' has frames 0..{len(times) - 1}, not {index}")
     f = read_cloud_at(rec.bag, topic, int(times[index]), bounds=cfg.box.bounds, label_field=cfg.noise.label_field)
