@@ -65,3 +65,26 @@ def test_calibration_summary_numbers():
     assert cal["ece"] == pytest.approx((2 * 0.35 + 3 * (0.15 / 3) + 2 * 0.35) / 7)
     assert cal["observed_outside"] == pytest.approx(3 / 7)
     assert cal["mean_error_prob"] == pytest.approx(err.mean())
+
+
+def test_pit_and_coverage_against_hand_computed_case():
+    from scipy.stats import norm
+
+    from rainfall_core.experiments.runner import coverage_json, pit_values
+
+    # one expert N(20, 2) far from the support's edges: PIT = Phi((y - 20) / 2)
+    y = np.array([20.0, 22.0, 16.0, 30.0])
+    w, m, s = np.ones((4, 1)), np.full((4, 1), 20.0), np.full((4, 1), 2.0)
+    pit = pit_values(y, w, m, s, support=(0.0, 400.0))
+    assert pit == pytest.approx(norm.cdf([0.0, 1.0, -2.0, 5.0]))
+    # two experts, one at the lower edge: N(0, 1) renormalised on [0, inf) has CDF 2 Phi(y) - 1
+    w2 = np.array([[0.5, 0.5]])
+    pit2 = pit_values(np.array([1.0]), w2, np.array([[0.0, 10.0]]), np.array([[1.0, 1.0]]), support=(0.0, 400.0))
+    assert pit2[0] == pytest.approx(0.5 * (2 * norm.cdf(1.0) - 1) + 0.5 * norm.cdf(-9.0))
+    cov = coverage_json(pit)
+    # |PIT - 0.5|: 0, 0.341, 0.477, 0.5 -> inside the central 50 % interval: 1 of 4; 90 % (0.45): 2;
+    # 95 % (0.475): still 2
+    nominal = cov["coverage"]["nominal"]
+    observed = dict(zip(nominal, cov["coverage"]["observed"]))
+    assert observed[0.5] == 0.25 and observed[0.9] == 0.5 and observed[0.95] == 0.5
+    assert sum(cov["pit_histogram"]) == 4 and cov["pit_histogram"][5] == 1 and cov["pit_histogram"][9] == 1

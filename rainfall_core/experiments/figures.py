@@ -129,12 +129,15 @@ def scatter_grid(results: dict[str, Any], rows: list[list[tuple[str, float | Non
             fig.update_xaxes(range=[0, hi], title_text="target [mm/h]" if i == n_rows else None, row=i, col=j)
             fig.update_yaxes(range=[0, hi], title_text="prediction [mm/h]" if j == 1 else None, row=i, col=j)
             first = False
+    height = max(480, 340 * n_rows + 170)
+    top, bottom = 110, 120
     fig.update_layout(
         title=title, template="plotly_white",
         coloraxis=dict(colorscale=COLORSCALE, cmin=0, cmax=1, colorbar=dict(title="error<br>prob.")),
-        width=max(520, 330 * n_cols + 120), height=max(480, 340 * n_rows + 140),
-        legend=dict(orientation="h", yanchor="top", y=-0.08, x=0),
-        margin=dict(t=110, b=90),
+        width=max(520, 330 * n_cols + 120), height=height,
+        # Below the x-axis titles: 65 px under the plot area, in paper units of its height.
+        legend=dict(orientation="h", yanchor="top", y=-65 / (height - top - bottom), x=0),
+        margin=dict(t=top, b=bottom),
     )
     return fig
 
@@ -161,8 +164,8 @@ def retention_figure(results: dict[str, Any]):
                 ret = np.asarray([np.nan if v is None else v for v in c["retention"]], float)
                 rm = np.asarray([np.nan if v is None else v for v in c["rmse"]], float)
                 fig.add_trace(go.Scatter(x=100 * ret, y=rm, mode="lines", line=dict(color=colour, dash=dash),
-                                         name=f"{run['label']} ({split})", legendgroup=f"{sweep['name']}{rid}",
-                                         showlegend=True), row=1, col=j)
+                                         name=f"{run['label']} ({split})", legendgroup=sweep["name"],
+                                         legendgrouptitle_text=sweep["title"], showlegend=True), row=1, col=j)
             for cut, symbol in zip(results["cutoffs"], ("circle", "diamond", "square")):
                 cell = run["metrics"]["train"]["cutoffs"][f"{cut:g}"]
                 if cell["rmse"] is not None:
@@ -190,34 +193,59 @@ def calibration_points(calibration: dict[str, Any]) -> tuple[np.ndarray, np.ndar
 
 
 def calibration_figure(results: dict[str, Any]):
-    """Observed fraction of targets outside the window vs predicted error probability, per sweep."""
+    """Row 1: observed fraction of targets outside the window vs predicted error probability.
+    Row 2: observed vs nominal coverage of the central predictive intervals (the whole predictive
+    distribution, from the PIT). One column per sweep, training split."""
     import plotly.graph_objects as go
     from plotly.subplots import make_subplots
 
     sweeps = results["sweeps"]
-    fig = make_subplots(rows=1, cols=len(sweeps), subplot_titles=[s["title"] for s in sweeps],
-                        horizontal_spacing=0.07)
+    titles = [s["title"] for s in sweeps] + [f"{s['title']}: predictive intervals" for s in sweeps]
+    fig = make_subplots(rows=2, cols=len(sweeps), subplot_titles=titles, horizontal_spacing=0.07,
+                        vertical_spacing=0.16)
     palette = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2"]
     for j, sweep in enumerate(sweeps, start=1):
-        fig.add_trace(go.Scatter(x=[0, 1], y=[0, 1], mode="lines", line=dict(color="black", dash="dot"),
-                                 name="perfect calibration", showlegend=j == 1, hoverinfo="skip"), row=1, col=j)
+        for row in (1, 2):
+            fig.add_trace(go.Scatter(x=[0, 1], y=[0, 1], mode="lines", line=dict(color="black", dash="dot"),
+                                     name="perfect calibration", showlegend=j == 1 and row == 1, hoverinfo="skip",
+                                     legendgroup="diag"), row=row, col=j)
+        notes = []
         for k, rid in enumerate(sweep["runs"]):
             run = results["runs"][rid]
-            pred, obs, cnt = calibration_points(run["calibration"]["train"])
-            if not len(pred):
-                continue
-            size = 6 + 14 * np.sqrt(cnt / cnt.max())
-            fig.add_trace(go.Scatter(x=pred, y=obs, mode="lines+markers", name=run["label"],
-                                     line=dict(color=palette[k % len(palette)]),
-                                     marker=dict(size=size, color=palette[k % len(palette)]),
-                                     customdata=cnt,
-                                     hovertemplate=f"{run['label']}<br>predicted %{{x:.2f}}<br>observed %{{y:.2f}}"
-                                                   "<br>%{customdata:.0f} samples<extra></extra>"), row=1, col=j)
+            cal = run["calibration"]["train"]
+            colour = palette[k % len(palette)]
+            group = f"{sweep['name']}-{rid}"
+            pred, obs, cnt = calibration_points(cal)
+            if len(pred):
+                size = 6 + 14 * np.sqrt(cnt / cnt.max())
+                fig.add_trace(go.Scatter(x=pred, y=obs, mode="lines+markers", name=run["label"],
+                                         legendgroup=group, legendgrouptitle_text=sweep["title"] if k == 0 else None,
+                                         line=dict(color=colour), marker=dict(size=size, color=colour),
+                                         customdata=cnt,
+                                         hovertemplate=f"{run['label']}<br>predicted %{{x:.3f}}<br>observed %{{y:.3f}}"
+                                                       "<br>%{customdata:.0f} samples<extra></extra>"), row=1, col=j)
+            if cal.get("mean_error_prob") is not None:
+                notes.append(f"{run['label']}: {cal['mean_error_prob']:.3f} / {cal['observed_outside']:.3f}")
+            cov = cal.get("coverage", {})
+            if cov.get("observed"):
+                fig.add_trace(go.Scatter(x=cov["nominal"], y=cov["observed"], mode="lines+markers",
+                                         name=run["label"], legendgroup=group, showlegend=not len(pred),
+                                         line=dict(color=colour), marker=dict(color=colour, size=6),
+                                         hovertemplate=f"{run['label']}<br>nominal %{{x:.2f}}<br>observed "
+                                                       "%{y:.2f}<extra></extra>"), row=2, col=j)
+        if notes:
+            fig.add_annotation(text="mean predicted / observed outside:<br>" + "<br>".join(notes),
+                               xref=f"x{'' if j == 1 else j} domain", yref=f"y{'' if j == 1 else j} domain",
+                               x=0.98, y=0.02, xanchor="right", yanchor="bottom", showarrow=False, align="right",
+                               font=dict(size=10), bgcolor="rgba(255,255,255,0.8)")
         fig.update_xaxes(title_text="predicted error probability", range=[0, 1], row=1, col=j)
         fig.update_yaxes(title_text="observed fraction outside the window" if j == 1 else None, range=[0, 1.02],
                          row=1, col=j)
-    fig.update_layout(title="Calibration on the training split (marker size: samples per bin)",
-                      template="plotly_white", width=max(600, 460 * len(sweeps)), height=520)
+        fig.update_xaxes(title_text="nominal central-interval probability", range=[0, 1], row=2, col=j)
+        fig.update_yaxes(title_text="observed coverage" if j == 1 else None, range=[0, 1.02], row=2, col=j)
+    fig.update_layout(title="Calibration on the training split. Top: error probability (marker size: samples per "
+                            "bin). Bottom: whole predictive distribution (PIT)",
+                      template="plotly_white", width=max(640, 460 * len(sweeps) + 200), height=980)
     return fig
 
 

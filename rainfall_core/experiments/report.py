@@ -321,4 +321,20 @@ def findings(results: dict[str, Any]) -> list[dict[str, Any]]:
                     "evidence": f"{ref}: mean predicted {cal['mean_error_prob']:.2f}, observed outside "
                                 f"{cal['observed_outside']:.2f}, error {eces[ref]:.2f}; "
                                 f"all runs {min(eces.values()):.2f}-{max(eces.values()):.2f}"})
+    covs = {}
+    for rid, run in results["runs"].items():
+        cov = run.get("calibration", {}).get("train", {}).get("coverage", {})
+        if not run.get("same_as") and cov.get("observed"):
+            nominal = [round(v, 6) for v in cov["nominal"]]
+            if 0.5 in nominal and 0.9 in nominal:
+                covs[rid] = (cov["observed"][nominal.index(0.5)], cov["observed"][nominal.index(0.9)])
+    if covs:
+        base = results.get("baseline")
+        ref = base if base in covs else next(iter(covs))
+        off = {rid: max(abs(c50 - 0.5), abs(c90 - 0.9)) for rid, (c50, c90) in covs.items()}
+        out.append({"finding": "the whole predictive distribution is calibrated (central 50 % / 90 % intervals "
+                               f"cover within {CALIBRATION_TOLERANCE:g} of nominal)",
+                    "holds": all(v <= CALIBRATION_TOLERANCE for v in off.values()),
+                    "evidence": f"{ref}: 50 % interval covers {covs[ref][0]:.2f}, 90 % covers {covs[ref][1]:.2f}; "
+                                f"largest deviation over runs {max(off.values()):.2f}"})
     return out

@@ -272,6 +272,45 @@ def calibration_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, bins: 
             "mean_error_prob": float(np.mean(err)), "observed_outside": outside}
 
 
+def pit_values(y: np.ndarray, weights: np.ndarray, means: np.ndarray, stds: np.ndarray, *,
+               support: tuple[float, float]) -> np.ndarray:
+    """Probability integral transform: the predictive CDF of each sample at its target.
+
+    The predictive distribution is the mixture of the experts' Gaussians, each renormalised on
+    the support (as the model does). For a calibrated predictive distribution the values are
+    uniform on [0, 1]; this checks the whole distribution, not only the +-window mass.
+
+    Args:
+        y: (N,) targets, mm/h. weights, means, stds: (N, M) expert weights (rows sum to 1),
+            means and standard deviations (mm/h).
+    Returns:
+        (N,) values in [0, 1].
+    """
+    from scipy.special import ndtr
+
+    lo, hi = support
+    y = np.asarray(y, float)[:, None]
+    c_lo, c_hi = ndtr((lo - means) / stds), ndtr((hi - means) / stds)
+    mass = np.maximum(c_hi - c_lo, 1e-300)
+    cdf = np.clip((ndtr((np.clip(y, lo, hi) - means) / stds) - c_lo) / mass, 0.0, 1.0)
+    return np.clip(np.sum(weights * cdf, axis=1), 0.0, 1.0)
+
+
+COVERAGE_LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
+
+
+def coverage_json(pit: np.ndarray) -> dict[str, Any]:
+    """Observed coverage of the central predictive intervals at ``COVERAGE_LEVELS``, and a
+    10-bin PIT histogram. A target lies in the central p interval iff |PIT - 0.5| <= p / 2."""
+    pit = np.asarray(pit, float)
+    if pit.size == 0:
+        return {"coverage": {"nominal": list(COVERAGE_LEVELS), "observed": []}, "pit_histogram": []}
+    observed = [float(np.mean(np.abs(pit - 0.5) <= p / 2 + 1e-12)) for p in COVERAGE_LEVELS]
+    hist = np.histogram(pit, bins=10, range=(0.0, 1.0))[0]
+    return {"coverage": {"nominal": list(COVERAGE_LEVELS), "observed": observed},
+            "pit_histogram": [int(v) for v in hist]}
+
+
 # ------------------------------------------------------------------------------------- timing
 
 def frame_feature_timing(crop_size_m: float, n_points: tuple[int, ...], *, repeats: int,
@@ -617,12 +656,17 @@ def _train_and_evaluate(run: RunSpec, problem: RegressionProblem, *, cutoffs: tu
     train_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     preds = {}
+    pits = {}
     for split in ("train", "val"):
         X, y = problem.split(split)
         if len(y):
-            pred, err = model.predict(X)
+            post = model.posterior(X)
+            pred, err = post.prediction, post.error_prob
+            pits[split] = pit_values(y, post.expert_weights, post.expert_means, post.expert_stds,
+                                     support=model.support)
         else:
             pred, err = np.zeros(0), np.zeros(0)
+            pits[split] = np.zeros(0)
         preds[split] = (y, np.asarray(pred, float), np.asarray(err, float))
     predict_s = time.perf_counter() - t0
     try:
@@ -641,8 +685,9 @@ def _train_and_evaluate(run: RunSpec, problem: RegressionProblem, *, cutoffs: tu
         metrics={split: split_metrics(*preds[split], cutoffs) for split in preds},
         evaluate=ev,
         retention={split: retention_json(*preds[split]) for split in preds},
-        calibration={split: calibration_json(*preds[split], bins=bins, window_rel=model.window_rel,
-                                             window_floor_mmh=model.window_floor_mmh, support=model.support)
+        calibration={split: {**calibration_json(*preds[split], bins=bins, window_rel=model.window_rel,
+                                                window_floor_mmh=model.window_floor_mmh, support=model.support),
+                             **coverage_json(pits[split])}
                      for split in preds},
         samples=samples,
         timing={"train_s": train_s, "predict_s": predict_s},
