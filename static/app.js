@@ -212,7 +212,12 @@ function escapeHtml(s) {
   return String(s).replace(/[&<>"']/g, c => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
 }
 
+// Each refresh is numbered; a response that arrives after a newer request started is dropped,
+// so fast slider moves never leave the page showing an older cutoff.
+const latest = { compare: 0, filter: 0 };
+
 async function renderCompare() {
+  const token = ++latest.compare;
   const cutoff = Number(ui.cutoff.value), split = ui.split.value;
   const ids = page.models.map(m => m.id).filter(id => page.compare.has(id));
   const cols = await Promise.all(ids.map(async id => {
@@ -224,13 +229,13 @@ async function renderCompare() {
     div.innerHTML = `<h3>${id} · ${escapeHtml(m.name)}</h3><dl>
       <dt>depth</dt><dd>${m.depth}</dd>
       <dt>thresholds</dt><dd>${m.thresholds_mmh.join(", ")}</dd>
-      <dt>RMSE (${split}, all)</dt><dd class="rmse-all">${fmt(f.rmse_all_mmh)} mm/h</dd>
-      <dt>RMSE below ${cutoff}</dt><dd class="rmse-cut">${fmt(f.rmse_mmh)} mm/h</dd>
+      <dt>RMSE unfiltered (${split})</dt><dd class="rmse-all">${fmt(f.rmse_all_mmh)} mm/h</dd>
+      <dt>RMSE below ${cutoff.toFixed(2)}</dt><dd class="rmse-cut">${fmt(f.rmse_mmh)} mm/h</dd>
       <dt>retention</dt><dd class="retention">${fmt(100 * f.retention, 1)} %</dd>
       <dt>train time</dt><dd>${fmt(m.train_time_s, 2)} s</dd></dl>`;
     return div;
   }));
-  ui.compare.replaceChildren(...cols);
+  if (token === latest.compare) ui.compare.replaceChildren(...cols);
 }
 
 // --------------------------------------------------------------------- filter explorer
@@ -242,9 +247,11 @@ async function points(id) {
 async function refreshFilter(rebuild = false) {
   const id = page.filterModel;
   if (!id) return;
+  const token = ++latest.filter;
   const cutoff = Number(ui.cutoff.value), split = ui.split.value;
   ui["cutoff-value"].textContent = cutoff.toFixed(2);
   const f = await api(`/api/models/${id}/filter?cutoff=${cutoff}&split=${split}`);
+  if (token !== latest.filter) return;
   ui.rmse.textContent = fmt(f.rmse_mmh);
   ui.retention.textContent = fmt(100 * f.retention, 1);
   ui.kept.textContent = `${f.n_kept} / ${f.n}`;

@@ -17,7 +17,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from app.commands.serve import add_server_options, prepare_state, serve_state
+from app.commands.serve import add_server_options, check_ports, prepare_state, serve_state
 from rainfall_core.errors import ConfigError
 from rainfall_core.fileio import atomic_write_text
 
@@ -98,6 +98,8 @@ def run(args: argparse.Namespace) -> int:
     preset = Path(args.preset) if args.preset else demo_preset_path()
     if not preset.is_file():
         raise ConfigError(f"{preset}: preset file not found")
+    if not args.no_serve:
+        check_ports(host=args.host, port=args.port, viser_port=args.viser_port)
     session_dir = ensure_demo_session(cache_dir, preset, fresh=args.fresh)
     state, entry = prepare_state(session_dir)
     val = (entry.metrics or {}).get("val", {})

@@ -38,6 +38,14 @@ def add_server_options(p: argparse.ArgumentParser) -> None:
                    help="stop the servers after this many seconds (for scripted checks)")
 
 
+def check_ports(*, host: str, port: int, viser_port: int) -> None:
+    """Refuse at once (before any long preparation) ports that are taken or out of range."""
+    if port == viser_port:
+        raise ConfigError(f"--port and --viser-port must differ (both {port})")
+    _check_port(host, port, "--port")
+    _check_port(host, viser_port, "--viser-port")
+
+
 def _check_port(host: str, port: int, option: str) -> None:
     if not 1 <= port <= 65535:
         raise ConfigError(f"{option} must be within 1..65535, got {port}")
@@ -124,8 +132,7 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
     from app.server import create_app
     from app.viewer import InspectorViewer
 
-    _check_port(host, port, "--port")
-    _check_port(host, viser_port, "--viser-port")
+    check_ports(host=host, port=port, viser_port=viser_port)
     viewer = InspectorViewer(state, host=host, port=viser_port)
     try:
         app = create_app(state, viser_port=viewer.port)
@@ -150,6 +157,7 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
 
 
 def run(args: argparse.Namespace) -> int:
+    check_ports(host=args.host, port=args.port, viser_port=args.viser_port)
     state, _ = prepare_state(args.session, model_path=args.model)
     return serve_state(state, host=args.host, port=args.port, viser_port=args.viser_port,
                        exit_after_s=args.exit_after)

@@ -20,8 +20,12 @@ _EXPERT_COLORS = ("#1f77b4", "#2ca02c", "#ff7f0e", "#d62728", "#9467bd", "#8c564
                   "#bcbd22", "#17becf")
 
 
+def _fig(title: str) -> go.Figure:
+    return go.Figure(layout=dict(title=dict(text=title, font=dict(size=11)), **_LAYOUT))
+
+
 def _empty(title: str, note: str) -> go.Figure:
-    fig = go.Figure(layout=dict(title=dict(text=title, font=dict(size=11)), **_LAYOUT))
+    fig = _fig(title)
     fig.add_annotation(text=note, showarrow=False, x=0.5, y=0.5, xref="paper", yref="paper")
     fig.update_xaxes(visible=False)
     fig.update_yaxes(visible=False)
@@ -62,7 +66,7 @@ def gates_figure(tl: Timeline, index: int | None, thresholds_mmh: Sequence[float
     gates, experts, gate_parent, expert_parent = tree_layout(depth)
     p = tl.gate_probs[index]
     w = tl.expert_weights[index]
-    fig = go.Figure(layout=dict(title=dict(text="Gate probabilities p(y ≥ h)", font=dict(size=11)), **_LAYOUT))
+    fig = _fig("Gate probabilities p(y ≥ h)")
     ex, ey = [], []
     for g in range(k):
         if gate_parent[g] >= 0:
@@ -84,9 +88,9 @@ def gates_figure(tl: Timeline, index: int | None, thresholds_mmh: Sequence[float
             textfont=dict(size=9, color=["white" if abs(pi - 0.5) > 0.3 else "black" for pi in p]),
             hovertext=[f"gate {g + 1}: h = {thresholds_mmh[g]:g} mm/h, p(y ≥ h) = {p[g]:.3f}" for g in range(k)],
             hoverinfo="text"))
-        for g in range(k):
-            fig.add_annotation(x=gates[g, 0], y=gates[g, 1] + 0.33, text=f"h={thresholds_mmh[g]:g}",
-                               showarrow=False, font=dict(size=9))
+        for g in range(k):  # the threshold beside its gate, clear of the marker
+            fig.add_annotation(x=gates[g, 0], y=gates[g, 1], text=f"h={thresholds_mmh[g]:g}", xanchor="right",
+                               xshift=-17, showarrow=False, font=dict(size=9))
     fig.add_trace(go.Bar(x=experts[:, 0], y=0.7 * w, base=-0.85, width=0.5,
                          marker_color=[_EXPERT_COLORS[m % len(_EXPERT_COLORS)] for m in range(len(w))],
                          hovertext=[f"expert {m + 1}: weight {w[m]:.3f}" for m in range(len(w))], hoverinfo="text"))
@@ -110,10 +114,11 @@ def mixture_figure(tl: Timeline, index: int | None, *, grid_mmh: np.ndarray, sup
         return _empty("Mixture pdf", "waiting for the first complete window")
     pred, err = tl.prediction_mmh[index], tl.error_prob[index]
     total = pdfs.sum(axis=0)
-    # Show the part of the support where the mixture lives, not all of 0..400 mm/h.
-    alive = np.flatnonzero(total > total.max() * 1e-3) if total.max() > 0 else np.array([0, len(grid_mmh) - 1])
-    x_hi = min(support_mmh[1], max(grid_mmh[alive[-1]] * 1.15, pred * 1.5, 20.0))
-    fig = go.Figure(layout=dict(title=dict(text="Mixture pdf and experts", font=dict(size=11)), **_LAYOUT))
+    # Show where most of the mixture lies, not all of 0..400 mm/h (broad tails would squash the peak).
+    cdf = np.cumsum(total)
+    q95 = grid_mmh[min(int(np.searchsorted(cdf, 0.95 * cdf[-1])), len(grid_mmh) - 1)] if cdf[-1] > 0 else support_mmh[1]
+    x_hi = min(support_mmh[1], max(1.2 * q95, 1.5 * pred, 20.0))
+    fig = _fig("Mixture pdf and experts")
     lo, hi = _window(tl, index, pred)
     fig.add_vrect(x0=lo, x1=hi, fillcolor="#ffd54f", opacity=0.35, line_width=0)
     for m in range(pdfs.shape[0]):
@@ -141,7 +146,7 @@ def trace_figure(tl: Timeline, index: int | None, t_now_s: float) -> go.Figure:
     """Disdrometer raw (dots) and filtered (line), the predicted rain with its 5-95 % band over
     time, and a cursor at the current time. Times relative to the recording start, s."""
     t0 = float(tl.frame_t_s[0]) if len(tl.frame_t_s) else 0.0
-    fig = go.Figure(layout=dict(title=dict(text="Rain rate over time", font=dict(size=11)), **_LAYOUT))
+    fig = _fig("Rain rate over time")
     tw = tl.window_end_s - t0
     if len(tw) and np.any(np.isfinite(tl.prediction_mmh)):
         fig.add_trace(go.Scatter(x=np.concatenate([tw, tw[::-1]]),
@@ -156,8 +161,9 @@ def trace_figure(tl: Timeline, index: int | None, t_now_s: float) -> go.Figure:
                              line=dict(color="#ff7f0e", width=2), name="filtered", connectgaps=False))
     fig.add_vline(x=t_now_s - t0, line=dict(color="black", width=1.5))
     if index is not None:
-        fig.add_trace(go.Scatter(x=[tw[index]], y=[tl.prediction_mmh[index]], mode="markers",
-                                 marker=dict(size=8, color="#c62828", line=dict(color="black", width=1))))
+        fig.add_trace(go.Scatter(x=[tw[index]], y=[tl.prediction_mmh[index]], mode="markers", showlegend=False,
+                                 marker=dict(size=8, color="#c62828", line=dict(color="black", width=1)),
+                                 name="current window"))
     span = max(float(tl.frame_t_s[-1] - t0) if len(tl.frame_t_s) else 1.0, 1.0)
     # Scale to the measured rain, not to the tails of very uncertain mixtures (the band may reach
     # the top of the support where the model knows nothing).

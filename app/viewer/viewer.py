@@ -146,9 +146,10 @@ class InspectorViewer:
         with gui.add_folder("Model"):
             self.prediction_md = gui.add_markdown("")
             config = {"displayModeBar": False, "staticPlot": False}
-            self.gates_plot = gui.add_plotly(panels._empty("Gate probabilities", "…"), aspect=1.35, config=config)
-            self.mixture_plot = gui.add_plotly(panels._empty("Mixture pdf", "…"), aspect=1.5, config=config)
-            self.trace_plot = gui.add_plotly(panels._empty("Rain rate over time", "…"), aspect=1.25, config=config)
+            # viser 1.1 draws a plotly figure `aspect` x its width high.
+            self.gates_plot = gui.add_plotly(panels._empty("Gate probabilities", "…"), aspect=0.8, config=config)
+            self.mixture_plot = gui.add_plotly(panels._empty("Mixture pdf", "…"), aspect=0.62, config=config)
+            self.trace_plot = gui.add_plotly(panels._empty("Rain rate over time", "…"), aspect=0.75, config=config)
 
         @self.play_button.on_click
         def _(_: Any) -> None:

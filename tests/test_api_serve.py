@@ -1,0 +1,190 @@
+"""The API over the simulated session (sessions, frames, features, model files, traversal) and the
+`rainfall serve` / `rainfall demo` commands."""
+
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from app.cli import main
+from app.server import create_app
+from app.state import SESSION_MODEL_NAME, InspectorState, TrainSpec
+from rainfall_core.io.session import load_session
+from rainfall_core.model import default_thresholds, save_model
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def state(sim_session_dir) -> InspectorState:
+    s = InspectorState([load_session(sim_session_dir)])
+    s.train(TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=s.default_settings(), name="default"))
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def client(state: InspectorState) -> TestClient:
+    with TestClient(create_app(state)) as c:
+        yield c
+
+
+def test_sessions_list_and_info(client: TestClient, state: InspectorState) -> None:
+    sessions = client.get("/api/sessions").json()
+    assert [s["id"] for s in sessions] == state.session_ids == ["sim-fixture"]
+    info = client.get("/api/sessions/sim-fixture").json()
+    assert info["recordings"][0]["name"] == "stationary" and info["sensor"] == "vls128"
+    assert len(info["segments"]) == 4 and len(info["validation"]) == 4
+    assert info["feature_defaults"]["crop_size_m"] == 10.0
+
+
+def test_frames_list_and_points(client: TestClient, state: InspectorState) -> None:
+    listing = client.get("/api/sessions/sim-fixture/recordings/stationary/frames").json()
+    frames = state.noise_frames(state.default_settings(), "stationary")
+    assert listing["count"] == len(frames) and listing["n_points"] == [len(f.points) for f in frames]
+    i = int(np.argmax(listing["n_points"]))
+    body = client.get(f"/api/sessions/sim-fixture/recordings/stationary/frames/{i}").json()
+    assert body["n_points"] == len(frames[i].points) and body["t_s"] == pytest.approx(frames[i].t_s)
+    np.testing.assert_allclose(body["x_m"], frames[i].points["x"], rtol=1e-6)
+    np.testing.assert_allclose(body["intensity"], frames[i].points["intensity"], rtol=1e-6)
+    assert max(np.abs(body["x_m"]).max(), np.abs(body["y_m"]).max()) <= 5.0 + 1e-6  # inside the 10 m box
+    thin = client.get(f"/api/sessions/sim-fixture/recordings/stationary/frames/{i}?decimate=4").json()
+    assert len(thin["x_m"]) == len(range(0, body["n_points"], 4)) and thin["n_points"] == body["n_points"]
+    capped = client.get(f"/api/sessions/sim-fixture/recordings/stationary/frames/{i}?max_points=10").json()
+    assert 0 < len(capped["x_m"]) <= 10
+    raw = client.get(f"/api/sessions/sim-fixture/recordings/stationary/frames/{i}?kind=raw&max_points=5000").json()
+    assert raw["kind"] == "raw" and raw["n_points"] > body["n_points"] and len(raw["x_m"]) <= 5000
+
+
+@pytest.mark.parametrize("path, status, word", [
+    ("/api/sessions/sim-fixture/recordings/nope/frames", 404, "nope"),
+    ("/api/sessions/sim-fixture/recordings/stationary/frames/999999", 404, "999999"),
+    ("/api/sessions/sim-fixture/recordings/stationary/frames/0?decimate=0", 422, "decimate"),
+    ("/api/sessions/sim-fixture/recordings/stationary/frames/0?kind=all", 422, "kind"),
+    ("/api/sessions/sim-fixture/recordings/stationary/features?crop_size_m=500", 422, "crop_size_m"),
+    ("/api/sessions/sim-fixture/recordings/stationary/features?duration_s=0.35", 422, "whole number of frames"),
+    ("/api/sessions/sim-fixture/recordings/stationary/features?noise=magic", 422, "noise"),
+])
+def test_frame_and_feature_errors(client: TestClient, path: str, status: int, word: str) -> None:
+    r = client.get(path)
+    assert r.status_code == status and word in r.json()["detail"]
+
+
+def test_window_features_match_the_model_inputs(client: TestClient, state: InspectorState) -> None:
+    body = client.get("/api/sessions/sim-fixture/recordings/stationary/features").json()
+    assert body["feature_names"] == list(state.model().model.feature_names_)
+    X = np.array(body["X"])
+    assert X.shape == (len(body["t_s"]), len(body["feature_names"])) and len(X) > 10
+    targets = np.array([np.nan if v is None else v for v in body["target_mmh"]])
+    assert np.isfinite(targets).sum() > 0 and np.isnan(targets).sum() > 0  # trimmed ranges have none
+    # The posterior the viewer shows for a window is what /api/predict gives for its features.
+    pred = client.post("/api/predict", json={"features": X[:3].tolist()}).json()["prediction_mmh"]
+    np.testing.assert_allclose(pred, state.timeline(state.default_settings(), "stationary").prediction_mmh[:3])
+
+
+def test_training_with_another_crop_box(client: TestClient, state: InspectorState) -> None:
+    import time
+
+    job = client.post("/api/models", json={"depth": 1, "thresholds": [20], "crop_size_m": 8, "name": "8 m"}).json()
+    deadline = time.monotonic() + 300
+    while job["status"] in ("queued", "running") and time.monotonic() < deadline:
+        time.sleep(0.1)
+        job = client.get(f"/api/jobs/{job['id']}").json()
+    assert job["status"] == "done", job
+    model = client.get(f"/api/models/{job['model_id']}").json()
+    assert model["dataset"]["crop_size_m"] == 8.0 and model["metrics"]["train"]["n"] > 0
+
+
+def test_model_files_inside_the_session_only(client: TestClient, state: InspectorState, sim_session_dir) -> None:
+    models_dir = sim_session_dir / "models"
+    models_dir.mkdir(exist_ok=True)
+    path = models_dir / "d1.rfm"
+    entry = state.train(TrainSpec(depth=1, thresholds=(20.0,), settings=state.default_settings()), activate=False)
+    save_model(entry.model, path, extra={"dataset": state.default_settings().as_dict()})
+    try:
+        assert "models/d1.rfm" in client.get("/api/sessions/sim-fixture").json()["model_files"]
+        r = client.post("/api/models/import", json={"session_id": "sim-fixture", "path": "models/d1.rfm"})
+        assert r.status_code == 200 and r.json()["depth"] == 1 and r.json()["source"] == "file"
+        for bad in ("../session.toml", "models/../../x.rfm", "/etc/passwd", "models/%2e%2e/%2e%2e/x"):
+            r = client.post("/api/models/import", json={"session_id": "sim-fixture", "path": bad})
+            assert r.status_code in (403, 404), bad
+            if ".." in bad or bad.startswith("/"):
+                assert r.status_code == 403 and "session folder" in r.json()["detail"]
+        r = client.post("/api/models/import", json={"session_id": "sim-fixture", "path": "models/none.rfm"})
+        assert r.status_code == 404
+        r = client.post("/api/models/import", json={"session_id": "sim-fixture", "path": "session.toml"})
+        assert r.status_code == 422  # inside the folder but not a model file: a readable error
+        assert client.post("/api/models/import", json={"session_id": "zzz", "path": "a.rfm"}).status_code == 404
+    finally:
+        path.unlink()
+        models_dir.rmdir()
+
+
+def test_serve_runs_both_servers_and_prints_the_urls(sim_session_dir, tmp_path, capsys, state) -> None:
+    model_path = tmp_path / "given.rfm"
+    save_model(state.model().model, model_path, extra={"dataset": state.default_settings().as_dict()})
+    port, viser_port = free_port(), free_port()
+    code = main(["serve", str(sim_session_dir), "--model", str(model_path), "--port", str(port),
+                 "--viser-port", str(viser_port), "--exit-after", "1.5"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert f"http://localhost:{port}/" in out and f"http://localhost:{viser_port}/" in out
+    assert not (sim_session_dir / SESSION_MODEL_NAME).exists()  # a given model is not stored
+
+
+def test_serve_without_a_model_trains_and_stores_the_default(sim_session_dir) -> None:
+    from app.commands.serve import prepare_state
+
+    stored = sim_session_dir / SESSION_MODEL_NAME
+    try:
+        st, entry = prepare_state(sim_session_dir, progress=False)
+        assert entry.depth == 2 and entry.thresholds == tuple(default_thresholds(2)) and stored.is_file()
+        st.close()
+        st2, again = prepare_state(sim_session_dir, progress=False)  # reuses the stored model
+        assert again.source == "file" and again.thresholds == entry.thresholds
+        st2.close()
+    finally:
+        stored.unlink(missing_ok=True)
+
+
+def test_serve_errors_are_one_line(tmp_path, capsys, sim_session_dir) -> None:
+    assert main(["serve", str(tmp_path)]) == 2
+    assert "not a session directory" in capsys.readouterr().err
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        assert main(["serve", str(sim_session_dir), "--port", str(port)]) == 2
+        err = capsys.readouterr().err
+        assert f"127.0.0.1:{port}" in err and "--port" in err and "Traceback" not in err
+    assert main(["serve", str(sim_session_dir), "--port", "9000", "--viser-port", "9000"]) == 2
+    assert "must differ" in capsys.readouterr().err
+
+
+def test_demo_reuses_a_complete_cached_session(tmp_path, monkeypatch) -> None:
+    import hashlib
+
+    from app.commands import demo
+
+    preset = demo.demo_preset_path()
+    cached = tmp_path / demo.DEMO_DIR_NAME
+    cached.mkdir()
+    (cached / demo.COMPLETE_MARKER).write_text(hashlib.sha256(preset.read_bytes()).hexdigest() + "\n")
+
+    def must_not_run(*args, **kwargs):
+        raise AssertionError("the complete cached session was simulated again")
+
+    monkeypatch.setattr("rainfall_core.simulation.simulate_session", must_not_run)
+    assert demo.ensure_demo_session(tmp_path, preset) == cached
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert demo.cache_root() == tmp_path / "xdg" / "lidar-rainfall"
+    (cached / demo.COMPLETE_MARKER).write_text("stale\n")  # another preset: simulated again
+    with pytest.raises(AssertionError, match="simulated again"):
+        demo.ensure_demo_session(tmp_path, preset)
