@@ -135,7 +135,7 @@ def table_rows(results: dict[str, Any], run_ids: list[str]) -> list[tuple[str, s
 
 def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    lines += ["| " + " | ".join(c.replace("|", "\\|") for c in r) + " |" for r in rows]
     return lines
 
 
@@ -259,10 +259,14 @@ def _series(results: dict[str, Any], sweep: dict[str, Any]) -> str:
     return "; ".join(parts)
 
 
+# "Lowers" needs a decrease by more than this share of the value: differences below it are noise.
+MIN_DECREASE_REL = 0.01
+
+
 def _decreasing(values: list[float | None]) -> bool | None:
     if any(v is None for v in values):
         return None
-    return all(b < a for a, b in zip(values, values[1:]))
+    return all(b < a * (1 - MIN_DECREASE_REL) for a, b in zip(values, values[1:]))
 
 
 def findings(results: dict[str, Any]) -> list[dict[str, Any]]:
@@ -279,7 +283,8 @@ def findings(results: dict[str, Any]) -> list[dict[str, Any]]:
         if 0 in runs and len(runs) > 1:
             base = _rmse(results, runs[0])
             deeper = {d: _rmse(results, r) for d, r in runs.items() if d >= 1}
-            holds = None if base is None or None in deeper.values() else all(v < base for v in deeper.values())
+            holds = (None if base is None or None in deeper.values() else
+                     all(v < base * (1 - MIN_DECREASE_REL) for v in deeper.values()))
             out.append({"finding": "tree depth >= 1 beats a single expert (RMSE)", "holds": holds,
                         "evidence": _series(results, depth)})
     cut = f"{results['cutoffs'][0]:g}"
@@ -292,7 +297,7 @@ def findings(results: dict[str, Any]) -> list[dict[str, Any]]:
         if not m["n"] or cell is None:
             continue
         total += 1
-        if cell["rmse"] is not None and cell["rmse"] < m["rmse"] and cell["retention"] >= 0.5:
+        if cell["rmse"] is not None and cell["rmse"] < m["rmse"] * (1 - MIN_DECREASE_REL) and cell["retention"] >= 0.5:
             lowered += 1
         kept.append(cell["retention"])
     if total:
