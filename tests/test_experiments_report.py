@@ -129,3 +129,12 @@ def test_findings_are_computed_from_the_numbers():
     r["runs"]["d1"]["metrics"]["train"]["rmse"] = 5.0
     assert next(x for x in findings(r) if x["finding"].startswith("tree depth"))["holds"] is False
     assert "## Findings to check" in render_table_md(r)
+
+
+def test_comparison_cells_put_ours_next_to_the_paper():
+    from rainfall_core.experiments.report import render_comparison_md
+
+    md = render_comparison_md(results()).splitlines()
+    assert "| RMSE train | 4.63 / 4.63 | 2.86 / 2.86 |" in md
+    assert "| < 25 % train | – (0 %) / – (0 %) | 2.75 (96.2 %) / 2.75 (96.2 %) |" in md
+    assert "| RMSE val. | – / – |" in md  # crop 12 m: empty validation split, not in the paper

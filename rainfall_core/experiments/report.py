@@ -343,3 +343,36 @@ def findings(results: dict[str, Any]) -> list[dict[str, Any]]:
                     "evidence": f"{ref}: 50 % interval covers {covs[ref][0]:.2f}, 90 % covers {covs[ref][1]:.2f}; "
                                 f"largest deviation over runs {max(off.values()):.2f}"})
     return out
+
+
+def render_comparison_md(results: dict[str, Any]) -> str:
+    """Compact side-by-side markdown: per sweep, each cell ``ours / paper`` (README use)."""
+    reference = results.get("paper_reference", "table1")
+    lines: list[str] = []
+    for sweep in results["sweeps"]:
+        runs = sweep["runs"]
+        labels = [results["runs"][r]["label"] for r in runs]
+        paper = [None if reference == "none" else
+                 paper_cells(sweep["parameter"], results["runs"][r]["value"], secondary=reference == "secondary")
+                 for r in runs]
+        lines += [f"**{sweep['title']}** ({sweep['static']}), ours / paper:", ""]
+        rows = []
+        for split, name in (("train", "RMSE train"), ("val", "RMSE val.")):
+            cells = []
+            for r, p in zip(runs, paper):
+                m = results["runs"][r]["metrics"][split]
+                ours = fmt_rmse(m["rmse"]) if m["n"] else "–"
+                theirs = fmt_rmse(p["rmse"][split]) if p and "rmse" in p and split in p["rmse"] else "–"
+                cells.append(f"{ours} / {theirs}")
+            rows.append([name, *cells])
+        for c in results["cutoffs"]:
+            key = f"{c:g}"
+            cells = []
+            for r, p in zip(runs, paper):
+                cell = results["runs"][r]["metrics"]["train"]["cutoffs"][key]
+                ref = p.get(key, {}).get("train") if p else None
+                cells.append(f"{fmt_cell(cell['rmse'], cell['retention'])} / {fmt_cell(ref[0], ref[1]) if ref else '–'}")
+            rows.append([f"< {100 * c:g} % train", *cells])
+        lines += _md_table(["", *labels], rows)
+        lines.append("")
+    return "\n".join(lines)
