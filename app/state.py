@@ -353,7 +353,8 @@ class InspectorState:
 
     # ---- datasets (window features) ---------------------------------------------------------
 
-    def _dataset_config(self, settings: DatasetSettings):
+    def dataset_config(self, settings: DatasetSettings):
+        """The pipeline's ``DatasetConfig`` of a session dataset setting."""
         from rainfall_core.pipeline import DatasetConfig
 
         session = self.session(settings.session_id)  # type: ignore[arg-type]
@@ -373,7 +374,7 @@ class InspectorState:
                     return self._problems[settings]
             from rainfall_core.pipeline import build_problem
 
-            problem = build_problem(self._dataset_config(settings), progress=self.progress)
+            problem = build_problem(self.dataset_config(settings), progress=self.progress)
             with self._lock:
                 self._problems[settings] = problem
             return problem
@@ -575,7 +576,7 @@ class InspectorState:
         from rainfall_core.pipeline import frame_table
 
         session = self.session(settings.session_id)  # type: ignore[arg-type]
-        table = frame_table(session, session.recording(recording), self._dataset_config(settings))
+        table = frame_table(session, session.recording(recording), self.dataset_config(settings))
         with self._lock:
             self._frame_tables[key] = table
         return table
@@ -591,7 +592,7 @@ class InspectorState:
         from rainfall_core.pipeline import noise_frames
 
         session = self.session(settings.session_id)  # type: ignore[arg-type]
-        frames = noise_frames(session, session.recording(recording), self._dataset_config(settings))
+        frames = noise_frames(session, session.recording(recording), self.dataset_config(settings))
         with self._lock:
             self._cache_put(self._frames, key, frames, limit=4)
         return frames
@@ -650,7 +651,7 @@ class InspectorState:
                 self._timelines.move_to_end(key)
                 return self._timelines[key]
         table = self.frame_table(settings, recording)
-        cfg = self._dataset_config(settings)
+        cfg = self.dataset_config(settings)
         J = cfg.frames_per_window
         frame_t = np.asarray(table.t_s, float)
         # Windows over the whole recording (predictions also where the ground truth is trimmed);

@@ -139,13 +139,14 @@ def test_crop_box_change_reruns_the_features_on_screen(viewer: InspectorViewer, 
     original = viewer.settings.crop_size_m
     start = client.count()
     try:
-        viewer.set_settings(crop_size_m=6.0)
-        assert viewer.timeline.settings.crop_size_m == 6.0
+        # 8 m like the session API test: the pipeline's frame-table cache serves the second one.
+        viewer.set_settings(crop_size_m=8.0)
+        assert viewer.timeline.settings.crop_size_m == 8.0
         for f in viewer.frames:
             if len(f.points):
-                assert np.abs(f.points["x"]).max() <= 3.0 + 1e-6 and np.abs(f.points["y"]).max() <= 3.0 + 1e-6
+                assert np.abs(f.points["x"]).max() <= 4.0 + 1e-6 and np.abs(f.points["y"]).max() <= 4.0 + 1e-6
         msg = client.wait_for(lambda m: m.get("name") == "/crop_box" and "points" in m.get("updates", {}), start=start)
-        assert np.abs(np.asarray(msg["updates"]["points"])).reshape(-1, 3)[:, :2].max() == pytest.approx(3.0)
+        assert np.abs(np.asarray(msg["updates"]["points"])).reshape(-1, 3)[:, :2].max() == pytest.approx(4.0)
     finally:
         viewer.set_settings(crop_size_m=original)
     assert viewer.timeline.settings.crop_size_m == original

@@ -7,9 +7,9 @@ quantity, one entry per sample) so that 1000 predictions stay one compact respon
 
 from __future__ import annotations
 
-import math
 from typing import Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 #: Most feature vectors one predict request may carry.
@@ -105,9 +105,9 @@ class PredictRequest(_Strict):
         widths = {len(r) for r in rows}
         if len(widths) != 1:
             raise ValueError(f"every feature vector must have the same length, got lengths {sorted(widths)}")
-        for i, r in enumerate(rows):
-            if not all(math.isfinite(v) for v in r):
-                raise ValueError(f"row {i} has a non-finite value")
+        finite = np.isfinite(np.asarray(rows, dtype=float)).all(axis=1)
+        if not finite.all():
+            raise ValueError(f"row {int(np.argmin(finite))} has a non-finite value")
         return rows
 
 

@@ -376,6 +376,10 @@ class InspectorViewer:
         key = (self.recording, i)
         if key not in self._static_cache:
             raw = self.state.raw_frame(self.session_id, self.recording, bag_time_ns)
+            noise_cfg = self.state.dataset_config(self.settings).noise
+            if noise_cfg.label_field in (raw.dtype.names or ()):
+                # Labelled clouds: the rain points are drawn in colour already; keep the rest.
+                raw = raw[~np.isin(raw[noise_cfg.label_field], noise_cfg.rain_labels)]
             if len(raw) > MAX_STATIC_POINTS:
                 raw = raw[:: int(np.ceil(len(raw) / MAX_STATIC_POINTS))]
             if len(self._static_cache) > 64:

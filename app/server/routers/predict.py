@@ -28,7 +28,8 @@ def predict(req: schemas.PredictRequest, state: StateDep) -> Response:
     if req.grid_points:
         g = pdf_grid(entry.model, req.grid_points)
         grid, pdf = floats(g), np.asarray(post.pdf(g), dtype=float).tolist()
-    body = schemas.PredictResponse(
+    # Built from arrays this code made (no need to validate them again), written by pydantic-core.
+    body = schemas.PredictResponse.model_construct(
         model_id=entry.id, feature_names=names, thresholds_mmh=floats(entry.thresholds),
         prediction_mmh=floats(post.prediction), error_prob=floats(post.error_prob),
         window_lo_mmh=floats(post.window_lo), window_hi_mmh=floats(post.window_hi), mean_mmh=floats(post.mean), std_mmh=floats(post.std),
@@ -36,5 +37,4 @@ def predict(req: schemas.PredictRequest, state: StateDep) -> Response:
         expert_weights=np.asarray(post.expert_weights, float).tolist(),
         expert_means_mmh=np.asarray(post.expert_means, float).tolist(),
         expert_stds_mmh=np.asarray(post.expert_stds, float).tolist(), grid_mmh=grid, pdf=pdf)
-    # pydantic-core writes the JSON itself: ~10x faster than FastAPI's dict round trip for 1000 rows.
     return Response(content=body.model_dump_json(), media_type="application/json")
