@@ -18,7 +18,6 @@ threads, the training thread and the viewer's playback thread call them concurre
 from __future__ import annotations
 
 import itertools
-import math
 import re
 import threading
 import time
@@ -211,30 +210,28 @@ def level_order_thresholds(values: Sequence[float], depth: int) -> tuple[float, 
     """Arrange ``2**depth - 1`` distinct thresholds (any order) into the gate tree's level order.
 
     The gate tree is a complete binary search tree: the root holds the median, its left subtree
-    the lower half. Raises :class:`DataError` if the count does not fit the depth, a value is not
-    finite and positive, or two values are equal.
+    the lower half. The result is checked by :func:`rainfall_core.model.tree.validate_thresholds`;
+    a wrong count or a repeated value raises :class:`DataError`.
     """
+    from rainfall_core.model.tree import validate_thresholds
+
     n_needed = 2 ** depth - 1
-    vals = [float(v) for v in values]
-    if len(vals) != n_needed:
-        raise DataError(f"thresholds: a tree of depth {depth} needs {n_needed} thresholds, got {len(vals)}")
-    if any(not math.isfinite(v) or v <= 0 for v in vals):
-        raise DataError(f"thresholds: every threshold must be a finite rain rate > 0 mm/h, got {vals}")
-    s = sorted(vals)
+    s = sorted(float(v) for v in values)
+    if len(s) != n_needed:
+        raise DataError(f"thresholds: a tree of depth {depth} needs {n_needed} thresholds, got {len(s)}")
     if any(a == b for a, b in zip(s, s[1:])):
-        raise DataError(f"thresholds: duplicate threshold in {vals}")
+        raise DataError(f"thresholds: duplicate threshold in {list(values)}")
     out: list[float] = []
     ranges = [(0, len(s))]
-    while ranges:
+    while ranges:  # breadth first: each range contributes its middle value, then its two halves
         nxt = []
         for lo, hi in ranges:
-            if lo >= hi:
-                continue
-            mid = (lo + hi) // 2
-            out.append(s[mid])
-            nxt += [(lo, mid), (mid + 1, hi)]
+            if lo < hi:
+                mid = (lo + hi) // 2
+                out.append(s[mid])
+                nxt += [(lo, mid), (mid + 1, hi)]
         ranges = nxt
-    return tuple(out)
+    return validate_thresholds(out, depth)
 
 
 def _new_ids(prefix: str) -> Callable[[], str]:

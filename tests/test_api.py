@@ -151,7 +151,7 @@ def test_activate_switches_the_served_model(client: TestClient, state: Inspector
     ({"depth": 2, "thresholds": [5, 15]}, ["depth 2 needs 3 thresholds", "got 2"]),
     ({"depth": 9}, ["depth", "less than or equal to 5"]),
     ({"depth": 2, "thresholds": [10, 10, 30]}, ["duplicate"]),
-    ({"depth": 1, "thresholds": [-3]}, ["> 0"]),
+    ({"depth": 1, "thresholds": [-3]}, ["positive number of mm/h"]),
     ({"depth": 1, "crop_size_m": 15}, ["need a session"]),
     ({"depth": 1, "noise": "sometimes"}, ["noise"]),
     ({"depth": 1, "colour": "red"}, ["colour", "Extra inputs are not permitted"]),
