@@ -59,3 +59,12 @@ def test_fold_moves_the_column_scaling_into_the_weights(rng):
     W = rng.normal(size=(b.n_terms, 3))
     Xn = rng.normal(size=(10, 4)) * 5
     assert np.allclose(b.transform(Xn) @ W, b.raw(Xn) @ b.fold(W), rtol=1e-10, atol=1e-10)
+
+
+def test_change_matrix_reexpresses_another_scaling(rng):
+    X = rng.normal(size=(300, 4)) * [1, 10, 0.1, 3] + [0, 50, -1, 2]
+    for degree in (1, 2, 3):
+        ref = PolynomialBasis.fit(X, degree=degree)
+        node = PolynomialBasis.fit(X[X[:, 1] > 55], degree=degree)  # a node's own, narrower scaling
+        Xn = rng.normal(size=(20, 4)) * [1, 10, 0.1, 3] + [0, 50, -1, 2]
+        assert np.allclose(ref.raw(Xn) @ node.change_matrix(ref), node.raw(Xn), rtol=1e-9, atol=1e-9)

@@ -103,6 +103,35 @@ class PolynomialBasis:
         Z = np.clip((X - self.x_mean) / self.x_std, -_Z_MAX, _Z_MAX)
         return _monomials(Z, self.terms)
 
+    def change_matrix(self, ref: PolynomialBasis) -> np.ndarray:
+        """(P, P) matrix A with ``self.raw(X) == ref.raw(X) @ A`` (same degree and inputs).
+
+        Each standardized input of this basis is an affine function of ref's, z = a z_ref + b, so
+        each monomial of this basis is a polynomial of ref's monomials of at most the same
+        degree. This lets inference build the monomials once and serve every node from them.
+        (Exact up to rounding, apart from ``raw``'s clipping of extreme inputs.)
+        """
+        if ref.degree != self.degree or ref.n_inputs != self.n_inputs:
+            raise ValueError("change_matrix needs bases of the same degree and number of inputs")
+        a = ref.x_std / self.x_std
+        b = (ref.x_mean - self.x_mean) / self.x_std
+        index = {tuple(int(v) for v in row if v >= 0): j for j, row in enumerate(ref.terms)}
+        A = np.zeros((self.n_terms, self.n_terms))
+        for col, row in enumerate(self.terms):
+            factors = [int(v) for v in row if v >= 0]
+            # expand prod_i (a_i z_i + b_i): each factor contributes either a_i z_i or b_i
+            poly: dict[tuple[int, ...], float] = {(): 1.0}
+            for i in factors:
+                nxt: dict[tuple[int, ...], float] = {}
+                for mono, coef in poly.items():
+                    with_z = tuple(sorted(mono + (i,)))
+                    nxt[with_z] = nxt.get(with_z, 0.0) + coef * a[i]
+                    nxt[mono] = nxt.get(mono, 0.0) + coef * b[i]
+                poly = nxt
+            for mono, coef in poly.items():
+                A[index[mono], col] += coef
+        return A
+
     def fold(self, W: np.ndarray) -> np.ndarray:
         """Fold the column scaling into weights: ``transform(X) @ W == raw(X) @ fold(W)``.
 

@@ -186,7 +186,7 @@ class MixtureSummary:
     std: np.ndarray
 
 
-def _derivatives(y: np.ndarray, c: np.ndarray, means: np.ndarray, inv_var: np.ndarray):
+def _derivatives(y: np.ndarray, c: np.ndarray, means: np.ndarray, inv_var: np.ndarray, *, with_sum: bool = False):
     """Slope and curvature terms of the mixture pdf at points y (A,), mixtures given as (M, A).
 
     The component axis comes first: reductions over a short leading axis are elementwise
@@ -195,7 +195,8 @@ def _derivatives(y: np.ndarray, c: np.ndarray, means: np.ndarray, inv_var: np.nd
     With r_m = exp(c_m - (y - mu_m)^2 / (2 sigma_m^2) - mx), c_m = ln(w_m / Z_m) - ln sigma_m, and
     p(y) proportional to exp(mx) sum r: returns (logp, g, h, s) where g = sum r (mu - y)/sigma^2 is
     proportional to p'(y), h = sum r ((y-mu)^2/sigma^2 - 1)/sigma^2 to p''(y), and s = sum r/sigma^2
-    is the mean-shift denominator (the common factor exp(mx) dropped from g, h, s).
+    is the mean-shift denominator (the common factor exp(mx) dropped from g, h, s); with
+    ``with_sum`` also sum r, so that s / sum r is the responsibility-weighted precision.
     """
     diff = means - y
     logr = c - 0.5 * diff * diff * inv_var
@@ -206,7 +207,10 @@ def _derivatives(y: np.ndarray, c: np.ndarray, means: np.ndarray, inv_var: np.nd
     rid = ri * diff
     g = rid.sum(axis=0)
     h = (rid * diff * inv_var).sum(axis=0) - s
-    logp = mx + np.log(r.sum(axis=0))
+    rsum = r.sum(axis=0)
+    logp = mx + np.log(rsum)
+    if with_sum:
+        return logp, g, h, s, rsum
     return logp, g, h, s
 
 
@@ -215,16 +219,67 @@ def _derivatives(y: np.ndarray, c: np.ndarray, means: np.ndarray, inv_var: np.nd
 _MIN_START_WEIGHT = 1e-9
 
 
+def _ascend(y: np.ndarray, row: np.ndarray, c_all: np.ndarray, means: np.ndarray, iv_all: np.ndarray,
+            support: tuple[float, float], max_iter: int, xtol: float) -> np.ndarray:
+    """Climb the pdf from points y (A,) of mixtures ``row`` (A,) to a local maximum (or an edge).
+
+    Newton steps where the pdf is concave, stretched mean-shift steps elsewhere; a step that
+    lowered the pdf is replaced by the plain mean-shift step from the same point (an ascent
+    step: it maximizes the EM bound of the pdf), so the pdf never decreases along a search.
+    """
+    lo_s, hi_s = support
+    out = y.copy()
+    pos = np.arange(y.size)
+    y = y.copy()
+    # Component-major (M, A) working arrays, see _derivatives.
+    c, mu, iv = c_all[row].T.copy(), means[row].T.copy(), iv_all[row].T.copy()
+    prev_logp = np.full(y.size, -np.inf)
+    prev_ms = y.copy()
+    boost = np.ones(y.size)
+    for _ in range(max_iter):
+        if y.size == 0:
+            break
+        logp, g, h, s, rsum = _derivatives(y, c, mu, iv, with_sum=True)
+        worse = logp < prev_logp - 1e-12 * np.abs(prev_logp)
+        ms = np.clip(y + g / s, lo_s, hi_s)
+        concave = h < 0
+        # On a flat shoulder (convex pdf) mean-shift crawls: stretch its step by a factor that
+        # doubles while the steps keep succeeding.
+        boost = np.where(worse | concave, 1.0, np.minimum(boost * 2.0, 1e6))
+        step = np.where(concave, -g / np.where(concave, h, -1.0), boost * (g / s))
+        # Never stride further than the mean-shift step or half the local scale (the
+        # responsibility-weighted std), whichever is longer: a longer stride could leap over a
+        # small dip into another maximum's basin.
+        cap = np.maximum(np.abs(g / s), 0.5 / np.sqrt(s / rsum))
+        step = np.clip(step, -cap, cap)
+        prop = np.where(worse, prev_ms, np.clip(y + step, lo_s, hi_s))
+        done = (np.abs(prop - y) <= xtol * np.maximum(1.0, np.abs(y))) & ~worse
+        prev_logp = np.where(worse, prev_logp, logp)
+        prev_ms = np.where(worse, prev_ms, ms)
+        y = prop
+        out[pos] = y  # converged entries keep their last value
+        n_done = int(np.count_nonzero(done))
+        if n_done:
+            if n_done == y.size:
+                break
+            # Compaction copies the working set; do it only when it pays off.
+            if n_done * 8 >= y.size or y.size < 4096:
+                keep = ~done
+                y, c, mu, iv = y[keep], c[:, keep], mu[:, keep], iv[:, keep]
+                prev_logp, prev_ms, pos, boost = prev_logp[keep], prev_ms[keep], pos[keep], boost[keep]
+    return out
+
+
 def find_modes(weights: np.ndarray, means: np.ndarray, stds: np.ndarray, support: tuple[float, float], *,
                log_z: np.ndarray | None = None, max_iter: int = 200,
-               xtol: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
+               xtol: float = 1e-8) -> tuple[np.ndarray, np.ndarray]:
     """Local maxima of the support-renormalized mixture pdf.
 
     Args:
         weights, means, stds: (N, M); rows of weights sum to 1 (zero weights allowed).
         support: (lo, hi) mm/h.
     Returns:
-        candidates (N, M + 2) sorted per row, valid (N, M + 2) bool: a distinct local maximum
+        candidates (N, 3M + 1) sorted per row, valid (N, 3M + 1) bool: a distinct local maximum
         (an edge counts when the pdf's slope points out of the support). Every row has at least
         one valid candidate.
     """
@@ -235,73 +290,61 @@ def find_modes(weights: np.ndarray, means: np.ndarray, stds: np.ndarray, support
     with np.errstate(divide="ignore"):
         c_all = np.log(weights) - log_z - np.log(stds)  # -inf for dead components
     iv_all = 1.0 / (stds * stds)
-    start = np.clip(means, lo_s, hi_s)
-    searched = weights > _MIN_START_WEIGHT * np.max(weights, axis=1, keepdims=True)
-    # Unsearched slots become duplicates of the heaviest component's start (merged later).
-    heaviest = np.take_along_axis(start, np.argmax(weights, axis=1)[:, None], axis=1)
-    final = np.where(searched, start, heaviest)
+    live_w = weights > _MIN_START_WEIGHT * np.max(weights, axis=1, keepdims=True)
+    # Starts: every component mean, and the midpoint of every pair of neighbouring (sorted)
+    # means whose components overlap. The midpoints catch a mode made by several overlapping
+    # components whose own means all lie in the basins of narrower neighbours.
+    order = np.argsort(np.where(live_w, means, np.inf), axis=1)
+    mu_s = np.take_along_axis(means, order, axis=1)
+    sd_s = np.take_along_axis(stds, order, axis=1)
+    ok_s = np.take_along_axis(live_w, order, axis=1)
+    mid = 0.5 * (mu_s[:, 1:] + mu_s[:, :-1])
+    overlap = ok_s[:, 1:] & ok_s[:, :-1] & (mu_s[:, 1:] - mu_s[:, :-1] < 2.0 * (sd_s[:, 1:] + sd_s[:, :-1]))
+    start = np.clip(np.concatenate([means, mid], axis=1), lo_s, hi_s)
+    searched = np.concatenate([live_w, overlap], axis=1)
+    S = start.shape[1]
+    # Unsearched slots become duplicates of the lower edge, a candidate anyway (merged later).
+    final = np.where(searched, start, lo_s)
     pos = np.flatnonzero(searched.reshape(-1))  # flat (row, slot) index of each search
-    row = pos // M
-    y = start.reshape(-1)[pos].copy()
-    # Component-major (M, A) working arrays, see _derivatives.
-    c, mu, iv = c_all[row].T.copy(), means[row].T.copy(), iv_all[row].T.copy()
-    prev_logp = np.full(y.size, -np.inf)
-    prev_ms = y.copy()
-    boost = np.ones(y.size)
-    flat_final = final.reshape(-1)
-    for _ in range(max_iter):
-        if y.size == 0:
-            break
-        logp, g, h, s = _derivatives(y, c, mu, iv)
-        # Safeguard: a step that lowered the pdf is replaced by the mean-shift step taken from the
-        # same previous point (an ascent step: it maximizes the EM bound of the pdf).
-        worse = logp < prev_logp - 1e-12 * np.abs(prev_logp)
-        ms = np.clip(y + g / s, lo_s, hi_s)
-        concave = h < 0
-        # Where the pdf is concave, Newton; elsewhere (a flat shoulder, where mean-shift crawls)
-        # a mean-shift step stretched by a factor that doubles while the steps keep succeeding.
-        boost = np.where(worse | concave, 1.0, np.minimum(boost * 2.0, 1e6))
-        nt = np.where(concave, y - g / np.where(concave, h, -1.0), y + boost * (g / s))
-        prop = np.where(worse, prev_ms, np.clip(nt, lo_s, hi_s))
-        done = (np.abs(prop - y) <= xtol * np.maximum(1.0, np.abs(y))) & ~worse
-        prev_logp = np.where(worse, prev_logp, logp)
-        prev_ms = np.where(worse, prev_ms, ms)
-        y = prop
-        flat_final[pos] = y  # converged entries keep their last value
-        n_done = int(np.count_nonzero(done))
-        if n_done:
-            if n_done == y.size:
-                break
-            # Compaction copies the working set; do it only when it pays off.
-            if n_done * 8 >= y.size or y.size < 4096:
-                keep = ~done
-                y, c, mu, iv = y[keep], c[:, keep], mu[:, keep], iv[:, keep]
-                prev_logp, prev_ms, pos, boost = prev_logp[keep], prev_ms[keep], pos[keep], boost[keep]
-    cand = np.concatenate([final, np.full((N, 1), lo_s), np.full((N, 1), hi_s)], axis=1)
-    # Validity at every candidate from the slope and curvature there.
-    C = M + 2
-    rows = np.repeat(np.arange(N), C)
-    logp, g, h, s = _derivatives(cand.reshape(-1), c_all[rows].T, means[rows].T, iv_all[rows].T)
-    g, h, s, logp = (v.reshape(N, C) for v in (g, h, s, logp))
-    at_lo = cand <= lo_s
-    at_hi = cand >= hi_s
+    final.reshape(-1)[pos] = _ascend(start.reshape(-1)[pos], pos // S, c_all, means, iv_all, support, max_iter, xtol)
+    # A component whose search was captured by another maximum (it ended over 0.1 std away
+    # from the component's mean) may still make a bump of its own on the far side, e.g. a broad
+    # expert with a narrow one on its flank: search once more from mean -+ std there.
+    fin_m = final[:, :M]
+    captured = live_w & (np.abs(fin_m - means) > 0.1 * stds) & (means > lo_s) & (means < hi_s)
+    extra = np.clip(means - np.sign(fin_m - means) * stds, lo_s, hi_s)
+    extra_final = np.where(captured, extra, lo_s)
+    epos = np.flatnonzero(captured.reshape(-1))
+    if epos.size:
+        extra_final.reshape(-1)[epos] = _ascend(extra.reshape(-1)[epos], epos // M, c_all, means, iv_all, support,
+                                                max_iter, xtol)
+    final = np.concatenate([final, extra_final], axis=1)
+    S = final.shape[1]
+    cand = np.sort(np.concatenate([final, np.full((N, 1), lo_s), np.full((N, 1), hi_s)], axis=1), axis=1)
+    C = S + 2
+    # Merge duplicates first (most searches end on the same one or two maxima), then test only
+    # the distinct candidates: sorted, so a duplicate sits right after its twin.
+    tol = 1e-6 * np.maximum(1.0, np.abs(cand))
+    distinct = np.ones((N, C), dtype=bool)
+    distinct[:, 1:] = (cand[:, 1:] - cand[:, :-1]) > tol[:, 1:]
+    r_idx, c_idx = np.nonzero(distinct)
+    pts = cand[r_idx, c_idx]
+    logp_d, g, h, s = _derivatives(pts, c_all[r_idx].T, means[r_idx].T, iv_all[r_idx].T)
+    at_lo = pts <= lo_s
+    at_hi = pts >= hi_s
     interior = ~at_lo & ~at_hi
     # Interior: a stationary point (mean-shift step below 1e-6 of the support) that is not a
     # minimum; edges: the slope points out of the support.
-    valid = (interior & (h <= 0) & (np.abs(g) <= 1e-6 * (hi_s - lo_s) * s)) | (at_lo & (g <= 0)) | (at_hi & (g >= 0))
+    ok = (interior & (h <= 0) & (np.abs(g) <= 1e-6 * (hi_s - lo_s) * s)) | (at_lo & (g <= 0)) | (at_hi & (g >= 0))
+    valid = np.zeros((N, C), dtype=bool)
+    valid[r_idx, c_idx] = ok
     # A search stopped by the iteration cap on a very flat top may fail the slope test; every
     # row keeps at least its highest point.
     none = ~np.any(valid, axis=1)
     if np.any(none):
+        logp = np.full((N, C), -np.inf)
+        logp[r_idx, c_idx] = logp_d
         valid[np.flatnonzero(none), np.argmax(logp[none], axis=1)] = True
-    order = np.argsort(cand, axis=1, kind="stable")
-    cand = np.take_along_axis(cand, order, axis=1)
-    valid = np.take_along_axis(valid, order, axis=1)
-    # Merge duplicates: a candidate within tolerance of an earlier valid one is not distinct.
-    tol = 1e-6 * np.maximum(1.0, np.abs(cand))
-    for j in range(1, C):
-        dup = np.any(valid[:, :j] & (np.abs(cand[:, :j] - cand[:, j : j + 1]) <= tol[:, j : j + 1]), axis=1)
-        valid[:, j] &= ~dup
     return cand, valid
 
 

@@ -122,7 +122,7 @@ class MixtureOfExperts:
         self.feature_names_: tuple[str, ...] = ()
         self.training_metrics_: dict[str, Any] = {}
         self._fitted = False
-        self._folded_cache: dict[tuple[str, int], np.ndarray] | None = None
+        self._folded_cache: tuple[PolynomialBasis | None, np.ndarray, dict[tuple[str, int], slice]] | None = None
 
     # ------------------------------------------------------------------ properties
     @property
@@ -285,20 +285,28 @@ class MixtureOfExperts:
         post = self.posterior(X)
         return post.prediction, post.error_prob
 
-    def _folded(self) -> dict[tuple[str, int], np.ndarray]:
-        """Per trained node, [mean | cov_factor] with the basis column scaling folded in (cached).
+    def _folded(self) -> tuple[PolynomialBasis | None, np.ndarray, dict[tuple[str, int], slice]]:
+        """Inference weights of all trained nodes in one matrix (cached).
 
-        ``raw(X) @ folded`` gives (m^T phi, phi^T R) of the node without building phi itself;
-        equal to the unfolded computation up to rounding (tested).
+        Returns (ref, W, cols): ``ref.raw(X) @ W[:, cols[node]]`` gives the node's
+        [m^T phi | phi^T R] without building the node's own basis: the column scaling is folded
+        into the weights (:meth:`PolynomialBasis.fold`) and the node's input scaling is
+        re-expressed in ref's monomials (:meth:`PolynomialBasis.change_matrix`). So inference
+        computes the monomials once and multiplies one matrix for the whole tree.
         """
         if self._folded_cache is None:
-            cache: dict[tuple[str, int], np.ndarray] = {}
-            for kind, nodes in (("gate", self.gates_), ("expert", self.experts_)):
-                for node in nodes:
-                    if node.trained:
-                        W = np.column_stack([node.model.mean, node.model.cov_factor])  # type: ignore[union-attr]
-                        cache[(kind, node.index)] = np.ascontiguousarray(node.basis.fold(W))  # type: ignore[union-attr]
-            self._folded_cache = cache
+            trained = [(kind, n) for kind, nodes in (("gate", self.gates_), ("expert", self.experts_))
+                       for n in nodes if n.trained]
+            ref = trained[0][1].basis if trained else None
+            blocks, cols, start = [], {}, 0
+            for kind, node in trained:
+                W = np.column_stack([node.model.mean, node.model.cov_factor])  # type: ignore[union-attr]
+                block = node.basis.change_matrix(ref) @ node.basis.fold(W)  # type: ignore[union-attr]
+                blocks.append(block)
+                cols[(kind, node.index)] = slice(start, start + block.shape[1])
+                start += block.shape[1]
+            W_all = np.ascontiguousarray(np.concatenate(blocks, axis=1)) if blocks else np.zeros((1, 0))
+            self._folded_cache = (ref, W_all, cols)
         return self._folded_cache
 
     def _set_nodes(self, gates: list[GateNode], experts: list[ExpertNode], names: tuple[str, ...]) -> None:
@@ -312,11 +320,12 @@ class MixtureOfExperts:
         K, M = self.n_gates, self.n_experts
         expert_alive = self.expert_alive_
         mode, _ = tree.routing(self.depth, expert_alive)
-        folded = self._folded()
+        ref, W_all, cols = self._folded()
+        big = ref.raw(X) @ W_all if ref is not None else np.zeros((N, 0))  # every node at once
         gate_probs = np.empty((N, K))
         for k, g in enumerate(self.gates_):
             if mode[k] == 0 and g.trained:
-                out = g.basis.raw(X) @ folded[("gate", k)]  # type: ignore[union-attr]
+                out = big[:, cols[("gate", k)]]
                 act, proj = out[:, 0], out[:, 1:]
                 s2 = np.einsum("ij,ij->i", proj, proj)
                 gate_probs[:, k] = expit(act / np.sqrt(1.0 + (math.pi / 8.0) * s2))
@@ -329,7 +338,7 @@ class MixtureOfExperts:
         stds = np.ones((N, M))
         for m, e in enumerate(self.experts_):
             if e.trained:
-                out = e.basis.raw(X) @ folded[("expert", m)]  # type: ignore[union-attr]
+                out = big[:, cols[("expert", m)]]
                 proj = out[:, 1:]
                 means[:, m] = out[:, 0]
                 stds[:, m] = np.sqrt(1.0 / e.model.noise_precision + np.einsum("ij,ij->i", proj, proj))  # type: ignore[union-attr]
