@@ -10,11 +10,14 @@ from 0 mm/h); its mass is the integral over the window +-max(rel * y, floor) aro
 lie inside the support; the prediction is the candidate with the largest mass and the error
 probability is 1 - that mass. Masses come from normal CDFs.
 
-The modes are found directly in 1-D, vectorized over samples: from each component mean (clipped
-to the support) a safeguarded Newton iteration (a step is taken only where the pdf is concave,
-else the heteroscedastic mean-shift step, which never lowers the pdf; a step that lowered the pdf
-is replaced by the mean-shift step) runs to convergence; the two support edges are candidates when
-the pdf's slope points out of the support. No grid is evaluated.
+The modes are found directly in 1-D, vectorized over samples, without a grid: searches start
+from each component mean (clipped to the support), from the midpoint of each pair of
+overlapping neighbouring components, and, for a component whose search was pulled away to
+another maximum, once more from its far flank. Each search climbs with Newton steps where the
+pdf is concave and stretched mean-shift steps elsewhere, strides capped by the local scale; a
+step that lowered the pdf is replaced by the plain mean-shift step (which never lowers it). The
+two support edges are candidates when the pdf's slope points out of the support. Duplicates are
+merged and each distinct candidate is checked (zero slope, not a minimum).
 """
 
 from __future__ import annotations
