@@ -186,3 +186,14 @@ def test_crop_box_edges_and_tree_layout() -> None:
 def test_gates_figure_before_the_first_window(viewer: InspectorViewer) -> None:
     fig = gates_figure(viewer.timeline, None, (20.0, 10.0, 40.0))
     assert "waiting" in fig.layout.annotations[0].text
+
+
+def test_a_noise_mode_that_cannot_run_keeps_the_view(viewer: InspectorViewer) -> None:
+    from rainfall_core.errors import RainfallError
+
+    before = (viewer.settings, viewer.index, len(viewer.frames))
+    with pytest.raises(RainfallError):
+        viewer.set_settings(noise="map")  # the simulated session has no map
+    assert (viewer.settings, viewer.index, len(viewer.frames)) == before
+    assert "could not switch" in viewer.status_md.content and "map" in viewer.status_md.content
+    assert viewer.noise_dropdown.value == before[0].noise

@@ -22,6 +22,7 @@ state's model-change notifications never interleave half an update.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from dataclasses import replace
@@ -32,6 +33,7 @@ import viser
 
 from app.state import DatasetSettings, InspectorState, NOISE_MODES, Timeline, pdf_grid
 from app.viewer import panels
+from rainfall_core.errors import RainfallError
 from app.viewer.scene import (SENSOR_HEIGHT_M, VEHICLE_CENTER_M, VEHICLE_DIMENSIONS_M, box_edges,
                               intensity_colors, xyz)
 
@@ -174,15 +176,21 @@ class InspectorViewer:
 
         @self.recording_dropdown.on_update
         def _(_: Any) -> None:
-            self.set_recording(str(self.recording_dropdown.value))
+            if not self._setting_slider:
+                with contextlib.suppress(RainfallError):  # reported in the status line
+                    self.set_recording(str(self.recording_dropdown.value))
 
         @self.crop_slider.on_update
         def _(_: Any) -> None:
-            self.set_settings(crop_size_m=float(self.crop_slider.value))
+            if not self._setting_slider:
+                with contextlib.suppress(RainfallError):
+                    self.set_settings(crop_size_m=float(self.crop_slider.value))
 
         @self.noise_dropdown.on_update
         def _(_: Any) -> None:
-            self.set_settings(noise=str(self.noise_dropdown.value))
+            if not self._setting_slider:
+                with contextlib.suppress(RainfallError):
+                    self.set_settings(noise=str(self.noise_dropdown.value))
 
         @self.static_checkbox.on_update
         def _(_: Any) -> None:
@@ -253,11 +261,8 @@ class InspectorViewer:
         """Show another recording of the session (from its start)."""
         self.state.recording(self.session_id, name)
         with self._lock:
-            if name == self.recording:
-                return
-            self.recording = name
-            self.index = 0
-            self._load_recording()
+            if name != self.recording:
+                self._switch(recording=name, settings=self.settings, index=0)
 
     def set_settings(self, *, crop_size_m: float | None = None, noise: str | None = None) -> None:
         """Change the crop box size and/or the noise extraction; re-runs the features on screen."""
@@ -265,12 +270,34 @@ class InspectorViewer:
             new = replace(self.settings,
                           crop_size_m=self.settings.crop_size_m if crop_size_m is None else float(crop_size_m),
                           noise=self.settings.noise if noise is None else noise)
-            if new == self.settings:
-                return
-            self.state.validate_settings(new)
-            self.settings = new
-            self.state.set_view_settings(new)
+            if new != self.settings:
+                self.state.validate_settings(new)
+                self._switch(recording=self.recording, settings=new, index=self.index)
+                self.state.set_view_settings(new)
+
+    def _switch(self, *, recording: str, settings: DatasetSettings, index: int) -> None:
+        """Load another recording or setting; if its features cannot be computed (e.g. ``label``
+        noise on a cloud without labels), say why in the status line and keep what was shown."""
+        old = (self.recording, self.settings, self.index)
+        self.recording, self.settings, self.index = recording, settings, index
+        try:
             self._load_recording()
+        except RainfallError as exc:
+            self.recording, self.settings, self.index = old
+            self._load_recording()
+            self._sync_view_widgets()
+            self.status_md.content = f"**could not switch:** {exc}"
+            raise
+
+    def _sync_view_widgets(self) -> None:
+        """Put the View folder's widgets back to the settings shown (without re-triggering them)."""
+        self._setting_slider = True
+        try:
+            self.recording_dropdown.value = self.recording
+            self.crop_slider.value = float(self.settings.crop_size_m)
+            self.noise_dropdown.value = self.settings.noise
+        finally:
+            self._setting_slider = False
 
     # ---- playback ---------------------------------------------------------------------------
 
