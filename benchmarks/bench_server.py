@@ -203,6 +203,10 @@ def main() -> int:
     from app.state import DatasetSettings, InspectorState, TrainSpec
     from rainfall_core.model import default_thresholds
 
+    import os
+
+    # Figures on a shared 2-core machine move with its load: print it with them.
+    print(f"load average at start: {os.getloadavg()[0]:.1f} ({os.cpu_count()} CPUs)")
     print("== viser push (frames/s received by a connected client)")
     base = bench_viser_push(5_000)
     rate = bench_viser_push(50_000)
@@ -266,6 +270,7 @@ def main() -> int:
         if viewer:
             viewer.stop()
         state.close()
+    print(f"load average at the end: {os.getloadavg()[0]:.1f}")
     return 0
 
 
