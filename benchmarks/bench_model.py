@@ -12,6 +12,7 @@ Baselines measured in the same run with this project's own code:
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -69,15 +70,16 @@ def _loop_fit(Phi, t, *, weights=None, prior=(1.0, 1.0), tol=1e-6, max_iter=1000
 
 
 def bench_training(X, y, repeats: int, baseline: bool) -> None:
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         model = MixtureOfExperts(2, degree=2).fit(X, y)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     best, med = min(times), statistics.median(times)
     iters = [g["n_iter"] for g in model.training_metrics_["gates"]]
-    print(f"training, depth 2, {X.shape[0]} x {X.shape[1]}: best {best:.3f} s, median {med:.3f} s "
-          f"(includes the final training-set posterior); gate iterations {iters}  "
+    print(f"training, depth 2, {X.shape[0]} x {X.shape[1]}: best {best:.3f} s, median {med:.3f} s wall, "
+          f"best {min(cpu):.3f} s CPU (includes the final training-set posterior); gate iterations {iters}  "
           f"[target <= 1 s: {'met' if med <= 1.0 else 'NOT met'}]")
     # gates only, vectorized vs per-sample xi loop, on the same balanced training sets
     sets = []
@@ -109,13 +111,16 @@ def bench_inference(X, y, n_batch: int, n_single: int, repeats: int) -> None:
     rng = np.random.default_rng(1)
     Xb, _ = make_data(rng, n_batch)
     model.posterior(Xb[:1000])  # warm-up (caches the folded node weights)
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         model.posterior(Xb)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     rate = n_batch / min(times)
     rate_med = n_batch / statistics.median(times)
+    print(f"  (CPU time of the batch runs: best {n_batch / min(cpu):,.0f} samples per CPU-second; with BLAS "
+          "threads CPU time can exceed wall time)")
     t0 = time.perf_counter()
     for i in range(n_single):
         model.posterior(Xb[i : i + 1])
@@ -134,6 +139,8 @@ def main() -> None:
     parser.add_argument("--no-baseline", action="store_true", help="skip the slow per-sample xi training baseline")
     args = parser.parse_args()
     X, y = make_data(np.random.default_rng(0), 1000)
+    print(f"machine load (1-min average): {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; wall-clock figures are "
+          "only meaningful when the machine is otherwise idle")
     bench_training(X, y, args.repeats, baseline=not args.no_baseline)
     bench_inference(X, y, args.batch, args.single, args.repeats)
 

@@ -21,6 +21,7 @@ from scipy.special import expit
 
 from rainfall_core.errors import ConfigError, DataError
 from rainfall_core.model import mixture, tree
+from rainfall_core.model._threads import single_blas_thread
 from rainfall_core.model.basis import PolynomialBasis
 from rainfall_core.model.posterior import MixturePosterior
 from rainfall_core.model.vb_linear import VBLinearRegression
@@ -184,8 +185,13 @@ class MixtureOfExperts:
             feature_names: F names (default f0, f1, ...), stored with the model.
             progress: optional ``progress(done, total, message)`` after each node.
         Returns:
-            self.
+            self. (BLAS runs on one thread meanwhile, see ``_threads``.)
         """
+        with single_blas_thread():
+            return self._fit(X, y, feature_names, progress)
+
+    def _fit(self, X: np.ndarray, y: np.ndarray, feature_names: Sequence[str] | None,
+             progress: ProgressCallback | None) -> MixtureOfExperts:
         t0 = time.perf_counter()
         X = _as_matrix(X, "X")
         y = np.asarray(y, dtype=np.float64)
@@ -276,9 +282,11 @@ class MixtureOfExperts:
         if X.shape[1] != self.n_features_in_:
             raise DataError(f"X has {X.shape[1]} feature columns, the model was trained on {self.n_features_in_} "
                             f"({', '.join(self.feature_names_)})")
-        if X.shape[0] <= _CHUNK:
+        if X.shape[0] <= 1024:  # too small for BLAS threads anyway; skip the limiter's overhead
             return self._posterior(X)
-        return MixturePosterior.concatenate([self._posterior(X[i : i + _CHUNK]) for i in range(0, X.shape[0], _CHUNK)])
+        with single_blas_thread():
+            return MixturePosterior.concatenate(
+                [self._posterior(X[i : i + _CHUNK]) for i in range(0, X.shape[0], _CHUNK)])
 
     def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(prediction (N,) mm/h, error probability (N,))."""
