@@ -20,6 +20,7 @@ import numpy as np
 
 from rainfall_core.model import MixtureOfExperts
 from rainfall_core.model import vb_logistic
+from rainfall_core.model._threads import single_blas_thread
 from rainfall_core.model.vb_logistic import VBLogisticRegression, jj_lambda
 
 
@@ -94,14 +95,16 @@ def bench_training(X, y, repeats: int, baseline: bool) -> None:
         weights = 1.0 + np.bincount(extra, minlength=len(labels))
         sets.append((g.basis.transform(X[mask]), labels, weights))
     t0 = time.perf_counter()
-    for Phi, labels, weights in sets:
-        VBLogisticRegression.fit(Phi, labels, weights=weights)
+    with single_blas_thread():
+        for Phi, labels, weights in sets:
+            VBLogisticRegression.fit(Phi, labels, weights=weights)
     vec = time.perf_counter() - t0
     print(f"  gates only, vectorized xi: {vec:.3f} s")
     if baseline:
         t0 = time.perf_counter()
-        for Phi, labels, weights in sets:
-            _loop_fit(Phi, labels, weights=weights)
+        with single_blas_thread():  # same BLAS setting as the model's own training
+            for Phi, labels, weights in sets:
+                _loop_fit(Phi, labels, weights=weights)
         loop = time.perf_counter() - t0
         print(f"  gates only, per-sample xi loop (baseline): {loop:.2f} s  -> vectorized is {loop / vec:.0f}x faster")
 
