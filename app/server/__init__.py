@@ -41,6 +41,13 @@ def _readable(exc: RequestValidationError) -> str:
     return "; ".join(parts)
 
 
+def _answer_with(status_code: int):
+    async def handler(request: Request, exc: Exception) -> JSONResponse:
+        return JSONResponse(status_code=status_code, content={"detail": str(exc)})
+
+    return handler
+
+
 def create_app(state: InspectorState, *, viser_port: int | None = None,
                max_body_bytes: int = DEFAULT_MAX_BODY_BYTES) -> FastAPI:
     """The FastAPI app over ``state``; ``viser_port`` is where the page finds the 3D view."""
@@ -49,17 +56,10 @@ def create_app(state: InspectorState, *, viser_port: int | None = None,
     app.state.inspector = state
     app.state.viser_port = viser_port
 
-    @app.exception_handler(UnknownIdError)
-    async def _not_found(request: Request, exc: UnknownIdError) -> JSONResponse:
-        return JSONResponse(status_code=404, content={"detail": str(exc)})
-
-    @app.exception_handler(ForbiddenPathError)
-    async def _forbidden(request: Request, exc: ForbiddenPathError) -> JSONResponse:
-        return JSONResponse(status_code=403, content={"detail": str(exc)})
-
-    @app.exception_handler(RainfallError)
-    async def _invalid(request: Request, exc: RainfallError) -> JSONResponse:
-        return JSONResponse(status_code=422, content={"detail": str(exc)})
+    # Starlette picks the handler of the most specific class, so the subclasses come first here
+    # only for the reader: every user-facing error gets its status and its own message.
+    for exc_type, status_code in ((UnknownIdError, 404), (ForbiddenPathError, 403), (RainfallError, 422)):
+        app.add_exception_handler(exc_type, _answer_with(status_code))
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
