@@ -703,12 +703,12 @@ class InspectorState:
 
 def pdf_grid(model: Any, n_points: int = PDF_GRID_POINTS) -> np.ndarray:
     """(G,) evenly spaced rain rates over the model's support, mm/h."""
-    lo, hi = _support(model)
+    lo, hi = support_of(model)
     return np.linspace(lo, hi, n_points)
 
 
 def mixture_quantiles(posterior: Any, qs: Sequence[float], *, support_mmh: tuple[float, float],
-                      n_points: int = 1600) -> tuple[np.ndarray, ...]:
+                      n_points: int = 800) -> tuple[np.ndarray, ...]:
     """Quantiles of each sample's mixture, from its pdf on a grid over the support.
 
     Returns one (N,) array per entry of ``qs`` (mm/h).
@@ -721,7 +721,8 @@ def mixture_quantiles(posterior: Any, qs: Sequence[float], *, support_mmh: tuple
     return tuple(grid[np.minimum((cdf < q).sum(axis=1), n_points - 1)] for q in qs)
 
 
-def _support(model: Any) -> tuple[float, float]:
+def support_of(model: Any) -> tuple[float, float]:
+    """(lo, hi) of the rain rates a model puts probability on, mm/h."""
     support = getattr(model, "support", (0.0, 400.0))
     return float(support[0]), float(support[1])
 

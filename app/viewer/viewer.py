@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import viser
 
-from app.state import DatasetSettings, InspectorState, NOISE_MODES, Timeline, pdf_grid
+from app.state import NOISE_MODES, DatasetSettings, InspectorState, Timeline, pdf_grid, support_of
 from app.viewer import panels
 from rainfall_core.errors import RainfallError
 from app.viewer.scene import (SENSOR_HEIGHT_M, VEHICLE_CENTER_M, VEHICLE_DIMENSIONS_M, box_edges,
@@ -247,7 +247,7 @@ class InspectorViewer:
         self._thresholds = entry.thresholds if entry else ()
         if entry is not None:
             self._grid = pdf_grid(entry.model)
-            self._support = tuple(float(v) for v in getattr(entry.model, "support", (0.0, 400.0)))
+            self._support = support_of(entry.model)
         else:
             self._grid, self._support = np.linspace(0.0, 400.0, 10), (0.0, 400.0)
 
