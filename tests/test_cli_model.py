@@ -81,6 +81,9 @@ def test_evaluate_table_and_json(files, capsys):
         assert [c["retention"] for c in result[split]["cutoffs"]] == \
             pytest.approx([c["retention"] for c in expected[split]["cutoffs"]])
     assert f"{expected['val']['rmse']:.3f}" in table
+    assert main(["evaluate", str(files / "model.npz"), str(files / "problem.npz"), "--json", "--curve"]) == 0
+    curve = json.loads(capsys.readouterr().out)["val"]["retention_curve"]
+    assert curve["retention"][-1] == 1.0 and curve["rmse"][-1] == pytest.approx(expected["val"]["rmse"])
 
 
 def test_predict_writes_one_row_per_sample(files, capsys):

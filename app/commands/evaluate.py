@@ -17,6 +17,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("model", type=Path, help="model file written by `rainfall train`")
     p.add_argument("problem", type=Path, help="regression problem file (.npz or .csv) with the model's features")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.add_argument("--curve", action="store_true",
+                   help="with --json: also the RMSE-vs-retention curve of each split (every cutoff)")
     p.add_argument("--cutoffs", default="0.25,0.10", help="comma-separated error-probability cutoffs (default 0.25,0.10)")
     p.set_defaults(func=run)
 
@@ -44,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     cutoffs = parse_cutoffs(args.cutoffs)
     model = load_model(args.model)
     problem = load_problem(args.problem)
-    result = evaluate(model, problem, cutoffs=cutoffs)
+    result = evaluate(model, problem, cutoffs=cutoffs, curve=args.curve)
     if args.json:
         print(json.dumps({"model_file": str(args.model), "problem": str(args.problem), **result}, allow_nan=False))
         return 0
