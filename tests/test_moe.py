@@ -213,6 +213,7 @@ def test_posterior_rejects_bad_input(rng):
 @pytest.mark.parametrize("kwargs, match", [
     ({"depth": -1}, "depth"), ({"degree": 9}, "degree"), ({"max_iter": 0}, "max_iter"), ({"tol": 0.0}, "tol"),
     ({"prior": (1, 1, 1)}, "prior"), ({"support": (10, 5)}, "support"), ({"window_floor_mmh": 0.0}, "window_floor"),
+    ({"seed": -1}, "seed"), ({"window_rel": "x"}, "window_rel"), ({"prior": "abcd"}, "prior"),
 ])
 def test_bad_settings_are_rejected(kwargs, match):
     with pytest.raises(ConfigError, match=match):

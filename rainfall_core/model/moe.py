@@ -100,18 +100,21 @@ class MixtureOfExperts:
         if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
             raise ConfigError(f"max_iter must be a positive integer, got {max_iter!r}")
         self.max_iter = int(max_iter)
-        if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
+        if isinstance(tol, bool) or not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
             raise ConfigError(f"tol must be a positive number, got {tol!r}")
         self.tol = float(tol)
-        prior_t = tuple(float(v) for v in prior)
+        prior_t = _floats(prior, "prior")
         if len(prior_t) != 4 or not all(math.isfinite(v) and v > 0 for v in prior_t):
             raise ConfigError(f"prior must be four positive numbers (a0, b0, c0, d0), got {list(prior)}")
         self.prior: tuple[float, float, float, float] = prior_t  # type: ignore[assignment]
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
         self.seed = int(seed)
-        sup = tuple(float(v) for v in support)
+        sup = _floats(support, "support")
         if len(sup) != 2 or not all(math.isfinite(v) for v in sup) or not 0 <= sup[0] < sup[1]:
             raise ConfigError(f"support must be [lo, hi] with 0 <= lo < hi (mm/h), got {list(support)}")
         self.support: tuple[float, float] = sup  # type: ignore[assignment]
+        window_rel, window_floor_mmh = _floats((window_rel, window_floor_mmh), "window_rel / window_floor_mmh")
         if not (math.isfinite(window_rel) and window_rel >= 0):
             raise ConfigError(f"window_rel must be >= 0, got {window_rel!r}")
         if not (math.isfinite(window_floor_mmh) and window_floor_mmh > 0):
@@ -358,6 +361,16 @@ class MixtureOfExperts:
             mean=s.mean, std=s.std, candidates=s.candidates, candidate_mass=s.candidate_mass,
             candidate_valid=s.candidate_valid, support=self.support,
         )
+
+
+def _floats(values: Any, name: str) -> tuple[float, ...]:
+    try:
+        out = tuple(float(v) for v in values)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be numbers, got {values!r}") from None
+    if any(isinstance(v, bool) for v in values):
+        raise ConfigError(f"{name} must be numbers, got {values!r}")
+    return out
 
 
 def _as_matrix(X: Any, name: str) -> np.ndarray:
