@@ -134,7 +134,7 @@ def scatter_grid(results: dict[str, Any], rows: list[list[tuple[str, float | Non
     fig.update_layout(
         title=title, template="plotly_white",
         coloraxis=dict(colorscale=COLORSCALE, cmin=0, cmax=1, colorbar=dict(title="error<br>prob.")),
-        width=max(520, 330 * n_cols + 120), height=height,
+        width=max(680, 330 * n_cols + 120), height=height,
         # Below the x-axis titles: 65 px under the plot area, in paper units of its height.
         legend=dict(orientation="h", yanchor="top", y=-65 / (height - top - bottom), x=0),
         margin=dict(t=top, b=bottom),
@@ -293,10 +293,13 @@ def figure_plan(results: dict[str, Any]) -> list[tuple[str, str, Any]]:
         rows.append([(base, None)] + [(base, c) for c in results["cutoffs"]])
         row_titles.append("Uncertainty filter")
     if rows:
-        plan.append(("fig6_duration_crop_filter",
-                     "rows per sampling duration, per crop box, and the uncertainty filter (Fig. 6)",
+        fig6 = len(rows) > 1  # duration and/or crop rows as well as the filter row
+        plan.append(("fig6_duration_crop_filter" if fig6 else "uncertainty_filter",
+                     "rows per sampling duration, per crop box, and the uncertainty filter (Fig. 6)" if fig6 else
+                     "the uncertainty filter on the baseline run: all, and below each cutoff (Fig. 6, row 3)",
                      lambda: scatter_grid(results, rows, row_titles=row_titles,
-                                          title="Sampling duration, crop box and uncertainty filter")))
+                                          title="Sampling duration, crop box and uncertainty filter" if fig6 else
+                                          "Uncertainty filter")))
     for name, s in sweeps.items():
         if name not in used:
             plan.append((f"sweep_{name}", f"prediction vs target, sweep '{name}'",
@@ -307,9 +310,9 @@ def figure_plan(results: dict[str, Any]) -> list[tuple[str, str, Any]]:
         label = "Fig. 7" if results.get("paper_reference") == "secondary" else "Fig. 1"
         plan.append(("baseline", f"the baseline run {base} alone ({label})",
                      lambda: scatter_grid(results, [[(base, None)]],
-                                          title=f"{results['title']}: {run['label']} "
-                                                f"(depth {run['model']['depth']}, {run['dataset']['duration_s']:g} s, "
-                                                f"{run['dataset']['crop_size_m']:g} m)")))
+                                          title=f"{results['title']}<br><sup>depth {run['model']['depth']}, "
+                                                f"{run['dataset']['duration_s']:g} s, "
+                                                f"{run['dataset']['crop_size_m']:g} m crop box</sup>")))
     plan.append(("retention", "RMSE vs retention curves", lambda: retention_figure(results)))
     plan.append(("calibration", "calibration: predicted error probability vs observed", lambda: calibration_figure(results)))
     plan.append(("timing", "timing table", lambda: timing_figure(results)))
