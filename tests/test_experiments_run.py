@@ -159,3 +159,36 @@ def test_second_run_reuses_session_and_frames(study):
     assert again["timing"]["session_features"]["cached"] is True
     # seeded throughout: identical numbers
     assert again["runs"]["depth-2"]["metrics"] == first["runs"]["depth-2"]["metrics"]
+
+
+def test_user_session_directory(sim_session_dir, tmp_path):
+    """A config naming an existing session directory (a user's own recordings)."""
+    import dataclasses
+
+    from rainfall_core.errors import ConfigError
+    from rainfall_core.experiments.config import load_experiment_config as load
+    from rainfall_core.io.session import load_session, write_session_manifest
+
+    def cfg(session_dir, sweeps):
+        p = tmp_path / "user.toml"
+        p.write_text(f'name = "user"\n[session]\ndir = "{session_dir}"\n[features]\nduration_s = 5.0\n' + sweeps)
+        return p
+
+    # A manifest may declare the scene size; the crop box is then checked against it. (A copy of
+    # the fixture's manifest, pointing at its bags.)
+    declared = tmp_path / "declared"
+    base = load_session(sim_session_dir)
+    write_session_manifest(dataclasses.replace(base, root=declared,
+                                               feature_defaults={**base.feature_defaults, "scene_extent_m": 24.0}))
+    assert load(cfg(declared, '[[sweeps]]\nname = "c"\nparameter = "crop_size_m"\nvalues = [20.0]\n')
+                ).limits.scene_extent_m == 24.0
+    with pytest.raises(ConfigError, match=r"crop box of 30 m is larger than the scene \(24.0 m across"):
+        load(cfg(declared, '[[sweeps]]\nname = "c"\nparameter = "crop_size_m"\nvalues = [10.0, 30.0]\n'))
+    with pytest.raises(ConfigError, match=r"no moving recordings in the session"):
+        load(cfg(sim_session_dir, '[[sweeps]]\nname = "d"\nparameter = "depth"\nvalues = [1]\nplatforms = ["moving"]\n'))
+    c = load(cfg(sim_session_dir, '[[sweeps]]\nname = "d"\nparameter = "depth"\nvalues = [0, 1]\n'))
+    assert c.limits.scene_extent_m is None  # not declared: not checked
+    res = run_experiment(c, tmp_path / "out", progress=False)
+    assert res["session"]["simulated"] is False and res["session"]["dir"] == str(sim_session_dir)
+    assert res["runs"]["d-1"]["n_train"] > 0 and res["runs"]["d-1"]["n_val"] > 0
+    assert (tmp_path / "out" / "table.md").read_text().startswith("# user")

@@ -508,22 +508,25 @@ def session_limits(spec: SessionSpec) -> SessionLimits:
     if spec.simulated:
         # The preset defines the session completely (and its scene, which a manifest does not).
         return limits_from_preset(spec.preset)
-    return limits_from_session(load_session(spec.dir), read_scene=True)
+    return limits_from_session(load_session(spec.dir))
 
 
-def limits_from_session(session, *, read_scene: bool = False) -> SessionLimits:
+def limits_from_session(session) -> SessionLimits:
     """Limits of a loaded :class:`~rainfall_core.io.session.Session`.
 
-    With ``read_scene`` the scene extent is taken from the first cloud of each recording (one
-    message per bag): the smaller of its x and y spans. The ground-truth trim is 10 readings at
-    the disdrometer's interval (median spacing of the CSV log; 10 s if there is none).
+    The scene size of a recorded session is what its manifest declares as ``scene_extent_m`` in
+    ``[features]`` (the side of the largest square around the sensor inside the scene); without
+    it the crop box is not checked. (Reading it off a cloud is unreliable: raw clouds are often
+    stored cropped or thinned, and a check that rejects a valid config is worse than none.) The
+    ground-truth trim is 10 readings at the disdrometer's interval (median spacing of the CSV
+    log; 10 s if there is none).
     """
     trim_s = TRIM_READINGS * _disdrometer_interval_s(session)
     platforms = {r.name: r.platform for r in session.recordings}
     usable = {r.name: tuple(max(0.0, s.duration_s - 2 * trim_s) for s in session.segments_of(r.name))
               for r in session.recordings}
     validation = {r.name: tuple(v.duration_s for v in session.validation_of(r.name)) for r in session.recordings}
-    extent = _scene_extent_from_bags(session) if read_scene else _scene_extent_from_manifest(session)
+    extent = _scene_extent_from_manifest(session)
     return SessionLimits(platforms=platforms, usable_segment_s=usable, validation_s=validation,
                          scene_extent_m=extent, frame_rate_hz=session.frame_rate_hz,
                          source=str(session.root), trim_s=trim_s)
@@ -551,27 +554,10 @@ def _disdrometer_interval_s(session) -> float:
 
 def _scene_extent_from_manifest(session) -> float | None:
     value = session.feature_defaults.get("scene_extent_m")
+    if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0):
+        raise ConfigError(f"{session.root}/session.toml [features]: 'scene_extent_m' must be a positive number, "
+                          f"got {value!r}")
     return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
-
-
-def _scene_extent_from_bags(session) -> float | None:
-    """Smallest x/y span of the first cloud of any recording (m), or None if unreadable."""
-    try:
-        from rainfall_core.io.bags import iter_clouds
-    except ImportError:
-        return _scene_extent_from_manifest(session)
-    spans = []
-    for rec in session.recordings:
-        try:
-            frame = next(iter(iter_clouds(rec.bag, session.topics.cloud)), None)
-        except RainfallError as exc:
-            raise ConfigError(f"{session.root}: cannot read recording '{rec.name}': {exc}") from None
-        if frame is None or len(frame.points) == 0:
-            continue
-        x = frame.points["x"]
-        y = frame.points["y"]
-        spans.append(min(float(x.max() - x.min()), float(y.max() - y.min())))
-    return min(spans) if spans else _scene_extent_from_manifest(session)
 
 
 def limits_from_preset(preset_path: Path) -> SessionLimits:
