@@ -7,9 +7,8 @@ Run by hand (never as a test)::
 
 With a fresh ``--cache-dir`` (the default: a new temporary folder) the session is simulated and
 every frame feature computed from scratch. Prints the time of each stage, the total as a share of
-the 20 min budget, and how much the frame-feature cache saves: the first feature build of a crop
-box (cold, computes every frame) against later builds of the same crop box with other sampling
-durations (warm, windows only), measured in the same run.
+the 20 min budget, and what the caches save: the same study run a second time (session and frame
+tables cached) as the baseline measured in the same run.
 """
 
 from __future__ import annotations
@@ -49,31 +48,31 @@ def main() -> int:
         print(f"\nconfig validation          {t_cfg:8.2f} s")
         print(f"simulate session           {t['simulate_s']:8.1f} s"
               + ("  (re-used from cache)" if res["session"].get("reused") else ""))
-        cold: dict[float, float] = {}
-        warm: dict[float, list[float]] = {}
+        for j in t["frame_tables"]:
+            label = f"{j['recording']} {j['crop_size_m']:g} m"
+            print(f"frame table {label:<18} {j['seconds']:8.1f} s  ({j['frames']} frames, "
+                  f"{1000 * j['seconds'] / max(1, j['frames']):.2f} ms/frame, ~{j['mean_points']:.0f} points)")
+        print(f"all frame tables (parallel) {t['frame_tables_wall_s']:7.1f} s wall")
         for b in t["feature_builds"]:
             d = b["dataset"]
-            crop = d["crop_size_m"]
-            label = f"{d['duration_s']:g} s / {crop:g} m / {'+'.join(d['platforms'])}"
-            print(f"features {label:<30} {b['seconds']:8.1f} s  ({b['n_train']} + {b['n_val']} windows)")
-            if crop not in cold:
-                cold[crop] = b["seconds"]
-            else:
-                warm.setdefault(crop, []).append(b["seconds"])
+            label = f"{d['duration_s']:g} s / {d['crop_size_m']:g} m / {'+'.join(d['platforms'])}"
+            print(f"windows {label:<30} {b['seconds']:8.2f} s  ({b['n_train']} + {b['n_val']} windows)")
         trains = {rid: r["timing"]["train_s"] for rid, r in res["runs"].items() if r["same_as"] is None}
-        for rid, s in trains.items():
-            print(f"train {rid:<33} {s:8.1f} s")
+        print(f"training {len(trains)} models             {sum(trains.values()):8.1f} s (sum; max {max(trains.values()):.1f} s)")
         for ff in t["frame_features"]:
             print(f"frame features at {ff['points']:5d} points  {1000 * ff['seconds_median']:8.2f} ms")
         inf = t["inference"]
         print(f"inference per sample       {1000 * inf['seconds_per_sample_single']:8.2f} ms (one at a time), "
               f"{1000 * inf['seconds_per_sample_batch']:.3f} ms (batch)")
-        print(f"\ntotal                      {total:8.1f} s = {total / 60:.1f} min "
+        print(f"\ntotal (cold)               {total:8.1f} s = {total / 60:.1f} min "
               f"= {total / BUDGET_S:.0%} of the 20 min budget")
-        for crop, ws in warm.items():
-            ratio = cold[crop] / (sum(ws) / len(ws))
-            print(f"frame cache, {crop:g} m box: cold build {cold[crop]:.1f} s vs warm {sum(ws) / len(ws):.1f} s "
-                  f"(x{ratio:.1f} faster when re-used)")
+        # Baseline in the same run: the same study again, with the session and frame tables cached.
+        t1 = time.perf_counter()
+        warm = run_experiment(cfg, tmp / "warm", progress=False)
+        total_warm = time.perf_counter() - t1
+        cold_f, warm_f = t["frame_tables_wall_s"], warm["timing"]["frame_tables_wall_s"]
+        print(f"total (warm re-run)        {total_warm:8.1f} s  (frame tables {warm_f:.1f} s vs {cold_f:.1f} s cold: "
+              f"x{cold_f / max(warm_f, 1e-9):.0f})")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return 0

@@ -138,3 +138,12 @@ def test_comparison_cells_put_ours_next_to_the_paper():
     assert "| RMSE train | 4.63 / 4.63 | 2.86 / 2.86 |" in md
     assert "| < 25 % train | – (0 %) / – (0 %) | 2.75 (96.2 %) / 2.75 (96.2 %) |" in md
     assert "| RMSE val. | – / – |" in md  # crop 12 m: empty validation split, not in the paper
+
+
+def test_outputs_get_the_usual_file_mode(tmp_path):
+    import os
+
+    write_results(results(), tmp_path)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "table.md").stat().st_mode & 0o777 == 0o666 & ~umask
