@@ -34,7 +34,7 @@ import numpy as np
 from rainfall_core.errors import DataError, OutputExistsError
 from rainfall_core.experiments.config import DatasetParams, ExperimentConfig, RunSpec
 from rainfall_core.io.session import Session, is_session_dir, load_session
-from rainfall_core.problem import RegressionProblem, make_problem
+from rainfall_core.problem import RegressionProblem
 
 COMPLETE_MARKER = ".simulation-complete"
 
@@ -141,33 +141,12 @@ def dataset_config(session: Session, params: DatasetParams):
     return DatasetConfig.from_session(session, recordings=recordings, **overrides)
 
 
-def restrict_to_platforms(problem: RegressionProblem, session: Session,
-                          platforms: tuple[str, ...]) -> RegressionProblem:
-    """Keep only the windows of recordings on ``platforms`` (uses the problem's source arrays)."""
-    keep = {r.name for r in session.recordings if r.platform in platforms}
-    if keep == {r.name for r in session.recordings}:
-        return problem
-    if problem.source_train is None:
-        raise DataError("the feature pipeline gave no recording names (source_train); "
-                        "cannot restrict the data to " + " and ".join(platforms) + " recordings")
-    mt = np.isin(problem.source_train, sorted(keep))
-    mv = np.isin(problem.source_val, sorted(keep)) if problem.source_val is not None else np.ones(len(problem.y_val), bool)
-
-    def pick(a, m):
-        return None if a is None else a[m]
-
-    return make_problem(problem.X_train[mt], problem.y_train[mt], problem.X_val[mv], problem.y_val[mv],
-                        problem.feature_names, t_train=pick(problem.t_train, mt), t_val=pick(problem.t_val, mv),
-                        source_train=pick(problem.source_train, mt), source_val=pick(problem.source_val, mv),
-                        origin=f"{problem.origin} ({'+'.join(platforms)})")
-
-
 def build_dataset(session: Session, params: DatasetParams, *, progress: bool) -> RegressionProblem:
     """Regression problem of ``params`` (frame tables come from the pipeline's cache)."""
     from rainfall_core.pipeline import build_problem
 
-    problem = build_problem(dataset_config(session, params), progress=progress)
-    return restrict_to_platforms(problem, session, params.platforms)
+    # The config selects the recordings of the run's platforms, so nothing needs filtering here.
+    return build_problem(dataset_config(session, params), progress=progress)
 
 
 # ----------------------------------------------------------------------------------- training
