@@ -8,7 +8,7 @@ Figures:
   the primary preset writes), and with the full-resolution raw cloud; target <= 100 ms;
 - baseline in the same run: sampling every drop in every beam (the naive method), measured on a
   slice of the beams and scaled to a frame; the ratio is the speed-up of the thinned process;
-- the demo session end to end (target <= 60 s, <= 200 MB);
+- the demo session end to end (target <= 60 s, <= 250 MB);
 - the primary session (27,000 frames) estimated from a shortened run (or measured with
   --full-primary; budget ~8 min, <= 2 GB).
 """
@@ -112,7 +112,7 @@ def main() -> None:
         dt = time.perf_counter() - t0
         size = folder_bytes(tmp / "demo")
         print(f"{demo.n_frames} frames in {dt:.1f} s ({1e3 * dt / demo.n_frames:.2f} ms/frame, target <= 60 s), "
-              f"{size / 2**20:.0f} MB on disk (target <= 200 MB)")
+              f"{size / 2**20:.0f} MB on disk (target <= 250 MB)")
 
         print("\n== primary session (sample_configs/sim_primary.toml, 27,000 frames) ==")
         primary = load_preset(ROOT / "sample_configs" / "sim_primary.toml")

@@ -16,7 +16,9 @@ def rng() -> np.random.Generator:
 # VLS-128 in the rain hall at 5, 15, 30 and 50 mm/h (one expert range each for the default depth-2
 # thresholds), 50 s per segment, raw cloud cropped and thinned. The disdrometer logs every 0.5 s
 # so that the ground-truth filter's 10-sample trim at each segment end leaves 40 s per segment:
-# 10 s of validation in the middle and 15 s of training on either side.
+# 10 s of validation in the middle and 15 s of training on either side. The rain is kept calm (2 %
+# fluctuation, no local component at the disdrometer, no drop-counting noise, which 0.5 s readings
+# through a 54 cm^2 beam would make large) so that these small sessions give clean problems.
 SIM_FIXTURE_PRESET = """
 [simulation]
 name = "sim-fixture"
@@ -30,10 +32,12 @@ gap_s = 10.0
 [rain]
 fluctuation_rel = 0.02
 fluctuation_time_s = 10.0
+local_fluctuation_rel = 0.0
 
 [disdrometer]
 interval_s = 0.5
 accuracy_rel = 0.05
+counting_noise = false
 
 [output]
 raw_cloud = "cropped"

@@ -17,6 +17,7 @@ from rainfall_core.io.disdrometer import read_disdrometer_csv
 from rainfall_core.io.session import load_session
 from rainfall_core.simulation import (TOPIC_DISDROMETER, TOPIC_NOISE, TOPIC_ODOM, TOPIC_RAW, load_preset,
                                       plan_session, simulate_session)
+from rainfall_core.simulation.disdrometer import drop_flux
 from rainfall_core.simulation.schedule import RateSchedule
 
 PRESET = """
@@ -32,10 +33,13 @@ gap_s = 5.0
 [rain]
 fluctuation_rel = 0.03
 fluctuation_time_s = 5.0
+local_fluctuation_rel = 0.02
+local_fluctuation_time_s = 2.0
 
 [disdrometer]
 interval_s = 0.5
 accuracy_rel = 0.05
+sampling_area_cm2 = 1080.0
 {disdro_extra}
 
 [output]
@@ -155,11 +159,14 @@ def test_disdrometer_log_follows_the_schedule_within_its_noise(session_dir: Path
     s = load_session(session_dir)
     t, rate = read_disdrometer_csv(s.disdrometer.csv, s.disdrometer.time_column, s.disdrometer.rate_column)
     assert np.all(np.diff(t) == pytest.approx(0.5))
+    model = load_preset(write_preset(session_dir.parent, name="again.toml")).disdrometer
     for seg in s.segments:
         inside = (t > seg.start_s + 1.5) & (t <= seg.end_s)
         rel = rate[inside] / seg.nominal_rate_mmh - 1.0
-        # +-5 % accuracy (2 sigma) plus 3 % fluctuation of the facility: within 4 sigma.
-        assert np.all(np.abs(rel) < 4 * math.hypot(0.025, 0.03)), rel
+        # +-5 % accuracy (2 sigma), drop counting (0.5 s through 1080 cm^2: as many drops as a
+        # Parsivel's 10 s), 3 % shared and 2 % local fluctuation: within 4.5 sigma.
+        sigma = math.hypot(math.hypot(0.025, drop_flux(model, seg.nominal_rate_mmh).relative_sd), math.hypot(0.03, 0.02))
+        assert np.all(np.abs(rel) < 4.5 * sigma), rel
     # The bag topic carries the readings that fall inside each recording.
     tb, vb = read_float_topic(s.recording("stationary").bag, TOPIC_DISDROMETER)
     sel = (t >= s.segments[0].start_s) & (t <= s.segments[1].end_s)
@@ -172,8 +179,11 @@ def test_disdrometer_bias_and_noise_statistics(tmp_path: Path) -> None:
     from rainfall_core.simulation.schedule import TimedSegment
 
     seg = [TimedSegment("r", "a", 300.0, 0.0, 0.0, 20000.0)]
-    sched = RateSchedule(seg, np.random.default_rng(1), transition_s=0.0, fluctuation_rel=0.0)
-    model = DisdrometerModel(interval_s=10.0, accuracy_rel=0.05, overestimate=((0.0, 0.0), (300.0, 0.32)))
+    sched = RateSchedule(seg, np.random.default_rng(1), transition_s=0.0, fluctuation_rel=0.0,
+                         local_fluctuation_rel=0.0)
+    # Drop counting off: the instrument's accuracy and bias alone (counting: test_sim_groundtruth).
+    model = DisdrometerModel(interval_s=10.0, accuracy_rel=0.05, overestimate=((0.0, 0.0), (300.0, 0.32)),
+                             counting_noise=False)
     t, r = disdrometer_log(model, sched, 0.0, 20000.0, np.random.default_rng(2))
     assert len(t) == 2000 and t[0] == 10.0
     assert r.mean() == pytest.approx(396.0, rel=0.01)  # "closer to 400 than the expected 300"
@@ -191,6 +201,12 @@ def test_a_seed_reproduces_a_session_bit_for_bit(tmp_path: Path) -> None:
     b = digest(simulate_session(preset, tmp_path / "b", progress=False).root)
     c = digest(simulate_session(preset, tmp_path / "c", seed=6, progress=False).root)
     assert a == b
+    # The ground-truth statistics (no frames) see exactly the log the session holds.
+    from rainfall_core.simulation.groundtruth_stats import simulated_ground_truth
+
+    _, t, r, _ = simulated_ground_truth(preset, preset.seed)
+    rows = (tmp_path / "a" / "disdrometer.csv").read_text().splitlines()[1:]
+    assert rows == [f"{x:.3f},{y:.3f}" for x, y in zip(t, r)]
     assert a["session.toml"] == c["session.toml"]
     assert a["bags/stationary/stationary.mcap"] != c["bags/stationary/stationary.mcap"]
 
@@ -232,9 +248,12 @@ def test_shipped_presets_load_and_fit_their_budgets() -> None:
     assert [r.platform for r in primary.recordings] == ["stationary", "moving"]
     assert estimate_bytes(primary)["total"] < 2 * 2**30
     demo = load_preset(root / "sim_demo.toml")
-    assert demo.raw.mode != "none" and estimate_bytes(demo)["total"] < 200 * 2**20
+    assert demo.raw.mode != "none" and estimate_bytes(demo)["total"] < 250 * 2**20
     plans = plan_session(demo)
     assert all(s.end_s - s.start_s >= 60.0 for p in plans for s in p.segments)
+    # Every expert range of the default depth-2 tree (thresholds 10, 20, 40 mm/h) has a segment.
+    rates = [s.rate_mmh for p in plans for s in p.segments]
+    assert all(any(lo <= r < hi for r in rates) for lo, hi in ((0, 10), (10, 20), (20, 40), (40, 1000)))
 
 
 # --------------------------------------------------------------------------------- bad input

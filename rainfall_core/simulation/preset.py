@@ -17,12 +17,16 @@ Layout (every table but ``[simulation]`` and ``[[recordings]]`` is optional)::
 
     [rain]                       # see frame.RainOptions and schedule.RateSchedule
     dsd = "marshall-palmer"      # marshall-palmer | gamma
-    fluctuation_rel = 0.04
+    fluctuation_rel = 0.04       # shared by the whole rain area (the lidar sees it)
     fluctuation_time_s = 30.0
+    local_fluctuation_rel = 0.0  # only at the disdrometer's post
+    local_fluctuation_time_s = 15.0
 
     [disdrometer]
     interval_s = 10.0
     accuracy_rel = 0.05
+    sampling_area_cm2 = 54.0     # drops counted through the beam (OTT Parsivel: 54 cm^2)
+    counting_noise = true        # Poisson drop counts and DSD diameters per reading
     overestimate = [[0.0, 0.0], [300.0, 0.33]]   # (rate mm/h, relative bias), piecewise linear
 
     [output]
@@ -69,6 +73,8 @@ from rainfall_core.simulation.disdrometer import DisdrometerModel
 from rainfall_core.simulation.frame import RAW_MODES, RainOptions, RawCloudOptions
 from rainfall_core.simulation.rain import DSD_KINDS
 from rainfall_core.simulation.scene import SCENE_NAMES
+from rainfall_core.simulation.schedule import (FLUCTUATION_REL, FLUCTUATION_TIME_S, LOCAL_FLUCTUATION_REL,
+                                               LOCAL_FLUCTUATION_TIME_S)
 from rainfall_core.simulation.sensors import SENSOR_NAMES, SensorModel, load_sensor
 
 FORMATS = ("mcap", "sqlite3", "ros1")
@@ -100,10 +106,13 @@ class RecordingSpec:
 
 @dataclass(frozen=True)
 class FluctuationOptions:
-    """The facility's rate fluctuation around its set point (see ``schedule.RateSchedule``)."""
+    """The facility's rate fluctuation around its set point, shared by the whole rain area, and
+    the local one at the disdrometer's post (see ``schedule.RateSchedule`` for the calibration)."""
 
-    fluctuation_rel: float = 0.04
-    fluctuation_time_s: float = 30.0
+    fluctuation_rel: float = FLUCTUATION_REL
+    fluctuation_time_s: float = FLUCTUATION_TIME_S
+    local_fluctuation_rel: float = LOCAL_FLUCTUATION_REL
+    local_fluctuation_time_s: float = LOCAL_FLUCTUATION_TIME_S
 
 
 @dataclass(frozen=True, eq=False)
@@ -255,8 +264,11 @@ def load_preset(path: str | os.PathLike[str]) -> SimPreset:
                        wet_loss=r.float("wet_loss", 0.3, minimum=0.0, maximum=0.95),
                        wet_gloss=r.float("wet_gloss", 1.0, minimum=0.0),
                        wet_saturation_mmh=r.float("wet_saturation_mmh", 10.0, positive=True))
-    fluct = FluctuationOptions(fluctuation_rel=r.float("fluctuation_rel", 0.04, minimum=0.0, maximum=0.5),
-                               fluctuation_time_s=r.float("fluctuation_time_s", 30.0, positive=True))
+    fluct = FluctuationOptions(
+        fluctuation_rel=r.float("fluctuation_rel", FLUCTUATION_REL, minimum=0.0, maximum=0.5),
+        fluctuation_time_s=r.float("fluctuation_time_s", FLUCTUATION_TIME_S, positive=True),
+        local_fluctuation_rel=r.float("local_fluctuation_rel", LOCAL_FLUCTUATION_REL, minimum=0.0, maximum=0.5),
+        local_fluctuation_time_s=r.float("local_fluctuation_time_s", LOCAL_FLUCTUATION_TIME_S, positive=True))
     r.reject_unknown()
 
     d = raw.sub("disdrometer")
@@ -274,7 +286,10 @@ def load_preset(path: str | os.PathLike[str]) -> SimPreset:
         raise ConfigError(f"{d.where}: 'overestimate' rates must increase")
     disdro = DisdrometerModel(interval_s=d.float("interval_s", 10.0, positive=True),
                               accuracy_rel=d.float("accuracy_rel", 0.05, minimum=0.0, maximum=0.5),
-                              overestimate=tuple(table))
+                              overestimate=tuple(table),
+                              sampling_area_cm2=d.float("sampling_area_cm2", 54.0, positive=True),
+                              counting_noise=d.bool("counting_noise", True),
+                              dsd=rain.dsd, gamma_mu=rain.gamma_mu, max_diameter_mm=rain.max_diameter_mm)
     d.reject_unknown()
 
     o = raw.sub("output")

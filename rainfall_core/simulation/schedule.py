@@ -7,9 +7,37 @@ before, the facility ramps to it over ``transition_s`` seconds (a cosine ramp fr
 the settle time, so with no settle time the ramp is recorded at the segment's start, where the
 ground-truth filter trims it away).
 
-Real rain is not stationary: the experienced rate is ``setpoint * (1 + x(t))`` with ``x`` an
-Ornstein-Uhlenbeck process (relative standard deviation ``fluctuation_rel``, correlation time
-``fluctuation_time_s``), drawn on a 1 s grid and linearly interpolated.
+Real rain is not stationary, and it is not the same everywhere in the hall. The rate field is a
+shared component plus a local one at the disdrometer's post:
+
+* in the lidar's crop box: ``rate = setpoint * (1 + x(t))`` (:meth:`RateSchedule.rate`);
+* at the disdrometer: ``setpoint * (1 + x(t) + y(t))`` (:meth:`RateSchedule.local_rate`),
+
+with ``x`` and ``y`` independent Ornstein-Uhlenbeck processes (relative standard deviations
+``fluctuation_rel`` and ``local_fluctuation_rel``, correlation times ``fluctuation_time_s`` and
+``local_fluctuation_time_s``), drawn on a 1 s grid and linearly interpolated. Relative, so the
+fluctuation grows with the rate. ``x`` is the facility's supply (pumps, pressure regulation:
+the whole rain area together, tens of seconds); ``y`` is what a 54 cm^2 beam at one post sees
+beyond that (the spray of the nearest nozzles sweeping over it: faster, and smaller in variance
+than ``x`` because the drops fall far enough from the nozzles to mix over metres; taken as
+half the variance of ``x``). The pure randomness of sampling a small area is not in ``y``:
+the disdrometer's drop counting adds it (``disdrometer``).
+
+Calibration of the defaults (physics-notes: the paper's filtered ground-truth trace moves
+3.5 mm/h on average between 10 s readings at 15-50 mm/h). The correlation times (30 s, 10 s)
+and the 2:1 variance ratio are fixed by the reasoning above; one scale was then chosen so that
+the primary preset's disdrometer log (10 s readings with drop-counting noise through 54 cm^2
+and the +-5 % accuracy, see ``disdrometer``), smoothed and trimmed exactly like
+``rainfall_core.preprocess.ground_truth`` (Savitzky-Golay order 2, window 9), moves on average
+3.5 mm/h between consecutive readings over the 15/30/50 mm/h segments
+(``groundtruth_stats.filtered_trace_change_mmh``, 30 seeds: 1.6 / 3.4 / 5.4 mm/h, mean 3.48;
+with the former 4 % / 30 s and no counting noise it was 0.36 mm/h). Result:
+``fluctuation_rel = 0.36``, ``fluctuation_time_s = 30``, ``local_fluctuation_rel = 0.25``,
+``local_fluctuation_time_s = 10``. Drop counting alone gives 1.05 mm/h, so most of the paper's
+figure is the rain itself, not the instrument. The filter passes little of a 10 s process (a
+white-noise reading moves the filtered trace by only 0.25 of its standard deviation), which is
+why the rain must fluctuate this much for the filtered trace to move 3.5 mm/h. No model result
+was used in this choice.
 """
 
 from __future__ import annotations
@@ -19,6 +47,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# Defaults, calibrated in the module docstring.
+FLUCTUATION_REL = 0.36
+FLUCTUATION_TIME_S = 30.0
+LOCAL_FLUCTUATION_REL = 0.25
+LOCAL_FLUCTUATION_TIME_S = 10.0
 
 @dataclass(frozen=True)
 class TimedSegment:
@@ -42,13 +75,17 @@ class RateSchedule:
         segments: time-ordered, non-overlapping segments.
         rng: generator for the fluctuation.
         transition_s: ramp duration between set points.
-        fluctuation_rel: relative standard deviation of the fluctuation (0 disables it).
+        fluctuation_rel: relative standard deviation of the shared fluctuation (0 disables it).
         fluctuation_time_s: its correlation time.
+        local_fluctuation_rel, local_fluctuation_time_s: the same for the local component at the
+            disdrometer's post (0 disables it).
         initial_rate_mmh: set point before the first segment (0: dry hall).
     """
 
     def __init__(self, segments: list[TimedSegment], rng: np.random.Generator, *, transition_s: float = 60.0,
-                 fluctuation_rel: float = 0.04, fluctuation_time_s: float = 30.0,
+                 fluctuation_rel: float = FLUCTUATION_REL, fluctuation_time_s: float = FLUCTUATION_TIME_S,
+                 local_fluctuation_rel: float = LOCAL_FLUCTUATION_REL,
+                 local_fluctuation_time_s: float = LOCAL_FLUCTUATION_TIME_S,
                  initial_rate_mmh: float = 0.0, grid_s: float = 1.0) -> None:
         if not segments:
             raise ValueError("a schedule needs at least one segment")
@@ -59,16 +96,9 @@ class RateSchedule:
         self.t1 = segments[-1].end_s + 30.0
         n = int(math.ceil((self.t1 - self.t0) / grid_s)) + 1
         self._grid = self.t0 + grid_s * np.arange(n)
-        x = np.zeros(n)
-        if fluctuation_rel > 0:
-            a = math.exp(-grid_s / fluctuation_time_s)
-            noise = rng.standard_normal(n) * fluctuation_rel * math.sqrt(1.0 - a * a)
-            x[0] = rng.standard_normal() * fluctuation_rel
-            # The OU recursion is a first-order IIR filter: scipy's lfilter runs it in C.
-            from scipy.signal import lfilter
-
-            x[1:] = lfilter([1.0], [1.0, -a], noise[1:], zi=[a * x[0]])[0]
-        self._fluct = x
+        # Shared component first, then the local one, from the same stream: a seed fixes both.
+        self._fluct = _ornstein_uhlenbeck(rng, n, fluctuation_rel, fluctuation_time_s, grid_s)
+        self._local = _ornstein_uhlenbeck(rng, n, local_fluctuation_rel, local_fluctuation_time_s, grid_s)
 
     def setpoint(self, t_s: np.ndarray | float) -> np.ndarray:
         """Set point (mm/h) at ``t_s`` (unix seconds, any shape)."""
@@ -88,16 +118,39 @@ class RateSchedule:
         return out
 
     def rate(self, t_s: np.ndarray | float) -> np.ndarray:
-        """Experienced rain rate (mm/h, >= 0) at ``t_s``."""
+        """Rain rate in the lidar's volume (mm/h, >= 0) at ``t_s``: set point and shared fluctuation."""
         t = np.asarray(t_s, dtype=float)
         x = np.interp(t, self._grid, self._fluct)
         return np.maximum(self.setpoint(t) * (1.0 + x), 0.0)
 
-    def mean_rate(self, t_start_s: np.ndarray, t_end_s: np.ndarray, *, step_s: float = 0.5) -> np.ndarray:
-        """Mean rate over each interval ``[t_start, t_end]`` (arrays of equal shape)."""
+    def local_rate(self, t_s: np.ndarray | float) -> np.ndarray:
+        """Rain rate at the disdrometer's post (mm/h, >= 0): shared plus local fluctuation."""
+        t = np.asarray(t_s, dtype=float)
+        x = np.interp(t, self._grid, self._fluct) + np.interp(t, self._grid, self._local)
+        return np.maximum(self.setpoint(t) * (1.0 + x), 0.0)
+
+    def mean_rate(self, t_start_s: np.ndarray, t_end_s: np.ndarray, *, step_s: float = 0.5,
+                  local: bool = False) -> np.ndarray:
+        """Mean rate over each interval ``[t_start, t_end]`` (arrays of equal shape), in the lidar's
+        volume or (``local``) at the disdrometer's post."""
         t_start = np.asarray(t_start_s, dtype=float)
         t_end = np.asarray(t_end_s, dtype=float)
         k = max(int(round(float(np.max(t_end - t_start)) / step_s)), 1)
         frac = (np.arange(k) + 0.5) / k
         ts = t_start[..., None] + (t_end - t_start)[..., None] * frac
-        return self.rate(ts).mean(axis=-1)
+        return (self.local_rate(ts) if local else self.rate(ts)).mean(axis=-1)
+
+
+def _ornstein_uhlenbeck(rng: np.random.Generator, n: int, sigma: float, tau_s: float, grid_s: float) -> np.ndarray:
+    """(n,) stationary OU process (standard deviation ``sigma``, correlation time ``tau_s``) on a
+    grid of ``grid_s``; zeros (and no draws) when ``sigma`` is 0."""
+    x = np.zeros(n)
+    if sigma > 0:
+        a = math.exp(-grid_s / tau_s)
+        noise = rng.standard_normal(n) * sigma * math.sqrt(1.0 - a * a)
+        x[0] = rng.standard_normal() * sigma
+        # The OU recursion is a first-order IIR filter: scipy's lfilter runs it in C.
+        from scipy.signal import lfilter
+
+        x[1:] = lfilter([1.0], [1.0, -a], noise[1:], zi=[a * x[0]])[0]
+    return x

@@ -14,8 +14,8 @@ label field, only when ``[output] raw_cloud`` is not ``none``), ``/ego/odom``
 (std_msgs/Float64, mm/h, the readings that fall inside the recording).
 
 Frames are generated and written one at a time, so memory stays bounded. Randomness comes from
-one ``numpy.random.SeedSequence(seed)``: the rate fluctuation, the disdrometer and each
-recording have their own child stream, so a seed reproduces the session bit for bit.
+one ``numpy.random.SeedSequence(seed)``: the rate fluctuation (shared, then local), the
+disdrometer (drop counting and accuracy) and each recording have their own child stream, so a seed reproduces the session bit for bit.
 """
 
 from __future__ import annotations
@@ -183,7 +183,9 @@ def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed
     seq_sched, seq_disdro, *seq_recs = root_seq.spawn(2 + len(plans))
     schedule = RateSchedule(all_segs, np.random.default_rng(seq_sched), transition_s=preset.transition_s,
                             fluctuation_rel=preset.fluctuation.fluctuation_rel,
-                            fluctuation_time_s=preset.fluctuation.fluctuation_time_s)
+                            fluctuation_time_s=preset.fluctuation.fluctuation_time_s,
+                            local_fluctuation_rel=preset.fluctuation.local_fluctuation_rel,
+                            local_fluctuation_time_s=preset.fluctuation.local_fluctuation_time_s)
     log_t, log_rate = disdrometer_log(preset.disdrometer, schedule, all_segs[0].settle_start_s, all_segs[-1].end_s,
                                       np.random.default_rng(seq_disdro))
     out.parent.mkdir(parents=True, exist_ok=True)
