@@ -162,3 +162,16 @@ def test_figure_of_eight_is_closed_and_driven_at_constant_speed() -> None:
     pose = traj.pose(1.0)
     assert np.linalg.norm(pose.velocity_mps) == pytest.approx(3.0)
     assert pose.body_velocity()[0] == pytest.approx(3.0) and abs(pose.body_velocity()[1]) < 1e-9
+
+
+def test_detection_tables_are_reused_and_their_number_is_bounded() -> None:
+    from rainfall_core.simulation.rain import TableCache
+
+    cache = TableCache(load_sensor("vlp32c"), max_tables=3)
+    first = cache.get(15.0)
+    assert cache.get(15.04) is first  # within the 1 % quantization step
+    assert cache.get(0.0) is None
+    for rate in (20.0, 25.0, 30.0, 35.0):
+        cache.get(rate)
+    assert len(cache._tables) == 3 and cache.get(15.0) is not first  # least recently used went first
+    assert cache.get(35.0) is cache.get(35.0)

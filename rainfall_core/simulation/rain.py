@@ -29,6 +29,7 @@ Physics (``physics-notes.md``):
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -207,17 +208,26 @@ class DetectionTable:
 
 
 class TableCache:
-    """Detection tables per rain rate, quantized to ``step_rel`` so a fluctuating rate reuses them."""
+    """Detection tables per rain rate, quantized to ``step_rel`` so a fluctuating rate reuses them.
+
+    A table holds ~2 MB (VLS-128) and takes ~13 ms to build. The rate wanders over tens of per
+    cent around its set point but changes by about 1 % between frames, so a small
+    least-recently-used set (``max_tables``, ~150 MB) covers the neighbourhood of the current rate
+    and keeps memory bounded; 1 % steps change the rate by at most 0.5 %, far below the
+    fluctuation and the disdrometer's noise.
+    """
 
     def __init__(self, sensor: SensorModel, *, dsd_kind: str = "marshall-palmer", mu: float = 2.0,
-                 d_max_mm: float = 6.0, backscatter_efficiency: float = 0.25, step_rel: float = 0.005) -> None:
+                 d_max_mm: float = 6.0, backscatter_efficiency: float = 0.25, step_rel: float = 0.01,
+                 max_tables: int = 64) -> None:
         self.sensor = sensor
         self.dsd_kind = dsd_kind
         self.mu = mu
         self.d_max_mm = d_max_mm
         self.eta = backscatter_efficiency
         self.step_rel = step_rel
-        self._tables: dict[int, DetectionTable] = {}
+        self.max_tables = max_tables
+        self._tables: OrderedDict[int, DetectionTable] = OrderedDict()
 
     def key(self, rate_mmh: float) -> int:
         return int(round(math.log(max(rate_mmh, 1e-3)) / math.log1p(self.step_rel)))
@@ -232,9 +242,11 @@ class TableCache:
             q_rate = math.exp(k * math.log1p(self.step_rel))
             dsd = make_dsd(self.dsd_kind, q_rate, mu=self.mu, d_max_mm=self.d_max_mm)
             table = DetectionTable(self.sensor, dsd, backscatter_efficiency=self.eta)
-            if len(self._tables) > 512:
-                self._tables.clear()
             self._tables[k] = table
+            while len(self._tables) > self.max_tables:
+                self._tables.popitem(last=False)
+        else:
+            self._tables.move_to_end(k)
         return table
 
 
