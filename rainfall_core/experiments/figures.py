@@ -237,7 +237,8 @@ def calibration_figure(results: dict[str, Any]):
         if notes:
             fig.add_annotation(text="mean predicted / observed outside:<br>" + "<br>".join(notes),
                                xref=f"x{'' if j == 1 else j} domain", yref=f"y{'' if j == 1 else j} domain",
-                               x=0.98, y=0.02, xanchor="right", yanchor="bottom", showarrow=False, align="right",
+                               # top left: a calibrated or pessimistic model leaves that corner empty
+                               x=0.02, y=0.98, xanchor="left", yanchor="top", showarrow=False, align="left",
                                font=dict(size=10), bgcolor="rgba(255,255,255,0.8)")
         fig.update_xaxes(title_text="predicted error probability", range=[0, 1], row=1, col=j)
         fig.update_yaxes(title_text="observed fraction outside the window" if j == 1 else None, range=[0, 1.02],
