@@ -28,7 +28,6 @@ from typing import Any
 
 import numpy as np
 
-from rainfall_core.experiments.report import publish
 from rainfall_core.fileio import atomic_write_text
 
 BOUND_REL = 0.05
@@ -335,7 +334,6 @@ def write_figures(results: dict[str, Any], out_dir: Path, *, png: bool = False) 
         html = fig.to_html(include_plotlyjs=True, full_html=True, config={"displaylogo": False})
         path = out_dir / f"{stem}.html"
         atomic_write_text(path, html)
-        publish(path)
         entry = {"html": f"figures/{path.name}", "png": None, "description": description}
         if chromium is not None:
             png_path = out_dir / f"{stem}.png"

@@ -77,18 +77,6 @@ def write_results(results: dict[str, Any], out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out_dir / "results.json", json.dumps(_json_keys(results), indent=1, allow_nan=False) + "\n")
     atomic_write_text(out_dir / "table.md", render_table_md(results))
-    for name in ("results.json", "table.md"):
-        publish(out_dir / name)
-
-
-def publish(path: Path) -> None:
-    """Give an atomically written file (0600 from its temporary file) the usual mode: reports
-    are meant to be shared and served like any other file the user writes."""
-    import os
-
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)
 
 
 def _json_keys(obj: Any) -> Any:
