@@ -26,6 +26,7 @@ from scipy.spatial.distance import cdist
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from rainfall_core.features.mst import prim_dense_mst_length  # noqa: E402
 from rainfall_core.features import FRAME_FEATURES, MstNormalizer, emst_length, frame_features  # noqa: E402
 from rainfall_core.features.windows import compute_windows  # noqa: E402
 from rainfall_core.io.pointcloud2 import decode_pointcloud2, encode_pointcloud2  # noqa: E402
@@ -47,20 +48,6 @@ def best_of(fn, *, repeats: int, number: int) -> float:
     return best
 
 
-def prim_dense(points: np.ndarray) -> float:
-    """Prim's MST on the dense distance matrix (O(n^2), one numpy row update per vertex)."""
-    n = len(points)
-    d = cdist(points, points)
-    in_tree = np.zeros(n, bool)
-    key = np.full(n, np.inf)
-    key[0] = 0.0
-    total = 0.0
-    for _ in range(n):
-        u = int(np.argmin(np.where(in_tree, np.inf, key)))
-        total += key[u]
-        in_tree[u] = True
-        np.minimum(key, d[u], out=key)
-    return total
 
 
 def csgraph_dense(points: np.ndarray) -> float:
@@ -81,9 +68,9 @@ def bench_mst(rng: np.random.Generator, quick: bool) -> None:
     for n in (524, 2093):
         pts = rng.uniform(BOX.lower, BOX.upper, (n, 3))
         ours = emst_length(pts)
-        assert abs(ours - prim_dense(pts)) < 1e-9 * ours and abs(ours - csgraph_dense(pts)) < 1e-9 * ours
+        assert abs(ours - prim_dense_mst_length(pts)) < 1e-9 * ours and abs(ours - csgraph_dense(pts)) < 1e-9 * ours
         t_ours = best_of(lambda: emst_length(pts), repeats=5, number=10 if quick else 40)
-        t_prim = best_of(lambda: prim_dense(pts), repeats=3, number=2 if quick else 5)
+        t_prim = best_of(lambda: prim_dense_mst_length(pts), repeats=3, number=2 if quick else 5)
         t_csg = best_of(lambda: csgraph_dense(pts), repeats=3, number=1 if quick else 3)
         print(f"  n={n:5d}: ours {t_ours * 1e3:7.2f} ms | dense Prim {t_prim * 1e3:8.2f} ms "
               f"(x{t_prim / t_ours:5.1f}) | dense csgraph {t_csg * 1e3:8.2f} ms (x{t_csg / t_ours:6.1f})")

@@ -14,12 +14,8 @@ from app.server import create_app
 from app.state import SESSION_MODEL_NAME, InspectorState, TrainSpec
 from rainfall_core.io.session import load_session
 from rainfall_core.model import default_thresholds, save_model
+from netutil import free_port
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

@@ -4,11 +4,12 @@ uncertainty-filter explorer, the threshold editor with retraining, the embedded 
 from __future__ import annotations
 
 import shutil
-import socket
 import threading
 import time
 
 import pytest
+
+from netutil import free_port
 
 pytestmark = pytest.mark.browser
 
@@ -16,11 +17,6 @@ CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
                  "--disable-sync", "--no-first-run"]
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

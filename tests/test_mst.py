@@ -4,27 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.spatial.distance import cdist
 
-from rainfall_core.features.mst import DENSE_MAX, emst_edges, emst_length
-
-
-def brute_prim(points: np.ndarray) -> float:
-    """Textbook Prim on the dense distance matrix (the reference)."""
-    n = len(points)
-    if n < 2:
-        return 0.0
-    d = cdist(points, points)
-    in_tree = np.zeros(n, bool)
-    key = np.full(n, np.inf)
-    key[0] = 0.0
-    total = 0.0
-    for _ in range(n):
-        u = int(np.argmin(np.where(in_tree, np.inf, key)))
-        total += key[u]
-        in_tree[u] = True
-        np.minimum(key, d[u], out=key)
-    return total
+from rainfall_core.features.mst import DENSE_MAX, emst_edges, emst_length, prim_dense_mst_length
 
 
 def assert_is_spanning_tree(points: np.ndarray, edges: np.ndarray, lengths: np.ndarray) -> None:
@@ -51,7 +32,7 @@ def assert_is_spanning_tree(points: np.ndarray, edges: np.ndarray, lengths: np.n
 def check(points: np.ndarray) -> None:
     edges, lengths = emst_edges(points)
     assert_is_spanning_tree(np.asarray(points, float), edges, lengths)
-    want = brute_prim(np.asarray(points, float))
+    want = prim_dense_mst_length(np.asarray(points, float))
     assert lengths.sum() == pytest.approx(want, rel=1e-10, abs=1e-12)
 
 
@@ -71,7 +52,7 @@ def test_duplicate_points(rng):
     pts = np.concatenate([base, base[rng.integers(0, 250, 300)], base[:5]])
     rng.shuffle(pts)
     check(pts)
-    assert emst_length(np.repeat(base, 4, axis=0)) == pytest.approx(brute_prim(base), rel=1e-10)
+    assert emst_length(np.repeat(base, 4, axis=0)) == pytest.approx(prim_dense_mst_length(base), rel=1e-10)
 
 
 def test_all_points_identical():
@@ -111,4 +92,4 @@ def test_two_and_three_points_by_hand():
 
 def test_float32_input_is_accepted(rng):
     pts = rng.uniform(0, 5, (300, 3)).astype(np.float32)
-    assert emst_length(pts) == pytest.approx(brute_prim(pts.astype(np.float64)), rel=1e-10)
+    assert emst_length(pts) == pytest.approx(prim_dense_mst_length(pts.astype(np.float64)), rel=1e-10)

@@ -4,7 +4,6 @@ frame, panel updates as playback moves), crop box changes, disconnects, colours 
 from __future__ import annotations
 
 import json
-import socket
 import time
 
 import numpy as np
@@ -17,12 +16,8 @@ from app.viewer.probe import ViserTestClient
 from app.viewer.scene import box_edges, intensity_colors, xyz
 from rainfall_core.io.session import load_session
 from rainfall_core.model import default_thresholds
+from netutil import free_port
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
