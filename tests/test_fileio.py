@@ -29,3 +29,22 @@ def test_outputs_get_the_mode_of_an_ordinary_file(tmp_path: Path) -> None:
     finally:
         os.umask(old)
     assert stat.S_IMODE((tmp_path / "a.txt").stat().st_mode) == 0o644
+
+
+def test_atomic_directory_replaces_on_success_and_keeps_the_old_one_on_failure(tmp_path: Path) -> None:
+    from rainfall_core.fileio import atomic_directory
+
+    target = tmp_path / "run"
+    with atomic_directory(target) as tmp:
+        (tmp / "a.txt").write_text("1")
+        assert not target.exists()  # nothing visible until the block ends
+    assert (target / "a.txt").read_text() == "1"
+    with pytest.raises(RuntimeError):
+        with atomic_directory(target) as tmp:
+            (tmp / "b.txt").write_text("2")
+            raise RuntimeError("boom")
+    assert sorted(p.name for p in target.iterdir()) == ["a.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # no partial folder left
+    with atomic_directory(target) as tmp:
+        (tmp / "c.txt").write_text("3")
+    assert sorted(p.name for p in target.iterdir()) == ["c.txt"]

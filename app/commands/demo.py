@@ -12,14 +12,12 @@ from __future__ import annotations
 import argparse
 import hashlib
 import os
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 from app.commands.serve import add_server_options, check_ports, prepare_state, serve_state
 from rainfall_core.errors import ConfigError
-from rainfall_core.fileio import atomic_write_text
+from rainfall_core.fileio import atomic_directory, atomic_write_text
 
 DEMO_PRESET = "sim_demo.toml"
 DEMO_DIR_NAME = "demo-session"
@@ -78,18 +76,10 @@ def ensure_demo_session(cache_dir: Path, preset_path: Path, *, fresh: bool = Fal
         print(f"rainfall: using the cached demo session {target}", file=sys.stderr)
         return target
     preset = load_preset(preset_path)
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{DEMO_DIR_NAME}.", dir=cache_dir))
-    try:
-        print(f"rainfall: simulating the demo session ({preset_path.name}) into {target}", file=sys.stderr)
-        out = tmp / "session"
-        simulate_session(preset, out, progress=True)
-        atomic_write_text(out / COMPLETE_MARKER, digest + "\n")
-        if target.exists():
-            shutil.rmtree(target)
-        os.replace(out, target)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    print(f"rainfall: simulating the demo session ({preset_path.name}) into {target}", file=sys.stderr)
+    with atomic_directory(target) as tmp:
+        simulate_session(preset, tmp, progress=True)
+        atomic_write_text(tmp / COMPLETE_MARKER, digest + "\n")
     return target
 
 

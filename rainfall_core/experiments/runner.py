@@ -20,9 +20,7 @@ import contextlib
 import datetime as _dt
 import math
 import os
-import shutil
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -32,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from rainfall_core.errors import DataError, OutputExistsError
+from rainfall_core.fileio import atomic_directory
 from rainfall_core.experiments.config import DatasetParams, ExperimentConfig, RunSpec
 from rainfall_core.io.session import Session, is_session_dir, load_session
 from rainfall_core.problem import RegressionProblem
@@ -110,19 +109,11 @@ def ensure_session(cfg: ExperimentConfig, *, progress: bool = True) -> tuple[Ses
     from rainfall_core.simulation import load_preset, simulate_session
 
     preset = load_preset(spec.preset)
-    spec.cache_dir.mkdir(parents=True, exist_ok=True)
     # Simulate beside the target and rename: a killed simulation never looks like a cached one.
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=spec.cache_dir))
     t0 = time.perf_counter()
-    try:
+    with atomic_directory(target) as tmp:
         simulate_session(preset, tmp, seed=spec.seed, progress=progress)
         (tmp / COMPLETE_MARKER).write_text(f"{spec.preset}\nseed {spec.seed}\n", encoding="utf-8")
-        if target.exists():
-            shutil.rmtree(target)
-        os.replace(tmp, target)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     info.update(reused=False, simulate_s=time.perf_counter() - t0)
     return load_session(target), info
 
@@ -464,20 +455,12 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | os.PathLike[str], *, pr
         raise OutputExistsError(f"{out}: exists and is not a folder")
     if out.exists() and any(out.iterdir()) and not force:
         raise OutputExistsError(f"{out}: folder exists and is not empty (use --force to replace it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
-    try:
+    with atomic_directory(out) as tmp:
         results = _run(cfg, tmp, progress=progress)
         report.write_results(results, tmp)
         fig_info = figures.write_figures(results, tmp / "figures", png=png)
         results["figures"] = fig_info
         report.write_results(results, tmp)  # again, now listing the figures
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return results
 
 

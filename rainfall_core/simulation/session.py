@@ -22,9 +22,7 @@ from __future__ import annotations
 
 import math
 import os
-import shutil
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -32,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from rainfall_core.errors import ConfigError, OutputExistsError
+from rainfall_core.fileio import atomic_directory
 from rainfall_core.io.session import (DisdrometerSource, Recording, Segment, Session, Topics, load_session,
                                       write_session_manifest)
 from rainfall_core.simulation.disdrometer import RATE_COLUMN, TIME_COLUMN, disdrometer_log, write_disdrometer_csv
@@ -188,50 +187,44 @@ def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed
                             local_fluctuation_time_s=preset.fluctuation.local_fluctuation_time_s)
     log_t, log_rate = disdrometer_log(preset.disdrometer, schedule, all_segs[0].settle_start_s, all_segs[-1].end_s,
                                       np.random.default_rng(seq_disdro))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
     bar = None
     try:
-        if progress:
-            from tqdm import tqdm
+        # Out is checked empty above; the session appears there whole or not at all.
+        with atomic_directory(out) as tmp:
+            if progress:
+                from tqdm import tqdm
 
-            bar = tqdm(total=n_frames, unit="frame", desc="simulate", file=sys.stderr, dynamic_ncols=True)
-        recordings = []
-        for plan, seq in zip(plans, seq_recs):
-            bag_rel = Path("bags") / (plan.spec.name + (".bag" if preset.fmt == "ros1" else ""))
-            with BagWriter(tmp / bag_rel, fmt=preset.fmt) as bag:
-                _write_recording(bag, plan, sim, schedule, np.random.default_rng(seq), log_t, log_rate, f_hz,
-                                 scene.sensor_mount_m, raw=preset.raw.mode != "none",
-                                 noise=preset.raw.noise_topic, bar=bar)
-            recordings.append(Recording(name=plan.spec.name, bag=tmp / bag_rel, platform=plan.spec.platform))
-        write_disdrometer_csv(tmp / "disdrometer.csv", log_t, log_rate)
-        segments, validation = [], []
-        for s in all_segs:
-            segments.append(Segment(recording=s.recording, start_s=s.start_s, end_s=s.end_s, name=s.name,
-                                    nominal_rate_mmh=s.rate_mmh))
-            # Validation: a range from the middle of each constant-rate segment (at most half of it).
-            half = min(preset.validation_s, (s.end_s - s.start_s) / 2.0) / 2.0
-            mid = 0.5 * (s.start_s + s.end_s)
-            validation.append(Segment(recording=s.recording, start_s=mid - half, end_s=mid + half,
-                                      name=f"{s.name}-validation"))
-        has_raw = preset.raw.mode != "none"
-        session = Session(root=tmp, name=preset.name, sensor=sensor.name, frame_rate_hz=f_hz,
-                          topics=Topics(cloud=TOPIC_RAW if has_raw else TOPIC_NOISE,
-                                        noise=TOPIC_NOISE if preset.raw.noise_topic else None,
-                                        odometry=TOPIC_ODOM, disdrometer=TOPIC_DISDROMETER),
-                          disdrometer=DisdrometerSource(csv=tmp / "disdrometer.csv", time_column=TIME_COLUMN,
-                                                        rate_column=RATE_COLUMN),
-                          recordings=tuple(recordings),
-                          segments=tuple(segments), validation=tuple(validation),
-                          # The rain-only topic needs no extraction; without it the raw cloud's labels do.
-                          feature_defaults={"noise": "none" if preset.raw.noise_topic else "label"})
-        write_session_manifest(session)
-        if out.exists():
-            out.rmdir()  # checked empty above
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+                bar = tqdm(total=n_frames, unit="frame", desc="simulate", file=sys.stderr, dynamic_ncols=True)
+            recordings = []
+            for plan, seq in zip(plans, seq_recs):
+                bag_rel = Path("bags") / (plan.spec.name + (".bag" if preset.fmt == "ros1" else ""))
+                with BagWriter(tmp / bag_rel, fmt=preset.fmt) as bag:
+                    _write_recording(bag, plan, sim, schedule, np.random.default_rng(seq), log_t, log_rate, f_hz,
+                                     scene.sensor_mount_m, raw=preset.raw.mode != "none",
+                                     noise=preset.raw.noise_topic, bar=bar)
+                recordings.append(Recording(name=plan.spec.name, bag=tmp / bag_rel, platform=plan.spec.platform))
+            write_disdrometer_csv(tmp / "disdrometer.csv", log_t, log_rate)
+            segments, validation = [], []
+            for s in all_segs:
+                segments.append(Segment(recording=s.recording, start_s=s.start_s, end_s=s.end_s, name=s.name,
+                                        nominal_rate_mmh=s.rate_mmh))
+                # Validation: a range from the middle of each constant-rate segment (at most half of it).
+                half = min(preset.validation_s, (s.end_s - s.start_s) / 2.0) / 2.0
+                mid = 0.5 * (s.start_s + s.end_s)
+                validation.append(Segment(recording=s.recording, start_s=mid - half, end_s=mid + half,
+                                          name=f"{s.name}-validation"))
+            has_raw = preset.raw.mode != "none"
+            session = Session(root=tmp, name=preset.name, sensor=sensor.name, frame_rate_hz=f_hz,
+                              topics=Topics(cloud=TOPIC_RAW if has_raw else TOPIC_NOISE,
+                                            noise=TOPIC_NOISE if preset.raw.noise_topic else None,
+                                            odometry=TOPIC_ODOM, disdrometer=TOPIC_DISDROMETER),
+                              disdrometer=DisdrometerSource(csv=tmp / "disdrometer.csv", time_column=TIME_COLUMN,
+                                                            rate_column=RATE_COLUMN),
+                              recordings=tuple(recordings),
+                              segments=tuple(segments), validation=tuple(validation),
+                              # The rain-only topic needs no extraction; without it the raw cloud's labels do.
+                              feature_defaults={"noise": "none" if preset.raw.noise_topic else "label"})
+            write_session_manifest(session)
     finally:
         if bar is not None:
             bar.close()
