@@ -166,6 +166,8 @@ async function retrain() {
     ui["job-status"].textContent = `${job.id} done: model ${job.model_id}`;
     page.compare = new Set([before, job.model_id].filter(Boolean));
     await loadModels();
+    const trained = page.models.find(m => m.id === job.model_id);
+    for (const w of (trained && trained.warnings) || []) toast(`warning: ${w}`);
   } catch (e) {
     ui["job-status"].textContent = `error: ${e.message}`;
     toast(e.message);
@@ -192,7 +194,8 @@ async function loadModels() {
     tr.dataset.model = m.id;
     if (m.active) tr.className = "active";
     tr.innerHTML = `<td><input type="checkbox" class="compare-box" ${page.compare.has(m.id) ? "checked" : ""}></td>
-      <td>${m.id}</td><td>${escapeHtml(m.name)}</td><td>${m.depth}</td><td>${m.thresholds_mmh.join(", ")}</td>
+      <td>${m.id}</td><td>${escapeHtml(m.name)}${(m.warnings || []).map(w =>
+        ` <span class="warning" title="${escapeHtml(w)}">⚠ targets outside the support</span>`).join("")}</td><td>${m.depth}</td><td>${m.thresholds_mmh.join(", ")}</td>
       <td>${fmt(valRmse(m))}</td><td>${fmt(m.train_time_s, 2)}</td>
       <td>${m.active ? "●" : `<button type="button" class="activate">activate</button>`}</td>`;
     tr.querySelector(".compare-box").addEventListener("change", e => {

@@ -105,7 +105,7 @@ def test_the_local_component_makes_the_disdrometer_differ_from_the_lidar_volume(
     assert diff.std() == pytest.approx(math.sqrt(_ou_interval_mean_var(0.15, 10.0, 10.0)), rel=0.1)
     # Without the local component they agree.
     same = RateSchedule(seg, np.random.default_rng(5), transition_s=0.0, fluctuation_rel=0.2,
-                        local_fluctuation_rel=0.0)
+                        fluctuation_time_s=30.0, local_fluctuation_rel=0.0)
     np.testing.assert_array_equal(same.local_rate(t), same.rate(t))
     np.testing.assert_array_equal(same.rate(t), sched.rate(t))  # the shared draw comes first
 
@@ -117,7 +117,7 @@ def test_the_preset_carries_the_documented_defaults(tmp_path: Path) -> None:
     preset = load_preset(p)
     fl = preset.fluctuation
     assert (fl.fluctuation_rel, fl.fluctuation_time_s, fl.local_fluctuation_rel, fl.local_fluctuation_time_s) == \
-        (0.36, 30.0, 0.25, 10.0)
+        (0.55, 40.0, 0.0, 10.0)
     assert preset.disdrometer.sampling_area_cm2 == 54.0 and preset.disdrometer.counting_noise
     primary = load_preset(ROOT / "sample_configs" / "sim_primary.toml")
     assert primary.fluctuation == fl

@@ -58,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"trained depth {model.depth} (thresholds {', '.join(f'{h:g}' for h in model.thresholds) or 'none'}) "
           f"on {m['n_train']} samples x {model.n_features_in_} features in {fit_s:.2f} s; "
           f"train RMSE {m['train_rmse']:.3f} mm/h; wrote {args.out}")
+    if model.support_warning:
+        print(f"warning: {model.support_warning}", file=sys.stderr)
     if dead:
         print(f"note: untrained (no samples / one class in range): {', '.join(dead)}", file=sys.stderr)
     return 0

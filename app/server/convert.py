@@ -31,7 +31,8 @@ def model_info(state: InspectorState, entry: ModelEntry) -> schemas.ModelInfo:
         depth=entry.depth, thresholds_mmh=floats(entry.thresholds),
         feature_names=[str(n) for n in (getattr(entry.model, "feature_names_", None) or [])],
         dataset=settings_model(entry.settings), created_s=entry.created_s, train_time_s=entry.train_time_s,
-        metrics=_json_safe(entry.metrics))
+        metrics=_json_safe(entry.metrics),
+        warnings=[w for w in (getattr(entry.model, "support_warning", None),) if w])
 
 
 def job_info(job: TrainingJob) -> schemas.JobInfo:

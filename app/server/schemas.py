@@ -162,6 +162,7 @@ class ModelInfo(BaseModel):
     created_s: float
     train_time_s: float | None
     metrics: dict
+    warnings: list[str] = []
 
 
 class JobInfo(BaseModel):

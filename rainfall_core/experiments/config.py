@@ -60,6 +60,7 @@ from typing import Any
 from rainfall_core.config import Section, load_toml
 from rainfall_core.errors import ConfigError, RainfallError
 from rainfall_core.io.session import PLATFORMS, is_session_dir, load_session
+from rainfall_core.model.settings import ModelConfig, parse_support
 
 # Sample configs ship next to the package; presets named in a config are looked up there too.
 SAMPLE_CONFIGS = Path(__file__).resolve().parents[2] / "sample_configs"
@@ -110,6 +111,7 @@ class ModelParams:
     max_iter: int = 1000
     tol: float = 1e-6
     seed: int = 0
+    support_mmh: tuple[float, float] = ModelConfig.support_mmh
 
 
 @dataclass(frozen=True)
@@ -256,6 +258,7 @@ def load_experiment_config(path: str | os.PathLike[str], *, cache_dir: str | os.
         "max_iter": model_sec.int("max_iter", 1000, minimum=1),
         "tol": model_sec.float("tol", 1e-6, positive=True),
         "seed": model_sec.int("seed", 0, minimum=0),
+        "support_mmh": parse_support(model_sec, ModelConfig.support_mmh),
     }
     model_sec.reject_unknown()
 

@@ -148,7 +148,7 @@ def train_model(spec: RunSpec, problem: RegressionProblem, *, progress: bool):
 
     m = spec.model
     model = MixtureOfExperts(depth=m.depth, thresholds=list(m.thresholds),
-                             degree=m.degree, max_iter=m.max_iter, tol=m.tol, seed=m.seed)
+                             degree=m.degree, max_iter=m.max_iter, tol=m.tol, seed=m.seed, support=m.support_mmh)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -663,6 +663,7 @@ def _model_summary(model) -> dict[str, Any]:
     for attr in ("thresholds_", "expert_ranges_", "gate_alive_", "expert_alive_", "training_metrics_"):
         if hasattr(model, attr):
             out[attr.rstrip("_")] = _jsonable(getattr(model, attr))
+    out["support_warning"] = getattr(model, "support_warning", None)
     return out
 
 
@@ -684,7 +685,9 @@ def _summary_line(o: RunOutcome, cutoffs: tuple[float, ...]) -> str:
             r = "-" if cell["rmse"] is None else f"{cell['rmse']:.2f}"
             parts.append(f"<{c:.0%} {r} ({cell['retention']:.1%})")
         return " ".join(parts)
-    return f"{fmt('train')}; {fmt('val')}; trained in {o.timing['train_s']:.1f} s"
+    line = f"{fmt('train')}; {fmt('val')}; trained in {o.timing['train_s']:.1f} s"
+    warning = o.model_summary.get("support_warning")
+    return f"{line}\n  warning: {warning}" if warning else line
 
 
 def _baseline(cfg: ExperimentConfig, outcomes: dict[str, RunOutcome]) -> str | None:

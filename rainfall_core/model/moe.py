@@ -268,10 +268,24 @@ class MixtureOfExperts:
             "train_mean_error_prob": float(np.mean(post.error_prob)),
             "gates": [_gate_metrics(g) for g in gates],
             "experts": [_expert_metrics(e) for e in experts],
+            "outside_support": _outside_support(y, self.support),
         }
         if progress is not None:
             progress(total, total, "training metrics")
         return self
+
+    @property
+    def support_warning(self) -> str | None:
+        """A one-line warning when training targets fell outside the support (None otherwise,
+        and for models trained before the check existed)."""
+        out = self.training_metrics_.get("outside_support") if self.training_metrics_ else None
+        if not out or not (out["below"] or out["above"]):
+            return None
+        n = out["below"] + out["above"]
+        lo, hi = out["support_mmh"]
+        return (f"{n} of {out['n']} training targets ({100.0 * n / max(out['n'], 1):.1f} %) lie outside the "
+                f"model's support {lo:g}-{hi:g} mm/h (targets span {out['target_min']:.1f}-{out['target_max']:.1f} "
+                f"mm/h): the mixture cannot predict them; widen [model] support_mmh")
 
     # ------------------------------------------------------------------ inference
     def _check_fitted(self) -> None:
@@ -384,6 +398,13 @@ def _as_matrix(X: Any, name: str) -> np.ndarray:
         row, col = np.argwhere(~np.isfinite(X))[0]
         raise DataError(f"{name} has a non-finite value (row {row}, column {col})")
     return X
+
+
+def _outside_support(y: np.ndarray, support: tuple[float, float]) -> dict[str, Any]:
+    """How many targets (mm/h) lie below / above the support, and their span."""
+    lo, hi = support
+    return {"n": int(y.size), "below": int(np.sum(y < lo)), "above": int(np.sum(y > hi)),
+            "target_min": float(np.min(y)), "target_max": float(np.max(y)), "support_mmh": [float(lo), float(hi)]}
 
 
 def _fmt_range(lo: float, hi: float) -> str:

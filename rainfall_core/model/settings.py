@@ -93,9 +93,7 @@ def parse_model_section(section: Section) -> ModelConfig:
         except ConfigError as exc:
             raise ConfigError(f"{thr_sec.where}: '{key}': {exc}") from None
     thr_sec.reject_unknown()
-    support = section.floats("support_mmh", default=d.support_mmh)
-    if len(support) != 2 or not 0 <= support[0] < support[1]:
-        raise ConfigError(f"{section.where}: 'support_mmh' must be [lo, hi] with 0 <= lo < hi, got {list(support)}")
+    support = parse_support(section, d.support_mmh)
     prior = section.floats("prior", default=d.prior, positive=True)
     if len(prior) != 4:
         raise ConfigError(f"{section.where}: 'prior' must be [a0, b0, c0, d0], got {list(prior)}")
@@ -122,3 +120,11 @@ def load_model_config(path: str | os.PathLike[str]) -> ModelConfig:
     """Read the ``[model]`` section of a TOML file (other sections are left to their owners)."""
     raw = load_toml(path)
     return parse_model_section(Section(raw.get("model", {}), f"{path} [model]"))
+
+
+def parse_support(section: Section, default: tuple[float, float]) -> tuple[float, float]:
+    """``support_mmh = [lo, hi]`` of a ``[model]`` table (0 <= lo < hi), or ``default``."""
+    support = section.floats("support_mmh", default=default)
+    if len(support) != 2 or not 0 <= support[0] < support[1]:
+        raise ConfigError(f"{section.where}: 'support_mmh' must be [lo, hi] with 0 <= lo < hi, got {list(support)}")
+    return float(support[0]), float(support[1])

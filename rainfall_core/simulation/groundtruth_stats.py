@@ -1,16 +1,26 @@
 """Statistics of the simulated ground truth, computed without simulating lidar frames.
 
-:func:`filtered_trace_change_mmh` runs a preset's rate schedule and disdrometer log through the
-same Savitzky-Golay filter and trim as ``rainfall_core.preprocess.ground_truth`` and returns the
-mean absolute change of the filtered trace between consecutive readings, per nominal rate: the
-figure the paper quotes for its facility (3.5 mm/h between 10 s readings at 15-50 mm/h). The
-calibration of the schedule's fluctuation defaults uses it (see ``schedule``'s docstring).
+Both run a preset's rate schedule and disdrometer log through the same Savitzky-Golay filter and
+trim as ``rainfall_core.preprocess.ground_truth``:
+
+* :func:`filtered_trace_change_mmh`: the mean absolute change of the filtered trace between
+  consecutive readings, per nominal rate: the figure the paper quotes for its facility
+  (3.5 mm/h between 10 s readings at 15-50 mm/h);
+* :func:`ground_truth_floor_mmh`: the RMS difference between a window's target (the mean of the
+  filtered trace interpolated to the window's frames, exactly as ``build_problem`` computes it)
+  and the mean rate in the lidar's volume over the same frames, as the disdrometer would read
+  it without noise (its systematic overestimation applied: a fixed bias is learnable from the
+  data, noise is not): the error no estimator working from the lidar alone can go below. The paper's model reaches ~2.4-3.5 mm/h, so this floor must
+  stay below ~2.5 mm/h.
+
+The calibration of the schedule's fluctuation defaults uses both (see ``schedule``'s docstring).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from rainfall_core.features.windows import compute_windows
 from rainfall_core.io.session import Segment
 from rainfall_core.preprocess.ground_truth import filter_ground_truth
 from rainfall_core.simulation.disdrometer import disdrometer_log
@@ -37,15 +47,40 @@ def simulated_ground_truth(preset: SimPreset, seed: int) -> tuple[RateSchedule, 
     return schedule, t, r, segs
 
 
+def _filtered(preset: SimPreset, seed: int):
+    schedule, t, r, segs = simulated_ground_truth(preset, int(seed))
+    manifest = [Segment(recording=s.recording, start_s=s.start_s, end_s=s.end_s, name=s.name,
+                        nominal_rate_mmh=s.rate_mmh) for s in segs]
+    return schedule, filter_ground_truth(t, r, manifest)
+
+
 def filtered_trace_change_mmh(preset: SimPreset, seeds: range | list[int]) -> dict[float, float]:
     """Mean |change| (mm/h) of the filtered, trimmed disdrometer trace between consecutive
     readings, per nominal rate, pooled over ``seeds``."""
     diffs: dict[float, list[np.ndarray]] = {}
     for seed in seeds:
-        _, t, r, segs = simulated_ground_truth(preset, int(seed))
-        manifest = [Segment(recording=s.recording, start_s=s.start_s, end_s=s.end_s, name=s.name,
-                            nominal_rate_mmh=s.rate_mmh) for s in segs]
-        gt = filter_ground_truth(t, r, manifest)
+        _, gt = _filtered(preset, seed)
         for piece in gt.pieces:
             diffs.setdefault(float(piece.segment.nominal_rate_mmh), []).append(np.abs(np.diff(piece.rate_mmh)))
     return {rate: float(np.concatenate(d).mean()) for rate, d in sorted(diffs.items())}
+
+
+def ground_truth_floor_mmh(preset: SimPreset, seeds: range | list[int], *, window_s: float = 10.0,
+                           step_s: float = 1.0) -> dict[float, float]:
+    """RMS (mm/h) of (window target - mean rate in the lidar's volume), per nominal rate, pooled
+    over ``seeds``; windows of ``window_s`` at ``step_s`` over frames at the sensor's frame rate,
+    built by the pipeline's own :func:`compute_windows` inside each kept piece."""
+    rate_hz = float(preset.sensor.frame_rate_hz)
+    J = max(int(round(window_s * rate_hz)), 1)
+    S = max(int(round(step_s * rate_hz)), 1)
+    sq: dict[float, list[np.ndarray]] = {}
+    for seed in seeds:
+        schedule, gt = _filtered(preset, seed)
+        for piece in gt.pieces:
+            t = np.arange(piece.start_s, piece.end_s, 1.0 / rate_hz)
+            target, _ = gt.at(t)
+            lidar = schedule.rate(t)
+            lidar = lidar * (1.0 + preset.disdrometer.bias(lidar))
+            w = compute_windows(lidar[:, None], t, target, frames_per_window=J, step_frames=S)
+            sq.setdefault(float(piece.segment.nominal_rate_mmh), []).append((w.y - w.X[:, 0]) ** 2)
+    return {rate: float(np.sqrt(np.concatenate(d).mean())) for rate, d in sorted(sq.items())}

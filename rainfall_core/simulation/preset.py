@@ -265,7 +265,7 @@ def load_preset(path: str | os.PathLike[str]) -> SimPreset:
                        wet_gloss=r.float("wet_gloss", 1.0, minimum=0.0),
                        wet_saturation_mmh=r.float("wet_saturation_mmh", 10.0, positive=True))
     fluct = FluctuationOptions(
-        fluctuation_rel=r.float("fluctuation_rel", FLUCTUATION_REL, minimum=0.0, maximum=0.5),
+        fluctuation_rel=r.float("fluctuation_rel", FLUCTUATION_REL, minimum=0.0, maximum=0.8),
         fluctuation_time_s=r.float("fluctuation_time_s", FLUCTUATION_TIME_S, positive=True),
         local_fluctuation_rel=r.float("local_fluctuation_rel", LOCAL_FLUCTUATION_REL, minimum=0.0, maximum=0.5),
         local_fluctuation_time_s=r.float("local_fluctuation_time_s", LOCAL_FLUCTUATION_TIME_S, positive=True))

@@ -13,31 +13,30 @@ shared component plus a local one at the disdrometer's post:
 * in the lidar's crop box: ``rate = setpoint * (1 + x(t))`` (:meth:`RateSchedule.rate`);
 * at the disdrometer: ``setpoint * (1 + x(t) + y(t))`` (:meth:`RateSchedule.local_rate`),
 
-with ``x`` and ``y`` independent Ornstein-Uhlenbeck processes (relative standard deviations
-``fluctuation_rel`` and ``local_fluctuation_rel``, correlation times ``fluctuation_time_s`` and
+with ``x`` a smooth, band-limited Gaussian process (squared-exponential covariance, relative
+standard deviation ``fluctuation_rel``, length scale ``fluctuation_time_s``;
+:func:`smooth_fluctuation`) and ``y`` an Ornstein-Uhlenbeck process (``local_fluctuation_rel``,
 ``local_fluctuation_time_s``), drawn on a 1 s grid and linearly interpolated. Relative, so the
-fluctuation grows with the rate. ``x`` is the facility's supply (pumps, pressure regulation:
-the whole rain area together, tens of seconds); ``y`` is what a 54 cm^2 beam at one post sees
-beyond that (the spray of the nearest nozzles sweeping over it: faster, and smaller in variance
-than ``x`` because the drops fall far enough from the nozzles to mix over metres; taken as
-half the variance of ``x``). The pure randomness of sampling a small area is not in ``y``:
-the disdrometer's drop counting adds it (``disdrometer``).
+fluctuation grows with the rate. ``x`` is the facility's supply: pumps and valves drift
+smoothly, the whole rain area together, over tens of seconds. ``y`` is what one post may see
+beyond that (0 by default: the pure randomness of sampling a 54 cm^2 beam is the disdrometer's
+drop counting, see ``disdrometer``).
 
-Calibration of the defaults (physics-notes: the paper's filtered ground-truth trace moves
-3.5 mm/h on average between 10 s readings at 15-50 mm/h). The correlation times (30 s, 10 s)
-and the 2:1 variance ratio are fixed by the reasoning above; one scale was then chosen so that
-the primary preset's disdrometer log (10 s readings with drop-counting noise through 54 cm^2
-and the +-5 % accuracy, see ``disdrometer``), smoothed and trimmed exactly like
-``rainfall_core.preprocess.ground_truth`` (Savitzky-Golay order 2, window 9), moves on average
-3.5 mm/h between consecutive readings over the 15/30/50 mm/h segments
-(``groundtruth_stats.filtered_trace_change_mmh``, 30 seeds: 1.6 / 3.4 / 5.4 mm/h, mean 3.48;
-with the former 4 % / 30 s and no counting noise it was 0.36 mm/h). Result:
-``fluctuation_rel = 0.36``, ``fluctuation_time_s = 30``, ``local_fluctuation_rel = 0.25``,
-``local_fluctuation_time_s = 10``. Drop counting alone gives 1.05 mm/h, so most of the paper's
-figure is the rain itself, not the instrument. The filter passes little of a 10 s process (a
-white-noise reading moves the filtered trace by only 0.25 of its standard deviation), which is
-why the rain must fluctuate this much for the filtered trace to move 3.5 mm/h. No model result
-was used in this choice.
+Why smooth: the paper gives two facts that must hold together: its filtered ground truth moves
+3.5 mm/h on average between 10 s readings at 15-50 mm/h, and its model reaches 2.4-3.5 mm/h, so
+the filtered trace stays within ~2.5 mm/h of the rate the lidar sees. A rough (OU) path puts
+power at periods the ground-truth filter (Savitzky-Golay order 2 over 9 readings) removes from
+the trace while the lidar still sees them: OU 36 % / 30 s gave the 3.5 mm/h trace change but a
+6.5 mm/h floor (``groundtruth_stats``: RMS of window target minus the lidar volume's mean rate).
+
+Calibration (``groundtruth_stats``, primary preset: 10 s readings, drop counting through
+54 cm^2, +-5 % accuracy, the preset's overestimation; 12 seeds): drop counting alone gives a
+trace change of 1.05 mm/h and already a 2.1 mm/h floor (2.8 at 50 mm/h). Over the smooth
+process the two move together: 0.6 / 50 s -> change 2.95, floor 3.1; 0.55 / 40 s -> 3.28, 3.4;
+0.45 / 28 s -> 3.65, 3.7. The defaults ``fluctuation_rel = 0.55``, ``fluctuation_time_s = 40``
+(inside the 45-60 % / 40-60 s range derived for the paper's facility) put the trace change in the
+paper's band; the floor stays above the ~2.5 mm/h the paper's model error implies, because the
+counting noise of a real Parsivel's small beam is already most of it. No model result was used.
 """
 
 from __future__ import annotations
@@ -48,9 +47,9 @@ from dataclasses import dataclass
 import numpy as np
 
 # Defaults, calibrated in the module docstring.
-FLUCTUATION_REL = 0.36
-FLUCTUATION_TIME_S = 30.0
-LOCAL_FLUCTUATION_REL = 0.25
+FLUCTUATION_REL = 0.55
+FLUCTUATION_TIME_S = 40.0
+LOCAL_FLUCTUATION_REL = 0.0
 LOCAL_FLUCTUATION_TIME_S = 10.0
 
 @dataclass(frozen=True)
@@ -97,7 +96,7 @@ class RateSchedule:
         n = int(math.ceil((self.t1 - self.t0) / grid_s)) + 1
         self._grid = self.t0 + grid_s * np.arange(n)
         # Shared component first, then the local one, from the same stream: a seed fixes both.
-        self._fluct = _ornstein_uhlenbeck(rng, n, fluctuation_rel, fluctuation_time_s, grid_s)
+        self._fluct = smooth_fluctuation(rng, n, fluctuation_rel, fluctuation_time_s, grid_s)
         self._local = _ornstein_uhlenbeck(rng, n, local_fluctuation_rel, local_fluctuation_time_s, grid_s)
 
     def setpoint(self, t_s: np.ndarray | float) -> np.ndarray:
@@ -139,6 +138,28 @@ class RateSchedule:
         frac = (np.arange(k) + 0.5) / k
         ts = t_start[..., None] + (t_end - t_start)[..., None] * frac
         return (self.local_rate(ts) if local else self.rate(ts)).mean(axis=-1)
+
+
+def smooth_fluctuation(rng: np.random.Generator, n: int, sigma: float, length_s: float, grid_s: float) -> np.ndarray:
+    """(n,) stationary Gaussian process with a squared-exponential covariance
+    ``sigma^2 exp(-tau^2 / (2 length_s^2))`` on a grid of ``grid_s``; zeros (no draws) when ``sigma`` is 0.
+
+    White noise convolved with a Gaussian kernel of standard deviation ``length_s / sqrt(2)`` has
+    exactly that covariance; the kernel is normalized to unit energy so the variance is
+    ``sigma^2``. The path is smooth (no power at periods much shorter than ``length_s``), as a
+    facility whose pumps and valves drift.
+    """
+    x = np.zeros(n)
+    if sigma > 0:
+        s = length_s / math.sqrt(2.0) / grid_s
+        half = int(math.ceil(4.0 * s))
+        k = np.arange(-half, half + 1, dtype=float)
+        kernel = np.exp(-0.5 * (k / max(s, 1e-9)) ** 2)
+        kernel /= math.sqrt(float(np.sum(kernel ** 2)))
+        from scipy.signal import fftconvolve
+
+        x = sigma * fftconvolve(rng.standard_normal(n + 2 * half), kernel, mode="valid")
+    return x
 
 
 def _ornstein_uhlenbeck(rng: np.random.Generator, n: int, sigma: float, tau_s: float, grid_s: float) -> np.ndarray:
