@@ -62,11 +62,25 @@ def test_counts_grow_monotonically_through_the_primary_rates(features_by_rate) -
     assert means[0] < means[1] < means[2]
 
 
-def test_rain_points_are_near_the_sensor_and_dim() -> None:
+def test_rain_reaches_beyond_5_m_so_larger_crop_boxes_hold_more_rain() -> None:
+    # The paper's crop-box study: the 20 m box holds more rain points than the 10 m box (its RMSE
+    # falls from 2.37 to 1.88 mm/h). Data facts at 50 mm/h: >= 1.5x in the 20 m box, >= 1.2x in
+    # the 15 m box.
+    sim = FrameSimulator(load_sensor("vls128"), make_scene("hall"))
+    rng = np.random.default_rng(12)
+    pose = Stationary().pose(0.0)
+    frames = [sim.frame(rng, 50.0, pose).noise for _ in range(6)]
+    n = {size: np.mean([len(crop(f, CropBox(size_m=size))) for f in frames]) for size in (10.0, 15.0, 20.0)}
+    assert n[15.0] >= 1.2 * n[10.0] and n[20.0] >= 1.5 * n[10.0], n
+
+
+def test_rain_points_are_dim_and_mostly_several_metres_out() -> None:
     sim = FrameSimulator(load_sensor("vls128"), make_scene("hall"))
     noise = sim.frame(np.random.default_rng(5), 50.0, Stationary().pose(0.0)).noise
     r = np.sqrt(noise["x"] ** 2 + noise["y"] ** 2 + noise["z"] ** 2)
-    assert np.all(r >= 1.0 - 1e-3) and np.median(r) < 3.0  # blind zone of 1 m
+    assert np.all(r >= 1.0 - 1e-3)  # blind zone of 1 m
+    # The receiver's overlap hides most drops close to the window; the few seen there are large.
+    assert 4.0 < np.median(r) < 8.0 and 0 < np.mean(r < 3.0) < 0.1
     assert np.all(noise["label"] == LABEL_RAIN)
     assert noise["intensity"].max() < 1.0  # rain echoes sit at the low end of the 0-255 scale
 

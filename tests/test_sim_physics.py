@@ -3,13 +3,15 @@ ray casting, return logic, wet surfaces, rate schedule and trajectories."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 
 import numpy as np
 import pytest
 
 from rainfall_core.errors import ConfigError
-from rainfall_core.simulation.rain import DetectionTable, make_dsd, wet_reflectivity
+from rainfall_core.simulation.rain import Q_MAX, DetectionTable, make_dsd, wet_reflectivity
 from rainfall_core.simulation.returns import RT_BOTH, RT_LAST, RT_SECOND, RT_STRONGEST, select_returns
 from rainfall_core.simulation.scene import Box, Cylinder, Plane, cast, distance_to, make_scene
 from rainfall_core.simulation.schedule import RateSchedule, TimedSegment
@@ -58,14 +60,53 @@ def test_detectable_drops_are_a_poisson_process_with_the_tabulated_mean() -> Non
     assert np.var(counts, ddof=1) == pytest.approx(expected, rel=0.6)
 
 
-def test_only_large_drops_are_seen_beyond_a_few_metres() -> None:
-    table = DetectionTable(load_sensor("vls128"), make_dsd("marshall-palmer", 50.0))
-    _, r, d, _ = table.sample(np.random.default_rng(1), 400_000)
-    near, far = d[r < 1.5], d[r > 3.0]
-    assert len(near) > 100 and len(far) > 20
-    assert far.mean() > near.mean() + 0.5
-    # The detection range is short: almost nothing beyond 6 m.
-    assert np.mean(r > 6.0) < 0.01
+def test_cell_sum_tail_matches_a_brute_force_sum_of_the_drops_in_one_pulse_cell() -> None:
+    # The FFT compound-Poisson tail against drawing every drop of many cells at 5 m, 50 mm/h.
+    sensor = load_sensor("vls128")
+    dsd = make_dsd("marshall-palmer", 50.0)
+    table = DetectionTable(sensor, dsd)
+    r = 5.0
+    tail = -np.expm1(-np.interp(r, table.range_m, table.cell_sum_per_m) * sensor.pulse_length_m)
+    assert 1e-3 < tail < 1e-2
+    rng = np.random.default_rng(11)
+    bh, bv = sensor.beam_widths_m(np.array(r), 50.0)
+    lam = dsd.total_per_m3() * np.pi * bh * bv / 4.0 * Q_MAX * sensor.pulse_length_m  # drops per cell
+    n_cells = 400_000
+    counts = rng.poisson(lam, n_cells)
+    n = int(counts.sum())
+    grid = np.linspace(0.0, dsd.d_max_mm, 20001)
+    cdf = np.cumsum(dsd.density(grid))
+    d = np.interp(rng.random(n) * cdf[-1], cdf, grid)
+    p = 2.0 * table.p0(d, np.full(n, r)) * np.exp(-rng.random(n) * Q_MAX)
+    sub = np.where(p < sensor.threshold, p, 0.0)  # single drops above the threshold: the other channel
+    sums = np.bincount(np.repeat(np.arange(n_cells), counts), weights=sub, minlength=n_cells)
+    brute = float(np.mean(sums >= sensor.threshold))
+    assert brute == pytest.approx(tail, rel=0.12)
+
+
+def test_cell_sums_carry_the_rain_echoes_several_metres_out() -> None:
+    sensor = load_sensor("vls128")
+    with_sums = DetectionTable(sensor, make_dsd("marshall-palmer", 50.0))
+    _, r, _, p = with_sums.sample(np.random.default_rng(1), 200_000)
+    assert np.all(p > sensor.threshold) and np.mean(r > 5.0) > 0.3
+    no_sums = DetectionTable(dataclasses.replace(sensor, pulse_length_m=0.0), make_dsd("marshall-palmer", 50.0))
+    assert no_sums.cell_sum_per_m.max() == 0.0
+    # Single drops fall off as r^-4 once the beam is wider than the drop, the cell sums as r^-2:
+    # beyond 7 m the sums return more echoes than single drops do.
+    far = with_sums.range_m > 7.0
+    assert 0.0 < no_sums.single_per_m[far].sum() < with_sums.cell_sum_per_m[far].sum()
+    share = with_sums.cell_sum_per_m.sum() / with_sums.density_per_m.sum()
+    assert 0.2 < share < 0.8
+
+
+def test_steep_receiver_overlap_hides_drops_near_the_window_but_not_solid_surfaces() -> None:
+    sensor = load_sensor("vls128")
+    o = sensor.overlap(np.array([0.5, 1.0, 2.0, 5.0, 8.0]))
+    assert o[0] == o[1] == pytest.approx(sensor.overlap_floor) and o[2] < 0.05 and o[3] > 0.5 and o[4] > 0.99
+    # A 20 % surface at 1.5 m is still detected; a 3 mm drop on the beam axis there is not.
+    assert 0.2 * sensor.overlap(np.array(1.5)) / 1.5 ** 2 > 10 * sensor.threshold
+    table = DetectionTable(sensor, make_dsd("marshall-palmer", 50.0))
+    assert 2.0 * table.p0(np.array(3.0), np.array(1.5)) < sensor.threshold
 
 
 def test_ray_casting_against_plane_box_hollow_box_and_cylinder() -> None:

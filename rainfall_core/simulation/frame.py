@@ -40,7 +40,7 @@ class RainOptions:
     dsd: str = "marshall-palmer"
     gamma_mu: float = 2.0
     max_diameter_mm: float = 6.0
-    backscatter_efficiency: float = 0.25
+    backscatter_efficiency: float = 1.5
     wet_loss: float = 0.3
     wet_gloss: float = 1.0
     wet_saturation_mmh: float = 10.0

@@ -260,7 +260,7 @@ def load_preset(path: str | os.PathLike[str]) -> SimPreset:
     rain = RainOptions(dsd=r.str("dsd", "marshall-palmer", choices=DSD_KINDS),
                        gamma_mu=r.float("gamma_mu", 2.0, minimum=-1.0, maximum=10.0),
                        max_diameter_mm=r.float("max_diameter_mm", 6.0, minimum=1.0, maximum=8.0),
-                       backscatter_efficiency=r.float("backscatter_efficiency", 0.25, positive=True),
+                       backscatter_efficiency=r.float("backscatter_efficiency", RainOptions.backscatter_efficiency, positive=True),
                        wet_loss=r.float("wet_loss", 0.3, minimum=0.0, maximum=0.95),
                        wet_gloss=r.float("wet_gloss", 1.0, minimum=0.0),
                        wet_saturation_mmh=r.float("wet_saturation_mmh", 10.0, positive=True))

@@ -14,9 +14,22 @@ Physics (``physics-notes.md``):
   axis, returns ``P = 2 P0 exp(-q)`` with
   ``P0 = eta * R_F * D^2 / (b_h b_v) * T(r) W O(r) / r^2`` (Fresnel reflectance ``R_F`` of water,
   covered beam fraction ``D^2 / (b_h b_v)``, beam widths ``b`` growing with divergence (more
-  through a wet window), wet-window transmission ``W``, near-field overlap ``O``). ``eta = 1/4`` converts the specular sphere echo (spread over 4 pi)
-  to the Lambertian units in which the detector threshold is defined. The drop is detected when
-  ``P`` exceeds the threshold, i.e. when ``q < Q(D, r) = ln(2 P0 / P_th)``.
+  through a wet window), wet-window transmission ``W``, near-field overlap ``O``). ``eta``
+  converts the drop's backscatter to the Lambertian units in which the detector threshold is
+  defined: ``1/4`` for the specular ray of a sphere alone (spread over 4 pi); a spherical water
+  droplet backscatters far more (glory and axial rays: the lidar ratio of spherical droplets,
+  ~19 sr, is ~67 times the specular echo, ``eta ~ 17``), and raindrops above ~1 mm are oblate and
+  lose most of that focusing. ``eta = 1.5`` lies between the two bounds; it was calibrated
+  together with the receiver's overlap (``sensors.SensorModel``) to the data facts of the
+  paper's hall (a few hundred rain points per frame in the 10 m box at 15 mm/h and ~2000 at
+  50 mm/h; at 50 mm/h the 20 m box holds >= 1.5x and the 15 m box >= 1.2x the 10 m box's points),
+  never to a model result. The drop is detected when ``P`` exceeds the threshold, i.e. when
+  ``q < Q(D, r) = ln(2 P0 / P_th)``.
+* A laser pulse illuminates a whole range cell (``pulse_length_m``) at once and the receiver
+  integrates the echoes of all drops in it, so sub-threshold drops can add up to a detection
+  (:class:`DetectionTable`, cell sums). A single drop's echo falls as ``r^-4`` once the beam is
+  wider than the drop; a cell's summed echo only as ``r^-2``: together with the overlap, which
+  hides most drops within ~3 m of the window, this is what puts rain points 5-8 m out.
 * Drops are a Poisson process in space, independent frame to frame (they fall 0.2-0.9 m in
   100 ms). Uniform offsets in the beam's cross-section make ``q`` uniform with area element
   ``A(r) dq`` (``A = pi b_h b_v / 4``), so the detectable drops along one beam form a Poisson
@@ -122,22 +135,47 @@ def _gamma_dsd(rate_mmh: float, mu: float, d_max_mm: float) -> DropSizeDistribut
     return DropSizeDistribution("gamma", rate_mmh, n0, mu, float(lam), d_max_mm)
 
 
+# The cell-sum channel: drops farther off the beam axis than exp(-Q_MAX) of the axis power add
+# nothing measurable; the sum is tabulated on CELL_ROWS ranges with GRID_PER_THRESHOLD bins per
+# detector threshold (drops under half a bin enter as their mean: there are many and they are tiny).
+Q_MAX = 8.0
+CELL_ROWS = 48
+GRID_PER_THRESHOLD = 128
+SUM_QUANTILES = 33
+
+
 class DetectionTable:
-    """The detectable-drop process of one beam at one rain rate, tabulated on a range grid.
+    """The detectable rain echoes of one beam at one rain rate, tabulated on a range grid.
+
+    Two channels, both Poisson processes along the beam:
+
+    * single drops: one drop's echo exceeds the threshold (module docstring);
+    * cell sums: a laser pulse of length ``pulse_length_m`` illuminates every drop of a range
+      cell at once and the receiver integrates their echoes, so several drops that are each below
+      the threshold can add up to a detection. Per cell the sum of the sub-threshold echoes is a
+      compound Poisson variable (drops placed uniformly over the Gaussian cross-section, sizes from
+      the DSD); its tail above the threshold, computed by FFT, gives the probability ``P`` that
+      the cell returns an echo, i.e. a rate ``-ln(1 - P) / pulse_length_m`` per metre. The echo's
+      power is drawn from the sum's conditional distribution above the threshold. Unlike a
+      single drop's echo, which falls as ``r^-4`` once the beam is wider than the drop, a cell's
+      summed echo falls only as ``r^-2`` (the drops in a cell grow with the beam's area): this
+      channel carries the rain points several metres out.
 
     Args:
-        sensor: the lidar (beam geometry, overlap, threshold).
+        sensor: the lidar (beam geometry, overlap, threshold, pulse length).
         dsd: drop size distribution at the rate.
         backscatter_efficiency: ``eta`` of the module docstring.
         max_range_m: farthest range tabulated (detectable drops beyond are negligible).
         n_range, n_diam: grid sizes.
 
     Attributes:
-        range_m (R,), cum_per_beam (R,): expected detectable drops per beam closer than each range.
+        range_m (R,), cum_per_beam (R,): expected detections per beam closer than each range.
+        density_per_m (R,): detections per metre of beam (both channels);
+        single_per_m (R,), cell_sum_per_m (R,): the two channels.
         alpha_per_m: extinction coefficient.
     """
 
-    def __init__(self, sensor: SensorModel, dsd: DropSizeDistribution, *, backscatter_efficiency: float = 0.25,
+    def __init__(self, sensor: SensorModel, dsd: DropSizeDistribution, *, backscatter_efficiency: float = 1.5,
                  max_range_m: float = 25.0, n_range: int = 600, n_diam: int = 240) -> None:
         self.sensor = sensor
         self.dsd = dsd
@@ -153,7 +191,12 @@ class DetectionTable:
         q = self.q_max(dc[None, :], r[:, None])  # (R, Dn)
         area = np.pi * np.prod(sensor.beam_widths_m(r, dsd.rate_mmh), axis=0) / 4.0  # (R,)
         per_cell = dsd.density(dc)[None, :] * q * np.diff(d)[None, :]  # drops m^-3 per unit q, per D cell
-        dens_r = area * per_cell.sum(axis=1)  # detectable drops per metre of beam
+        self.single_per_m = area * per_cell.sum(axis=1)  # detectable single drops per metre of beam
+        rows = np.linspace(r[0], r[-1], CELL_ROWS)
+        cell_rate, self._sum_quantiles = self._cell_sums(rows)
+        self._sum_rows = rows
+        self.cell_sum_per_m = np.interp(r, rows, cell_rate)
+        dens_r = self.single_per_m + self.cell_sum_per_m
         self.density_per_m = dens_r
         self.cum_per_beam = np.concatenate([[0.0], np.cumsum(0.5 * (dens_r[1:] + dens_r[:-1]) * np.diff(r))])
         row = per_cell.sum(axis=1, keepdims=True)
@@ -163,9 +206,54 @@ class DetectionTable:
         # Row-offset flattening turns per-row inverse-CDF lookups into one searchsorted.
         self._cdf_flat = (self._cdf + np.arange(len(r))[:, None] * 2.0).reshape(-1)
 
+    def _cell_sums(self, rows: np.ndarray, n_diam: int = 96, n_q: int = 48) -> tuple[np.ndarray, np.ndarray]:
+        """Per range in ``rows``: cell-sum detections per metre (Rc,) and the quantiles (Rc, SUM_QUANTILES)
+        of the summed power above the threshold, in units of the threshold."""
+        th = self.threshold
+        cell = self.sensor.pulse_length_m
+        levels = np.linspace(0.0, 1.0, SUM_QUANTILES)
+        rate = np.zeros(len(rows))
+        quant = np.ones((len(rows), SUM_QUANTILES))
+        if cell <= 0:
+            return rate, quant
+        d = np.linspace(0.0, self.dsd.d_max_mm, n_diam + 1)
+        dc = 0.5 * (d[1:] + d[:-1])
+        nd = self.dsd.density(dc) * np.diff(d)  # drops m^-3 per diameter cell
+        decay = np.exp(-(np.arange(n_q) + 0.5) / n_q * Q_MAX)
+        area = np.pi * np.prod(self.sensor.beam_widths_m(rows, self.dsd.rate_mmh), axis=0) / 4.0
+        p0 = self.p0(dc[None, :], rows[:, None])  # (Rc, Dn)
+        h = th / GRID_PER_THRESHOLD
+        for k in range(len(rows)):
+            p = (2.0 * p0[k][:, None] * decay[None, :]).reshape(-1)
+            w = np.repeat(nd * area[k] * cell * (Q_MAX / n_q), n_q)  # expected drops per (D, q) cell
+            sub = p < th  # drops above the threshold are the single-drop channel
+            p, w = p[sub], w[sub]
+            idx = np.floor(p / h + 0.5).astype(np.int64)
+            tiny = idx == 0
+            shift = float(np.dot(p[tiny], w[tiny]))
+            p, w, idx = p[~tiny], w[~tiny], idx[~tiny]
+            lam = float(w.sum())
+            cut = int(math.ceil((th - shift) / h - 0.5))
+            if lam <= 0.0 or cut <= 0:
+                continue
+            spread = math.sqrt(float(np.dot(p * p, w)))
+            top = (float(np.dot(p, w)) + 12.0 * spread + 2.0 * th) / h
+            n = 1 << max(int(math.ceil(math.log2(max(top, 4.0 * GRID_PER_THRESHOLD)))), 1)
+            pmf = np.bincount(idx, weights=w / lam, minlength=n)[:n]
+            total = np.fft.irfft(np.exp(lam * (np.fft.rfft(pmf) - 1.0)), n=n)
+            tail_pmf = np.maximum(total[cut:], 0.0)
+            tail = float(tail_pmf.sum())
+            if not tail > 1e-12:
+                continue
+            rate[k] = -math.log1p(-min(tail, 1.0 - 1e-12)) / cell
+            cdf = np.cumsum(tail_pmf) / tail
+            values = (np.arange(cut, n) * h + shift) / th
+            quant[k] = np.maximum(np.interp(levels, cdf, values), 1.0)
+        return rate, quant
+
     @property
     def per_beam(self) -> float:
-        """Expected detectable drops in one unobstructed beam (up to the table's end)."""
+        """Expected detections in one unobstructed beam (up to the table's end)."""
         return float(self.cum_per_beam[-1])
 
     def p0(self, d_mm: np.ndarray, range_m: np.ndarray) -> np.ndarray:
@@ -180,17 +268,21 @@ class DetectionTable:
             return np.maximum(np.log(2.0 * self.p0(d_mm, range_m) / self.threshold), 0.0)
 
     def sample(self, rng: np.random.Generator, n_beams: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Draw one frame's detectable drops over ``n_beams`` unobstructed beams.
+        """Draw one frame's detectable rain echoes over ``n_beams`` unobstructed beams.
 
         Returns:
             beam (n,) int64, range_m (n,), diameter_mm (n,), power (n,) (received, > threshold).
-            Obstruction (a drop behind a wall) is applied by the caller, who knows the scene.
+            A cell-sum echo reports the diameter of the single drop that would return its power
+            on the beam axis. Obstruction (a drop behind a wall) is applied by the caller, who
+            knows the scene.
         """
         n = int(rng.poisson(self.per_beam * n_beams))
         beam = rng.integers(0, n_beams, size=n)
         u = rng.random(n) * self.per_beam
         rng_m = np.interp(u, self.cum_per_beam, self.range_m)
         row = np.clip(np.searchsorted(self.range_m, rng_m), 0, len(self.range_m) - 1)
+        dens = self.density_per_m[row]
+        summed = rng.random(n) * np.where(dens > 0, dens, 1.0) < self.cell_sum_per_m[row]
         v = rng.random(n)
         flat = np.searchsorted(self._cdf_flat, v + row * 2.0, side="right") - 1
         ncol = self._cdf.shape[1]
@@ -202,6 +294,16 @@ class DetectionTable:
         qmax = self.q_max(d, rng_m)
         q = rng.random(n) * qmax
         power = 2.0 * self.p0(d, rng_m) * np.exp(-q)
+        if summed.any():
+            k = np.clip(np.rint(np.interp(rng_m[summed], self._sum_rows, np.arange(len(self._sum_rows)))).astype(int),
+                        0, len(self._sum_rows) - 1)
+            pos = rng.random(int(summed.sum())) * (SUM_QUANTILES - 1)
+            i = np.minimum(pos.astype(int), SUM_QUANTILES - 2)
+            t = pos - i
+            ratio = (1.0 - t) * self._sum_quantiles[k, i] + t * self._sum_quantiles[k, i + 1]
+            power[summed] = self.threshold * np.maximum(ratio, 1.0 + 1e-9)
+            unit = 2.0 * self.p0(np.ones(len(k)), rng_m[summed])  # axis echo of a 1 mm drop
+            d[summed] = np.minimum(np.sqrt(power[summed] / unit), self.dsd.d_max_mm)
         # Cell-level discretization can put a drop a hair under the threshold: keep the process exact.
         ok = power > self.threshold
         return beam[ok], rng_m[ok], d[ok], power[ok]
@@ -218,7 +320,7 @@ class TableCache:
     """
 
     def __init__(self, sensor: SensorModel, *, dsd_kind: str = "marshall-palmer", mu: float = 2.0,
-                 d_max_mm: float = 6.0, backscatter_efficiency: float = 0.25, step_rel: float = 0.01,
+                 d_max_mm: float = 6.0, backscatter_efficiency: float = 1.5, step_rel: float = 0.01,
                  max_tables: int = 64) -> None:
         self.sensor = sensor
         self.dsd_kind = dsd_kind

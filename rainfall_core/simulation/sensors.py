@@ -50,8 +50,16 @@ class SensorModel:
         aperture_m: beam diameter at the exit window.
         divergence_h_rad, divergence_v_rad: full beam divergence (horizontal, vertical).
         range_10pct_m: range at which a 10 % diffuse target is at the detection threshold.
-        overlap_range_m: scale of the receiver's near-field overlap ``O(r) = 1 - exp(-(r/r_o)^2)``
-            (biaxial optics see little of the beam close to the window); 0 disables it.
+        overlap_range_m, overlap_exponent: the receiver's geometric overlap
+            ``O(r) = 1 - exp(-(r / r_o)^k)``: transmitter and receiver sit side by side (biaxial
+            optics), so close to the window the receiver's narrow field of view sees little of the
+            beam, and the overlap rises steeply once the beam enters it; ``r_o = 0`` disables it.
+            ``overlap_floor`` is the defocused and stray light that reaches the detector from a
+            target before the beam enters the field of view (``O = max(O, floor)``): solid surfaces
+            at 1-2 m (the car body) are still seen, their echo being 10^3-10^4 times the
+            threshold; single rain drops close to the sensor mostly are not.
+        pulse_length_m: range cell that one laser pulse illuminates at once (``c tau / 2``, 5 ns):
+            the receiver adds the echoes of all drops in it (``rain.DetectionTable``).
         range_noise_m: range noise (1 sigma) of a strong return; grows as the SNR falls.
         intensity_scale: reported intensity per unit of range-compensated reflectivity
             (100 = Velodyne's 0-100 diffuse scale); clipped to 0..255.
@@ -70,17 +78,20 @@ class SensorModel:
     frame_rate_hz: float = 10.0
     min_range_m: float = 1.0
     max_range_m: float = 245.0
-    aperture_m: float = 0.010
+    aperture_m: float = 0.015
     divergence_h_rad: float = 3.0e-3
     divergence_v_rad: float = 1.5e-3
     range_10pct_m: float = 80.5
-    overlap_range_m: float = 3.0
+    overlap_range_m: float = 5.0
+    overlap_exponent: float = 5.0
+    overlap_floor: float = 1e-2
+    pulse_length_m: float = 0.75
     range_noise_m: float = 0.02
     intensity_scale: float = 100.0
     return_mode: str = "dual"
     distance_resolution_m: float = 0.004
     window_loss: float = 0.0
-    window_spread: float = 2.0
+    window_spread: float = 0.5
     window_saturation_mmh: float = 30.0
 
     @property
@@ -118,7 +129,8 @@ class SensorModel:
         """Near-field overlap factor in [0, 1] at ``range_m``."""
         if self.overlap_range_m <= 0:
             return np.ones_like(np.asarray(range_m, dtype=float))
-        return -np.expm1(-(np.asarray(range_m, dtype=float) / self.overlap_range_m) ** 2)
+        geometric = -np.expm1(-(np.asarray(range_m, dtype=float) / self.overlap_range_m) ** self.overlap_exponent)
+        return np.maximum(geometric, self.overlap_floor)
 
     @cached_property
     def _beam_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -176,7 +188,11 @@ def load_sensor(name: str, section: Section | None = None) -> SensorModel:
     for key in _FLOAT_KEYS:
         if section.has(key):
             changes[key] = section.float(key, positive=True)
-    for key in ("overlap_range_m", "window_spread"):
+    if section.has("overlap_floor"):
+        changes["overlap_floor"] = section.float("overlap_floor", minimum=0.0, maximum=1.0)
+    if section.has("overlap_exponent"):
+        changes["overlap_exponent"] = section.float("overlap_exponent", minimum=1.0, maximum=12.0)
+    for key in ("overlap_range_m", "window_spread", "pulse_length_m"):
         if section.has(key):
             changes[key] = section.float(key, minimum=0.0)
     if section.has("window_loss"):
