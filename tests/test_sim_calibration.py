@@ -136,3 +136,20 @@ def test_moving_platform_keeps_the_rain_in_the_sensor_frame() -> None:
     moving = [len(sim.frame(rng, 30.0, traj.pose(0.1 * k)).noise) for k in range(10)]
     parked = [len(sim.frame(rng, 30.0, Stationary().pose(0.0)).noise) for _ in range(10)]
     assert abs(np.mean(moving) - np.mean(parked)) < 0.15 * np.mean(parked)
+
+
+def test_rain_point_profile_counts_the_points_of_the_frames_it_simulates() -> None:
+    from rainfall_core.simulation.rain_stats import rain_point_profile
+
+    sensor = load_sensor("vls128")
+    (p15, p50) = rain_point_profile(sensor, [15.0, 50.0], frames=3, seed=4)
+    # The same seed and frames, counted by hand.
+    sim = FrameSimulator(sensor, make_scene("hall"))
+    rng = np.random.default_rng(4)
+    pose = Stationary().pose(0.0)
+    frames = [sim.frame(rng, rate, pose).noise for rate in (15.0, 15.0, 15.0)]
+    assert p15.box_counts[10.0] == pytest.approx(np.mean([len(crop(f, BOX)) for f in frames]))
+    # Boxes nest, the histogram holds every point of the z range within its reach, rain grows with the rate.
+    for p in (p15, p50):
+        assert p.box_counts[10.0] <= p.box_counts[15.0] <= p.box_counts[20.0] <= p.per_frame.sum() + 1e-9
+    assert p50.box_counts[10.0] > 3 * p15.box_counts[10.0]
