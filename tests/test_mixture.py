@@ -17,16 +17,26 @@ def _summ(w, mu, sd, **kw):
 
 def _brute_force(w, mu, sd, grid):
     """Dense grid: local maxima of the pdf (edges included), windowed masses by integrating the
-    pdf on the grid (trapezoid on a 0.002 mm/h grid), the largest mass wins."""
+    pdf on the grid (trapezoid on a 0.002 mm/h grid). The rule of mixture.summarize: an edge
+    whose (shifted) window is that of a higher interior maximum is no candidate; masses within
+    MASS_TIE_TOL of the largest tie, the highest density wins. Returns (positions, masses,
+    densities, index of the winner)."""
     pdf = mx.component_pdfs(grid, w[None], mu[None], sd[None], SUPPORT)[0].sum(axis=0)
     cdf = np.concatenate([[0.0], np.cumsum(0.5 * (pdf[1:] + pdf[:-1]) * np.diff(grid))])
     left = np.r_[True, pdf[1:] >= pdf[:-1]]
     right = np.r_[pdf[:-1] >= pdf[1:], True]
     peaks = np.flatnonzero(left & right)
     lo, hi = mx.window_bounds(grid[peaks], rel=0.05, floor=5.0, support=SUPPORT)
+    inner = (peaks > 0) & (peaks < len(grid) - 1)
+    keep = np.ones(len(peaks), bool)
+    for edge, shares in ((peaks == 0, inner & (lo <= SUPPORT[0])), (peaks == len(grid) - 1, inner & (hi >= SUPPORT[1]))):
+        if edge.any() and shares.any() and pdf[peaks[shares]].max() > pdf[peaks[edge]].max():
+            keep &= ~edge
+    peaks, lo, hi = peaks[keep], lo[keep], hi[keep]
     masses = np.interp(hi, grid, cdf) - np.interp(lo, grid, cdf)
-    order = np.argsort(masses)[::-1]
-    return grid[peaks], masses, order
+    tied = masses >= masses.max() - mx.MASS_TIE_TOL
+    best = int(np.argmax(np.where(tied, pdf[peaks], -np.inf)))
+    return grid[peaks], masses, pdf[peaks], best
 
 
 def _random_mixtures(rng, n):
@@ -49,12 +59,14 @@ def test_error_prob_and_prediction_match_dense_grid_brute_force(rng):
     grid = np.linspace(0.0, 400.0, 200001)
     checked = 0
     for i in range(len(w)):
-        pos, masses, order = _brute_force(w[i], mu[i], sd[i], grid)
-        if len(order) > 1 and masses[order[0]] - masses[order[1]] < 1e-3:
-            continue  # two maxima with (nearly) equal mass: either is a correct prediction
+        pos, masses, dens, best = _brute_force(w[i], mu[i], sd[i], grid)
+        near_tie = np.abs(masses - (masses.max() - mx.MASS_TIE_TOL)) < 1e-4
+        close_density = np.abs(dens - dens[best]) < 1e-3 * dens[best]
+        if np.any(near_tie) or np.sum(close_density & (masses >= masses.max() - mx.MASS_TIE_TOL)) > 1:
+            continue  # on the edge of the tie rule: grid and exact masses may decide differently
         checked += 1
-        assert abs((1.0 - masses[order[0]]) - s.error_prob[i]) < 1e-4, i
-        assert abs(pos[order[0]] - s.prediction[i]) < 0.01, (i, pos[order[0]], s.prediction[i])
+        assert abs((1.0 - masses[best]) - s.error_prob[i]) < 1e-4, i
+        assert abs(pos[best] - s.prediction[i]) < 0.01, (i, pos[best], s.prediction[i])
     assert checked > 100
 
 
@@ -135,3 +147,31 @@ def test_moments_of_components_much_wider_than_the_support():
     assert abs(s.std[0] - 400.0 / np.sqrt(12.0)) < 0.1
     # a +-max(5 %, 5 mm/h) window holds at most 40 mm/h of a (near) uniform density
     assert 0.9 - 1e-3 <= s.error_prob[0] <= 0.975 + 1e-3
+
+
+def test_light_rain_peak_beside_a_faint_wide_component_is_not_predicted_as_zero():
+    # Issue 11: 99 % N(5, 0.3) + 1 % N(-3000, 4000). The edge at 0 is a (tiny) local maximum whose
+    # shifted window 0..10 is also the peak's window: the masses tied exactly and argmax took 0.
+    s = _summ([0.99, 0.01], [5.0, -3000.0], [0.3, 4000.0])
+    assert abs(s.prediction[0] - 5.0) < 1e-6
+    assert abs(s.error_prob[0] - (1 - 0.99026)) < 1e-4
+    assert 0.0 not in s.candidates[0][s.candidate_valid[0]]  # the edge is no candidate: its window belongs to the higher peak
+    clean = _summ([1.0, 0.0], [5.0, 0.0], [0.3, 1.0])
+    assert abs(clean.prediction[0] - 5.0) < 1e-6
+    # A genuine maximum at the edge still counts, also beside a faint peak inside its window.
+    s = _summ([0.9, 0.1], [-1.0, 4.0], [3.0, 8.0])
+    assert s.prediction[0] == 0.0
+
+
+def test_a_faint_broad_bump_does_not_win_a_near_tie_against_the_dominant_peak():
+    # Weight 0.004 at 23 mm/h next to the dominant N(20, 0.5): the bump's window 18..28 holds the
+    # peak too and gained 3e-4 more mass than the peak's own window. Equal within MASS_TIE_TOL:
+    # the denser candidate (the dominant mode) wins.
+    s = _summ([0.996, 0.004], [20.0, 23.0], [0.5, 1.5])
+    modes, masses = s.candidates[0][s.candidate_valid[0]], s.candidate_mass[0][s.candidate_valid[0]]
+    assert len(modes) == 2 and masses[1] > masses[0]  # the bump holds (a hair) more mass
+    assert abs(s.prediction[0] - 20.0) < 1e-3
+    assert s.error_prob[0] <= 1 - masses.max() + mx.MASS_TIE_TOL
+    # A real difference in mass still decides: a broad mode with clearly more window mass wins.
+    s = _summ([0.3, 0.7], [20.0, 24.0], [0.2, 4.0])
+    assert abs(s.prediction[0] - 24.0) < 0.5

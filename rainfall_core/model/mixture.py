@@ -10,6 +10,19 @@ from 0 mm/h); its mass is the integral over the window +-max(rel * y, floor) aro
 lie inside the support; the prediction is the candidate with the largest mass and the error
 probability is 1 - that mass. Masses come from normal CDFs.
 
+Two refinements of the paper's rule (both only decide between candidates that hold the same mass,
+so the error probability changes by at most :data:`MASS_TIE_TOL`):
+
+- An edge is a candidate only where it is a genuine maximum of its window: because windows are
+  shifted inside the support, an interior maximum closer than ``floor`` to the edge has exactly
+  the edge's window (0..10 mm/h at floor 5). When such a maximum is higher than the edge, the
+  edge is dropped: it is the tail of that peak (or of a faint component far below 0), not a
+  maximum of its own. Without this, a sharp 5 mm/h peak beside any faint wide component tied
+  with the edge at 0 and ``argmax`` returned 0 mm/h.
+- Candidates whose masses are within :data:`MASS_TIE_TOL` of the largest count as equal; among
+  them the one with the highest density wins. Otherwise a faint broad bump whose window also
+  covers the dominant peak wins by a hair and the prediction sits up to a window off the mode.
+
 The modes are found directly in 1-D, vectorized over samples, without a grid: searches start
 from each component mean (clipped to the support), from the midpoint of each pair of
 overlapping neighbouring components, and, for a component whose search was pulled away to
@@ -217,6 +230,10 @@ def _derivatives(y: np.ndarray, c: np.ndarray, means: np.ndarray, inv_var: np.nd
     return logp, g, h, s
 
 
+#: Candidate masses closer than this to the largest count as a tie, broken by the density (see the
+#: module docstring): one percentage point of error probability, below what any cutoff resolves.
+MASS_TIE_TOL = 0.01
+
 #: Components lighter than this (relative to the heaviest) start no mode search: whatever bump
 #: they make holds a negligible mass and cannot be the prediction.
 _MIN_START_WEIGHT = 1e-9
@@ -275,16 +292,17 @@ def _ascend(y: np.ndarray, row: np.ndarray, c_all: np.ndarray, means: np.ndarray
 
 def find_modes(weights: np.ndarray, means: np.ndarray, stds: np.ndarray, support: tuple[float, float], *,
                log_z: np.ndarray | None = None, max_iter: int = 200,
-               xtol: float = 1e-8) -> tuple[np.ndarray, np.ndarray]:
+               xtol: float = 1e-8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Local maxima of the support-renormalized mixture pdf.
 
     Args:
         weights, means, stds: (N, M); rows of weights sum to 1 (zero weights allowed).
         support: (lo, hi) mm/h.
     Returns:
-        candidates (N, 3M + 1) sorted per row, valid (N, 3M + 1) bool: a distinct local maximum
-        (an edge counts when the pdf's slope points out of the support). Every row has at least
-        one valid candidate.
+        candidates (N, 3M + 1) sorted per row; valid (N, 3M + 1) bool: a distinct local maximum
+        (an edge counts when the pdf's slope points out of the support); log_density (N, 3M + 1):
+        log pdf at each candidate up to a per-row constant (-inf where not valid). Every row has
+        at least one valid candidate.
     """
     lo_s, hi_s = support
     N, M = weights.shape
@@ -343,12 +361,33 @@ def find_modes(weights: np.ndarray, means: np.ndarray, stds: np.ndarray, support
     valid[r_idx, c_idx] = ok
     # A search stopped by the iteration cap on a very flat top may fail the slope test; every
     # row keeps at least its highest point.
+    logp = np.full((N, C), -np.inf)
+    logp[r_idx, c_idx] = logp_d
     none = ~np.any(valid, axis=1)
     if np.any(none):
-        logp = np.full((N, C), -np.inf)
-        logp[r_idx, c_idx] = logp_d
         valid[np.flatnonzero(none), np.argmax(logp[none], axis=1)] = True
-    return cand, valid
+    return cand, valid, np.where(valid, logp, -np.inf)
+
+
+def _drop_shadowed_edges(cand: np.ndarray, valid: np.ndarray, logp: np.ndarray, support: tuple[float, float], *,
+                         window_rel: float, window_floor: float) -> None:
+    """Invalidate (in place) edge candidates whose window is also the window of a higher interior
+    maximum (see the module docstring). Rows keep at least one candidate: the higher maximum."""
+    lo_s, hi_s = support
+    interior = valid & (cand > lo_s) & (cand < hi_s)
+    if not np.any(interior):
+        return
+    w_lo, w_hi = window_bounds(cand, rel=window_rel, floor=window_floor, support=support)
+    for at_edge, same_window in ((cand <= lo_s, w_lo <= lo_s), (cand >= hi_s, w_hi >= hi_s)):
+        edge = valid & at_edge
+        if not np.any(edge):
+            continue
+        shares = interior & same_window  # interior maxima whose window was shifted onto this edge
+        best_shared = np.max(np.where(shares, logp, -np.inf), axis=1)
+        edge_logp = np.max(np.where(edge, logp, -np.inf), axis=1)
+        shadowed = edge & (best_shared > edge_logp)[:, None]
+        valid[shadowed] = False
+        logp[shadowed] = -np.inf
 
 
 def summarize(weights: np.ndarray, means: np.ndarray, stds: np.ndarray, *, support: tuple[float, float],
@@ -363,15 +402,18 @@ def summarize(weights: np.ndarray, means: np.ndarray, stds: np.ndarray, *, suppo
     stds = np.asarray(stds, dtype=np.float64)
     N, M = weights.shape
     log_z = support_log_mass(means, stds, support)
-    cand, valid = find_modes(weights, means, stds, support, log_z=log_z)
+    cand, valid, logp = find_modes(weights, means, stds, support, log_z=log_z)
+    _drop_shadowed_edges(cand, valid, logp, support, window_rel=window_rel, window_floor=window_floor)
     C = cand.shape[1]
     mass = np.zeros((N, C))
     r_idx, c_idx = np.nonzero(valid)
     centers = cand[r_idx, c_idx]
     lo, hi = window_bounds(centers, rel=window_rel, floor=window_floor, support=support)
     mass[r_idx, c_idx] = window_mass(lo, hi, weights[r_idx], means[r_idx], stds[r_idx], log_z[r_idx])
-    score = np.where(valid, mass, -1.0)
-    best = np.argmax(score, axis=1)
+    # Largest mass; masses within MASS_TIE_TOL of it are a tie, won by the highest density.
+    top = np.max(np.where(valid, mass, -1.0), axis=1, keepdims=True)
+    tied = valid & (mass >= top - MASS_TIE_TOL)
+    best = np.argmax(np.where(tied, logp, -np.inf), axis=1)
     rows = np.arange(N)
     prediction = cand[rows, best]
     best_mass = mass[rows, best]
