@@ -539,7 +539,8 @@ def build_problem(cfg: DatasetConfig, *, progress: bool = True, scheduler: Any =
     arrays = _compute_all(cfg, progress=progress, scheduler=scheduler, workers=workers)
     session = cfg.session
     J, S = cfg.frames_per_window, cfg.step_frames
-    parts: dict[int, dict[str, list]] = {s: {"X": [], "y": [], "t": [], "src": []} for s in (SPLIT_TRAIN, SPLIT_VAL)}
+    parts: dict[int, dict[str, list]] = {s: {"X": [], "y": [], "t": [], "src": [], "grp": []}
+                                         for s in (SPLIT_TRAIN, SPLIT_VAL)}
     for name in cfg.recordings:
         table = _table(session, session.recording(name), cfg, arrays[name])
         target = np.where(table.valid, table.rate_mmh, np.nan)
@@ -553,6 +554,9 @@ def build_problem(cfg: DatasetConfig, *, progress: bool = True, scheduler: Any =
             parts[s]["y"].append(w.y[m])
             parts[s]["t"].append(w.t_s[m])
             parts[s]["src"].append(np.full(int(m.sum()), name))
+            # Group id "<recording>:<k>": the k-th kept constant-rate segment (model selection
+            # holds out whole segments: their windows overlap and share the rain).
+            parts[s]["grp"].append(np.array([f"{name}:{k}" for k in w.group[m] // 2], dtype=str))
     names = cfg.feature_names
 
     def cat(s: int, k: str) -> np.ndarray:
@@ -568,4 +572,5 @@ def build_problem(cfg: DatasetConfig, *, progress: bool = True, scheduler: Any =
     return make_problem(cat(SPLIT_TRAIN, "X"), cat(SPLIT_TRAIN, "y"), cat(SPLIT_VAL, "X"), cat(SPLIT_VAL, "y"), names,
                         t_train=cat(SPLIT_TRAIN, "t"), t_val=cat(SPLIT_VAL, "t"),
                         source_train=cat(SPLIT_TRAIN, "src").astype(str),
-                        source_val=cat(SPLIT_VAL, "src").astype(str), origin=str(session.root))
+                        source_val=cat(SPLIT_VAL, "src").astype(str), group_train=cat(SPLIT_TRAIN, "grp").astype(str),
+                        group_val=cat(SPLIT_VAL, "grp").astype(str), origin=str(session.root))

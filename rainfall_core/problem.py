@@ -5,10 +5,14 @@ it) and everything that evaluates. Two formats:
 
 - ``.npz`` with ``X_train`` (N, F), ``y_train`` (N,), ``X_val`` (M, F), ``y_val`` (M,),
   ``feature_names`` (F,), optional ``t_train``/``t_val`` (window centre, s) and
-  ``source_train``/``source_val`` (name of the recording each window came from).
+  ``source_train``/``source_val`` (name of the recording each window came from) and
+  ``group_train``/``group_val`` (id of the constant-rate segment each window came from, e.g.
+  ``run-a:2``; windows of one segment overlap and share their rain, so model selection holds out
+  whole groups, see :mod:`rainfall_core.model.selection`).
   Loaded with ``allow_pickle=False``: object arrays are refused.
 - ``.csv`` with one column per feature, ``rain_rate`` (mm/h) and an optional ``split`` column
-  (``train``/``val``; rows without it are training rows). Optional ``t`` and ``source`` columns.
+  (``train``/``val``; rows without it are training rows). Optional ``t``, ``source`` and
+  ``group`` columns.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ from rainfall_core.errors import DataError
 from rainfall_core.fileio import atomic_open
 
 _SPLITS = ("train", "val")
+#: Optional per-window columns besides X and y: times (float) and the string labels.
+_EXTRAS = ("t", "source", "group")
 
 
 @dataclass(frozen=True)
@@ -41,6 +47,7 @@ class RegressionProblem:
         feature_names: F names, in column order.
         t_train, t_val: window centre times (s) or None.
         source_train, source_val: recording name of each window or None.
+        group_train, group_val: segment id (str) of each window or None (hand-made problems).
     """
 
     X_train: np.ndarray
@@ -52,6 +59,8 @@ class RegressionProblem:
     t_val: np.ndarray | None = None
     source_train: np.ndarray | None = None
     source_val: np.ndarray | None = None
+    group_train: np.ndarray | None = None
+    group_val: np.ndarray | None = None
     origin: str = field(default="<memory>", compare=False)
 
     def __post_init__(self) -> None:
@@ -92,7 +101,7 @@ def validate_problem(p: RegressionProblem) -> None:
             raise DataError(f"{where}: y_{split} has a non-finite value (row {int(np.argmax(~np.isfinite(y)))})")
         if np.any(y < 0):
             raise DataError(f"{where}: y_{split} has a negative rain rate (row {int(np.argmax(y < 0))}: {y[y < 0][0]})")
-        for extra in ("t", "source"):
+        for extra in _EXTRAS:
             arr = getattr(p, f"{extra}_{split}")
             if arr is not None and arr.shape != y.shape:
                 raise DataError(f"{where}: {extra}_{split} has shape {arr.shape}, expected {y.shape}")
@@ -101,7 +110,8 @@ def validate_problem(p: RegressionProblem) -> None:
 
 
 def make_problem(X_train, y_train, X_val, y_val, feature_names, *, t_train=None, t_val=None,
-                 source_train=None, source_val=None, origin: str = "<memory>") -> RegressionProblem:
+                 source_train=None, source_val=None, group_train=None, group_val=None,
+                 origin: str = "<memory>") -> RegressionProblem:
     """Build a validated problem from array-likes (copied to float64 / str arrays)."""
     def f64(a, name):
         try:
@@ -123,6 +133,7 @@ def make_problem(X_train, y_train, X_val, y_val, feature_names, *, t_train=None,
         feature_names=tuple(str(n) for n in feature_names),
         t_train=opt(t_train, "t"), t_val=opt(t_val, "t"),
         source_train=opt(source_train, "s"), source_val=opt(source_val, "s"),
+        group_train=opt(group_train, "s"), group_val=opt(group_val, "s"),
         origin=origin,
     )
 
@@ -139,7 +150,7 @@ def save_problem(problem: RegressionProblem, path: str | os.PathLike[str]) -> No
         "feature_names": np.asarray(problem.feature_names, dtype=str),
     }
     for split in _SPLITS:
-        for extra in ("t", "source"):
+        for extra in _EXTRAS:
             arr = getattr(problem, f"{extra}_{split}")
             if arr is not None:
                 arrays[f"{extra}_{split}"] = arr if extra == "t" else np.asarray(arr, dtype=str)
@@ -168,6 +179,7 @@ def load_problem(path: str | os.PathLike[str]) -> RegressionProblem:
         arrays["X_train"], arrays["y_train"], arrays["X_val"], arrays["y_val"], arrays["feature_names"],
         t_train=arrays.get("t_train"), t_val=arrays.get("t_val"),
         source_train=arrays.get("source_train"), source_val=arrays.get("source_val"),
+        group_train=arrays.get("group_train"), group_val=arrays.get("group_val"),
         origin=str(path),
     )
 
@@ -184,12 +196,12 @@ def _load_csv(path: Path) -> RegressionProblem:
         raise DataError(f"{path}: empty CSV file") from None
     if "rain_rate" not in header:
         raise DataError(f"{path}: no 'rain_rate' column (columns: {', '.join(header)})")
-    special = {"rain_rate", "split", "t", "source"}
+    special = {"rain_rate", "split", "t", "source", "group"}
     feature_cols = [i for i, h in enumerate(header) if h not in special]
     if not feature_cols:
         raise DataError(f"{path}: no feature columns besides {', '.join(sorted(special & set(header)))}")
     idx = {h: i for i, h in enumerate(header)}
-    rows: dict[str, dict[str, list]] = {s: {"X": [], "y": [], "t": [], "source": []} for s in _SPLITS}
+    rows: dict[str, dict[str, list]] = {s: {"X": [], "y": [], "t": [], "source": [], "group": []} for s in _SPLITS}
     for line_no, row in enumerate(reader, start=2):
         if not row or all(not c.strip() for c in row):
             continue
@@ -215,6 +227,7 @@ def _load_csv(path: Path) -> RegressionProblem:
         bucket["y"].append(y)
         bucket["t"].append(t)
         bucket["source"].append(row[idx["source"]] if "source" in idx else "")
+        bucket["group"].append(row[idx["group"]].strip() if "group" in idx else "")
     names = [header[i] for i in feature_cols]
     F = len(names)
 
@@ -223,12 +236,14 @@ def _load_csv(path: Path) -> RegressionProblem:
         return np.asarray(b["X"], dtype=np.float64).reshape(-1, F), np.asarray(b["y"], dtype=np.float64)
 
     (Xt, yt), (Xv, yv) = arr("train"), arr("val")
-    has_t, has_s = "t" in idx, "source" in idx
+    has_t, has_s, has_g = "t" in idx, "source" in idx, "group" in idx
     return make_problem(
         Xt, yt, Xv, yv, names,
         t_train=rows["train"]["t"] if has_t else None, t_val=rows["val"]["t"] if has_t else None,
         source_train=rows["train"]["source"] if has_s else None,
         source_val=rows["val"]["source"] if has_s else None,
+        group_train=rows["train"]["group"] if has_g else None,
+        group_val=rows["val"]["group"] if has_g else None,
         origin=str(path),
     )
 
@@ -236,7 +251,9 @@ def _load_csv(path: Path) -> RegressionProblem:
 def _save_csv(problem: RegressionProblem, path: Path) -> None:
     has_t = problem.t_train is not None
     has_s = problem.source_train is not None
-    header = list(problem.feature_names) + ["rain_rate", "split"] + (["t"] if has_t else []) + (["source"] if has_s else [])
+    has_g = problem.group_train is not None
+    header = (list(problem.feature_names) + ["rain_rate", "split"] + (["t"] if has_t else [])
+              + (["source"] if has_s else []) + (["group"] if has_g else []))
     with atomic_open(path, "w") as handle:
         writer = csv.writer(handle)
         writer.writerow(header)
@@ -244,10 +261,13 @@ def _save_csv(problem: RegressionProblem, path: Path) -> None:
             X, y = problem.split(split)
             t = getattr(problem, f"t_{split}")
             s = getattr(problem, f"source_{split}")
+            g = getattr(problem, f"group_{split}")
             for i in range(len(y)):
                 row = [repr(float(v)) for v in X[i]] + [repr(float(y[i])), split]
                 if has_t:
                     row.append(repr(float(t[i])) if t is not None else "")
                 if has_s:
                     row.append(str(s[i]) if s is not None else "")
+                if has_g:
+                    row.append(str(g[i]) if g is not None else "")
                 writer.writerow(row)

@@ -69,6 +69,15 @@ def test_validation_windows_only_inside_validation_ranges_and_disjoint_from_trai
     assert len(build_problem(cfg_of(session), progress=False).y_val) == 2 * 7
 
 
+def test_windows_carry_the_id_of_their_segment(session):
+    p = build_problem(cfg_of(session, duration_s=3.0), progress=False)
+    # Two segments (10 and 40 mm/h): one group each, shared by their training and validation windows.
+    assert set(p.group_train) == set(p.group_val) and len(set(p.group_train)) == 2
+    for g in set(p.group_train):
+        rates = np.concatenate([p.y_train[p.group_train == g], p.y_val[p.group_val == g]])
+        assert np.ptp(rates) < 0.2 * rates.mean()  # one set point per group
+
+
 def test_frame_features_are_cached_and_shared_across_durations(session, tmp_path, monkeypatch):
     cfg = cfg_of(session, tmp_path, duration_s=2.0)
     first = build_problem(cfg, progress=False)

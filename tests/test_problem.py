@@ -16,7 +16,8 @@ NAMES = ("mean_count", "std_count", "mean_intensity")
 def _problem(rng, n=20, m=5):
     return make_problem(rng.random((n, 3)), rng.random(n) * 50, rng.random((m, 3)), rng.random(m) * 50, NAMES,
                         t_train=np.arange(n, dtype=float), t_val=100.0 + np.arange(m),
-                        source_train=["a"] * n, source_val=["b"] * m)
+                        source_train=["a"] * n, source_val=["b"] * m,
+                        group_train=[f"a:{i // 10}" for i in range(n)], group_val=["b:0"] * m)
 
 
 @pytest.mark.parametrize("suffix", [".npz", ".csv"])
@@ -29,6 +30,17 @@ def test_round_trip_keeps_every_array(tmp_path: Path, rng, suffix: str) -> None:
     for name in ("X_train", "y_train", "X_val", "y_val", "t_train", "t_val"):
         np.testing.assert_array_equal(getattr(q, name), getattr(p, name))
     assert list(q.source_val) == ["b"] * 5
+    assert list(q.group_train) == list(p.group_train) and list(q.group_val) == ["b:0"] * 5
+
+
+def test_group_ids_are_optional(tmp_path: Path) -> None:
+    path = tmp_path / "p.csv"
+    path.write_text("a,rain_rate,group\n1,3,s1\n4,6,s2\n", encoding="utf-8")
+    assert list(load_problem(path).group_train) == ["s1", "s2"]
+    path.write_text("a,rain_rate\n1,3\n", encoding="utf-8")
+    assert load_problem(path).group_train is None
+    with pytest.raises(DataError, match="group_train has shape"):
+        make_problem(np.ones((2, 1)), [1.0, 2.0], np.ones((0, 1)), [], ["a"], group_train=["x"])
 
 
 def test_csv_without_split_column_is_all_training(tmp_path: Path) -> None:
