@@ -213,7 +213,7 @@ def level_order_thresholds(values: Sequence[float], depth: int) -> tuple[float, 
     the lower half. The result is checked by :func:`rainfall_core.model.tree.validate_thresholds`;
     a wrong count or a repeated value raises :class:`DataError`.
     """
-    from rainfall_core.model.tree import validate_thresholds
+    from rainfall_core.model.tree import level_order
 
     n_needed = 2 ** depth - 1
     s = sorted(float(v) for v in values)
@@ -221,17 +221,7 @@ def level_order_thresholds(values: Sequence[float], depth: int) -> tuple[float, 
         raise DataError(f"thresholds: a tree of depth {depth} needs {n_needed} thresholds, got {len(s)}")
     if any(a == b for a, b in zip(s, s[1:])):
         raise DataError(f"thresholds: duplicate threshold in {list(values)}")
-    out: list[float] = []
-    ranges = [(0, len(s))]
-    while ranges:  # breadth first: each range contributes its middle value, then its two halves
-        nxt = []
-        for lo, hi in ranges:
-            if lo < hi:
-                mid = (lo + hi) // 2
-                out.append(s[mid])
-                nxt += [(lo, mid), (mid + 1, hi)]
-        ranges = nxt
-    return validate_thresholds(out, depth)
+    return level_order(s)
 
 
 def _new_ids(prefix: str) -> Callable[[], str]:

@@ -1,6 +1,8 @@
 """Evaluation of predictions with error probabilities (paper Table I).
 
-RMSE on all samples; RMSE and retention (fraction kept) after dropping the samples whose error
+RMSE and MAE on all samples (other work in the field reports MAE); the mean log predictive
+density of the targets (how much probability the whole predicted distribution, not only its
+prediction, puts on the truth: higher is better, in log(1/(mm/h))); RMSE and retention (fraction kept) after dropping the samples whose error
 probability is >= a cutoff (defaults 0.25 and 0.10); the whole RMSE-vs-retention curve; a
 calibration table (predicted error probability against the observed rate of misses, a miss
 being a target outside the prediction's +-max(rel * y, floor) window); train and validation
@@ -38,6 +40,14 @@ def rmse(y: Any, yhat: Any) -> float:
     if y.size == 0:
         raise DataError("cannot compute an RMSE of an empty split (0 samples)")
     return float(np.sqrt(np.mean((y - yhat) ** 2)))
+
+
+def mae(y: Any, yhat: Any) -> float:
+    """Mean absolute error, mm/h. An empty input raises DataError."""
+    y, yhat = _vectors(y, yhat, names=("y", "yhat"))
+    if y.size == 0:
+        raise DataError("cannot compute an MAE of an empty split (0 samples)")
+    return float(np.mean(np.abs(y - yhat)))
 
 
 @dataclass(frozen=True)
@@ -146,12 +156,16 @@ def calibration_table(y: Any, pred: Any, err: Any, bins: int = 10, *, window_rel
 
 def split_report(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, cutoffs: tuple[float, ...] = DEFAULT_CUTOFFS,
                  window_rel: float = 0.05, window_floor_mmh: float = 5.0,
-                 support: tuple[float, float] = (0.0, 400.0), curve: bool = False) -> dict[str, Any]:
-    """JSON-able figures of one split: n, rmse, mean error probability, per-cutoff filter
-    results, calibration table and (``curve=True``) the retention curve."""
+                 support: tuple[float, float] = (0.0, 400.0), curve: bool = False,
+                 log_density: np.ndarray | None = None) -> dict[str, Any]:
+    """JSON-able figures of one split: n, rmse, mae, mean log predictive density (``lpd``, when
+    ``log_density`` (N,) = log p(y_n | x_n) is given, else None), mean error probability,
+    per-cutoff filter results, calibration table and (``curve=True``) the retention curve."""
     out: dict[str, Any] = {
         "n": int(len(y)),
         "rmse": rmse(y, pred),
+        "mae": mae(y, pred),
+        "lpd": None if log_density is None else float(np.mean(log_density)),
         "mean_error_prob": float(np.mean(err)),
         "cutoffs": [filter_by_error_prob(y, pred, err, c).to_dict() for c in cutoffs],
         "calibration": [r.to_dict() for r in calibration_table(
@@ -185,7 +199,7 @@ def evaluate(model: Any, problem: Any, cutoffs: tuple[float, ...] = DEFAULT_CUTO
         post = model.posterior(X)
         result[split] = split_report(y, post.prediction, post.error_prob, cutoffs=cutoffs,
                                      window_rel=model.window_rel, window_floor_mmh=model.window_floor_mmh,
-                                     support=model.support, curve=curve)
+                                     support=model.support, curve=curve, log_density=post.log_pdf(y))
     return result
 
 

@@ -10,9 +10,15 @@ import pytest
 
 from rainfall_core.errors import DataError
 from rainfall_core.evaluation import (calibration_table, check_features, evaluate, filter_by_error_prob,
-                                      retention_curve, rmse)
+                                      mae, retention_curve, rmse)
 from rainfall_core.model import MixtureOfExperts
 from rainfall_core.problem import make_problem
+
+
+def test_mae():
+    assert mae([1, 2, 3], [1, 2, 6]) == pytest.approx(1.0)
+    with pytest.raises(DataError, match="empty"):
+        mae([], [])
 
 
 def test_rmse():
@@ -75,6 +81,11 @@ def test_evaluate_reports_train_and_val_separately(rng):
     assert result["train"]["n"] == 240 and result["val"]["n"] == 60
     pred, err = model.predict(p.X_val)
     assert result["val"]["rmse"] == pytest.approx(rmse(p.y_val, pred))
+    assert result["val"]["mae"] == pytest.approx(np.mean(np.abs(p.y_val - pred)))
+    grid = np.linspace(0, 400, 400001)  # the mean log density of the targets, from the pdf on a grid
+    pdf = model.posterior(p.X_val).pdf(grid)
+    dens = np.array([np.interp(y, grid, row) for y, row in zip(p.y_val, pdf)])
+    assert result["val"]["lpd"] == pytest.approx(np.mean(np.log(dens)), abs=1e-4)
     assert [c["cutoff"] for c in result["val"]["cutoffs"]] == [0.25, 0.10]
     assert result["val"]["cutoffs"][0]["retention"] == pytest.approx(np.mean(err < 0.25))
     assert result["train"]["retention_curve"]["retention"][-1] == 1.0

@@ -175,3 +175,14 @@ def test_a_faint_broad_bump_does_not_win_a_near_tie_against_the_dominant_peak():
     # A real difference in mass still decides: a broad mode with clearly more window mass wins.
     s = _summ([0.3, 0.7], [20.0, 24.0], [0.2, 4.0])
     assert abs(s.prediction[0] - 24.0) < 0.5
+
+
+def test_log_pdf_at_the_target_matches_the_grid_density():
+    w, mu, sd = np.array([[0.3, 0.7], [1.0, 0.0]]), np.array([[2.0, 30.0], [-5.0, 0.0]]), np.array([[3.0, 8.0], [4.0, 1.0]])
+    y = np.array([25.0, 1.5])
+    got = mx.log_pdf_at(y, w, mu, sd, SUPPORT)
+    for i in range(2):
+        ref = mx.component_pdfs(y[i:i + 1], w[i:i + 1], mu[i:i + 1], sd[i:i + 1], SUPPORT)[0].sum()
+        assert abs(got[i] - np.log(ref)) < 1e-12
+    # far in a tail the log density stays finite (no exp underflow)
+    assert np.isfinite(mx.log_pdf_at(np.array([390.0]), np.array([[1.0]]), np.array([[1.0]]), np.array([[0.5]]), SUPPORT))

@@ -1,5 +1,6 @@
-"""`rainfall evaluate MODEL PROBLEM [--json]`: RMSE, and RMSE with retention below each
-error-probability cutoff (0.25, 0.10), for the train and validation splits."""
+"""`rainfall evaluate MODEL PROBLEM [--json]`: RMSE, MAE, mean log predictive density, and RMSE
+with retention below each error-probability cutoff (0.25, 0.10), for the train and validation
+splits."""
 
 from __future__ import annotations
 
@@ -11,9 +12,10 @@ from typing import Any
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "evaluate", help="RMSE and uncertainty-filtered RMSE/retention of a model on a problem file",
-        description="Evaluate MODEL on both splits of PROBLEM: RMSE of all samples and of the samples whose "
-                    "error probability is below each cutoff, with the fraction kept.")
+        "evaluate", help="RMSE, MAE, log density and uncertainty-filtered RMSE/retention of a model on a problem file",
+        description="Evaluate MODEL on both splits of PROBLEM: RMSE and MAE of all samples, the mean log "
+                    "predictive density of the targets (log dens., higher is better), and the RMSE of the "
+                    "samples whose error probability is below each cutoff, with the fraction kept.")
     p.add_argument("model", type=Path, help="model file written by `rainfall train`")
     p.add_argument("problem", type=Path, help="regression problem file (.npz or .csv) with the model's features")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
@@ -56,14 +58,15 @@ def run(args: argparse.Namespace) -> int:
 
 def format_table(result: dict[str, Any], cutoffs: tuple[float, ...]) -> str:
     """The evaluation as a small text table (one row per split)."""
-    head = ["split", "n", "RMSE mm/h", "mean err.p"] + [f"< {c:g}: RMSE (kept)" for c in cutoffs]
+    head = ["split", "n", "RMSE mm/h", "MAE mm/h", "log dens.", "mean err.p"] + [f"< {c:g}: RMSE (kept)" for c in cutoffs]
     rows = [head]
     for split in ("train", "val"):
         r = result[split]
         if r is None:
-            rows.append([split, "0", "(empty split)", ""] + [""] * len(cutoffs))
+            rows.append([split, "0", "(empty split)", "", "", ""] + [""] * len(cutoffs))
             continue
-        cells = [split, str(r["n"]), f"{r['rmse']:.3f}", f"{r['mean_error_prob']:.3f}"]
+        lpd = "-" if r.get("lpd") is None else f"{r['lpd']:.3f}"
+        cells = [split, str(r["n"]), f"{r['rmse']:.3f}", f"{r['mae']:.3f}", lpd, f"{r['mean_error_prob']:.3f}"]
         for f in r["cutoffs"]:
             value = "-" if f["rmse"] is None else f"{f['rmse']:.3f}"
             cells.append(f"{value} ({100 * f['retention']:.1f} %)")

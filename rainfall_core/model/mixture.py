@@ -143,6 +143,27 @@ def component_pdfs(grid: np.ndarray, weights: np.ndarray, means: np.ndarray, std
     return np.where(inside[None, None, :], out, 0.0)
 
 
+def log_pdf_at(y: np.ndarray, weights: np.ndarray, means: np.ndarray, stds: np.ndarray,
+               support: tuple[float, float], log_z: np.ndarray | None = None) -> np.ndarray:
+    """log p(y_n) of each sample's support-renormalized mixture at its own point y_n.
+
+    Args:
+        y: (N,) rain rates, mm/h; values outside the support are clipped onto it (a target just
+            above the support would otherwise score -inf and hide every other difference).
+        weights, means, stds: (N, M).
+    Returns:
+        (N,) log density in log(1/(mm/h)); finite (log-sum-exp over the living components).
+    """
+    y = np.clip(np.asarray(y, dtype=np.float64), support[0], support[1])
+    if log_z is None:
+        log_z = support_log_mass(means, stds, support)
+    z = (y[:, None] - means) / stds
+    with np.errstate(divide="ignore"):
+        terms = np.log(weights) - 0.5 * z * z - np.log(stds) - _LOG_SQRT_2PI - log_z
+    top = np.max(terms, axis=1)
+    return top + np.log(np.sum(np.exp(terms - top[:, None]), axis=1))
+
+
 def truncated_moments(weights: np.ndarray, means: np.ndarray, stds: np.ndarray, log_z: np.ndarray,
                       support: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
     """Mean and std of the support-renormalized mixture: (N, M) inputs -> ((N,), (N,))."""

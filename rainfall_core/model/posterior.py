@@ -54,6 +54,11 @@ class MixturePosterior:
         """Mixture density on ``grid`` (G,) mm/h: (N, G), zero outside the support."""
         return self.component_pdfs(grid).sum(axis=1)
 
+    def log_pdf(self, y: np.ndarray) -> np.ndarray:
+        """log p(y_n | x_n) of each sample at its own rain rate y (N,) mm/h: (N,) (the predictive
+        log density that model selection scores; y clipped onto the support)."""
+        return mixture.log_pdf_at(y, self.expert_weights, self.expert_means, self.expert_stds, self.support)
+
     def modes(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Distinct local maxima of sample ``i`` and their windowed masses (sorted by position)."""
         keep = self.candidate_valid[i]

@@ -91,6 +91,28 @@ def validate_thresholds(thresholds: Sequence[float], depth: int) -> tuple[float,
     return values
 
 
+def level_order(values: Sequence[float]) -> tuple[float, ...]:
+    """Arrange 2^D - 1 distinct thresholds (any order) into the gate tree's level order.
+
+    The gate tree is a complete binary search tree: the root holds the median, its left subtree
+    the lower half, and so on breadth first. The result is checked by :func:`validate_thresholds`
+    (ConfigError for a count that fills no tree or a repeated value).
+    """
+    s = sorted(float(v) for v in values)
+    depth = depth_for(len(s))
+    out: list[float] = []
+    ranges = [(0, len(s))]
+    while ranges:  # breadth first: each range contributes its middle value, then its two halves
+        nxt = []
+        for lo, hi in ranges:
+            if lo < hi:
+                mid = (lo + hi) // 2
+                out.append(s[mid])
+                nxt += [(lo, mid), (mid + 1, hi)]
+        ranges = nxt
+    return validate_thresholds(out, depth)
+
+
 def gate_ranges(thresholds: Sequence[float]) -> list[tuple[float, float]]:
     """Target range [lo, hi) of every gate's training samples: root [0, inf), left child
     [lo, h), right child [h, hi) of its parent's range."""
