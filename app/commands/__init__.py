@@ -7,4 +7,4 @@ as one line and exits non-zero.
 """
 
 # Order shown in `rainfall --help`.
-COMMANDS = ("simulate", "inspect", "features", "train", "evaluate", "predict", "experiment", "serve", "demo")
+COMMANDS = ("simulate", "inspect", "features", "train", "tune", "evaluate", "predict", "experiment", "serve", "demo")

@@ -23,13 +23,14 @@ def parse_thresholds(text: str) -> tuple[float, ...]:
     return tuple(values)
 
 
-def tqdm_progress(desc: str, *, enabled: bool = True) -> tuple[Callable[[int, int, str], None] | None, Callable[[], None]]:
+def tqdm_progress(desc: str, *, enabled: bool = True, unit: str = "node"
+                  ) -> tuple[Callable[[int, int, str], None] | None, Callable[[], None]]:
     """A ``progress(done, total, message)`` callback drawing a tqdm bar on stderr, and its closer."""
     if not enabled:
         return None, lambda: None
     from tqdm import tqdm
 
-    bar = tqdm(desc=desc, unit="node", file=sys.stderr, leave=False)
+    bar = tqdm(desc=desc, unit=unit, file=sys.stderr, leave=False)
 
     def cb(done: int, total: int, message: str) -> None:
         if bar.total != total:

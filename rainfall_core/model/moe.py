@@ -157,6 +157,13 @@ class MixtureOfExperts:
         return np.array([e.trained for e in self.experts_], dtype=bool)
 
     @property
+    def lower_bound_(self) -> float:
+        """Sum of the trained nodes' variational lower bounds (nats): each expert's bounds
+        log p(y | X) of its range's samples, each gate's the log-likelihood of its (class-balanced)
+        labels; the Bayesian evidence of the fitted tree, up to the gates' duplicated samples."""
+        return float(sum(n.model.bound for n in (*self.gates_, *self.experts_) if n.model is not None))
+
+    @property
     def n_features_in_(self) -> int:
         return len(self.feature_names_)
 

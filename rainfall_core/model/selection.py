@@ -1,0 +1,570 @@
+"""Model selection (``rainfall tune``): tree depth, thresholds, basis degree and weight prior by
+grouped cross-validation on the training split only.
+
+The paper's fixed tree (depth 2, thresholds 20/10/40) suits its data; on data with few tight
+clusters of windows per expert the quadratic experts extrapolate wildly (model-notes.md). The
+search here scores every candidate tree on folds of whole segments (:mod:`.crossval`):
+
+- **candidates** (:func:`initial_candidates`): for every depth, the paper's presets and the
+  ``[model.thresholds]`` of the config, thresholds at equal-count quantiles of the targets, and
+  thresholds in the gaps between the segments' set points (so that no segment is cut between two
+  experts), each with every basis degree, with the paper's weight prior; then the best few with
+  the other weight priors; then a **refinement**: each threshold of the best trees moved to its
+  neighbouring data-derived position (set-point gaps, target deciles), rounds while it improves.
+- **scores** of the pooled out-of-fold predictions: mean log predictive density ``lpd`` (the
+  density the predicted mixture puts on the held-out target; higher is better), RMSE, MAE, RMSE
+  and retention below 25 % error probability, and ``elbo``: the variational lower bound of the
+  fitted nodes per training window (the evidence the paper, Sec. III, names for choosing model
+  complexity from the training data alone), averaged over folds.
+- candidates are ranked by one metric (``lpd`` by default), ties by fewer basis terms. Fits run in
+  a pool of processes (one BLAS thread each), seeded, bounded by a time budget: when it runs out
+  no new candidate starts and the leaderboard holds what was scored.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from rainfall_core.config import Section
+from rainfall_core.errors import ConfigError, DataError
+from rainfall_core.model import tree
+from rainfall_core.model.crossval import DEFAULT_FOLDS, Folds, make_folds
+from rainfall_core.model.settings import ModelConfig
+from rainfall_core.problem import RegressionProblem
+
+#: Ranking metrics: name -> (key in a score row, True if higher is better).
+METRICS: dict[str, tuple[str, bool]] = {
+    "lpd": ("lpd", True), "rmse": ("rmse", False), "rmse25": ("rmse_25", False), "elbo": ("elbo", True),
+}
+#: Error-probability cutoff of the filtered scores (the paper's headline cutoff).
+FILTER_CUTOFF = 0.25
+#: The paper's weight prior (a0, b0, c0, d0) and a firmer one: E[alpha] = 10 with shape 10, so
+#: weights of the standardized basis are pulled harder towards 0 (less extrapolation).
+PRIOR_PRESETS: dict[str, tuple[float, float, float, float]] = {
+    "paper": (1.0, 1.0, 1.0, 1.0),
+    "firm": (10.0, 1.0, 1.0, 1.0),
+}
+
+
+@dataclass(frozen=True)
+class TuneSettings:
+    """The search space and limits of :func:`tune` (``[tune]`` section of a TOML, CLI flags).
+
+    Attributes:
+        depths, degrees: tree depths and basis degrees to try.
+        priors: weight priors (a0, b0, c0, d0) to try; the first is used in the first stage.
+        folds: number of folds (fewer when there are fewer groups).
+        metric: ranking metric, one of :data:`METRICS`.
+        budget_s: wall-clock budget in seconds (None: no limit).
+        max_candidates: cap on the candidates scored (all stages together).
+        refine_top: how many of the best trees get their thresholds refined.
+        workers: processes running fold fits (None: :func:`default_workers`, both cores here).
+        seed: fold assignment seed (the model's own seed comes from the model config).
+    """
+
+    depths: tuple[int, ...] = (0, 1, 2, 3)
+    degrees: tuple[int, ...] = (1, 2)
+    priors: tuple[tuple[float, float, float, float], ...] = (PRIOR_PRESETS["paper"], PRIOR_PRESETS["firm"])
+    folds: int = DEFAULT_FOLDS
+    metric: str = "rmse"
+    budget_s: float | None = None
+    max_candidates: int = 48
+    refine_top: int = 2
+    workers: int | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.depths or any(not 0 <= d <= 5 for d in self.depths):
+            raise ConfigError(f"tune: depths must be from 0 to 5, got {list(self.depths)}")
+        if not self.degrees or any(not 0 <= d <= 4 for d in self.degrees):
+            raise ConfigError(f"tune: degrees must be from 0 to 4, got {list(self.degrees)}")
+        if not self.priors or any(len(p) != 4 or not all(math.isfinite(v) and v > 0 for v in p) for p in self.priors):
+            raise ConfigError(f"tune: every prior must be four positive numbers (a0, b0, c0, d0), got {self.priors}")
+        if self.metric not in METRICS:
+            raise ConfigError(f"tune: metric must be one of {', '.join(METRICS)}, got '{self.metric}'")
+        if self.folds < 2:
+            raise ConfigError(f"tune: folds must be >= 2, got {self.folds}")
+        if self.budget_s is not None and not self.budget_s > 0:
+            raise ConfigError(f"tune: budget must be > 0 seconds, got {self.budget_s}")
+        if self.max_candidates < 1:
+            raise ConfigError(f"tune: max_candidates must be >= 1, got {self.max_candidates}")
+        if self.workers is not None and self.workers < 1:
+            raise ConfigError(f"tune: workers must be >= 1, got {self.workers}")
+
+
+def parse_tune_section(section: Section, base: TuneSettings | None = None) -> TuneSettings:
+    """Parse a ``[tune]`` table (keys as :class:`TuneSettings`, ``budget_s``; unknown keys rejected)."""
+    d = base or TuneSettings()
+    priors = d.priors
+    if section.has("priors"):  # [tune.priors] name = [a0, b0, c0, d0], tried in file order
+        sub = section.sub("priors")
+        priors = tuple(sub.floats(name, positive=True) for name in list(sub.table))  # type: ignore[misc]
+        sub.reject_unknown()
+        if not priors:
+            raise ConfigError(f"{sub.where}: give at least one prior, e.g. paper = [1.0, 1.0, 1.0, 1.0]")
+    budget = section.float("budget_s", default=d.budget_s if d.budget_s is not None else 0.0, minimum=0.0)
+    out = TuneSettings(
+        depths=_ints(section, "depths", d.depths),
+        degrees=_ints(section, "degrees", d.degrees),
+        priors=priors,  # type: ignore[arg-type]
+        folds=section.int("folds", default=d.folds, minimum=2),
+        metric=section.str("metric", default=d.metric, choices=tuple(METRICS)),
+        budget_s=budget or None,
+        max_candidates=section.int("max_candidates", default=d.max_candidates, minimum=1),
+        refine_top=section.int("refine_top", default=d.refine_top, minimum=0),
+        workers=d.workers, seed=section.int("seed", default=d.seed, minimum=0),
+    )
+    section.reject_unknown()
+    return out
+
+
+def _ints(section: Section, key: str, default: tuple[int, ...]) -> tuple[int, ...]:
+    values = section.floats(key, default=default)
+    if any(v != int(v) for v in values):
+        raise ConfigError(f"{section.where}: '{key}' must be whole numbers, got {list(values)}")
+    return tuple(int(v) for v in values)
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One tree to score: depth, level-order thresholds (mm/h), basis degree, weight prior, and
+    where its thresholds came from (``paper``, ``config``, ``quantiles``, ``set-point gaps``,
+    ``refined``)."""
+
+    thresholds: tuple[float, ...]
+    degree: int
+    prior: tuple[float, float, float, float]
+    origin: str
+
+    @property
+    def depth(self) -> int:
+        return tree.depth_for(len(self.thresholds))
+
+    def describe(self) -> str:
+        thr = ",".join(f"{h:g}" for h in self.thresholds) or "-"
+        return f"depth {self.depth} [{thr}] degree {self.degree} prior {prior_name(self.prior)}"
+
+
+def partition_key(c: Candidate, y: np.ndarray) -> tuple:
+    """What decides the fitted tree: which expert range each training target falls in (two
+    threshold sets with no target between them train identical nodes), degree and prior."""
+    bins = np.searchsorted(np.sort(np.asarray(c.thresholds, dtype=np.float64)), y, side="right")
+    return (c.depth, bins.astype(np.int8).tobytes(), c.degree, tuple(c.prior))
+
+
+def prior_name(prior: Sequence[float]) -> str:
+    for name, p in PRIOR_PRESETS.items():
+        if tuple(float(v) for v in prior) == p:
+            return name
+    return "/".join(f"{v:g}" for v in prior)
+
+
+# ----------------------------------------------------------------------------------- candidates
+
+def set_points(y: np.ndarray, groups: np.ndarray | None) -> np.ndarray:
+    """Sorted median target of each group (the segments' set points), mm/h; () without groups."""
+    if groups is None:
+        return np.zeros(0)
+    g = np.asarray(groups).astype(str)
+    return np.sort(np.array([np.median(y[g == name]) for name in np.unique(g)]))
+
+
+def gap_positions(y: np.ndarray, groups: np.ndarray | None) -> np.ndarray:
+    """Thresholds that cut no segment: midpoints between neighbouring set points whose segments'
+    target ranges do not overlap (sorted, mm/h)."""
+    if groups is None:
+        return np.zeros(0)
+    g = np.asarray(groups).astype(str)
+    spans = sorted((float(np.median(y[g == n])), float(y[g == n].min()), float(y[g == n].max())) for n in np.unique(g))
+    out = []
+    hi_so_far = -math.inf
+    for (m0, lo0, hi0), (m1, lo1, hi1) in zip(spans, spans[1:]):
+        hi_so_far = max(hi_so_far, hi0)
+        if lo1 > hi_so_far:  # a clean gap: everything below ends before everything above starts
+            out.append(round(0.5 * (hi_so_far + lo1), 3))
+    return np.asarray(out)
+
+
+def _pick(positions: np.ndarray, y: np.ndarray, n: int) -> tuple[float, ...] | None:
+    """n of ``positions`` nearest to the equal-count quantiles of y; None if fewer than n distinct."""
+    if n == 0:
+        return ()
+    positions = np.unique(positions[positions > 0])
+    if len(positions) < n:
+        return None
+    chosen: list[float] = []
+    for q in np.arange(1, n + 1) / (n + 1):
+        target = float(np.quantile(y, q))
+        for p in positions[np.argsort(np.abs(positions - target), kind="stable")]:
+            if p not in chosen:
+                chosen.append(float(p))
+                break
+    return tuple(sorted(chosen)) if len(set(chosen)) == n else None
+
+
+def threshold_sets(depth: int, y: np.ndarray, groups: np.ndarray | None, base: ModelConfig) -> list[tuple[str, tuple[float, ...]]]:
+    """Candidate threshold sets (level order) for one depth, with their origin; deduplicated."""
+    n = tree.n_gates(depth)
+    if n == 0:
+        return [("single expert", ())]
+    found: list[tuple[str, tuple[float, ...]]] = []
+    for preset in tree.PRESETS:
+        if depth in tree.PRESETS[preset]:
+            found.append((f"paper {preset}", tree.PRESETS[preset][depth]))
+    if depth in base.thresholds:
+        found.append(("config", base.thresholds[depth]))
+    qs = np.quantile(y, np.arange(1, n + 1) / (n + 1))
+    if len(np.unique(np.round(qs, 6))) == n and np.all(qs > 0):
+        found.append(("quantiles", tuple(float(round(v, 3)) for v in qs)))
+    gaps = _pick(gap_positions(y, groups), y, n)
+    if gaps is not None:
+        found.append(("set-point gaps", tuple(round(v, 3) for v in gaps)))
+    out, seen = [], set()
+    for origin, values in found:
+        try:
+            ordered = tree.level_order(values)
+        except ConfigError:
+            continue
+        key = tuple(sorted(ordered))
+        if key not in seen:
+            seen.add(key)
+            out.append((origin, ordered))
+    return out
+
+
+def refine_positions(y: np.ndarray, groups: np.ndarray | None) -> np.ndarray:
+    """Sorted positions a threshold may move to: set-point gaps, else target deciles."""
+    gaps = gap_positions(y, groups)
+    if len(gaps) >= 2:
+        return gaps
+    return np.unique(np.round(np.quantile(y, np.linspace(0.1, 0.9, 9)), 3))
+
+
+def neighbours(c: Candidate, positions: np.ndarray) -> list[Candidate]:
+    """Trees with one threshold of ``c`` moved to its next lower or higher position (order kept)."""
+    s = sorted(c.thresholds)
+    out = []
+    for i, h in enumerate(s):
+        lo = s[i - 1] if i > 0 else 0.0
+        hi = s[i + 1] if i + 1 < len(s) else math.inf
+        below = positions[(positions < h - 1e-9) & (positions > lo)]
+        above = positions[(positions > h + 1e-9) & (positions < hi)]
+        for new in ([below[-1]] if len(below) else []) + ([above[0]] if len(above) else []):
+            moved = s.copy()
+            moved[i] = float(new)
+            out.append(replace(c, thresholds=tree.level_order(moved), origin="refined"))
+    return out
+
+
+# ------------------------------------------------------------------------------------- scoring
+
+@dataclass
+class Score:
+    """Cross-validated scores of one candidate (None where not computed: failed or skipped)."""
+
+    candidate: Candidate
+    lpd: float | None = None
+    rmse: float | None = None
+    mae: float | None = None
+    rmse_25: float | None = None
+    retention_25: float | None = None
+    elbo: float | None = None
+    fit_s: float | None = None
+    n_terms: int = 0
+    stage: str = ""
+    error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None and self.lpd is not None
+
+    def to_dict(self) -> dict[str, Any]:
+        c = self.candidate
+        return {"depth": c.depth, "thresholds": list(c.thresholds), "degree": c.degree, "prior": list(c.prior),
+                "prior_name": prior_name(c.prior), "origin": c.origin, "stage": self.stage, "lpd": self.lpd,
+                "rmse": self.rmse, "mae": self.mae, "rmse_25": self.rmse_25, "retention_25": self.retention_25,
+                "elbo": self.elbo, "fit_s": self.fit_s, "n_terms": self.n_terms, "error": self.error}
+
+
+def _finite(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def _score(c: Candidate, parts: list[dict[str, Any]], n: int, stage: str) -> Score:
+    """Pool the out-of-fold results of one candidate into its scores."""
+    y = np.concatenate([p["y"] for p in parts])
+    pred = np.concatenate([p["pred"] for p in parts])
+    err = np.concatenate([p["err"] for p in parts])
+    logp = np.concatenate([p["logp"] for p in parts])
+    keep = err < FILTER_CUTOFF
+    d = y - pred
+    return Score(
+        candidate=c, lpd=_finite(float(np.mean(logp))), rmse=float(np.sqrt(np.mean(d * d))),
+        mae=float(np.mean(np.abs(d))),
+        rmse_25=float(np.sqrt(np.mean(d[keep] ** 2))) if np.any(keep) else None,
+        retention_25=float(np.mean(keep)), elbo=float(np.mean([p["elbo"] for p in parts])),
+        fit_s=float(np.mean([p["fit_s"] for p in parts])), n_terms=int(max(p["n_terms"] for p in parts)),
+        stage=stage)
+
+
+# Worker-process state: the training split and the folds (sent once per worker, not per task).
+_DATA: dict[str, Any] = {}
+
+
+def _init_worker(X: np.ndarray, y: np.ndarray, test: tuple[np.ndarray, ...], base: ModelConfig) -> None:
+    _DATA.update(X=X, y=y, test=test, base=base)
+
+
+def _fit_fold(c: Candidate, k: int) -> dict[str, Any]:
+    """Fit ``c`` on all folds but ``k`` and predict fold ``k`` (runs in a worker, or in-process)."""
+    X, y, test, base = _DATA["X"], _DATA["y"], _DATA["test"], _DATA["base"]
+    mask = np.ones(len(y), dtype=bool)
+    mask[test[k]] = False
+    model = replace(base, degree=c.degree, prior=c.prior).build(thresholds=c.thresholds)
+    t0 = time.perf_counter()
+    model.fit(X[mask], y[mask])
+    fit_s = time.perf_counter() - t0
+    post = model.posterior(X[test[k]])
+    n_terms = sum(n.basis.n_terms for n in (*model.gates_, *model.experts_) if n.basis is not None)
+    return {"k": k, "y": y[test[k]], "pred": post.prediction, "err": post.error_prob,
+            "logp": post.log_pdf(y[test[k]]), "elbo": model.lower_bound_ / int(mask.sum()), "fit_s": fit_s,
+            "n_terms": n_terms}
+
+
+class _Runner:
+    """Scores candidates fold by fold, in a process pool or (one worker) in this process."""
+
+    def __init__(self, problem: RegressionProblem, folds: Folds, base: ModelConfig, workers: int,
+                 deadline: float | None, progress: Callable[[int, int, str], None] | None, total: int) -> None:
+        self.folds, self.deadline, self.progress = folds, deadline, progress
+        self.done_fits, self.total_fits = 0, total * folds.n_folds
+        self.budget_hit = False
+        args = self._args = (problem.X_train, problem.y_train, folds.test, base)
+        self.pool: ProcessPoolExecutor | None = None
+        if workers > 1:
+            # spawn: safe beside the web service's threads; each worker limits BLAS to one thread
+            # itself (MixtureOfExperts.fit), so two workers use the two cores.
+            self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                            initializer=_init_worker, initargs=args)
+        else:
+            _init_worker(*args)
+        self.workers = workers
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+    def _out_of_time(self) -> bool:
+        if self.deadline is not None and time.monotonic() > self.deadline:
+            self.budget_hit = True
+        return self.budget_hit
+
+    def _tick(self, message: str) -> None:
+        self.done_fits += 1
+        if self.progress is not None:
+            self.total_fits = max(self.total_fits, self.done_fits)
+            self.progress(self.done_fits, self.total_fits, message)
+
+    def run(self, candidates: list[Candidate], stage: str) -> list[Score]:
+        """Scores of ``candidates`` (those not started before the deadline are left out)."""
+        K = self.folds.n_folds
+        n = len(self.folds.groups)
+        parts: dict[int, list] = {i: [] for i in range(len(candidates))}
+        errors: dict[int, str] = {}
+        started: set[int] = set()
+        if self.pool is not None:
+            try:
+                self._run_pool(candidates, parts, errors, started)
+            except BrokenProcessPool:
+                # Worker processes could not start or died (e.g. a __main__ that spawn cannot
+                # re-import): the same fits, in this process.
+                print("rainfall: tune worker processes failed; fitting in this process", file=sys.stderr)
+                self.pool.shutdown(wait=False, cancel_futures=True)
+                self.pool, self.workers = None, 1
+                _init_worker(*self._args)
+                parts = {i: [] for i in range(len(candidates))}
+                errors.clear()
+                started.clear()
+        if self.pool is None:
+            for i, c in enumerate(candidates):
+                if self._out_of_time():
+                    break
+                started.add(i)
+                for k in range(K):
+                    try:
+                        parts[i].append(_fit_fold(c, k))
+                    except Exception as exc:  # noqa: BLE001 - one bad candidate must not end the search
+                        errors[i] = _message(exc)
+                    self._tick(c.describe())
+                    if i in errors:
+                        break
+        out = []
+        for i in sorted(started):
+            c = candidates[i]
+            if i in errors:
+                out.append(Score(candidate=c, stage=stage, error=errors[i]))
+            elif len(parts[i]) == K:
+                out.append(_score(c, parts[i], n, stage))
+        return out
+
+    def _run_pool(self, candidates, parts, errors, started) -> None:
+        K = self.folds.n_folds
+        queue = [(i, k) for i in range(len(candidates)) for k in range(K)]
+        pending: dict[Future, tuple[int, int]] = {}
+        pos = 0
+        while pos < len(queue) or pending:
+            # Keep two tasks per worker in flight; a new candidate starts only before the deadline
+            # (its remaining folds are then always submitted, so started candidates complete).
+            while pos < len(queue) and len(pending) < 2 * self.workers:
+                i, k = queue[pos]
+                if k == 0:
+                    if self._out_of_time():
+                        queue = queue[:pos]
+                        break
+                    started.add(i)
+                pending[self.pool.submit(_fit_fold, candidates[i], k)] = (i, k)  # type: ignore[union-attr]
+                pos += 1
+            if not pending:
+                break
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                i, k = pending.pop(fut)
+                try:
+                    parts[i].append(fut.result())
+                except BrokenProcessPool:
+                    raise
+                except Exception as exc:  # noqa: BLE001
+                    errors.setdefault(i, _message(exc))
+                self._tick(candidates[i].describe())
+
+
+def _message(exc: BaseException) -> str:
+    from rainfall_core.errors import RainfallError
+
+    return str(exc) if isinstance(exc, RainfallError) else f"{type(exc).__name__}: {exc}"
+
+
+# --------------------------------------------------------------------------------------- search
+
+@dataclass
+class TuneResult:
+    """The leaderboard (best first) and how it was made."""
+
+    rows: list[Score]
+    metric: str
+    folds: Folds
+    elapsed_s: float
+    budget_s: float | None
+    budget_hit: bool
+    workers: int
+    settings: TuneSettings = field(repr=False, default_factory=TuneSettings)
+
+    @property
+    def best(self) -> Score:
+        ok = [r for r in self.rows if r.ok]
+        if not ok:
+            errors = "; ".join(sorted({r.error or "not scored" for r in self.rows})) or "no candidate was scored"
+            raise DataError(f"tune: no candidate could be scored ({errors})")
+        return ok[0]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"metric": self.metric, "folds": self.folds.to_dict(), "elapsed_s": self.elapsed_s,
+                "budget_s": self.budget_s, "budget_hit": self.budget_hit, "workers": self.workers,
+                "n_candidates": len(self.rows), "leaderboard": [r.to_dict() for r in self.rows]}
+
+
+def rank(rows: list[Score], metric: str) -> list[Score]:
+    """Scored rows best first by ``metric`` (ties: fewer basis terms), then failed/unscored ones."""
+    key, higher = METRICS[metric]
+
+    def sort_key(r: Score):
+        v = getattr(r, key)
+        if not r.ok or v is None:
+            return (1, 0.0, r.n_terms)
+        return (0, -v if higher else v, r.n_terms)
+
+    return sorted(rows, key=sort_key)
+
+
+def default_workers() -> int:
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+def tune(problem: RegressionProblem, base: ModelConfig | None = None, settings: TuneSettings | None = None, *,
+         progress: Callable[[int, int, str], None] | None = None) -> TuneResult:
+    """Search trees by grouped cross-validation on ``problem``'s training split (module docstring).
+
+    Args:
+        problem: the regression problem (its validation split is never looked at).
+        base: the model settings every candidate starts from (iterations, support, window, seed).
+        settings: search space and limits.
+        progress: ``progress(done_fits, total_fits, message)`` after each fold fit (may raise to abort).
+    """
+    base = base or ModelConfig()
+    settings = settings or TuneSettings()
+    t0 = time.monotonic()
+    deadline = t0 + settings.budget_s if settings.budget_s is not None else None
+    folds = make_folds(problem, settings.folds, seed=settings.seed)
+    y = problem.y_train
+    groups = folds.groups if folds.kind == "segments" else None
+    first_prior = settings.priors[0]
+    stage1 = [Candidate(thresholds=thr, degree=deg, prior=first_prior, origin=origin)
+              for depth in sorted(set(settings.depths)) for origin, thr in threshold_sets(depth, y, groups, base)
+              for deg in settings.degrees]
+    stage1 = stage1[:settings.max_candidates]
+    estimate = min(settings.max_candidates, len(stage1) + 3 * (len(settings.priors) - 1) + 4 * settings.refine_top * 2)
+    workers = settings.workers or default_workers()
+    runner = _Runner(problem, folds, base, workers, deadline, progress, estimate)
+    seen: set[tuple] = set()
+    rows: list[Score] = []
+
+    def run(cands: list[Candidate], stage: str) -> list[Score]:
+        fresh = []
+        for c in cands:
+            key = partition_key(c, y)
+            if key not in seen and len(seen) < settings.max_candidates:
+                seen.add(key)
+                fresh.append(c)
+        scored = runner.run(fresh, stage) if fresh else []
+        rows.extend(scored)
+        return scored
+
+    try:
+        run(stage1, "structure")
+        # Stage 2: the other weight priors for the three best trees.
+        top = [r.candidate for r in rank(rows, settings.metric)[:3] if r.ok]
+        run([replace(c, prior=p) for c in top for p in settings.priors[1:]], "prior")
+        # Stage 3: move thresholds of the best trees to neighbouring data positions while it helps.
+        positions = refine_positions(y, groups)
+        for _ in range(4):
+            ranked = [r for r in rank(rows, settings.metric) if r.ok and r.candidate.depth > 0][:settings.refine_top]
+            if not ranked or runner.budget_hit or len(seen) >= settings.max_candidates:
+                break
+            best_before = rank(rows, settings.metric)[0]
+            scored = run([n for r in ranked for n in neighbours(r.candidate, positions)], "refine")
+            if not scored or rank(rows, settings.metric)[0] is best_before:
+                break
+    finally:
+        runner.close()
+    if progress is not None:
+        progress(runner.done_fits, runner.done_fits, "done")
+    return TuneResult(rows=rank(rows, settings.metric), metric=settings.metric, folds=folds,
+                      elapsed_s=time.monotonic() - t0, budget_s=settings.budget_s, budget_hit=runner.budget_hit,
+                      workers=workers, settings=settings)
+
+
+def build_best(result: TuneResult, base: ModelConfig | None = None):
+    """An untrained :class:`MixtureOfExperts` with the best candidate's settings."""
+    c = result.best.candidate
+    return replace(base or ModelConfig(), degree=c.degree, prior=c.prior).build(thresholds=c.thresholds)
