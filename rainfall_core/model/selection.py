@@ -303,6 +303,7 @@ def _finite(v: float) -> float | None:
 
 def _score(c: Candidate, parts: list[dict[str, Any]], n: int, stage: str) -> Score:
     """Pool the out-of-fold results of one candidate into its scores."""
+    parts = sorted(parts, key=lambda p: p["k"])  # fold order, not completion order: same sums
     y = np.concatenate([p["y"] for p in parts])
     pred = np.concatenate([p["pred"] for p in parts])
     err = np.concatenate([p["err"] for p in parts])
@@ -350,6 +351,7 @@ class _Runner:
         self.folds, self.deadline, self.progress = folds, deadline, progress
         self.done_fits, self.total_fits = 0, total * folds.n_folds
         self.budget_hit = False
+        self.started_any = False
         args = self._args = (problem.X_train, problem.y_train, folds.test, base)
         self.pool: ProcessPoolExecutor | None = None
         if workers > 1:
@@ -366,6 +368,10 @@ class _Runner:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
     def _out_of_time(self) -> bool:
+        """Past the deadline (never before the first candidate started: a result always has one)."""
+        if not self.started_any:
+            self.started_any = True
+            return False
         if self.deadline is not None and time.monotonic() > self.deadline:
             self.budget_hit = True
         return self.budget_hit
