@@ -8,6 +8,8 @@ One :class:`InspectorState` per process holds everything both front ends look at
   default), with their evaluation on the training and validation windows,
 - the training jobs (run one at a time on a background thread, with progress; a failed job keeps
   its error message and leaves the active model untouched),
+- the tuning jobs (``rainfall tune``'s model selection on a dataset, on the same thread; their
+  fold fits run in a process pool), whose leaderboard rows can be trained as models,
 - per-recording *timelines*: the window features of a whole recording, the active model's
   posterior for every window and the disdrometer trace, which the viewer's panels follow.
 
@@ -85,6 +87,28 @@ class TrainSpec:
     settings: DatasetSettings
     name: str = ""
     degree: int = 2
+    prior: tuple[float, float, float, float] | None = None  # None: the model's default prior
+
+
+@dataclass
+class TuneJob:
+    """A background model selection (:func:`rainfall_core.model.selection.tune`) on a dataset.
+
+    ``status``: queued | running | done | failed; ``result``: the leaderboard and fold summary
+    (``TuneResult.to_dict()``) once done.
+    """
+
+    id: str
+    settings: DatasetSettings
+    tune_settings: Any  # rainfall_core.model.selection.TuneSettings
+    status: str = "queued"
+    progress: float = 0.0
+    stage: str = "queued"
+    error: str | None = None
+    result: dict[str, Any] | None = None
+    created_s: float = field(default_factory=time.time)
+    finished_s: float | None = None
+    future: Future | None = field(default=None, repr=False)
 
 
 @dataclass
@@ -261,6 +285,9 @@ class InspectorState:
         self._models: dict[str, ModelEntry] = {}
         self._active_model_id: str | None = None
         self._jobs: dict[str, TrainingJob] = {}
+        self._tune_jobs: dict[str, TuneJob] = {}
+        #: Processes of a tuning job's fold fits (None: both cores; tests use 1).
+        self.tune_workers: int | None = None
         self._eval_cache: dict[str, EvaluationPoints] = {}
         self._timelines: OrderedDict[tuple, Timeline] = OrderedDict()
         self._frames: OrderedDict[tuple, list] = OrderedDict()
@@ -269,6 +296,7 @@ class InspectorState:
         self._raw_times: dict[tuple, np.ndarray] = {}
         self._next_model_id = _new_ids("m")
         self._next_job_id = _new_ids("j")
+        self._next_tune_id = _new_ids("t")
         # One training at a time: the machine is small and training is CPU bound.
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rainfall-train")
         self._active_listeners: list[Callable[[str | None], None]] = []
@@ -462,7 +490,8 @@ class InspectorState:
         report(0.0, "building features")
         problem = self.problem(spec.settings)
         report(0.1, "training")
-        model = MixtureOfExperts(depth=spec.depth, thresholds=list(spec.thresholds), degree=spec.degree)
+        prior = {} if spec.prior is None else {"prior": spec.prior}
+        model = MixtureOfExperts(depth=spec.depth, thresholds=list(spec.thresholds), degree=spec.degree, **prior)
         t0 = time.perf_counter()
         model.fit(problem.X_train, problem.y_train, feature_names=list(problem.feature_names),
                   progress=_FitProgress(lambda f, stage: report(0.1 + 0.8 * f, stage)))
@@ -499,6 +528,83 @@ class InspectorState:
             job.status = "done"
         finally:
             job.finished_s = time.time()
+
+    # ---- tuning (model selection) -----------------------------------------------------------
+
+    def submit_tuning(self, settings: DatasetSettings, tune_settings: Any = None) -> TuneJob:
+        """Queue a model selection on ``settings``' training windows; returns its job at once."""
+        from rainfall_core.model.selection import TuneSettings
+
+        self.validate_settings(settings)
+        tune_settings = tune_settings or TuneSettings()
+        if tune_settings.workers is None and self.tune_workers is not None:
+            tune_settings = replace(tune_settings, workers=self.tune_workers)
+        with self._lock:
+            job = TuneJob(id=self._next_tune_id(), settings=settings, tune_settings=tune_settings)
+            self._tune_jobs[job.id] = job
+        job.future = self._executor.submit(self._run_tune_job, job)
+        return job
+
+    def _run_tune_job(self, job: TuneJob) -> None:
+        from rainfall_core.model.selection import tune
+
+        job.status = "running"
+        try:
+            job.stage = "building features"
+            problem = self.problem(job.settings)
+            job.stage = "cross-validating"
+
+            def progress(done: int, total: int, message: str) -> None:
+                job.progress = max(job.progress, min(1.0, done / max(1, total)))
+                job.stage = message
+
+            job.result = tune(problem, settings=job.tune_settings, progress=progress).to_dict()
+        except Exception as exc:  # noqa: BLE001 - any failure is reported; the service keeps running
+            job.error = str(exc) if isinstance(exc, RainfallError) else f"{type(exc).__name__}: {exc}"
+            job.stage = "failed"
+            job.status = "failed"
+        else:
+            job.progress = 1.0
+            job.stage = "done"
+            job.status = "done"
+        finally:
+            job.finished_s = time.time()
+
+    def tune_job(self, job_id: str) -> TuneJob:
+        with self._lock:
+            try:
+                return self._tune_jobs[job_id]
+            except KeyError:
+                raise UnknownIdError(f"unknown tuning job '{job_id}'") from None
+
+    def tune_jobs(self) -> list[TuneJob]:
+        with self._lock:
+            return list(self._tune_jobs.values())
+
+    def train_tune_row(self, job_id: str, rank: int, *, name: str = "", activate: bool = False) -> TrainingJob:
+        """Queue training of row ``rank`` (1 = best) of a finished tuning job's leaderboard on its dataset."""
+        job = self.tune_job(job_id)
+        if job.status != "done" or job.result is None:
+            raise DataError(f"tuning job '{job_id}' is {job.status}: its leaderboard is not ready")
+        rows = job.result["leaderboard"]
+        if not 1 <= rank <= len(rows):
+            raise UnknownIdError(f"tuning job '{job_id}' has rows 1..{len(rows)}, not {rank}")
+        row = rows[rank - 1]
+        if row.get("error"):
+            raise DataError(f"row {rank} of tuning job '{job_id}' failed in cross-validation: {row['error']}")
+        spec = TrainSpec(depth=int(row["depth"]), thresholds=tuple(float(h) for h in row["thresholds"]),
+                         settings=job.settings, name=name or f"{job_id} #{rank}", degree=int(row["degree"]),
+                         prior=tuple(float(v) for v in row["prior"]))  # type: ignore[arg-type]
+        return self.submit_training(spec, activate=activate)
+
+    def training_targets(self, settings: DatasetSettings) -> dict[str, Any]:
+        """Where the training (and validation) targets of a dataset lie: sorted values (mm/h)
+        and the median of each segment (the set points), for the threshold editor."""
+        from rainfall_core.model.selection import set_points
+
+        problem = self.problem(settings)
+        return {"train_mmh": np.sort(problem.y_train), "val_mmh": np.sort(problem.y_val),
+                "set_points_mmh": set_points(problem.y_train, problem.group_train)}
 
     def job(self, job_id: str) -> TrainingJob:
         with self._lock:

@@ -28,7 +28,7 @@ def settings_model(s: DatasetSettings) -> schemas.DatasetSettingsModel:
 def model_info(state: InspectorState, entry: ModelEntry) -> schemas.ModelInfo:
     return schemas.ModelInfo(
         id=entry.id, name=entry.name, active=entry.id == state.active_model_id, source=entry.source,
-        depth=entry.depth, thresholds_mmh=floats(entry.thresholds),
+        depth=entry.depth, thresholds_mmh=floats(entry.thresholds), degree=int(getattr(entry.model, "degree", 2)),
         feature_names=[str(n) for n in (getattr(entry.model, "feature_names_", None) or [])],
         dataset=settings_model(entry.settings), created_s=entry.created_s, train_time_s=entry.train_time_s,
         metrics=_json_safe(entry.metrics))

@@ -7,7 +7,7 @@ quantity, one entry per sample) so that 1000 predictions stay one compact respon
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -157,6 +157,7 @@ class ModelInfo(BaseModel):
     source: str
     depth: int
     thresholds_mmh: list[float]
+    degree: int = Field(description="polynomial basis degree of every node")
     feature_names: list[str]
     dataset: DatasetSettingsModel
     created_s: float
@@ -176,6 +177,67 @@ class JobInfo(BaseModel):
     dataset: DatasetSettingsModel
     created_s: float
     finished_s: float | None
+
+
+# ---- model selection (tune) and training targets ------------------------------------------
+
+class TuneRequest(_Strict):
+    session_id: str | None = None
+    crop_size_m: float | None = Field(None, gt=0, le=100)
+    duration_s: float | None = Field(None, gt=0, le=120)
+    noise: NoiseMode | None = None
+    depths: list[Annotated[int, Field(ge=0, le=5)]] | None = Field(
+        None, min_length=1, max_length=6, description="tree depths to try (default 0, 1, 2, 3)")
+    degrees: list[Annotated[int, Field(ge=0, le=4)]] | None = Field(
+        None, min_length=1, max_length=5, description="basis degrees to try (default 1, 2)")
+    metric: Literal["rmse", "lpd", "rmse25", "elbo"] | None = Field(None, description="ranking metric (default rmse)")
+    budget_s: float | None = Field(None, gt=0, le=3600, description="wall-clock budget, s (default: none)")
+
+
+class LeaderboardRow(BaseModel):
+    rank: int
+    depth: int
+    thresholds_mmh: list[float] = Field(description="level order")
+    degree: int
+    prior: list[float] = Field(description="a0, b0, c0, d0")
+    prior_name: str
+    origin: str = Field(description="where the thresholds came from (paper preset, quantiles, set-point gaps, refined)")
+    rmse_mmh: float | None = Field(description="cross-validated RMSE of the held-out segments")
+    mae_mmh: float | None
+    lpd: float | None = Field(description="mean log predictive density of the held-out targets")
+    rmse_25_mmh: float | None = Field(description="RMSE of held-out windows with error probability < 0.25")
+    retention_25: float | None
+    elbo: float | None = Field(description="variational lower bound of the fitted nodes per training window")
+    fit_s: float | None
+    error: str | None
+
+
+class TuneJobInfo(BaseModel):
+    id: str
+    status: Literal["queued", "running", "done", "failed"]
+    progress: float
+    stage: str
+    error: str | None
+    dataset: DatasetSettingsModel
+    created_s: float
+    finished_s: float | None
+    metric: str
+    folds: dict | None = Field(description="n_folds, kind (segments / recordings / time blocks), n_groups")
+    elapsed_s: float | None
+    budget_hit: bool | None
+    leaderboard: list[LeaderboardRow] = Field(description="best first; empty until done")
+
+
+class TrainRowRequest(_Strict):
+    name: str = Field("", max_length=80)
+    activate: bool = Field(False, description="make the trained model active when done")
+
+
+class TargetsResponse(BaseModel):
+    dataset: DatasetSettingsModel
+    train_mmh: list[float] = Field(description="training targets, sorted")
+    val_mmh: list[float] = Field(description="validation targets, sorted")
+    set_points_mmh: list[float] = Field(description="median target of each training segment")
 
 
 # ---- uncertainty filter and evaluation points ----------------------------------------------

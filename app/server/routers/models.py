@@ -33,21 +33,28 @@ def train_spec(state: InspectorState, req: schemas.TrainRequest) -> TrainSpec:
         thresholds = tuple(float(h) for h in default_thresholds(req.depth))
     else:
         thresholds = level_order_thresholds(req.thresholds, req.depth)
-    sid = req.session_id
+    settings = dataset_settings(state, req.session_id, req.crop_size_m, req.duration_s, req.noise)
+    return TrainSpec(depth=req.depth, thresholds=thresholds, settings=settings, name=req.name)
+
+
+def dataset_settings(state: InspectorState, session_id: str | None, crop_size_m: float | None,
+                     duration_s: float | None, noise: str | None) -> DatasetSettings:
+    """The validated dataset of a request: the given fields over the session's defaults (the first
+    session when none is named; the service's problem when it has no session)."""
+    sid = session_id
     if sid is None and state.session_ids:
         sid = state.session_ids[0]
     if sid is None:
-        if any(v is not None for v in (req.crop_size_m, req.duration_s, req.noise)):
+        if any(v is not None for v in (crop_size_m, duration_s, noise)):
             raise DataError("crop_size_m, duration_s and noise need a session: this service has none")
         settings = DatasetSettings(None)
     else:
         base = state.default_settings(sid)
         settings = replace(base,
-                           crop_size_m=base.crop_size_m if req.crop_size_m is None else req.crop_size_m,
-                           duration_s=base.duration_s if req.duration_s is None else req.duration_s,
-                           noise=base.noise if req.noise is None else req.noise)
-    state.validate_settings(settings)
-    return TrainSpec(depth=req.depth, thresholds=thresholds, settings=settings, name=req.name)
+                           crop_size_m=base.crop_size_m if crop_size_m is None else crop_size_m,
+                           duration_s=base.duration_s if duration_s is None else duration_s,
+                           noise=base.noise if noise is None else noise)
+    return state.validate_settings(settings)
 
 
 @router.get("/api/models", response_model=list[schemas.ModelInfo], summary="List the models")
