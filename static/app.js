@@ -1,5 +1,6 @@
-// lidar-rainfall inspector page: threshold editor, model comparison, uncertainty-filter explorer,
-// and the embedded viser 3D view. Plain JS over the JSON API (/docs); plotly.js is served by the
+// lidar-rainfall inspector page: threshold editor (with the training targets), "Suggest a tree"
+// (model selection job and its leaderboard), model comparison, uncertainty-filter explorer, and
+// the embedded viser 3D view. Plain JS over the JSON API (/docs); plotly.js is served by the
 // app from the installed plotly package.
 "use strict";
 
@@ -7,6 +8,7 @@ const ui = {};            // DOM elements by id
 const page = {
   config: null, session: null, models: [], depth: 2, thresholds: [],
   compare: new Set(), filterModel: null, points: new Map(), scatterFor: null,
+  targets: null,            // {train_mmh, val_mmh, set_points_mmh} of the editor's dataset
 };
 const BOUND_REL = 0.05, BOUND_FLOOR_MMH = 2.5;   // Fig. 1 error bounds: +-max(5 %, 2.5 mm/h)
 
@@ -41,7 +43,8 @@ function setThresholds(values) {
 }
 
 function barScale() {
-  const top = Math.max(80, 1.25 * (page.thresholds.at(-1) || 0));
+  const maxTarget = page.targets && page.targets.train_mmh.length ? page.targets.train_mmh.at(-1) : 0;
+  const top = Math.max(80, 1.25 * (page.thresholds.at(-1) || 0), 1.05 * maxTarget);
   return { top, x: v => 10 + (580 * v) / top, v: x => ((x - 10) * top) / 580 };
 }
 
@@ -56,6 +59,7 @@ function renderThresholds() {
     svg.appendChild(e);
     return e;
   };
+  drawTargets(el, s);
   el("line", { x1: 10, x2: 590, y1: 40, y2: 40, stroke: "#888" });
   const step = s.top > 200 ? 50 : s.top > 100 ? 20 : 10;
   for (let v = 0; v <= s.top; v += step) {
@@ -95,7 +99,52 @@ function renderThresholds() {
   const n = needed(page.depth), have = page.thresholds.length;
   ui["threshold-note"].textContent = have === n ? "" :
     `depth ${page.depth} needs ${n} threshold${n === 1 ? "" : "s"}, ${have} given: ${have > n ? "remove" : "add"} ${Math.abs(n - have)}`;
+  ui["targets-note"].textContent = targetsNote();
   ui.retrain.disabled = have !== n;
+}
+
+// Training targets behind the axis: a histogram (grey) and the segments' set points (orange), so
+// thresholds can be put between the clusters of windows and no expert is left without data.
+function drawTargets(el, s) {
+  const t = page.targets;
+  if (!t || !t.train_mmh.length) return;
+  const bins = 96, width = s.top / bins, counts = new Array(bins).fill(0);
+  for (const y of t.train_mmh) counts[Math.min(bins - 1, Math.floor(y / width))] += 1;
+  const most = Math.max(...counts);
+  counts.forEach((c, b) => {
+    if (!c) return;
+    const h = 26 * c / most;
+    el("rect", { x: s.x(b * width), y: 40 - h, width: Math.max(1, s.x(width) - s.x(0) - 0.5), height: h,
+                 fill: "#c5ccd4", class: "target-bin" });
+  });
+  for (const v of t.set_points_mmh) el("line", { x1: s.x(v), x2: s.x(v), y1: 40, y2: 47, stroke: "#ef6c00", "stroke-width": 2, class: "set-point" });
+}
+
+function targetsNote() {
+  const t = page.targets;
+  if (!t || !t.train_mmh.length) return "";
+  const edges = [0, ...page.thresholds, Infinity];
+  const per = edges.slice(0, -1).map((lo, i) => t.train_mmh.filter(y => y >= lo && y < edges[i + 1]).length);
+  const empty = per.filter(c => c === 0).length;
+  return `training windows per expert range: ${per.join(" · ")}` +
+    (empty ? ` (${empty} expert${empty > 1 ? "s" : ""} without data: untrained)` : "") +
+    ` · ${t.set_points_mmh.length} segment set points (orange)`;
+}
+
+async function loadTargets() {
+  const q = new URLSearchParams();
+  if (page.session) {
+    q.set("session_id", page.session.id);
+    q.set("crop_size_m", ui.crop.value);
+    q.set("duration_s", ui.duration.value);
+  }
+  try {
+    page.targets = await api(`/api/targets?${q}`);
+  } catch (e) {
+    page.targets = null;
+    toast(`training targets: ${e.message}`);
+  }
+  renderThresholds();
 }
 
 function startDrag(ev, i) {
@@ -135,6 +184,98 @@ function addThresholdFromBar(ev) {
 function loadDefaults() {
   const d = page.config.default_thresholds_mmh[String(page.depth)] || [];
   setThresholds(d);
+}
+
+// Poll a job until it is done or failed; onUpdate(job) after each answer.
+async function pollJob(path, job, onUpdate) {
+  while (job.status === "queued" || job.status === "running") {
+    onUpdate(job);
+    await new Promise(r => setTimeout(r, 300));
+    job = await api(path(job));
+  }
+  onUpdate(job);
+  return job;
+}
+
+function datasetBody() {
+  return page.session ? { crop_size_m: Number(ui.crop.value), duration_s: Number(ui.duration.value) } : {};
+}
+
+// ------------------------------------------------------------------------ suggest a tree
+async function suggestTree() {
+  const body = { ...datasetBody(), metric: ui["tune-metric"].value };
+  const budget = Number(ui["tune-budget"].value);
+  if (budget > 0) body.budget_s = budget;
+  ui["tune-start"].disabled = true;
+  ui["tune-job"].hidden = false;
+  ui["tune-status"].textContent = "submitting…";
+  ui["tune-progress"].value = 0;
+  try {
+    let job = await api("/api/tune", { method: "POST", body: JSON.stringify(body) });
+    job = await pollJob(j => `/api/tune/${j.id}`, job, j => {
+      ui["tune-progress"].value = j.progress;
+      ui["tune-status"].textContent = `${j.id}: ${j.stage} (${Math.round(100 * j.progress)} %)`;
+    });
+    if (job.status === "failed") {
+      ui["tune-status"].textContent = `${job.id} failed: ${job.error}`;
+      toast(`suggest a tree failed: ${job.error}`);
+      return;
+    }
+    const f = job.folds;
+    ui["tune-status"].textContent = `${job.id}: ${job.leaderboard.length} trees scored in ${fmt(job.elapsed_s, 1)} s, ` +
+      `${f.n_folds} folds of whole ${f.kind} (${f.n_groups})${job.budget_hit ? ", budget reached" : ""}`;
+    renderLeaderboard(job);
+  } catch (e) {
+    ui["tune-status"].textContent = `error: ${e.message}`;
+    toast(e.message);
+  } finally {
+    ui["tune-start"].disabled = false;
+  }
+}
+
+function renderLeaderboard(job) {
+  const tbody = ui["tune-table"].querySelector("tbody");
+  tbody.replaceChildren(...job.leaderboard.slice(0, 12).map(r => {
+    const tr = document.createElement("tr");
+    tr.dataset.rank = r.rank;
+    if (r.rank === 1) tr.className = "best";
+    const kept = r.retention_25 === null ? "–" : `${fmt(r.rmse_25_mmh)} (${fmt(100 * r.retention_25, 0)} %)`;
+    tr.innerHTML = `<td>${r.rank}</td><td>${r.depth}</td><td>${r.thresholds_mmh.join(", ") || "–"}</td>
+      <td>${r.degree}</td><td>${escapeHtml(r.prior_name)}</td><td>${escapeHtml(r.origin)}</td>` +
+      (r.error ? `<td colspan="5" class="note">${escapeHtml(r.error)}</td><td></td>` :
+       `<td class="num">${fmt(r.rmse_mmh)}</td><td class="num">${fmt(r.mae_mmh)}</td><td class="num">${fmt(r.lpd)}</td>
+        <td class="num">${kept}</td><td class="num">${fmt(r.fit_s, 2)}</td>
+        <td><button type="button" class="edit-row" title="load depth and thresholds into the editor">edit</button><button type="button" class="train-row primary">train</button></td>`);
+    const edit = tr.querySelector(".edit-row");
+    if (edit) edit.addEventListener("click", () => {
+      page.depth = r.depth; ui.depth.value = String(r.depth); setThresholds(r.thresholds_mmh);
+    });
+    const train = tr.querySelector(".train-row");
+    if (train) train.addEventListener("click", () => trainRow(job.id, r, train));
+    return tr;
+  }));
+  ui["tune-table"].hidden = false;
+}
+
+async function trainRow(jobId, row, button) {
+  button.disabled = true;
+  const before = page.filterModel;
+  try {
+    let job = await api(`/api/tune/${jobId}/rows/${row.rank}/train`, { method: "POST",
+      body: JSON.stringify({ activate: ui["tune-activate"].checked }) });
+    job = await pollJob(j => `/api/jobs/${j.id}`, job, j => {
+      ui["tune-status"].textContent = `training row ${row.rank}: ${j.stage} (${Math.round(100 * j.progress)} %)`;
+    });
+    if (job.status === "failed") { toast(`training failed: ${job.error}`); return; }
+    ui["tune-status"].textContent = `row ${row.rank} trained: model ${job.model_id}`;
+    page.compare = new Set([before, job.model_id].filter(Boolean));
+    if (ui["tune-activate"].checked) page.filterModel = job.model_id;
+    await loadModels();
+  } catch (e) {
+    toast(e.message);
+  } finally {
+    button.disabled = false;
+  }
 }
 
 async function retrain() {
@@ -192,7 +333,7 @@ async function loadModels() {
     tr.dataset.model = m.id;
     if (m.active) tr.className = "active";
     tr.innerHTML = `<td><input type="checkbox" class="compare-box" ${page.compare.has(m.id) ? "checked" : ""}></td>
-      <td>${m.id}</td><td>${escapeHtml(m.name)}</td><td>${m.depth}</td><td>${m.thresholds_mmh.join(", ")}</td>
+      <td>${m.id}</td><td>${escapeHtml(m.name)}</td><td>${m.depth}</td><td>${m.thresholds_mmh.join(", ")}</td><td>${m.degree}</td>
       <td>${fmt(valRmse(m))}</td><td>${fmt(m.train_time_s, 2)}</td>
       <td>${m.active ? "●" : `<button type="button" class="activate">activate</button>`}</td>`;
     tr.querySelector(".compare-box").addEventListener("change", e => {
@@ -344,6 +485,7 @@ async function init() {
     const active = page.models.find(m => m.active);
     if (active) { page.depth = active.depth; ui.depth.value = String(active.depth); setThresholds(active.thresholds_mmh); }
     else loadDefaults();
+    await loadTargets();
   } catch (e) {
     toast(`could not load: ${e.message}`);
   }
@@ -357,6 +499,10 @@ async function init() {
   });
   ui["threshold-bar"].addEventListener("click", addThresholdFromBar);
   ui.retrain.addEventListener("click", retrain);
+  ui["tune-start"].addEventListener("click", suggestTree);
+  const reloadTargets = debounce(loadTargets, 300);
+  ui.crop.addEventListener("change", reloadTargets);
+  ui.duration.addEventListener("change", reloadTargets);
   const onCutoff = debounce(() => Promise.all([refreshFilter(), renderCompare()]).catch(e => toast(e.message)), 40);
   ui.cutoff.addEventListener("input", onCutoff);
   ui.split.addEventListener("change", () => Promise.all([refreshFilter(true), renderCompare()]).catch(e => toast(e.message)));

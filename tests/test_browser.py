@@ -150,3 +150,34 @@ def test_viser_view_renders_in_chromium(browser, served) -> None:
         assert pg.locator("canvas").first.bounding_box()["width"] > 400
     finally:
         pg.close()
+
+
+def test_threshold_editor_shows_where_the_training_targets_lie(page, served) -> None:
+    page.wait_for_selector("#threshold-bar rect.target-bin", timeout=30_000)
+    problem = served["state"].problem(served["state"].default_settings())
+    n_segments = len(set(problem.group_train))
+    assert page.locator("#threshold-bar line.set-point").count() == n_segments
+    assert "training windows per expert range" in page.inner_text("#targets-note")
+
+
+def test_suggest_a_tree_shows_a_leaderboard_and_trains_a_row(page, served) -> None:
+    state = served["state"]
+    state.tune_workers = 1  # fold fits in the server process: no worker start-up in the test
+    n_models = len(state.models())
+    page.fill("#tune-budget", "30")
+    page.click("#tune-start")
+    page.wait_for_selector("#tune-table tbody tr", timeout=90_000)
+    rows = page.locator("#tune-table tbody tr")
+    assert rows.count() >= 3
+    job = state.tune_jobs()[-1]
+    best = job.result["leaderboard"][0]
+    assert rows.first.locator("td").nth(1).inner_text() == str(best["depth"])
+    assert "folds of whole segments" in page.inner_text("#tune-status")
+    rows.first.locator("button.train-row").click()
+    page.wait_for_function("document.querySelector('#tune-status').textContent.includes('trained: model')",
+                           timeout=60_000)
+    assert len(state.models()) == n_models + 1
+    new = state.models()[-1]
+    assert (new.depth, new.model.degree) == (best["depth"], best["degree"])
+    assert state.active_model_id == new.id  # "make a trained row active" is ticked by default
+    page.locator(f"#models-table tr[data-model='{new.id}']").wait_for(timeout=10_000)
