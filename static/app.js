@@ -126,9 +126,9 @@ function targetsNote() {
   const edges = [0, ...page.thresholds, Infinity];
   const per = edges.slice(0, -1).map((lo, i) => t.train_mmh.filter(y => y >= lo && y < edges[i + 1]).length);
   const empty = per.filter(c => c === 0).length;
-  return `training windows per expert range: ${per.join(" · ")}` +
-    (empty ? ` (${empty} expert${empty > 1 ? "s" : ""} without data: untrained)` : "") +
-    ` · ${t.set_points_mmh.length} segment set points (orange)`;
+  return `grey: training targets, orange: the ${t.set_points_mmh.length} segments' set points; ` +
+    `training windows per expert range: ${per.join(" · ")}` +
+    (empty ? ` (${empty} expert${empty > 1 ? "s" : ""} without data: untrained)` : "");
 }
 
 async function loadTargets() {

@@ -5,18 +5,22 @@ The paper's fixed tree (depth 2, thresholds 20/10/40) suits its data; on data wi
 clusters of windows per expert the quadratic experts extrapolate wildly (model-notes.md). The
 search here scores every candidate tree on folds of whole segments (:mod:`.crossval`):
 
-- **candidates** (:func:`initial_candidates`): for every depth, the paper's presets and the
+- **candidates** (:func:`threshold_sets`): for every depth, the paper's presets and the
   ``[model.thresholds]`` of the config, thresholds at equal-count quantiles of the targets, and
   thresholds in the gaps between the segments' set points (so that no segment is cut between two
   experts), each with every basis degree, with the paper's weight prior; then the best few with
-  the other weight priors; then a **refinement**: each threshold of the best trees moved to its
-  neighbouring data-derived position (set-point gaps, target deciles), rounds while it improves.
+  the other weight priors; then a **refinement**: each threshold of the best tree of every depth
+  moved to its neighbouring data-derived position (set-point gaps, else target deciles), rounds
+  while some depth's best tree improves.
 - **scores** of the pooled out-of-fold predictions: mean log predictive density ``lpd`` (the
   density the predicted mixture puts on the held-out target; higher is better), RMSE, MAE, RMSE
   and retention below 25 % error probability, and ``elbo``: the variational lower bound of the
   fitted nodes per training window (the evidence the paper, Sec. III, names for choosing model
   complexity from the training data alone), averaged over folds.
-- candidates are ranked by one metric (``lpd`` by default), ties by fewer basis terms. Fits run in
+- candidates are ranked by one metric, ties by fewer basis terms. The default is the RMSE: the
+  held-out log density rewards a broad mixture that hedges over the whole range as much as a
+  sharp right one (on the demo session the best-``lpd`` trees had a CV RMSE of 11 mm/h where the
+  best-RMSE tree had 3.2), while users judge rain estimates by their error. Fits run in
   a pool of processes (one BLAS thread each), seeded, bounded by a time budget: when it runs out
   no new candidate starts and the leaderboard holds what was scored.
 """
@@ -68,7 +72,7 @@ class TuneSettings:
         metric: ranking metric, one of :data:`METRICS`.
         budget_s: wall-clock budget in seconds (None: no limit).
         max_candidates: cap on the candidates scored (all stages together).
-        refine_top: how many of the best trees get their thresholds refined.
+        refine_top: how many depths (their best trees, best depth first) get their thresholds refined.
         workers: processes running fold fits (None: :func:`default_workers`, both cores here).
         seed: fold assignment seed (the model's own seed comes from the model config).
     """
@@ -79,8 +83,8 @@ class TuneSettings:
     folds: int = DEFAULT_FOLDS
     metric: str = "rmse"
     budget_s: float | None = None
-    max_candidates: int = 48
-    refine_top: int = 2
+    max_candidates: int = 40
+    refine_top: int = 3
     workers: int | None = None
     seed: int = 0
 
@@ -503,6 +507,15 @@ def rank(rows: list[Score], metric: str) -> list[Score]:
     return sorted(rows, key=sort_key)
 
 
+def best_per_depth(rows: list[Score], metric: str) -> dict[int, Score]:
+    """The best scored tree of each depth >= 1, best depth first."""
+    out: dict[int, Score] = {}
+    for r in rank(rows, metric):
+        if r.ok and r.candidate.depth > 0 and r.candidate.depth not in out:
+            out[r.candidate.depth] = r
+    return out
+
+
 def default_workers() -> int:
     return max(1, min(2, os.cpu_count() or 1))
 
@@ -529,7 +542,7 @@ def tune(problem: RegressionProblem, base: ModelConfig | None = None, settings: 
               for depth in sorted(set(settings.depths)) for origin, thr in threshold_sets(depth, y, groups, base)
               for deg in settings.degrees]
     stage1 = stage1[:settings.max_candidates]
-    estimate = min(settings.max_candidates, len(stage1) + 3 * (len(settings.priors) - 1) + 4 * settings.refine_top * 2)
+    estimate = min(settings.max_candidates, len(stage1) + 3 * (len(settings.priors) - 1) + 8 * settings.refine_top)
     workers = settings.workers or default_workers()
     runner = _Runner(problem, folds, base, workers, deadline, progress, estimate)
     seen: set[tuple] = set()
@@ -551,15 +564,15 @@ def tune(problem: RegressionProblem, base: ModelConfig | None = None, settings: 
         # Stage 2: the other weight priors for the three best trees.
         top = [r.candidate for r in rank(rows, settings.metric)[:3] if r.ok]
         run([replace(c, prior=p) for c in top for p in settings.priors[1:]], "prior")
-        # Stage 3: move thresholds of the best trees to neighbouring data positions while it helps.
+        # Stage 3: move each threshold of the best tree of every depth to its neighbouring data
+        # position; rounds while some depth's best tree improves.
         positions = refine_positions(y, groups)
         for _ in range(4):
-            ranked = [r for r in rank(rows, settings.metric) if r.ok and r.candidate.depth > 0][:settings.refine_top]
-            if not ranked or runner.budget_hit or len(seen) >= settings.max_candidates:
+            if runner.budget_hit or len(seen) >= settings.max_candidates:
                 break
-            best_before = rank(rows, settings.metric)[0]
-            scored = run([n for r in ranked for n in neighbours(r.candidate, positions)], "refine")
-            if not scored or rank(rows, settings.metric)[0] is best_before:
+            before = best_per_depth(rows, settings.metric)
+            moves = [n for r in list(before.values())[:settings.refine_top] for n in neighbours(r.candidate, positions)]
+            if not run(moves, "refine") or best_per_depth(rows, settings.metric) == before:
                 break
     finally:
         runner.close()
