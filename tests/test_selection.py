@@ -159,3 +159,16 @@ def test_cli_tune_bad_arguments(tmp_path, rng, capsys, args, message):
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
     assert not (tmp_path / "m.rfm").exists()
+
+
+def test_the_sample_tune_config_parses():
+    from pathlib import Path
+
+    from app.commands.tune import settings_from_args
+
+    path = Path(__file__).resolve().parents[1] / "sample_configs" / "tune.toml"
+    args = type("A", (), dict(config=path, depths=None, degrees="2", metric=None, folds=None, workers=None, seed=None,
+                              budget=None))()
+    base, s = settings_from_args(args)
+    assert s.depths == (0, 1, 2, 3) and s.degrees == (2,) and s.budget_s == 120 and len(s.priors) == 2
+    assert base.window_floor_mmh == 5.0

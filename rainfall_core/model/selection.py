@@ -19,7 +19,7 @@ search here scores every candidate tree on folds of whole segments (:mod:`.cross
   complexity from the training data alone), averaged over folds.
 - candidates are ranked by one metric, ties by fewer basis terms. The default is the RMSE: the
   held-out log density rewards a broad mixture that hedges over the whole range as much as a
-  sharp right one (on the demo session the best-``lpd`` trees had a CV RMSE of 11 mm/h where the
+  sharp right one (on the demo session the best-``lpd`` tree had a CV RMSE of 5.0 mm/h where the
   best-RMSE tree had 3.2), while users judge rain estimates by their error. Fits run in
   a pool of processes (one BLAS thread each), seeded, bounded by a time budget: when it runs out
   no new candidate starts and the leaderboard holds what was scored.
