@@ -4,7 +4,7 @@ Usage::
 
     rainfall demo --port 8000 --viser-port 8080 &      # or: rainfall serve SESSION ...
     python3 docs/screenshots.py [--url http://127.0.0.1:8000/] [--viser-url http://127.0.0.1:8080/]
-        [--time-s 160] [--out docs/img]
+        [--time-s 160] [--out docs/img] [--no-suggest]
 
 Drives Debian's chromium (headless, software WebGL) with Playwright for Python. ``--time-s``
 moves the 3D view's playback to that time (s from the recording start) before the shot.
@@ -35,6 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--viser-url", default="http://127.0.0.1:8080/")
     ap.add_argument("--time-s", type=float, default=None, help="playback time of the 3D view shot")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "img")
+    ap.add_argument("--no-suggest", dest="suggest", action="store_false",
+                    help="do not run 'Suggest a tree' before the page shot")
     args = ap.parse_args(argv)
     chromium = shutil.which("chromium") or "/usr/bin/chromium"
     from playwright.sync_api import sync_playwright
@@ -46,6 +48,9 @@ def main(argv: list[str] | None = None) -> int:
         page.goto(args.url)
         page.wait_for_selector("body[data-ready='1']", timeout=60_000)
         page.wait_for_function("document.querySelector('#kept').textContent !== '–'", timeout=60_000)
+        if args.suggest:  # run "Suggest a tree" so the shot shows its leaderboard
+            page.click("#tune-start")
+            page.wait_for_selector("#tune-table tbody tr", timeout=180_000)
         page.wait_for_timeout(4000)  # let the embedded 3D view draw its first frame
         for frame in page.frames:
             _dismiss_notifications(frame)
