@@ -111,8 +111,8 @@ def parse_tune_section(section: Section, base: TuneSettings | None = None) -> Tu
     """Parse a ``[tune]`` table (keys as :class:`TuneSettings`, ``budget_s``; unknown keys rejected)."""
     d = base or TuneSettings()
     priors = d.priors
-    if section.has("priors"):  # [tune.priors] name = [a0, b0, c0, d0], tried in file order
-        sub = section.sub("priors")
+    sub = section.sub("priors")  # [tune.priors] name = [a0, b0, c0, d0], tried in file order
+    if section.has("priors"):
         priors = tuple(sub.floats(name, positive=True) for name in list(sub.table))  # type: ignore[misc]
         sub.reject_unknown()
         if not priors:
