@@ -96,6 +96,10 @@ def test_budget_bounds_the_search_and_leaves_a_best(rng):
     p = overfit_problem(rng)
     result = tune(p, settings=TuneSettings(budget_s=1e-6, workers=1))
     assert result.budget_hit and len(result.rows) == 1 and result.best.ok
+    # a candidate cap keeps the paper's presets: they are scored first
+    capped = tune(p, settings=TuneSettings(depths=(1, 2, 3), degrees=(2,), max_candidates=4, workers=1))
+    origins = [(r.candidate.depth, r.candidate.origin) for r in capped.rows]
+    assert {(1, "paper primary"), (2, "paper primary"), (3, "paper primary")} <= set(origins)
 
 
 def test_process_pool_gives_the_same_leaderboard(rng):

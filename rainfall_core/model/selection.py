@@ -541,6 +541,9 @@ def tune(problem: RegressionProblem, base: ModelConfig | None = None, settings: 
     stage1 = [Candidate(thresholds=thr, degree=deg, prior=first_prior, origin=origin)
               for depth in sorted(set(settings.depths)) for origin, thr in threshold_sets(depth, y, groups, base)
               for deg in settings.degrees]
+    # The single expert and the paper's presets first: they are scored even when the budget or
+    # max_candidates cuts the first stage short.
+    stage1.sort(key=lambda c: 0 if c.origin == "single expert" or c.origin.startswith("paper") else 1)
     stage1 = stage1[:settings.max_candidates]
     estimate = min(settings.max_candidates, len(stage1) + 3 * (len(settings.priors) - 1) + 8 * settings.refine_top)
     workers = settings.workers or default_workers()
