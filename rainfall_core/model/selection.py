@@ -305,7 +305,7 @@ def _finite(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
-def _score(c: Candidate, parts: list[dict[str, Any]], n: int, stage: str) -> Score:
+def _score(c: Candidate, parts: list[dict[str, Any]], stage: str) -> Score:
     """Pool the out-of-fold results of one candidate into its scores."""
     parts = sorted(parts, key=lambda p: p["k"])  # fold order, not completion order: same sums
     y = np.concatenate([p["y"] for p in parts])
@@ -389,7 +389,6 @@ class _Runner:
     def run(self, candidates: list[Candidate], stage: str) -> list[Score]:
         """Scores of ``candidates`` (those not started before the deadline are left out)."""
         K = self.folds.n_folds
-        n = len(self.folds.groups)
         parts: dict[int, list] = {i: [] for i in range(len(candidates))}
         errors: dict[int, str] = {}
         started: set[int] = set()
@@ -425,7 +424,7 @@ class _Runner:
             if i in errors:
                 out.append(Score(candidate=c, stage=stage, error=errors[i]))
             elif len(parts[i]) == K:
-                out.append(_score(c, parts[i], n, stage))
+                out.append(_score(c, parts[i], stage))
         return out
 
     def _run_pool(self, candidates, parts, errors, started) -> None:
