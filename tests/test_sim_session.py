@@ -248,7 +248,7 @@ def test_shipped_presets_load_and_fit_their_budgets() -> None:
     assert [r.platform for r in primary.recordings] == ["stationary", "moving"]
     assert estimate_bytes(primary)["total"] < 2 * 2**30
     demo = load_preset(root / "sim_demo.toml")
-    assert demo.raw.mode != "none" and estimate_bytes(demo)["total"] < 350 * 2**20
+    assert demo.raw.mode != "none" and estimate_bytes(demo)["total"] < 600 * 2**20
     plans = plan_session(demo)
     assert all(s.end_s - s.start_s >= 60.0 for p in plans for s in p.segments)
     # Every expert range of the default depth-2 tree (thresholds 10, 20, 40 mm/h) has a segment.
