@@ -294,3 +294,16 @@ def test_evaluation_points(client: TestClient, state: InspectorState) -> None:
     pred, err = state.model("m1").model.predict(np.vstack([problem.X_train, problem.X_val]))
     np.testing.assert_allclose(p["prediction_mmh"], pred)
     np.testing.assert_allclose(p["error_prob"], err)
+
+
+def test_models_report_training_targets_outside_their_support(state: InspectorState, client: TestClient) -> None:
+    from rainfall_core.model import MixtureOfExperts
+
+    problem = state.problem(DatasetSettings(None))
+    narrow = MixtureOfExperts(depth=0, support=(0.0, 30.0)).fit(problem.X_train, problem.y_train,
+                                                                feature_names=list(problem.feature_names))
+    entry = state.add_model(narrow, settings=DatasetSettings(None), name="narrow", activate=False)
+    infos = {m["id"]: m for m in client.get("/api/models").json()}
+    assert infos[entry.id]["warnings"] and "outside the model's support 0-30 mm/h" in infos[entry.id]["warnings"][0]
+    first = next(m for m in infos.values() if m["name"] == "first")
+    assert first["warnings"] == []

@@ -164,3 +164,17 @@ def test_console_script_prints_no_traceback(tmp_path):
                            str(tmp_path / "m.npz")], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "not found" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_training_warns_when_targets_fall_outside_the_support(files, tmp_path, capsys):
+    cfg = tmp_path / "narrow.toml"
+    cfg.write_text("[model]\ndepth = 1\nsupport_mmh = [0.0, 30.0]\n", encoding="utf-8")
+    assert main(["train", str(files / "problem.npz"), "--config", str(cfg), "--out", str(tmp_path / "m.npz"),
+                 "--quiet"]) == 0
+    err = capsys.readouterr().err
+    y = load_problem(files / "problem.npz").y_train
+    n = int((y > 30.0).sum())
+    assert n > 0 and f"warning: {n} of {len(y)} training targets" in err and "support 0-30 mm/h" in err
+    # The count travels with the model file; a model whose support covers its targets says nothing.
+    assert load_model(tmp_path / "m.npz").training_metrics_["outside_support"]["above"] == n
+    assert load_model(files / "model.npz").support_warning is None

@@ -212,3 +212,11 @@ def test_preset_limits_come_from_the_simulator_preset(tmp_path):
                                           r"after trimming 20 s"):
         load_experiment_config(cfg('[[sweeps]]\nname = "t"\nparameter = "duration_s"\nvalues = [10.0, 60.0]\n'))
     assert not (tmp_path / "cache").exists()  # nothing simulated
+
+
+def test_model_support_is_parsed_with_the_model_configs_rule(tmp_path):
+    cfg = load(tmp_path, BASE.replace("depth = 2\n", "depth = 2\nsupport_mmh = [0.0, 800.0]\n", 1) + SWEEPS)
+    assert all(r.model.support_mmh == (0.0, 800.0) for r in cfg.runs)
+    assert load(tmp_path, BASE + SWEEPS).runs[0].model.support_mmh == (0.0, 400.0)
+    with pytest.raises(ConfigError, match="support_mmh"):
+        load(tmp_path, BASE.replace("depth = 2\n", "depth = 2\nsupport_mmh = [50.0, 10.0]\n", 1) + SWEEPS)
