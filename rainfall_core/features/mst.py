@@ -1,158 +1,387 @@
-"""Exact Euclidean minimum spanning tree (EMST) of a 3-D point cloud, fast in pure numpy/scipy.
+"""Exact Euclidean minimum spanning tree (EMST) of a point cloud, compiled with numba.
 
 Algorithm (exact, no approximation):
 
-1. Duplicate points are merged: a duplicate joins the tree with a zero-length edge, so the MST
-   length of the distinct points is the MST length of the cloud.
-2. Fixed-radius graph: every pair closer than ``r`` (a kd-tree ``query_pairs``), ``r`` being the
-   median distance to the 6th nearest neighbour of a sample of points. Kruskal's algorithm on this
-   graph (``scipy.sparse.csgraph.minimum_spanning_tree``) yields exactly the EMST edges shorter
-   than ``r``: up to length ``r`` the radius graph holds every edge of the complete graph, and
-   Kruskal only ever looks at edges in increasing order.
-3. The remaining components are joined by Boruvka rounds: each component except the largest picks
-   its shortest edge to another component. For a component of ``s`` points the nearest foreign
-   point of each member is among its ``s`` nearest neighbours, so one k-NN query per round answers
-   it exactly; a large non-giant component queries a kd-tree of all other points instead.
-4. The tree is the MST of all selected edges (which also settles ties between equal lengths).
+- Up to :data:`DENSE_MAX` points: Prim's algorithm on distances computed on the fly (O(P^2)
+  time, O(P) memory, one vectorized sweep per added point); at these sizes it beats the tree.
+- Above: Boruvka's algorithm over a kd-tree. Every round, each component finds its shortest edge
+  to another component by one nearest-foreign-neighbour search per member point: the search
+  skips kd-tree nodes whose points all lie in the member's own component and nodes farther than
+  the component's best edge so far (a bound shared by all its members, so it tightens as the
+  round goes). Before any search, every point's few nearest neighbours are listed once; a point
+  whose nearest foreign point is in its list (nearer than the list's last entry) or is the one
+  its last search found needs no search at all. All chosen edges are added (union-find drops the second copy of an edge two
+  components both chose); each round at least halves the number of components.
 
-Unlike a Delaunay-based EMST this has no trouble with degenerate input (coplanar or collinear
-points, lattices); clouds of at most ``DENSE_MAX`` points use a dense distance matrix.
+Ties: edges are compared by (squared length, smaller index, larger index), a strict total order,
+so Boruvka's picks never close a cycle even on lattices with thousands of equal edges, and the
+tree is an MST of the plain lengths. Duplicate points need no special case: they are joined by
+zero-length edges like any other nearest neighbours. Distances are computed in float64 in one
+fixed order, so the same pair always gets the same length.
+
+The kernels are compiled on first use and cached on disk by numba (``cache=True``); the first
+call in a fresh environment takes a few seconds, later processes load the machine code.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix, csr_matrix
-from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
-from scipy.spatial import cKDTree
+from numba import njit
 
-#: Clouds up to this many distinct points are solved on the dense distance matrix.
-DENSE_MAX = 48
-#: Largest k of a k-NN query in a Boruvka round; bigger components query a complement tree.
-_KNN_MAX = 64
-
-
-def _dense_edges(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    n = len(p)
-    d = np.sqrt(((p[:, None, :] - p[None, :, :]) ** 2).sum(-1))
-    mst = minimum_spanning_tree(np.triu(d, 1)).tocoo()
-    return mst.row.astype(np.int64), mst.col.astype(np.int64), mst.data.astype(np.float64) if n else np.zeros(0)
+#: Clouds up to this many points are solved by dense Prim: its branch-free sweep beats the tree
+#: search up to about 1,400 points, uniform or clustered (measured on the project's 2-core x86
+#: machine with benchmarks/bench_features.py, which prints both at the crossover).
+DENSE_MAX = 1400
+#: Points per kd-tree leaf.
+_LEAF_SIZE = 12
+#: Neighbours listed per point once; later rounds look there before searching the tree.
+_K_NEAR = 5
 
 
-def _radius(tree: cKDTree, p: np.ndarray) -> float:
-    n = len(p)
-    sample = p[:: max(1, n // 128)]
-    d, _ = tree.query(sample, k=min(7, n))
-    r = float(np.median(d[:, -1]))
-    return r if r > 0 and np.isfinite(r) else float(np.max(np.ptp(p, axis=0)))
+@njit(cache=True, nogil=True)
+def _prim(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Dense Prim on (P, 3) points: (i (P-1,), j (P-1,), squared lengths (P-1,)).
+
+    The points not yet in the tree are kept packed at the front of per-axis arrays (the one
+    added is swapped with the last), so each step is one branch-free, vectorizable sweep.
+    """
+    n = p.shape[0]
+    m = n - 1
+    rx, ry, rz = np.empty(m), np.empty(m), np.empty(m)
+    key = np.full(m, np.inf)  # squared distance of each outside point to the tree
+    via = np.zeros(m, np.int64)  # its nearest tree point
+    ids = np.empty(m, np.int64)
+    for t in range(m):
+        rx[t], ry[t], rz[t], ids[t] = p[t + 1, 0], p[t + 1, 1], p[t + 1, 2], t + 1
+    ei, ej, ew = np.empty(n - 1, np.int64), np.empty(n - 1, np.int64), np.empty(n - 1)
+    u, ux, uy, uz = 0, p[0, 0], p[0, 1], p[0, 2]
+    for k in range(n - 1):
+        for t in range(m):
+            dx, dy, dz = rx[t] - ux, ry[t] - uy, rz[t] - uz
+            d = dx * dx + dy * dy + dz * dz
+            closer = d < key[t]
+            key[t] = d if closer else key[t]
+            via[t] = u if closer else via[t]
+        b, bd = 0, key[0]
+        for t in range(1, m):
+            if key[t] < bd:
+                b, bd = t, key[t]
+        ei[k], ej[k], ew[k] = via[b], ids[b], bd
+        u, ux, uy, uz = ids[b], rx[b], ry[b], rz[b]
+        m -= 1
+        rx[b], ry[b], rz[b], key[b], via[b], ids[b] = rx[m], ry[m], rz[m], key[m], via[m], ids[m]
+    return ei, ej, ew
 
 
-def _boruvka_round(tree: cKDTree, p: np.ndarray, labels: np.ndarray, ncomp: int
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Shortest edge from every component except the largest to any other component."""
-    sizes = np.bincount(labels, minlength=ncomp)
-    giant = int(np.argmax(sizes))
-    small = sizes <= _KNN_MAX - 1
-    small[giant] = False
-    ei, ej, ew = [], [], []
-    member_size = np.where(small[labels], sizes[labels], 0)
-    # One k-NN query per size class (k = next power of two >= size + 1): a point of a component of
-    # s points has its nearest foreign point among its s nearest neighbours (self excluded).
-    lo = 1
-    while lo <= _KNN_MAX - 1:
-        hi = 2 * lo
-        members = np.flatnonzero((member_size >= lo) & (member_size < hi))
-        lo = hi
-        if not members.size:
+@njit(cache=True, nogil=True)
+def _select(perm: np.ndarray, p: np.ndarray, axis: int, s: int, e: int, kth: int) -> None:
+    """Reorder ``perm[s:e]`` so that ``p[perm[k], axis]`` is <= at k < kth and >= at k > kth (quickselect)."""
+    lo, hi = s, e - 1
+    while hi > lo:
+        pivot = p[perm[(lo + hi) // 2], axis]
+        i, j = lo, hi
+        while i <= j:
+            while p[perm[i], axis] < pivot:
+                i += 1
+            while p[perm[j], axis] > pivot:
+                j -= 1
+            if i <= j:
+                perm[i], perm[j] = perm[j], perm[i]
+                i += 1
+                j -= 1
+        if kth <= j:
+            hi = j
+        elif kth >= i:
+            lo = i
+        else:
+            break
+
+
+@njit(cache=True, nogil=True)
+def _build_kdtree(p: np.ndarray, leaf_size: int):
+    """kd-tree over ``p`` (P, D): median splits on the widest axis.
+
+    Returns ``perm`` (P,) (points in tree order), per node ``start``/``end`` into ``perm``,
+    ``left``/``right`` children (-1 for a leaf) and the bounding box ``lo``/``hi`` (nodes, D).
+    """
+    n, dim = p.shape
+    max_nodes = 2 * n + 1  # every leaf holds a point: at most n leaves, 2n - 1 nodes
+    perm = np.arange(n)
+    start = np.empty(max_nodes, np.int64)
+    end = np.empty(max_nodes, np.int64)
+    left = np.full(max_nodes, -1, np.int64)
+    right = np.full(max_nodes, -1, np.int64)
+    lo = np.empty((max_nodes, dim))
+    hi = np.empty((max_nodes, dim))
+    start[0], end[0] = 0, n
+    count = 1
+    stack = np.empty(max_nodes, np.int64)
+    stack[0] = 0
+    top = 1
+    while top:
+        top -= 1
+        node = stack[top]
+        s, e = start[node], end[node]
+        for d in range(dim):
+            lo[node, d], hi[node, d] = np.inf, -np.inf
+        for k in range(s, e):
+            i = perm[k]
+            for d in range(dim):
+                v = p[i, d]
+                if v < lo[node, d]:
+                    lo[node, d] = v
+                if v > hi[node, d]:
+                    hi[node, d] = v
+        if e - s <= leaf_size:
             continue
-        k = min(hi + 1, len(p))
-        d, idx = tree.query(p[members], k=k)
-        d, idx = d.reshape(len(members), -1), idx.reshape(len(members), -1)
-        foreign = labels[idx] != labels[members][:, None]
-        first = np.argmax(foreign, axis=1)
-        rows = np.arange(len(members))
-        cand_d, cand_j = d[rows, first], idx[rows, first]
-        comp = labels[members]
-        order = np.lexsort((cand_d, comp))
-        keep = np.ones(len(order), bool)
-        keep[1:] = comp[order][1:] != comp[order][:-1]
-        best = order[keep]
-        ei.append(members[best]); ej.append(cand_j[best]); ew.append(cand_d[best])
-    for c in np.flatnonzero(~small):
-        if c == giant:
-            continue
-        inside = labels == c
-        others = np.flatnonzero(~inside)
-        d, j = cKDTree(p[others]).query(p[inside], k=1)
-        b = int(np.argmin(d))
-        ei.append(np.flatnonzero(inside)[b:b + 1]); ej.append(others[j[b:b + 1]]); ew.append(d[b:b + 1])
-    return np.concatenate(ei), np.concatenate(ej), np.concatenate(ew)
+        axis, width = 0, -1.0
+        for d in range(dim):
+            if hi[node, d] - lo[node, d] > width:
+                axis, width = d, hi[node, d] - lo[node, d]
+        m = (s + e) // 2
+        _select(perm, p, axis, s, e, m)
+        for child, cs, ce in ((count, s, m), (count + 1, m, e)):
+            start[child], end[child] = cs, ce
+            stack[top] = child
+            top += 1
+        left[node], right[node] = count, count + 1
+        count += 2
+    return perm, start[:count], end[:count], left[:count], right[:count], lo[:count], hi[:count]
+
+
+@njit(cache=True, nogil=True)
+def _find(parent: np.ndarray, a: int) -> int:
+    root = a
+    while parent[root] != root:
+        root = parent[root]
+    while parent[a] != root:  # path compression
+        parent[a], a = root, parent[a]
+    return root
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _box_dist2(qx: float, qy: float, qz: float, lo: np.ndarray, hi: np.ndarray, node: int) -> float:
+    """Squared distance from point (qx, qy, qz) to the bounding box of ``node`` (0 inside)."""
+    # Branch-free: which side of the box the point lies on is unpredictable.
+    tx = max(lo[node, 0] - qx, 0.0, qx - hi[node, 0])
+    ty = max(lo[node, 1] - qy, 0.0, qy - hi[node, 1])
+    tz = max(lo[node, 2] - qz, 0.0, qz - hi[node, 2])
+    return tx * tx + ty * ty + tz * tz
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _offer(best_d: np.ndarray, best_a: np.ndarray, best_b: np.ndarray, c: int, d: float, i: int, j: int) -> None:
+    """Keep edge (i, j) of squared length d as component c's best if it is smaller in the order
+    (squared length, smaller index, larger index)."""
+    a, b = (i, j) if i < j else (j, i)
+    if d < best_d[c] or (d == best_d[c] and (a < best_a[c] or (a == best_a[c] and b < best_b[c]))):
+        best_d[c], best_a[c], best_b[c] = d, a, b
+
+
+@njit(cache=True, nogil=True)
+def _knn(x: np.ndarray, y: np.ndarray, z: np.ndarray, start: np.ndarray, end: np.ndarray, left: np.ndarray,
+         right: np.ndarray, lo: np.ndarray, hi: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k nearest other points of every point (tree order): indices (P, k), squared distances (P, k), nearest first."""
+    n = len(x)
+    kd = np.full((n, k), np.inf)
+    kj = np.full((n, k), n, np.int64)
+    stack = np.empty(len(start) + 64, np.int64)
+    stack_d = np.empty(len(start) + 64)
+    for i in range(n):
+        qx, qy, qz = x[i], y[i], z[i]
+        stack[0], stack_d[0] = 0, 0.0
+        top = 1
+        while top:
+            top -= 1
+            if stack_d[top] > kd[i, k - 1]:
+                continue
+            node = stack[top]
+            if left[node] < 0:
+                for j in range(start[node], end[node]):
+                    dx, dy, dz = x[j] - qx, y[j] - qy, z[j] - qz
+                    d = dx * dx + dy * dy + dz * dz
+                    if d < kd[i, k - 1] and j != i:
+                        m = k - 1
+                        while m > 0 and kd[i, m - 1] > d:
+                            kd[i, m], kj[i, m] = kd[i, m - 1], kj[i, m - 1]
+                            m -= 1
+                        kd[i, m], kj[i, m] = d, j
+                continue
+            l, r = left[node], right[node]
+            dl = _box_dist2(qx, qy, qz, lo, hi, l)
+            dr = _box_dist2(qx, qy, qz, lo, hi, r)
+            if dl < dr:
+                l, r, dl, dr = r, l, dr, dl
+            if dl <= kd[i, k - 1]:
+                stack[top], stack_d[top] = l, dl
+                top += 1
+            if dr <= kd[i, k - 1]:
+                stack[top], stack_d[top] = r, dr
+                top += 1
+    return kj, kd
+
+
+@njit(cache=True, nogil=True)
+def _boruvka(p: np.ndarray, leaf_size: int, k_near: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Boruvka over a kd-tree: (i (P-1,), j (P-1,), squared lengths (P-1,)), indices into ``p``."""
+    perm, start, end, left, right, lo, hi = _build_kdtree(p, leaf_size)
+    n, dim = p.shape
+    # Coordinates in tree order, one array per axis: the searches read memory in sequence.
+    x, y, z = np.empty(n), np.empty(n), np.empty(n)
+    for k in range(n):
+        x[k], y[k], z[k] = p[perm[k], 0], p[perm[k], 1], p[perm[k], 2]
+    n_nodes = len(start)
+    parent = np.arange(n)
+    label = np.arange(n)  # component of each point (tree order): its union-find root
+    node_label = np.empty(n_nodes, np.int64)  # the component of all a node's points, or -1
+    # Per point: a lower bound of the squared distance to its nearest foreign point (components
+    # only grow, so it stays valid in later rounds) and that point when the bound is exact.
+    lower = np.zeros(n)
+    near = np.full(n, -1, np.int64)
+    best_d = np.empty(n)
+    best_a = np.empty(n, np.int64)
+    best_b = np.empty(n, np.int64)
+    ei = np.empty(n - 1, np.int64)
+    ej = np.empty(n - 1, np.int64)
+    ew = np.empty(n - 1, np.float64)
+    n_edges = 0
+    stack = np.empty(n_nodes + 64, np.int64)
+    stack_d = np.empty(n_nodes + 64)
+    kn = min(k_near, n - 1)
+    knn_j, knn_d = _knn(x, y, z, start, end, left, right, lo, hi, kn)
+    knn_at = np.zeros(n, np.int64)  # per point: its list entries before this are in its component
+    resolved = np.zeros(n, np.bool_)
+    while n_edges < n - 1:
+        # Children come after their parent, so a reverse sweep labels nodes bottom-up.
+        for node in range(n_nodes - 1, -1, -1):
+            if left[node] < 0:
+                c = label[start[node]]
+                for k in range(start[node] + 1, end[node]):
+                    if label[k] != c:
+                        c = -1
+                        break
+                node_label[node] = c
+            else:
+                a, b = node_label[left[node]], node_label[right[node]]
+                node_label[node] = a if a == b else -1
+        for k in range(n):
+            best_d[k] = np.inf
+            best_a[k] = n
+            best_b[k] = n
+        # Points whose nearest foreign point is known without a search (still the one found last
+        # round, or the first foreign one in the k-NN list) give their components tight bounds
+        # first, so that most interior points are skipped below.
+        for i in range(n):
+            c = label[i]
+            j = near[i]
+            if j >= 0 and label[j] != c:
+                resolved[i] = True
+                _offer(best_d, best_a, best_b, c, lower[i], i, j)
+                continue
+            resolved[i] = False
+            near[i] = -1
+            m = knn_at[i]
+            while m < kn and label[knn_j[i, m]] == c:
+                m += 1  # own-component neighbours stay own: never scanned again
+            knn_at[i] = m
+            if m == kn:
+                lower[i] = max(lower[i], knn_d[i, kn - 1])
+                continue
+            d, j = knn_d[i, m], knn_j[i, m]
+            for mm in range(m + 1, kn):  # equally near foreign points: the smallest index wins
+                if knn_d[i, mm] != d:
+                    break
+                if label[knn_j[i, mm]] != c and knn_j[i, mm] < j:
+                    j = knn_j[i, mm]
+            # Exact if nearer than the k-th neighbour (every unlisted point is at least that far).
+            if d < knn_d[i, kn - 1] or kn == n - 1:
+                resolved[i] = True
+                lower[i], near[i] = d, j
+                _offer(best_d, best_a, best_b, c, d, i, j)
+            else:
+                lower[i] = max(lower[i], d)
+        for i in range(n):
+            c = label[i]
+            if resolved[i] or lower[i] > best_d[c]:
+                continue  # its every foreign point is farther than the component's best edge
+            # Nearest foreign point of i, ties to the smallest index (the smallest edge of i in
+            # the order), searching only where it could beat the component's best edge.
+            qx, qy, qz = x[i], y[i], z[i]
+            own_d, own_j = np.inf, n
+            bound = best_d[c]
+            stack[0] = 0
+            stack_d[0] = 0.0
+            top = 1
+            while top:
+                top -= 1
+                if stack_d[top] > bound:
+                    continue  # the bound tightened since the node was pushed
+                node = stack[top]
+                if left[node] < 0:
+                    for j in range(start[node], end[node]):
+                        if label[j] == c:
+                            continue
+                        dx, dy, dz = x[j] - qx, y[j] - qy, z[j] - qz
+                        d = dx * dx + dy * dy + dz * dz
+                        if d < own_d or (d == own_d and j < own_j):
+                            own_d, own_j = d, j
+                            if d < bound:
+                                bound = d
+                    continue
+                l, r = left[node], right[node]
+                dl = _box_dist2(qx, qy, qz, lo, hi, l)
+                dr = _box_dist2(qx, qy, qz, lo, hi, r)
+                if dl < dr:  # nearer child pushed last, so that it is searched first
+                    l, r, dl, dr = r, l, dr, dl
+                if dl <= bound and node_label[l] != c:
+                    stack[top], stack_d[top] = l, dl
+                    top += 1
+                if dr <= bound and node_label[r] != c:
+                    stack[top], stack_d[top] = r, dr
+                    top += 1
+            # Every unsearched node is farther than the bound: own_d is exact if within it.
+            if own_j < n:
+                _offer(best_d, best_a, best_b, c, own_d, i, own_j)
+            if own_d <= best_d[c]:
+                lower[i], near[i] = own_d, own_j
+            else:
+                lower[i], near[i] = max(lower[i], best_d[c]), -1
+        for c in range(n):
+            if best_a[c] == n or label[c] != c:
+                continue
+            a, b = best_a[c], best_b[c]
+            ra, rb = _find(parent, a), _find(parent, b)
+            if ra != rb:  # the same edge chosen by both of its components: added once
+                parent[ra] = rb
+                ei[n_edges], ej[n_edges], ew[n_edges] = perm[a], perm[b], best_d[c]
+                n_edges += 1
+        for k in range(n):
+            label[k] = _find(parent, k)
+    return ei, ej, ew
 
 
 def emst_edges(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The exact Euclidean MST of ``points``.
 
     Args:
-        points: (P, D) coordinates (metres), any float type; duplicates allowed.
+        points: (P, D) coordinates (metres), D <= 3, any float type, finite; duplicates allowed.
 
     Returns:
         ``edges`` (P-1, 2) int64 indices into ``points`` and ``lengths`` (P-1,) float64 metres
         (zero-length edges join duplicates). P < 2 gives empty arrays.
     """
     pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim != 2:
-        raise ValueError(f"points must be (P, D), got shape {pts.shape}")
+    if pts.ndim != 2 or pts.shape[1] > 3:
+        raise ValueError(f"points must be (P, D) with D <= 3, got shape {pts.shape}")
     if len(pts) < 2:
         return np.zeros((0, 2), np.int64), np.zeros(0)
-    # Sort rows lexicographically; a row equal to its predecessor is a duplicate of the run's first.
-    order = np.lexsort(pts.T[::-1])
-    srt = pts[order]
-    new_run = np.ones(len(pts), bool)
-    new_run[1:] = np.any(srt[1:] != srt[:-1], axis=1)
-    if new_run.all():
-        i, j, w = _unique_emst(pts)
-        return np.stack([i, j], axis=1).astype(np.int64), w
-    run_first = order[new_run]                    # index (in points) of each distinct point
-    owner = run_first[np.cumsum(new_run) - 1]     # for every sorted row, its run's first index
-    dup_edges = np.stack([owner[~new_run], order[~new_run]], axis=1)
-    i, j, w = _unique_emst(pts[run_first])
-    edges = np.concatenate([np.stack([run_first[i], run_first[j]], axis=1), dup_edges]).astype(np.int64)
-    return edges, np.concatenate([w, np.zeros(len(dup_edges))])
-
-
-def _unique_emst(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    n = len(p)
-    if n < 2:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
-    if n <= DENSE_MAX:
-        return _dense_edges(p)
-    tree = cKDTree(p)
-    pairs = tree.query_pairs(_radius(tree, p), output_type="ndarray")
-    pairs = pairs[np.argsort(pairs[:, 0], kind="stable")]  # each pair once, i < j; CSR wants rows sorted
-    w = np.sqrt(((p[pairs[:, 0]] - p[pairs[:, 1]]) ** 2).sum(1))
-    indptr = np.searchsorted(pairs[:, 0], np.arange(n + 1))
-    forest_csr = minimum_spanning_tree(csr_matrix((w, pairs[:, 1], indptr), shape=(n, n)))
-    ncomp, labels = connected_components(forest_csr, directed=False)
-    forest = forest_csr.tocoo()
-    ei, ej, ew = [forest.row.astype(np.int64)], [forest.col.astype(np.int64)], [forest.data]
-    extra = False
-    while ncomp > 1:
-        extra = True
-        bi, bj, bw = _boruvka_round(tree, p, labels, ncomp)
-        ei.append(bi); ej.append(bj); ew.append(bw)
-        # Relabel on the contracted graph (one node per component): far smaller than the cloud.
-        merged = coo_matrix((np.ones(len(bi)), (labels[bi], labels[bj])), shape=(ncomp, ncomp))
-        ncomp, relabel = connected_components(merged, directed=False)
-        labels = relabel[labels]
-    i, j, w = np.concatenate(ei), np.concatenate(ej), np.concatenate(ew)
-    if extra:
-        lo, hi = np.minimum(i, j), np.maximum(i, j)
-        _, keep = np.unique(lo * n + hi, return_index=True)  # two components may pick the same pair
-        i, j, w = lo[keep], hi[keep], w[keep]
-        if len(i) != n - 1:  # ties between Boruvka picks closed a cycle: keep a spanning tree of them
-            t = minimum_spanning_tree(coo_matrix((w, (i, j)), shape=(n, n))).tocoo()
-            i, j, w = t.row.astype(np.int64), t.col.astype(np.int64), t.data
-    return i, j, w
+    if not np.isfinite(pts).all():
+        raise ValueError("points must be finite (NaN or infinite coordinates given)")
+    if pts.shape[1] < 3:  # the kernels are 3-D; zero extra axes change no distance
+        pts = np.hstack([pts, np.zeros((len(pts), 3 - pts.shape[1]))])
+    pts = np.ascontiguousarray(pts)
+    i, j, w2 = _prim(pts) if len(pts) <= DENSE_MAX else _boruvka(pts, _LEAF_SIZE, _K_NEAR)
+    return np.stack([i, j], axis=1), np.sqrt(w2)
 
 
 def emst_length(points: np.ndarray) -> float:
