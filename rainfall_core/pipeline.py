@@ -46,6 +46,12 @@ from rainfall_core.problem import RegressionProblem, make_problem
 
 CACHE_VERSION = 1
 SPLIT_TRAIN, SPLIT_VAL = 0, 1
+#: Time chunks per worker process when recordings are split across workers: a few more chunks
+#: than workers, so that uneven chunks still keep every worker busy until the end.
+CHUNKS_PER_WORKER = 2
+#: Without an explicit worker count, one more worker process per this many frames to featurize
+#: (about 1.5 s of work at ~1 ms per frame), up to the CPU count.
+MIN_FRAMES_PER_WORKER = 1500
 
 #: Keys of ``[features]`` (manifest or dataset config) and of the overrides.
 FEATURE_KEYS = ("noise", "crop_size_m", "z_min_m", "z_max_m", "duration_s", "step_s", "frame_features",
@@ -195,7 +201,8 @@ def _file_identity(path: Path) -> list:
     return out
 
 
-def _cache_key(session: Session, rec: Recording, cfg: DatasetConfig) -> str:
+def _cache_key(session: Session, rec: Recording, cfg: DatasetConfig,
+               keep: Sequence[tuple[float, float]] | None = None) -> str:
     noise = cfg.noise
     ident: dict[str, Any] = {
         "version": CACHE_VERSION, "bag": _file_identity(rec.bag), "topic": _source_topic(session, noise),
@@ -207,13 +214,16 @@ def _cache_key(session: Session, rec: Recording, cfg: DatasetConfig) -> str:
         ident["poses"] = session.topics.odometry
     if noise.mode == "background":
         ident["platform"] = rec.platform
+    if keep is not None:  # a table of only the frames in these ranges
+        ident["kept"] = [[repr(float(a)), repr(float(b))] for a, b in keep]
     return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:20]
 
 
-def _cache_path(session: Session, rec: Recording, cfg: DatasetConfig, kind: str = "frames") -> Path:
+def _cache_path(session: Session, rec: Recording, cfg: DatasetConfig, kind: str = "frames",
+                keep: Sequence[tuple[float, float]] | None = None) -> Path:
     root = cfg.cache_dir if cfg.cache_dir is not None else cache_root()
     safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in rec.name)
-    return root / kind / f"{safe}-{_cache_key(session, rec, cfg)}.npz"
+    return root / kind / f"{safe}-{_cache_key(session, rec, cfg, keep)}.npz"
 
 
 def _noise_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *,
@@ -332,23 +342,99 @@ def noise_frame(session: Session, recording: Recording | str, cfg: DatasetConfig
     return replace(f, points=_noise_extractor(session, rec, cfg, progress=False)(f))
 
 
-def compute_frame_features(session: Session, recording: str, cfg: DatasetConfig, *,
-                           progress: bool = False) -> dict[str, np.ndarray]:
-    """Per-frame features of one recording, uncached: ``{"t_s", "values", "n_points"}``.
+def _selector(keep: Sequence[tuple[float, float]]) -> Callable[[float], bool]:
+    """t_s -> inside one of the closed ranges ``keep`` (the rule of ``GroundTruth.at``)."""
+    ranges = [(float(a), float(b)) for a, b in keep]
+    return lambda t: any(a <= t <= b for a, b in ranges)
 
-    A plain function of picklable arguments, so it runs in a worker process or on a Dask worker.
+
+def featurize_chunk(session: Session, recording: str, cfg: DatasetConfig, start_s: float | None = None,
+                    stop_s: float | None = None, keep: Sequence[tuple[float, float]] | None = None, *,
+                    progress: bool = False) -> dict[str, Any]:
+    """Per-frame features of the messages of one recording with bag time in ``[start_s, stop_s)``.
+
+    Frames whose time lies outside every range of ``keep`` (if given) are read but neither
+    decoded nor featurized. A plain function of picklable arguments (a process or Dask task).
+
+    Returns:
+        ``{"t_s" (F,), "values" (F, K), "n_points" (F,)}`` of the featurized frames in bag
+        order, plus ``"messages"`` (messages read) and ``"nonempty"`` (any message with points).
     """
     rec = session.recording(recording)
+    topic = _source_topic(session, cfg.noise)
+    extract = _noise_extractor(session, rec, cfg, progress=progress)
     normalizer = MstNormalizer.for_box(cfg.box)
+    select = None if keep is None else _selector(keep)
     ts, rows, counts = [], [], []
-    for f in iter_noise_frames(session, rec, cfg, progress=progress):
+    messages, nonempty = 0, False
+    total = topic_message_count(rec.bag, topic) if progress and start_s is None and stop_s is None else None
+    frames = iter_clouds(rec.bag, topic, start_s, stop_s, bounds=cfg.box.bounds, label_field=cfg.noise.label_field,
+                         select=select)
+    for f in _progress(frames, progress, f"{rec.name}: features", total):
+        messages += 1
+        nonempty |= f.message_points > 0
+        if f.points is None:
+            continue
+        points = extract(f)
         ts.append(f.t_s)
-        rows.append(frame_features(f.points, cfg.box, normalizer, cfg.frame_features))
-        counts.append(len(f.points))
-    t = np.asarray(ts, dtype=np.float64)
-    values = np.asarray(rows, dtype=np.float64).reshape(len(ts), len(cfg.frame_features))
+        rows.append(frame_features(points, cfg.box, normalizer, cfg.frame_features))
+        counts.append(len(points))
+    return {"t_s": np.asarray(ts, dtype=np.float64),
+            "values": np.asarray(rows, dtype=np.float64).reshape(len(ts), len(cfg.frame_features)),
+            "n_points": np.asarray(counts, dtype=np.int64), "messages": messages, "nonempty": nonempty}
+
+
+def _assemble(session: Session, recording: str, cfg: DatasetConfig, chunks: Sequence[dict[str, Any]]
+              ) -> dict[str, np.ndarray]:
+    """One recording's frame features from its chunks (in bag-time order): exactly what one pass gives."""
+    rec = session.recording(recording)
+    topic = _source_topic(session, cfg.noise)
+    messages = sum(c["messages"] for c in chunks)
+    if messages == 0:
+        raise BagError(f"{rec.bag}: topic {topic} has no messages")
+    if not any(c["nonempty"] for c in chunks):
+        raise BagError(f"{rec.bag}: topic {topic}: all {messages} clouds are empty (0 points)")
+    t = np.concatenate([c["t_s"] for c in chunks])
+    values = np.concatenate([c["values"] for c in chunks])
+    counts = np.concatenate([c["n_points"] for c in chunks])
     order = np.argsort(t, kind="stable")  # bag order is log time; features are indexed by stamp time
-    return {"t_s": t[order], "values": values[order], "n_points": np.asarray(counts, dtype=np.int64)[order]}
+    return {"t_s": t[order], "values": values[order], "n_points": counts[order]}
+
+
+def compute_frame_features(session: Session, recording: str, cfg: DatasetConfig, *,
+                           progress: bool = False, keep: Sequence[tuple[float, float]] | None = None
+                           ) -> dict[str, np.ndarray]:
+    """Per-frame features of one recording in one pass, uncached: ``{"t_s", "values", "n_points"}``.
+
+    ``keep``: only the frames inside these closed time ranges (unix s), e.g.
+    :func:`kept_ranges`. A plain function of picklable arguments.
+    """
+    chunk = featurize_chunk(session, recording, cfg, keep=keep, progress=progress)
+    return _assemble(session, recording, cfg, [chunk])
+
+
+def kept_ranges(session: Session, rec: Recording) -> list[tuple[float, float]]:
+    """The time ranges (unix s, closed) of ``rec`` with ground truth: the only frames a problem uses."""
+    gt_t, gt_r, source = ground_truth_for(session, rec)
+    return filter_ground_truth(gt_t, gt_r, session.segments_of(rec.name), where=source).kept_ranges_s
+
+
+def chunk_bounds(spans: Sequence[tuple[float, float]], n: int) -> list[float]:
+    """``n - 1`` increasing times that cut the union of ``spans`` (s) into ``n`` parts of equal length.
+
+    Chunk k is then ``[bounds[k-1], bounds[k])`` in bag time, the first and last open-ended, so
+    every message falls in exactly one chunk whatever the bounds.
+    """
+    spans = sorted((float(a), float(b)) for a, b in spans if b > a)
+    total = sum(b - a for a, b in spans)
+    if n <= 1 or total <= 0:
+        return []
+    out, done = [], 0.0
+    for a, b in spans:
+        while len(out) < n - 1 and done + (b - a) >= total * (len(out) + 1) / n:
+            out.append(a + total * (len(out) + 1) / n - done)
+        done += b - a
+    return sorted(set(out))
 
 
 def _load_cached(path: Path, n_features: int) -> dict[str, np.ndarray] | None:
@@ -428,33 +514,107 @@ def frame_table(session: Session, recording: Recording | str, cfg: DatasetConfig
 
 # ------------------------------------------------------------------------------------- problem
 
-def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers: int | None
-                 ) -> dict[str, dict[str, np.ndarray]]:
-    """Frame features of every selected recording: cache hits first, the rest in parallel."""
+@dataclass(frozen=True)
+class _Task:
+    """One time chunk of one recording: the arguments of :func:`featurize_chunk`."""
+
+    recording: str
+    start_s: float | None
+    stop_s: float | None
+    keep: tuple[tuple[float, float], ...] | None
+
+
+def _plan_chunks(cfg: DatasetConfig, todo: dict[str, list[tuple[float, float]] | None], n_workers: int
+                 ) -> list[_Task]:
+    """Split the recordings into about ``CHUNKS_PER_WORKER * n_workers`` time chunks, each
+    recording in proportion to its (kept) duration, so the workers finish together."""
+    from rainfall_core.io.bags import bag_time_span_s
+
+    session = cfg.session
+    spans = {}
+    for name, keep in todo.items():
+        rec = session.recording(name)
+        # A background model built inside every worker would cost a whole pass each: only split
+        # when it can be built once here and shared through the cache.
+        if n_workers > 1 and (cfg.noise.mode != "background" or cfg.cache):
+            spans[name] = list(keep) if keep is not None else [bag_time_span_s(rec.bag)]
+    total = sum(b - a for v in spans.values() for a, b in v)
+    tasks = []
+    for name, keep in todo.items():
+        length = sum(b - a for a, b in spans.get(name, []))
+        n = max(1, round(CHUNKS_PER_WORKER * n_workers * length / total)) if total > 0 and length > 0 else 1
+        cuts = chunk_bounds(spans[name], n) if n > 1 else []
+        edges = [None, *cuts, None]
+        k = tuple(keep) if keep is not None else None
+        tasks.extend(_Task(name, edges[i], edges[i + 1], k) for i in range(len(edges) - 1))
+    return tasks
+
+
+def _default_workers(cfg: DatasetConfig, todo: dict[str, list[tuple[float, float]] | None]) -> int:
+    """One process per CPU, but only as many as the frames to featurize keep busy: a spawned
+    worker costs about a second to start (imports, compiled kernels), which a short recording
+    does not pay back."""
+    from rainfall_core.io.bags import bag_time_span_s
+
+    frames = 0.0
+    topic = _source_topic(cfg.session, cfg.noise)
+    for name, keep in todo.items():
+        rec = cfg.session.recording(name)
+        count = topic_message_count(rec.bag, topic)
+        if keep is not None:
+            a, b = bag_time_span_s(rec.bag)
+            count *= min(1.0, sum(e - s for s, e in keep) / (b - a)) if b > a else 1.0
+        frames += count
+    return int(max(1, min(os.cpu_count() or 1, frames // MIN_FRAMES_PER_WORKER)))
+
+
+def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers: int | None,
+                 kept_only: bool = False) -> dict[str, dict[str, np.ndarray]]:
+    """Frame features of every selected recording: cache hits first, the rest in parallel.
+
+    ``kept_only``: only the frames in the ground truth's kept ranges are needed (a problem file):
+    a cached table of all frames still serves, otherwise only the kept frames are computed and
+    cached as a table of their own. The work is split into time chunks, so that even a single
+    recording keeps every worker busy; the assembled tables equal one serial pass.
+    """
     session = cfg.session
     out: dict[str, dict[str, np.ndarray]] = {}
-    todo = []
+    todo: dict[str, list[tuple[float, float]] | None] = {}
+    paths: dict[str, Path] = {}
     for name in cfg.recordings:
         rec = session.recording(name)
-        path = _cache_path(session, rec, cfg)
-        hit = _load_cached(path, len(cfg.frame_features)) if cfg.cache and path.is_file() else None
+        keep = kept_ranges(session, rec) if kept_only else None
+        hit = None
+        for k in ([None, keep] if keep is not None else [None]):
+            path = _cache_path(session, rec, cfg, keep=k)
+            if cfg.cache and hit is None and path.is_file():
+                hit = _load_cached(path, len(cfg.frame_features))
         if hit is not None:
             out[name] = hit
         else:
-            todo.append(name)
+            todo[name] = keep
+            paths[name] = _cache_path(session, rec, cfg, keep=keep)
     if not todo:
         return out
-    n_workers = workers or cfg.workers or min(len(todo), os.cpu_count() or 1)
+    n_workers = workers or cfg.workers or _default_workers(cfg, todo)
+    if scheduler is None and n_workers <= 1:
+        for name, keep in todo.items():
+            out[name] = compute_frame_features(session, name, cfg, progress=progress, keep=keep)
+            if cfg.cache:
+                _store(paths[name], out[name])
+        return out
+    if cfg.noise.mode == "background" and cfg.cache:
+        for name in todo:  # built (and cached) once, before the workers need it
+            _background_model(session, session.recording(name), cfg, progress=progress)
+    tasks = _plan_chunks(cfg, todo, n_workers if scheduler is None else max(n_workers, 2))
     if scheduler is not None:
-        results = _run_dask(cfg, todo, scheduler, progress=progress)
-    elif n_workers <= 1 or len(todo) == 1:
-        results = {name: compute_frame_features(session, name, cfg, progress=progress) for name in todo}
+        chunks = _run_dask(cfg, tasks, scheduler, progress=progress)
     else:
-        results = _run_processes(cfg, todo, n_workers, progress=progress)
+        chunks = _run_processes(cfg, tasks, n_workers, progress=progress)
     for name in todo:
+        out[name] = _assemble(session, name, cfg, [c for t, c in zip(tasks, chunks) if t.recording == name])
         if cfg.cache:
-            _store(_cache_path(session, session.recording(name), cfg), results[name])
-        out[name] = results[name]
+            _store(paths[name], out[name])
     return out
 
 
@@ -463,21 +623,23 @@ def _bar(total: int, progress: bool, desc: str) -> Any:
         return None
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit="recording", file=sys.stderr, dynamic_ncols=True)
+    return tqdm(total=total, desc=desc, unit="chunk", file=sys.stderr, dynamic_ncols=True)
 
 
-def _run_processes(cfg: DatasetConfig, names: list[str], n_workers: int, *, progress: bool
-                   ) -> dict[str, dict[str, np.ndarray]]:
+def _run_processes(cfg: DatasetConfig, tasks: list[_Task], n_workers: int, *, progress: bool
+                   ) -> list[dict[str, Any]]:
+    """Results of ``tasks`` (in task order) from a pool of ``n_workers`` processes."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
 
     # spawn: safe beside threads (the web service), and the same in every OS.
-    bar = _bar(len(names), progress, "features")
-    results: dict[str, dict[str, np.ndarray]] = {}
+    bar = _bar(len(tasks), progress, "features")
+    results: dict[int, dict[str, Any]] = {}
     try:
-        with ProcessPoolExecutor(max_workers=min(n_workers, len(names)), mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(compute_frame_features, cfg.session, n, cfg): n for n in names}
+        with ProcessPoolExecutor(max_workers=min(n_workers, len(tasks)), mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(featurize_chunk, cfg.session, t.recording, cfg, t.start_s, t.stop_s, t.keep): i
+                       for i, t in enumerate(tasks)}
             for fut in as_completed(futures):
                 results[futures[fut]] = fut.result()
                 if bar is not None:
@@ -486,17 +648,16 @@ def _run_processes(cfg: DatasetConfig, names: list[str], n_workers: int, *, prog
         # Worker processes could not start (e.g. a __main__ that spawn cannot re-import, as in an
         # interactive session): the same computation, in this process.
         print("rainfall: worker processes failed to start; computing serially", file=sys.stderr)
-        for n in names:
-            if n not in results:
-                results[n] = compute_frame_features(cfg.session, n, cfg, progress=progress)
+        for i, t in enumerate(tasks):
+            if i not in results:
+                results[i] = featurize_chunk(cfg.session, t.recording, cfg, t.start_s, t.stop_s, t.keep)
     finally:
         if bar is not None:
             bar.close()
-    return results
+    return [results[i] for i in range(len(tasks))]
 
 
-def _run_dask(cfg: DatasetConfig, names: list[str], scheduler: Any, *, progress: bool
-              ) -> dict[str, dict[str, np.ndarray]]:
+def _run_dask(cfg: DatasetConfig, tasks: list[_Task], scheduler: Any, *, progress: bool) -> list[dict[str, Any]]:
     """Run on a Dask cluster. ``scheduler``: an address (``tcp://host:port``) or a ``distributed.Client``.
 
     The workers must see the bags at the same paths (a shared file system).
@@ -511,16 +672,20 @@ def _run_dask(cfg: DatasetConfig, names: list[str], scheduler: Any, *, progress:
             raise ConfigError(f"cannot connect to the Dask scheduler {scheduler}: {exc}") from None
     else:
         client = scheduler
-    bar = _bar(len(names), progress, "features (dask)")
+    bar = _bar(len(tasks), progress, "features (dask)")
     try:
-        futures = {client.submit(compute_frame_features, cfg.session, n, cfg, pure=False, key=f"features-{n}-"
-                                 f"{_cache_key(cfg.session, cfg.session.recording(n), cfg)}"): n for n in names}
+        futures = {}
+        for i, t in enumerate(tasks):
+            key = hashlib.sha256(repr((_cache_key(cfg.session, cfg.session.recording(t.recording), cfg, t.keep),
+                                       t.start_s, t.stop_s)).encode()).hexdigest()[:16]
+            futures[client.submit(featurize_chunk, cfg.session, t.recording, cfg, t.start_s, t.stop_s, t.keep,
+                                  pure=False, key=f"features-{t.recording}-{key}")] = i
         results = {}
         for fut in as_completed(list(futures)):
             results[futures[fut]] = fut.result()
             if bar is not None:
                 bar.update(1)
-        return results
+        return [results[i] for i in range(len(tasks))]
     finally:
         if bar is not None:
             bar.close()
@@ -536,7 +701,7 @@ def build_problem(cfg: DatasetConfig, *, progress: bool = True, scheduler: Any =
     only from inside them; no window spans both. Window rows are in manifest recording order,
     then time order.
     """
-    arrays = _compute_all(cfg, progress=progress, scheduler=scheduler, workers=workers)
+    arrays = _compute_all(cfg, progress=progress, scheduler=scheduler, workers=workers, kept_only=True)
     session = cfg.session
     J, S = cfg.frames_per_window, cfg.step_frames
     parts: dict[int, dict[str, list]] = {s: {"X": [], "y": [], "t": [], "src": []} for s in (SPLIT_TRAIN, SPLIT_VAL)}

@@ -73,6 +73,7 @@ def test_frame_features_are_cached_and_shared_across_durations(session, tmp_path
     cfg = cfg_of(session, tmp_path, duration_s=2.0)
     first = build_problem(cfg, progress=False)
     assert len(list((tmp_path / "frames").glob("*.npz"))) == 1
+    real = pipeline.compute_frame_features
 
     def fail(*a, **k):
         raise AssertionError("frame features recomputed")
@@ -82,10 +83,49 @@ def test_frame_features_are_cached_and_shared_across_durations(session, tmp_path
     assert_same_problem(first, again)
     longer = build_problem(dataclasses.replace(cfg, duration_s=4.0), progress=False)  # windows only
     assert longer.X_train.shape[0] < first.X_train.shape[0]
-    table = frame_table(session, "run", cfg)
-    assert table.values.shape == (len(table.t_s), 4) and table.valid.sum() > 0
+    with pytest.raises(AssertionError, match="recomputed"):  # the problem's table holds only the kept frames
+        frame_table(session, "run", cfg)
     with pytest.raises(AssertionError, match="recomputed"):  # another crop box is another table
         build_problem(cfg_of(session, tmp_path, crop_size_m=8.0), progress=False)
+    monkeypatch.setattr(pipeline, "compute_frame_features", real)
+    table = frame_table(session, "run", cfg)
+    assert table.values.shape == (len(table.t_s), 4) and table.valid.sum() > 0
+    monkeypatch.setattr(pipeline, "compute_frame_features", fail)
+    assert_same_problem(first, build_problem(dataclasses.replace(cfg, cache_dir=tmp_path), progress=False))
+
+
+def test_problem_featurizes_only_the_frames_with_ground_truth(session, tmp_path, monkeypatch):
+    """A problem file needs the kept frames only; it equals the problem built from every frame."""
+    seen: list[int] = []
+    real = pipeline.frame_features
+    monkeypatch.setattr(pipeline, "frame_features", lambda points, *a, **k: seen.append(len(points)) or real(points, *a, **k))
+    kept_only = build_problem(cfg_of(session, tmp_path / "a", duration_s=2.0), progress=False)
+    n_kept = len(seen)
+    table = frame_table(session, "run", cfg_of(session, tmp_path / "b", duration_s=2.0))  # every frame
+    assert len(seen) - n_kept == len(table.t_s)
+    assert n_kept == int(table.valid.sum()) < len(table.t_s)
+    from_all = build_problem(cfg_of(session, tmp_path / "b", duration_s=2.0), progress=False)  # the full table
+    assert len(seen) - n_kept == len(table.t_s)  # served from the cached table of every frame
+    assert_same_problem(kept_only, from_all)
+
+
+def test_time_chunks_cover_every_frame_once(session):
+    from rainfall_core.io.bags import bag_time_span_s
+
+    cfg = cfg_of(session, cache=False)
+    rec = session.recording("run")
+    whole = pipeline.compute_frame_features(session, "run", cfg)
+    a, b = bag_time_span_s(rec.bag)
+    cuts = pipeline.chunk_bounds([(a, b)], 5)
+    assert len(cuts) == 4 and np.allclose(np.diff([a, *cuts, b]), (b - a) / 5)
+    edges = [None, *cuts, None]
+    chunks = [pipeline.featurize_chunk(session, "run", cfg, edges[i], edges[i + 1]) for i in range(5)]
+    assert sum(c["messages"] for c in chunks) == len(whole["t_s"]) and min(c["messages"] for c in chunks) > 0
+    joined = pipeline._assemble(session, "run", cfg, chunks)
+    for k in ("t_s", "values", "n_points"):
+        np.testing.assert_array_equal(joined[k], whole[k])
+    assert pipeline.chunk_bounds([(0, 10), (20, 30)], 4) == [5.0, 10.0, 25.0]
+    assert pipeline.chunk_bounds([(0, 10)], 1) == []
 
 
 @pytest.mark.parametrize("fmt", ["sqlite3", "ros1"])

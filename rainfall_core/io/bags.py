@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -175,15 +175,20 @@ def _ns(t_s: float | None) -> int | None:
 
 
 def iter_clouds(path: str | Path, topic: str, start_s: float | None = None, stop_s: float | None = None, *,
-                bounds: Bounds | None = None, label_field: str = "label") -> Iterator[Frame]:
+                bounds: Bounds | None = None, label_field: str = "label",
+                select: Callable[[float], bool] | None = None) -> Iterator[Frame]:
     """Decode the PointCloud2 messages of ``topic`` in bag-time order.
 
     Args:
         path: the bag.
         topic: a ``sensor_msgs/PointCloud2`` topic.
-        start_s, stop_s: only messages with bag time in ``[start_s, stop_s)`` (unix s).
+        start_s, stop_s: only messages with bag time in ``[start_s, stop_s)`` (unix s). Adjacent
+            ranges that share a bound cover every message exactly once.
         bounds: crop while decoding (see :func:`decode_pointcloud2`).
         label_field: name of the per-point class field.
+        select: called with each frame's ``t_s``; where it returns False the points are not
+            decoded and the frame is yielded with ``points=None`` (time, index and message size
+            are still there).
 
     Yields:
         :class:`Frame` with ``t_s`` from ``header.stamp`` (the bag time if the stamp is zero) and
@@ -194,10 +199,23 @@ def iter_clouds(path: str | Path, topic: str, start_s: float | None = None, stop
         conns = _connections(reader, p, topic, (POINTCLOUD2,))
         for i, t_ns, msg in _messages(reader, p, topic, conns, _ns(start_s), _ns(stop_s)):
             stamp = stamp_to_ns(msg.header.stamp)
+            t_s = (stamp if stamp > 0 else t_ns) / 1e9
+            size = int(msg.height) * int(msg.width)
+            if select is not None and not select(t_s):
+                yield Frame(t_s=t_s, points=None, index=i, bag_time_ns=t_ns, message_points=size)  # type: ignore[arg-type]
+                continue
             where = f"{p} topic {topic} message #{i}"
-            yield Frame(t_s=(stamp if stamp > 0 else t_ns) / 1e9,
-                        points=decode_pointcloud2(msg, where=where, bounds=bounds, label_field=label_field),
-                        index=i, bag_time_ns=t_ns, message_points=int(msg.height) * int(msg.width))
+            yield Frame(t_s=t_s, points=decode_pointcloud2(msg, where=where, bounds=bounds, label_field=label_field),
+                        index=i, bag_time_ns=t_ns, message_points=size)
+
+
+def bag_time_span_s(path: str | Path) -> tuple[float, float]:
+    """(first, last) bag time of any message (unix s), from the bag's index; (0, 0) if empty."""
+    p, _ = _resolve(path)
+    with open_bag(p) as reader:
+        if not reader.message_count:
+            return 0.0, 0.0
+        return reader.start_time / 1e9, reader.end_time / 1e9
 
 
 def topic_message_count(path: str | Path, topic: str) -> int:
