@@ -506,10 +506,12 @@ def _table(session: Session, rec: Recording, cfg: DatasetConfig, arrays: dict[st
 
 
 def frame_table(session: Session, recording: Recording | str, cfg: DatasetConfig, *,
-                progress: bool = False) -> FrameTable:
-    """The frame table of one recording (features from the disk cache when possible)."""
+                progress: bool = False, workers: int | None = None) -> FrameTable:
+    """The frame table of every frame of one recording (from the disk cache when possible,
+    else computed in time chunks on ``workers`` processes, by default as many as pay off)."""
     rec = session.recording(recording) if isinstance(recording, str) else recording
-    return _table(session, rec, cfg, cached_frame_features(session, rec.name, cfg, progress=progress))
+    arrays = _compute_all(cfg, progress=progress, scheduler=None, workers=workers, names=(rec.name,))
+    return _table(session, rec, cfg, arrays[rec.name])
 
 
 # ------------------------------------------------------------------------------------- problem
@@ -569,8 +571,8 @@ def _default_workers(cfg: DatasetConfig, todo: dict[str, list[tuple[float, float
 
 
 def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers: int | None,
-                 kept_only: bool = False) -> dict[str, dict[str, np.ndarray]]:
-    """Frame features of every selected recording: cache hits first, the rest in parallel.
+                 kept_only: bool = False, names: Sequence[str] | None = None) -> dict[str, dict[str, np.ndarray]]:
+    """Frame features of every selected recording (or of ``names``): cache hits first, the rest in parallel.
 
     ``kept_only``: only the frames in the ground truth's kept ranges are needed (a problem file):
     a cached table of all frames still serves, otherwise only the kept frames are computed and
@@ -581,7 +583,7 @@ def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers:
     out: dict[str, dict[str, np.ndarray]] = {}
     todo: dict[str, list[tuple[float, float]] | None] = {}
     paths: dict[str, Path] = {}
-    for name in cfg.recordings:
+    for name in (cfg.recordings if names is None else names):
         rec = session.recording(name)
         keep = kept_ranges(session, rec) if kept_only else None
         hit = None

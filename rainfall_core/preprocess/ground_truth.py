@@ -18,7 +18,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 from rainfall_core.errors import DataError
 from rainfall_core.io.session import Segment
@@ -76,6 +75,14 @@ class GroundTruth:
         return [(p.start_s, p.end_s) for p in self.pieces]
 
 
+def _savgol():
+    # Imported on first use: scipy.signal takes ~0.6 s to import, which every feature worker
+    # process (none of which filters ground truth) would otherwise pay at start.
+    from scipy.signal import savgol_filter
+
+    return savgol_filter
+
+
 def filter_ground_truth(t_s: np.ndarray, rate_mmh: np.ndarray, segments: Sequence[Segment], *,
                         window: int = SG_WINDOW, order: int = SG_ORDER, trim: int = TRIM,
                         where: str = "disdrometer") -> GroundTruth:
@@ -108,7 +115,7 @@ def filter_ground_truth(t_s: np.ndarray, rate_mmh: np.ndarray, segments: Sequenc
         counts.append(n)
         if n <= 2 * trim or n < window:
             continue
-        smooth = savgol_filter(r[inside], window_length=window, polyorder=order, mode="interp")
+        smooth = _savgol()(r[inside], window_length=window, polyorder=order, mode="interp")
         pieces.append(KeptPiece(segment=seg, t_s=t[inside][trim:n - trim],
                                 rate_mmh=np.maximum(smooth[trim:n - trim], 0.0)))
     if not pieces:
