@@ -1,20 +1,34 @@
 """Benchmarks of the feature pipeline (run by hand: ``python3 benchmarks/bench_features.py``).
 
-1. Exact EMST of 524 and 2093 uniform points in a 10 x 10 x 5 m box against two dense-distance-
-   matrix baselines measured in the same run: Prim's algorithm (one vectorized row update per
-   added vertex) and scipy's csgraph MST on the dense matrix.
-2. A session's windows at 15 s / 1 s step (10 Hz, ~524 noise points per frame): per-frame features
-   once + windowed statistics, against featurizing every window from its own frames (with our
-   MST, and with the dense-matrix MST, timed on a few windows and scaled to all).
-3. Decoding and cropping one 230k-point PointCloud2 message (VLS-128-like layout).
+Every ratio is against a baseline measured in the same run:
 
-Prints figures and ratios; no pass/fail. Options: ``--quick`` for fewer repeats.
+1. Exact EMST on real frames (the rain clouds of the demo and primary sessions in the 10 m box),
+   by size class, against *today's code*: the EMST of the baseline commit (``--baseline``,
+   default the last commit before the compiled EMST), loaded from git into a module of its own.
+   The two must give the same length on every frame.
+2. The same on clustered synthetic frames (density falling off with range, as rain seen by a
+   lidar) and on uniform ones, by size.
+3. Against the dense MST (scipy's csgraph MST on the dense distance matrix) at every size from 2
+   to 4,000 points: the exact EMST must never be slower.
+4. All-in features (read, decode, crop, features) of every frame of the primary session's rain
+   cloud on one core: ms per frame and x real time at the session's frame rate; the same with
+   the baseline EMST on a part of it.
+5. One recording split into time chunks: 1 and 2 worker processes (identical tables; the load
+   average is printed, the machine may be shared).
+6. Frames skipped when only a problem file is requested (outside the ground truth's kept ranges).
+7. A crop-box change in the inspector: retraining on the demo session at a new crop size.
+
+Sessions: ``--demo DIR --primary DIR`` (made with ``rainfall simulate``); missing ones are
+simulated into ``--work`` (the primary with 120 s segments unless ``--primary`` is given).
+Prints figures and ratios; no pass/fail. ``--quick`` for fewer frames and repeats.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -24,16 +38,19 @@ import numpy as np
 from scipy.sparse.csgraph import minimum_spanning_tree
 from scipy.spatial.distance import cdist
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
-from rainfall_core.features.mst import prim_dense_mst_length  # noqa: E402
+from rainfall_core.features import mst  # noqa: E402
 from rainfall_core.features import FRAME_FEATURES, MstNormalizer, emst_length, frame_features  # noqa: E402
-from rainfall_core.features.windows import compute_windows  # noqa: E402
 from rainfall_core.io.pointcloud2 import decode_pointcloud2, encode_pointcloud2  # noqa: E402
 from rainfall_core.io.rostypes import ros2_typestore  # noqa: E402
 from rainfall_core.preprocess import CropBox, crop  # noqa: E402
 
 BOX = CropBox(10.0)
+#: The last commit before the compiled EMST: "today's code" of issue 14.
+BASELINE_REF = "3b18cad"
+SIZE_CLASSES = ((2, 150), (150, 300), (300, 600), (600, 1200), (1200, 2500), (2500, 5000))
 
 
 def best_of(fn, *, repeats: int, number: int) -> float:
@@ -48,6 +65,16 @@ def best_of(fn, *, repeats: int, number: int) -> float:
     return best
 
 
+def load_baseline(ref: str):
+    """The EMST module of commit ``ref`` (git show), importable beside today's."""
+    text = subprocess.run(["git", "-C", str(ROOT), "show", f"{ref}:rainfall_core/features/mst.py"],
+                          check=True, capture_output=True, text=True).stdout
+    path = Path(tempfile.mkdtemp(prefix="bench-baseline-")) / "baseline_mst.py"
+    path.write_text(text)
+    spec = importlib.util.spec_from_file_location("baseline_mst", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def csgraph_dense(points: np.ndarray) -> float:
@@ -55,73 +82,221 @@ def csgraph_dense(points: np.ndarray) -> float:
     return float(minimum_spanning_tree(cdist(points, points)).sum())
 
 
-def cloud(rng: np.random.Generator, n: int) -> np.ndarray:
-    pts = np.zeros(n, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f4")])
-    xyz = rng.uniform(BOX.lower, BOX.upper, (n, 3))
-    pts["x"], pts["y"], pts["z"] = xyz.T
-    pts["intensity"] = rng.uniform(0, 30, n)
-    return pts
+def load_avg() -> str:
+    return " / ".join(f"{v:.2f}" for v in os.getloadavg())
 
 
-def bench_mst(rng: np.random.Generator, quick: bool) -> None:
-    print("== exact EMST, uniform points in a 10 x 10 x 5 m box")
-    for n in (524, 2093):
-        pts = rng.uniform(BOX.lower, BOX.upper, (n, 3))
-        ours = emst_length(pts)
-        assert abs(ours - prim_dense_mst_length(pts)) < 1e-9 * ours and abs(ours - csgraph_dense(pts)) < 1e-9 * ours
-        t_ours = best_of(lambda: emst_length(pts), repeats=5, number=10 if quick else 40)
-        t_prim = best_of(lambda: prim_dense_mst_length(pts), repeats=3, number=2 if quick else 5)
-        t_csg = best_of(lambda: csgraph_dense(pts), repeats=3, number=1 if quick else 3)
-        print(f"  n={n:5d}: ours {t_ours * 1e3:7.2f} ms | dense Prim {t_prim * 1e3:8.2f} ms "
-              f"(x{t_prim / t_ours:5.1f}) | dense csgraph {t_csg * 1e3:8.2f} ms (x{t_csg / t_ours:6.1f})")
+# ---------------------------------------------------------------------------------- sessions
+
+def ensure_sessions(args) -> dict[str, Path]:
+    from rainfall_core.io.session import is_session_dir
+
+    work = Path(args.work)
+    out = {}
+    for name, given, extra in (("demo", args.demo, []), ("primary", args.primary, ["--segment-duration", "120"])):
+        path = Path(given) if given else work / f"{name}-session"
+        if not is_session_dir(path):
+            print(f"  simulating the {name} session into {path} ...", flush=True)
+            subprocess.run([sys.executable, "-m", "app.cli", "simulate", str(ROOT / f"sample_configs/sim_{name}.toml"),
+                            "--out", str(path), "--quiet", *extra], check=True, cwd=ROOT)
+        out[name] = path
+    return out
 
 
-def bench_windows(rng: np.random.Generator, quick: bool) -> None:
-    print("== windows at 15 s / 1 s step, 10 Hz, ~524 points per frame")
-    n_frames = 450 if quick else 900  # 45 s / 90 s of data
-    frames = [cloud(rng, int(rng.poisson(524))) for _ in range(n_frames)]
-    t = 1.7e9 + 0.1 * np.arange(n_frames)
-    target = np.full(n_frames, 20.0)
-    norm = MstNormalizer.for_box(BOX)
-    J, S = 150, 10
+def real_frames(session_dir: Path, every: int) -> list[np.ndarray]:
+    """(P, 3) rain points in the 10 m box of every ``every``-th frame of each recording."""
+    from rainfall_core.io.bags import iter_clouds
+    from rainfall_core.pipeline import DatasetConfig, _source_topic
 
-    def ours() -> np.ndarray:
-        values = np.array([frame_features(f, BOX, norm, FRAME_FEATURES) for f in frames])
-        return compute_windows(values, t, target, frames_per_window=J, step_frames=S).X
+    cfg = DatasetConfig.load(session_dir, crop_size_m=BOX.size_m)
+    topic = _source_topic(cfg.session, cfg.noise)
+    out = []
+    for rec in cfg.session.recordings:
+        for k, f in enumerate(iter_clouds(rec.bag, topic, bounds=BOX.bounds)):
+            if k % every == 0:
+                out.append(np.stack([f.points["x"], f.points["y"], f.points["z"]], axis=1).astype(np.float64))
+    return out
 
+
+def clustered(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Rain-like cloud: density falling with range (most points within a few m), inside the box."""
+    pts = np.empty((0, 3))
+    while len(pts) < n:
+        r = 0.8 + rng.exponential(2.0, 2 * n)
+        d = rng.normal(size=(2 * n, 3))
+        d /= np.linalg.norm(d, axis=1)[:, None]
+        p = d * r[:, None]
+        pts = np.concatenate([pts, p[BOX.mask(p)]])
+    return pts[:n]
+
+
+# ---------------------------------------------------------------------------------- EMST
+
+def time_frames(fn, frames: list[np.ndarray], repeats: int) -> float:
+    """Best total time (s) of ``fn`` over all ``frames``."""
+    for f in frames[:3]:
+        fn(f)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for f in frames:
+            fn(f)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def bench_emst_classes(label: str, frames: list[np.ndarray], baseline, repeats: int) -> None:
+    print(f"== exact EMST on {label}: {len(frames)} frames, today's code vs the compiled EMST")
+    sizes = np.array([len(f) for f in frames])
+    for lo, hi in SIZE_CLASSES:
+        sel = [f for f, n in zip(frames, sizes) if lo <= n < hi]
+        if not sel:
+            continue
+        for f in sel[:: max(1, len(sel) // 20)]:
+            a, b = emst_length(f), baseline.emst_length(f)
+            assert abs(a - b) <= 1e-9 * max(a, 1e-12), (len(f), a, b)
+        t_new = time_frames(emst_length, sel, repeats)
+        t_old = time_frames(baseline.emst_length, sel, max(1, repeats // 2))
+        med = int(np.median([len(f) for f in sel]))
+        print(f"  {lo:5d}-{hi - 1:<5d} points: {len(sel):4d} frames (median {med:5d}): "
+              f"new {t_new / len(sel) * 1e3:7.3f} ms | today {t_old / len(sel) * 1e3:7.3f} ms per frame "
+              f"(x{t_old / t_new:5.1f})")
+
+
+def bench_emst_synthetic(rng: np.random.Generator, baseline, quick: bool) -> None:
+    print("== exact EMST on synthetic frames (clustered: rain-like range fall-off; uniform in the box)")
+    for kind in ("clustered", "uniform"):
+        for n in (150, 300, 600, 1000, 1500, 2500, 4000):
+            clouds = [clustered(rng, n) if kind == "clustered" else rng.uniform(BOX.lower, BOX.upper, (n, 3))
+                      for _ in range(3 if quick else 6)]
+            for c in clouds[:2]:
+                assert abs(emst_length(c) - baseline.emst_length(c)) <= 1e-9 * emst_length(c)
+            t_new = time_frames(emst_length, clouds, 3) / len(clouds)
+            t_old = time_frames(baseline.emst_length, clouds, 2) / len(clouds)
+            print(f"  {kind:9s} n={n:5d}: new {t_new * 1e3:7.3f} ms | today {t_old * 1e3:7.3f} ms (x{t_old / t_new:5.1f})")
+
+
+def bench_dense(rng: np.random.Generator, baseline, quick: bool) -> None:
+    print("== exact EMST vs the dense MST (scipy csgraph on the dense distance matrix), clustered points")
+    print(f"   (dense Prim kernel up to {mst.DENSE_MAX} points, kd-tree Boruvka above)")
+    worst = float("inf")
+    for n in (2, 3, 5, 10, 20, 50, 100, 150, 200, 300, 500, 800, 1000, 1400, 1401, 2000, 3000, 4000):
+        pts = clustered(rng, n)
+        assert abs(emst_length(pts) - csgraph_dense(pts)) <= 1e-9 * max(csgraph_dense(pts), 1e-12)
+        number = max(1, int((2e4 if quick else 1e5) / (n * n) * 50)) if n > 100 else (200 if quick else 1000)
+        t_new = best_of(lambda: emst_length(pts), repeats=5, number=number)
+        t_dense = best_of(lambda: csgraph_dense(pts), repeats=3, number=max(1, number // 4))
+        t_old = best_of(lambda: baseline.emst_length(pts), repeats=3, number=max(1, number // 4))
+        worst = min(worst, t_dense / t_new)
+        print(f"  n={n:5d}: new {t_new * 1e3:8.3f} ms | dense {t_dense * 1e3:8.3f} ms (x{t_dense / t_new:6.1f}) | "
+              f"today {t_old * 1e3:8.3f} ms (today vs dense x{t_dense / t_old:5.2f})")
+    print(f"  smallest dense/new ratio over all sizes: x{worst:.1f}")
+
+
+# ---------------------------------------------------------------------------------- pipeline
+
+def bench_all_in(primary: Path, baseline, quick: bool) -> None:
+    from rainfall_core.features import frame as frame_module
+    from rainfall_core.pipeline import DatasetConfig, featurize_chunk
+
+    cfg = DatasetConfig.load(primary, cache=False)
+    rate = cfg.session.frame_rate_hz
+    print(f"== all-in features (read, decode, crop {BOX.size_m:g} m, {', '.join(cfg.frame_features)}) of every "
+          f"frame of {primary.name}, one core; load {load_avg()}")
+    total_frames, total_s = 0, 0.0
+    for rec in cfg.session.recordings:
+        t0 = time.perf_counter()
+        out = featurize_chunk(cfg.session, rec.name, cfg)
+        dt = time.perf_counter() - t0
+        n = len(out["t_s"])
+        total_frames += n
+        total_s += dt
+        print(f"  {rec.name}: {n} frames (median {int(np.median(out['n_points']))} points) in {dt:.1f} s: "
+              f"{dt / n * 1e3:.2f} ms per frame, x{1 / rate / (dt / n):.0f} real time at {rate:g} Hz")
+    per_new = total_s / total_frames
+    print(f"  all: {per_new * 1e3:.2f} ms per frame, x{1 / rate / per_new:.0f} real time")
+    # Today's code on the first part of a recording (all of it would take minutes).
+    rec = cfg.session.recordings[0]
+    a, _ = _span(rec.bag)
+    stop = a + (60.0 if quick else 180.0)
+    saved = frame_module.emst_length
     t0 = time.perf_counter()
-    X = ours()
-    t_ours = time.perf_counter() - t0
-    n_win = len(X)
+    new_part = featurize_chunk(cfg.session, rec.name, cfg, None, stop)
+    t_new = time.perf_counter() - t0
+    frame_module.emst_length = baseline.emst_length
+    try:
+        t0 = time.perf_counter()
+        old_part = featurize_chunk(cfg.session, rec.name, cfg, None, stop)
+        t_old = time.perf_counter() - t0
+    finally:
+        frame_module.emst_length = saved
+    np.testing.assert_allclose(old_part["values"], new_part["values"], rtol=1e-9)
+    n = len(new_part["t_s"])
+    print(f"  first {stop - a:.0f} s of {rec.name} ({n} frames): new {t_new / n * 1e3:.2f} ms per frame "
+          f"(x{1 / rate / (t_new / n):.0f} real time) | today's EMST {t_old / n * 1e3:.2f} ms per frame "
+          f"(x{1 / rate / (t_old / n):.0f} real time): x{t_old / t_new:.1f}")
 
-    def per_window(k: int, mst) -> np.ndarray:
-        s = k * S
-        rows = []
-        for f in frames[s:s + J]:
-            xyz = np.stack([f["x"], f["y"], f["z"]], axis=1).astype(np.float64)
-            n = len(xyz)
-            rows.append([n, f["intensity"].mean(), np.linalg.norm(xyz, axis=1).mean(),
-                         mst(xyz) / norm.expected_length_m(n)])
-        rows = np.asarray(rows)
-        return np.ravel(np.column_stack([rows.mean(0), rows.std(0)]))
 
-    sample = 3 if quick else 5  # windows timed for the slow baselines; scaled to all windows
-    t0 = time.perf_counter()
-    for k in range(sample):
-        np.testing.assert_allclose(per_window(k, emst_length), X[k], rtol=1e-5)
-    t_fast_each = (time.perf_counter() - t0) / sample
-    t0 = time.perf_counter()
-    per_window(0, csgraph_dense)
-    t_dense_each = time.perf_counter() - t0
-    print(f"  {n_frames} frames, {n_win} windows of {J} frames")
-    print(f"  ours (frame features once + windows): {t_ours:.2f} s total")
-    print(f"  per-window featurization, our EMST:   {t_fast_each:.2f} s per window, "
-          f"{t_fast_each * n_win:.1f} s for all (x{t_fast_each * n_win / t_ours:.1f})")
-    print(f"  per-window featurization, dense MST:  {t_dense_each:.2f} s per window, "
-          f"{t_dense_each * n_win:.1f} s for all (x{t_dense_each * n_win / t_ours:.0f})")
-    t_w = best_of(lambda: compute_windows(np.array([[len(f), 1.0, 2.0, 3.0] for f in frames]), t, target,
-                                          frames_per_window=J, step_frames=S), repeats=3, number=5)
-    print(f"  window statistics alone: {t_w * 1e3:.2f} ms")
+def _span(bag: Path) -> tuple[float, float]:
+    from rainfall_core.io.bags import bag_time_span_s
+
+    return bag_time_span_s(bag)
+
+
+def bench_workers(session_dir: Path, recording: str | None) -> None:
+    from rainfall_core.pipeline import DatasetConfig, _compute_all
+
+    cfg = DatasetConfig.load(session_dir, cache=False)
+    name = recording or cfg.session.recordings[0].name
+    print(f"== one recording ({session_dir.name}/{name}) in time chunks: 1 vs 2 worker processes, every frame")
+    runs = {}
+    for w in (1, 2):
+        before = load_avg()
+        t0 = time.perf_counter()
+        runs[w] = _compute_all(cfg, progress=False, scheduler=None, workers=w, names=(name,))[name]
+        runs[w]["_s"] = time.perf_counter() - t0
+        print(f"  {w} worker(s): {runs[w]['_s']:.1f} s for {len(runs[w]['t_s'])} frames "
+              f"(load average 1/5/15 min before: {before}; after: {load_avg()})")
+    same = all(np.array_equal(runs[1][k], runs[2][k]) for k in ("t_s", "values", "n_points"))
+    print(f"  speed-up x{runs[1]['_s'] / runs[2]['_s']:.2f}; tables identical: {same}")
+
+
+def bench_skipped(sessions: dict[str, Path]) -> None:
+    from rainfall_core.pipeline import DatasetConfig, kept_ranges, topic_message_count, _source_topic
+    from rainfall_core.io.bags import cloud_times
+
+    print("== frames a problem file skips (outside the ground truth's kept ranges)")
+    for label, path in sessions.items():
+        cfg = DatasetConfig.load(path)
+        total = kept = 0
+        for rec in cfg.session.recordings:
+            topic = _source_topic(cfg.session, cfg.noise)
+            t = cloud_times(rec.bag, topic) / 1e9
+            ranges = kept_ranges(cfg.session, rec)
+            total += topic_message_count(rec.bag, topic)
+            kept += int(sum(((t >= a) & (t <= b)).sum() for a, b in ranges))
+        print(f"  {label}: {total} frames, {kept} in kept ranges: {100 * (1 - kept / total):.0f} % skipped")
+
+
+def bench_crop_change(demo: Path) -> None:
+    from app.state import DatasetSettings, InspectorState, TrainSpec
+    from rainfall_core.io.session import load_session
+    from rainfall_core.model import default_thresholds
+
+    print(f"== crop-box change in the inspector: retrain on {demo.name} at new crop sizes (nothing cached); "
+          f"load {load_avg()}")
+    os.environ["LIDAR_RAINFALL_CACHE"] = tempfile.mkdtemp(prefix="bench-crop-cache-")  # nothing cached
+    state = InspectorState([load_session(demo)])
+    sid = state.session_ids[0]
+    try:
+        for size in (10.0, 8.0, 12.0):
+            t0 = time.perf_counter()
+            entry = state.train(TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)),
+                                          settings=DatasetSettings(sid, crop_size_m=size)))
+            print(f"  crop {size:4.1f} m: {time.perf_counter() - t0:.1f} s (features + fit; fit alone "
+                  f"{entry.train_time_s:.2f} s)")
+    finally:
+        state.close()
 
 
 def bench_decode(rng: np.random.Generator, quick: bool) -> None:
@@ -140,24 +315,50 @@ def bench_decode(rng: np.random.Generator, quick: bool) -> None:
     number = 20 if quick else 100
     t_fused = best_of(lambda: decode_pointcloud2(dec, bounds=BOX.bounds), repeats=5, number=number)
     t_two = best_of(lambda: crop(decode_pointcloud2(dec), BOX), repeats=5, number=number // 4)
-    t_deser = best_of(lambda: decode_pointcloud2(ts.deserialize_cdr(raw, msg.__msgtype__), bounds=BOX.bounds),
-                      repeats=5, number=number)
     kept = len(decode_pointcloud2(dec, bounds=BOX.bounds))
-    print(f"  decode with crop bounds: {t_fused * 1e3:.2f} ms ({kept} points kept)")
-    print(f"  deserialize CDR + decode with crop: {t_deser * 1e3:.2f} ms")
-    print(f"  full decode, then crop: {t_two * 1e3:.2f} ms")
+    print(f"  decode with crop bounds: {t_fused * 1e3:.2f} ms ({kept} points kept); "
+          f"full decode, then crop: {t_two * 1e3:.2f} ms")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--demo", help="demo session folder (simulated into --work if missing)")
+    ap.add_argument("--primary", help="primary session folder (simulated with 120 s segments if missing)")
+    ap.add_argument("--workers-session", help="session for the 1-vs-2-workers run (default: --primary)")
+    ap.add_argument("--workers-recording", help="its recording (default: the first)")
+    ap.add_argument("--work", default=str(Path(tempfile.gettempdir()) / "lidar-rainfall-bench"))
+    ap.add_argument("--baseline", default=BASELINE_REF, help="git commit whose EMST is today's code")
+    ap.add_argument("--only", default="real,synthetic,dense,allin,workers,skipped,crop,decode",
+                    help="comma-separated sections")
     args = ap.parse_args()
-    os.environ.setdefault("LIDAR_RAINFALL_CACHE", str(Path(tempfile.gettempdir()) / "lidar-rainfall-bench-cache"))
+    os.environ.setdefault("LIDAR_RAINFALL_CACHE", str(Path(args.work) / "cache"))
+    only = set(args.only.split(","))
     rng = np.random.default_rng(2024)
-    print(f"numpy {np.__version__}, {os.cpu_count()} CPUs")
-    bench_mst(rng, args.quick)
-    bench_decode(rng, args.quick)
-    bench_windows(rng, args.quick)
+    baseline = load_baseline(args.baseline)
+    print(f"numpy {np.__version__}, {os.cpu_count()} CPUs, load average {load_avg()}, baseline {args.baseline}")
+    emst_length(clustered(rng, 2000)), emst_length(clustered(rng, 50))  # compile / load the kernels
+    sessions = ensure_sessions(args)
+    if "real" in only:
+        every = 20 if args.quick else 5
+        for label, path in sessions.items():
+            bench_emst_classes(f"real frames of the {label} session (every {every}th frame)",
+                               real_frames(path, every), baseline, 2 if args.quick else 3)
+    if "synthetic" in only:
+        bench_emst_synthetic(rng, baseline, args.quick)
+    if "dense" in only:
+        bench_dense(rng, baseline, args.quick)
+    if "allin" in only:
+        bench_all_in(sessions["primary"], baseline, args.quick)
+    if "workers" in only:
+        bench_workers(Path(args.workers_session) if args.workers_session else sessions["primary"],
+                      args.workers_recording)
+    if "skipped" in only:
+        bench_skipped(sessions)
+    if "crop" in only:
+        bench_crop_change(sessions["demo"])
+    if "decode" in only:
+        bench_decode(rng, args.quick)
 
 
 if __name__ == "__main__":

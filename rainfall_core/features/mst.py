@@ -74,45 +74,26 @@ def _prim(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 @njit(cache=True, nogil=True)
-def _select(perm: np.ndarray, p: np.ndarray, axis: int, s: int, e: int, kth: int) -> None:
-    """Reorder ``perm[s:e]`` so that ``p[perm[k], axis]`` is <= at k < kth and >= at k > kth (quickselect)."""
-    lo, hi = s, e - 1
-    while hi > lo:
-        pivot = p[perm[(lo + hi) // 2], axis]
-        i, j = lo, hi
-        while i <= j:
-            while p[perm[i], axis] < pivot:
-                i += 1
-            while p[perm[j], axis] > pivot:
-                j -= 1
-            if i <= j:
-                perm[i], perm[j] = perm[j], perm[i]
-                i += 1
-                j -= 1
-        if kth <= j:
-            hi = j
-        elif kth >= i:
-            lo = i
-        else:
-            break
-
-
-@njit(cache=True, nogil=True)
 def _build_kdtree(p: np.ndarray, leaf_size: int):
-    """kd-tree over ``p`` (P, D): median splits on the widest axis.
+    """kd-tree over ``p`` (P, 3): median splits (quickselect) on the widest axis.
 
-    Returns ``perm`` (P,) (points in tree order), per node ``start``/``end`` into ``perm``,
-    ``left``/``right`` children (-1 for a leaf) and the bounding box ``lo``/``hi`` (nodes, D).
+    Returns ``perm`` (P,) (tree order -> index into ``p``), ``c`` (3, P) the coordinates in tree
+    order (one row per axis, so that searches read memory in sequence), per node ``start``/``end``
+    into the tree order, ``left``/``right`` children (-1 for a leaf; children come after their
+    parent) and the bounding box ``lo``/``hi`` (nodes, 3).
     """
-    n, dim = p.shape
-    max_nodes = 2 * n + 1  # every leaf holds a point: at most n leaves, 2n - 1 nodes
+    n = p.shape[0]
+    c = np.empty((3, n))
+    for i in range(n):
+        c[0, i], c[1, i], c[2, i] = p[i, 0], p[i, 1], p[i, 2]
     perm = np.arange(n)
+    max_nodes = 2 * n + 1  # every leaf holds a point: at most n leaves, 2n - 1 nodes
     start = np.empty(max_nodes, np.int64)
     end = np.empty(max_nodes, np.int64)
     left = np.full(max_nodes, -1, np.int64)
     right = np.full(max_nodes, -1, np.int64)
-    lo = np.empty((max_nodes, dim))
-    hi = np.empty((max_nodes, dim))
+    lo = np.empty((max_nodes, 3))
+    hi = np.empty((max_nodes, 3))
     start[0], end[0] = 0, n
     count = 1
     stack = np.empty(max_nodes, np.int64)
@@ -122,31 +103,48 @@ def _build_kdtree(p: np.ndarray, leaf_size: int):
         top -= 1
         node = stack[top]
         s, e = start[node], end[node]
-        for d in range(dim):
-            lo[node, d], hi[node, d] = np.inf, -np.inf
-        for k in range(s, e):
-            i = perm[k]
-            for d in range(dim):
-                v = p[i, d]
-                if v < lo[node, d]:
-                    lo[node, d] = v
-                if v > hi[node, d]:
-                    hi[node, d] = v
+        for d in range(3):
+            a, b = np.inf, -np.inf
+            for k in range(s, e):
+                a = min(a, c[d, k])
+                b = max(b, c[d, k])
+            lo[node, d], hi[node, d] = a, b
         if e - s <= leaf_size:
             continue
-        axis, width = 0, -1.0
-        for d in range(dim):
-            if hi[node, d] - lo[node, d] > width:
-                axis, width = d, hi[node, d] - lo[node, d]
+        axis = 0
+        for d in range(1, 3):
+            if hi[node, d] - lo[node, d] > hi[node, axis] - lo[node, axis]:
+                axis = d
         m = (s + e) // 2
-        _select(perm, p, axis, s, e, m)
-        for child, cs, ce in ((count, s, m), (count + 1, m, e)):
-            start[child], end[child] = cs, ce
-            stack[top] = child
-            top += 1
+        # Quickselect of the median on that axis (Hoare partitions), moving whole points.
+        l0, h0 = s, e - 1
+        while h0 > l0:
+            pivot = c[axis, (l0 + h0) // 2]
+            i, j = l0, h0
+            while i <= j:
+                while c[axis, i] < pivot:
+                    i += 1
+                while c[axis, j] > pivot:
+                    j -= 1
+                if i <= j:
+                    for d in range(3):
+                        c[d, i], c[d, j] = c[d, j], c[d, i]
+                    perm[i], perm[j] = perm[j], perm[i]
+                    i += 1
+                    j -= 1
+            if m <= j:
+                h0 = j
+            elif m >= i:
+                l0 = i
+            else:
+                break
+        start[count], end[count] = s, m
+        start[count + 1], end[count + 1] = m, e
+        stack[top], stack[top + 1] = count, count + 1
+        top += 2
         left[node], right[node] = count, count + 1
         count += 2
-    return perm, start[:count], end[:count], left[:count], right[:count], lo[:count], hi[:count]
+    return perm, c, start[:count], end[:count], left[:count], right[:count], lo[:count], hi[:count]
 
 
 @njit(cache=True, nogil=True)
@@ -224,12 +222,9 @@ def _knn(x: np.ndarray, y: np.ndarray, z: np.ndarray, start: np.ndarray, end: np
 @njit(cache=True, nogil=True)
 def _boruvka(p: np.ndarray, leaf_size: int, k_near: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Boruvka over a kd-tree: (i (P-1,), j (P-1,), squared lengths (P-1,)), indices into ``p``."""
-    perm, start, end, left, right, lo, hi = _build_kdtree(p, leaf_size)
-    n, dim = p.shape
-    # Coordinates in tree order, one array per axis: the searches read memory in sequence.
-    x, y, z = np.empty(n), np.empty(n), np.empty(n)
-    for k in range(n):
-        x[k], y[k], z[k] = p[perm[k], 0], p[perm[k], 1], p[perm[k], 2]
+    perm, c, start, end, left, right, lo, hi = _build_kdtree(p, leaf_size)
+    n = p.shape[0]
+    x, y, z = c[0], c[1], c[2]
     n_nodes = len(start)
     parent = np.arange(n)
     label = np.arange(n)  # component of each point (tree order): its union-find root
