@@ -9,7 +9,8 @@ Every ratio is against a baseline measured in the same run:
 2. The same on clustered synthetic frames (density falling off with range, as rain seen by a
    lidar) and on uniform ones, by size.
 3. Against the dense MST (scipy's csgraph MST on the dense distance matrix) at every size from 2
-   to 4,000 points: the exact EMST must never be slower.
+   to 2,500 points (beyond, the dense matrix only grows worse): the exact EMST must never be
+   slower.
 4. All-in features (read, decode, crop, features) of every frame of the primary session's rain
    cloud on one core: ms per frame and x real time at the session's frame rate; the same with
    the baseline EMST on a part of it.
@@ -103,19 +104,22 @@ def ensure_sessions(args) -> dict[str, Path]:
     return out
 
 
-def real_frames(session_dir: Path, every: int) -> list[np.ndarray]:
-    """(P, 3) rain points in the 10 m box of every ``every``-th frame of each recording."""
-    from rainfall_core.io.bags import iter_clouds
+def real_frames(session_dir: Path, target: int) -> tuple[list[np.ndarray], int]:
+    """(P, 3) rain points in the 10 m box of every k-th frame of each recording (about
+    ``target`` frames in all) and k."""
+    from rainfall_core.io.bags import iter_clouds, topic_message_count
     from rainfall_core.pipeline import DatasetConfig, _source_topic
 
     cfg = DatasetConfig.load(session_dir, crop_size_m=BOX.size_m)
     topic = _source_topic(cfg.session, cfg.noise)
+    total = sum(topic_message_count(rec.bag, topic) for rec in cfg.session.recordings)
+    every = max(1, total // target)
     out = []
     for rec in cfg.session.recordings:
         for k, f in enumerate(iter_clouds(rec.bag, topic, bounds=BOX.bounds)):
             if k % every == 0:
                 out.append(np.stack([f.points["x"], f.points["y"], f.points["z"]], axis=1).astype(np.float64))
-    return out
+    return out, every
 
 
 def clustered(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -180,7 +184,7 @@ def bench_dense(rng: np.random.Generator, baseline, quick: bool) -> None:
     print("== exact EMST vs the dense MST (scipy csgraph on the dense distance matrix), clustered points")
     print(f"   (dense Prim kernel up to {mst.DENSE_MAX} points, kd-tree Boruvka above)")
     worst = float("inf")
-    for n in (2, 3, 5, 10, 20, 50, 100, 150, 200, 300, 500, 800, 1000, 1400, 1401, 2000, 3000, 4000):
+    for n in (2, 3, 5, 10, 20, 50, 100, 150, 200, 300, 500, 800, 1000, 1400, 1401, 2000, 2500):
         pts = clustered(rng, n)
         assert abs(emst_length(pts) - csgraph_dense(pts)) <= 1e-9 * max(csgraph_dense(pts), 1e-12)
         number = max(1, int((2e4 if quick else 1e5) / (n * n) * 50)) if n > 100 else (200 if quick else 1000)
@@ -340,10 +344,10 @@ def main() -> None:
     emst_length(clustered(rng, 2000)), emst_length(clustered(rng, 50))  # compile / load the kernels
     sessions = ensure_sessions(args)
     if "real" in only:
-        every = 20 if args.quick else 5
         for label, path in sessions.items():
-            bench_emst_classes(f"real frames of the {label} session (every {every}th frame)",
-                               real_frames(path, every), baseline, 2 if args.quick else 3)
+            frames, every = real_frames(path, 250 if args.quick else 1000)
+            bench_emst_classes(f"real frames of the {label} session (every {every}th frame)", frames, baseline,
+                               2 if args.quick else 3)
     if "synthetic" in only:
         bench_emst_synthetic(rng, baseline, args.quick)
     if "dense" in only:

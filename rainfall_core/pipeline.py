@@ -605,6 +605,7 @@ def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers:
             if cfg.cache:
                 _store(paths[name], out[name])
         return out
+    MstNormalizer.for_box(cfg.box)  # a new box's table: computed and cached once, not in every worker
     if cfg.noise.mode == "background" and cfg.cache:
         for name in todo:  # built (and cached) once, before the workers need it
             _background_model(session, session.recording(name), cfg, progress=progress)
