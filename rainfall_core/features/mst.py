@@ -33,7 +33,7 @@ from numba import njit
 #: machine with benchmarks/bench_features.py, which prints both at the crossover).
 DENSE_MAX = 1400
 #: Points per kd-tree leaf.
-_LEAF_SIZE = 12
+_LEAF_SIZE = 16
 #: Neighbours listed per point once; later rounds look there before searching the tree.
 _K_NEAR = 5
 
