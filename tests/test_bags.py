@@ -90,7 +90,7 @@ def test_writer_rejects_type_change_on_a_topic(tmp_path):
 # ------------------------------------------------------------------------------ reading bags
 
 from rainfall_core.errors import DataError  # noqa: E402
-from rainfall_core.io.bags import (cloud_times, inspect_bag, iter_clouds, read_cloud_at,  # noqa: E402
+from rainfall_core.io.bags import (bag_time_span_s, cloud_times, inspect_bag, iter_clouds, read_cloud_at,  # noqa: E402
                                    read_float_topic, read_poses)
 from rainfall_core.io.pointcloud2 import encode_pointcloud2  # noqa: E402
 
@@ -132,6 +132,15 @@ def test_frames_floats_and_poses_read_back(tmp_path, rng):
         np.testing.assert_array_equal(f.points["z"], c["z"])
     part = list(iter_clouds(path, "/points", start_s=T0_NS / 1e9 + 0.05, stop_s=T0_NS / 1e9 + 0.25))
     assert [f.index for f in part] == [0, 1]
+    # Adjacent [start, stop) ranges that share a bound hold every message once.
+    cut = T0_NS / 1e9 + 0.2
+    halves = [list(iter_clouds(path, "/points", stop_s=cut)), list(iter_clouds(path, "/points", start_s=cut))]
+    assert [f.t_s for h in halves for f in h] == [f.t_s for f in frames] and len(halves[0]) == 2
+    chosen = list(iter_clouds(path, "/points", select=lambda t: t > T0_NS / 1e9 + 0.15))
+    assert [f.points is None for f in chosen] == [True, True, False, False]
+    assert [f.t_s for f in chosen] == [f.t_s for f in frames] and chosen[0].message_points == len(clouds[0])
+    np.testing.assert_array_equal(chosen[3].points, frames[3].points)
+    assert bag_time_span_s(path) == pytest.approx((T0_NS / 1e9, T0_NS / 1e9 + 0.3))
     times = cloud_times(path, "/points")
     assert read_cloud_at(path, "/points", int(times[2])).t_s == pytest.approx(frames[2].t_s)
     t, v = read_float_topic(path, "/rate")
