@@ -260,12 +260,12 @@ def load_preset(path: str | os.PathLike[str]) -> SimPreset:
     rain = RainOptions(dsd=r.str("dsd", "marshall-palmer", choices=DSD_KINDS),
                        gamma_mu=r.float("gamma_mu", 2.0, minimum=-1.0, maximum=10.0),
                        max_diameter_mm=r.float("max_diameter_mm", 6.0, minimum=1.0, maximum=8.0),
-                       backscatter_efficiency=r.float("backscatter_efficiency", 0.25, positive=True),
+                       backscatter_efficiency=r.float("backscatter_efficiency", RainOptions.backscatter_efficiency, positive=True),
                        wet_loss=r.float("wet_loss", 0.3, minimum=0.0, maximum=0.95),
                        wet_gloss=r.float("wet_gloss", 1.0, minimum=0.0),
                        wet_saturation_mmh=r.float("wet_saturation_mmh", 10.0, positive=True))
     fluct = FluctuationOptions(
-        fluctuation_rel=r.float("fluctuation_rel", FLUCTUATION_REL, minimum=0.0, maximum=0.5),
+        fluctuation_rel=r.float("fluctuation_rel", FLUCTUATION_REL, minimum=0.0, maximum=0.8),
         fluctuation_time_s=r.float("fluctuation_time_s", FLUCTUATION_TIME_S, positive=True),
         local_fluctuation_rel=r.float("local_fluctuation_rel", LOCAL_FLUCTUATION_REL, minimum=0.0, maximum=0.5),
         local_fluctuation_time_s=r.float("local_fluctuation_time_s", LOCAL_FLUCTUATION_TIME_S, positive=True))
