@@ -247,22 +247,52 @@ def _span(bag: Path) -> tuple[float, float]:
     return bag_time_span_s(bag)
 
 
+def _burn(n: int) -> float:
+    """A pure-CPU loop; returns its wall time (s)."""
+    t0, x = time.perf_counter(), 0
+    for i in range(n):
+        x += i * i
+    return time.perf_counter() - t0
+
+
+def available_parallelism(n: int = 20_000_000) -> float:
+    """How much faster two CPU-bound processes finish than one after the other, right now
+    (2.0 on an idle 2-core machine; less when other jobs hold cores)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
+        pool.submit(_burn, 1000).result()  # both started before timing
+        pool.submit(_burn, 1000).result()
+        serial = _burn(n)
+        t0 = time.perf_counter()
+        list(pool.map(_burn, [n, n]))
+        return 2 * serial / (time.perf_counter() - t0)
+
+
 def bench_workers(session_dir: Path, recording: str | None) -> None:
     from rainfall_core.pipeline import DatasetConfig, _compute_all
 
     cfg = DatasetConfig.load(session_dir, cache=False)
     name = recording or cfg.session.recordings[0].name
     print(f"== one recording ({session_dir.name}/{name}) in time chunks: 1 vs 2 worker processes, every frame")
+    import resource
+
+    def cpu_s() -> float:  # CPU time of this process and of its finished children
+        own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
     runs = {}
     for w in (1, 2):
         before = load_avg()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), cpu_s()
         runs[w] = _compute_all(cfg, progress=False, scheduler=None, workers=w, names=(name,))[name]
         runs[w]["_s"] = time.perf_counter() - t0
-        print(f"  {w} worker(s): {runs[w]['_s']:.1f} s for {len(runs[w]['t_s'])} frames "
-              f"(load average 1/5/15 min before: {before}; after: {load_avg()})")
+        print(f"  {w} worker(s): {runs[w]['_s']:.1f} s wall, {cpu_s() - c0:.1f} s CPU for {len(runs[w]['t_s'])} "
+              f"frames (load average 1/5/15 min before: {before}; after: {load_avg()})")
     same = all(np.array_equal(runs[1][k], runs[2][k]) for k in ("t_s", "values", "n_points"))
-    print(f"  speed-up x{runs[1]['_s'] / runs[2]['_s']:.2f}; tables identical: {same}")
+    print(f"  speed-up x{runs[1]['_s'] / runs[2]['_s']:.2f}; tables identical: {same}; two pure-CPU processes "
+          f"against one, just after: x{available_parallelism():.2f} (what the machine gave two processes)")
 
 
 def bench_skipped(sessions: dict[str, Path]) -> None:

@@ -46,9 +46,12 @@ from rainfall_core.problem import RegressionProblem, make_problem
 
 CACHE_VERSION = 1
 SPLIT_TRAIN, SPLIT_VAL = 0, 1
-#: Time chunks per worker process when recordings are split across workers: a few more chunks
-#: than workers, so that uneven chunks still keep every worker busy until the end.
-CHUNKS_PER_WORKER = 2
+#: Time chunks per worker process when recordings are split across workers: several, because
+#: the cost per frame follows the rain rate along a recording, and workers that finish their
+#: cheap chunks early take the next ones.
+CHUNKS_PER_WORKER = 8
+#: No smaller chunks than this many frames (each chunk opens the bag: ~30 ms).
+MIN_FRAMES_PER_CHUNK = 250
 #: Without an explicit worker count, one more worker process per this many frames to featurize
 #: (about 1.5 s of work at ~1 ms per frame), up to the CPU count.
 MIN_FRAMES_PER_WORKER = 1500
@@ -528,23 +531,26 @@ class _Task:
 
 def _plan_chunks(cfg: DatasetConfig, todo: dict[str, list[tuple[float, float]] | None], n_workers: int
                  ) -> list[_Task]:
-    """Split the recordings into about ``CHUNKS_PER_WORKER * n_workers`` time chunks, each
-    recording in proportion to its (kept) duration, so the workers finish together."""
+    """Split the recordings into time chunks, each recording in proportion to its frames to
+    featurize: up to ``CHUNKS_PER_WORKER`` per worker (a recording's rain, and so the cost per
+    frame, changes along it; many chunks handed out as workers free up even that out), none
+    smaller than ``MIN_FRAMES_PER_CHUNK`` (opening the bag costs ~30 ms per chunk)."""
     from rainfall_core.io.bags import bag_time_span_s
 
     session = cfg.session
-    spans = {}
+    spans, frames = {}, {}
     for name, keep in todo.items():
         rec = session.recording(name)
         # A background model built inside every worker would cost a whole pass each: only split
         # when it can be built once here and shared through the cache.
         if n_workers > 1 and (cfg.noise.mode != "background" or cfg.cache):
             spans[name] = list(keep) if keep is not None else [bag_time_span_s(rec.bag)]
-    total = sum(b - a for v in spans.values() for a, b in v)
+            frames[name] = _frames_to_featurize(cfg, name, keep)
+    total = sum(frames.values())
+    n_total = min(CHUNKS_PER_WORKER * n_workers, max(n_workers, int(total // MIN_FRAMES_PER_CHUNK)))
     tasks = []
     for name, keep in todo.items():
-        length = sum(b - a for a, b in spans.get(name, []))
-        n = max(1, round(CHUNKS_PER_WORKER * n_workers * length / total)) if total > 0 and length > 0 else 1
+        n = max(1, round(n_total * frames[name] / total)) if frames.get(name) else 1
         cuts = chunk_bounds(spans[name], n) if n > 1 else []
         edges = [None, *cuts, None]
         k = tuple(keep) if keep is not None else None
@@ -552,21 +558,23 @@ def _plan_chunks(cfg: DatasetConfig, todo: dict[str, list[tuple[float, float]] |
     return tasks
 
 
-def _default_workers(cfg: DatasetConfig, todo: dict[str, list[tuple[float, float]] | None]) -> int:
-    """One process per CPU, but only as many as the frames to featurize keep busy: a spawned
-    worker costs about a second to start (imports, compiled kernels), which a short recording
-    does not pay back."""
+def _frames_to_featurize(cfg: DatasetConfig, name: str, keep: Sequence[tuple[float, float]] | None) -> float:
+    """About how many frames of recording ``name`` need features (all, or those in ``keep``)."""
     from rainfall_core.io.bags import bag_time_span_s
 
-    frames = 0.0
-    topic = _source_topic(cfg.session, cfg.noise)
-    for name, keep in todo.items():
-        rec = cfg.session.recording(name)
-        count = topic_message_count(rec.bag, topic)
-        if keep is not None:
-            a, b = bag_time_span_s(rec.bag)
-            count *= min(1.0, sum(e - s for s, e in keep) / (b - a)) if b > a else 1.0
-        frames += count
+    rec = cfg.session.recording(name)
+    count = float(topic_message_count(rec.bag, _source_topic(cfg.session, cfg.noise)))
+    if keep is not None:
+        a, b = bag_time_span_s(rec.bag)
+        count *= min(1.0, sum(e - s for s, e in keep) / (b - a)) if b > a else 1.0
+    return count
+
+
+def _default_workers(cfg: DatasetConfig, todo: dict[str, list[tuple[float, float]] | None]) -> int:
+    """One process per CPU, but only as many as the frames to featurize keep busy: a spawned
+    worker costs about half a second to start (imports, compiled kernels), which a short
+    recording does not pay back."""
+    frames = sum(_frames_to_featurize(cfg, name, keep) for name, keep in todo.items())
     return int(max(1, min(os.cpu_count() or 1, frames // MIN_FRAMES_PER_WORKER)))
 
 
