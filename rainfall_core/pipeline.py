@@ -3,14 +3,20 @@
 Flow per recording: decode each PointCloud2 of the noise (or raw) topic, cropping while decoding
 -> rain-noise extraction -> per-frame features (each frame once) -> frame table, cached on disk
 -> ground truth at the frame times -> windows (mean/std over J frames) split into training and
-validation windows. Recordings are processed in parallel: local processes by default, a Dask
-distributed cluster when given a scheduler address; results are identical to a serial run
-because every recording is computed independently and assembled in manifest order.
+validation windows.
+
+A problem file uses only the frames inside the ground truth's kept ranges (:func:`kept_ranges`):
+:func:`build_problem` reads the others but neither decodes nor featurizes them; a whole-recording
+table (:func:`frame_table`, the inspector's) has every frame. The work is cut into time chunks of
+the recordings (:func:`chunk_bounds`, :func:`featurize_chunk`) run by local processes, or on a
+Dask distributed cluster when given a scheduler address; results are identical to a serial run
+because the chunks cover every message exactly once and are joined in bag order.
 
 Frame-table cache: ``<user cache>/frames/<recording>-<hash>.npz``, the hash covering the bag's
 identity (path, file sizes and modification times), the topic, the crop box, the noise settings
-(and map file and pose topic for ``map``), the feature names and the MST normalizer version.
-Changing the sampling duration or step never recomputes frame features.
+(and map file and pose topic for ``map``), the feature names, the MST normalizer version and, for
+a table of the kept frames only, the kept ranges. Changing the sampling duration or step never
+recomputes frame features.
 """
 
 from __future__ import annotations
