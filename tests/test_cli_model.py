@@ -178,3 +178,13 @@ def test_training_warns_when_targets_fall_outside_the_support(files, tmp_path, c
     # The count travels with the model file; a model whose support covers its targets says nothing.
     assert load_model(tmp_path / "m.npz").training_metrics_["outside_support"]["above"] == n
     assert load_model(files / "model.npz").support_warning is None
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly(files):
+    # `rainfall evaluate ... --json | head -c 1`: the pipe closes before the output is written.
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "evaluate", str(files / "model.npz"),
+                             str(files / "problem.npz"), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 141
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
