@@ -155,7 +155,8 @@ class DetectionTable:
       the threshold can add up to a detection. Per cell the sum of the sub-threshold echoes is a
       compound Poisson variable (drops placed uniformly over the Gaussian cross-section, sizes from
       the DSD); its tail above the threshold, computed by FFT, gives the probability ``P`` that
-      the cell returns an echo, i.e. a rate ``-ln(1 - P) / pulse_length_m`` per metre. The echo's
+      the cell returns an echo, i.e. a Poisson rate of ``-ln(1 - P) / pulse_length_m`` per metre,
+      capped at one echo per cell (so even a fog-like wall of echoes stays bounded). The echo's
       power is drawn from the sum's conditional distribution above the threshold. Unlike a
       single drop's echo, which falls as ``r^-4`` once the beam is wider than the drop, a cell's
       summed echo falls only as ``r^-2`` (the drops in a cell grow with the beam's area): this
@@ -233,8 +234,13 @@ class DetectionTable:
             shift = float(np.dot(p[tiny], w[tiny]))
             p, w, idx = p[~tiny], w[~tiny], idx[~tiny]
             lam = float(w.sum())
-            cut = int(math.ceil((th - shift) / h - 0.5))
-            if lam <= 0.0 or cut <= 0:
+            # A cell whose tiny drops alone reach the threshold always returns (a fog-like wall);
+            # cut = 0 then takes the whole distribution.
+            cut = max(int(math.ceil((th - shift) / h - 0.5)), 0)
+            if lam <= 0.0:
+                if cut == 0:
+                    rate[k] = 1.0 / cell
+                    quant[k] = max(shift / th, 1.0)
                 continue
             spread = math.sqrt(float(np.dot(p * p, w)))
             top = (float(np.dot(p, w)) + 12.0 * spread + 2.0 * th) / h
@@ -245,7 +251,7 @@ class DetectionTable:
             tail = float(tail_pmf.sum())
             if not tail > 1e-12:
                 continue
-            rate[k] = -math.log1p(-min(tail, 1.0 - 1e-12)) / cell
+            rate[k] = min(-math.log1p(-min(tail, 1.0 - 1e-12)), 1.0) / cell
             cdf = np.cumsum(tail_pmf) / tail
             values = (np.arange(cut, n) * h + shift) / th
             quant[k] = np.maximum(np.interp(levels, cdf, values), 1.0)
