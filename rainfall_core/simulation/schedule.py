@@ -31,9 +31,9 @@ the trace while the lidar still sees them: OU 36 % / 30 s gave the 3.5 mm/h trac
 
 Calibration (``groundtruth_stats``, primary preset: 10 s readings, drop counting through
 54 cm^2, +-5 % accuracy, the preset's overestimation; 12 seeds): drop counting alone gives a
-trace change of 1.05 mm/h and already a 2.1 mm/h floor (2.8 at 50 mm/h). Over the smooth
-process the two move together: 0.6 / 50 s -> change 2.95, floor 3.1; 0.55 / 40 s -> 3.28, 3.4;
-0.45 / 28 s -> 3.65, 3.7. The defaults ``fluctuation_rel = 0.55``, ``fluctuation_time_s = 40``
+trace change of 1.08 mm/h and already a 2.1 mm/h floor (2.8 at 50 mm/h). Over the smooth
+process the two move together: 0.6 / 50 s -> change 2.95, floor 3.11; 0.55 / 40 s -> 3.38, 3.49;
+0.45 / 28 s -> 3.65, 3.68. The defaults ``fluctuation_rel = 0.55``, ``fluctuation_time_s = 40``
 (inside the 45-60 % / 40-60 s range derived for the paper's facility) put the trace change in the
 paper's band; the floor stays above the ~2.5 mm/h the paper's model error implies, because the
 counting noise of a real Parsivel's small beam is already most of it. No model result was used.
