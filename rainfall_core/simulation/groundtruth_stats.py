@@ -10,8 +10,8 @@ trim as ``rainfall_core.preprocess.ground_truth``:
   filtered trace interpolated to the window's frames, exactly as ``build_problem`` computes it)
   and the mean rate in the lidar's volume over the same frames, as the disdrometer would read
   it without noise (its systematic overestimation applied: a fixed bias is learnable from the
-  data, noise is not): the error no estimator working from the lidar alone can go below. The paper's model reaches ~2.4-3.5 mm/h, so this floor must
-  stay below ~2.5 mm/h.
+  data, noise is not): the error no estimator working from the lidar alone can go below. The
+  paper's model reaches ~2.4-3.5 mm/h, which implies a floor below ~2.5 mm/h in its hall.
 
 The calibration of the schedule's fluctuation defaults uses both (see ``schedule``'s docstring).
 """
