@@ -9,7 +9,10 @@ it) and everything that evaluates. Two formats:
   ``group_train``/``group_val`` (id of the constant-rate segment each window came from, e.g.
   ``run-a:2``; windows of one segment overlap and share their rain, so model selection holds out
   whole groups, see :mod:`rainfall_core.model.selection`).
-  Loaded with ``allow_pickle=False``: object arrays are refused.
+  optional ``metadata`` (uint8, UTF-8 JSON object: e.g. ``{"partial": ...}``, the messages a
+  ``rainfall features --allow-partial`` build could not read). Read by
+  :func:`rainfall_core.arrayfile.read_npz`: sizes checked before allocating, numbers where
+  numbers belong (strings for the names), no pickle.
 - ``.csv`` with one column per feature, ``rain_rate`` (mm/h) and an optional ``split`` column
   (``train``/``val``; rows without it are training rows). Optional ``t``, ``source`` and
   ``group`` columns.
@@ -19,20 +22,24 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 import os
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from rainfall_core.arrayfile import read_npz
 from rainfall_core.errors import DataError
 from rainfall_core.fileio import atomic_open
 
 _SPLITS = ("train", "val")
 #: Optional per-window columns besides X and y: times (float) and the string labels.
 _EXTRAS = ("t", "source", "group")
+#: Bound on the JSON metadata of a problem file (bytes).
+MAX_METADATA_BYTES = 1024 * 1024
 
 
 @dataclass(frozen=True)
@@ -48,6 +55,8 @@ class RegressionProblem:
         t_train, t_val: window centre times (s) or None.
         source_train, source_val: recording name of each window or None.
         group_train, group_val: segment id (str) of each window or None (hand-made problems).
+        metadata: JSON-able facts about how the file was made (``{"partial": ...}`` when
+            messages of a damaged bag were skipped); only the ``.npz`` format stores it.
     """
 
     X_train: np.ndarray
@@ -62,6 +71,7 @@ class RegressionProblem:
     group_train: np.ndarray | None = None
     group_val: np.ndarray | None = None
     origin: str = field(default="<memory>", compare=False)
+    metadata: dict[str, Any] = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
         validate_problem(self)
@@ -111,7 +121,7 @@ def validate_problem(p: RegressionProblem) -> None:
 
 def make_problem(X_train, y_train, X_val, y_val, feature_names, *, t_train=None, t_val=None,
                  source_train=None, source_val=None, group_train=None, group_val=None,
-                 origin: str = "<memory>") -> RegressionProblem:
+                 origin: str = "<memory>", metadata: dict[str, Any] | None = None) -> RegressionProblem:
     """Build a validated problem from array-likes (copied to float64 / str arrays)."""
     def f64(a, name):
         try:
@@ -134,7 +144,7 @@ def make_problem(X_train, y_train, X_val, y_val, feature_names, *, t_train=None,
         t_train=opt(t_train, "t"), t_val=opt(t_val, "t"),
         source_train=opt(source_train, "s"), source_val=opt(source_val, "s"),
         group_train=opt(group_train, "s"), group_val=opt(group_val, "s"),
-        origin=origin,
+        origin=origin, metadata=dict(metadata or {}),
     )
 
 
@@ -154,6 +164,8 @@ def save_problem(problem: RegressionProblem, path: str | os.PathLike[str]) -> No
             arr = getattr(problem, f"{extra}_{split}")
             if arr is not None:
                 arrays[f"{extra}_{split}"] = arr if extra == "t" else np.asarray(arr, dtype=str)
+    if problem.metadata:
+        arrays["metadata"] = np.frombuffer(json.dumps(problem.metadata, sort_keys=True).encode(), dtype=np.uint8)
     with atomic_open(path, "wb") as handle:
         np.savez_compressed(handle, **arrays)
 
@@ -165,23 +177,59 @@ def load_problem(path: str | os.PathLike[str]) -> RegressionProblem:
         raise DataError(f"{path}: problem file not found")
     if path.suffix.lower() == ".csv":
         return _load_csv(path)
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            missing = [k for k in ("X_train", "y_train", "X_val", "y_val", "feature_names") if k not in data]
-            if missing:
-                raise DataError(f"{path}: missing array(s) {', '.join(missing)}")
-            arrays = {k: data[k] for k in data.files}
-    except (zipfile.BadZipFile, OSError, EOFError) as exc:
-        raise DataError(f"{path}: not a readable .npz problem file ({exc})") from None
-    except ValueError as exc:  # object arrays need pickle: refused
-        raise DataError(f"{path}: unsupported array content ({exc})") from None
+    arrays = read_npz(path, fail="not a readable .npz problem file")
+    missing = [k for k in ("X_train", "y_train", "X_val", "y_val", "feature_names") if k not in arrays]
+    if missing:
+        raise DataError(f"{path}: missing array(s) {', '.join(missing)}")
+    for key, arr in arrays.items():
+        _check_entry(path, key, arr)
     return make_problem(
         arrays["X_train"], arrays["y_train"], arrays["X_val"], arrays["y_val"], arrays["feature_names"],
         t_train=arrays.get("t_train"), t_val=arrays.get("t_val"),
         source_train=arrays.get("source_train"), source_val=arrays.get("source_val"),
         group_train=arrays.get("group_train"), group_val=arrays.get("group_val"),
-        origin=str(path),
+        origin=str(path), metadata=_metadata(path, arrays.get("metadata")),
     )
+
+
+#: What each entry of a problem file must be: dtype kinds and number of dimensions.
+_NUMERIC, _TEXT = "iuf", "U"
+_ENTRY_RULES: dict[str, tuple[str, int]] = {
+    "X_train": (_NUMERIC, 2), "X_val": (_NUMERIC, 2), "y_train": (_NUMERIC, 1), "y_val": (_NUMERIC, 1),
+    "t_train": (_NUMERIC, 1), "t_val": (_NUMERIC, 1), "feature_names": (_TEXT, 1),
+    "source_train": (_TEXT, 1), "source_val": (_TEXT, 1), "group_train": (_TEXT, 1), "group_val": (_TEXT, 1),
+    "metadata": ("u", 1),
+}
+
+
+def _check_entry(path: Path, key: str, arr: np.ndarray) -> None:
+    """Numbers where numbers belong, strings for the names, the right number of dimensions."""
+    rule = _ENTRY_RULES.get(key)
+    if rule is None:
+        return  # other entries are ignored (forward compatibility)
+    kinds, ndim = rule
+    if arr.dtype.kind not in kinds:
+        want = "numbers" if kinds == _NUMERIC else "strings" if kinds == _TEXT else "bytes (uint8)"
+        raise DataError(f"{path}: {key} has dtype {arr.dtype}, expected {want}")
+    if key == "metadata" and arr.dtype != np.uint8:
+        raise DataError(f"{path}: metadata has dtype {arr.dtype}, expected uint8 (UTF-8 JSON)")
+    # an empty validation split may come as (0,) instead of (0, F); make_problem reshapes it
+    if arr.ndim != ndim and not (key == "X_val" and arr.size == 0):
+        raise DataError(f"{path}: {key} has {arr.ndim} dimension(s) (shape {arr.shape}), expected {ndim}")
+
+
+def _metadata(path: Path, blob: np.ndarray | None) -> dict[str, Any]:
+    if blob is None:
+        return {}
+    if blob.size > MAX_METADATA_BYTES:
+        raise DataError(f"{path}: metadata is {blob.size} bytes (at most {MAX_METADATA_BYTES})")
+    try:
+        value = json.loads(blob.tobytes().decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise DataError(f"{path}: metadata is not UTF-8 JSON ({type(exc).__name__})") from None
+    if not isinstance(value, dict):
+        raise DataError(f"{path}: metadata is not a JSON object")
+    return value
 
 
 def _load_csv(path: Path) -> RegressionProblem:

@@ -10,8 +10,9 @@ Layout: a zip (numpy ``.npz``, read with ``allow_pickle=False``) holding
   else in the header plus every array's name, dtype, shape and bytes;
 - per node ``gate3.basis.x_mean``, ``gate3.model.mean``, ... float64 arrays.
 
-A truncated zip, a flipped byte (zip CRC or checksum), an edited header (checksum) and an
-unknown version each fail with a :class:`ModelFileError` saying which.
+A truncated zip, a flipped byte (zip CRC or checksum), an edited header (checksum), an
+unknown version, and anything :func:`rainfall_core.arrayfile.read_npz` refuses (a bare ``.npy``,
+forged sizes, object/structured dtypes) each fail with a :class:`ModelFileError` saying which.
 """
 
 from __future__ import annotations
@@ -20,13 +21,13 @@ import hashlib
 import json
 import math
 import os
-import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from rainfall_core import __version__
+from rainfall_core.arrayfile import read_npz
 from rainfall_core.errors import ModelFileError
 from rainfall_core.fileio import atomic_open
 from rainfall_core.model.basis import PolynomialBasis
@@ -131,37 +132,33 @@ def save_model(model: MixtureOfExperts, path: str | os.PathLike[str], *, extra: 
 def _read(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     if not path.is_file():
         raise ModelFileError(f"{path}: model file not found")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            if _HEADER not in data.files:
-                raise ModelFileError(f"{path}: not a lidar-rainfall model file (no '{_HEADER}' entry)")
-            contents = {k: data[k] for k in data.files}
-    except ModelFileError:
-        raise
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as exc:
-        # np.load reports a truncated zip as BadZipFile/EOFError, a flipped byte as a CRC error,
-        # and pickled (object) arrays as ValueError: none of them is a model file we wrote.
-        text = str(exc) or type(exc).__name__
-        what = "corrupted (zip CRC check failed)" if "CRC" in text else "truncated or not a model file"
-        raise ModelFileError(f"{path}: {what}: {text}") from None
-    odd = [k for k, v in contents.items() if not isinstance(v, np.ndarray)]
+    contents = read_npz(path, fail="truncated, corrupted or not a model file", error=ModelFileError)
+    if _HEADER not in contents:
+        raise ModelFileError(f"{path}: not a lidar-rainfall model file (no '{_HEADER}' entry)")
+    odd = [k for k, v in contents.items() if k != _HEADER and v.dtype.kind not in "iuf"]
     if odd:
-        raise ModelFileError(f"{path}: not a lidar-rainfall model file (entry '{odd[0]}' is not a numpy array)")
+        raise ModelFileError(f"{path}: not a lidar-rainfall model file (entry '{odd[0]}' is "
+                             f"{contents[odd[0]].dtype}, expected numbers)")
     blob = contents.pop(_HEADER)
     if blob.dtype != np.uint8 or blob.ndim != 1:
         raise ModelFileError(f"{path}: not a lidar-rainfall model file (the header is {blob.dtype} {blob.shape}, "
                              "expected UTF-8 bytes)")
     try:
         header = json.loads(bytes(blob).decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ModelFileError(f"{path}: the model header is not valid JSON (tampered or corrupted): {exc}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise ModelFileError(f"{path}: the model header is not valid JSON (tampered or corrupted): "
+                             f"{str(exc)[:200] or type(exc).__name__}") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
         raise ModelFileError(f"{path}: not a lidar-rainfall model file (format is {header.get('format') if isinstance(header, dict) else None!r})")
     version = header.get("version")
     if version != FORMAT_VERSION:
         raise ModelFileError(f"{path}: unsupported model file version {version!r} (this build reads version "
                              f"{FORMAT_VERSION})")
-    if header.get("checksum") != _checksum(header, contents):
+    try:
+        checksum = _checksum(header, contents)
+    except (ValueError, TypeError, RecursionError):  # NaN or odd values json.loads let through
+        checksum = None
+    if checksum is None or header.get("checksum") != checksum:
         raise ModelFileError(f"{path}: checksum mismatch: the model file was modified or corrupted")
     return header, contents
 
@@ -188,7 +185,7 @@ def load_model(path: str | os.PathLike[str]) -> MixtureOfExperts:
             raise ValueError("node count does not match the depth")
         model._set_nodes(gates, experts, tuple(header["feature_names"]))  # type: ignore[arg-type]
         model.training_metrics_ = header.get("training_metrics", {})
-    except (KeyError, TypeError, ValueError, IndexError) as exc:
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError, OverflowError) as exc:
         raise ModelFileError(f"{path}: malformed model file ({type(exc).__name__}: {exc})") from None
     return model
 
