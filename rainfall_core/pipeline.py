@@ -40,7 +40,7 @@ from rainfall_core.features.normalizer import TABLE_VERSION as MST_VERSION
 from rainfall_core.features.normalizer import MstNormalizer, cache_root
 from rainfall_core.features.windows import compute_windows, window_feature_names
 from rainfall_core.fileio import atomic_open
-from rainfall_core.io.bags import Frame, iter_clouds, read_float_topic, read_poses, topic_message_count
+from rainfall_core.io.bags import Frame, ReadLoss, iter_clouds, read_float_topic, read_poses, topic_message_count
 from rainfall_core.io.disdrometer import read_disdrometer_csv
 from rainfall_core.io.poses import PoseTrack
 from rainfall_core.io.session import MANIFEST_NAME, Recording, Session, load_session
@@ -83,6 +83,9 @@ class DatasetConfig:
         workers: parallel processes (None: one per recording, at most the CPU count).
         cache: use the on-disk frame-table cache.
         cache_dir: where it lives (None: the user cache folder).
+        allow_partial: read on past cloud messages a damaged bag cannot deliver and record the
+            loss (``rainfall features --allow-partial``); by default such a bag stops the build
+            with a :class:`BagError` naming bag, topic and position. Partial tables are never cached.
     """
 
     session: Session
@@ -95,6 +98,7 @@ class DatasetConfig:
     workers: int | None = None
     cache: bool = True
     cache_dir: Path | None = field(default=None, compare=False)
+    allow_partial: bool = False
 
     @property
     def frames_per_window(self) -> int:
@@ -367,18 +371,21 @@ def featurize_chunk(session: Session, recording: str, cfg: DatasetConfig, start_
 
     Returns:
         ``{"t_s" (F,), "values" (F, K), "n_points" (F,)}`` of the featurized frames in bag
-        order, plus ``"messages"`` (messages read) and ``"nonempty"`` (any message with points).
+        order, plus ``"messages"`` (messages read), ``"nonempty"`` (any message with points),
+        ``"lost"`` (messages of a damaged bag skipped under ``cfg.allow_partial``; otherwise such
+        a bag raises) and ``"loss_notes"`` (where).
     """
     rec = session.recording(recording)
     topic = _source_topic(session, cfg.noise)
     extract = _noise_extractor(session, rec, cfg, progress=progress)
     normalizer = MstNormalizer.for_box(cfg.box)
     select = None if keep is None else _selector(keep)
+    loss = ReadLoss() if cfg.allow_partial else None
     ts, rows, counts = [], [], []
     messages, nonempty = 0, False
     total = topic_message_count(rec.bag, topic) if progress and start_s is None and stop_s is None else None
     frames = iter_clouds(rec.bag, topic, start_s, stop_s, bounds=cfg.box.bounds, label_field=cfg.noise.label_field,
-                         select=select)
+                         select=select, loss=loss)
     for f in _progress(frames, progress, f"{rec.name}: features", total):
         messages += 1
         nonempty |= f.message_points > 0
@@ -390,7 +397,8 @@ def featurize_chunk(session: Session, recording: str, cfg: DatasetConfig, start_
         counts.append(len(points))
     return {"t_s": np.asarray(ts, dtype=np.float64),
             "values": np.asarray(rows, dtype=np.float64).reshape(len(ts), len(cfg.frame_features)),
-            "n_points": np.asarray(counts, dtype=np.int64), "messages": messages, "nonempty": nonempty}
+            "n_points": np.asarray(counts, dtype=np.int64), "messages": messages, "nonempty": nonempty,
+            "lost": loss.lost if loss else 0, "loss_notes": list(loss.notes) if loss else []}
 
 
 def _assemble(session: Session, recording: str, cfg: DatasetConfig, chunks: Sequence[dict[str, Any]]
@@ -407,7 +415,13 @@ def _assemble(session: Session, recording: str, cfg: DatasetConfig, chunks: Sequ
     values = np.concatenate([c["values"] for c in chunks])
     counts = np.concatenate([c["n_points"] for c in chunks])
     order = np.argsort(t, kind="stable")  # bag order is log time; features are indexed by stamp time
-    return {"t_s": t[order], "values": values[order], "n_points": counts[order]}
+    out = {"t_s": t[order], "values": values[order], "n_points": counts[order]}
+    lost = sum(int(c.get("lost", 0)) for c in chunks)
+    if lost:  # only under cfg.allow_partial; kept out of the cache (see _store)
+        out["lost"] = np.int64(lost)
+        out["messages"] = np.int64(messages)
+        out["loss_notes"] = np.asarray([n for c in chunks for n in c.get("loss_notes", [])], dtype=str)
+    return out
 
 
 def compute_frame_features(session: Session, recording: str, cfg: DatasetConfig, *,
@@ -474,6 +488,8 @@ def cached_frame_features(session: Session, recording: str, cfg: DatasetConfig, 
 
 
 def _store(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    if "lost" in arrays:  # a table with messages missing must not serve a later (strict) run
+        return
     try:
         with atomic_open(path, "wb") as h:
             np.savez(h, **arrays)
@@ -720,6 +736,7 @@ def build_problem(cfg: DatasetConfig, *, progress: bool = True, scheduler: Any =
     """
     arrays = _compute_all(cfg, progress=progress, scheduler=scheduler, workers=workers, kept_only=True)
     session = cfg.session
+    metadata = _loss_metadata(cfg, arrays)
     J, S = cfg.frames_per_window, cfg.step_frames
     parts: dict[int, dict[str, list]] = {s: {"X": [], "y": [], "t": [], "src": [], "grp": []}
                                          for s in (SPLIT_TRAIN, SPLIT_VAL)}
@@ -755,4 +772,25 @@ def build_problem(cfg: DatasetConfig, *, progress: bool = True, scheduler: Any =
                         t_train=cat(SPLIT_TRAIN, "t"), t_val=cat(SPLIT_VAL, "t"),
                         source_train=cat(SPLIT_TRAIN, "src").astype(str),
                         source_val=cat(SPLIT_VAL, "src").astype(str), group_train=cat(SPLIT_TRAIN, "grp").astype(str),
-                        group_val=cat(SPLIT_VAL, "grp").astype(str), origin=str(session.root))
+                        group_val=cat(SPLIT_VAL, "grp").astype(str), origin=str(session.root), metadata=metadata)
+
+
+def _loss_metadata(cfg: DatasetConfig, arrays: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+    """``{"partial": {...}}`` when a tolerant build (``allow_partial``) skipped messages, else ``{}``.
+
+    Per recording: messages the index lists that could not be read (``lost_messages``), the
+    messages read, the lost fraction and where (``notes``, one line per damaged place).
+    """
+    recs = {}
+    for name in cfg.recordings:
+        a = arrays[name]
+        if "lost" not in a:
+            continue
+        lost, read = int(a["lost"]), int(a["messages"])
+        recs[name] = {"bag": str(cfg.session.recording(name).bag), "topic": _source_topic(cfg.session, cfg.noise),
+                      "lost_messages": lost, "read_messages": read,
+                      "lost_fraction": lost / max(lost + read, 1),
+                      "notes": [str(n) for n in a["loss_notes"]]}
+    if not recs:
+        return {}
+    return {"partial": {"lost_messages": sum(r["lost_messages"] for r in recs.values()), "recordings": recs}}

@@ -8,6 +8,7 @@ so a second run with another duration or step only recomputes the windows.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -31,6 +32,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes")
     p.add_argument("--no-cache", action="store_true", help="recompute frame features, ignore the cache")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    p.add_argument("--allow-partial", action="store_true",
+                   help="read on past cloud messages a damaged bag cannot deliver (default: stop with an error "
+                        "naming bag, topic and position); the loss is printed and stored in the problem "
+                        "file's metadata (.npz only)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -45,15 +50,31 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--out {out}: the problem file must end in .npz or .csv")
     if out.exists() and not args.force:
         raise OutputExistsError(f"{out}: exists (use --force to overwrite)")
+    if args.allow_partial and out.suffix.lower() != ".npz":
+        raise ConfigError(f"--out {out}: --allow-partial needs an .npz problem file (a CSV has no place to "
+                          "record what was lost)")
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     recordings = [r.strip() for r in args.recordings.split(",") if r.strip()] if args.recordings else None
     cfg = DatasetConfig.load(args.dataset, crop_size_m=args.crop_size, duration_s=args.duration, step_s=args.step,
                              noise=args.noise, recordings=recordings,
                              cache=False if args.no_cache else None)
+    if args.allow_partial:
+        cfg = dataclasses.replace(cfg, allow_partial=True)
     problem = build_problem(cfg, progress=not args.quiet, scheduler=args.scheduler, workers=args.workers)
     save_problem(problem, out)
     print(f"wrote {out}: {len(problem.y_train)} training and {len(problem.y_val)} validation windows, "
           f"{problem.n_features} features ({', '.join(problem.feature_names)}); crop {cfg.box.size_m:g} m, "
           f"{cfg.duration_s:g} s windows every {cfg.step_s:g} s, noise '{cfg.noise.mode}'", file=sys.stderr)
+    partial = problem.metadata.get("partial")
+    if partial:
+        for name, rec in partial["recordings"].items():
+            print(f"rainfall: warning: recording '{name}' ({rec['bag']} topic {rec['topic']}): "
+                  f"{rec['lost_messages']} of {rec['lost_messages'] + rec['read_messages']} messages "
+                  f"({100 * rec['lost_fraction']:.1f} %) could not be read and were skipped "
+                  "(--allow-partial; recorded in the file's metadata)", file=sys.stderr)
+            for note in rec["notes"][:5]:
+                print(f"  {note}", file=sys.stderr)
+            if len(rec["notes"]) > 5:
+                print(f"  ... {len(rec['notes']) - 5} more places (see the metadata)", file=sys.stderr)
     return 0

@@ -130,23 +130,162 @@ def _connections(reader: Any, path: Path, topic: str, expected: tuple[str, ...])
     return conns
 
 
+@dataclass
+class ReadLoss:
+    """What a tolerant read (``rainfall features --allow-partial``) skipped: filled in by the readers.
+
+    Attributes:
+        lost: messages the bag's index lists that could not be read.
+        notes: one line per damaged place (bag, topic, position).
+    """
+
+    lost: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    def add(self, count: int, note: str) -> None:
+        self.lost += int(count)
+        self.notes.append(note)
+
+
+#: MCAP record opcode of a message index (the per-chunk list of (log time, offset) per channel).
+_MCAP_MESSAGE_INDEX = 0x07
+
+
+def _index_times(reader: Any, path: Path, topic: str) -> np.ndarray | None:
+    """Sorted (n,) int64 log times (ns) of every message of ``topic`` according to the bag's
+    index, read apart from the message data, or None when the storage has no such index.
+
+    Only MCAP needs it: its chunks carry no checksum when written by rosbags, and a corrupted
+    record length inside a chunk makes the reader skip the rest of the chunk without an error.
+    The message index records after each chunk still list every message, so a comparison of
+    what was read with them finds the loss. (ROS 1 and sqlite3 readers are driven by their
+    index: a damaged message raises instead of vanishing.)
+    """
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    times: list[np.ndarray] = []
+    for r in getattr(reader, "readers", []):
+        storage = getattr(r, "storage", None)  # a ROS 2 reader: one storage or a folder of them
+        if storage is None:
+            return None
+        for st in getattr(storage, "storages", None) or [storage]:
+            if not isinstance(st, McapReader) or not st.chunks or st.bio is None:
+                return None
+            ids = {cid for cid, ch in st.channels.items() if ch.topic == topic}
+            for chunk in st.chunks:
+                for cid in ids & set(chunk.message_index_offsets):
+                    st.bio.seek(chunk.message_index_offsets[cid])
+                    head = st.bio.read(9 + 6)
+                    if len(head) != 15 or head[0] != _MCAP_MESSAGE_INDEX:
+                        raise BagError(f"{path}: topic {topic}: the message index of the chunk at byte "
+                                       f"{chunk.chunk_start_offset} is corrupt")
+                    (n_bytes,) = struct.unpack_from("<I", head, 11)
+                    if n_bytes % 16 or n_bytes > 16 * (chunk.uncompressed_size // 31 + 1):
+                        raise BagError(f"{path}: topic {topic}: the message index of the chunk at byte "
+                                       f"{chunk.chunk_start_offset} is corrupt")
+                    body = st.bio.read(n_bytes)
+                    if len(body) != n_bytes:
+                        raise BagError(f"{path}: topic {topic}: the message index of the chunk at byte "
+                                       f"{chunk.chunk_start_offset} is truncated")
+                    times.append(np.frombuffer(body, dtype="<u8").reshape(-1, 2)[:, 0].astype(np.int64))
+    if not times:
+        return None if not getattr(reader, "readers", None) else np.zeros(0, np.int64)
+    return np.sort(np.concatenate(times), kind="stable")
+
+
 def _messages(reader: Any, path: Path, topic: str, conns: list[Any], start_ns: int | None = None,
-              stop_ns: int | None = None) -> Iterator[tuple[int, int, Any]]:
-    """(index, bag time ns, decoded message) of ``topic``; failures name the message."""
-    i = -1
-    try:
-        for i, (conn, t_ns, raw) in enumerate(reader.messages(connections=conns, start=start_ns, stop=stop_ns)):
-            try:
-                msg = reader.deserialize(raw, conn.msgtype)
-            except Exception as exc:
-                raise BagError(f"{path}: topic {topic} message #{i} (bag time {t_ns / 1e9:.3f} s) "
-                               f"does not decode: {_reason(exc)}") from None
-            yield i, int(t_ns), msg
-    except RainfallError:
-        raise
-    except (Exception, struct.error) as exc:
-        raise BagError(f"{path}: topic {topic}: bag is truncated or corrupt after message #{i}: "
-                       f"{_reason(exc)}") from None
+              stop_ns: int | None = None, *, loss: ReadLoss | None = None) -> Iterator[tuple[int, int, Any]]:
+    """(index, bag time ns, decoded message) of ``topic``; failures name the message.
+
+    Messages the bag's index lists but that cannot be read (a corrupt chunk) raise a
+    :class:`BagError` naming the bag, topic and the first lost message; with ``loss`` given the
+    read goes on past them instead (resuming at the next message the index lists) and counts
+    them there.
+    """
+    expected = _index_times(reader, path, topic)
+    if expected is not None:
+        lo = 0 if start_ns is None else int(np.searchsorted(expected, start_ns, "left"))
+        hi = len(expected) if stop_ns is None else int(np.searchsorted(expected, stop_ns, "left"))
+        expected = expected[lo:hi]
+    full = start_ns is None and stop_ns is None
+    total = len(expected) if expected is not None else (sum(int(c.msgcount) for c in conns) if full else None)
+    j = 0  # next expected message (index into ``expected``)
+    i = -1  # index of the last message yielded
+    seen = 0  # records the reader delivered (decodable or not)
+    run: list[Any] = []  # a run of consecutive lost messages: [first bag ns, count, reason]
+    # message numbers count from the start of the range read (a worker's time chunk)
+    since = "" if start_ns is None else f" after bag time {start_ns / 1e9:.3f} s"
+
+    def lose(count: int, first_ns: int, why: str) -> None:
+        if loss is None:
+            at = f" (bag time {first_ns / 1e9:.3f} s)" if first_ns else ""
+            raise BagError(f"{path}: topic {topic}: message #{i + 1}{since}{at} and after cannot be read, the bag is corrupt there ({why}); "
+                           "rainfall features --allow-partial reads on past it")
+        if run:
+            run[1] += count
+        else:
+            run.extend([first_ns, count, why])
+
+    def flush() -> None:
+        if run and loss is not None:
+            at = f" from bag time {run[0] / 1e9:.3f} s" if run[0] else ""
+            loss.add(run[1], f"{path}: topic {topic}: {run[1]} message(s){at} (after message #{i}{since}) "
+                             f"unreadable: {run[2]}")
+        run.clear()
+
+    resume = start_ns
+    while True:
+        try:
+            for conn, t_ns, raw in reader.messages(connections=conns, start=resume, stop=stop_ns):
+                t_ns = int(t_ns)
+                seen += 1
+                if expected is not None:
+                    k = j
+                    while k < len(expected) and expected[k] < t_ns:
+                        k += 1
+                    if k > j:
+                        lose(k - j, int(expected[j]), "listed in the index, missing from the data")
+                    j = k + 1 if k < len(expected) and expected[k] == t_ns else k
+                try:
+                    msg = reader.deserialize(raw, conn.msgtype)
+                except Exception as exc:
+                    why = f"does not decode: {_reason(exc)}"
+                    if loss is None:
+                        raise BagError(f"{path}: topic {topic} message #{i + 1} (bag time {t_ns / 1e9:.3f} s) "
+                                       f"{why}") from None
+                    lose(1, t_ns, why)
+                    continue
+                flush()
+                i += 1
+                yield i, t_ns, msg
+            break
+        except RainfallError:
+            raise
+        except (Exception, struct.error) as exc:
+            if loss is None or expected is None or j >= len(expected):
+                if loss is None:
+                    at = f" (bag time {int(expected[j]) / 1e9:.3f} s)" if expected is not None and j < len(expected) \
+                        else ""
+                    raise BagError(f"{path}: topic {topic}: bag is truncated or corrupt at message #{i + 1}{since}{at}: "
+                                   f"{_reason(exc)}; rainfall features --allow-partial reads on past it") from None
+                # Nothing to resume from: the rest of the range is lost.
+                lose(max(total - seen, 0) if total is not None else 0, 0, _reason(exc))
+                flush()
+                return
+            # Skip the first unread message and try again from the next one the index lists: a
+            # damaged chunk fails as a whole, so this steps over it.
+            first = int(expected[j])
+            n = int(np.searchsorted(expected, first, "right")) - j
+            lose(n, first, _reason(exc))
+            j += n
+            if j >= len(expected):
+                break
+            resume = int(expected[j])
+    if expected is not None and j < len(expected):
+        lose(len(expected) - j, int(expected[j]), "listed in the index, missing from the data")
+    elif expected is None and total is not None and seen < total:
+        lose(total - seen, 0, f"the bag's index lists {total} messages, {seen} were read")
+    flush()
 
 
 def inspect_bag(path: str | Path) -> BagInfo:
@@ -176,7 +315,7 @@ def _ns(t_s: float | None) -> int | None:
 
 def iter_clouds(path: str | Path, topic: str, start_s: float | None = None, stop_s: float | None = None, *,
                 bounds: Bounds | None = None, label_field: str = "label",
-                select: Callable[[float], bool] | None = None) -> Iterator[Frame]:
+                select: Callable[[float], bool] | None = None, loss: ReadLoss | None = None) -> Iterator[Frame]:
     """Decode the PointCloud2 messages of ``topic`` in bag-time order.
 
     Args:
@@ -189,6 +328,8 @@ def iter_clouds(path: str | Path, topic: str, start_s: float | None = None, stop
         select: called with each frame's ``t_s``; where it returns False the points are not
             decoded and the frame is yielded with ``points=None`` (time, index and message size
             are still there).
+        loss: None (default): a message that cannot be read raises :class:`BagError` naming the
+            bag, topic and position. Given: such messages are skipped and counted in it.
 
     Yields:
         :class:`Frame` with ``t_s`` from ``header.stamp`` (the bag time if the stamp is zero) and
@@ -197,7 +338,7 @@ def iter_clouds(path: str | Path, topic: str, start_s: float | None = None, stop
     p, _ = _resolve(path)
     with open_bag(p) as reader:
         conns = _connections(reader, p, topic, (POINTCLOUD2,))
-        for i, t_ns, msg in _messages(reader, p, topic, conns, _ns(start_s), _ns(stop_s)):
+        for i, t_ns, msg in _messages(reader, p, topic, conns, _ns(start_s), _ns(stop_s), loss=loss):
             stamp = stamp_to_ns(msg.header.stamp)
             t_s = (stamp if stamp > 0 else t_ns) / 1e9
             size = int(msg.height) * int(msg.width)
@@ -205,8 +346,14 @@ def iter_clouds(path: str | Path, topic: str, start_s: float | None = None, stop
                 yield Frame(t_s=t_s, points=None, index=i, bag_time_ns=t_ns, message_points=size)  # type: ignore[arg-type]
                 continue
             where = f"{p} topic {topic} message #{i}"
-            yield Frame(t_s=t_s, points=decode_pointcloud2(msg, where=where, bounds=bounds, label_field=label_field),
-                        index=i, bag_time_ns=t_ns, message_points=size)
+            try:
+                points = decode_pointcloud2(msg, where=where, bounds=bounds, label_field=label_field)
+            except RainfallError as exc:
+                if loss is None:
+                    raise
+                loss.add(1, str(exc))  # a damaged cloud in a tolerant read: skipped, counted
+                continue
+            yield Frame(t_s=t_s, points=points, index=i, bag_time_ns=t_ns, message_points=size)
 
 
 def bag_time_span_s(path: str | Path) -> tuple[float, float]:
