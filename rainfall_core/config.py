@@ -19,20 +19,44 @@ from typing import Any
 from rainfall_core.errors import ConfigError
 
 _MISSING = object()
+#: Deepest nesting of tables and arrays a config may have: real configs use 3 or 4 levels;
+#: a deeper one is a mistake (and very deep nesting exhausts the parser's recursion).
+MAX_TOML_DEPTH = 32
 
 
 def load_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Read a TOML file; a missing file or a syntax error raises :class:`ConfigError`."""
+    """Read a TOML file; a missing file, a syntax error or nesting deeper than
+    :data:`MAX_TOML_DEPTH` raises :class:`ConfigError`."""
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{p}: config file not found")
     try:
         with p.open("rb") as handle:
-            return tomllib.load(handle)
+            data = tomllib.load(handle)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: invalid TOML: {exc}") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{p}: not a UTF-8 text file") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: invalid TOML: arrays or tables nested too deeply "
+                          f"(at most {MAX_TOML_DEPTH} levels)") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read config file ({exc.strerror or exc})") from None
+    _check_depth(p, data)
+    return data
+
+
+def _check_depth(path: Path, data: dict[str, Any]) -> None:
+    """Raise :class:`ConfigError` naming the key where nesting exceeds :data:`MAX_TOML_DEPTH`."""
+    stack: list[tuple[Any, str, int]] = [(data, "", 0)]
+    while stack:  # iterative: the check itself must not recurse
+        value, key, depth = stack.pop()
+        if depth > MAX_TOML_DEPTH:
+            raise ConfigError(f"{path}: key '{key}' is nested {depth} levels deep (at most {MAX_TOML_DEPTH})")
+        if isinstance(value, dict):
+            stack.extend((v, f"{key}.{k}" if key else str(k), depth + 1) for k, v in value.items())
+        elif isinstance(value, list):
+            stack.extend((v, f"{key}[{i}]", depth + 1) for i, v in enumerate(value))
 
 
 class Section:

@@ -3,14 +3,16 @@
 Time: unix seconds (a number) or ISO 8601 text (``2026-01-01T00:00:10Z``,
 ``2026-01-01 00:00:10.5+01:00``; a time without a zone is taken as UTC). Column names are
 configurable. Every row must have both values; times must increase strictly; rates must be finite
-and >= 0. Any violation raises :class:`~rainfall_core.errors.DataError` naming the file and line.
-Blank lines and lines starting with ``#`` are skipped.
+and >= 0; every row has as many fields as the header (a short or long row would shift values
+into the wrong columns). Each line is one record: a quoted field may hold the delimiter, not a
+line break. Any violation (also an unterminated quote or a field over :data:`MAX_FIELD_CHARS`)
+raises :class:`~rainfall_core.errors.DataError` naming the file and line. Blank lines and lines
+starting with ``#`` are skipped.
 """
 
 from __future__ import annotations
 
 import csv
-import io
 import math
 import os
 from datetime import datetime, timezone
@@ -19,6 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from rainfall_core.errors import DataError
+
+#: Longest field accepted (characters): the csv module's own default limit, 128 KiB.
+MAX_FIELD_CHARS = 128 * 1024
 
 
 def parse_time(text: str) -> float:
@@ -68,20 +73,23 @@ def read_disdrometer_csv(path: str | os.PathLike[str], time_column: str = "time"
         delim = dialect.delimiter
     except csv.Error:
         delim = ","
-    header = [h.strip() for h in next(csv.reader([header_text], delimiter=delim))]
+    header = [h.strip() for h in _fields(p, header_line, header_text, delim)]
     for col in (time_column, rate_column):
         if col not in header:
             raise DataError(f"{p}:{header_line}: no column '{col}' (columns: {', '.join(header)})")
     it, ir = header.index(time_column), header.index(rate_column)
     times, rates = [], []
-    reader = csv.reader(io.StringIO("\n".join(ln for _, ln in lines[1:])), delimiter=delim)
-    for (line_no, _), row in zip(lines[1:], reader, strict=True):
-        if len(row) <= max(it, ir) or not row[it].strip() or not row[ir].strip():
+    for line_no, line in lines[1:]:
+        row = _fields(p, line_no, line, delim)
+        if len(row) != len(header):
+            raise DataError(f"{p}:{line_no}: {len(row)} field(s), the header has {len(header)} "
+                            f"({', '.join(header)})")
+        if not row[it].strip() or not row[ir].strip():
             raise DataError(f"{p}:{line_no}: missing value in column "
                             f"'{time_column if len(row) <= it or not row[it].strip() else rate_column}'")
         try:
             t = parse_time(row[it])
-        except ValueError:
+        except (ValueError, OverflowError):
             raise DataError(f"{p}:{line_no}: time '{row[it].strip()}' is neither unix seconds nor ISO 8601") from None
         try:
             r = float(row[ir])
@@ -97,3 +105,18 @@ def read_disdrometer_csv(path: str | os.PathLike[str], time_column: str = "time"
     if not times:
         raise DataError(f"{p}: disdrometer log has a header but no rows")
     return np.asarray(times, dtype=np.float64), np.asarray(rates, dtype=np.float64)
+
+
+def _fields(path: Path, line_no: int, line: str, delim: str) -> list[str]:
+    """The fields of one line; a malformed line (unterminated quote, oversized field) is a DataError."""
+    if len(line) > MAX_FIELD_CHARS * 4:
+        raise DataError(f"{path}:{line_no}: line of {len(line)} characters is too long for a disdrometer log")
+    try:
+        rows = list(csv.reader([line], delimiter=delim, strict=True))
+    except csv.Error as exc:
+        raise DataError(f"{path}:{line_no}: malformed CSV line ({exc})") from None
+    row = rows[0] if rows else []
+    long = [f for f in row if len(f) > MAX_FIELD_CHARS]
+    if long:
+        raise DataError(f"{path}:{line_no}: field of {len(long[0])} characters (at most {MAX_FIELD_CHARS})")
+    return row
