@@ -68,6 +68,8 @@ def _layout_dtype(msg: Any, where: str) -> np.dtype:
     bo = ">" if bool(msg.is_bigendian) else "<"
     point_step = int(msg.point_step)
     for f in msg.fields:
+        if not isinstance(f.name, str):
+            raise BagError(f"{where}: PointCloud2 field name {f.name!r} is not text")
         code = int(f.datatype)
         if code not in POINTFIELD_DTYPES:
             raise BagError(f"{where}: PointCloud2 field '{f.name}' has unknown datatype {code}")
@@ -84,15 +86,18 @@ def _layout_dtype(msg: Any, where: str) -> np.dtype:
         offsets.append(int(f.offset))
     try:
         return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
-    except ValueError as exc:  # overlapping fields
-        raise BagError(f"{where}: PointCloud2 fields overlap ({exc})") from None
+    except (ValueError, TypeError) as exc:  # e.g. an empty field name
+        raise BagError(f"{where}: PointCloud2 fields cannot be laid out ({exc})") from None
 
 
 def _raw_points(msg: Any, where: str) -> np.ndarray:
     """A (height*width,) view of the message buffer through its own point layout."""
-    layout = _layout_dtype(msg, where)
     height, width = int(msg.height), int(msg.width)
     point_step, row_step = int(msg.point_step), int(msg.row_step)
+    for name, value in (("height", height), ("width", width), ("point_step", point_step), ("row_step", row_step)):
+        if value < 0:  # uint32 in the message definition: only a hand-built message gets here
+            raise BagError(f"{where}: PointCloud2 {name} is {value}")
+    layout = _layout_dtype(msg, where)
     n = height * width
     if n == 0:
         return np.zeros(0, dtype=layout)
@@ -102,7 +107,10 @@ def _raw_points(msg: Any, where: str) -> np.ndarray:
         raise BagError(f"{where}: PointCloud2 row_step {row_step} < width {width} x point_step {point_step}")
     data = np.asarray(msg.data)
     if data.dtype != np.uint8:
-        data = np.frombuffer(bytes(data), dtype=np.uint8)
+        try:
+            data = np.frombuffer(bytes(data.astype(np.int64).tolist()), dtype=np.uint8)
+        except (ValueError, TypeError, OverflowError):
+            raise BagError(f"{where}: PointCloud2 data is not a byte buffer (dtype {data.dtype})") from None
     need = (height - 1) * row_step + width * point_step
     if data.size < need:
         raise BagError(f"{where}: PointCloud2 data has {data.size} bytes, the layout needs {need} "
@@ -139,16 +147,26 @@ def decode_pointcloud2(msg: Any, *, where: str = "PointCloud2", bounds: Bounds |
         Structured array, see the module docstring. Non-finite points are dropped.
 
     Raises:
-        BagError: no x/y/z field, unknown datatype, truncated data, inconsistent steps.
+        BagError: no x/y/z field, unknown datatype, truncated data, inconsistent steps, a field
+            that does not fit in the point; anything else a malformed message makes numpy raise
+            is turned into a BagError too (naming ``where``).
     """
+    try:
+        return _decode(msg, where, bounds, label_field)
+    except (ValueError, TypeError, IndexError, OverflowError, AttributeError) as exc:
+        # Every known malformation is checked above with its own message; this keeps any other
+        # a message naming the bag, topic and message instead of a traceback.
+        raise BagError(f"{where}: PointCloud2 cannot be decoded ({type(exc).__name__}: {exc})") from None
+
+
+def _decode(msg: Any, where: str, bounds: Bounds | None, label_field: str) -> np.ndarray:
     raw = _raw_points(msg, where)
     present = raw.dtype.names or ()
     missing = [c for c in ("x", "y", "z") if c not in present]
     if missing:
         raise BagError(f"{where}: PointCloud2 has no {'/'.join(missing)} field (fields: {', '.join(present) or 'none'})")
-    xs, ys, zs = raw["x"], raw["y"], raw["z"]
-    if xs.ndim != 1:  # count > 1 on a coordinate: take the first element
-        xs, ys, zs = (a.reshape(len(a), -1)[:, 0] for a in (xs, ys, zs))
+    # count > 1 on a field: the first element (each field on its own: counts may differ)
+    xs, ys, zs = _first(raw["x"]), _first(raw["y"]), _first(raw["z"])
     f64 = any(raw.dtype.fields[c][0].base.itemsize == 8 for c in ("x", "y", "z"))
     with np.errstate(invalid="ignore"):
         keep = np.isfinite(xs) & np.isfinite(ys) & np.isfinite(zs)
@@ -169,7 +187,8 @@ def decode_pointcloud2(msg: Any, *, where: str = "PointCloud2", bounds: Bounds |
 
 
 def _first(a: np.ndarray) -> np.ndarray:
-    return a if a.ndim == 1 else a.reshape(len(a), -1)[:, 0]
+    """(P,) of a field's values: the first element of each point's array when count > 1."""
+    return a if a.ndim == 1 else a[:, 0]
 
 
 def _as_structured(points: np.ndarray | Mapping[str, np.ndarray]) -> np.ndarray:
