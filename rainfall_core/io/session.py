@@ -144,7 +144,7 @@ class Session:
 
 def is_session_dir(path: str | os.PathLike[str]) -> bool:
     """True if ``path`` is a folder holding a ``session.toml``."""
-    return (Path(path) / MANIFEST_NAME).is_file()
+    return _is(Path(path) / MANIFEST_NAME, "file")
 
 
 def load_session(path: str | os.PathLike[str]) -> Session:
@@ -155,8 +155,8 @@ def load_session(path: str | os.PathLike[str]) -> Session:
     outside every segment, a bag or CSV that does not exist.
     """
     p = Path(path)
-    manifest = p if p.is_file() else p / MANIFEST_NAME
-    if not manifest.is_file():
+    manifest = p if _is(p, "file") else p / MANIFEST_NAME
+    if not _is(manifest, "file"):
         raise ConfigError(f"{p}: not a session directory (no {MANIFEST_NAME})")
     root = manifest.parent.resolve()
     raw = Section(load_toml(manifest), str(manifest))
@@ -177,8 +177,8 @@ def load_session(path: str | os.PathLike[str]) -> Session:
 
     d = raw.sub("disdrometer")
     csv_name = d.str("csv", None)
-    csv_path = (root / csv_name) if csv_name else None
-    if csv_path is not None and not csv_path.is_file():
+    csv_path = _path_in(root, csv_name, f"{manifest} [disdrometer]", "csv") if csv_name else None
+    if csv_path is not None and not _is(csv_path, "file"):
         raise ConfigError(f"{manifest} [disdrometer]: csv file '{csv_name}' not found in {root}")
     disdro = DisdrometerSource(csv=csv_path, time_column=d.str("time_column", "time"),
                                rate_column=d.str("rate_column", "rain_rate_mmh"))
@@ -187,14 +187,14 @@ def load_session(path: str | os.PathLike[str]) -> Session:
         raise ConfigError(f"{manifest}: no ground truth: give [disdrometer].csv or [topics].disdrometer")
 
     map_name = raw.str("map", None)
-    map_file = (root / map_name) if map_name else None
-    if map_file is not None and not map_file.is_file():
+    map_file = _path_in(root, map_name, str(manifest), "map") if map_name else None
+    if map_file is not None and not _is(map_file, "file"):
         raise ConfigError(f"{manifest}: map file '{map_name}' not found in {root}")
 
     recordings = []
     for sec in raw.subs("recordings", required=True):
-        bag = root / sec.str("bag")
-        if not bag.exists():
+        bag = _path_in(root, sec.str("bag"), sec.where, "bag")
+        if not _is(bag, "any"):
             raise ConfigError(f"{sec.where}: bag '{sec.table['bag']}' not found in {root}")
         recordings.append(Recording(name=sec.str("name"), bag=bag,
                                     platform=sec.str("platform", "stationary", choices=PLATFORMS)))
@@ -222,6 +222,22 @@ def load_session(path: str | os.PathLike[str]) -> Session:
     return Session(root=root, name=name, sensor=sensor, frame_rate_hz=frame_rate, topics=topics,
                    disdrometer=disdro, recordings=tuple(recordings), segments=segments,
                    validation=validation, feature_defaults=dict(features), map_file=map_file)
+
+
+def _path_in(root: Path, name: str, where: str, key: str) -> Path:
+    """``root / name``, or a ConfigError when ``name`` cannot be a path at all (NUL byte)."""
+    if "\0" in name:
+        raise ConfigError(f"{where}: '{key}' holds a NUL character: not a file name")
+    return root / name
+
+
+def _is(path: Path, kind: str) -> bool:
+    """Whether ``path`` is a file (``kind="file"``) or exists; a name the OS refuses (too long,
+    a loop of links, no permission) counts as absent instead of raising."""
+    try:
+        return path.is_file() if kind == "file" else path.exists()
+    except (OSError, ValueError):
+        return False
 
 
 def _segment(sec: Section, recordings: list[str]) -> Segment:
