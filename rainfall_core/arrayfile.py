@@ -123,38 +123,66 @@ def _check_sizes(infos: list[zipfile.ZipInfo], file_size: int, max_total: int, b
             raise bad(f"the arrays add up to more than {max_total} bytes")
 
 
+def read_npy(path: str | Path, *, fail: str, error: type[RainfallError] = DataError,
+             allow_structured: bool = False) -> np.ndarray:
+    """The array of a ``.npy`` file, with the checks of :func:`read_npz` (header shape x item
+    size must equal the bytes the file holds, at most :data:`MAX_ARRAY_BYTES`, no objects).
+    ``allow_structured``: accept a structured dtype of plain numeric fields (e.g. x/y/z)."""
+    path = Path(path)
+
+    def bad(reason: str) -> RainfallError:
+        return error(f"{path}: {fail}: {reason}")
+
+    try:
+        size = path.stat().st_size
+        if size > MAX_ARRAY_BYTES + MAX_HEADER_BYTES:
+            raise bad(f"{size} bytes (at most {MAX_ARRAY_BYTES})")
+        with path.open("rb") as fp:
+            return _read_array(fp, size, path.name, bad, allow_structured)
+    except RainfallError:
+        raise
+    except (OSError, ValueError, EOFError) as exc:
+        raise bad(f"{type(exc).__name__}: {exc}") from None
+
+
 def _read_entry(zf: zipfile.ZipFile, info: zipfile.ZipInfo, bad) -> np.ndarray:
     """One entry's array: the header checked against the entry's size before allocating."""
-    name = info.filename
     with zf.open(info) as fp:
-        try:
-            version = np.lib.format.read_magic(fp)
-            if version == (1, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_1_0(fp, max_header_size=MAX_HEADER_BYTES)
-            elif version in ((2, 0), (3, 0)):
-                shape, fortran, dtype = np.lib.format.read_array_header_2_0(fp, max_header_size=MAX_HEADER_BYTES)
-            else:
-                raise ValueError(f"unsupported .npy version {version}")
-        except (ValueError, SyntaxError, TypeError) as exc:
-            raise bad(f"entry '{name}' has a malformed .npy header ({exc})") from None
-        header_bytes = fp.tell()
-        if dtype.hasobject:
-            raise bad(f"entry '{name}' holds Python objects (dtype {dtype}); refused (no pickle)")
-        if dtype.names is not None or dtype.subdtype is not None:
-            raise bad(f"entry '{name}' has a structured dtype {dtype}; plain numbers or strings expected")
-        if dtype.kind not in ALLOWED_KINDS or dtype.itemsize == 0:
-            raise bad(f"entry '{name}' has dtype {dtype}; plain numbers or strings expected")
-        if any(not isinstance(n, int) or n < 0 for n in shape):
-            raise bad(f"entry '{name}' declares shape {shape}")
-        nbytes = math.prod(shape) * dtype.itemsize  # Python ints: no overflow
-        held = info.file_size - header_bytes
-        if nbytes != held:
-            raise bad(f"entry '{name}' declares shape {shape} of {dtype} ({nbytes} bytes) but holds {held} bytes")
-        buf = bytearray(nbytes)
-        got = fp.readinto(buf) if nbytes else 0
-        if got != nbytes:
-            raise bad(f"entry '{name}' is truncated ({got} of {nbytes} bytes)")
-        if fp.read(1):  # also reaches the end of the stream, where zipfile checks the CRC
-            raise bad(f"entry '{name}' holds more bytes than its sizes declare")
+        return _read_array(fp, info.file_size, info.filename, bad, False)
+
+
+def _read_array(fp, size: int, name: str, bad, allow_structured: bool) -> np.ndarray:
+    """The array of the ``.npy`` stream ``fp`` of ``size`` bytes in all (header included)."""
+    try:
+        version = np.lib.format.read_magic(fp)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(fp, max_header_size=MAX_HEADER_BYTES)
+        elif version in ((2, 0), (3, 0)):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(fp, max_header_size=MAX_HEADER_BYTES)
+        else:
+            raise ValueError(f"unsupported .npy version {version}")
+    except (ValueError, SyntaxError, TypeError) as exc:
+        raise bad(f"entry '{name}' has a malformed .npy header ({exc})") from None
+    header_bytes = fp.tell()
+    if dtype.hasobject:
+        raise bad(f"entry '{name}' holds Python objects (dtype {dtype}); refused (no pickle)")
+    if dtype.subdtype is not None or (dtype.names is not None and not (
+            allow_structured and all(dtype.fields[f][0].kind in "iuf" and dtype.fields[f][0].subdtype is None
+                                     for f in dtype.names))):
+        raise bad(f"entry '{name}' has a structured dtype {dtype}; plain numbers or strings expected")
+    if (dtype.kind not in ALLOWED_KINDS and dtype.names is None) or dtype.itemsize == 0:
+        raise bad(f"entry '{name}' has dtype {dtype}; plain numbers or strings expected")
+    if any(not isinstance(n, int) or n < 0 for n in shape):
+        raise bad(f"entry '{name}' declares shape {shape}")
+    nbytes = math.prod(shape) * dtype.itemsize  # Python ints: no overflow
+    held = size - header_bytes
+    if nbytes != held:
+        raise bad(f"entry '{name}' declares shape {shape} of {dtype} ({nbytes} bytes) but holds {held} bytes")
+    buf = bytearray(nbytes)
+    got = fp.readinto(buf) if nbytes else 0
+    if got != nbytes:
+        raise bad(f"entry '{name}' is truncated ({got} of {nbytes} bytes)")
+    if fp.read(1):  # also reaches the end of the stream, where zipfile checks the CRC
+        raise bad(f"entry '{name}' holds more bytes than its sizes declare")
     arr = np.frombuffer(buf, dtype=dtype)
     return arr.reshape(shape, order="F" if fortran else "C")

@@ -17,6 +17,7 @@ from rainfall_core.errors import ConfigError, DataError, ModelFileError, Rainfal
 from rainfall_core.io.disdrometer import read_disdrometer_csv
 from rainfall_core.io.session import load_session
 from rainfall_core.model import MixtureOfExperts, load_model, save_model
+from rainfall_core.preprocess.noise import load_map_cloud
 from rainfall_core.problem import load_problem, make_problem, save_problem
 
 NAMES = ("mean_count", "std_count")
@@ -196,6 +197,20 @@ def test_model_entries_must_be_numbers(model_path, tmp_path):
         dst.writestr("extra.npy", b.getvalue())
     with pytest.raises(ModelFileError, match="entry 'extra' is <U1, expected numbers"):
         load_model(bad)
+
+
+def test_map_cloud_npy_is_checked_before_allocating(tmp_path):
+    bomb = tmp_path / "map.npy"
+    bomb.write_bytes(_npy_bytes({"descr": "<f8", "fortran_order": False, "shape": (10**12, 3)}, b"\0" * 48))
+    with pytest.raises(DataError, match=r"map.npy: not a readable map cloud: .*declares shape \(1000000000000, 3\)"):
+        load_map_cloud(bomb)
+    np.save(tmp_path / "s.npy", np.array([["a", "b", "c"]]))
+    with pytest.raises(DataError, match="dtype <U1, expected numbers"):
+        load_map_cloud(tmp_path / "s.npy")
+    xyz = np.zeros(2, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("i", "u1")])
+    xyz["z"] = [1.0, 2.0]
+    np.save(tmp_path / "ok.npy", xyz)
+    assert load_map_cloud(tmp_path / "ok.npy").tolist() == [[0.0, 0.0, 1.0], [0.0, 0.0, 2.0]]
 
 
 # --------------------------------------------------------------------------- disdrometer CSV

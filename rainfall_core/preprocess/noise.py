@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from rainfall_core.arrayfile import read_npy
 from rainfall_core.errors import ConfigError, DataError
 from rainfall_core.io.poses import PoseTrack, transform_points
 from rainfall_core.preprocess.crop import CropBox
@@ -148,7 +149,9 @@ def load_map_cloud(path: str | os.PathLike[str]) -> np.ndarray:
     p = Path(path)
     try:
         if p.suffix == ".npy":
-            arr = np.load(p, allow_pickle=False)
+            arr = read_npy(p, fail="not a readable map cloud", allow_structured=True)
+            if arr.dtype.names is None and arr.dtype.kind not in "iuf":
+                raise DataError(f"{p}: map cloud has dtype {arr.dtype}, expected numbers")
             if arr.dtype.names:
                 missing = [c for c in "xyz" if c not in arr.dtype.names]
                 if missing:
