@@ -22,6 +22,8 @@ _MISSING = object()
 #: Deepest nesting of tables and arrays a config may have: real configs use 3 or 4 levels;
 #: a deeper one is a mistake (and very deep nesting exhausts the parser's recursion).
 MAX_TOML_DEPTH = 32
+#: Largest config file read (bytes): a session manifest of thousands of segments is ~1 MB.
+MAX_TOML_BYTES = 16 * 1024 * 1024
 
 
 def load_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -31,6 +33,9 @@ def load_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
     if not p.is_file():
         raise ConfigError(f"{p}: config file not found")
     try:
+        size = p.stat().st_size
+        if size > MAX_TOML_BYTES:
+            raise ConfigError(f"{p}: config file of {size} bytes is too large (at most {MAX_TOML_BYTES})")
         with p.open("rb") as handle:
             data = tomllib.load(handle)
     except tomllib.TOMLDecodeError as exc:

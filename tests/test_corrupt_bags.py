@@ -15,7 +15,7 @@ from rosbags.rosbag2.storage_mcap import McapReader
 from app.cli import main
 from rainfall_core.errors import BagError
 from rainfall_core.io.bagwriter import BagWriter
-from rainfall_core.io.bags import ReadLoss, iter_clouds
+from rainfall_core.io.bags import ReadLoss, cloud_times, iter_clouds
 from rainfall_core.problem import load_problem
 from synthetic_session import Spec, write_session
 
@@ -118,6 +118,15 @@ def test_allow_partial_reads_past_the_damage_and_counts_the_loss(clean_bag, tmp_
     n = len(list(iter_clouds(bag, "/points", stop_s=mid, loss=a))) + len(list(iter_clouds(bag, "/points",
                                                                                            start_s=mid, loss=b)))
     assert n == N_MESSAGES - count and a.lost + b.lost == count
+
+
+def test_cloud_times_of_a_damaged_bag_is_an_error(clean_bag, tmp_path):
+    assert len(cloud_times(clean_bag, "/points")) == N_MESSAGES
+    bag, first, count = _damaged(clean_bag, tmp_path, "record-header")
+    t_first = (T0_NS + first * DT_NS) / 1e9
+    with pytest.raises(BagError, match=rf"topic /points: {count} of {N_MESSAGES} messages .* \(first at bag time "
+                                       rf"{t_first:.3f} s"):
+        cloud_times(bag, "/points")
 
 
 # ----------------------------------------------------------------------------- the CLI

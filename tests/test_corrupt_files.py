@@ -251,6 +251,10 @@ def test_deeply_nested_toml_is_a_config_error(tmp_path):
     mid.write_text("a = " + "[" * (MAX_TOML_DEPTH + 1) + "1" + "]" * (MAX_TOML_DEPTH + 1) + "\n")
     with pytest.raises(ConfigError, match=r"key 'a\[0\].*' is nested 33 levels deep"):
         load_toml(mid)
+    big = tmp_path / "big.toml"
+    big.write_text("# " + "x" * (17 * 1024 * 1024) + "\n")
+    with pytest.raises(ConfigError, match="too large"):
+        load_toml(big)
     ok = tmp_path / "ok.toml"
     ok.write_text("[a.b.c]\nd = [[1, 2], [3]]\n")
     assert load_toml(ok) == {"a": {"b": {"c": {"d": [[1, 2], [3]]}}}}

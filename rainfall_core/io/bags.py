@@ -378,9 +378,16 @@ def cloud_times(path: str | Path, topic: str) -> np.ndarray:
     with open_bag(p) as reader:
         conns = _connections(reader, p, topic, (POINTCLOUD2,))
         try:
-            return np.fromiter((t for _, t, _ in reader.messages(connections=conns)), dtype=np.int64)
+            times = np.fromiter((t for _, t, _ in reader.messages(connections=conns)), dtype=np.int64)
         except Exception as exc:
             raise BagError(f"{p}: topic {topic}: bag is truncated or corrupt: {_reason(exc)}") from None
+        expected = _index_times(reader, p, topic)
+    if expected is not None and not np.array_equal(np.sort(times), expected):
+        missing = np.setdiff1d(expected, times)
+        at = f" (first at bag time {missing[0] / 1e9:.3f} s)" if len(missing) else ""
+        raise BagError(f"{p}: topic {topic}: {len(expected) - len(times)} of {len(expected)} messages the index "
+                       f"lists cannot be read{at}: the bag is corrupt")
+    return times
 
 
 def read_cloud_at(path: str | Path, topic: str, bag_time_ns: int, *, bounds: Bounds | None = None,
