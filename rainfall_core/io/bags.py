@@ -151,9 +151,11 @@ class ReadLoss:
 _MCAP_MESSAGE_INDEX = 0x07
 
 
-def _index_times(reader: Any, path: Path, topic: str) -> np.ndarray | None:
-    """Sorted (n,) int64 log times (ns) of every message of ``topic`` according to the bag's
-    index, read apart from the message data, or None when the storage has no such index.
+def _index_times(reader: Any, path: Path, topic: str, start_ns: int | None = None,
+                 stop_ns: int | None = None) -> np.ndarray | None:
+    """Sorted (n,) int64 log times (ns) of the messages of ``topic`` according to the bag's
+    index, read apart from the message data, or None when the storage has no such index. Only
+    the chunks overlapping ``[start_ns, stop_ns)`` are looked at (a random access reads one).
 
     Only MCAP needs it: its chunks carry no checksum when written by rosbags, and a corrupted
     record length inside a chunk makes the reader skip the rest of the chunk without an error.
@@ -173,6 +175,9 @@ def _index_times(reader: Any, path: Path, topic: str) -> np.ndarray | None:
                 return None
             ids = {cid for cid, ch in st.channels.items() if ch.topic == topic}
             for chunk in st.chunks:
+                if (start_ns is not None and chunk.message_end_time < start_ns) or \
+                        (stop_ns is not None and chunk.message_start_time >= stop_ns):
+                    continue
                 for cid in ids & set(chunk.message_index_offsets):
                     st.bio.seek(chunk.message_index_offsets[cid])
                     head = st.bio.read(9 + 6)
@@ -202,7 +207,7 @@ def _messages(reader: Any, path: Path, topic: str, conns: list[Any], start_ns: i
     read goes on past them instead (resuming at the next message the index lists) and counts
     them there.
     """
-    expected = _index_times(reader, path, topic)
+    expected = _index_times(reader, path, topic, start_ns, stop_ns)
     if expected is not None:
         lo = 0 if start_ns is None else int(np.searchsorted(expected, start_ns, "left"))
         hi = len(expected) if stop_ns is None else int(np.searchsorted(expected, stop_ns, "left"))
