@@ -8,9 +8,11 @@ a damaged copy of a known file) the result is that answer, never a different one
 
 from __future__ import annotations
 
+import atexit
 import copy
 import io
 import math
+import shutil
 import tempfile
 import zipfile
 from datetime import datetime, timezone
@@ -34,7 +36,8 @@ FUZZ = settings(max_examples=150, deadline=None, derandomize=True, database=None
                                        HealthCheck.large_base_example])
 FEW = settings(FUZZ, max_examples=60)
 
-_TMP = Path(tempfile.mkdtemp(prefix="rainfall-fuzz-"))
+_TMP = Path(tempfile.mkdtemp(prefix="rainfall-fuzz-"))  # one folder for all examples (overwritten)
+atexit.register(shutil.rmtree, _TMP, True)
 
 
 def _file(name: str, data: bytes | str) -> Path:
