@@ -77,7 +77,7 @@ def ensure_demo_session(cache_dir: Path, preset_path: Path, *, fresh: bool = Fal
         return target
     preset = load_preset(preset_path)
     print(f"rainfall: simulating the demo session ({preset_path.name}) into {target}", file=sys.stderr)
-    with atomic_directory(target) as tmp:
+    with atomic_directory(target, replace=True) as tmp:  # the stale cached copy
         simulate_session(preset, tmp, progress=True)
         atomic_write_text(tmp / COMPLETE_MARKER, digest + "\n")
     return target

@@ -32,15 +32,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rainfall_core.errors import OutputExistsError
+    from rainfall_core.fileio import check_output_dir
     from rainfall_core.experiments import load_experiment_config, run_experiment
     from rainfall_core.experiments.runner import plan
 
     out: Path = args.out
     # Refuse an occupied output folder before the (long) work, not after it.
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.force:
-        raise OutputExistsError(f"{out}: exists and is not empty (use --force to replace it)")
+    check_output_dir(out, force=args.force, inputs=(args.config,))
     cfg = load_experiment_config(args.config, cache_dir=args.cache_dir)
+    # Again with the session's files: --force may not remove the data or the session cache.
+    spec = cfg.session
+    check_output_dir(out, force=args.force, inputs=(args.config, spec.dir, spec.preset,
+                                                   spec.cache_dir if spec.simulated else None))
     feature_sets, trained_by = plan(cfg)
     n_runs = len(cfg.runs)
     n_models = len(set(trained_by.values()))

@@ -36,21 +36,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rainfall_core.errors import ConfigError, OutputExistsError
+    from rainfall_core.errors import ConfigError
+    from rainfall_core.fileio import check_output_file
     from rainfall_core.pipeline import DatasetConfig, build_problem
     from rainfall_core.problem import save_problem
 
     out: Path = args.out
     if out.suffix.lower() not in (".npz", ".csv"):
         raise ConfigError(f"--out {out}: the problem file must end in .npz or .csv")
-    if out.exists() and not args.force:
-        raise OutputExistsError(f"{out}: exists (use --force to overwrite)")
+    check_output_file(out, force=args.force, inputs=(args.dataset,))
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     recordings = [r.strip() for r in args.recordings.split(",") if r.strip()] if args.recordings else None
     cfg = DatasetConfig.load(args.dataset, crop_size_m=args.crop_size, duration_s=args.duration, step_s=args.step,
                              noise=args.noise, recordings=recordings,
                              cache=False if args.no_cache else None)
+    # Again with every file the session names: the problem file may not replace a bag or a log.
+    session = cfg.session
+    check_output_file(out, force=args.force, inputs=(args.dataset, session.root / "session.toml", session.map_file,
+                                                     session.disdrometer.csv, *(r.bag for r in session.recordings)))
     problem = build_problem(cfg, progress=not args.quiet, scheduler=args.scheduler, workers=args.workers)
     save_problem(problem, out)
     print(f"wrote {out}: {len(problem.y_train)} training and {len(problem.y_val)} validation windows, "

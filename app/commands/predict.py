@@ -16,18 +16,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("model", type=Path, help="model file written by `rainfall train`")
     p.add_argument("problem", type=Path, help="regression problem file (.npz or .csv) with the model's features")
     p.add_argument("--out", type=Path, required=True, help="CSV file to write (atomically)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file (never an input)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from rainfall_core.errors import ConfigError
     from rainfall_core.evaluation import check_features
-    from rainfall_core.fileio import atomic_open
+    from rainfall_core.fileio import atomic_open, check_output_file
     from rainfall_core.model import load_model
     from rainfall_core.problem import load_problem
 
-    if args.out.is_dir():
-        raise ConfigError(f"--out {args.out}: is a folder; give a file name such as predictions.csv")
+    check_output_file(args.out, force=args.force, inputs=(args.model, args.problem))
     model = load_model(args.model)
     problem = load_problem(args.problem)
     check_features(model, problem)

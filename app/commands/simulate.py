@@ -48,7 +48,10 @@ def _number(text: str | None, option: str, kind: type) -> float | int | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rainfall_core.fileio import check_output_dir
     from rainfall_core.simulation import load_preset, parse_rates, simulate_session
+
+    check_output_dir(args.out, inputs=(args.preset,), force_option=None)  # before any work
 
     seed = _number(args.seed, "--seed", int)
     if seed is not None and seed < 0:

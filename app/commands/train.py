@@ -25,6 +25,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--thresholds", default=None,
                    help="comma-separated gate thresholds in level order, mm/h (fixes the depth: 2^D - 1 values)")
     p.add_argument("--out", type=Path, required=True, help="model file to write (e.g. model.npz)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file (never an input)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -32,6 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.commands._model_io import parse_thresholds, tqdm_progress
     from rainfall_core.errors import ConfigError
+    from rainfall_core.fileio import check_output_file
     from rainfall_core.model import ModelConfig, load_model_config, save_model
     from rainfall_core.problem import load_problem
 
@@ -40,8 +42,7 @@ def run(args: argparse.Namespace) -> int:
     if args.depth is not None and not 0 <= args.depth <= 8:
         raise ConfigError(f"--depth must be from 0 to 8, got {args.depth}")
     model = cfg.build(depth=args.depth, thresholds=thresholds)  # settings checked before loading data
-    if args.out.is_dir():
-        raise ConfigError(f"--out {args.out}: is a folder; give a file name such as model.npz")
+    check_output_file(args.out, force=args.force, inputs=(args.problem, args.config))
     problem = load_problem(args.problem)
     progress, close = tqdm_progress("train", enabled=not args.quiet)
     t0 = time.perf_counter()

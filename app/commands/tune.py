@@ -39,6 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=None, help="processes for the fold fits (default: 2 cores)")
     p.add_argument("--seed", type=int, default=None, help="fold assignment seed (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file (never an input)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -85,15 +86,14 @@ def settings_from_args(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     from app.commands._model_io import tqdm_progress
-    from rainfall_core.errors import ConfigError
     from rainfall_core.evaluation import evaluate
+    from rainfall_core.fileio import check_output_file
     from rainfall_core.model import save_model
     from rainfall_core.model.selection import build_best, tune
     from rainfall_core.problem import load_problem
 
     base, settings = settings_from_args(args)  # settings checked before loading data
-    if args.out.is_dir():
-        raise ConfigError(f"--out {args.out}: is a folder; give a file name such as model.rfm")
+    check_output_file(args.out, force=args.force, inputs=(args.problem, args.config))
     problem = load_problem(args.problem)
     progress, close = tqdm_progress("tune", enabled=not args.quiet, unit="fit")
     try:

@@ -111,7 +111,7 @@ def ensure_session(cfg: ExperimentConfig, *, progress: bool = True) -> tuple[Ses
     preset = load_preset(spec.preset)
     # Simulate beside the target and rename: a killed simulation never looks like a cached one.
     t0 = time.perf_counter()
-    with atomic_directory(target) as tmp:
+    with atomic_directory(target, replace=True) as tmp:  # an incomplete cached copy
         simulate_session(preset, tmp, seed=spec.seed, progress=progress)
         (tmp / COMPLETE_MARKER).write_text(f"{spec.preset}\nseed {spec.seed}\n", encoding="utf-8")
     info.update(reused=False, simulate_s=time.perf_counter() - t0)
@@ -455,7 +455,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | os.PathLike[str], *, pr
         raise OutputExistsError(f"{out}: exists and is not a folder")
     if out.exists() and any(out.iterdir()) and not force:
         raise OutputExistsError(f"{out}: folder exists and is not empty (use --force to replace it)")
-    with atomic_directory(out) as tmp:
+    with atomic_directory(out, replace=force) as tmp:
         results = _run(cfg, tmp, progress=progress)
         report.write_results(results, tmp)
         fig_info = figures.write_figures(results, tmp / "figures", png=png)

@@ -29,8 +29,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from rainfall_core.errors import ConfigError, OutputExistsError
-from rainfall_core.fileio import atomic_directory
+from rainfall_core.errors import ConfigError
+from rainfall_core.fileio import atomic_directory, check_output_dir
 from rainfall_core.io.session import (DisdrometerSource, Recording, Segment, Session, Topics, load_session,
                                       write_session_manifest)
 from rainfall_core.simulation.disdrometer import RATE_COLUMN, TIME_COLUMN, disdrometer_log, write_disdrometer_csv
@@ -133,14 +133,6 @@ def _trajectory(spec: RecordingSpec) -> FigureOfEight | Stationary:
     return Stationary()
 
 
-def _check_out_dir(out: Path) -> None:
-    if out.exists():
-        if not out.is_dir():
-            raise OutputExistsError(f"{out}: exists and is not a folder")
-        if any(out.iterdir()):
-            raise OutputExistsError(f"{out}: output folder is not empty; choose a new one")
-
-
 def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed: int | None = None,
                      fmt: str | None = None, progress: bool = True) -> Session:
     """Simulate ``preset`` and write the session directory ``out_dir``.
@@ -160,7 +152,7 @@ def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed
     if seed is not None or fmt is not None:
         preset = preset.with_overrides(seed=seed, fmt=fmt)
     out = Path(out_dir).absolute()
-    _check_out_dir(out)
+    check_output_dir(out, option="", force_option=None)  # before any work: a symlink, a file, a full folder are refused
     plans = plan_session(preset)
     all_segs = [s for p in plans for s in p.segments]
     sensor = preset.sensor
@@ -189,7 +181,8 @@ def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed
                                       np.random.default_rng(seq_disdro))
     bar = None
     try:
-        # Out is checked empty above; the session appears there whole or not at all.
+        # Out is checked empty above; the session appears there whole or not at all, and files
+        # that appear in it meanwhile are kept (atomic_directory refuses to replace them).
         with atomic_directory(out) as tmp:
             if progress:
                 from tqdm import tqdm
