@@ -646,15 +646,16 @@ def _bar(total: int, progress: bool, desc: str) -> Any:
 def _run_processes(cfg: DatasetConfig, tasks: list[_Task], n_workers: int, *, progress: bool
                    ) -> list[dict[str, Any]]:
     """Results of ``tasks`` (in task order) from a pool of ``n_workers`` processes."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
     from concurrent.futures.process import BrokenProcessPool
 
-    # spawn: safe beside threads (the web service), and the same in every OS.
+    from rainfall_core.workers import process_pool
+
+    # Spawned workers that die with this process; an interrupt stops them at once (workers).
     bar = _bar(len(tasks), progress, "features")
     results: dict[int, dict[str, Any]] = {}
     try:
-        with ProcessPoolExecutor(max_workers=min(n_workers, len(tasks)), mp_context=mp.get_context("spawn")) as pool:
+        with process_pool(min(n_workers, len(tasks))) as pool:
             futures = {pool.submit(featurize_chunk, cfg.session, t.recording, cfg, t.start_s, t.stop_s, t.keep): i
                        for i, t in enumerate(tasks)}
             for fut in as_completed(futures):

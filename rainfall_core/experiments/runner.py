@@ -414,10 +414,11 @@ def prefetch_frames(cfg: ExperimentConfig, session: Session, *, workers: int | N
                     bar.update(1)
                     bar.set_postfix_str(_job_text(out[-1]))
         else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor, as_completed
+            from concurrent.futures import as_completed
 
-            with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context("spawn")) as pool:
+            from rainfall_core.workers import process_pool
+
+            with process_pool(n_workers) as pool:
                 # Each worker shows its recording's per-frame bar; this bar counts finished tables.
                 futures = [pool.submit(_frame_job, session, rec, params, progress) for rec, params in jobs]
                 for fut in as_completed(futures):
@@ -573,8 +574,9 @@ def train_all(jobs: list[tuple[RunSpec, RegressionProblem]], *, cutoffs: tuple[f
             out[run.run_id] = _train_and_evaluate(run, problem, cutoffs=cutoffs, bins=bins, progress=progress)
             note(f"{run.run_id}: " + _summary_line(out[run.run_id][0], cutoffs))
         return out
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
+
+    from rainfall_core.workers import process_pool
 
     # Deeper trees and bigger problems first, so that the last job to finish is a short one.
     order = sorted(jobs, key=lambda j: -(2 ** j[0].model.depth) * len(j[1].y_train))
@@ -586,7 +588,7 @@ def train_all(jobs: list[tuple[RunSpec, RegressionProblem]], *, cutoffs: tuple[f
     saved = {k: os.environ.get(k) for k in _BLAS_THREAD_VARS}
     os.environ.update({k: "1" for k in _BLAS_THREAD_VARS})
     try:
-        with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context("spawn")) as pool:
+        with process_pool(n_workers) as pool:
             futures = {pool.submit(_train_job, run, problem, cutoffs, bins): run for run, problem in order}
             for fut in as_completed(futures):
                 run = futures[fut]

@@ -28,7 +28,6 @@ search here scores every candidate tree on folds of whole segments (:mod:`.cross
 from __future__ import annotations
 
 import math
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -46,6 +45,7 @@ from rainfall_core.model import tree
 from rainfall_core.model.crossval import DEFAULT_FOLDS, Folds, make_folds
 from rainfall_core.model.settings import ModelConfig
 from rainfall_core.problem import RegressionProblem
+from rainfall_core.workers import make_pool, stop_pool
 
 #: Ranking metrics: name -> (key in a score row, True if higher is better).
 METRICS: dict[str, tuple[str, bool]] = {
@@ -361,15 +361,18 @@ class _Runner:
         if workers > 1:
             # spawn: safe beside the web service's threads; each worker limits BLAS to one thread
             # itself (MixtureOfExperts.fit), so two workers use the two cores.
-            self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                            initializer=_init_worker, initargs=args)
+            self.pool = make_pool(workers, initializer=_init_worker, initargs=args)
         else:
             _init_worker(*args)
         self.workers = workers
 
-    def close(self) -> None:
+    def close(self, *, abort: bool = False) -> None:
+        """Shut the pool down; ``abort`` (an error or interrupt): at once, killing running fits."""
         if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
+            if abort:
+                stop_pool(self.pool)
+            else:
+                self.pool.shutdown(wait=True, cancel_futures=True)
 
     def _out_of_time(self) -> bool:
         """Past the deadline (never before the first candidate started: a result always has one)."""
@@ -576,8 +579,10 @@ def tune(problem: RegressionProblem, base: ModelConfig | None = None, settings: 
             moves = [n for r in list(before.values())[:settings.refine_top] for n in neighbours(r.candidate, positions)]
             if not run(moves, "refine") or best_per_depth(rows, settings.metric) == before:
                 break
-    finally:
-        runner.close()
+    except BaseException:
+        runner.close(abort=True)
+        raise
+    runner.close()
     if progress is not None:
         progress(runner.done_fits, runner.done_fits, "done")
     return TuneResult(rows=rank(rows, settings.metric), metric=settings.metric, folds=folds,
