@@ -9,7 +9,6 @@ results.json, table.md and figures/*.html are written into DIR.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 from pathlib import Path
 
@@ -52,16 +51,9 @@ def run(args: argparse.Namespace) -> int:
               f"{len(feature_sets)} feature set(s)", file=sys.stderr)
     if args.check:
         return 0
-    # A terminated run (kill, CI timeout) unwinds like Ctrl-C, so partial outputs are removed.
-    previous = signal.signal(signal.SIGTERM, _terminate)
-    try:
-        results = run_experiment(cfg, out, progress=not args.quiet, force=args.force, png=args.png)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    # A terminated run (kill, CI timeout) unwinds like Ctrl-C (app.cli), so partial outputs are removed.
+    results = run_experiment(cfg, out, progress=not args.quiet, force=args.force, png=args.png)
     print(f"wrote {out / 'results.json'}, {out / 'table.md'} and {len(results['figures']['files'])} figures "
           f"in {out / 'figures'} ({results['timing']['total_s'] / 60:.1f} min)")
     return 0
 
-
-def _terminate(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
