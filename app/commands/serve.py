@@ -47,13 +47,22 @@ def check_ports(*, host: str, port: int, viser_port: int) -> None:
 
 
 def _check_port(host: str, port: int, option: str) -> None:
+    _listen(host, port, option).close()
+
+
+def _listen(host: str, port: int, option: str) -> socket.socket:
+    """A socket bound to ``host:port`` and listening (ConfigError naming ``option`` if it cannot be)."""
     if not 1 <= port <= 65535:
         raise ConfigError(f"{option} must be within 1..65535, got {port}")
-    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind((host, port))
-        except OSError as exc:
-            raise ConfigError(f"cannot listen on {host}:{port} ({exc.strerror}); choose another {option}") from None
+    s = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn does: TIME_WAIT is no conflict
+        s.bind((host, port))
+        s.listen(2048)
+    except OSError as exc:
+        s.close()
+        raise ConfigError(f"cannot listen on {host}:{port} ({exc.strerror}); choose another {option}") from None
+    return s
 
 
 def prepare_state(session_dir: str | Path, *, model_path: str | Path | None = None, progress: bool = True):
@@ -133,7 +142,14 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
     from app.viewer import InspectorViewer
 
     check_ports(host=host, port=port, viser_port=viser_port)
-    viewer = InspectorViewer(state, host=host, port=viser_port)
+    # The API socket is bound here and handed to uvicorn: a port taken since the check above
+    # is the usual one-line error (exit 2), not a uvicorn log line, exit 3 and URLs that do not work.
+    sock = _listen(host, port, "--port")
+    try:
+        viewer = InspectorViewer(state, host=host, port=viser_port)
+    except BaseException:
+        sock.close()
+        raise
     try:
         app = create_app(state, viser_port=viewer.port)
         server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False))
@@ -149,8 +165,9 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
                 server.should_exit = True
 
             threading.Thread(target=stop_later, daemon=True).start()
-        server.run()
+        server.run(sockets=[sock])
     finally:
+        sock.close()
         viewer.stop()
         state.close()
     return 0
