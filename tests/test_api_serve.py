@@ -184,3 +184,24 @@ def test_demo_reuses_a_complete_cached_session(tmp_path, monkeypatch) -> None:
     (cached / demo.COMPLETE_MARKER).write_text("stale\n")  # another preset: simulated again
     with pytest.raises(AssertionError, match="simulated again"):
         demo.ensure_demo_session(tmp_path, preset)
+
+
+def test_serve_exits_2_when_the_port_is_taken_after_the_early_check(sim_session_dir, tmp_path, capsys, state,
+                                                                   monkeypatch) -> None:
+    """The port is free when checked before preparing and taken when the server binds (another
+    program started meanwhile): the one-line error and exit 2, no URLs printed."""
+    import app.commands.serve as serve
+
+    model_path = tmp_path / "given.rfm"
+    save_model(state.model().model, model_path, extra={"dataset": state.default_settings().as_dict()})
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        monkeypatch.setattr(serve, "check_ports", lambda **kw: None)  # both checks passed "earlier"
+        code = main(["serve", str(sim_session_dir), "--model", str(model_path), "--port", str(port),
+                     "--viser-port", str(free_port()), "--exit-after", "1"])
+    captured = capsys.readouterr()
+    assert code == 2, captured.err
+    assert f"cannot listen on 127.0.0.1:{port}" in captured.err and "Traceback" not in captured.err
+    assert "http://" not in captured.out
