@@ -12,7 +12,8 @@ the recordings (:func:`chunk_bounds`, :func:`featurize_chunk`) run by local proc
 Dask distributed cluster when given a scheduler address; results are identical to a serial run
 because the chunks cover every message exactly once and are joined in bag order.
 
-Frame-table cache: ``<user cache>/frames/<recording>-<hash>.npz``, the hash covering the bag's
+Frame-table cache: ``<user cache>/frames/<recording>-<hash>.npz`` (checksummed; a damaged entry
+is removed and rebuilt, :mod:`rainfall_core.cachefile`), the hash covering the bag's
 identity (path, file sizes and modification times), the topic, the crop box, the noise settings
 (and map file and pose topic for ``map``), the feature names, the MST normalizer version and, for
 a table of the kept frames only, the kept ranges. Changing the sampling duration or step never
@@ -39,7 +40,7 @@ from rainfall_core.features.normalizer import SEED as MST_SEED
 from rainfall_core.features.normalizer import TABLE_VERSION as MST_VERSION
 from rainfall_core.features.normalizer import MstNormalizer, cache_root
 from rainfall_core.features.windows import compute_windows, window_feature_names
-from rainfall_core.fileio import atomic_open
+from rainfall_core.cachefile import discard, load_arrays, store_arrays
 from rainfall_core.io.bags import Frame, iter_clouds, read_float_topic, read_poses, topic_message_count
 from rainfall_core.io.disdrometer import read_disdrometer_csv
 from rainfall_core.io.poses import PoseTrack
@@ -270,15 +271,16 @@ def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, p
     """Occupancy pass over the recording (cached on disk like frame tables)."""
     noise, box = cfg.noise, cfg.box
     path = _cache_path(session, rec, cfg, kind="background")
-    if cfg.cache and path.is_file():
+    hit = load_arrays(path, ("static", "frames")) if cfg.cache else None
+    if hit is not None:
         try:
-            with np.load(path, allow_pickle=False) as z:
-                static, frames = z["static"], int(z["frames"])
-            model = BackgroundModel.from_static(box, noise.voxel_m, noise.static_fraction, static, frames)
+            model = BackgroundModel.from_static(box, noise.voxel_m, noise.static_fraction, hit["static"],
+                                                int(hit["frames"]))
             if model.static.shape == (model.grid.size,):
                 return model
-        except (OSError, ValueError, KeyError):
+        except (ValueError, TypeError):
             pass
+        discard(path)  # intact but not this model's shape: rebuilt below
     model = BackgroundModel(box, noise.voxel_m, noise.static_fraction)
     total = topic_message_count(rec.bag, session.topics.cloud) if progress else None
     for f in _progress(iter_clouds(rec.bag, session.topics.cloud, bounds=box.bounds, label_field=noise.label_field),
@@ -288,8 +290,7 @@ def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, p
         raise BagError(f"{rec.bag}: topic {session.topics.cloud} has no messages")
     model.finish()
     if cfg.cache:
-        with atomic_open(path, "wb") as h:
-            np.savez(h, static=model.static, frames=np.int64(model.frames))
+        store_arrays(path, {"static": model.static, "frames": np.int64(model.frames)})
     return model
 
 
@@ -447,13 +448,13 @@ def chunk_bounds(spans: Sequence[tuple[float, float]], n: int) -> list[float]:
 
 
 def _load_cached(path: Path, n_features: int) -> dict[str, np.ndarray] | None:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            out = {k: z[k] for k in ("t_s", "values", "n_points")}
-    except (OSError, ValueError, KeyError, EOFError):
+    """A frame-table cache entry, or None (missing, or damaged: then removed, see cachefile)."""
+    out = load_arrays(path, ("t_s", "values", "n_points"))
+    if out is None:
         return None
     F = len(out["t_s"])
-    if out["values"].shape != (F, n_features) or out["n_points"].shape != (F,):
+    if out["t_s"].ndim != 1 or out["values"].shape != (F, n_features) or out["n_points"].shape != (F,):
+        discard(path)
         return None
     return out
 
@@ -474,11 +475,7 @@ def cached_frame_features(session: Session, recording: str, cfg: DatasetConfig, 
 
 
 def _store(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    try:
-        with atomic_open(path, "wb") as h:
-            np.savez(h, **arrays)
-    except OSError:
-        pass  # a read-only cache only costs time
+    store_arrays(path, arrays)  # with its checksum; a read-only cache only costs time
 
 
 def ground_truth_for(session: Session, rec: Recording) -> tuple[np.ndarray, np.ndarray, str]:

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from rainfall_core.features.mst import emst_length
+from rainfall_core.cachefile import json_checksum_ok, json_with_checksum
 from rainfall_core.fileio import atomic_write_text
 from rainfall_core.preprocess.crop import CropBox
 
@@ -85,7 +86,7 @@ class MstNormalizer:
         if table is None:
             table = compute_table(box)
             try:
-                atomic_write_text(path, json.dumps(table.to_json()))
+                atomic_write_text(path, json_with_checksum(table.to_json()))
             except OSError:
                 pass  # a read-only cache costs recomputation next time, not a failure
         with _lock:
@@ -137,6 +138,8 @@ def _load(path: Path, box: CropBox) -> MstNormalizer | None:
     """The cached table, or None if absent, unreadable, or for another box/version."""
     try:
         raw = json.loads(path.read_text(encoding="utf-8"))
+        if not json_checksum_ok(raw):  # damaged (or written before checksums): computed again
+            return None
         if (raw.get("version") != TABLE_VERSION or raw.get("seed") != SEED or raw.get("size_m") != box.size_m
                 or raw.get("z_min_m") != box.z_min_m or raw.get("z_max_m") != box.z_max_m):
             return None
