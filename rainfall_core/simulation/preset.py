@@ -80,6 +80,18 @@ from rainfall_core.simulation.sensors import SENSOR_NAMES, SensorModel, load_sen
 FORMATS = ("mcap", "sqlite3", "ros1")
 PLATFORMS = ("stationary", "moving")
 
+# Bounds of a preset, from the file or the command line. A rain-facility session lasts hours;
+# far beyond these the plan alone (frame times, the disdrometer log) would not fit in memory
+# (``--segment-duration 1e12`` asked for 73 TiB). Checked before anything is simulated.
+#: Longest constant-rate segment (s): one day.
+MAX_SEGMENT_DURATION_S = 86_400.0
+#: Longest time span of one recording (s), settling and start offsets included: one week.
+MAX_RECORDING_SPAN_S = 7 * 86_400.0
+#: Most segments of one recording.
+MAX_SEGMENTS = 10_000
+#: Most disdrometer readings of a session (span / interval_s): 10 million (160 MB of log).
+MAX_DISDROMETER_READINGS = 10_000_000
+
 
 @dataclass(frozen=True)
 class SegmentSpec:
@@ -152,15 +164,42 @@ class SimPreset:
                 segs = tuple(SegmentSpec(rate_mmh=float(r), duration_s=dur) for r in rates_mmh)
             if segment_duration_s is not None:
                 if not (math.isfinite(segment_duration_s) and segment_duration_s > 0):
-                    raise ConfigError(f"--segment-duration must be > 0 seconds, got {segment_duration_s}")
+                    raise ConfigError(f"--segment-duration must be > 0 seconds (a finite number), got {segment_duration_s}")
+                if segment_duration_s > MAX_SEGMENT_DURATION_S:
+                    raise ConfigError(f"--segment-duration: {segment_duration_s:g} s is over the limit of "
+                                      f"{MAX_SEGMENT_DURATION_S:g} s (one day) per segment")
                 segs = tuple(dataclasses.replace(s, duration_s=float(segment_duration_s)) for s in segs)
             rec = dataclasses.replace(rec, segments=segs)
             _check_segments(rec, f"recording '{rec.name}'")
             recs.append(rec)
         if fmt is not None and fmt not in FORMATS:
             raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, got '{fmt}'")
-        return dataclasses.replace(self, recordings=tuple(recs), seed=self.seed if seed is None else int(seed),
-                                   fmt=self.fmt if fmt is None else fmt)
+        if rates_mmh is not None and len(rates_mmh) > MAX_SEGMENTS:
+            raise ConfigError(f"--rates: {len(rates_mmh)} rates is over the limit of {MAX_SEGMENTS} segments")
+        out = dataclasses.replace(self, recordings=tuple(recs), seed=self.seed if seed is None else int(seed),
+                                  fmt=self.fmt if fmt is None else fmt)
+        _check_readings(out, "the command-line overrides")
+        return out
+
+
+def _recording_span_s(rec: RecordingSpec) -> float:
+    """Seconds from the recording's start to the end of its last segment (settling included)."""
+    cursor = 0.0
+    for s in rec.segments:
+        start = cursor + rec.settle_s if s.start_offset_s is None else s.start_offset_s
+        cursor = start + s.duration_s
+    return cursor
+
+
+def _check_readings(preset: SimPreset, where: str) -> None:
+    """The disdrometer log of the whole session stays within MAX_DISDROMETER_READINGS."""
+    span = sum(_recording_span_s(r) for r in preset.recordings) + preset.gap_s * len(preset.recordings)
+    readings = span / preset.disdrometer.interval_s
+    if readings > MAX_DISDROMETER_READINGS:
+        raise ConfigError(f"{preset.source or preset.name}: [disdrometer] 'interval_s' = "
+                          f"{preset.disdrometer.interval_s:g} s over {span:g} s of session makes {readings:.3g} "
+                          f"readings, over the limit of {MAX_DISDROMETER_READINGS:g} ({where}); "
+                          "give a longer interval or shorter segments")
 
 
 def _check_rates(rates: tuple[float, ...], where: str) -> None:
@@ -174,11 +213,16 @@ def _check_rates(rates: tuple[float, ...], where: str) -> None:
 def _check_segments(rec: RecordingSpec, where: str) -> None:
     if not rec.segments:
         raise ConfigError(f"{where}: no segments")
+    if len(rec.segments) > MAX_SEGMENTS:
+        raise ConfigError(f"{where}: {len(rec.segments)} segments, over the limit of {MAX_SEGMENTS}")
     end = -math.inf
     cursor = 0.0
     for i, s in enumerate(rec.segments):
         if not s.duration_s > 0:
             raise ConfigError(f"{where}: segment #{i + 1} is empty (duration_s = {s.duration_s})")
+        if s.duration_s > MAX_SEGMENT_DURATION_S:
+            raise ConfigError(f"{where}: segment #{i + 1}: 'duration_s' = {s.duration_s:g} s is over the limit of "
+                              f"{MAX_SEGMENT_DURATION_S:g} s (one day)")
         if s.rate_mmh < 0 or not math.isfinite(s.rate_mmh):
             raise ConfigError(f"{where}: segment #{i + 1} has a negative rain rate ({s.rate_mmh} mm/h)")
         start = cursor + rec.settle_s if s.start_offset_s is None else s.start_offset_s
@@ -187,6 +231,9 @@ def _check_segments(rec: RecordingSpec, where: str) -> None:
                               f"(ending at {end} s)")
         end = start + s.duration_s
         cursor = end
+    if cursor > MAX_RECORDING_SPAN_S:
+        raise ConfigError(f"{where}: the recording spans {cursor:g} s (settle_s, start_offset_s and durations), "
+                          f"over the limit of {MAX_RECORDING_SPAN_S:g} s (one week)")
 
 
 def parse_rates(text: str) -> tuple[float, ...]:
@@ -208,19 +255,21 @@ def _recording(sec: Section) -> RecordingSpec:
     if not name or "/" in name or name.startswith("."):
         raise ConfigError(f"{sec.where}: 'name' must be a plain folder name, got '{name}'")
     platform = sec.str("platform", "stationary", choices=PLATFORMS)
-    settle = sec.float("settle_s", 0.0, minimum=0.0)
+    settle = sec.float("settle_s", 0.0, minimum=0.0, maximum=MAX_RECORDING_SPAN_S)
     segs: list[SegmentSpec] = []
     if sec.has("segments"):
         if sec.has("rates_mmh"):
             raise ConfigError(f"{sec.where}: give either 'rates_mmh' or [[recordings.segments]], not both")
         for s in sec.subs("segments"):
-            segs.append(SegmentSpec(rate_mmh=s.float("rate_mmh", minimum=0.0), duration_s=s.float("duration_s"),
-                                    start_offset_s=s.float("start_offset_s", None)))
+            segs.append(SegmentSpec(rate_mmh=s.float("rate_mmh", minimum=0.0),
+                                    duration_s=s.float("duration_s", maximum=MAX_SEGMENT_DURATION_S),
+                                    start_offset_s=s.float("start_offset_s", None, minimum=0.0,
+                                                           maximum=MAX_RECORDING_SPAN_S)))
             s.reject_unknown()
     else:
         rates = sec.floats("rates_mmh")
         _check_rates(rates, f"{sec.where} 'rates_mmh'")
-        dur = sec.float("segment_duration_s")
+        dur = sec.float("segment_duration_s", maximum=MAX_SEGMENT_DURATION_S)
         segs = [SegmentSpec(rate_mmh=r, duration_s=dur) for r in rates]
     kw = {}
     for key in ("speed_mps", "half_length_m", "half_width_m"):
@@ -252,8 +301,8 @@ def load_preset(path: str | os.PathLike[str]) -> SimPreset:
     seed = sim.int("seed", 0, minimum=0)
     start = sim.float("start_time_s", 1772582400.0, positive=True)
     fmt = sim.str("format", "mcap", choices=FORMATS)
-    transition = sim.float("transition_s", 60.0, minimum=0.0)
-    gap = sim.float("gap_s", 300.0, minimum=0.0)
+    transition = sim.float("transition_s", 60.0, minimum=0.0, maximum=MAX_SEGMENT_DURATION_S)
+    gap = sim.float("gap_s", 300.0, minimum=0.0, maximum=MAX_RECORDING_SPAN_S)
     sim.reject_unknown()
 
     r = raw.sub("rain")
@@ -311,6 +360,8 @@ def load_preset(path: str | os.PathLike[str]) -> SimPreset:
     if len(set(names)) != len(names):
         raise ConfigError(f"{p}: duplicate recording names {names}")
     raw.reject_unknown()
-    return SimPreset(name=name, sensor=sensor, scene=scene, seed=seed, start_time_s=start, fmt=fmt,
-                     transition_s=transition, gap_s=gap, rain=rain, fluctuation=fluct, disdrometer=disdro,
-                     raw=rawopt, validation_s=validation, recordings=recs, source=str(p))
+    preset = SimPreset(name=name, sensor=sensor, scene=scene, seed=seed, start_time_s=start, fmt=fmt,
+                       transition_s=transition, gap_s=gap, rain=rain, fluctuation=fluct, disdrometer=disdro,
+                       raw=rawopt, validation_s=validation, recordings=recs, source=str(p))
+    _check_readings(preset, "the preset")
+    return preset
