@@ -145,3 +145,17 @@ def test_experiment_force_never_removes_its_inputs(tmp_path, capsys):
     line = _one_line_error(capsys, ["experiment", str(config), "--out", str(out), "--force", "--check"])
     assert "input" in line
     assert config.is_file()
+
+
+def test_simulate_refuses_a_file_system_without_room_for_the_session(tmp_path, capsys, monkeypatch):
+    import collections
+    import shutil
+
+    import rainfall_core.fileio as fileio
+
+    usage = collections.namedtuple("usage", "total used free")
+    real = shutil.disk_usage
+    monkeypatch.setattr(fileio.shutil, "disk_usage", lambda p: usage(real(p).total, real(p).total, 1024 * 1024))
+    line = _one_line_error(capsys, ["simulate", "sample_configs/sim_demo.toml", "--out", str(tmp_path / "s"), "--quiet"])
+    assert "MB needed, only 1 MB free" in line
+    assert list(tmp_path.iterdir()) == []

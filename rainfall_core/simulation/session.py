@@ -162,8 +162,10 @@ def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed
         raise ConfigError(f"{preset.source or preset.name}: the segments are shorter than one frame")
     scene = make_scene(preset.scene)
     sim = FrameSimulator(sensor, scene, rain=preset.rain, raw=preset.raw)
+    est = estimate_bytes(preset, sim)  # its detection tables are the simulation's own: little extra work
+    # Free space for the expected size, before any work (the bags are written beside the target).
+    check_output_dir(out, option="", force_option=None, expected_bytes=est["total"])
     if progress:
-        est = estimate_bytes(preset, sim)
         mb = 1024 * 1024
         print(f"rainfall simulate: {n_frames} frames ({n_frames / f_hz / 60:.1f} min of data, "
               f"{len(plans)} recording(s)); expected size about {est['total'] / mb:.0f} MB "
