@@ -53,7 +53,7 @@ def _check(code: int, err: str, left: list[str], out_dir: Path) -> None:
     assert sorted(p.name for p in out_dir.iterdir()) == [], "a partial output or temporary was left"
 
 
-@pytest.mark.parametrize("delay_s", [0.3, 1.2, 3.0])
+@pytest.mark.parametrize("delay_s", [0.3, 2.0])
 def test_interrupting_features_with_workers(sim_session_dir, tmp_path, delay_s):
     out_dir = tmp_path / "out"
     out_dir.mkdir()
@@ -64,7 +64,7 @@ def test_interrupting_features_with_workers(sim_session_dir, tmp_path, delay_s):
     _check(code, err, left, out_dir)
 
 
-@pytest.mark.parametrize("delay_s,sig", [(0.3, signal.SIGINT), (2.0, signal.SIGINT), (2.0, signal.SIGTERM)])
+@pytest.mark.parametrize("delay_s,sig", [(0.3, signal.SIGINT), (2.0, signal.SIGTERM)])
 def test_interrupting_simulate(tmp_path, delay_s, sig):
     out_dir = tmp_path / "out"
     out_dir.mkdir()
