@@ -140,10 +140,15 @@ def remove_stale_temporaries(target: str | os.PathLike[str]) -> list[Path]:
         return removed
     for entry in entries:
         name = entry.name
-        if not name.startswith(prefix) or not name.endswith((TMP_SUFFIX, PARTIAL_SUFFIX)):
+        if not name.startswith(prefix):
             continue
-        pid_text = name[len(prefix):].split(".", 1)[0]
-        if not pid_text.isdigit() or int(pid_text) == os.getpid() or _pid_alive(int(pid_text)):
+        # Exactly "<pid>.<random>.tmp|partial" after the prefix (mkstemp's random part has no
+        # dot), so that the temporaries of another target such as "NAME.2" are never taken.
+        parts = name[len(prefix):].split(".")
+        if len(parts) != 3 or not parts[0].isdigit() or "." + parts[2] not in (TMP_SUFFIX, PARTIAL_SUFFIX):
+            continue
+        pid = int(parts[0])
+        if pid == os.getpid() or _pid_alive(pid):
             continue
         with contextlib.suppress(OSError):
             if entry.is_dir() and not entry.is_symlink():

@@ -180,7 +180,8 @@ def test_leftovers_of_a_dead_writer_are_removed_and_a_live_ones_kept(tmp_path: P
     (tmp_path / f".run.{dead_pid}.abc.partial").mkdir()
     (tmp_path / f".out.npz.{os.getppid()}.abc.tmp").write_text("live writer")
     (tmp_path / ".out.npz.notapid.tmp").write_text("not ours")
+    (tmp_path / f".run.2.{dead_pid}.abc.partial").mkdir()  # target "run.2", not "run"
     removed = remove_stale_temporaries(tmp_path / "out.npz") + remove_stale_temporaries(tmp_path / "run")
     assert sorted(p.name for p in removed) == sorted([f".out.npz.{dead_pid}.abc.tmp", f".run.{dead_pid}.abc.partial"])
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([f".out.npz.{os.getppid()}.abc.tmp",
-                                                                  ".out.npz.notapid.tmp"])
+                                                                  ".out.npz.notapid.tmp", f".run.2.{dead_pid}.abc.partial"])
