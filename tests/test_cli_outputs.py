@@ -159,3 +159,18 @@ def test_simulate_refuses_a_file_system_without_room_for_the_session(tmp_path, c
     line = _one_line_error(capsys, ["simulate", "sample_configs/sim_demo.toml", "--out", str(tmp_path / "s"), "--quiet"])
     assert "MB needed, only 1 MB free" in line
     assert list(tmp_path.iterdir()) == []
+
+
+def test_experiment_force_replaces_only_an_earlier_runs_folder(tmp_path, capsys):
+    precious = tmp_path / "project"
+    precious.mkdir()
+    (precious / "thesis.tex").write_text("years of work")
+    line = _one_line_error(capsys, ["experiment", "sample_configs/experiments_primary.toml", "--out", str(precious),
+                                    "--force", "--check"])
+    assert "not an earlier experiment's output" in line
+    assert (precious / "thesis.tex").read_text() == "years of work"
+    earlier = tmp_path / "run"
+    earlier.mkdir()
+    (earlier / "results.json").write_text("{}")
+    assert main(["experiment", "sample_configs/experiments_primary.toml", "--out", str(earlier), "--force",
+                 "--check"]) == 0

@@ -20,7 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "Table I as table.md, every number in results.json, figures as self-contained HTML.")
     p.add_argument("config", type=Path, help="experiment TOML")
     p.add_argument("--out", type=Path, required=True, help="output folder (must not exist or be empty)")
-    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    p.add_argument("--force", action="store_true", help="replace the output folder of an earlier run")
     p.add_argument("--cache-dir", type=Path, default=None,
                    help="where simulated sessions are kept (overrides [session].cache_dir)")
     p.add_argument("--png", action="store_true",
@@ -31,6 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rainfall_core.errors import OutputExistsError
     from rainfall_core.fileio import check_output_dir
     from rainfall_core.experiments import load_experiment_config, run_experiment
     from rainfall_core.experiments.runner import plan
@@ -38,6 +39,11 @@ def run(args: argparse.Namespace) -> int:
     out: Path = args.out
     # Refuse an occupied output folder before the (long) work, not after it.
     check_output_dir(out, force=args.force, inputs=(args.config,))
+    if args.force and out.is_dir() and any(out.iterdir()) and not (out / "results.json").is_file():
+        # --force replaces an earlier run's folder, not any folder (a typo of --out must not
+        # remove a home or a project folder).
+        raise OutputExistsError(f"--out {out}: holds no results.json, so it is not an earlier experiment's "
+                                "output; not replacing it even with --force (choose a new folder)")
     cfg = load_experiment_config(args.config, cache_dir=args.cache_dir)
     # Again with the session's files: --force may not remove the data or the session cache.
     spec = cfg.session
