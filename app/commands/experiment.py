@@ -9,7 +9,6 @@ results.json, table.md and figures/*.html are written into DIR.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 from pathlib import Path
 
@@ -21,7 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "Table I as table.md, every number in results.json, figures as self-contained HTML.")
     p.add_argument("config", type=Path, help="experiment TOML")
     p.add_argument("--out", type=Path, required=True, help="output folder (must not exist or be empty)")
-    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    p.add_argument("--force", action="store_true", help="replace the output folder of an earlier run")
     p.add_argument("--cache-dir", type=Path, default=None,
                    help="where simulated sessions are kept (overrides [session].cache_dir)")
     p.add_argument("--png", action="store_true",
@@ -33,14 +32,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from rainfall_core.errors import OutputExistsError
+    from rainfall_core.fileio import check_output_dir
     from rainfall_core.experiments import load_experiment_config, run_experiment
     from rainfall_core.experiments.runner import plan
 
     out: Path = args.out
     # Refuse an occupied output folder before the (long) work, not after it.
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.force:
-        raise OutputExistsError(f"{out}: exists and is not empty (use --force to replace it)")
+    check_output_dir(out, force=args.force, inputs=(args.config,))
+    if args.force and out.is_dir() and any(out.iterdir()) and not (out / "results.json").is_file():
+        # --force replaces an earlier run's folder, not any folder (a typo of --out must not
+        # remove a home or a project folder).
+        raise OutputExistsError(f"--out {out}: holds no results.json, so it is not an earlier experiment's "
+                                "output; not replacing it even with --force (choose a new folder)")
     cfg = load_experiment_config(args.config, cache_dir=args.cache_dir)
+    # Again with the session's files: --force may not remove the data or the session cache.
+    spec = cfg.session
+    check_output_dir(out, force=args.force, inputs=(args.config, spec.dir, spec.preset,
+                                                   spec.cache_dir if spec.simulated else None))
     feature_sets, trained_by = plan(cfg)
     n_runs = len(cfg.runs)
     n_models = len(set(trained_by.values()))
@@ -49,16 +57,9 @@ def run(args: argparse.Namespace) -> int:
               f"{len(feature_sets)} feature set(s)", file=sys.stderr)
     if args.check:
         return 0
-    # A terminated run (kill, CI timeout) unwinds like Ctrl-C, so partial outputs are removed.
-    previous = signal.signal(signal.SIGTERM, _terminate)
-    try:
-        results = run_experiment(cfg, out, progress=not args.quiet, force=args.force, png=args.png)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    # A terminated run (kill, CI timeout) unwinds like Ctrl-C (app.cli), so partial outputs are removed.
+    results = run_experiment(cfg, out, progress=not args.quiet, force=args.force, png=args.png)
     print(f"wrote {out / 'results.json'}, {out / 'table.md'} and {len(results['figures']['files'])} figures "
           f"in {out / 'figures'} ({results['timing']['total_s'] / 60:.1f} min)")
     return 0
 
-
-def _terminate(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt

@@ -41,15 +41,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rainfall_core.errors import ConfigError, OutputExistsError
+    from rainfall_core.errors import ConfigError
+    from rainfall_core.fileio import check_output_file
     from rainfall_core.pipeline import DatasetConfig, build_problem
     from rainfall_core.problem import save_problem
 
     out: Path = args.out
     if out.suffix.lower() not in (".npz", ".csv"):
         raise ConfigError(f"--out {out}: the problem file must end in .npz or .csv")
-    if out.exists() and not args.force:
-        raise OutputExistsError(f"{out}: exists (use --force to overwrite)")
+    check_output_file(out, force=args.force, inputs=(args.dataset,))
     if args.allow_partial and out.suffix.lower() != ".npz":
         raise ConfigError(f"--out {out}: --allow-partial needs an .npz problem file (a CSV has no place to "
                           "record what was lost)")
@@ -61,6 +61,10 @@ def run(args: argparse.Namespace) -> int:
                              cache=False if args.no_cache else None)
     if args.allow_partial:
         cfg = dataclasses.replace(cfg, allow_partial=True)
+    # Again with every file the session names: the problem file may not replace a bag or a log.
+    session = cfg.session
+    check_output_file(out, force=args.force, inputs=(args.dataset, session.root / "session.toml", session.map_file,
+                                                     session.disdrometer.csv, *(r.bag for r in session.recordings)))
     problem = build_problem(cfg, progress=not args.quiet, scheduler=args.scheduler, workers=args.workers)
     save_problem(problem, out)
     print(f"wrote {out}: {len(problem.y_train)} training and {len(problem.y_val)} validation windows, "

@@ -111,7 +111,7 @@ def ensure_session(cfg: ExperimentConfig, *, progress: bool = True) -> tuple[Ses
     preset = load_preset(spec.preset)
     # Simulate beside the target and rename: a killed simulation never looks like a cached one.
     t0 = time.perf_counter()
-    with atomic_directory(target) as tmp:
+    with atomic_directory(target, replace=True) as tmp:  # an incomplete cached copy
         simulate_session(preset, tmp, seed=spec.seed, progress=progress)
         (tmp / COMPLETE_MARKER).write_text(f"{spec.preset}\nseed {spec.seed}\n", encoding="utf-8")
     info.update(reused=False, simulate_s=time.perf_counter() - t0)
@@ -414,10 +414,11 @@ def prefetch_frames(cfg: ExperimentConfig, session: Session, *, workers: int | N
                     bar.update(1)
                     bar.set_postfix_str(_job_text(out[-1]))
         else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor, as_completed
+            from concurrent.futures import as_completed
 
-            with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context("spawn")) as pool:
+            from rainfall_core.workers import process_pool
+
+            with process_pool(n_workers) as pool:
                 # Each worker shows its recording's per-frame bar; this bar counts finished tables.
                 futures = [pool.submit(_frame_job, session, rec, params, progress) for rec, params in jobs]
                 for fut in as_completed(futures):
@@ -455,7 +456,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | os.PathLike[str], *, pr
         raise OutputExistsError(f"{out}: exists and is not a folder")
     if out.exists() and any(out.iterdir()) and not force:
         raise OutputExistsError(f"{out}: folder exists and is not empty (use --force to replace it)")
-    with atomic_directory(out) as tmp:
+    with atomic_directory(out, replace=force) as tmp:
         results = _run(cfg, tmp, progress=progress)
         report.write_results(results, tmp)
         fig_info = figures.write_figures(results, tmp / "figures", png=png)
@@ -573,8 +574,9 @@ def train_all(jobs: list[tuple[RunSpec, RegressionProblem]], *, cutoffs: tuple[f
             out[run.run_id] = _train_and_evaluate(run, problem, cutoffs=cutoffs, bins=bins, progress=progress)
             note(f"{run.run_id}: " + _summary_line(out[run.run_id][0], cutoffs))
         return out
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
+
+    from rainfall_core.workers import process_pool
 
     # Deeper trees and bigger problems first, so that the last job to finish is a short one.
     order = sorted(jobs, key=lambda j: -(2 ** j[0].model.depth) * len(j[1].y_train))
@@ -586,7 +588,7 @@ def train_all(jobs: list[tuple[RunSpec, RegressionProblem]], *, cutoffs: tuple[f
     saved = {k: os.environ.get(k) for k in _BLAS_THREAD_VARS}
     os.environ.update({k: "1" for k in _BLAS_THREAD_VARS})
     try:
-        with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context("spawn")) as pool:
+        with process_pool(n_workers) as pool:
             futures = {pool.submit(_train_job, run, problem, cutoffs, bins): run for run, problem in order}
             for fut in as_completed(futures):
                 run = futures[fut]
