@@ -20,15 +20,14 @@ from fastapi.staticfiles import StaticFiles
 
 from app.server import schemas
 from app.server.deps import StateDep
-from app.server.limits import BodySizeLimit
+from app.server import limits
+from app.server.limits import MAX_BODY_BYTES, BodySizeLimit
 from app.server.routers import features, filter as filter_router, frames, models, points, predict, sessions, tune
 from app.server.static_files import plotly_js_path, static_dir
 from app.state import ForbiddenPathError, InspectorState, UnknownIdError
 from rainfall_core import __version__
 from rainfall_core.errors import RainfallError
 
-#: Largest request body accepted (1000 feature vectors of 9 values are ~200 kB of JSON).
-DEFAULT_MAX_BODY_BYTES = 2 * 1024 * 1024
 
 
 def _readable(exc: RequestValidationError) -> str:
@@ -49,7 +48,7 @@ def _answer_with(status_code: int):
 
 
 def create_app(state: InspectorState, *, viser_port: int | None = None,
-               max_body_bytes: int = DEFAULT_MAX_BODY_BYTES) -> FastAPI:
+               max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
     """The FastAPI app over ``state``; ``viser_port`` is where the page finds the 3D view."""
     app = FastAPI(title="lidar-rainfall inspector", version=__version__,
                   description="Rain noise, mixture-of-experts posteriors, training and the uncertainty filter.")
@@ -79,7 +78,8 @@ def create_app(state: InspectorState, *, viser_port: int | None = None,
 
         return schemas.ConfigResponse(
             viser_port=app.state.viser_port, active_model_id=state.active_model_id, session_ids=state.session_ids,
-            default_thresholds_mmh={str(d): [float(h) for h in default_thresholds(d)] for d in range(0, 5)})
+            default_thresholds_mmh={str(d): [float(h) for h in default_thresholds(d)] for d in range(0, 5)},
+            limits={**limits.published(), "max_body_bytes": max_body_bytes})
 
     root = static_dir()
     plotly_js = plotly_js_path()

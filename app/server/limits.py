@@ -1,7 +1,13 @@
-"""Request body size limit as a pure ASGI middleware.
+"""The bounds of the inspector API (one home for each; ``GET /api/config`` publishes them) and the
+request body size limit as a pure ASGI middleware.
 
-A body larger than ``max_bytes`` is refused with 413 before the app reads it: at once when the
-``Content-Length`` header says so, else as soon as the streamed body passes the limit.
+Every request is bounded in the work and the memory it can cause: the body (``MAX_BODY_BYTES``),
+the rows of a predict request and the pdf values of its response (rows x grid points), the points
+of one frame and the points of a filter curve. A request over a bound is refused before any work
+(422, or 413 for the body) with a message naming the bound.
+
+The body middleware refuses a body larger than ``max_bytes`` with 413 before the app reads it: at
+once when the ``Content-Length`` header says so, else as soon as the streamed body passes the limit.
 """
 
 from __future__ import annotations
@@ -13,6 +19,27 @@ Scope = dict[str, Any]
 Message = dict[str, Any]
 Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
+
+#: Largest request body accepted, bytes (10,000 feature vectors of 9 values are ~1.5 MB of JSON).
+MAX_BODY_BYTES = 2 * 1024 * 1024
+#: Most feature vectors one predict request may carry.
+MAX_PREDICT_ROWS = 10_000
+#: Most pdf grid points one predict request may ask for.
+MAX_PDF_GRID_POINTS = 2_000
+#: Most pdf values (rows x grid points) one predict response may carry: ~20 MB of JSON and ~0.2 s
+#: of work; 10,000 rows x 2,000 points (434 MB of JSON, a minute of CPU) is refused.
+MAX_PDF_VALUES = 1_000_000
+#: Most points one frame response may carry after decimation (x, y, z, intensity: ~70 bytes each).
+MAX_FRAME_POINTS = 500_000
+#: Most points of a filter curve response (the curve is thinned evenly to this many cutoffs).
+MAX_CURVE_POINTS = 2_000
+
+
+def published() -> dict[str, int]:
+    """The bounds as ``GET /api/config`` reports them."""
+    return {"max_body_bytes": MAX_BODY_BYTES, "max_predict_rows": MAX_PREDICT_ROWS,
+            "max_pdf_grid_points": MAX_PDF_GRID_POINTS, "max_pdf_values": MAX_PDF_VALUES,
+            "max_frame_points": MAX_FRAME_POINTS, "max_curve_points": MAX_CURVE_POINTS}
 
 
 class BodySizeLimit:

@@ -10,10 +10,9 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, field_validator, model_validator
 
-#: Most feature vectors one predict request may carry.
-MAX_PREDICT_ROWS = 10_000
+from app.server.limits import MAX_PDF_GRID_POINTS, MAX_PDF_VALUES, MAX_PREDICT_ROWS
 Split = Literal["train", "val", "all"]
 NoiseMode = Literal["none", "label", "background", "map"]
 
@@ -93,11 +92,14 @@ class WindowFeatures(BaseModel):
 # ---- prediction ----------------------------------------------------------------------------
 
 class PredictRequest(_Strict):
-    features: list[list[float]] = Field(
+    # Strict floats: numbers only (ints are taken as floats); booleans and strings are refused.
+    features: list[list[StrictFloat]] = Field(
         ..., min_length=1, max_length=MAX_PREDICT_ROWS,
-        description="feature vectors, one per row, in the model's feature order")
+        description=f"feature vectors, one per row, in the model's feature order (at most {MAX_PREDICT_ROWS})")
     model_id: str | None = Field(None, description="model to use; the active model if omitted")
-    grid_points: int = Field(0, ge=0, le=2000, description="if > 0: also return the pdf on this many grid points")
+    grid_points: int = Field(0, ge=0, le=MAX_PDF_GRID_POINTS, strict=True,
+                             description="if > 0: also return the pdf on this many grid points; "
+                                         f"rows x grid_points at most {MAX_PDF_VALUES}")
 
     @field_validator("features")
     @classmethod
@@ -109,6 +111,15 @@ class PredictRequest(_Strict):
         if not finite.all():
             raise ValueError(f"row {int(np.argmin(finite))} has a non-finite value")
         return rows
+
+    @model_validator(mode="after")
+    def _bounded_pdf(self) -> "PredictRequest":
+        n = len(self.features) * self.grid_points
+        if n > MAX_PDF_VALUES:
+            raise ValueError(f"rows x grid_points = {len(self.features)} x {self.grid_points} = {n} pdf values, "
+                             f"more than the limit of {MAX_PDF_VALUES} (max_pdf_values): "
+                             "ask for fewer rows or grid points")
+        return self
 
 
 class PredictResponse(BaseModel):
@@ -276,3 +287,5 @@ class ConfigResponse(BaseModel):
     active_model_id: str | None
     session_ids: list[str]
     default_thresholds_mmh: dict[str, list[float]] = Field(description="primary preset per depth")
+    limits: dict[str, int] = Field(description="bounds of the API: body bytes, predict rows, pdf grid points "
+                                               "and values, frame points, curve points")

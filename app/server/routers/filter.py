@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from fastapi import APIRouter, Query
 
 from app.server import schemas
 from app.server.convert import floats, optional_floats
 from app.server.deps import StateDep
+from app.server.limits import MAX_CURVE_POINTS
 from app.server.routers.models import resolve_model_id
 from rainfall_core.evaluation import rmse
 
@@ -29,8 +32,19 @@ def filter_at(model_id: str, state: StateDep, cutoff: float = Query(0.25, ge=0.0
 
 
 @router.get("/curve", response_model=schemas.CurveResponse, summary="RMSE and retention over all cutoffs")
-def filter_curve(model_id: str, state: StateDep, split: schemas.Split = "val") -> schemas.CurveResponse:
+def filter_curve(model_id: str, state: StateDep, split: schemas.Split = "val",
+                 max_points: int = Query(MAX_CURVE_POINTS, ge=2, le=MAX_CURVE_POINTS,
+                                         description=f"thin the curve evenly to this many cutoffs "
+                                                     f"(at most {MAX_CURVE_POINTS})")) -> schemas.CurveResponse:
     entry = state.model(resolve_model_id(state, model_id))
     c = state.filter_curve(split=split, model_id=entry.id)
-    return schemas.CurveResponse(model_id=entry.id, split=split, cutoffs=floats(c.cutoffs),
-                                 rmse_mmh=optional_floats(c.rmse), retention=floats(c.retention))
+    keep = thin_indices(len(c.cutoffs), max_points)
+    return schemas.CurveResponse(model_id=entry.id, split=split, cutoffs=floats(c.cutoffs[keep]),
+                                 rmse_mmh=optional_floats(c.rmse[keep]), retention=floats(c.retention[keep]))
+
+
+def thin_indices(n: int, max_points: int) -> np.ndarray:
+    """(<= max_points,) evenly spread indices into ``n`` points, the first and the last included."""
+    if n <= max_points:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, max_points)).astype(int))

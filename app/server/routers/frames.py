@@ -10,6 +10,7 @@ from fastapi import APIRouter, Query
 from app.server import schemas
 from app.server.convert import floats, settings_model
 from app.server.deps import StateDep
+from app.server.limits import MAX_FRAME_POINTS
 from app.server.routers.features import settings_query
 from app.state import UnknownIdError
 
@@ -31,7 +32,8 @@ def list_frames(session_id: str, recording: str, state: StateDep,
 def get_frame(session_id: str, recording: str, index: int, state: StateDep,
               kind: Literal["noise", "raw"] = "noise",
               decimate: int = Query(1, ge=1, le=1000, description="keep every n-th point"),
-              max_points: int = Query(200_000, ge=1, le=2_000_000, description="cap after decimation"),
+              max_points: int = Query(min(200_000, MAX_FRAME_POINTS), ge=1, le=MAX_FRAME_POINTS,
+                                      description=f"cap after decimation (at most {MAX_FRAME_POINTS})"),
               crop_size_m: float | None = Query(None, gt=0, le=100),
               noise: schemas.NoiseMode | None = None) -> schemas.FramePoints:
     settings = settings_query(state, session_id, crop_size_m=crop_size_m, noise=noise)
