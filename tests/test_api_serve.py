@@ -184,3 +184,30 @@ def test_demo_reuses_a_complete_cached_session(tmp_path, monkeypatch) -> None:
     (cached / demo.COMPLETE_MARKER).write_text("stale\n")  # another preset: simulated again
     with pytest.raises(AssertionError, match="simulated again"):
         demo.ensure_demo_session(tmp_path, preset)
+
+
+def test_a_crafted_model_file_is_a_4xx_naming_the_file(client: TestClient, state: InspectorState, sim_session_dir,
+                                                       monkeypatch) -> None:
+    models_dir = sim_session_dir / "models"
+    models_dir.mkdir(exist_ok=True)
+    crafted = models_dir / "crafted.rfm"
+    np.save(models_dir / "crafted.npy", np.arange(10.0))  # a bare .npy renamed to a model file
+    (models_dir / "crafted.npy").rename(crafted)
+    n_models = len(state.models())
+    try:
+        r = client.post("/api/models/import", json={"session_id": "sim-fixture", "path": "models/crafted.rfm"})
+        assert r.status_code == 422 and "models/crafted.rfm" in r.json()["detail"]
+
+        import rainfall_core.model as model_pkg
+
+        def exploding(path):  # whatever a loader raises on a crafted file ends as a 4xx, not a 500
+            raise MemoryError("Unable to allocate 7.3 TiB")
+
+        monkeypatch.setattr(model_pkg, "load_model", exploding)
+        r = client.post("/api/models/import", json={"session_id": "sim-fixture", "path": "models/crafted.rfm"})
+        assert r.status_code == 422
+        assert "models/crafted.rfm" in r.json()["detail"] and "MemoryError" in r.json()["detail"]
+        assert len(state.models()) == n_models and client.get("/api/health").status_code == 200
+    finally:
+        crafted.unlink()
+        models_dir.rmdir()

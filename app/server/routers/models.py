@@ -14,8 +14,8 @@ from fastapi import APIRouter, status
 from app.server import schemas
 from app.server.convert import job_info, model_info
 from app.server.deps import StateDep
-from app.state import DatasetSettings, InspectorState, TrainSpec, level_order_thresholds
-from rainfall_core.errors import DataError
+from app.state import DatasetSettings, ForbiddenPathError, InspectorState, TrainSpec, UnknownIdError, level_order_thresholds
+from rainfall_core.errors import DataError, RainfallError
 
 router = APIRouter(tags=["models"])
 
@@ -71,7 +71,15 @@ def train_model(req: schemas.TrainRequest, state: StateDep) -> schemas.JobInfo:
 
 @router.post("/api/models/import", response_model=schemas.ModelInfo, summary="Load a model file of a session")
 def import_model(req: schemas.ImportModelRequest, state: StateDep) -> schemas.ModelInfo:
-    entry = state.load_model_file(req.session_id, req.path, activate=req.activate)
+    try:
+        entry = state.load_model_file(req.session_id, req.path, activate=req.activate)
+    except (UnknownIdError, ForbiddenPathError):
+        raise  # 404 / 403 with their own message
+    except RainfallError as exc:
+        raise DataError(f"model file '{req.path}' of session '{req.session_id}': {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - a crafted file may make any library raise; a 422, not a 500
+        raise DataError(f"model file '{req.path}' of session '{req.session_id}' cannot be read: "
+                        f"{type(exc).__name__}: {exc}") from None
     return model_info(state, entry)
 
 
