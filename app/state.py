@@ -13,8 +13,16 @@ One :class:`InspectorState` per process holds everything both front ends look at
 - per-recording *timelines*: the window features of a whole recording, the active model's
   posterior for every window and the disdrometer trace, which the viewer's panels follow.
 
-Everything is computed lazily and cached; all public methods are thread-safe (the API's worker
-threads, the training thread and the viewer's playback thread call them concurrently).
+Everything is computed lazily and cached in bounded LRU caches (:class:`app.cache.BoundedCache`,
+bounds in ``CACHE_BOUNDS``); concurrent requests for one missing value compute it once (single
+flight). All public methods are thread-safe (the API's worker threads, the training thread and the
+viewer's playback thread call them concurrently).
+
+Heavy builds (frame tables and noise frames of a new crop box, problems) run in the calling
+thread, or, once :meth:`InspectorState.isolate_builds` was called (``rainfall serve`` does), in one
+low-priority worker process so that the API and the viewer keep their CPU share while they run;
+:meth:`InspectorState.start_build` runs any of them in the background and hands back a future
+(the API answers 202 with progress while it runs).
 """
 
 from __future__ import annotations
@@ -23,15 +31,15 @@ import itertools
 import re
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from app.cache import BoundedCache
 from rainfall_core.errors import DataError, RainfallError
 from rainfall_core.io.session import Session
 from rainfall_core.problem import RegressionProblem
@@ -42,6 +50,16 @@ NOISE_MODES = ("none", "label", "background", "map")
 MAX_DEPTH = 5
 #: Grid points of the mixture pdf in API responses and panels (over the model support).
 PDF_GRID_POINTS = 400
+_MiB = 1024 * 1024
+#: Bounds of the state's caches: (most entries, most bytes or None). The disk caches of the
+#: pipeline stay where they are; these bound what the process holds in memory.
+CACHE_BOUNDS: dict[str, tuple[int, int | None]] = {
+    "problems": (8, 512 * _MiB), "evaluation": (32, 64 * _MiB), "frame tables": (16, 256 * _MiB),
+    "noise frames": (4, 768 * _MiB), "timelines": (8, 256 * _MiB), "disdrometer": (32, 64 * _MiB),
+    "raw times": (32, 16 * _MiB),
+}
+#: Background builds (feature builds started by the API) running at once.
+BUILD_THREADS = 4
 
 
 class UnknownIdError(RainfallError):
@@ -278,22 +296,32 @@ class InspectorState:
                 sid, n = f"{slug(s.name)}-{n}", n + 1
             self._sessions[sid] = s
         self.progress = progress
-        self._problems: dict[DatasetSettings, RegressionProblem] = {}
-        self._problem_locks: dict[DatasetSettings, threading.Lock] = {}
-        if problem is not None:
-            self._problems[DatasetSettings(None)] = problem
+        def cache(name: str) -> BoundedCache:
+            entries, nbytes = CACHE_BOUNDS[name]
+            return BoundedCache(name, max_entries=entries, max_bytes=nbytes)
+
+        self._problems: BoundedCache = cache("problems")
+        if problem is not None:  # given, not rebuildable: never evicted
+            self._problems.put(DatasetSettings(None), problem, pinned=True)
         self._models: dict[str, ModelEntry] = {}
         self._active_model_id: str | None = None
         self._jobs: dict[str, TrainingJob] = {}
         self._tune_jobs: dict[str, TuneJob] = {}
         #: Processes of a tuning job's fold fits (None: both cores; tests use 1).
         self.tune_workers: int | None = None
-        self._eval_cache: dict[str, EvaluationPoints] = {}
-        self._timelines: OrderedDict[tuple, Timeline] = OrderedDict()
-        self._frames: OrderedDict[tuple, list] = OrderedDict()
-        self._frame_tables: dict[tuple, Any] = {}
-        self._disdro: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        self._raw_times: dict[tuple, np.ndarray] = {}
+        self._eval_cache: BoundedCache = cache("evaluation")
+        self._timelines: BoundedCache = cache("timelines")
+        self._frames: BoundedCache = cache("noise frames")
+        self._frame_tables: BoundedCache = cache("frame tables")
+        self._disdro: BoundedCache = cache("disdrometer")
+        self._raw_times: BoundedCache = cache("raw times")
+        # Background builds started by the API (single flight per key) and, once isolated, the
+        # low-priority process heavy builds run in.
+        self._builds: dict[tuple, Future] = {}
+        self._build_started: dict[tuple, float] = {}
+        self._build_executor = ThreadPoolExecutor(max_workers=BUILD_THREADS, thread_name_prefix="rainfall-build")
+        self._build_process: ProcessPoolExecutor | None = None
+        self._isolated = False
         self._next_model_id = _new_ids("m")
         self._next_job_id = _new_ids("j")
         self._next_tune_id = _new_ids("t")
@@ -377,27 +405,84 @@ class InspectorState:
                                           duration_s=settings.duration_s, noise=settings.noise)
 
     def problem(self, settings: DatasetSettings) -> RegressionProblem:
-        """The regression problem of ``settings`` (built from the session's bags once, then cached)."""
+        """The regression problem of ``settings`` (built from the session's bags once, then cached;
+        two requests for the same dataset build it once)."""
         settings = self.validate_settings(settings)
-        with self._lock:
-            if settings in self._problems:
-                return self._problems[settings]
-            lock = self._problem_locks.setdefault(settings, threading.Lock())
-        with lock:  # two requests for the same dataset build it once
-            with self._lock:
-                if settings in self._problems:
-                    return self._problems[settings]
+
+        def build() -> RegressionProblem:
             from rainfall_core.pipeline import build_problem
 
-            problem = build_problem(self.dataset_config(settings), progress=self.progress)
-            with self._lock:
-                self._problems[settings] = problem
-            return problem
+            if self._isolated:
+                return self._run_isolated(build_problem, self.dataset_config(settings), progress=False, workers=1)
+            return build_problem(self.dataset_config(settings), progress=self.progress)
+
+        return self._problems.get_or_compute(settings, build)
+
+    def problem_ready(self, settings: DatasetSettings) -> bool:
+        """Whether the problem of ``settings`` is in memory (asking for it is cheap)."""
+        return settings in self._problems
 
     def store_problem(self, settings: DatasetSettings, problem: RegressionProblem) -> None:
         """Register a problem built elsewhere (e.g. by `rainfall demo`) under ``settings``."""
+        self._problems.put(settings, problem)
+
+    # ---- heavy work off the request path -------------------------------------------------------
+
+    def isolate_builds(self) -> None:
+        """From now on, build frame tables, noise frames and problems in one low-priority worker
+        process (one at a time) instead of the calling thread: the service keeps its CPU share."""
+        self._isolated = True
+
+    def _run_isolated(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+        import multiprocessing as mp
+
         with self._lock:
-            self._problems[settings] = problem
+            if self._build_process is None:
+                self._build_process = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"),
+                                                          initializer=_build_worker_init)
+            pool = self._build_process
+        try:
+            return pool.submit(fn, *args, **kwargs).result()
+        except Exception as exc:
+            from concurrent.futures.process import BrokenProcessPool
+
+            if isinstance(exc, BrokenProcessPool):
+                with self._lock:  # the worker died (killed, out of memory): a fresh one next time
+                    if self._build_process is pool:
+                        self._build_process = None
+                raise DataError(f"the feature build worker stopped: {exc}") from None
+            raise
+
+    def start_build(self, key: tuple, fn: Callable[[], Any]) -> Future:
+        """Run ``fn()`` on a background build thread, once per ``key`` while it runs (single
+        flight: a second call with the same key gets the same future)."""
+        with self._lock:
+            fut = self._builds.get(key)
+            if fut is not None:
+                return fut
+            fut = self._build_executor.submit(fn)
+            self._builds[key] = fut
+            self._build_started[key] = time.monotonic()
+
+        def done(_f: Future) -> None:
+            with self._lock:
+                if self._builds.get(key) is _f:
+                    del self._builds[key]
+                    self._build_started.pop(key, None)
+
+        fut.add_done_callback(done)
+        return fut
+
+    def build_elapsed_s(self, key: tuple) -> float:
+        """Seconds since the background build ``key`` started (0 if none runs)."""
+        with self._lock:
+            t0 = self._build_started.get(key)
+        return 0.0 if t0 is None else time.monotonic() - t0
+
+    def cache_stats(self) -> list[dict[str, Any]]:
+        """Entries, bytes, hits, misses, computations and evictions of every in-memory cache."""
+        return [c.stats() for c in (self._problems, self._eval_cache, self._frame_tables, self._frames,
+                                    self._timelines, self._disdro, self._raw_times)]
 
     # ---- models -----------------------------------------------------------------------------
 
@@ -622,22 +707,20 @@ class InspectorState:
     def evaluation_points(self, model_id: str | None = None) -> EvaluationPoints:
         """Predictions of a model on every training and validation window of its dataset."""
         entry = self.model(model_id)
-        with self._lock:
-            if entry.id in self._eval_cache:
-                return self._eval_cache[entry.id]
-        problem = self.problem(entry.settings)
-        X = np.vstack([problem.X_train, problem.X_val])
-        pred, err = entry.model.predict(X)
-        t = None
-        if problem.t_train is not None and problem.t_val is not None:
-            t = np.concatenate([problem.t_train, problem.t_val])
-        points = EvaluationPoints(
-            target_mmh=np.concatenate([problem.y_train, problem.y_val]),
-            prediction_mmh=np.asarray(pred, dtype=float), error_prob=np.asarray(err, dtype=float),
-            split=np.array(["train"] * len(problem.y_train) + ["val"] * len(problem.y_val)), t_s=t)
-        with self._lock:
-            self._eval_cache[entry.id] = points
-        return points
+
+        def compute() -> EvaluationPoints:
+            problem = self.problem(entry.settings)
+            X = np.vstack([problem.X_train, problem.X_val])
+            pred, err = entry.model.predict(X)
+            t = None
+            if problem.t_train is not None and problem.t_val is not None:
+                t = np.concatenate([problem.t_train, problem.t_val])
+            return EvaluationPoints(
+                target_mmh=np.concatenate([problem.y_train, problem.y_val]),
+                prediction_mmh=np.asarray(pred, dtype=float), error_prob=np.asarray(err, dtype=float),
+                split=np.array(["train"] * len(problem.y_train) + ["val"] * len(problem.y_val)), t_s=t)
+
+        return self._eval_cache.get_or_compute(entry.id, compute)
 
     def filter_at(self, cutoff: float, *, split: str = "val", model_id: str | None = None):
         """RMSE and retention of the predictions whose error probability is below ``cutoff``."""
@@ -654,41 +737,44 @@ class InspectorState:
 
     # ---- frames and timelines ---------------------------------------------------------------
 
-    def _cache_put(self, cache: OrderedDict, key: tuple, value: Any, limit: int) -> None:
-        cache[key] = value
-        cache.move_to_end(key)
-        while len(cache) > limit:
-            cache.popitem(last=False)
-
     def frame_table(self, settings: DatasetSettings, recording: str):
         """Per-frame features of one recording (the pipeline caches them on disk too)."""
-        key = (settings, recording)
-        with self._lock:
-            if key in self._frame_tables:
-                return self._frame_tables[key]
         from rainfall_core.pipeline import frame_table
 
         session = self.session(settings.session_id)  # type: ignore[arg-type]
-        table = frame_table(session, session.recording(recording), self.dataset_config(settings))
-        with self._lock:
-            self._frame_tables[key] = table
-        return table
+        rec = session.recording(recording)
+
+        def build():
+            if self._isolated:
+                return self._run_isolated(frame_table, session, rec, self.dataset_config(settings), workers=1)
+            return frame_table(session, rec, self.dataset_config(settings))
+
+        return self._frame_tables.get_or_compute((settings, recording), build)
 
     def noise_frames(self, settings: DatasetSettings, recording: str) -> list:
         """Cropped noise points of every frame of ``recording`` (list of ``Frame(t_s, points)``)."""
         self.recording(settings.session_id, recording)  # type: ignore[arg-type]
         key = (settings.session_id, settings.crop_size_m, settings.noise, recording)
-        with self._lock:
-            if key in self._frames:
-                self._frames.move_to_end(key)
-                return self._frames[key]
         from rainfall_core.pipeline import noise_frames
 
         session = self.session(settings.session_id)  # type: ignore[arg-type]
-        frames = noise_frames(session, session.recording(recording), self.dataset_config(settings))
-        with self._lock:
-            self._cache_put(self._frames, key, frames, limit=4)
-        return frames
+        rec = session.recording(recording)
+
+        def build() -> list:
+            if self._isolated:
+                return self._run_isolated(noise_frames, session, rec, self.dataset_config(settings))
+            return noise_frames(session, rec, self.dataset_config(settings))
+
+        return self._frames.get_or_compute(key, build)
+
+    def noise_frames_ready(self, settings: DatasetSettings, recording: str) -> bool:
+        """Whether the noise frames of ``recording`` are in memory (asking for them is cheap)."""
+        return (settings.session_id, settings.crop_size_m, settings.noise, recording) in self._frames
+
+    def timeline_ready(self, settings: DatasetSettings, recording: str, model_id: str | None = None) -> bool:
+        """Whether the timeline of ``recording`` (for the model, default the active one) is in memory."""
+        mid = model_id or self._active_model_id
+        return (settings, recording, mid) in self._timelines
 
     def raw_frame(self, session_id: str, recording: str, bag_time_ns: int) -> np.ndarray:
         """The raw cloud (structured array) of ``recording`` logged nearest to ``bag_time_ns``."""
@@ -696,13 +782,8 @@ class InspectorState:
 
         session = self.session(session_id)
         rec = self.recording(session_id, recording)
-        key = ("raw-times", session_id, recording)
-        with self._lock:
-            times = self._raw_times.get(key)
-        if times is None:
-            times = cloud_times(rec.bag, session.topics.cloud)
-            with self._lock:
-                self._raw_times[key] = times
+        times = self._raw_times.get_or_compute((session_id, recording),
+                                               lambda: cloud_times(rec.bag, session.topics.cloud))
         if len(times) == 0:
             raise UnknownIdError(f"recording '{recording}' has no raw clouds on {session.topics.cloud}")
         i = int(np.clip(np.searchsorted(times, bag_time_ns), 0, len(times) - 1))
@@ -713,36 +794,32 @@ class InspectorState:
     def disdrometer(self, session_id: str, recording: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t_s, raw_mmh, filtered_mmh) of the disdrometer during ``recording`` (filtered: the
         Savitzky-Golay filtered, trimmed ground truth; NaN where trimmed)."""
-        key = (session_id, recording)
-        with self._lock:
-            if key in self._disdro:
-                return self._disdro[key]
         from rainfall_core.pipeline import ground_truth_for
         from rainfall_core.preprocess import filter_ground_truth
 
         session = self.session(session_id)
         rec = self.recording(session_id, recording)
-        t, rate, source = ground_truth_for(session, rec)
-        t = np.asarray(t, dtype=float)
-        rate = np.asarray(rate, dtype=float)
-        gt = filter_ground_truth(t, rate, session.segments_of(rec.name), where=source)
-        filtered, valid = gt.at(t)
-        out = (t, rate, np.where(valid, filtered, np.nan))
-        with self._lock:
-            self._disdro[key] = out
-        return out
+
+        def compute() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            t, rate, source = ground_truth_for(session, rec)
+            t = np.asarray(t, dtype=float)
+            rate = np.asarray(rate, dtype=float)
+            gt = filter_ground_truth(t, rate, session.segments_of(rec.name), where=source)
+            filtered, valid = gt.at(t)
+            return t, rate, np.where(valid, filtered, np.nan)
+
+        return self._disdro.get_or_compute((session_id, recording), compute)
 
     def timeline(self, settings: DatasetSettings, recording: str, model_id: str | None = None) -> Timeline:
         """Window features of ``recording`` and the posterior of a model (the active one) for each."""
-        from rainfall_core.features.windows import compute_windows
-
         settings = self.validate_settings(settings)
         entry = self.model(model_id) if (model_id or self._active_model_id) else None
         key = (settings, recording, entry.id if entry else None)
-        with self._lock:
-            if key in self._timelines:
-                self._timelines.move_to_end(key)
-                return self._timelines[key]
+        return self._timelines.get_or_compute(key, lambda: self._compute_timeline(settings, recording, entry))
+
+    def _compute_timeline(self, settings: DatasetSettings, recording: str, entry: ModelEntry | None) -> Timeline:
+        from rainfall_core.features.windows import compute_windows
+
         table = self.frame_table(settings, recording)
         cfg = self.dataset_config(settings)
         J = cfg.frames_per_window
@@ -782,8 +859,6 @@ class InspectorState:
                       target_mmh=np.asarray(y, float),
                       **{k: np.asarray(v, dtype=float) for k, v in arrays.items()},
                       disdro_t_s=d_t, disdro_raw_mmh=d_raw, disdro_filtered_mmh=d_filt)
-        with self._lock:
-            self._cache_put(self._timelines, key, tl, limit=8)
         return tl
 
     def set_view_settings(self, settings: DatasetSettings) -> None:
@@ -793,8 +868,30 @@ class InspectorState:
             self._settings_overrides[settings.session_id] = settings  # type: ignore[index]
 
     def close(self) -> None:
-        """Stop the training thread (waits for a running job)."""
+        """Stop the training and build threads (waits for running work) and the build process."""
         self._executor.shutdown(wait=True, cancel_futures=True)
+        self._build_executor.shutdown(wait=True, cancel_futures=True)
+        with self._lock:
+            pool, self._build_process = self._build_process, None
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _build_worker_init() -> None:
+    """In the build process: lower its priority (the service comes first) and die with the parent."""
+    import os
+    import signal
+
+    try:
+        os.nice(10)
+    except OSError:
+        pass
+    try:  # Linux: SIGTERM when the service process dies, so no build worker is left orphaned
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
 
 
 def pdf_grid(model: Any, n_points: int = PDF_GRID_POINTS) -> np.ndarray:

@@ -15,8 +15,15 @@ const BOUND_REL = 0.05, BOUND_FLOOR_MMH = 2.5;   // Fig. 1 error bounds: +-max(5
 // ---------------------------------------------------------------------------------- helpers
 async function api(path, options = {}) {
   const opts = { headers: { "Content-Type": "application/json" }, ...options };
-  const resp = await fetch(path, opts);
-  const body = await resp.json().catch(() => ({}));
+  let resp = await fetch(path, opts);
+  let body = await resp.json().catch(() => ({}));
+  // A feature build runs in the background: the server answers 202 {building: true}; ask again.
+  while (resp.status === 202 && body.building) {
+    toast(body.detail || "building…");
+    await new Promise((r) => setTimeout(r, 1000 * (body.retry_after_s || 2)));
+    resp = await fetch(path, opts);
+    body = await resp.json().catch(() => ({}));
+  }
   if (!resp.ok) {
     const err = new Error(body.detail || `${resp.status} ${resp.statusText}`);
     err.status = resp.status;

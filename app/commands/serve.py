@@ -133,6 +133,8 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
     from app.viewer import InspectorViewer
 
     check_ports(host=host, port=port, viser_port=viser_port)
+    # From here on, feature builds for a new crop box run in a low-priority worker process.
+    state.isolate_builds()
     viewer = InspectorViewer(state, host=host, port=viser_port)
     try:
         app = create_app(state, viser_port=viewer.port)

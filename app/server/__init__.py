@@ -21,7 +21,7 @@ from fastapi.staticfiles import StaticFiles
 from app.server import schemas
 from app.server.deps import StateDep
 from app.server import limits
-from app.server.limits import MAX_BODY_BYTES, BodySizeLimit
+from app.server.limits import BUILD_WAIT_S, MAX_BODY_BYTES, BodySizeLimit
 from app.server.routers import features, filter as filter_router, frames, models, points, predict, sessions, tune
 from app.server.static_files import plotly_js_path, static_dir
 from app.state import ForbiddenPathError, InspectorState, UnknownIdError
@@ -48,12 +48,14 @@ def _answer_with(status_code: int):
 
 
 def create_app(state: InspectorState, *, viser_port: int | None = None,
-               max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
-    """The FastAPI app over ``state``; ``viser_port`` is where the page finds the 3D view."""
+               max_body_bytes: int = MAX_BODY_BYTES, build_wait_s: float = BUILD_WAIT_S) -> FastAPI:
+    """The FastAPI app over ``state``; ``viser_port`` is where the page finds the 3D view; a request
+    needing a feature build waits ``build_wait_s`` for it, then is answered 202 (ask again)."""
     app = FastAPI(title="lidar-rainfall inspector", version=__version__,
                   description="Rain noise, mixture-of-experts posteriors, training and the uncertainty filter.")
     app.state.inspector = state
     app.state.viser_port = viser_port
+    app.state.build_wait_s = build_wait_s
 
     # Starlette picks the handler of the most specific class, so the subclasses come first here
     # only for the reader: every user-facing error gets its status and its own message.

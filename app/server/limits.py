@@ -33,6 +33,9 @@ MAX_PDF_VALUES = 1_000_000
 MAX_FRAME_POINTS = 500_000
 #: Most points of a filter curve response (the curve is thinned evenly to this many cutoffs).
 MAX_CURVE_POINTS = 2_000
+#: Seconds a request waits for a background build (features of a new crop box, a dataset) before
+#: it is answered 202 with the build's progress; the client asks again (``Retry-After``).
+BUILD_WAIT_S = 5.0
 
 
 def published() -> dict[str, int]:

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Request, Response
 
 from app.server import schemas
+from app.server.builds import answer_when_built
 from app.server.convert import floats, optional_floats, settings_model
 from app.server.deps import StateDep
 from app.state import DatasetSettings, InspectorState
@@ -24,17 +25,24 @@ def settings_query(state: InspectorState, session_id: str, *, crop_size_m: float
     return state.validate_settings(s)
 
 
-@router.get("", response_model=schemas.WindowFeatures, summary="Window features of one recording")
-def get_features(session_id: str, recording: str, state: StateDep,
-                 crop_size_m: float | None = Query(None, gt=0, le=100),
-                 duration_s: float | None = Query(None, gt=0, le=120),
-                 noise: schemas.NoiseMode | None = None) -> schemas.WindowFeatures:
+@router.get("", response_model=schemas.WindowFeatures,
+            responses={202: {"description": "the features are being built: ask again after Retry-After"}},
+            summary="Window features of one recording (a new crop box is built in the background)")
+async def get_features(request: Request, session_id: str, recording: str, state: StateDep,
+                       crop_size_m: float | None = Query(None, gt=0, le=100),
+                       duration_s: float | None = Query(None, gt=0, le=120),
+                       noise: schemas.NoiseMode | None = None) -> Response:
     settings = settings_query(state, session_id, crop_size_m=crop_size_m, duration_s=duration_s, noise=noise)
     state.recording(session_id, recording)
-    tl = state.timeline(settings, recording, model_id=None)
-    from rainfall_core.features import window_feature_names
 
-    names = list(window_feature_names(list(state.frame_table(settings, recording).names)))
-    return schemas.WindowFeatures(session_id=session_id, recording=recording, settings=settings_model(settings),
-                                  feature_names=names, t_s=floats(tl.window_t_s),
-                                  X=[floats(r) for r in tl.X], target_mmh=optional_floats(tl.target_mmh))
+    def build() -> schemas.WindowFeatures:
+        from rainfall_core.features import window_feature_names
+
+        tl = state.timeline(settings, recording, model_id=None)
+        names = list(window_feature_names(list(state.frame_table(settings, recording).names)))
+        return schemas.WindowFeatures(session_id=session_id, recording=recording, settings=settings_model(settings),
+                                      feature_names=names, t_s=floats(tl.window_t_s),
+                                      X=[floats(r) for r in tl.X], target_mmh=optional_floats(tl.target_mmh))
+
+    return await answer_when_built(request, state, ("features", settings, recording), "window features", build,
+                                   ready=state.timeline_ready(settings, recording))

@@ -5,9 +5,10 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Request, Response
 
 from app.server import schemas
+from app.server.builds import answer_when_built
 from app.server.convert import floats, settings_model
 from app.server.deps import StateDep
 from app.server.limits import MAX_FRAME_POINTS
@@ -17,26 +18,46 @@ from app.state import UnknownIdError
 router = APIRouter(prefix="/api/sessions/{session_id}/recordings/{recording}/frames", tags=["frames"])
 
 
-@router.get("", response_model=schemas.FrameList, summary="Frame times and noise point counts")
-def list_frames(session_id: str, recording: str, state: StateDep,
-                crop_size_m: float | None = Query(None, gt=0, le=100),
-                noise: schemas.NoiseMode | None = None) -> schemas.FrameList:
+@router.get("", response_model=schemas.FrameList,
+            responses={202: {"description": "the frames are being extracted: ask again after Retry-After"}},
+            summary="Frame times and noise point counts")
+async def list_frames(request: Request, session_id: str, recording: str, state: StateDep,
+                      crop_size_m: float | None = Query(None, gt=0, le=100),
+                      noise: schemas.NoiseMode | None = None) -> Response:
     settings = settings_query(state, session_id, crop_size_m=crop_size_m, noise=noise)
-    frames = state.noise_frames(settings, recording)
-    return schemas.FrameList(session_id=session_id, recording=recording, settings=settings_model(settings),
-                             count=len(frames), t_s=[float(f.t_s) for f in frames],
-                             n_points=[int(len(f.points)) for f in frames])
+    state.recording(session_id, recording)
+
+    def build() -> schemas.FrameList:
+        frames = state.noise_frames(settings, recording)
+        return schemas.FrameList(session_id=session_id, recording=recording, settings=settings_model(settings),
+                                 count=len(frames), t_s=[float(f.t_s) for f in frames],
+                                 n_points=[int(len(f.points)) for f in frames])
+
+    return await answer_when_built(request, state, ("frames", settings, recording), "noise frames", build,
+                                   ready=state.noise_frames_ready(settings, recording))
 
 
-@router.get("/{index}", response_model=schemas.FramePoints, summary="Points of one frame")
-def get_frame(session_id: str, recording: str, index: int, state: StateDep,
-              kind: Literal["noise", "raw"] = "noise",
-              decimate: int = Query(1, ge=1, le=1000, description="keep every n-th point"),
-              max_points: int = Query(min(200_000, MAX_FRAME_POINTS), ge=1, le=MAX_FRAME_POINTS,
-                                      description=f"cap after decimation (at most {MAX_FRAME_POINTS})"),
-              crop_size_m: float | None = Query(None, gt=0, le=100),
-              noise: schemas.NoiseMode | None = None) -> schemas.FramePoints:
+@router.get("/{index}", response_model=schemas.FramePoints,
+            responses={202: {"description": "the frames are being extracted: ask again after Retry-After"}},
+            summary="Points of one frame")
+async def get_frame(request: Request, session_id: str, recording: str, index: int, state: StateDep,
+                    kind: Literal["noise", "raw"] = "noise",
+                    decimate: int = Query(1, ge=1, le=1000, description="keep every n-th point"),
+                    max_points: int = Query(min(200_000, MAX_FRAME_POINTS), ge=1, le=MAX_FRAME_POINTS,
+                                            description=f"cap after decimation (at most {MAX_FRAME_POINTS})"),
+                    crop_size_m: float | None = Query(None, gt=0, le=100),
+                    noise: schemas.NoiseMode | None = None) -> Response:
     settings = settings_query(state, session_id, crop_size_m=crop_size_m, noise=noise)
+    state.recording(session_id, recording)
+    return await answer_when_built(
+        request, state, ("frame", settings, recording, index, kind, decimate, max_points), "noise frames",
+        lambda: frame_points(state, settings, session_id, recording, index, kind, decimate, max_points),
+        ready=state.noise_frames_ready(settings, recording))
+
+
+def frame_points(state, settings, session_id: str, recording: str, index: int, kind: str, decimate: int,
+                 max_points: int) -> schemas.FramePoints:
+    """The (decimated) points of frame ``index``: its noise points or the raw cloud logged with it."""
     frames = state.noise_frames(settings, recording)
     if not 0 <= index < len(frames):
         raise UnknownIdError(f"recording '{recording}' has frames 0..{len(frames) - 1}, not {index}")
