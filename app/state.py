@@ -878,20 +878,23 @@ class InspectorState:
 
 
 def _build_worker_init() -> None:
-    """In the build process: lower its priority (the service comes first) and die with the parent."""
+    """In the build process: lower its priority (the service comes first) and end it when the
+    service process is gone (a watcher thread; PR_SET_PDEATHSIG would follow the thread that
+    happened to start the process, not the service)."""
     import os
-    import signal
 
     try:
         os.nice(10)
     except OSError:
         pass
-    try:  # Linux: SIGTERM when the service process dies, so no build worker is left orphaned
-        import ctypes
+    parent = os.getppid()
 
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="rainfall-build-parent-watch", daemon=True).start()
 
 
 def pdf_grid(model: Any, n_points: int = PDF_GRID_POINTS) -> np.ndarray:
