@@ -192,3 +192,30 @@ def test_a_noise_mode_that_cannot_run_keeps_the_view(viewer: InspectorViewer) ->
     assert (viewer.settings, viewer.index, len(viewer.frames)) == before
     assert "could not switch" in viewer.status_md.content and "map" in viewer.status_md.content
     assert viewer.noise_dropdown.value == before[0].noise
+
+
+def _wait(predicate, timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_viewer_state_is_released_on_disconnect(viewer: InspectorViewer) -> None:
+    released = viewer.released
+    viewers = [ViserTestClient(viewer.port) for _ in range(3)]
+    for c in viewers:
+        c.wait_for(lambda m: m.get("type") == "PointCloudMessage")
+        c.send_camera()  # viser counts a client as connected from its first camera pose
+    assert _wait(lambda: len(viewer.clients) == 3 and len(viewer.server.get_clients()) == 3)
+    viewer._static_cache[("probe", 0)] = (np.zeros((10, 3)), np.zeros((10, 3), np.uint8))
+    viewers[0].close()
+    assert _wait(lambda: len(viewer.clients) == 2)
+    assert ("probe", 0) in viewer._static_cache  # others still watch: the shared cache stays
+    for c in viewers[1:]:
+        c.close()
+    assert _wait(lambda: not viewer.clients and viewer.released == released + 3)
+    assert _wait(lambda: not viewer._static_cache)  # the last one gone: released
+    assert viewer._thread.is_alive()

@@ -77,6 +77,14 @@ class ViserTestClient:
             time.sleep(0.02)
         raise AssertionError("expected viser message not received")
 
+    def send_camera(self) -> None:
+        """Send a camera pose as the browser does once its view is up: viser counts a client as
+        connected (``on_client_connect``, ``get_clients``) only from its first camera message."""
+        message = {"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (0.0, 0.0, 25.0),
+                   "fov": 0.5, "near": 0.01, "far": 1000.0, "image_height": 600, "image_width": 800,
+                   "look_at": (0.0, 0.0, 0.0), "up_direction": (1.0, 0.0, 0.0)}
+        self._ws.send(msgspec.msgpack.encode(message))
+
     def count(self) -> int:
         with self._lock:
             return len(self.messages)

@@ -18,11 +18,17 @@ on screen (the state caches them).
 
 All scene and GUI updates go through one lock, so the playback thread, GUI callbacks and the
 state's model-change notifications never interleave half an update.
+
+Viewers (browser tabs) share the scene; what the server holds for one viewer is released when it
+disconnects (``InspectorViewer._on_disconnect``): its record here, and once the last viewer
+has gone the static-scene cache, with the freed heap handed back to the OS.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import gc
 import threading
 import time
 from dataclasses import replace
@@ -78,12 +84,18 @@ class InspectorViewer:
         self._setting_slider = False
         self._static_cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
         self._first_load = True
+        #: Connected viewers: client id -> connect time (monotonic s); released on disconnect.
+        self.clients: dict[int, float] = {}
+        self.released = 0
+        self._clients_lock = threading.Lock()
 
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
         self.server.gui.set_panel_label("lidar-rainfall inspector")
         self._build_scene()
         self._build_gui()
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
         self._load_recording()
         state.on_active_model_changed(lambda _mid: self._reload_timeline())
         self._thread = threading.Thread(target=self._playback_loop, name="rainfall-playback", daemon=True)
@@ -434,6 +446,33 @@ class InspectorViewer:
         self._last_panel_s = time.perf_counter()
         self.panel_updates += 1
 
+    # ---- viewers ----------------------------------------------------------------------------
+
+    # Async callbacks run on viser's event loop in arrival order, so a quick reconnect can never
+    # see its disconnect handled before its connect (thread-pool callbacks may swap them).
+    async def _on_connect(self, client: Any) -> None:
+        with self._clients_lock:
+            self.clients[int(client.client_id)] = time.monotonic()
+
+    async def _on_disconnect(self, client: Any) -> None:
+        with self._clients_lock:
+            self.clients.pop(int(client.client_id), None)
+            self.released += 1
+            last = not self.clients
+        if last:  # off the event loop: it takes the scene lock and a garbage collection
+            threading.Thread(target=self._release_idle, name="rainfall-viewer-release", daemon=True).start()
+
+    def _release_idle(self) -> None:
+        """No viewer is left: drop the static-scene cache (rebuilt on demand) and hand the freed
+        memory back to the OS."""
+        with self._lock:
+            with self._clients_lock:
+                if self.clients:
+                    return
+            self._static_cache.clear()
+        gc.collect()
+        _return_freed_memory()
+
     # ---- shutdown ---------------------------------------------------------------------------
 
     def stop(self) -> None:
@@ -442,3 +481,12 @@ class InspectorViewer:
         self._wake.set()
         self._thread.join(timeout=5)
         self.server.stop()
+
+
+def _return_freed_memory() -> None:
+    """Hand freed heap pages back to the OS (glibc ``malloc_trim``; a no-op elsewhere): without it
+    the process keeps the peak of many viewers' message buffers as its RSS for good."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
