@@ -1,10 +1,20 @@
-"""Benchmark of the inspector: viser frame push rate, predict latency, retraining, concurrent browsers.
+"""Benchmark of the inspector: viser frame push rate, predict latency, retraining, concurrent browsers,
+and the server under a mixed load.
 
 Run by hand (not a test)::
 
     python3 benchmarks/bench_server.py                      # synthetic problem, no session
     python3 benchmarks/bench_server.py --session DIR        # also retrain on DIR's cached features
                                                             # and open the viser view in the 8 browsers
+    python3 benchmarks/bench_server.py --load DIR           # only the mixed load (issue 15), below
+
+Mixed load (issue 15), loopback only, bounded in count and time: the inspector of session DIR
+runs in its own process as ``rainfall serve`` runs it (playing, builds isolated); this process
+sends ~50 req/s for ``--load-seconds`` (frames, filter, predict, config, models; open loop, at most
+``rate x seconds`` requests) while 8 viewers connect, watch a few seconds and disconnect again and
+again, and a feature build for a new crop box (``--new-crop``) is requested at 5 s. Reported:
+errors, API p50/p95 (and the same requests before the load, as the baseline), the build's time,
+the server's RSS before, at the peak, after the viewers left; the load average.
 
 Targets (issue 5): frames of 50k points pushed to the viser view at >= 10 frames/s; predict p95
 <= 20 ms for one vector and <= 100 ms for 1000; retraining a depth-2 model from cached features
@@ -15,6 +25,7 @@ in the same run (the same work without the service around it) and their ratio.
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import socket
 import statistics
@@ -191,19 +202,242 @@ def bench_browsers(url: str, viser_url: str | None, n: int = 8) -> tuple[int, in
     return ready, n, elapsed, errors
 
 
+# ---- 5. mixed load (issue 15) ----------------------------------------------------------------
+
+def _serve_for_load(session_dir: str, port: int, viser_port: int, ready) -> None:
+    """The server process of the load benchmark: ``rainfall serve``'s state, viewer and app."""
+    import uvicorn
+
+    from app.commands.serve import prepare_state
+    from app.server import create_app
+    from app.viewer import InspectorViewer
+
+    state, _ = prepare_state(session_dir, progress=False)
+    state.isolate_builds()
+    viewer = InspectorViewer(state, host="127.0.0.1", port=viser_port, start_playing=True)
+    app = create_app(state, viser_port=viewer.port)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False))
+    ready.set()
+    server.run()
+
+
+def _rss_mib(pid: int) -> float:
+    try:
+        for line in open(f"/proc/{pid}/status"):
+            if line.startswith("VmRSS"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        return [int(x) for x in open(f"/proc/{pid}/task/{pid}/children").read().split()]
+    except OSError:
+        return []
+
+
+def bench_load(session_dir: str, *, seconds: float, rate: float, n_viewers: int, new_crop: float) -> int:
+    import multiprocessing as mp
+    from concurrent.futures import ThreadPoolExecutor
+
+    import httpx
+
+    from app.viewer.probe import ViserTestClient
+
+    port, vport = free_port(), free_port()
+    ctx = mp.get_context("spawn")
+    ready = ctx.Event()
+    proc = ctx.Process(target=_serve_for_load, args=(session_dir, port, vport, ready), daemon=False)
+    t_start = time.perf_counter()
+    proc.start()
+    base_url = f"http://127.0.0.1:{port}"
+    try:
+        if not ready.wait(300):
+            print("  server did not start")
+            return 1
+        with httpx.Client(base_url=base_url, timeout=30) as c:
+            while True:
+                try:
+                    if c.get("/api/health").status_code == 200:
+                        break
+                except httpx.HTTPError:
+                    time.sleep(0.2)
+            sid = c.get("/api/config").json()["session_ids"][0]
+            rec = c.get(f"/api/sessions/{sid}").json()["recordings"][0]["name"]
+            frames_url = f"/api/sessions/{sid}/recordings/{rec}/frames"
+            while (r := c.get(frames_url)).status_code == 202:
+                time.sleep(1)
+            n_frames = r.json()["count"]
+            n_feat = len(c.get("/api/models/active").json()["feature_names"])
+            X = c.get(f"/api/sessions/{sid}/recordings/{rec}/features").json()["X"]
+            while not X:
+                time.sleep(1)
+                X = c.get(f"/api/sessions/{sid}/recordings/{rec}/features").json().get("X", [])
+        print(f"  server up in {time.perf_counter() - t_start:.1f} s: session {sid}, recording {rec}, "
+              f"{n_frames} frames, {len(X)} windows of {n_feat} features")
+        rng = np.random.default_rng(0)
+
+        def request_spec(i: int):
+            kind = ("frame", "frame", "filter", "predict1", "predict100", "config", "models", "frame")[i % 8]
+            if kind == "frame":
+                return kind, "GET", f"{frames_url}/{int(rng.integers(n_frames))}", None
+            if kind == "filter":
+                return kind, "GET", f"/api/models/active/filter?cutoff={rng.uniform(0.05, 0.9):.3f}", None
+            if kind == "predict1":
+                return kind, "POST", "/api/predict", {"features": [X[int(rng.integers(len(X)))]], "grid_points": 200}
+            if kind == "predict100":
+                rows = [X[int(j)] for j in rng.integers(len(X), size=100)]
+                return kind, "POST", "/api/predict", {"features": rows}
+            return kind, "GET", "/api/config" if kind == "config" else "/api/models", None
+
+        local = threading.local()
+
+        def send(spec) -> tuple[str, float, int | str]:
+            kind, method, url, body = spec
+            if not hasattr(local, "client"):
+                local.client = httpx.Client(base_url=base_url, timeout=30)
+            t0 = time.perf_counter()
+            try:
+                r = local.client.request(method, url, json=body)
+                status: int | str = r.status_code
+            except httpx.HTTPError as exc:
+                status = type(exc).__name__
+            return kind, time.perf_counter() - t0, status
+
+        # Baseline: the same requests one after the other on the quiet server (no viewers, no build).
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            baseline = list(pool.map(send, [request_spec(i) for i in range(200)]))
+        base_ms = [1e3 * d for _, d, st in baseline if st == 200]
+        rss_before = _rss_mib(proc.pid)
+        print(f"  baseline (sequential, quiet): p50 {np.percentile(base_ms, 50):.1f} ms, p95 {np.percentile(base_ms, 95):.1f} ms; "
+              f"server RSS {rss_before:.0f} MiB")
+
+        stop = threading.Event()
+        connections = [0]
+        viewer_errors: list[str] = []
+
+        def viewer_loop(k: int) -> None:
+            vr = np.random.default_rng(100 + k)
+            while not stop.is_set():
+                try:
+                    v = ViserTestClient(vport)
+                    v.wait_for(lambda m: m.get("type") == "PointCloudMessage", timeout_s=30)
+                    v.send_camera()
+                    connections[0] += 1
+                    stop.wait(float(vr.uniform(2.0, 6.0)))  # watching the playback
+                    v.close()
+                except Exception as exc:  # noqa: BLE001 - counted and reported
+                    viewer_errors.append(f"viewer {k}: {type(exc).__name__}: {exc}")
+                    stop.wait(1.0)
+
+        build = {"status": None, "seconds": None, "polls": 0}
+
+        def build_loop() -> None:
+            stop.wait(5.0)
+            url = f"/api/sessions/{sid}/recordings/{rec}/features?crop_size_m={new_crop:g}"
+            t0 = time.perf_counter()
+            with httpx.Client(base_url=base_url, timeout=60) as bc:
+                while time.perf_counter() - t0 < seconds + 120:
+                    r = bc.get(url)
+                    build["polls"] += 1
+                    if r.status_code != 202:
+                        build["status"], build["seconds"] = r.status_code, time.perf_counter() - t0
+                        return
+                    time.sleep(float(r.headers.get("Retry-After", 2)))
+            build["status"] = "unfinished"
+
+        rss_peak = [rss_before]
+
+        def rss_loop() -> None:
+            while not stop.is_set():
+                rss_peak[0] = max(rss_peak[0], _rss_mib(proc.pid))
+                stop.wait(0.5)
+
+        viewers = [threading.Thread(target=viewer_loop, args=(k,), daemon=True) for k in range(n_viewers)]
+        builder = threading.Thread(target=build_loop, daemon=True)
+        watcher = threading.Thread(target=rss_loop, daemon=True)
+        for t in (*viewers, builder, watcher):
+            t.start()
+        n_total = int(rate * seconds)
+        results = []
+        futures = []
+        load_avg_during = []
+        t0 = time.perf_counter()
+        with ThreadPoolExecutor(max_workers=32) as pool:
+            for i in range(n_total):  # open loop: request i is sent at i / rate
+                delay = t0 + i / rate - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                futures.append(pool.submit(send, request_spec(i)))
+                if i % int(rate * 10) == 0:
+                    load_avg_during.append(os.getloadavg()[0])
+            results = [f.result() for f in futures]
+        elapsed = time.perf_counter() - t0
+        stop.set()
+        for t in viewers:
+            t.join(15)
+        n_conn = connections[0]
+        time.sleep(5.0)  # viewers gone: let the server release
+        rss_after = _rss_mib(proc.pid)
+        builder.join(timeout=seconds + 130)
+        ok = [1e3 * d for _, d, st in results if st == 200]
+        errors = [(k, st) for k, _, st in results if st != 200]
+        print(f"  {len(results)} requests in {elapsed:.1f} s ({len(results) / elapsed:.1f} req/s), "
+              f"{n_viewers} viewers: {n_conn} connections, {len(viewer_errors)} viewer errors")
+        print(f"  API: {len(errors)} errors; p50 {np.percentile(ok, 50):.1f} ms, p95 {np.percentile(ok, 95):.1f} ms, "
+              f"p99 {np.percentile(ok, 99):.1f} ms, max {max(ok):.0f} ms   (target p95 <= 100 ms; baseline p95 "
+              f"{np.percentile(base_ms, 95):.1f} ms, ratio {np.percentile(ok, 95) / np.percentile(base_ms, 95):.1f})")
+        for kind in ("frame", "filter", "predict1", "predict100", "config", "models"):
+            d = [1e3 * x for k, x, st in results if k == kind and st == 200]
+            if d:
+                print(f"    {kind:10s} n={len(d):4d}  p50 {np.percentile(d, 50):7.1f} ms  p95 {np.percentile(d, 95):7.1f} ms")
+        for e in sorted(set(errors))[:8]:
+            print("    error:", e)
+        for e in viewer_errors[:5]:
+            print("    ", e)
+        build_s = f"{build['seconds']:.1f} s" if build["seconds"] is not None else "-"
+        print(f"  feature build for crop {new_crop:g} m: {build['status']} after {build_s} ({build['polls']} polls, "
+              "202 until done)")
+        workers = ", ".join(f"{_rss_mib(p):.0f}" for p in _children(proc.pid)) or "none"
+        print(f"  server RSS: before {rss_before:.0f} MiB, peak {rss_peak[0]:.0f} MiB, after the viewers left "
+              f"{rss_after:.0f} MiB ({100 * (rss_after - rss_before) / rss_before:+.1f} %); child processes: {workers} MiB")
+        print(f"  load average during the load: {', '.join(f'{x:.1f}' for x in load_avg_during)}")
+        return 0 if not errors else 1
+    finally:
+        proc.terminate()
+        proc.join(10)
+        if proc.is_alive():
+            proc.kill()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--session", help="session directory: retrain on its features, embed its viser view")
     ap.add_argument("--skip-browsers", action="store_true")
+    ap.add_argument("--load", metavar="DIR", help="only the mixed-load benchmark on session DIR")
+    ap.add_argument("--load-seconds", type=float, default=60.0)
+    ap.add_argument("--rate", type=float, default=50.0, help="API requests per second of the load")
+    ap.add_argument("--viewers", type=int, default=8)
+    ap.add_argument("--new-crop", type=float, default=14.5, help="crop box (m) whose features are built during the load")
     args = ap.parse_args()
+    if args.load:
+        import os
+
+        print(f"load average at start: {os.getloadavg()[0]:.1f} ({os.cpu_count()} CPUs)")
+        print(f"== mixed load: {args.rate:g} req/s for {args.load_seconds:g} s, {args.viewers} viewers, "
+              f"a feature build for a {args.new_crop:g} m crop box")
+        code = bench_load(args.load, seconds=min(args.load_seconds, 300.0), rate=min(args.rate, 200.0),
+                          n_viewers=min(args.viewers, 16), new_crop=args.new_crop)
+        print(f"load average at the end: {os.getloadavg()[0]:.1f}")
+        return code
 
     import uvicorn
 
     from app.server import create_app
     from app.state import DatasetSettings, InspectorState, TrainSpec
     from rainfall_core.model import default_thresholds
-
-    import os
 
     # Figures on a shared 2-core machine move with its load: print it with them.
     print(f"load average at start: {os.getloadavg()[0]:.1f} ({os.cpu_count()} CPUs)")
