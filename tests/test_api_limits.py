@@ -100,3 +100,11 @@ def test_thin_indices_keep_both_ends_and_the_count() -> None:
     assert thin_indices(5, 10).tolist() == [0, 1, 2, 3, 4]
     idx = thin_indices(10_001, 2000)
     assert len(idx) == 2000 and idx[0] == 0 and idx[-1] == 10_000 and np.all(np.diff(idx) > 0)
+
+
+def test_a_422_message_stays_short_for_many_bad_values(client: TestClient) -> None:
+    r = client.post("/api/predict", json={"features": [[True, True, True, True]] * 5000})
+    assert r.status_code == 422
+    detail = r.json()["detail"]
+    assert detail.startswith("features.0.0: Input should be a valid number") and "and 19990 more problems" in detail
+    assert len(r.content) < 2000

@@ -30,13 +30,21 @@ from rainfall_core.errors import RainfallError
 
 
 
+#: Most problems one 422 message lists (10,000 rows of booleans are 90,000 problems).
+MAX_LISTED_PROBLEMS = 10
+
+
 def _readable(exc: RequestValidationError) -> str:
-    """One line per problem: ``body.depth: Input should be less than or equal to 5``."""
+    """One line per problem: ``body.depth: Input should be less than or equal to 5`` (the first
+    ``MAX_LISTED_PROBLEMS``, then how many more)."""
+    errors = exc.errors()
     parts = []
-    for err in exc.errors():
+    for err in errors[:MAX_LISTED_PROBLEMS]:
         loc = ".".join(str(x) for x in err.get("loc", ()) if x != "body") or "body"
         msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
         parts.append(f"{loc}: {msg}")
+    if len(errors) > MAX_LISTED_PROBLEMS:
+        parts.append(f"and {len(errors) - MAX_LISTED_PROBLEMS} more problems")
     return "; ".join(parts)
 
 
