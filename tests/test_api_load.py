@@ -176,6 +176,7 @@ def test_isolated_builds_run_in_a_worker_process_and_give_the_same_table(state: 
     here = InspectorState([state.session("sim-fixture")])
     try:
         expected = here.frame_table(settings, rec)
+        expected_problem = here.problem(settings)
     finally:
         here.close()
     state.isolate_builds()
@@ -183,6 +184,10 @@ def test_isolated_builds_run_in_a_worker_process_and_give_the_same_table(state: 
     assert state._build_process is not None  # built there, not in this process
     np.testing.assert_array_equal(np.asarray(got.values), np.asarray(expected.values))
     np.testing.assert_array_equal(np.asarray(got.t_s), np.asarray(expected.t_s))
+    problem = state.problem(settings)
+    np.testing.assert_array_equal(problem.X_train, expected_problem.X_train)
+    np.testing.assert_array_equal(problem.y_val, expected_problem.y_val)
+    assert len(state.noise_frames(settings, rec)) == len(got.t_s)
 
 
 def test_state_caches_are_bounded(sim_session_dir, monkeypatch) -> None:
