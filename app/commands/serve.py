@@ -146,6 +146,8 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
     # is the usual one-line error (exit 2), not a uvicorn log line, exit 3 and URLs that do not work.
     sock = _listen(host, port, "--port")
     try:
+        # From here on, feature builds for a new crop box run in a low-priority worker process.
+        state.isolate_builds()
         viewer = InspectorViewer(state, host=host, port=viser_port)
     except BaseException:
         sock.close()

@@ -20,24 +20,31 @@ from fastapi.staticfiles import StaticFiles
 
 from app.server import schemas
 from app.server.deps import StateDep
-from app.server.limits import BodySizeLimit
+from app.server import limits
+from app.server.limits import BUILD_WAIT_S, MAX_BODY_BYTES, BodySizeLimit
 from app.server.routers import features, filter as filter_router, frames, models, points, predict, sessions, tune
 from app.server.static_files import plotly_js_path, static_dir
 from app.state import ForbiddenPathError, InspectorState, UnknownIdError
 from rainfall_core import __version__
 from rainfall_core.errors import RainfallError
 
-#: Largest request body accepted (1000 feature vectors of 9 values are ~200 kB of JSON).
-DEFAULT_MAX_BODY_BYTES = 2 * 1024 * 1024
+
+
+#: Most problems one 422 message lists (10,000 rows of booleans are 90,000 problems).
+MAX_LISTED_PROBLEMS = 10
 
 
 def _readable(exc: RequestValidationError) -> str:
-    """One line per problem: ``body.depth: Input should be less than or equal to 5``."""
+    """One line per problem: ``body.depth: Input should be less than or equal to 5`` (the first
+    ``MAX_LISTED_PROBLEMS``, then how many more)."""
+    errors = exc.errors()
     parts = []
-    for err in exc.errors():
+    for err in errors[:MAX_LISTED_PROBLEMS]:
         loc = ".".join(str(x) for x in err.get("loc", ()) if x != "body") or "body"
         msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
         parts.append(f"{loc}: {msg}")
+    if len(errors) > MAX_LISTED_PROBLEMS:
+        parts.append(f"and {len(errors) - MAX_LISTED_PROBLEMS} more problems")
     return "; ".join(parts)
 
 
@@ -49,12 +56,14 @@ def _answer_with(status_code: int):
 
 
 def create_app(state: InspectorState, *, viser_port: int | None = None,
-               max_body_bytes: int = DEFAULT_MAX_BODY_BYTES) -> FastAPI:
-    """The FastAPI app over ``state``; ``viser_port`` is where the page finds the 3D view."""
+               max_body_bytes: int = MAX_BODY_BYTES, build_wait_s: float = BUILD_WAIT_S) -> FastAPI:
+    """The FastAPI app over ``state``; ``viser_port`` is where the page finds the 3D view; a request
+    needing a feature build waits ``build_wait_s`` for it, then is answered 202 (ask again)."""
     app = FastAPI(title="lidar-rainfall inspector", version=__version__,
                   description="Rain noise, mixture-of-experts posteriors, training and the uncertainty filter.")
     app.state.inspector = state
     app.state.viser_port = viser_port
+    app.state.build_wait_s = build_wait_s
 
     # Starlette picks the handler of the most specific class, so the subclasses come first here
     # only for the reader: every user-facing error gets its status and its own message.
@@ -79,7 +88,8 @@ def create_app(state: InspectorState, *, viser_port: int | None = None,
 
         return schemas.ConfigResponse(
             viser_port=app.state.viser_port, active_model_id=state.active_model_id, session_ids=state.session_ids,
-            default_thresholds_mmh={str(d): [float(h) for h in default_thresholds(d)] for d in range(0, 5)})
+            default_thresholds_mmh={str(d): [float(h) for h in default_thresholds(d)] for d in range(0, 5)},
+            limits={**limits.published(), "max_body_bytes": max_body_bytes})
 
     root = static_dir()
     plotly_js = plotly_js_path()
