@@ -155,9 +155,9 @@ def test_a_long_build_is_answered_202_and_other_requests_are_served(state: Inspe
             assert r.status_code == 202
             body = r.json()
             assert body["building"] is True and "window features" in body["detail"] and r.headers["Retry-After"]
-            t0 = time.perf_counter()
+            # The build is held until `release` is set below: an answer at all means these requests
+            # were not queued behind it.
             assert client.get("/api/health").status_code == 200 and client.get("/api/sessions").status_code == 200
-            assert time.perf_counter() - t0 < 5  # not queued behind the build
             assert client.get(url).status_code == 202  # asking again joins the running build
         finally:
             release.set()

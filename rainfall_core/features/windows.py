@@ -23,7 +23,7 @@ from rainfall_core.errors import DataError
 
 
 def window_feature_names(names: Sequence[str]) -> tuple[str, ...]:
-    """``mean_<f>, std_<f>`` for each per-frame feature, in order (model-notes.md)."""
+    """``mean_<f>, std_<f>`` for each per-frame feature, in order (the paper's feature vector)."""
     out: list[str] = []
     for n in names:
         out += [f"mean_{n}", f"std_{n}"]

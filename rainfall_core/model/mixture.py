@@ -4,7 +4,7 @@ Each expert m gives N(mu_m, sigma_m^2); the mixture is sum_m P_m N_m(y) / Z_m on
 [lo, hi] (mm/h), where Z_m is the mass of component m on the support, so each component is
 renormalized there (rain rates are never negative).
 
-Prediction and error probability (model-notes.md): every local maximum of the mixture pdf on the
+Prediction and error probability (the paper, Sec. III): every local maximum of the mixture pdf on the
 support is a candidate, including a maximum at an edge of the support (a mixture that decreases
 from 0 mm/h); its mass is the integral over the window +-max(rel * y, floor) around it, shifted to
 lie inside the support; the prediction is the candidate with the largest mass and the error

@@ -1,6 +1,6 @@
 """The probabilistic mixture-of-experts tree (paper Sec. III): training and vectorized inference.
 
-Training (model-notes.md): gate k learns p(y >= h_k) only from the samples whose target lies in
+Training (as in the paper and its authors' implementation): gate k learns p(y >= h_k) only from the samples whose target lies in
 its node's range (root [0, inf), children split their parent's range at its threshold), with the
 smaller class brought up to the size of the larger by duplicating randomly drawn samples (seeded);
 expert m learns from the samples in its range [h_(m-1), h_m). Each node fits its own polynomial

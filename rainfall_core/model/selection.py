@@ -2,7 +2,7 @@
 grouped cross-validation on the training split only.
 
 The paper's fixed tree (depth 2, thresholds 20/10/40) suits its data; on data with few tight
-clusters of windows per expert the quadratic experts extrapolate wildly (model-notes.md). The
+clusters of windows per expert the quadratic experts extrapolate wildly. The
 search here scores every candidate tree on folds of whole segments (:mod:`.crossval`):
 
 - **candidates** (:func:`threshold_sets`): for every depth, the paper's presets and the

@@ -2,7 +2,7 @@
 
 Units: drop diameter ``D`` in mm, number densities in m^-3 mm^-1, ranges in m, rates in mm/h.
 
-Physics (``physics-notes.md``):
+Physics (rain and lidar literature; numbers marked ~ are typical values, made parameters):
 
 * Drop size distribution: Marshall-Palmer ``N(D) = N0 exp(-Lambda D)``, ``N0 = 8000``,
   ``Lambda = 4.1 R^-0.21``; or a gamma (Ulbrich) ``N(D) = N0 D^mu exp(-Lambda D)`` with

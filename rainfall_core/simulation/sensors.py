@@ -2,7 +2,7 @@
 
 The per-laser elevation and azimuth offset come from the packaged JSON tables
 (``simulation/sensors/*.json``, factory calibrations of the Velodyne VLS-128 and VLP-32C). The
-rest are datasheet-class values from ``physics-notes.md``; every one can be overridden from a
+rest are datasheet-class values of this sensor class; every one can be overridden from a
 preset's ``[sensor]`` table.
 
 Beams of one frame are ordered firing-major: beam ``b`` is firing ``b // L`` of laser ``b % L``
