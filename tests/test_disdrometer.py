@@ -60,3 +60,14 @@ def test_bad_rows_name_file_and_line(tmp_path, body, message):
 def test_missing_file(tmp_path):
     with pytest.raises(DataError, match="not found"):
         read_disdrometer_csv(tmp_path / "nope.csv")
+
+
+def test_a_log_over_the_size_limit_is_refused_before_it_is_read(tmp_path):
+    from rainfall_core.io.disdrometer import MAX_LOG_BYTES
+
+    p = tmp_path / "huge.csv"
+    with open(p, "wb") as f:  # sparse: no disk used, but a size the reader must not load
+        f.write(b"time,rain_rate_mmh\n0,1\n")
+        f.truncate(MAX_LOG_BYTES + 1)
+    with pytest.raises(DataError, match="over the limit of 256 MiB"):
+        read_disdrometer_csv(p)

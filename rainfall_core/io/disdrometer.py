@@ -24,6 +24,9 @@ from rainfall_core.errors import DataError
 
 #: Longest field accepted (characters): the csv module's own default limit, 128 KiB.
 MAX_FIELD_CHARS = 128 * 1024
+#: Largest log accepted (bytes), checked before reading: 256 MiB is about 8 million readings,
+#: three months of a disdrometer logging every second (the text is held in memory while parsed).
+MAX_LOG_BYTES = 256 * 2**20
 
 
 def parse_time(text: str) -> float:
@@ -61,9 +64,15 @@ def read_disdrometer_csv(path: str | os.PathLike[str], time_column: str = "time"
     if not p.is_file():
         raise DataError(f"{p}: disdrometer log not found")
     try:
+        size = p.stat().st_size
+        if size > MAX_LOG_BYTES:
+            raise DataError(f"{p}: disdrometer log of {size / 2**20:.0f} MiB is over the limit of "
+                            f"{MAX_LOG_BYTES // 2**20} MiB; split it by session")
         text = p.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError:
         raise DataError(f"{p}: not a UTF-8 text file") from None
+    except OSError as exc:
+        raise DataError(f"{p}: cannot read the disdrometer log ({exc.strerror or exc})") from None
     lines = [(i, ln) for i, ln in enumerate(text.splitlines(), start=1) if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise DataError(f"{p}: empty disdrometer log")
