@@ -80,10 +80,9 @@ def atomic_directory(path: str | os.PathLike[str], *, replace: bool = False) -> 
     """
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(target)
     if target.is_symlink():
         raise ConfigError(f"{target}: is a symbolic link; give the real folder's path")
-    tmp = Path(tempfile.mkdtemp(prefix=_tmp_prefix(target), suffix=PARTIAL_SUFFIX, dir=target.parent))
+    tmp = partial_directory(target)
     try:
         os.chmod(tmp, 0o777 & ~_current_umask())  # mkdtemp's 0700 would hide the result from others
         yield tmp
@@ -108,6 +107,19 @@ def atomic_directory(path: str | os.PathLike[str], *, replace: bool = False) -> 
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def partial_directory(target: str | os.PathLike[str]) -> Path:
+    """A new empty hidden folder ``.<name>.<pid>.<random>.partial`` beside ``target`` (mode 0700).
+
+    A dead writer's temporaries of ``target`` are removed first (:func:`remove_stale_temporaries`),
+    and this one is named so that the next writer removes it if this process is killed. The caller
+    moves its result out and removes the folder (:func:`atomic_directory` does both).
+    """
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(target)
+    return Path(tempfile.mkdtemp(prefix=_tmp_prefix(target), suffix=PARTIAL_SUFFIX, dir=target.parent))
 
 
 def _tmp_prefix(target: Path) -> str:

@@ -185,3 +185,50 @@ def test_leftovers_of_a_dead_writer_are_removed_and_a_live_ones_kept(tmp_path: P
     assert sorted(p.name for p in removed) == sorted([f".out.npz.{dead_pid}.abc.tmp", f".run.{dead_pid}.abc.partial"])
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([f".out.npz.{os.getppid()}.abc.tmp",
                                                                   ".out.npz.notapid.tmp", f".run.2.{dead_pid}.abc.partial"])
+
+
+_KILLED_BAG_WRITER = """
+import sys, time
+import numpy as np
+from rainfall_core.io.bagwriter import BagWriter
+bag = BagWriter(sys.argv[1], "mcap").open()
+rng = np.random.default_rng(0)
+for i in range(5):
+    bag.write_cloud("/points", rng.uniform(-5, 5, (20_000, 4)).astype(np.float32), 1_767_225_600_000_000_000 + i)
+print("writing", flush=True)
+time.sleep(60)  # killed here, mid-write: the bag is never closed
+"""
+
+
+def test_a_killed_bag_writers_leftovers_are_removed_by_the_next_write(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from rainfall_core.io.bagwriter import BagWriter
+    from rainfall_core.io.bags import iter_clouds
+
+    target = tmp_path / "run1"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[1]),
+                                                       os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_BAG_WRITER, str(target)], stdout=subprocess.PIPE,
+                            env=env, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "writing"
+        leftover = [p for p in tmp_path.iterdir() if p.name.endswith(".partial")]
+        # the hidden temporary names the writer: ".run1.<pid>.<random>.partial", with data in it
+        assert len(leftover) == 1 and leftover[0].name.startswith(f".run1.{proc.pid}.")
+        assert any(f.stat().st_size > 0 for f in leftover[0].rglob("*") if f.is_file())
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        proc.stdout.close()
+    assert proc.returncode == -signal.SIGKILL
+    assert leftover[0].exists() and not target.exists()  # SIGKILL: no clean-up ran
+    with BagWriter(target, "mcap") as bag:
+        assert not leftover[0].exists()  # removed when the next write to the same target opened
+        bag.write_cloud("/points", np.zeros((3, 4), np.float32), 1_767_225_600_000_000_000)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run1"]
+    assert len(list(iter_clouds(target, "/points"))) == 1

@@ -6,7 +6,9 @@ stays bounded however long the recording.
 
 The bag appears at ``path`` only when the writer is closed without an error: it is written inside a
 hidden temporary folder beside ``path`` and moved into place at the end (a ROS 2 bag folder keeps
-its own name, so the folder that holds it is the temporary one). A failure leaves nothing behind.
+its own name, so the folder that holds it is the temporary one). A failure leaves nothing behind;
+the temporary folder carries the writer's process id (:func:`rainfall_core.fileio.partial_directory`),
+so what a killed writer leaves is removed by the next write to the same ``path``.
 
 Example::
 
@@ -21,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -30,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from rainfall_core.errors import BagError
+from rainfall_core.fileio import partial_directory
 from rainfall_core.io.pointcloud2 import encode_pointcloud2, make_header
 from rainfall_core.io.rostypes import ros1_typestore, ros2_typestore
 
@@ -74,8 +76,8 @@ class BagWriter:
         """Create the temporary bag and open the rosbags writer."""
         if self._writer is not None:
             raise BagError(f"{self.path}: writer already open")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmpdir = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", suffix=".partial", dir=self.path.parent))
+        # Named after this process: if it is killed, the next write to ``path`` removes the leftover.
+        self._tmpdir = partial_directory(self.path)
         target = self._tmpdir / self.path.name
         if self.fmt == "ros1":
             from rosbags.rosbag1 import Writer as Writer1
