@@ -240,9 +240,13 @@ def _cache_path(session: Session, rec: Recording, cfg: DatasetConfig, kind: str 
     return root / kind / f"{safe}-{_cache_key(session, rec, cfg, keep)}.npz"
 
 
-def _noise_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *,
-                     progress: bool) -> Callable[[Frame], np.ndarray]:
-    """A function frame -> its rain-noise points (the frame is already cropped)."""
+def _noise_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *, progress: bool,
+                     background_loss: ReadLoss | None = None) -> Callable[[Frame], np.ndarray]:
+    """A function frame -> its rain-noise points (the frame is already cropped).
+
+    ``background_loss``: receives what the ``background`` mode's occupancy pass could not read
+    (under ``cfg.allow_partial``; otherwise a damaged bag raises there).
+    """
     noise = cfg.noise
     where = f"recording '{rec.name}' ({rec.bag})"
     if noise.mode == "none":
@@ -255,6 +259,9 @@ def _noise_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *,
             raise ConfigError(f"{where}: noise mode 'background' needs a stationary platform; this recording "
                               f"is '{rec.platform}' (use 'map', 'label' or 'none')")
         model = _background_model(session, rec, cfg, progress=progress)
+        if background_loss is not None and model.lost:
+            background_loss.lost += model.lost
+            background_loss.notes.extend(f"background occupancy pass: {n}" for n in model.loss_notes)
         return lambda f: model.remove(f.points)
     # map
     if session.map_file is None:
@@ -272,29 +279,41 @@ def _noise_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *,
 
 
 def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, progress: bool) -> BackgroundModel:
-    """Occupancy pass over the recording (cached on disk like frame tables)."""
+    """Occupancy pass over the recording (cached on disk like frame tables).
+
+    A damaged bag stops the pass (bag, topic, position) unless ``cfg.allow_partial``: then the
+    messages that cannot be read are skipped and counted in the model's ``lost``/``loss_notes``.
+    Such a model is cached with its loss (so that parallel chunks share one pass and report it)
+    but serves only tolerant runs: a strict run reads the bag again and stops at the damage.
+    """
     noise, box = cfg.noise, cfg.box
     path = _cache_path(session, rec, cfg, kind="background")
-    hit = load_arrays(path, ("static", "frames")) if cfg.cache else None
-    if hit is not None:
+    hit = load_arrays(path, ("static", "frames", "lost", "loss_notes")) if cfg.cache else None
+    if hit is not None and (cfg.allow_partial or int(hit["lost"]) == 0):
         try:
             model = BackgroundModel.from_static(box, noise.voxel_m, noise.static_fraction, hit["static"],
-                                                int(hit["frames"]))
+                                                int(hit["frames"]), int(hit["lost"]),
+                                                tuple(str(n) for n in np.atleast_1d(hit["loss_notes"])))
             if model.static.shape == (model.grid.size,):
                 return model
         except (ValueError, TypeError):
             pass
         discard(path)  # intact but not this model's shape: rebuilt below
     model = BackgroundModel(box, noise.voxel_m, noise.static_fraction)
+    loss = ReadLoss() if cfg.allow_partial else None
     total = topic_message_count(rec.bag, session.topics.cloud) if progress else None
-    for f in _progress(iter_clouds(rec.bag, session.topics.cloud, bounds=box.bounds, label_field=noise.label_field),
+    for f in _progress(iter_clouds(rec.bag, session.topics.cloud, bounds=box.bounds, label_field=noise.label_field,
+                                   loss=loss),
                        progress, f"{rec.name}: background", total):
         model.add(f.points)
     if model.frames == 0:
         raise BagError(f"{rec.bag}: topic {session.topics.cloud} has no messages")
     model.finish()
+    if loss is not None:
+        model.lost, model.loss_notes = loss.lost, tuple(loss.notes)
     if cfg.cache:
-        store_arrays(path, {"static": model.static, "frames": np.int64(model.frames)})
+        store_arrays(path, {"static": model.static, "frames": np.int64(model.frames),
+                            "lost": np.int64(model.lost), "loss_notes": np.asarray(model.loss_notes, dtype=str)})
     return model
 
 
@@ -374,11 +393,14 @@ def featurize_chunk(session: Session, recording: str, cfg: DatasetConfig, start_
         ``{"t_s" (F,), "values" (F, K), "n_points" (F,)}`` of the featurized frames in bag
         order, plus ``"messages"`` (messages read), ``"nonempty"`` (any message with points),
         ``"lost"`` (messages of a damaged bag skipped under ``cfg.allow_partial``; otherwise such
-        a bag raises) and ``"loss_notes"`` (where).
+        a bag raises) and ``"loss_notes"`` (where); ``"background_lost"`` and
+        ``"background_notes"``: the same for the ``background`` mode's occupancy pass over the
+        whole recording (every chunk of a recording reports the same pass).
     """
     rec = session.recording(recording)
     topic = _source_topic(session, cfg.noise)
-    extract = _noise_extractor(session, rec, cfg, progress=progress)
+    background_loss = ReadLoss()
+    extract = _noise_extractor(session, rec, cfg, progress=progress, background_loss=background_loss)
     normalizer = MstNormalizer.for_box(cfg.box)
     select = None if keep is None else _selector(keep)
     loss = ReadLoss() if cfg.allow_partial else None
@@ -399,7 +421,8 @@ def featurize_chunk(session: Session, recording: str, cfg: DatasetConfig, start_
     return {"t_s": np.asarray(ts, dtype=np.float64),
             "values": np.asarray(rows, dtype=np.float64).reshape(len(ts), len(cfg.frame_features)),
             "n_points": np.asarray(counts, dtype=np.int64), "messages": messages, "nonempty": nonempty,
-            "lost": loss.lost if loss else 0, "loss_notes": list(loss.notes) if loss else []}
+            "lost": loss.lost if loss else 0, "loss_notes": list(loss.notes) if loss else [],
+            "background_lost": background_loss.lost, "background_notes": list(background_loss.notes)}
 
 
 def _assemble(session: Session, recording: str, cfg: DatasetConfig, chunks: Sequence[dict[str, Any]]
@@ -418,10 +441,15 @@ def _assemble(session: Session, recording: str, cfg: DatasetConfig, chunks: Sequ
     order = np.argsort(t, kind="stable")  # bag order is log time; features are indexed by stamp time
     out = {"t_s": t[order], "values": values[order], "n_points": counts[order]}
     lost = sum(int(c.get("lost", 0)) for c in chunks)
-    if lost:  # only under cfg.allow_partial; kept out of the cache (see _store)
+    # One occupancy pass per recording, shared by its chunks: counted once, not per chunk.
+    first_bg = max(chunks, key=lambda c: int(c.get("background_lost", 0)))
+    background_lost = int(first_bg.get("background_lost", 0))
+    if lost or background_lost:  # only under cfg.allow_partial; kept out of the cache (see _store)
         out["lost"] = np.int64(lost)
         out["messages"] = np.int64(messages)
-        out["loss_notes"] = np.asarray([n for c in chunks for n in c.get("loss_notes", [])], dtype=str)
+        out["loss_notes"] = np.asarray([n for c in chunks for n in c.get("loss_notes", [])]
+                                       + list(first_bg.get("background_notes", [])), dtype=str)
+        out["background_lost"] = np.int64(background_lost)
     return out
 
 
@@ -777,7 +805,9 @@ def _loss_metadata(cfg: DatasetConfig, arrays: dict[str, dict[str, np.ndarray]])
     """``{"partial": {...}}`` when a tolerant build (``allow_partial``) skipped messages, else ``{}``.
 
     Per recording: messages the index lists that could not be read (``lost_messages``), the
-    messages read, the lost fraction and where (``notes``, one line per damaged place).
+    messages read, the lost fraction and where (``notes``, one line per damaged place);
+    ``background_lost_messages``: those the ``background`` mode's occupancy pass could not read
+    (its static voxels come from the other frames; its notes start "background occupancy pass").
     """
     recs = {}
     for name in cfg.recordings:
@@ -789,6 +819,11 @@ def _loss_metadata(cfg: DatasetConfig, arrays: dict[str, dict[str, np.ndarray]])
                       "lost_messages": lost, "read_messages": read,
                       "lost_fraction": lost / max(lost + read, 1),
                       "notes": [str(n) for n in a["loss_notes"]]}
+        if cfg.noise.mode == "background":
+            recs[name]["background_lost_messages"] = int(a.get("background_lost", 0))
     if not recs:
         return {}
-    return {"partial": {"lost_messages": sum(r["lost_messages"] for r in recs.values()), "recordings": recs}}
+    partial: dict[str, Any] = {"lost_messages": sum(r["lost_messages"] for r in recs.values()), "recordings": recs}
+    if cfg.noise.mode == "background":
+        partial["background_lost_messages"] = sum(r["background_lost_messages"] for r in recs.values())
+    return {"partial": partial}

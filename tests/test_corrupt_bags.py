@@ -179,3 +179,39 @@ def test_features_allow_partial_reports_the_loss_in_output_and_metadata(damaged_
     assert main(["features", str(session.root), "--out", str(tmp_path / "p.csv"), "--quiet",
                  "--allow-partial"]) == 2
     assert "needs an .npz" in capsys.readouterr().err
+
+
+def test_background_noise_allow_partial_counts_the_occupancy_pass_loss(damaged_session, tmp_path, capsys):
+    session, _ = damaged_session
+    bag = session.recordings[0].bag
+    expected = ReadLoss()
+    n_read = len(list(iter_clouds(bag, "/lidar/points", loss=expected)))
+    assert expected.lost > 0  # the damaged chunk holds messages of the cloud topic too
+    base = ["features", str(session.root), "--quiet", "--noise", "background"]
+    # strict: the occupancy pass (the first read of the cloud topic) stops with a message
+    assert main([*base, "--out", str(tmp_path / "s.npz"), "--no-cache"]) == 2
+    err = capsys.readouterr().err
+    assert str(bag) in err and "topic /lidar/points" in err and "Traceback" not in err
+    assert not (tmp_path / "s.npz").exists()
+    # tolerant, in 2 workers sharing one cached occupancy pass: the loss is counted once
+    out = tmp_path / "p.npz"
+    assert main([*base, "--out", str(out), "--allow-partial", "--workers", "2"]) == 0
+    err = capsys.readouterr().err
+    assert f"background occupancy pass could not read {expected.lost} messages" in err
+    partial = load_problem(out).metadata["partial"]
+    rec = partial["recordings"]["run"]
+    assert partial["background_lost_messages"] == rec["background_lost_messages"] == expected.lost
+    assert rec["lost_messages"] == expected.lost and rec["read_messages"] == n_read
+    assert rec["topic"] == "/lidar/points"
+    bg_notes = [n for n in rec["notes"] if n.startswith("background occupancy pass: ")]
+    assert len(bg_notes) == len(expected.notes) and str(bag) in bg_notes[0]
+    # the cached partial occupancy model does not serve a strict run: it still stops
+    assert main([*base, "--out", str(tmp_path / "q.npz")]) == 2
+    assert "topic /lidar/points" in capsys.readouterr().err
+    # and a tolerant serial run reuses it and reports the same loss
+    assert main([*base, "--out", str(tmp_path / "r.npz"), "--allow-partial", "--workers", "1"]) == 0
+    capsys.readouterr()
+    serial = load_problem(tmp_path / "r.npz").metadata["partial"]["recordings"]["run"]
+    assert {k: serial[k] for k in ("background_lost_messages", "lost_messages", "read_messages")} == \
+        {k: rec[k] for k in ("background_lost_messages", "lost_messages", "read_messages")}
+    assert [n for n in serial["notes"] if n.startswith("background occupancy pass: ")] == bg_notes

@@ -77,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
                   f"{rec['lost_messages']} of {rec['lost_messages'] + rec['read_messages']} messages "
                   f"({100 * rec['lost_fraction']:.1f} %) could not be read and were skipped "
                   "(--allow-partial; recorded in the file's metadata)", file=sys.stderr)
+            if rec.get("background_lost_messages"):
+                print(f"rainfall: warning: recording '{name}': the background occupancy pass could not read "
+                      f"{rec['background_lost_messages']} messages; static voxels come from the others",
+                      file=sys.stderr)
             for note in rec["notes"][:5]:
                 print(f"  {note}", file=sys.stderr)
             if len(rec["notes"]) > 5:

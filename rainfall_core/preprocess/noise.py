@@ -112,6 +112,10 @@ class BackgroundModel:
 
     Feed every cropped frame to :meth:`add`, then :meth:`finish`; :meth:`remove` drops the points
     in static voxels.
+
+    ``lost`` and ``loss_notes``: the messages of a damaged bag the occupancy pass could not read
+    (only under ``allow_partial``; the model is then built from the ``frames`` that could be),
+    set by whoever feeds it.
     """
 
     def __init__(self, box: CropBox, voxel_m: float, static_fraction: float) -> None:
@@ -120,6 +124,8 @@ class BackgroundModel:
         self.counts = np.zeros(self.grid.size, dtype=np.int32)
         self.frames = 0
         self.static: np.ndarray | None = None
+        self.lost = 0
+        self.loss_notes: tuple[str, ...] = ()
 
     def add(self, points: np.ndarray) -> None:
         idx = np.unique(self.grid.index(points))  # each voxel counts once per frame
@@ -132,10 +138,11 @@ class BackgroundModel:
 
     @classmethod
     def from_static(cls, box: CropBox, voxel_m: float, static_fraction: float, static: np.ndarray,
-                    frames: int) -> BackgroundModel:
+                    frames: int, lost: int = 0, loss_notes: tuple[str, ...] = ()) -> BackgroundModel:
         model = cls(box, voxel_m, static_fraction)
         model.static = np.asarray(static, bool)
         model.frames = frames
+        model.lost, model.loss_notes = int(lost), tuple(loss_notes)
         return model
 
     def remove(self, points: np.ndarray) -> np.ndarray:
