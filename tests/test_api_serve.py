@@ -41,6 +41,36 @@ def test_sessions_list_and_info(client: TestClient, state: InspectorState) -> No
     assert info["feature_defaults"]["crop_size_m"] == 10.0
 
 
+def test_frame_list_is_bounded_and_pages(client: TestClient, state: InspectorState, monkeypatch) -> None:
+    from app.server import limits
+    import app.server.routers.frames as frames_router
+
+    assert client.get("/api/config").json()["limits"]["max_frame_list"] == limits.MAX_FRAME_LIST
+    url = "/api/sessions/sim-fixture/recordings/stationary/frames"
+    frames = state.noise_frames(state.default_settings(), "stationary")
+    assert len(frames) > 7
+    monkeypatch.setattr(frames_router, "MAX_FRAME_LIST", 7)
+    r = client.get(url)
+    assert r.status_code == 422 and "max_frame_list = 7" in r.json()["detail"] and "start and stop" in r.json()["detail"]
+    r = client.get(f"{url}?start=0&stop=8")  # refused from the query alone
+    assert r.status_code == 422 and "max_frame_list = 7" in r.json()["detail"]
+    assert client.get(f"{url}?start=5&stop=2").status_code == 422
+    t_s, n_points, start = [], [], 0
+    while start < len(frames):
+        page = client.get(f"{url}?start={start}&stop={start + 7}").json()
+        assert page["count"] == len(frames) and page["start"] == start and len(page["t_s"]) <= 7
+        assert page["stop"] == min(start + 7, len(frames))
+        t_s += page["t_s"]
+        n_points += page["n_points"]
+        start += 7
+    assert n_points == [len(f.points) for f in frames]
+    assert t_s == pytest.approx([float(f.t_s) for f in frames])
+    tail = client.get(f"{url}?start={len(frames) - 3}").json()  # no stop: to the end, within the bound
+    assert tail["n_points"] == [len(f.points) for f in frames[-3:]] and tail["stop"] == len(frames)
+    past = client.get(f"{url}?start={len(frames) + 5}").json()
+    assert past["t_s"] == [] and past["start"] == past["stop"] == len(frames)
+
+
 def test_frames_list_and_points(client: TestClient, state: InspectorState) -> None:
     listing = client.get("/api/sessions/sim-fixture/recordings/stationary/frames").json()
     frames = state.noise_frames(state.default_settings(), "stationary")

@@ -3,7 +3,7 @@ request body size limit as a pure ASGI middleware.
 
 Every request is bounded in the work and the memory it can cause: the body (``MAX_BODY_BYTES``),
 the rows of a predict request and the pdf values of its response (rows x grid points), the points
-of one frame and the points of a filter curve. A request over a bound is refused before any work
+of one frame, the entries of a frame list and the points of a filter curve. A request over a bound is refused before any work
 (422, or 413 for the body) with a message naming the bound.
 
 The body middleware refuses a body larger than ``max_bytes`` with 413 before the app reads it: at
@@ -31,6 +31,9 @@ MAX_PDF_GRID_POINTS = 2_000
 MAX_PDF_VALUES = 1_000_000
 #: Most points one frame response may carry after decimation (x, y, z, intensity: ~70 bytes each).
 MAX_FRAME_POINTS = 500_000
+#: Most frames one frame-list response may carry (~40 bytes of JSON each: ~0.8 MB; at 10 Hz, 33 min
+#: of a recording); a longer recording is paged with ``start``/``stop``.
+MAX_FRAME_LIST = 20_000
 #: Most points of a filter curve response (the curve is thinned evenly to this many cutoffs).
 MAX_CURVE_POINTS = 2_000
 #: Seconds a request waits for a background build (features of a new crop box, a dataset) before
@@ -42,7 +45,8 @@ def published() -> dict[str, int]:
     """The bounds as ``GET /api/config`` reports them."""
     return {"max_body_bytes": MAX_BODY_BYTES, "max_predict_rows": MAX_PREDICT_ROWS,
             "max_pdf_grid_points": MAX_PDF_GRID_POINTS, "max_pdf_values": MAX_PDF_VALUES,
-            "max_frame_points": MAX_FRAME_POINTS, "max_curve_points": MAX_CURVE_POINTS}
+            "max_frame_points": MAX_FRAME_POINTS, "max_frame_list": MAX_FRAME_LIST,
+            "max_curve_points": MAX_CURVE_POINTS}
 
 
 class BodySizeLimit:

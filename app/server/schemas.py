@@ -61,7 +61,9 @@ class FrameList(BaseModel):
     session_id: str
     recording: str
     settings: DatasetSettingsModel
-    count: int
+    count: int = Field(description="frames of the whole recording")
+    start: int = Field(0, description="index of the first frame listed (t_s[0], n_points[0])")
+    stop: int = Field(0, description="one past the index of the last frame listed")
     t_s: list[float]
     n_points: list[int] = Field(description="noise points per frame inside the crop box")
 

@@ -11,30 +11,45 @@ from app.server import schemas
 from app.server.builds import answer_when_built
 from app.server.convert import floats, settings_model
 from app.server.deps import StateDep
-from app.server.limits import MAX_FRAME_POINTS
+from app.server.limits import MAX_FRAME_LIST, MAX_FRAME_POINTS
 from app.server.routers.features import settings_query
 from app.state import UnknownIdError
+from rainfall_core.errors import DataError
 
 router = APIRouter(prefix="/api/sessions/{session_id}/recordings/{recording}/frames", tags=["frames"])
 
 
 @router.get("", response_model=schemas.FrameList,
             responses={202: {"description": "the frames are being extracted: ask again after Retry-After"}},
-            summary="Frame times and noise point counts")
+            summary=f"Frame times and noise point counts (at most {MAX_FRAME_LIST} frames per request)")
 async def list_frames(request: Request, session_id: str, recording: str, state: StateDep,
+                      start: int = Query(0, ge=0, description="index of the first frame to list"),
+                      stop: int | None = Query(None, ge=0, description="one past the last frame to list "
+                                                                       "(default: the end of the recording)"),
                       crop_size_m: float | None = Query(None, gt=0, le=100),
                       noise: schemas.NoiseMode | None = None) -> Response:
     settings = settings_query(state, session_id, crop_size_m=crop_size_m, noise=noise)
     state.recording(session_id, recording)
+    if stop is not None and stop < start:
+        raise DataError(f"stop = {stop} is before start = {start}")
+    if stop is not None and stop - start > MAX_FRAME_LIST:
+        raise DataError(f"stop - start = {stop - start} frames; a frame list has at most max_frame_list = "
+                        f"{MAX_FRAME_LIST} frames per request")
 
     def build() -> schemas.FrameList:
         frames = state.noise_frames(settings, recording)
+        first = min(start, len(frames))
+        end = len(frames) if stop is None else min(stop, len(frames))
+        if end - first > MAX_FRAME_LIST:
+            raise DataError(f"recording '{recording}' has {len(frames)} frames; a frame list has at most "
+                            f"max_frame_list = {MAX_FRAME_LIST} frames per request: page with start and stop")
+        page = frames[first:end]
         return schemas.FrameList(session_id=session_id, recording=recording, settings=settings_model(settings),
-                                 count=len(frames), t_s=[float(f.t_s) for f in frames],
-                                 n_points=[int(len(f.points)) for f in frames])
+                                 count=len(frames), start=first, stop=max(end, first),
+                                 t_s=[float(f.t_s) for f in page], n_points=[int(len(f.points)) for f in page])
 
-    return await answer_when_built(request, state, ("frames", settings, recording), "noise frames", build,
-                                   ready=state.noise_frames_ready(settings, recording))
+    return await answer_when_built(request, state, ("frames", settings, recording, start, stop), "noise frames",
+                                   build, ready=state.noise_frames_ready(settings, recording))
 
 
 @router.get("/{index}", response_model=schemas.FramePoints,
