@@ -722,6 +722,12 @@ class InspectorState:
 
         return self._eval_cache.get_or_compute(entry.id, compute)
 
+    def evaluation_points_ready(self, model_id: str | None = None) -> bool:
+        """Whether asking for the evaluation points of a model is cheap: they are in memory, or its
+        dataset is (only the model's predictions are left to compute)."""
+        entry = self.model(model_id)
+        return entry.id in self._eval_cache or self.problem_ready(entry.settings)
+
     def filter_at(self, cutoff: float, *, split: str = "val", model_id: str | None = None):
         """RMSE and retention of the predictions whose error probability is below ``cutoff``."""
         from rainfall_core.evaluation import filter_by_error_prob

@@ -208,3 +208,91 @@ def test_state_caches_are_bounded(sim_session_dir, monkeypatch) -> None:
         assert all(s["entries"] <= s["max_entries"] for s in stats.values())
     finally:
         state.close()
+
+
+# ---- evaluation endpoints of a model whose dataset is not in memory ----------------------------
+
+@pytest.fixture()
+def counted_build_problem(monkeypatch):
+    """``rainfall_core.pipeline.build_problem`` counting its calls and held until ``release`` is set."""
+    import rainfall_core.pipeline as pipeline
+
+    real = pipeline.build_problem
+    calls: list = []
+    release = threading.Event()
+
+    def counted(cfg, **kw):
+        calls.append(cfg)
+        release.wait(20)
+        return real(cfg, **kw)
+
+    monkeypatch.setattr(pipeline, "build_problem", counted)
+    return calls, release
+
+
+def _model_of_an_uncached_dataset(state: InspectorState, crop_size_m: float):
+    """A fitted model registered for a dataset (crop box) the state has not built (like an imported
+    model, or one whose dataset was evicted)."""
+    from dataclasses import replace
+
+    from rainfall_core.model import MixtureOfExperts
+
+    settings = state.validate_settings(replace(state.default_settings(), crop_size_m=crop_size_m))
+    names = list(state.dataset_config(settings).feature_names)
+    rng = np.random.default_rng(3)
+    y = rng.uniform(0.5, 60.0, 300)
+    X = np.column_stack([20 * y ** 0.8] + [rng.normal(1, 0.2, 300) for _ in names[1:]])
+    model = MixtureOfExperts(depth=0).fit(X, y, feature_names=names)
+    entry = state.add_model(model, settings=settings, name="uncached", activate=False)
+    assert not state.evaluation_points_ready(entry.id)
+    return entry
+
+
+@pytest.mark.parametrize("endpoint", ["points", "filter?cutoff=0.3", "filter/curve?split=train"])
+def test_evaluation_of_an_uncached_dataset_is_built_in_the_background(
+        state: InspectorState, counted_build_problem, endpoint: str) -> None:
+    calls, release = counted_build_problem
+    entry = _model_of_an_uncached_dataset(state, 8.5)
+    url = f"/api/models/{entry.id}/{endpoint}"
+    with TestClient(create_app(state, build_wait_s=0.2)) as client:
+        try:
+            r = client.get(url)
+            assert r.status_code == 202
+            body = r.json()
+            assert body["building"] is True and "dataset" in body["detail"] and r.headers["Retry-After"]
+            # The build is held until `release` is set below: an answer at all means these requests
+            # were not queued behind it.
+            assert client.get("/api/health").status_code == 200 and client.get("/api/models").status_code == 200
+            assert client.get(url).status_code == 202  # asking again joins the running build
+        finally:
+            release.set()
+        deadline = time.monotonic() + 60
+        while (r := client.get(url)).status_code == 202 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert r.status_code == 200 and r.json()["model_id"] == entry.id
+        assert state.evaluation_points_ready(entry.id)
+        assert client.get(url).status_code == 200  # from the cache at once
+    assert len(calls) == 1  # one build for every request
+
+
+def test_identical_concurrent_evaluation_requests_build_once(state: InspectorState, counted_build_problem) -> None:
+    calls, release = counted_build_problem
+    entry = _model_of_an_uncached_dataset(state, 7.5)
+    url = f"/api/models/{entry.id}/points"
+    with TestClient(create_app(state, build_wait_s=30)) as client:
+        answers: list = []
+        threads = [threading.Thread(target=lambda: answers.append(client.get(url))) for _ in range(3)]
+        for t in threads:
+            t.start()
+        deadline = time.monotonic() + 10
+        while not calls and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.3)  # the other two requests arrive while the first build runs
+        release.set()
+        for t in threads:
+            t.join(60)
+    assert [r.status_code for r in answers] == [200, 200, 200]
+    assert len(calls) == 1
+    assert answers[0].json() == answers[1].json() == answers[2].json()
+    p = state.evaluation_points(entry.id)
+    assert answers[0].json()["target_mmh"] == pytest.approx(p.target_mmh.tolist()) and len(p.target_mmh) > 0

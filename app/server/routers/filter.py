@@ -1,4 +1,7 @@
-"""``/api/models/{id}/filter``: the uncertainty filter (drop predictions above an error probability)."""
+"""``/api/models/{id}/filter``: the uncertainty filter (drop predictions above an error probability).
+
+Both endpoints need the model's evaluation points; when its dataset is not in memory (evicted from
+the bounded cache, or an imported model) they are built in the background (202 while it runs)."""
 
 from __future__ import annotations
 
@@ -6,9 +9,10 @@ import math
 
 import numpy as np
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Request, Response
 
 from app.server import schemas
+from app.server.builds import answer_when_built
 from app.server.convert import floats, optional_floats
 from app.server.deps import StateDep
 from app.server.limits import MAX_CURVE_POINTS
@@ -17,30 +21,44 @@ from rainfall_core.evaluation import rmse
 
 router = APIRouter(prefix="/api/models/{model_id}/filter", tags=["filter"])
 
+BUILDING = {202: {"description": "the model's dataset is being built: ask again after Retry-After"}}
 
-@router.get("", response_model=schemas.FilterResponse, summary="RMSE and retention at one cutoff")
-def filter_at(model_id: str, state: StateDep, cutoff: float = Query(0.25, ge=0.0, le=1.0),
-              split: schemas.Split = "val") -> schemas.FilterResponse:
+
+@router.get("", response_model=schemas.FilterResponse, responses=BUILDING,
+            summary="RMSE and retention at one cutoff")
+async def filter_at(request: Request, model_id: str, state: StateDep, cutoff: float = Query(0.25, ge=0.0, le=1.0),
+                    split: schemas.Split = "val") -> Response:
     entry = state.model(resolve_model_id(state, model_id))
-    r = state.filter_at(cutoff, split=split, model_id=entry.id)
-    y, pred, _ = state.evaluation_points(entry.id).select(split)
-    rmse_kept = float(r.rmse)
-    return schemas.FilterResponse(model_id=entry.id, split=split, cutoff=cutoff,
-                                  rmse_mmh=rmse_kept if math.isfinite(rmse_kept) else None,
-                                  rmse_all_mmh=rmse(y, pred),
-                                  retention=float(r.retention), n_kept=int(r.n_kept), n=int(r.n))
+
+    def build() -> schemas.FilterResponse:
+        r = state.filter_at(cutoff, split=split, model_id=entry.id)
+        y, pred, _ = state.evaluation_points(entry.id).select(split)
+        rmse_kept = float(r.rmse)
+        return schemas.FilterResponse(model_id=entry.id, split=split, cutoff=cutoff,
+                                      rmse_mmh=rmse_kept if math.isfinite(rmse_kept) else None,
+                                      rmse_all_mmh=rmse(y, pred),
+                                      retention=float(r.retention), n_kept=int(r.n_kept), n=int(r.n))
+
+    return await answer_when_built(request, state, ("filter", entry.id, cutoff, split), "the model's dataset",
+                                   build, ready=state.evaluation_points_ready(entry.id))
 
 
-@router.get("/curve", response_model=schemas.CurveResponse, summary="RMSE and retention over all cutoffs")
-def filter_curve(model_id: str, state: StateDep, split: schemas.Split = "val",
-                 max_points: int = Query(MAX_CURVE_POINTS, ge=2, le=MAX_CURVE_POINTS,
-                                         description=f"thin the curve evenly to this many cutoffs "
-                                                     f"(at most {MAX_CURVE_POINTS})")) -> schemas.CurveResponse:
+@router.get("/curve", response_model=schemas.CurveResponse, responses=BUILDING,
+            summary="RMSE and retention over all cutoffs")
+async def filter_curve(request: Request, model_id: str, state: StateDep, split: schemas.Split = "val",
+                       max_points: int = Query(MAX_CURVE_POINTS, ge=2, le=MAX_CURVE_POINTS,
+                                               description=f"thin the curve evenly to this many cutoffs "
+                                                           f"(at most {MAX_CURVE_POINTS})")) -> Response:
     entry = state.model(resolve_model_id(state, model_id))
-    c = state.filter_curve(split=split, model_id=entry.id)
-    keep = thin_indices(len(c.cutoffs), max_points)
-    return schemas.CurveResponse(model_id=entry.id, split=split, cutoffs=floats(c.cutoffs[keep]),
-                                 rmse_mmh=optional_floats(c.rmse[keep]), retention=floats(c.retention[keep]))
+
+    def build() -> schemas.CurveResponse:
+        c = state.filter_curve(split=split, model_id=entry.id)
+        keep = thin_indices(len(c.cutoffs), max_points)
+        return schemas.CurveResponse(model_id=entry.id, split=split, cutoffs=floats(c.cutoffs[keep]),
+                                     rmse_mmh=optional_floats(c.rmse[keep]), retention=floats(c.retention[keep]))
+
+    return await answer_when_built(request, state, ("filter-curve", entry.id, split, max_points),
+                                   "the model's dataset", build, ready=state.evaluation_points_ready(entry.id))
 
 
 def thin_indices(n: int, max_points: int) -> np.ndarray:

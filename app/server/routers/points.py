@@ -1,10 +1,14 @@
-"""``/api/models/{id}/points``: target, prediction, error probability and split of every window."""
+"""``/api/models/{id}/points``: target, prediction, error probability and split of every window.
+
+When the model's dataset is not in memory (evicted from the bounded cache, or an imported model)
+it is built in the background (202 while it runs)."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request, Response
 
 from app.server import schemas
+from app.server.builds import answer_when_built
 from app.server.convert import floats
 from app.server.deps import StateDep
 from app.server.routers.models import resolve_model_id
@@ -12,10 +16,17 @@ from app.server.routers.models import resolve_model_id
 router = APIRouter(prefix="/api/models/{model_id}/points", tags=["evaluation"])
 
 
-@router.get("", response_model=schemas.PointsResponse, summary="Evaluation points (the Fig. 1 scatter)")
-def get_points(model_id: str, state: StateDep) -> schemas.PointsResponse:
+@router.get("", response_model=schemas.PointsResponse,
+            responses={202: {"description": "the model's dataset is being built: ask again after Retry-After"}},
+            summary="Evaluation points (the Fig. 1 scatter)")
+async def get_points(request: Request, model_id: str, state: StateDep) -> Response:
     entry = state.model(resolve_model_id(state, model_id))
-    p = state.evaluation_points(entry.id)
-    return schemas.PointsResponse(model_id=entry.id, target_mmh=floats(p.target_mmh),
-                                  prediction_mmh=floats(p.prediction_mmh), error_prob=floats(p.error_prob),
-                                  split=[str(s) for s in p.split], t_s=None if p.t_s is None else floats(p.t_s))
+
+    def build() -> schemas.PointsResponse:
+        p = state.evaluation_points(entry.id)
+        return schemas.PointsResponse(model_id=entry.id, target_mmh=floats(p.target_mmh),
+                                      prediction_mmh=floats(p.prediction_mmh), error_prob=floats(p.error_prob),
+                                      split=[str(s) for s in p.split], t_s=None if p.t_s is None else floats(p.t_s))
+
+    return await answer_when_built(request, state, ("points", entry.id), "the model's dataset", build,
+                                   ready=state.evaluation_points_ready(entry.id))
