@@ -259,7 +259,8 @@ def test_evaluation_of_an_uncached_dataset_is_built_in_the_background(
             r = client.get(url)
             assert r.status_code == 202
             body = r.json()
-            assert body["building"] is True and "dataset" in body["detail"] and r.headers["Retry-After"]
+            assert body["building"] is True and "evaluation points are being built" in body["detail"]
+            assert r.headers["Retry-After"]
             # The build is held until `release` is set below: an answer at all means these requests
             # were not queued behind it.
             assert client.get("/api/health").status_code == 200 and client.get("/api/models").status_code == 200

@@ -1,4 +1,5 @@
-"""Heavy GET requests (window features of a new crop box, noise frames, a dataset's targets) as
+"""Heavy GET requests (window features of a new crop box, noise frames, a dataset's targets,
+the evaluation points of a model whose dataset is not in memory) as
 background builds: the work runs on the state's build threads (and, under ``rainfall serve``, in a
 low-priority worker process), never on the request path.
 

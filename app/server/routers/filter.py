@@ -39,8 +39,9 @@ async def filter_at(request: Request, model_id: str, state: StateDep, cutoff: fl
                                       rmse_all_mmh=rmse(y, pred),
                                       retention=float(r.retention), n_kept=int(r.n_kept), n=int(r.n))
 
-    return await answer_when_built(request, state, ("filter", entry.id, cutoff, split), "the model's dataset",
-                                   build, ready=state.evaluation_points_ready(entry.id))
+    return await answer_when_built(request, state, ("filter", entry.id, cutoff, split),
+                                   "the model's evaluation points", build,
+                                   ready=state.evaluation_points_ready(entry.id))
 
 
 @router.get("/curve", response_model=schemas.CurveResponse, responses=BUILDING,
@@ -58,7 +59,8 @@ async def filter_curve(request: Request, model_id: str, state: StateDep, split: 
                                      rmse_mmh=optional_floats(c.rmse[keep]), retention=floats(c.retention[keep]))
 
     return await answer_when_built(request, state, ("filter-curve", entry.id, split, max_points),
-                                   "the model's dataset", build, ready=state.evaluation_points_ready(entry.id))
+                                   "the model's evaluation points", build,
+                                   ready=state.evaluation_points_ready(entry.id))
 
 
 def thin_indices(n: int, max_points: int) -> np.ndarray:

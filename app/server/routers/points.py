@@ -28,5 +28,5 @@ async def get_points(request: Request, model_id: str, state: StateDep) -> Respon
                                       prediction_mmh=floats(p.prediction_mmh), error_prob=floats(p.error_prob),
                                       split=[str(s) for s in p.split], t_s=None if p.t_s is None else floats(p.t_s))
 
-    return await answer_when_built(request, state, ("points", entry.id), "the model's dataset", build,
+    return await answer_when_built(request, state, ("points", entry.id), "the model's evaluation points", build,
                                    ready=state.evaluation_points_ready(entry.id))
