@@ -885,22 +885,17 @@ class InspectorState:
 
 def _build_worker_init() -> None:
     """In the build process: lower its priority (the service comes first) and end it when the
-    service process is gone (a watcher thread; PR_SET_PDEATHSIG would follow the thread that
-    happened to start the process, not the service)."""
+    service process is gone (:func:`rainfall_core.workers.watch_parent`; PR_SET_PDEATHSIG would
+    follow the thread that happened to start the process, not the service)."""
     import os
+
+    from rainfall_core.workers import watch_parent
 
     try:
         os.nice(10)
     except OSError:
         pass
-    parent = os.getppid()
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(1.0)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="rainfall-build-parent-watch", daemon=True).start()
+    watch_parent(os.getppid())
 
 
 def pdf_grid(model: Any, n_points: int = PDF_GRID_POINTS) -> np.ndarray:

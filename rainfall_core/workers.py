@@ -47,7 +47,14 @@ def _die_with_parent(parent_pid: int) -> None:
 
             libc = ctypes.CDLL(None, use_errno=True)
             libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    if os.getppid() != parent_pid:  # the parent died before the line above took effect
+    watch_parent(parent_pid)
+
+
+def watch_parent(parent_pid: int) -> None:
+    """In a worker: end the process (exit 1) as soon as ``parent_pid`` is no longer its parent;
+    a daemon thread polls every :data:`PARENT_POLL_S` seconds. Portable, and unlike
+    ``PR_SET_PDEATHSIG`` it follows the parent process, not the thread that started the worker."""
+    if os.getppid() != parent_pid:  # the parent died already
         os._exit(1)
 
     def watch() -> None:

@@ -65,11 +65,16 @@ def filtered_trace_change_mmh(preset: SimPreset, seeds: range | list[int]) -> di
     return {rate: float(np.concatenate(d).mean()) for rate, d in sorted(diffs.items())}
 
 
-def ground_truth_floor_mmh(preset: SimPreset, seeds: range | list[int], *, window_s: float = 10.0,
-                           step_s: float = 1.0) -> dict[float, float]:
+def ground_truth_floor_mmh(preset: SimPreset, seeds: range | list[int], *, window_s: float | None = None,
+                           step_s: float | None = None) -> dict[float, float]:
     """RMS (mm/h) of (window target - mean rate in the lidar's volume), per nominal rate, pooled
-    over ``seeds``; windows of ``window_s`` at ``step_s`` over frames at the sensor's frame rate,
-    built by the pipeline's own :func:`compute_windows` inside each kept piece."""
+    over ``seeds``; windows of ``window_s`` at ``step_s`` (default: the pipeline's dataset
+    defaults) over frames at the sensor's frame rate, built by the pipeline's own
+    :func:`compute_windows` inside each kept piece."""
+    from rainfall_core.pipeline import DatasetConfig
+
+    window_s = DatasetConfig.duration_s if window_s is None else window_s
+    step_s = DatasetConfig.step_s if step_s is None else step_s
     rate_hz = float(preset.sensor.frame_rate_hz)
     J = max(int(round(window_s * rate_hz)), 1)
     S = max(int(round(step_s * rate_hz)), 1)
