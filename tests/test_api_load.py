@@ -123,10 +123,8 @@ def counted_frame_table(monkeypatch):
     return calls, release
 
 
-def test_identical_concurrent_feature_requests_build_once(state: InspectorState, counted_frame_table) -> None:
-    calls, release = counted_frame_table
-    rec = state.session("sim-fixture").recordings[0].name
-    url = f"/api/sessions/sim-fixture/recordings/{rec}/features?crop_size_m=7"
+def _three_concurrent_gets(state: InspectorState, url: str, calls: list, release: threading.Event) -> list:
+    """GET ``url`` three times at once while the held build runs; release it; the three answers."""
     with TestClient(create_app(state, build_wait_s=30)) as client:
         answers: list = []
         threads = [threading.Thread(target=lambda: answers.append(client.get(url))) for _ in range(3)]
@@ -138,7 +136,15 @@ def test_identical_concurrent_feature_requests_build_once(state: InspectorState,
         time.sleep(0.3)  # the other two requests arrive while the first build runs
         release.set()
         for t in threads:
-            t.join(30)
+            t.join(60)
+    return answers
+
+
+def test_identical_concurrent_feature_requests_build_once(state: InspectorState, counted_frame_table) -> None:
+    calls, release = counted_frame_table
+    rec = state.session("sim-fixture").recordings[0].name
+    url = f"/api/sessions/sim-fixture/recordings/{rec}/features?crop_size_m=7"
+    answers = _three_concurrent_gets(state, url, calls, release)
     assert [r.status_code for r in answers] == [200, 200, 200]
     assert len(calls) == 1  # one build for three requests
     assert answers[0].json() == answers[1].json() == answers[2].json()
@@ -280,18 +286,7 @@ def test_identical_concurrent_evaluation_requests_build_once(state: InspectorSta
     calls, release = counted_build_problem
     entry = _model_of_an_uncached_dataset(state, 7.5)
     url = f"/api/models/{entry.id}/points"
-    with TestClient(create_app(state, build_wait_s=30)) as client:
-        answers: list = []
-        threads = [threading.Thread(target=lambda: answers.append(client.get(url))) for _ in range(3)]
-        for t in threads:
-            t.start()
-        deadline = time.monotonic() + 10
-        while not calls and time.monotonic() < deadline:
-            time.sleep(0.01)
-        time.sleep(0.3)  # the other two requests arrive while the first build runs
-        release.set()
-        for t in threads:
-            t.join(60)
+    answers = _three_concurrent_gets(state, url, calls, release)
     assert [r.status_code for r in answers] == [200, 200, 200]
     assert len(calls) == 1
     assert answers[0].json() == answers[1].json() == answers[2].json()

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from app.cli import main
+from cliutil import one_line_error
 from rainfall_core.evaluation import evaluate
 from rainfall_core.model import load_model
 from rainfall_core.problem import load_problem, make_problem, save_problem
@@ -34,16 +35,6 @@ def files(tmp_path_factory):
     save_problem(problem, d / "problem.csv")
     assert main(["train", str(d / "problem.npz"), "--out", str(d / "model.npz"), "--quiet"]) == 0
     return d
-
-
-def _error(capsys, argv) -> str:
-    code = main(argv)
-    err = capsys.readouterr().err.strip()
-    assert code == 2, err
-    assert "Traceback" not in err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert len(lines) == 1, err
-    return lines[0]
 
 
 def test_train_writes_a_model(files, capsys):
@@ -153,7 +144,7 @@ def test_bad_inputs_give_one_line_errors(files, tmp_path, capsys):
     cases.append((["evaluate", str(tmp_path / "broken.npz"), problem], "truncated"))
     cases.append((["evaluate", model, problem, "--cutoffs", "0.25,2"], "--cutoffs"))
     for argv, expected in cases:
-        line = _error(capsys, argv)
+        line = one_line_error(capsys, argv)
         assert expected in line, (argv, line)
         assert line.startswith(f"rainfall {argv[0]}: error:"), line
     assert not (tmp_path / "x.npz").exists() and not (tmp_path / "p.csv").exists()

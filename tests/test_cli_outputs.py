@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from app.cli import main
+from cliutil import one_line_error
 from rainfall_core.problem import make_problem, save_problem
 
 SIM_ARGS = ["--segment-duration", "3", "--rates", "10", "--quiet"]
@@ -30,16 +31,6 @@ def files(tmp_path_factory):
     return d
 
 
-def _one_line_error(capsys, argv) -> str:
-    code = main(argv)
-    err = capsys.readouterr().err.strip()
-    assert code == 2, err
-    assert "Traceback" not in err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert len(lines) == 1, err
-    return lines[0]
-
-
 def _snapshot(folder: Path) -> dict[str, bytes]:
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
@@ -58,7 +49,7 @@ def _commands(d: Path, out: Path) -> dict[str, list[str]]:
 def test_an_existing_output_is_kept_without_force_and_replaced_with_it(files, tmp_path, capsys, command):
     out = tmp_path / "result.out"
     out.write_bytes(b"the user's file")
-    line = _one_line_error(capsys, _commands(files, out)[command])
+    line = one_line_error(capsys, _commands(files, out)[command])
     assert "exists (use --force to overwrite)" in line and str(out) in line
     assert out.read_bytes() == b"the user's file"
     assert main(_commands(files, out)[command] + ["--force"]) == 0
@@ -71,7 +62,7 @@ def test_an_existing_output_is_kept_without_force_and_replaced_with_it(files, tm
                                             ("predict", "problem.npz"), ("tune", "problem.npz")])
 def test_no_command_writes_over_its_own_input_even_with_force(files, capsys, command, victim):
     before = _snapshot(files)
-    line = _one_line_error(capsys, _commands(files, files / victim)[command] + ["--force"])
+    line = one_line_error(capsys, _commands(files, files / victim)[command] + ["--force"])
     assert "is also an input" in line
     assert _snapshot(files) == before
 
@@ -84,7 +75,7 @@ def test_bad_destinations_are_refused_before_any_work(files, tmp_path, capsys, c
              tmp_path / "missing" / "x.rfm": "does not exist",
              Path("/proc/self/x.rfm"): "cannot write in folder"}
     for out, message in cases.items():
-        line = _one_line_error(capsys, _commands(files, out)[command] + ["--force"])
+        line = one_line_error(capsys, _commands(files, out)[command] + ["--force"])
         assert message in line, line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dirlink", "folder"]
     assert not any((tmp_path / "folder").iterdir())
@@ -93,7 +84,7 @@ def test_bad_destinations_are_refused_before_any_work(files, tmp_path, capsys, c
 def test_features_refuses_to_replace_a_file_of_its_session(sim_session_dir, capsys):
     before = _snapshot(sim_session_dir)
     csv = sim_session_dir / "disdrometer.csv"
-    line = _one_line_error(capsys, ["features", str(sim_session_dir), "--out", str(csv), "--force", "--quiet"])
+    line = one_line_error(capsys, ["features", str(sim_session_dir), "--out", str(csv), "--force", "--quiet"])
     assert "is also an input" in line
     assert _snapshot(sim_session_dir) == before
 
@@ -110,7 +101,7 @@ def test_simulate_refuses_bad_folders_and_never_follows_a_link(tmp_path, capsys)
     cases = {"link": "symbolic link", "file": "exists and is not a folder", "full": "not empty",
              "missing/s": "does not exist"}
     for name, message in cases.items():
-        line = _one_line_error(capsys, ["simulate", preset, "--out", str(tmp_path / name), *SIM_ARGS])
+        line = one_line_error(capsys, ["simulate", preset, "--out", str(tmp_path / name), *SIM_ARGS])
         assert message in line, line
         assert "--force" not in line  # simulate has no --force
     assert (tmp_path / "link").is_symlink() and not any(real.iterdir())
@@ -131,7 +122,7 @@ def test_simulate_keeps_files_that_appear_in_its_output_folder(tmp_path, capsys,
         return original(session)
 
     monkeypatch.setattr(sim, "write_session_manifest", intruder)
-    line = _one_line_error(capsys, ["simulate", "sample_configs/sim_demo.toml", "--out", str(out), *SIM_ARGS])
+    line = one_line_error(capsys, ["simulate", "sample_configs/sim_demo.toml", "--out", str(out), *SIM_ARGS])
     assert "appeared" in line
     assert _snapshot(out) == {"notes.txt": b"the user's notes"}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["session"]
@@ -142,7 +133,7 @@ def test_experiment_force_never_removes_its_inputs(tmp_path, capsys):
     out.mkdir()
     config = out / "exp.toml"
     config.write_text(Path("sample_configs/experiments_primary.toml").read_text())
-    line = _one_line_error(capsys, ["experiment", str(config), "--out", str(out), "--force", "--check"])
+    line = one_line_error(capsys, ["experiment", str(config), "--out", str(out), "--force", "--check"])
     assert "input" in line
     assert config.is_file()
 
@@ -156,7 +147,7 @@ def test_simulate_refuses_a_file_system_without_room_for_the_session(tmp_path, c
     usage = collections.namedtuple("usage", "total used free")
     real = shutil.disk_usage
     monkeypatch.setattr(fileio.shutil, "disk_usage", lambda p: usage(real(p).total, real(p).total, 1024 * 1024))
-    line = _one_line_error(capsys, ["simulate", "sample_configs/sim_demo.toml", "--out", str(tmp_path / "s"), "--quiet"])
+    line = one_line_error(capsys, ["simulate", "sample_configs/sim_demo.toml", "--out", str(tmp_path / "s"), "--quiet"])
     assert "MB needed, only 1 MB free" in line
     assert list(tmp_path.iterdir()) == []
 
@@ -165,7 +156,7 @@ def test_experiment_force_replaces_only_an_earlier_runs_folder(tmp_path, capsys)
     precious = tmp_path / "project"
     precious.mkdir()
     (precious / "thesis.tex").write_text("years of work")
-    line = _one_line_error(capsys, ["experiment", "sample_configs/experiments_primary.toml", "--out", str(precious),
+    line = one_line_error(capsys, ["experiment", "sample_configs/experiments_primary.toml", "--out", str(precious),
                                     "--force", "--check"])
     assert "not an earlier experiment's output" in line
     assert (precious / "thesis.tex").read_text() == "years of work"
