@@ -106,11 +106,25 @@ def test_float32_input_is_accepted(rng, kernel):
 
 def test_large_lattice_and_duplicates_beyond_the_dense_size(rng):
     """Clouds above DENSE_MAX (the default dispatch) with massive ties and repeated points."""
-    cube = np.stack(np.meshgrid(*[np.arange(12.0)] * 3), -1).reshape(-1, 3)
+    cube = np.stack(np.meshgrid(*[np.arange(16.0)] * 3), -1).reshape(-1, 3)
     assert len(cube) > DENSE_MAX
     check(cube)
-    base = rng.normal(0, 1.0, (900, 3))
-    check(np.concatenate([base, base[rng.integers(0, 900, 700)]]))
+    base = rng.normal(0, 1.0, (2000, 3))
+    dup = np.concatenate([base, base[rng.integers(0, 2000, DENSE_MAX - 1500)]])
+    assert len(dup) > DENSE_MAX
+    check(dup)
+
+
+def test_dense_prim_at_its_largest_size_on_a_ring_with_ties(rng):
+    """Dense Prim at DENSE_MAX points (the default dispatch): a rain-like ring 4-8 m out with
+    duplicated points and a lattice patch (many equal keys, zero keys) mixed in."""
+    n_ring = DENSE_MAX - 600
+    r, az = rng.uniform(4, 8, n_ring), rng.uniform(0, 2 * np.pi, n_ring)
+    ring = np.c_[r * np.cos(az), r * np.sin(az), rng.uniform(-1, 2, n_ring)]
+    patch = np.stack(np.meshgrid(*[np.arange(0.0, 0.8, 0.1)] * 3), -1).reshape(-1, 3) + [5.0, 0, 0]
+    pts = np.concatenate([ring, patch, ring[: 600 - len(patch)]])
+    assert len(pts) == DENSE_MAX
+    check(pts)
 
 
 def test_two_dimensional_input_and_bad_shapes(kernel, rng):

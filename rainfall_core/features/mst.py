@@ -3,7 +3,7 @@
 Algorithm (exact, no approximation):
 
 - Up to :data:`DENSE_MAX` points: Prim's algorithm on distances computed on the fly (O(P^2)
-  time, O(P) memory, one vectorized sweep per added point); at these sizes it beats the tree.
+  time, O(P) memory, two SIMD sweeps per added point); at these sizes it beats the tree.
 - Above: Boruvka's algorithm over a kd-tree. Every round, each component finds its shortest edge
   to another component by one nearest-foreign-neighbour search per member point: the search
   skips kd-tree nodes whose points all lie in the member's own component and nodes farther than
@@ -28,14 +28,19 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-#: Clouds up to this many points are solved by dense Prim: its branch-free sweep beats the tree
-#: search up to about 1,400 points, uniform or clustered (measured on the project's 2-core x86
-#: machine with benchmarks/bench_features.py, which prints both at the crossover).
-DENSE_MAX = 1400
+#: Clouds up to this many points are solved by dense Prim: its SIMD sweeps beat the kd-tree
+#: Boruvka up to about 3,500 points on real rain frames, clustered and uniform ones alike
+#: (measured on the project's 2-core x86 machine with benchmarks/bench_features.py, whose
+#: ``crossover`` section times both kernels side by side from 1,000 to 5,000 points).
+DENSE_MAX = 3500
 #: Points per kd-tree leaf.
 _LEAF_SIZE = 16
 #: Neighbours listed per point once; later rounds look there before searching the tree.
 _K_NEAR = 5
+
+
+#: Bit pattern of the largest int64; above the bits of every squared distance, +inf included.
+_INT64_MAX = np.int64(0x7FFFFFFFFFFFFFFF)
 
 
 @njit(cache=True, nogil=True)
@@ -43,12 +48,24 @@ def _prim(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Dense Prim on (P, 3) points: (i (P-1,), j (P-1,), squared lengths (P-1,)).
 
     The points not yet in the tree are kept packed at the front of per-axis arrays (the one
-    added is swapped with the last), so each step is one branch-free, vectorizable sweep.
+    added is swapped with the last). Each step is two sweeps that LLVM turns into SIMD code:
+
+    - the update of every outside point's squared distance to the tree (``key``) and nearest
+      tree point (``via``) by the point just added: branch-free selects, no reduction, so it
+      vectorizes without any fast-math flag (plain IEEE float64, the same rounding as scalar);
+    - the smallest key, found as the smallest of the keys' int64 bit patterns: squared
+      distances are non-negative (+0.0, never -0.0, up to +inf), and such doubles order exactly
+      like their bit patterns; an integer min reduction vectorizes, a float one does not
+      (LLVM would need fast-math, which this module never uses). A scan for the first key with
+      those bits gives the point.
+
+    About 3x faster than one scalar sweep doing both (measured with bench_features.py).
     """
     n = p.shape[0]
     m = n - 1
     rx, ry, rz = np.empty(m), np.empty(m), np.empty(m)
     key = np.full(m, np.inf)  # squared distance of each outside point to the tree
+    key_bits = key.view(np.int64)  # the same memory read as integers (same order, see above)
     via = np.zeros(m, np.int64)  # its nearest tree point
     ids = np.empty(m, np.int64)
     for t in range(m):
@@ -59,14 +76,17 @@ def _prim(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         for t in range(m):
             dx, dy, dz = rx[t] - ux, ry[t] - uy, rz[t] - uz
             d = dx * dx + dy * dy + dz * dz
-            closer = d < key[t]
-            key[t] = d if closer else key[t]
+            kt = key[t]
+            closer = d < kt
+            key[t] = d if closer else kt
             via[t] = u if closer else via[t]
-        b, bd = 0, key[0]
-        for t in range(1, m):
-            if key[t] < bd:
-                b, bd = t, key[t]
-        ei[k], ej[k], ew[k] = via[b], ids[b], bd
+        best = _INT64_MAX
+        for t in range(m):
+            best = min(best, key_bits[t])
+        b = 0
+        while key_bits[b] != best:
+            b += 1
+        ei[k], ej[k], ew[k] = via[b], ids[b], key[b]
         u, ux, uy, uz = ids[b], rx[b], ry[b], rz[b]
         m -= 1
         rx[b], ry[b], rz[b], key[b], via[b], ids[b] = rx[m], ry[m], rz[m], key[m], via[m], ids[m]
