@@ -9,8 +9,10 @@ Every ratio is against a baseline measured in the same run:
 2. The same on clustered synthetic frames (density falling off with range, as rain seen by a
    lidar) and on uniform ones, by size.
 3. Against the dense MST (scipy's csgraph MST on the dense distance matrix) at every size from 2
-   to 2,500 points (beyond, the dense matrix only grows worse): the exact EMST must never be
-   slower.
+   to 2,500 points and at the kernel switch (``DENSE_MAX``; beyond, the dense matrix only grows
+   worse): the exact EMST must never be slower.
+3b. The two compiled kernels (dense Prim and kd-tree Boruvka) side by side on the same clouds
+   from 1,000 to 5,000 points, real and synthetic (``crossover``): where ``DENSE_MAX`` belongs.
 4. All-in features (read, decode, crop, features) of every frame of the primary session's rain
    cloud on one core: ms per frame and x real time at the session's frame rate; the same with
    the baseline EMST on a part of it.
@@ -138,19 +140,28 @@ def clustered(rng: np.random.Generator, n: int) -> np.ndarray:
 
 def time_frames(fn, frames: list[np.ndarray], repeats: int) -> float:
     """Best total time (s) of ``fn`` over all ``frames``."""
-    for f in frames[:3]:
-        fn(f)
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for f in frames:
+    return time_side_by_side([fn], frames, repeats)[0]
+
+
+def time_side_by_side(fns, frames: list[np.ndarray], repeats: int) -> list[float]:
+    """Best total time (s) of each of ``fns`` over all ``frames``, the functions taking turns
+    within every repeat (so that a load change on the shared machine hits them alike)."""
+    for fn in fns:
+        for f in frames[:3]:
             fn(f)
-        best = min(best, time.perf_counter() - t0)
+    best = [float("inf")] * len(fns)
+    for _ in range(repeats):
+        for k, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            for f in frames:
+                fn(f)
+            best[k] = min(best[k], time.perf_counter() - t0)
     return best
 
 
-def bench_emst_classes(label: str, frames: list[np.ndarray], baseline, repeats: int) -> None:
-    print(f"== exact EMST on {label}: {len(frames)} frames, today's code vs the compiled EMST")
+def bench_emst_classes(label: str, frames: list[np.ndarray], baseline, previous, repeats: int) -> None:
+    print(f"== exact EMST on {label}: {len(frames)} frames, today's code vs the compiled EMST"
+          + (" (and the previous compiled EMST)" if previous else ""))
     sizes = np.array([len(f) for f in frames])
     for lo, hi in SIZE_CLASSES:
         sel = [f for f, n in zip(frames, sizes) if lo <= n < hi]
@@ -159,15 +170,16 @@ def bench_emst_classes(label: str, frames: list[np.ndarray], baseline, repeats: 
         for f in sel[:: max(1, len(sel) // 20)]:
             a, b = emst_length(f), baseline.emst_length(f)
             assert abs(a - b) <= 1e-9 * max(a, 1e-12), (len(f), a, b)
-        t_new = time_frames(emst_length, sel, repeats)
-        t_old = time_frames(baseline.emst_length, sel, max(1, repeats // 2))
+        fns = [emst_length, baseline.emst_length] + ([previous.emst_length] if previous else [])
+        t_new, t_old, *t_prev = time_side_by_side(fns, sel, repeats)
         med = int(np.median([len(f) for f in sel]))
+        prev = (f" | previous {t_prev[0] / len(sel) * 1e3:7.3f} ms (x{t_prev[0] / t_new:4.1f})" if t_prev else "")
         print(f"  {lo:5d}-{hi - 1:<5d} points: {len(sel):4d} frames (median {med:5d}): "
               f"new {t_new / len(sel) * 1e3:7.3f} ms | today {t_old / len(sel) * 1e3:7.3f} ms per frame "
-              f"(x{t_old / t_new:5.1f})")
+              f"(x{t_old / t_new:5.1f}){prev}")
 
 
-def bench_emst_synthetic(rng: np.random.Generator, baseline, quick: bool) -> None:
+def bench_emst_synthetic(rng: np.random.Generator, baseline, previous, quick: bool) -> None:
     print("== exact EMST on synthetic frames (clustered: rain-like range fall-off; uniform in the box)")
     for kind in ("clustered", "uniform"):
         for n in (150, 300, 600, 1000, 1500, 2500, 4000):
@@ -175,16 +187,19 @@ def bench_emst_synthetic(rng: np.random.Generator, baseline, quick: bool) -> Non
                       for _ in range(3 if quick else 6)]
             for c in clouds[:2]:
                 assert abs(emst_length(c) - baseline.emst_length(c)) <= 1e-9 * emst_length(c)
-            t_new = time_frames(emst_length, clouds, 3) / len(clouds)
-            t_old = time_frames(baseline.emst_length, clouds, 2) / len(clouds)
-            print(f"  {kind:9s} n={n:5d}: new {t_new * 1e3:7.3f} ms | today {t_old * 1e3:7.3f} ms (x{t_old / t_new:5.1f})")
+            fns = [emst_length, baseline.emst_length] + ([previous.emst_length] if previous else [])
+            t_new, t_old, *t_prev = (t / len(clouds) for t in time_side_by_side(fns, clouds, 3))
+            prev = f" | previous {t_prev[0] * 1e3:7.3f} ms (x{t_prev[0] / t_new:4.1f})" if t_prev else ""
+            print(f"  {kind:9s} n={n:5d}: new {t_new * 1e3:7.3f} ms | today {t_old * 1e3:7.3f} ms "
+                  f"(x{t_old / t_new:5.1f}){prev}")
 
 
 def bench_dense(rng: np.random.Generator, baseline, quick: bool) -> None:
     print("== exact EMST vs the dense MST (scipy csgraph on the dense distance matrix), clustered points")
     print(f"   (dense Prim kernel up to {mst.DENSE_MAX} points, kd-tree Boruvka above)")
     worst = float("inf")
-    for n in (2, 3, 5, 10, 20, 50, 100, 150, 200, 300, 500, 800, 1000, 1400, 1401, 2000, 2500):
+    for n in (2, 3, 5, 10, 20, 50, 100, 150, 200, 300, 500, 800, 1000, 1400, 2000, 2500, mst.DENSE_MAX,
+              mst.DENSE_MAX + 1):
         pts = clustered(rng, n)
         assert abs(emst_length(pts) - csgraph_dense(pts)) <= 1e-9 * max(csgraph_dense(pts), 1e-12)
         number = max(1, int((2e4 if quick else 1e5) / (n * n) * 50)) if n > 100 else (200 if quick else 1000)
@@ -195,6 +210,38 @@ def bench_dense(rng: np.random.Generator, baseline, quick: bool) -> None:
         print(f"  n={n:5d}: new {t_new * 1e3:8.3f} ms | dense {t_dense * 1e3:8.3f} ms (x{t_dense / t_new:6.1f}) | "
               f"today {t_old * 1e3:8.3f} ms (today vs dense x{t_dense / t_old:5.2f})")
     print(f"  smallest dense/new ratio over all sizes: x{worst:.1f}")
+
+
+def bench_crossover(rng: np.random.Generator, real: list[np.ndarray], quick: bool) -> None:
+    """Dense Prim against kd-tree Boruvka on the same clouds, by size (both exact: equal lengths)."""
+    print(f"== the two EMST kernels side by side (DENSE_MAX = {mst.DENSE_MAX}: Prim up to it, Boruvka above)")
+
+    def prim(p: np.ndarray) -> float:
+        return float(np.sqrt(mst._prim(p)[2]).sum())
+
+    def boruvka(p: np.ndarray) -> float:
+        return float(np.sqrt(mst._boruvka(p, mst._LEAF_SIZE, mst._K_NEAR)[2]).sum())
+
+    def compare(label: str, clouds: list[np.ndarray]) -> None:
+        clouds = [np.ascontiguousarray(c, dtype=np.float64) for c in clouds]
+        for c in clouds[:2]:
+            assert abs(prim(c) - boruvka(c)) <= 1e-9 * prim(c)
+        t_p, t_b = (t / len(clouds) for t in time_side_by_side([prim, boruvka], clouds, 3))
+        print(f"  {label}: Prim {t_p * 1e3:7.3f} ms | Boruvka {t_b * 1e3:7.3f} ms (Boruvka / Prim x{t_b / t_p:4.2f})")
+
+    sizes = np.array([len(f) for f in real])
+    per_bin = 8 if quick else 25
+    for lo, hi in ((1000, 1500), (1500, 2000), (2000, 2500), (2500, 3000), (3000, 3500), (3500, 4000),
+                   (4000, 5000)):
+        sel = [f for f, n in zip(real, sizes) if lo <= n < hi]
+        if sel:
+            sel = sel[:: max(1, len(sel) // per_bin)]
+            compare(f"real {lo:4d}-{hi - 1:<4d} points, {len(sel):3d} frames", sel)
+    for kind in ("clustered", "uniform"):
+        for n in (1000, 2000, 3000, 3500, 4000, 5000):
+            clouds = [clustered(rng, n) if kind == "clustered" else rng.uniform(BOX.lower, BOX.upper, (n, 3))
+                      for _ in range(3 if quick else 6)]
+            compare(f"{kind:9s} n={n:5d}", clouds)
 
 
 # ---------------------------------------------------------------------------------- pipeline
@@ -363,25 +410,37 @@ def main() -> None:
     ap.add_argument("--workers-recording", help="its recording (default: the first)")
     ap.add_argument("--work", default=str(Path(tempfile.gettempdir()) / "lidar-rainfall-bench"))
     ap.add_argument("--baseline", default=BASELINE_REF, help="git commit whose EMST is today's code")
-    ap.add_argument("--only", default="real,synthetic,dense,allin,workers,skipped,crop,decode",
+    ap.add_argument("--previous", help="a git commit whose EMST is timed too, beside the new and the baseline "
+                                       "(real and synthetic sections)")
+    ap.add_argument("--only", default="real,synthetic,dense,crossover,allin,workers,skipped,crop,decode",
                     help="comma-separated sections")
     args = ap.parse_args()
     os.environ.setdefault("LIDAR_RAINFALL_CACHE", str(Path(args.work) / "cache"))
     only = set(args.only.split(","))
     rng = np.random.default_rng(2024)
     baseline = load_baseline(args.baseline)
-    print(f"numpy {np.__version__}, {os.cpu_count()} CPUs, load average {load_avg()}, baseline {args.baseline}")
+    previous = load_baseline(args.previous) if args.previous else None
+    if previous:
+        warm = np.random.default_rng(0)  # its own draws: the clouds below stay the same with or without it
+        previous.emst_length(clustered(warm, 2000)), previous.emst_length(clustered(warm, 50))  # compile
+    print(f"numpy {np.__version__}, {os.cpu_count()} CPUs, load average {load_avg()}, baseline {args.baseline}"
+          + (f", previous {args.previous}" if previous else ""))
     emst_length(clustered(rng, 2000)), emst_length(clustered(rng, 50))  # compile / load the kernels
     sessions = ensure_sessions(args)
-    if "real" in only:
+    real: list[np.ndarray] = []
+    if "real" in only or "crossover" in only:
         for label, path in sessions.items():
             frames, every = real_frames(path, 250 if args.quick else 1000)
-            bench_emst_classes(f"real frames of the {label} session (every {every}th frame)", frames, baseline,
-                               2 if args.quick else 3)
+            real += frames
+            if "real" in only:
+                bench_emst_classes(f"real frames of the {label} session (every {every}th frame)", frames,
+                                   baseline, previous, 2 if args.quick else 3)
     if "synthetic" in only:
-        bench_emst_synthetic(rng, baseline, args.quick)
+        bench_emst_synthetic(rng, baseline, previous, args.quick)
     if "dense" in only:
         bench_dense(rng, baseline, args.quick)
+    if "crossover" in only:
+        bench_crossover(rng, real, args.quick)
     if "allin" in only:
         bench_all_in(sessions["primary"], baseline, args.quick)
     if "workers" in only:
