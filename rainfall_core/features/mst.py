@@ -51,8 +51,9 @@ def _prim(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     added is swapped with the last). Each step is two sweeps that LLVM turns into SIMD code:
 
     - the update of every outside point's squared distance to the tree (``key``) and nearest
-      tree point (``via``) by the point just added: branch-free selects, no reduction, so it
-      vectorizes without any fast-math flag (plain IEEE float64, the same rounding as scalar);
+      tree point (``via``) by the point just added: a compare and two conditional stores, no
+      reduction, so it vectorizes (masked stores) without any fast-math flag (plain IEEE
+      float64, the same rounding as scalar code);
     - the smallest key, found as the smallest of the keys' int64 bit patterns: squared
       distances are non-negative (+0.0, never -0.0, up to +inf), and such doubles order exactly
       like their bit patterns; an integer min reduction vectorizes, a float one does not
@@ -76,10 +77,9 @@ def _prim(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         for t in range(m):
             dx, dy, dz = rx[t] - ux, ry[t] - uy, rz[t] - uz
             d = dx * dx + dy * dy + dz * dz
-            kt = key[t]
-            closer = d < kt
-            key[t] = d if closer else kt
-            via[t] = u if closer else via[t]
+            if d < key[t]:
+                key[t] = d
+                via[t] = u
         best = _INT64_MAX
         for t in range(m):
             best = min(best, key_bits[t])
