@@ -29,9 +29,10 @@ import numpy as np
 from numba import njit
 
 #: Clouds up to this many points are solved by dense Prim: its SIMD sweeps beat the kd-tree
-#: Boruvka up to about 4,000-4,500 points on real rain frames, clustered and uniform ones alike
+#: Boruvka up to about 3,500-4,500 points on real rain frames, clustered and uniform ones alike
 #: (measured on the project's 2-core x86 machine with benchmarks/bench_features.py, whose
-#: ``crossover`` section times both kernels side by side from 1,000 to 5,000 points).
+#: ``crossover`` section times both kernels side by side from 1,000 to 5,000 points; around the
+#: switch the two are within ~10 % of each other).
 DENSE_MAX = 4000
 #: Points per kd-tree leaf.
 _LEAF_SIZE = 16
