@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from rainfall_core import settings as S
 from rainfall_core.config import Section
 from rainfall_core.errors import BagError, ConfigError, DataError
 from rainfall_core.features.frame import FRAME_FEATURES, check_feature_names, frame_features
@@ -47,7 +48,7 @@ from rainfall_core.io.poses import PoseTrack
 from rainfall_core.io.session import MANIFEST_NAME, Recording, Session, load_session
 from rainfall_core.preprocess.crop import CropBox
 from rainfall_core.preprocess.ground_truth import filter_ground_truth
-from rainfall_core.preprocess.noise import (NOISE_MODES, BackgroundModel, MapFilter, NoiseSettings, extract_label,
+from rainfall_core.preprocess.noise import (BackgroundModel, MapFilter, NoiseSettings, extract_label,
                                             load_map_cloud)
 from rainfall_core.problem import RegressionProblem, make_problem
 
@@ -92,8 +93,8 @@ class DatasetConfig:
     session: Session
     recordings: tuple[str, ...]
     box: CropBox = CropBox()
-    duration_s: float = 10.0
-    step_s: float = 1.0
+    duration_s: float = S.DURATION_S.default
+    step_s: float = S.STEP_S.default
     noise: NoiseSettings = NoiseSettings()
     frame_features: tuple[str, ...] = FRAME_FEATURES
     workers: int | None = None
@@ -149,19 +150,16 @@ def _parse(session: Session, table: dict[str, Any], where: str) -> DatasetConfig
         raise ConfigError(f"{where}: unknown recording(s) {', '.join(unknown)} (known: {', '.join(names)})")
     if not recs:
         raise ConfigError(f"{where}: no recordings selected")
-    box = CropBox(size_m=sec.float("crop_size_m", 10.0, positive=True), z_min_m=sec.float("z_min_m", -1.0),
-                  z_max_m=sec.float("z_max_m", 4.0))
-    noise = NoiseSettings(mode=sec.str("noise", "none", choices=NOISE_MODES),
-                          rain_labels=tuple(int(v) for v in sec.floats("rain_labels", (1,))),
-                          label_field=sec.str("label_field", "label"),
-                          voxel_m=sec.float("voxel_m", 0.1, positive=True),
-                          static_fraction=sec.float("static_fraction", 0.5, minimum=0.0, maximum=1.0),
-                          map_distance_m=sec.float("map_distance_m", 0.2, positive=True))
-    frame_names = check_feature_names(sec.strs("frame_features", FRAME_FEATURES), where=f"{where} frame_features")
+    box = CropBox(size_m=S.CROP_SIZE_M.read(sec), z_min_m=S.Z_MIN_M.read(sec), z_max_m=S.Z_MAX_M.read(sec))
+    noise = NoiseSettings(mode=S.NOISE.read(sec),
+                          rain_labels=tuple(int(v) for v in sec.floats("rain_labels", S.RAIN_LABELS)),
+                          label_field=sec.str("label_field", S.LABEL_FIELD),
+                          voxel_m=S.VOXEL_M.read(sec), static_fraction=S.STATIC_FRACTION.read(sec),
+                          map_distance_m=S.MAP_DISTANCE_M.read(sec))
+    frame_names = check_feature_names(sec.strs("frame_features", S.FRAME_FEATURES), where=f"{where} frame_features")
     workers = sec.int("workers", None, minimum=1)
-    cfg = DatasetConfig(session=session, recordings=recs, box=box,
-                        duration_s=sec.float("duration_s", 10.0, positive=True),
-                        step_s=sec.float("step_s", 1.0, positive=True), noise=noise, frame_features=frame_names,
+    cfg = DatasetConfig(session=session, recordings=recs, box=box, duration_s=S.DURATION_S.read(sec),
+                        step_s=S.STEP_S.read(sec), noise=noise, frame_features=frame_names,
                         workers=workers, cache=sec.bool("cache", True))
     sec.reject_unknown()
     cfg.frames_per_window, cfg.step_frames  # noqa: B018  (validate now, not deep inside a worker)

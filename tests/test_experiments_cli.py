@@ -15,7 +15,7 @@ def write_config(tmp_path, session_block: str, sweeps: str = "") -> str:
         [model]
         depth = 1
         [model.thresholds]
-        1 = [20.0]
+        depth_1 = [20.0]
         """) + (sweeps or '[[sweeps]]\nname = "d"\nparameter = "depth"\nvalues = [0, 1]\n')
     p = tmp_path / "exp.toml"
     p.write_text(text)

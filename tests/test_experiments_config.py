@@ -17,9 +17,9 @@ from rainfall_core.experiments.runner import plan
 
 THRESHOLDS = """
 [model.thresholds]
-1 = [20.0]
-2 = [20.0, 10.0, 40.0]
-3 = [20.0, 10.0, 40.0, 5.0, 15.0, 30.0, 60.0]
+depth_1 = [20.0]
+depth_2 = [20.0, 10.0, 40.0]
+depth_3 = [20.0, 10.0, 40.0, 5.0, 15.0, 30.0, 60.0]
 """
 
 BASE = """
@@ -79,8 +79,8 @@ def test_parses_sweeps_into_runs_with_static_parameters(tmp_path):
     assert [s.name for s in cfg.sweeps] == ["depth", "duration", "crop"]
     depth = cfg.sweep("depth")
     assert [r.model.depth for r in depth.runs] == [0, 1, 2, 3]
-    assert depth.runs[0].model.thresholds == ()
-    assert depth.runs[2].model.thresholds == (20.0, 10.0, 40.0)
+    assert depth.runs[0].model.tree_thresholds == ()
+    assert depth.runs[2].model.tree_thresholds == (20.0, 10.0, 40.0)
     assert all(r.dataset.duration_s == 10.0 and r.dataset.crop_size_m == 10.0 for r in depth.runs)
     crop = cfg.sweep("crop")
     assert [r.dataset.crop_size_m for r in crop.runs] == [10.0, 15.0, 20.0]
@@ -109,7 +109,7 @@ def test_plan_shares_features_and_identical_models(tmp_path):
     ("[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = []\n", "'values' must be a non-empty array"),
     ("[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = [1, 1]\n", "duplicates"),
     ("[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = [1.5]\n", "must be an integer"),
-    ("[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = [9]\n", "must be in 0..6"),
+    ("[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = [9]\n", "must be an integer >= 0 and <= 6"),
     ("[[sweeps]]\nname = \"x\"\nparameter = \"crop_size_m\"\nvalues = [-5.0]\n", "must be > 0"),
     ("[[sweeps]]\nname = \"x\"\nparameter = \"noise\"\nvalues = [\"magic\"]\n", "noise must be one of"),
     ("[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = [1]\ndepth = 2\n", "'depth' is the swept parameter"),
@@ -123,9 +123,20 @@ def test_bad_sweeps_are_named(tmp_path, extra, message):
 
 
 def test_depth_without_thresholds_names_the_table(tmp_path):
-    text = BASE + "[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = [4]\n"
-    with pytest.raises(ConfigError, match=r"\[model.thresholds\]"):
-        load(tmp_path, text.replace('[model]\n', '[model]\nthreshold_preset = "nonexistent"\n'))
+    text = BASE + "[[sweeps]]\nname = \"x\"\nparameter = \"depth\"\nvalues = [5]\n"  # no preset has depth 5
+    with pytest.raises(ConfigError, match=r"\[model.thresholds\] depth_5"):
+        load(tmp_path, text)
+
+
+def test_thresholds_in_the_wrong_order_fail_at_load_time(tmp_path):
+    # Before any simulation: the order is checked by the model configs' parser (one dialect).
+    with pytest.raises(ConfigError, match="depth_2.*left subtree"):
+        load(tmp_path, BASE.replace("depth_2 = [20.0, 10.0, 40.0]", "depth_2 = [10.0, 20.0, 40.0]") + SWEEPS)
+
+
+def test_old_threshold_dialect_is_refused_with_a_hint(tmp_path):
+    with pytest.raises(ConfigError, match=r"write depth_2 = \[\.\.\.\]"):
+        load(tmp_path, BASE.replace("depth_2 = [20.0, 10.0, 40.0]", "2 = [20.0, 10.0, 40.0]") + SWEEPS)
 
 
 @pytest.mark.parametrize("text, message", [
@@ -134,8 +145,8 @@ def test_depth_without_thresholds_names_the_table(tmp_path):
     (BASE.replace("duration_s = 10.0", "duration_s = \"long\"") + SWEEPS, "'duration_s' must be a number"),
     (BASE, "missing key 'sweeps'"),
     (BASE + SWEEPS + SWEEPS, "duplicate sweep names"),
-    (BASE.replace("2 = [20.0, 10.0, 40.0]", "2 = [20.0, 10.0]") + SWEEPS, "depth 2 needs 3 thresholds"),
-    (BASE + "[evaluation]\ncutoffs = [1.5]\n" + SWEEPS, "'cutoffs' must be < 1"),
+    (BASE.replace("depth_2 = [20.0, 10.0, 40.0]", "depth_2 = [20.0, 10.0]") + SWEEPS, "depth 2 needs 3 thresholds"),
+    (BASE + "[evaluation]\ncutoffs = [1.5]\n" + SWEEPS, "must be > 0 and < 1"),
     (BASE + "[report]\nbaseline_sweep = \"nope\"\n" + SWEEPS, "unknown sweep 'nope'"),
     (BASE + "[report]\nbaseline_sweep = \"duration\"\nbaseline_value = 7.0\n" + SWEEPS, "'baseline_value' must be one of"),
 ])

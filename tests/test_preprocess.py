@@ -151,7 +151,7 @@ def test_rotated_pose_is_applied():
 
 
 def test_noise_settings_validation():
-    with pytest.raises(ConfigError, match="noise mode must be one of none, label, background, map"):
+    with pytest.raises(ConfigError, match="'noise' must be one of none, label, background, map"):
         NoiseSettings(mode="magic")
     with pytest.raises(ConfigError, match="static_fraction"):
         NoiseSettings(mode="background", static_fraction=1.5)

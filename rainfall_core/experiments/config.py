@@ -17,7 +17,7 @@ seed), static model and dataset parameters, and one or more sweeps, each varying
     depth = 2
     threshold_preset = "primary"   # model.default_thresholds(depth, preset) ...
     [model.thresholds]             # ... unless given explicitly per depth (level order)
-    3 = [112.7, 47.0, 197.0, 21.2, 77.5, 152.5, 246.2]
+    depth_3 = [112.7, 47.0, 197.0, 21.2, 77.5, 152.5, 246.2]
 
     [features]                     # static dataset parameters
     duration_s = 10.0
@@ -60,17 +60,19 @@ from typing import Any
 from rainfall_core.config import Section, load_toml
 from rainfall_core.errors import ConfigError, RainfallError
 from rainfall_core.io.session import PLATFORMS, is_session_dir, load_session
-from rainfall_core.model.settings import ModelConfig, parse_support
+from rainfall_core import settings as S
+from rainfall_core.model.settings import ModelConfig, parse_model_section
 
 # Sample configs ship next to the package; presets named in a config are looked up there too.
 SAMPLE_CONFIGS = Path(__file__).resolve().parents[2] / "sample_configs"
 
-MODEL_PARAMETERS = ("depth", "degree", "max_iter", "tol", "seed")
+MODEL_PARAMETERS = ("depth", "degree", "max_iter", "tol", "seed")  # keys of ModelConfig a sweep may set
 DATASET_PARAMETERS = ("duration_s", "crop_size_m", "step_s", "noise", "platforms")
 SWEEPABLE = ("depth", "degree", "duration_s", "crop_size_m", "step_s", "noise")
 PAPER_REFERENCES = ("table1", "secondary", "none")
-NOISE_MODES = ("none", "label", "background", "map")
-MAX_DEPTH = 6
+#: The bounds of every swept value: the settings' one home.
+_PARAMS = {p.key: p for p in (S.DEPTH, S.DEGREE, S.MAX_ITER, S.TOL, S.MODEL_SEED, S.DURATION_S, S.CROP_SIZE_M,
+                              S.STEP_S, S.NOISE)}
 
 # The ground-truth filter drops 10 disdrometer readings at each end of a segment (100 s at the
 # Parsivel's 0.1 Hz).
@@ -102,19 +104,6 @@ class SessionSpec:
 
 
 @dataclass(frozen=True)
-class ModelParams:
-    """Model parameters of one run; ``thresholds`` are resolved for ``depth`` (level order)."""
-
-    depth: int
-    thresholds: tuple[float, ...]
-    degree: int = 2
-    max_iter: int = 1000
-    tol: float = 1e-6
-    seed: int = 0
-    support_mmh: tuple[float, float] = ModelConfig.support_mmh
-
-
-@dataclass(frozen=True)
 class DatasetParams:
     """Dataset parameters of one run. ``noise`` None means the session's default."""
 
@@ -138,7 +127,7 @@ class RunSpec:
     parameter: str
     value: Any
     label: str
-    model: ModelParams
+    model: ModelConfig
     dataset: DatasetParams
 
     @property
@@ -150,7 +139,7 @@ class RunSpec:
 
     def model_key(self) -> tuple:
         """Runs with equal keys give identical results (training is seeded): train once."""
-        return (self.dataset.features_key(), self.model)
+        return (self.dataset.features_key(), self.model.key())
 
 
 @dataclass(frozen=True)
@@ -249,34 +238,20 @@ def load_experiment_config(path: str | os.PathLike[str], *, cache_dir: str | os.
     title = raw.str("title", name)
     session = _session_spec(raw.sub("session", required=True), path, cache_dir)
 
-    model_sec = raw.sub("model")
-    threshold_preset = model_sec.str("threshold_preset", "primary")
-    explicit = _explicit_thresholds(model_sec.sub("thresholds"))
-    static_model = {
-        "depth": model_sec.int("depth", 2, minimum=0, maximum=MAX_DEPTH),
-        "degree": model_sec.int("degree", 2, minimum=1, maximum=4),
-        "max_iter": model_sec.int("max_iter", 1000, minimum=1),
-        "tol": model_sec.float("tol", 1e-6, positive=True),
-        "seed": model_sec.int("seed", 0, minimum=0),
-        "support_mmh": parse_support(model_sec, ModelConfig.support_mmh),
-    }
-    model_sec.reject_unknown()
+    static_model = parse_model_section(raw.sub("model"))  # the model configs' parser and dialect
 
     feat = raw.sub("features")
     static_data = {
-        "duration_s": feat.float("duration_s", 10.0, positive=True),
-        "crop_size_m": feat.float("crop_size_m", 10.0, positive=True),
-        "step_s": feat.float("step_s", 1.0, positive=True),
-        "noise": feat.str("noise", None, choices=NOISE_MODES) if feat.has("noise") else None,
+        "duration_s": S.DURATION_S.read(feat),
+        "crop_size_m": S.CROP_SIZE_M.read(feat),
+        "step_s": S.STEP_S.read(feat),
+        "noise": S.NOISE.read(feat) if feat.has("noise") else None,
         "platforms": _platforms(feat, "platforms", PLATFORMS),
     }
     feat.reject_unknown()
 
     ev = raw.sub("evaluation")
-    cutoffs = ev.floats("cutoffs", (0.25, 0.10), positive=True)
-    for c in cutoffs:
-        if not c < 1:
-            raise ConfigError(f"{ev.where}: every value of 'cutoffs' must be < 1, got {list(cutoffs)}")
+    cutoffs = S.check_cutoffs(ev.floats("cutoffs", S.DEFAULT_CUTOFFS), f"{ev.where} cutoffs")
     bins = ev.int("calibration_bins", 10, minimum=2, maximum=100)
     ev.reject_unknown()
 
@@ -287,7 +262,7 @@ def load_experiment_config(path: str | os.PathLike[str], *, cache_dir: str | os.
 
     sweeps = []
     for sec in raw.subs("sweeps", required=True):
-        sweeps.append(_sweep(sec, static_model, static_data, explicit, threshold_preset))
+        sweeps.append(_sweep(sec, static_model, static_data))
     if not sweeps:
         raise ConfigError(f"{path}: no [[sweeps]]")
     names = [s.name for s in sweeps]
@@ -368,41 +343,6 @@ def _relative(value: str, base: Path) -> Path:
     return p if p.is_absolute() else base / p
 
 
-def _explicit_thresholds(sec: Section) -> dict[int, tuple[float, ...]]:
-    out: dict[int, tuple[float, ...]] = {}
-    for key in list(sec.table):
-        try:
-            depth = int(key)
-        except ValueError:
-            raise ConfigError(f"{sec.where}: keys must be tree depths (1..{MAX_DEPTH}), got '{key}'") from None
-        if not 1 <= depth <= MAX_DEPTH:
-            raise ConfigError(f"{sec.where}: keys must be tree depths (1..{MAX_DEPTH}), got '{key}'")
-        values = sec.floats(key, positive=True)
-        if len(values) != 2 ** depth - 1:
-            raise ConfigError(f"{sec.where}: depth {depth} needs {2 ** depth - 1} thresholds (level order), "
-                              f"got {len(values)}")
-        out[depth] = values
-    sec.reject_unknown()
-    return out
-
-
-def resolve_thresholds(depth: int, explicit: dict[int, tuple[float, ...]], preset: str,
-                       where: str) -> tuple[float, ...]:
-    """Thresholds of a depth-``depth`` tree: explicit ones, else the model's defaults."""
-    if depth == 0:
-        return ()
-    if depth in explicit:
-        return explicit[depth]
-    from rainfall_core.model import default_thresholds
-
-    try:
-        values = tuple(float(v) for v in default_thresholds(depth, preset=preset))
-    except (RainfallError, ValueError, KeyError) as exc:
-        raise ConfigError(f"{where}: no thresholds for depth {depth} (threshold_preset '{preset}': {exc}); "
-                          f"give them in [model.thresholds] as {depth} = [...]") from None
-    return values
-
-
 def _platforms(sec: Section, key: str, default: tuple[str, ...]) -> tuple[str, ...]:
     values = sec.strs(key, default)
     if not values:
@@ -413,7 +353,7 @@ def _platforms(sec: Section, key: str, default: tuple[str, ...]) -> tuple[str, .
     return tuple(sorted(set(values), key=PLATFORMS.index))
 
 
-def _sweep(sec: Section, static_model: dict, static_data: dict, explicit: dict, preset: str) -> SweepSpec:
+def _sweep(sec: Section, static_model: ModelConfig, static_data: dict) -> SweepSpec:
     name = sec.str("name")
     if not name or not all(c.isalnum() or c in "-_" for c in name):
         raise ConfigError(f"{sec.where}: 'name' must be letters, digits, '-' or '_', got '{name}'")
@@ -429,7 +369,7 @@ def _sweep(sec: Section, static_model: dict, static_data: dict, explicit: dict, 
     if len(set(values)) != len(values):
         raise ConfigError(f"{sec.where}: 'values' holds duplicates {list(values)}")
 
-    model = dict(static_model)
+    model: dict[str, Any] = {}
     data = dict(static_data)
     for key in MODEL_PARAMETERS + DATASET_PARAMETERS:
         if not sec.has(key):
@@ -448,30 +388,24 @@ def _sweep(sec: Section, static_model: dict, static_data: dict, explicit: dict, 
         m = dict(model)
         d = dict(data)
         (m if parameter in MODEL_PARAMETERS else d)[parameter] = v
-        thresholds = resolve_thresholds(m["depth"], explicit, preset, f"{sec.where}: {parameter} = {v}")
+        run_model = replace(static_model, **m)
+        try:  # every run's depth has thresholds, checked now (not after the session was simulated)
+            run_model.thresholds_for(run_model.depth)
+        except ConfigError as exc:
+            raise ConfigError(f"{sec.where}: {parameter} = {v}: {exc}") from None
         runs.append(RunSpec(sweep=name, parameter=parameter, value=v, label=value_label(parameter, v),
-                            model=ModelParams(thresholds=thresholds, **m), dataset=DatasetParams(**d)))
+                            model=run_model, dataset=DatasetParams(**d)))
     return SweepSpec(name=name, title=title, parameter=parameter, values=values, runs=tuple(runs))
 
 
 def _sweep_value(where: str, parameter: str, value: Any, index: int | None) -> Any:
+    """A swept (or per-sweep static) value, checked against the setting's one rule."""
     key = parameter if index is None else f"values[{index}]"
-    if parameter in ("depth", "degree", "max_iter", "seed"):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: '{key}' of {parameter} must be an integer, got {value!r}")
-        limits = {"depth": (0, MAX_DEPTH), "degree": (1, 4), "max_iter": (1, 10**7), "seed": (0, 2**63)}[parameter]
-        if not limits[0] <= value <= limits[1]:
-            raise ConfigError(f"{where}: '{key}' of {parameter} must be in {limits[0]}..{limits[1]}, got {value}")
-        return value
-    if parameter == "noise":
-        if value not in NOISE_MODES:
-            raise ConfigError(f"{where}: '{key}' of noise must be one of {', '.join(NOISE_MODES)}, got {value!r}")
-        return value
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"{where}: '{key}' of {parameter} must be a number, got {value!r}")
-    if not value > 0:
-        raise ConfigError(f"{where}: '{key}' of {parameter} must be > 0, got {value}")
-    return float(value)
+    param = _PARAMS[parameter]
+    if not param.ok(value) or (param.integer and not isinstance(value, int)):
+        raise ConfigError(f"{where}: '{key}' of {parameter} must be {'an integer ' if param.integer else ''}"
+                          f"{param.rule()}, got {value!r}")
+    return param.check(value)
 
 
 def value_label(parameter: str, value: Any) -> str:

@@ -144,11 +144,8 @@ def build_dataset(session: Session, params: DatasetParams, *, progress: bool) ->
 
 def train_model(spec: RunSpec, problem: RegressionProblem, *, progress: bool):
     """Fit the run's mixture of experts on the training split."""
-    from rainfall_core.model import MixtureOfExperts
 
-    m = spec.model
-    model = MixtureOfExperts(depth=m.depth, thresholds=list(m.thresholds),
-                             degree=m.degree, max_iter=m.max_iter, tol=m.tol, seed=m.seed, support=m.support_mmh)
+    model = spec.model.build()
     bar = None
     if progress:
         from tqdm import tqdm
@@ -343,7 +340,7 @@ def dataset_key(params: DatasetParams, session: Session | None = None) -> tuple:
 
 def run_key(run: RunSpec, session: Session | None = None) -> tuple:
     """Runs with equal keys give identical results (training is seeded): train once."""
-    return (dataset_key(run.dataset, session), run.model)
+    return (dataset_key(run.dataset, session), run.model.key())
 
 
 def plan(cfg: ExperimentConfig, session: Session | None = None) -> tuple[list[tuple], dict[tuple, str]]:

@@ -24,13 +24,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rainfall_core import settings as S
 from rainfall_core.errors import ConfigError
 from rainfall_core.features.mst import emst_length
 from rainfall_core.features.normalizer import MstNormalizer
 from rainfall_core.preprocess.crop import CropBox
 
 #: The paper's per-frame features, in the order of the window feature vector.
-FRAME_FEATURES: tuple[str, ...] = ("count", "intensity", "range", "mst")
+FRAME_FEATURES: tuple[str, ...] = S.FRAME_FEATURES  # the default set (one home: rainfall_core.settings)
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from rainfall_core import settings as S
 from rainfall_core.config import Section, load_toml
 from rainfall_core.errors import ConfigError
 from rainfall_core.model import tree
@@ -32,31 +33,51 @@ from rainfall_core.model.moe import MixtureOfExperts
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Everything needed to build an untrained :class:`MixtureOfExperts`.
+    """Everything needed to build an untrained :class:`MixtureOfExperts`: the one model-settings type
+    (model configs, experiment runs, the inspector's training requests and ``rainfall tune``).
 
-    ``thresholds`` maps depth -> level-order thresholds (mm/h); depth 0 needs none.
+    ``thresholds`` maps depth -> level-order thresholds (mm/h); depth 0 needs none. Defaults and
+    bounds: :mod:`rainfall_core.settings`. Two configs are equal (and hash equal) when they build
+    the same model: see :meth:`key`.
     """
 
-    depth: int = 2
+    depth: int = S.DEPTH.default
     thresholds: dict[int, tuple[float, ...]] = field(default_factory=lambda: dict(tree.PRESETS["primary"]))
-    degree: int = 2
-    max_iter: int = 1000
-    tol: float = 1e-6
-    prior: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
-    seed: int = 0
-    support_mmh: tuple[float, float] = (0.0, 400.0)
-    window_rel: float = 0.05
-    window_floor_mmh: float = 5.0
-    source: str = "built-in primary settings"
+    degree: int = S.DEGREE.default
+    max_iter: int = S.MAX_ITER.default
+    tol: float = S.TOL.default
+    prior: tuple[float, float, float, float] = S.PRIOR
+    seed: int = S.MODEL_SEED.default
+    support_mmh: tuple[float, float] = S.SUPPORT_MMH
+    window_rel: float = S.WINDOW_REL.default
+    window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default
+    source: str = field(default="built-in primary settings", compare=False)
+
+    def key(self) -> tuple:
+        """What the built model depends on (the thresholds of the other depths do not count)."""
+        thr = self.thresholds.get(self.depth, ()) if self.depth else ()
+        return (self.depth, tuple(thr), self.degree, self.max_iter, self.tol, tuple(self.prior), self.seed,
+                tuple(self.support_mmh), self.window_rel, self.window_floor_mmh)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, ModelConfig) and self.key() == other.key()
+
+    def __hash__(self) -> int:
+        return hash(self.key())
+
+    @property
+    def tree_thresholds(self) -> tuple[float, ...]:
+        """The level-order thresholds of :attr:`depth` (ConfigError if the config has none)."""
+        return self.thresholds_for(self.depth)
 
     def thresholds_for(self, depth: int) -> tuple[float, ...]:
         """Thresholds for ``depth`` from the config; ConfigError if it has none."""
         if depth == 0:
             return ()
         if depth not in self.thresholds:
-            have = ", ".join(str(d) for d in sorted(self.thresholds)) or "none"
+            have = ", ".join(str(d) for d in sorted(self.thresholds) if d) or "none"
             raise ConfigError(f"{self.source}: no thresholds for depth {depth} (the config has depths {have}); "
-                              "add [model.thresholds] depth_N or pass --thresholds")
+                              f"add [model.thresholds] depth_{depth} = [...] or pass --thresholds")
         return self.thresholds[depth]
 
     def build(self, *, depth: int | None = None, thresholds: Sequence[float] | None = None) -> MixtureOfExperts:
@@ -76,17 +97,33 @@ class ModelConfig:
     def with_overrides(self, **changes: Any) -> ModelConfig:
         return replace(self, **changes)
 
+    def with_tree(self, depth: int, thresholds: Sequence[float]) -> ModelConfig:
+        """This config with a tree of ``depth`` and its level-order ``thresholds`` (validated)."""
+        S.DEPTH.check(depth, "model")
+        values = tree.validate_thresholds(thresholds, depth)
+        return replace(self, depth=depth, thresholds={**self.thresholds, depth: values} if depth else self.thresholds)
+
 
 def parse_model_section(section: Section) -> ModelConfig:
-    """Parse a ``[model]`` table (unknown keys rejected by name)."""
+    """Parse a ``[model]`` table (unknown keys rejected by name), the one dialect of model configs,
+    ``rainfall tune`` configs and experiment configs.
+
+    ``threshold_preset`` (``primary`` | ``secondary``, default primary) gives the paper's
+    thresholds per depth; ``[model.thresholds] depth_N = [...]`` (level order) replaces those of
+    depth N. Every list is checked (count and order) here, before any long work.
+    """
     d = ModelConfig()
+    preset = section.str("threshold_preset", "primary", choices=tuple(tree.PRESETS))
     thr_sec = section.sub("thresholds")
-    thresholds: dict[int, tuple[float, ...]] = {}
+    thresholds: dict[int, tuple[float, ...]] = dict(tree.PRESETS[preset])
     for key in list(thr_sec.table):
         match = re.fullmatch(r"depth_(\d+)", key)
         if not match:
-            raise ConfigError(f"{thr_sec.where}: unknown key '{key}' (expected depth_1, depth_2, ...)")
+            hint = f" (write depth_{key} = [...])" if key.isdigit() else ""
+            raise ConfigError(f"{thr_sec.where}: unknown key '{key}'{hint} (expected depth_1, depth_2, ...)")
         depth = int(match.group(1))
+        if not 1 <= depth <= (S.DEPTH.maximum or 0):
+            raise ConfigError(f"{thr_sec.where}: '{key}': depth must be {S.DEPTH.rule()} and >= 1")
         values = thr_sec.floats(key, positive=True)
         try:
             thresholds[depth] = tree.validate_thresholds(values, depth)
@@ -98,16 +135,11 @@ def parse_model_section(section: Section) -> ModelConfig:
     if len(prior) != 4:
         raise ConfigError(f"{section.where}: 'prior' must be [a0, b0, c0, d0], got {list(prior)}")
     cfg = ModelConfig(
-        depth=section.int("depth", default=d.depth, minimum=0, maximum=8),
-        thresholds=thresholds or dict(d.thresholds),
-        degree=section.int("degree", default=d.degree, minimum=0, maximum=4),
-        max_iter=section.int("max_iter", default=d.max_iter, minimum=1),
-        tol=section.float("tol", default=d.tol, positive=True),
-        prior=prior,  # type: ignore[arg-type]
-        seed=section.int("seed", default=d.seed, minimum=0),
-        support_mmh=support,  # type: ignore[arg-type]
-        window_rel=section.float("window_rel", default=d.window_rel, minimum=0.0),
-        window_floor_mmh=section.float("window_floor_mmh", default=d.window_floor_mmh, positive=True),
+        depth=S.DEPTH.read(section), thresholds=thresholds, degree=S.DEGREE.read(section),
+        max_iter=S.MAX_ITER.read(section), tol=S.TOL.read(section),
+        prior=prior,  # type: ignore[arg-type]  # length checked above
+        seed=S.MODEL_SEED.read(section), support_mmh=support,
+        window_rel=S.WINDOW_REL.read(section), window_floor_mmh=S.WINDOW_FLOOR_MMH.read(section),
         source=section.where,
     )
     section.reject_unknown()
@@ -124,7 +156,7 @@ def load_model_config(path: str | os.PathLike[str]) -> ModelConfig:
 
 def parse_support(section: Section, default: tuple[float, float]) -> tuple[float, float]:
     """``support_mmh = [lo, hi]`` of a ``[model]`` table (0 <= lo < hi), or ``default``."""
-    support = section.floats("support_mmh", default=default)
+    support = section.floats("support_mmh", default=default)  # default: rainfall_core.settings.SUPPORT_MMH
     if len(support) != 2 or not 0 <= support[0] < support[1]:
         raise ConfigError(f"{section.where}: 'support_mmh' must be [lo, hi] with 0 <= lo < hi, got {list(support)}")
     return float(support[0]), float(support[1])

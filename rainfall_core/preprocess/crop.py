@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rainfall_core import settings as S
 from rainfall_core.errors import ConfigError
 
 
@@ -18,13 +19,12 @@ class CropBox:
     height (z from -1 to 4 m) is that of the published implementation.
     """
 
-    size_m: float = 10.0
-    z_min_m: float = -1.0
-    z_max_m: float = 4.0
+    size_m: float = S.CROP_SIZE_M.default
+    z_min_m: float = S.Z_MIN_M.default
+    z_max_m: float = S.Z_MAX_M.default
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.size_m) and self.size_m > 0):
-            raise ConfigError(f"crop box: size_m must be > 0, got {self.size_m}")
+        S.CROP_SIZE_M.check(self.size_m, "crop box")
         if not (np.isfinite(self.z_min_m) and np.isfinite(self.z_max_m) and self.z_max_m > self.z_min_m):
             raise ConfigError(f"crop box: z_max_m ({self.z_max_m}) must be above z_min_m ({self.z_min_m})")
 

@@ -44,31 +44,28 @@ from scipy.spatial import cKDTree
 from rainfall_core.arrayfile import read_npy
 from rainfall_core.errors import ConfigError, DataError
 from rainfall_core.io.poses import PoseTrack, transform_points
+from rainfall_core import settings as S
 from rainfall_core.preprocess.crop import CropBox
 
-NOISE_MODES = ("none", "label", "background", "map")
+NOISE_MODES = S.NOISE_MODES
 
 
 @dataclass(frozen=True)
 class NoiseSettings:
     """Options of the noise extraction (see the module docstring for the modes)."""
 
-    mode: str = "none"
-    rain_labels: tuple[int, ...] = (1,)
-    label_field: str = "label"
-    voxel_m: float = 0.1
-    static_fraction: float = 0.5
-    map_distance_m: float = 0.2
+    mode: str = S.NOISE.default
+    rain_labels: tuple[int, ...] = S.RAIN_LABELS
+    label_field: str = S.LABEL_FIELD
+    voxel_m: float = S.VOXEL_M.default
+    static_fraction: float = S.STATIC_FRACTION.default
+    map_distance_m: float = S.MAP_DISTANCE_M.default
 
     def __post_init__(self) -> None:
-        if self.mode not in NOISE_MODES:
-            raise ConfigError(f"noise mode must be one of {', '.join(NOISE_MODES)}, got '{self.mode}'")
-        if not self.voxel_m > 0:
-            raise ConfigError(f"noise: voxel_m must be > 0, got {self.voxel_m}")
-        if not 0 < self.static_fraction < 1:
-            raise ConfigError(f"noise: static_fraction must be within (0, 1), got {self.static_fraction}")
-        if not self.map_distance_m > 0:
-            raise ConfigError(f"noise: map_distance_m must be > 0, got {self.map_distance_m}")
+        S.NOISE.check(self.mode, "noise")
+        S.VOXEL_M.check(self.voxel_m, "noise")
+        S.STATIC_FRACTION.check(self.static_fraction, "noise")
+        S.MAP_DISTANCE_M.check(self.map_distance_m, "noise")
 
     @property
     def key(self) -> str:

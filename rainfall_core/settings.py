@@ -1,0 +1,193 @@
+"""The one home of every user-facing setting: its default, bounds, allowed values and TOML reading.
+
+Every entry point reads these: the TOML parsers (:class:`rainfall_core.pipeline.DatasetConfig`,
+:func:`rainfall_core.model.settings.parse_model_section`, the experiment configs), the CLI
+(argparse defaults and choices), the API (pydantic bounds through :meth:`Param.field_bounds`,
+the page through ``/api/config`` = :func:`describe`) and the viewer's sliders. A rule written
+anywhere else is a bug.
+
+This module is a leaf (it imports only :mod:`rainfall_core.config` and
+:mod:`rainfall_core.errors`) so that the types it describes (crop box, noise settings, model
+settings) can import it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from rainfall_core.config import Section
+from rainfall_core.errors import ConfigError
+
+__all__ = [
+    "Param", "CROP_SIZE_M", "Z_MIN_M", "Z_MAX_M", "DURATION_S", "STEP_S", "NOISE", "NOISE_MODES", "RAIN_LABELS",
+    "LABEL_FIELD", "VOXEL_M", "STATIC_FRACTION", "MAP_DISTANCE_M", "FRAME_FEATURES", "DEPTH", "DEGREE",
+    "MAX_ITER", "TOL", "MODEL_SEED", "PRIOR", "SUPPORT_MMH", "WINDOW_REL", "WINDOW_FLOOR_MMH", "CUTOFF",
+    "DEFAULT_CUTOFFS", "MAX_THRESHOLDS", "DATASET_PARAMS", "MODEL_PARAMS", "describe", "check_cutoffs",
+]
+
+
+@dataclass(frozen=True)
+class Param:
+    """One scalar setting.
+
+    Attributes:
+        key: its name everywhere (TOML key, CLI flag without ``--``, API field / query name).
+        default: the value when nobody says otherwise (None: no default, e.g. "the session's").
+        minimum, maximum: bounds (None: unbounded); ``*_open``: the bound itself is excluded.
+        choices: the allowed values of a text setting.
+        unit: for help texts ("m", "s", "mm/h", "").
+        help: one line for help texts and the page.
+    """
+
+    key: str
+    default: Any
+    minimum: float | None = None
+    maximum: float | None = None
+    minimum_open: bool = False
+    maximum_open: bool = False
+    choices: tuple[str, ...] | None = None
+    integer: bool = False
+    unit: str = ""
+    help: str = ""
+
+    # ---- the rule -------------------------------------------------------------------------
+
+    def rule(self) -> str:
+        """The bounds as text, e.g. ``"> 0 and <= 100"`` or ``"one of none, label"``."""
+        if self.choices is not None:
+            return f"one of {', '.join(self.choices)}"
+        parts = []
+        if self.minimum is not None:
+            parts.append(f"{'>' if self.minimum_open else '>='} {self.minimum:g}")
+        if self.maximum is not None:
+            parts.append(f"{'<' if self.maximum_open else '<='} {self.maximum:g}")
+        return " and ".join(parts) or "any number"
+
+    def ok(self, value: Any) -> bool:
+        """Whether ``value`` obeys the rule (type included)."""
+        if self.choices is not None:
+            return isinstance(value, str) and value in self.choices
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return False
+        if self.integer and not float(value).is_integer():
+            return False
+        v = float(value)
+        if not math.isfinite(v):
+            return False
+        if self.minimum is not None and (v <= self.minimum if self.minimum_open else v < self.minimum):
+            return False
+        if self.maximum is not None and (v >= self.maximum if self.maximum_open else v > self.maximum):
+            return False
+        return True
+
+    def check(self, value: Any, where: str = "") -> Any:
+        """``value`` if it obeys the rule, else :class:`ConfigError` naming ``where``, the key and the rule."""
+        if not self.ok(value):
+            prefix = f"{where}: " if where else ""
+            raise ConfigError(f"{prefix}'{self.key}' must be {self.rule()}, got {value!r}")
+        if self.choices is not None:
+            return value
+        return int(value) if self.integer else float(value)
+
+    def read(self, section: Section, default: Any = None) -> Any:
+        """The value of :attr:`key` in a TOML table (``default``, else :attr:`default`, if absent)."""
+        fallback = self.default if default is None else default
+        if self.choices is not None:
+            value = section.str(self.key, fallback)
+        elif self.integer:
+            value = section.int(self.key, fallback)
+        else:
+            value = section.float(self.key, fallback)
+        return value if value is None else self.check(value, section.where)
+
+    # ---- derived forms for the front ends -------------------------------------------------
+
+    def field_bounds(self) -> dict[str, float]:
+        """Pydantic / FastAPI keyword bounds (``gt``/``ge``/``lt``/``le``) of the rule."""
+        out: dict[str, float] = {}
+        if self.minimum is not None:
+            out["gt" if self.minimum_open else "ge"] = self.minimum
+        if self.maximum is not None:
+            out["lt" if self.maximum_open else "le"] = self.maximum
+        return out
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON form for ``/api/config`` (the page builds its inputs from it)."""
+        return {"key": self.key, "default": self.default, "minimum": self.minimum, "maximum": self.maximum,
+                "minimum_open": self.minimum_open, "maximum_open": self.maximum_open,
+                "choices": list(self.choices) if self.choices is not None else None,
+                "integer": self.integer, "unit": self.unit, "help": self.help}
+
+
+# ---- dataset settings ([features] of a manifest or dataset config) --------------------------
+
+CROP_SIZE_M = Param("crop_size_m", 10.0, 0.0, 100.0, minimum_open=True, unit="m",
+                    help="x/y side of the square crop box centred on the sensor (paper: 10, 15, 20)")
+#: The crop box's z range in the sensor frame (also z_min_m < z_max_m, checked by the crop box).
+Z_MIN_M = Param("z_min_m", -1.0, unit="m", help="bottom of the crop box in the sensor frame")
+Z_MAX_M = Param("z_max_m", 4.0, unit="m", help="top of the crop box in the sensor frame")
+DURATION_S = Param("duration_s", 10.0, 0.0, 120.0, minimum_open=True, unit="s",
+                   help="sampling duration of a window (paper: 5, 10, 15); a whole number of frames")
+STEP_S = Param("step_s", 1.0, 0.0, 120.0, minimum_open=True, unit="s",
+               help="distance between window starts; a whole number of frames")
+NOISE_MODES: tuple[str, ...] = ("none", "label", "background", "map")
+NOISE = Param("noise", "none", choices=NOISE_MODES, help="rain-noise extraction mode")
+#: ``noise = "label"``: classes that are rain, and the per-point field holding the class.
+RAIN_LABELS: tuple[int, ...] = (1,)
+LABEL_FIELD = "label"
+VOXEL_M = Param("voxel_m", 0.1, 0.0, minimum_open=True, unit="m", help="noise = background: voxel side")
+STATIC_FRACTION = Param("static_fraction", 0.5, 0.0, 1.0, minimum_open=True, maximum_open=True,
+                        help="noise = background: a voxel occupied in more frames than this is static")
+MAP_DISTANCE_M = Param("map_distance_m", 0.2, 0.0, minimum_open=True, unit="m",
+                       help="noise = map: points closer than this to the map are removed")
+#: Default per-frame features (window features are mean/std of each); the allowed names are the
+#: keys of :data:`rainfall_core.features.frame.FEATURES`.
+FRAME_FEATURES: tuple[str, ...] = ("count", "intensity", "range", "mst")
+
+# ---- model settings ([model] of a model or experiment config) -------------------------------
+
+DEPTH = Param("depth", 2, 0, 6, integer=True, help="gate tree depth (2**depth experts)")
+#: Most thresholds of one tree (depth :data:`DEPTH`.maximum).
+MAX_THRESHOLDS = 2 ** int(DEPTH.maximum or 0) - 1
+DEGREE = Param("degree", 2, 0, 4, integer=True, help="polynomial basis degree of every node")
+MAX_ITER = Param("max_iter", 1000, 1, 10 ** 7, integer=True, help="most VB iterations per node")
+TOL = Param("tol", 1e-6, 0.0, minimum_open=True, help="VB convergence tolerance (relative ELBO change)")
+MODEL_SEED = Param("seed", 0, 0, 2 ** 63 - 1, integer=True, help="random seed of the fit")
+#: a0 b0 (weight precision), c0 d0 (noise precision) of the VB priors; each > 0.
+PRIOR: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+#: Rain rates the mixture puts probability on, mm/h: [lo, hi] with 0 <= lo < hi.
+SUPPORT_MMH: tuple[float, float] = (0.0, 400.0)
+WINDOW_REL = Param("window_rel", 0.05, 0.0, help="relative half-width of the error window (+-max(rel*y, floor))")
+WINDOW_FLOOR_MMH = Param("window_floor_mmh", 5.0, 0.0, minimum_open=True, unit="mm/h",
+                         help="smallest half-width of the error window")
+
+# ---- evaluation ------------------------------------------------------------------------------
+
+CUTOFF = Param("cutoff", 0.25, 0.0, 1.0, minimum_open=True, maximum_open=True,
+               help="error-probability cutoff: predictions below it are kept")
+#: The paper's cutoffs (Table I): below 25 % and below 10 % error probability.
+DEFAULT_CUTOFFS: tuple[float, ...] = (0.25, 0.10)
+
+DATASET_PARAMS = (CROP_SIZE_M, Z_MIN_M, Z_MAX_M, DURATION_S, STEP_S, NOISE, VOXEL_M, STATIC_FRACTION,
+                  MAP_DISTANCE_M)
+MODEL_PARAMS = (DEPTH, DEGREE, MAX_ITER, TOL, MODEL_SEED, WINDOW_REL, WINDOW_FLOOR_MMH)
+
+
+def check_cutoffs(values: Any, where: str = "") -> tuple[float, ...]:
+    """A non-empty list of cutoffs, each obeying :data:`CUTOFF` (ConfigError naming ``where``)."""
+    out = tuple(CUTOFF.check(v, where) for v in values)
+    if not out:
+        raise ConfigError(f"{where + ': ' if where else ''}give at least one cutoff")
+    return out
+
+
+def describe() -> dict[str, Any]:
+    """Every setting's rule as JSON (``/api/config`` serves it; the page and viewer read it)."""
+    from rainfall_core.features.frame import FEATURES
+
+    params = {p.key: p.as_dict() for p in (*DATASET_PARAMS, *MODEL_PARAMS, CUTOFF)}
+    return {"params": params, "frame_features": {"default": list(FRAME_FEATURES), "choices": list(FEATURES)},
+            "prior": list(PRIOR), "support_mmh": list(SUPPORT_MMH), "cutoffs": list(DEFAULT_CUTOFFS),
+            "max_thresholds": MAX_THRESHOLDS}
