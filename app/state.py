@@ -40,14 +40,13 @@ from typing import Any
 import numpy as np
 
 from app.cache import BoundedCache
+from rainfall_core import settings as S
 from rainfall_core.errors import DataError, RainfallError
 from rainfall_core.io.session import Session
 from rainfall_core.problem import RegressionProblem
 
 #: Name of the model stored with a session (`rainfall serve` reuses it; `rainfall demo` writes it).
 SESSION_MODEL_NAME = "model.rfm"
-NOISE_MODES = ("none", "label", "background", "map")
-MAX_DEPTH = 5
 #: Grid points of the mixture pdf in API responses and panels (over the model support).
 PDF_GRID_POINTS = 400
 _MiB = 1024 * 1024
@@ -87,9 +86,9 @@ class DatasetSettings:
     """
 
     session_id: str | None
-    crop_size_m: float = 10.0
-    duration_s: float = 10.0
-    noise: str = "none"
+    crop_size_m: float = S.CROP_SIZE_M.default
+    duration_s: float = S.DURATION_S.default
+    noise: str = S.NOISE.default
 
     def as_dict(self) -> dict[str, Any]:
         return {"session_id": self.session_id, "crop_size_m": self.crop_size_m,
@@ -372,9 +371,10 @@ class InspectorState:
         with self._lock:
             if session_id in self._settings_overrides:
                 return self._settings_overrides[session_id]
-        fd = self.session(session_id).feature_defaults
-        return DatasetSettings(session_id, crop_size_m=float(fd.get("crop_size_m", 10.0)),
-                               duration_s=float(fd.get("duration_s", 10.0)), noise=str(fd.get("noise", "none")))
+        from rainfall_core.pipeline import DatasetConfig
+
+        cfg = DatasetConfig.from_session(self.session(session_id))  # the session's [features], parsed once
+        return DatasetSettings(session_id, crop_size_m=cfg.box.size_m, duration_s=cfg.duration_s, noise=cfg.noise.mode)
 
     def validate_settings(self, settings: DatasetSettings) -> DatasetSettings:
         """Check a dataset setting; raise :class:`DataError` / :class:`UnknownIdError` naming the field."""
@@ -385,13 +385,14 @@ class InspectorState:
                 raise DataError("crop_size_m, duration_s and noise can only change for a session dataset")
             return settings
         session = self.session(settings.session_id)
-        if settings.noise not in NOISE_MODES:
-            raise DataError(f"noise must be one of {', '.join(NOISE_MODES)}, got '{settings.noise}'")
-        if not 1.0 <= settings.crop_size_m <= 100.0:
-            raise DataError(f"crop_size_m must be within 1..100 m, got {settings.crop_size_m}")
+        # The rules of rainfall_core.settings (the API's pydantic bounds are the same ones).
+        S.NOISE.check(settings.noise)
+        S.CROP_SIZE_M.check(settings.crop_size_m)
+        S.DURATION_S.check(settings.duration_s)
         frames = settings.duration_s * session.frame_rate_hz
-        if not 0.5 <= settings.duration_s <= 120.0 or abs(frames - round(frames)) > 1e-6:
-            raise DataError(f"duration_s must be within 0.5..120 s and a whole number of frames, got {settings.duration_s}")
+        if abs(frames - round(frames)) > 1e-6:
+            raise DataError(f"duration_s = {settings.duration_s} s is not a whole number of frames at "
+                            f"{session.frame_rate_hz:g} Hz")
         return settings
 
     # ---- datasets (window features) ---------------------------------------------------------

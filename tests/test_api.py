@@ -149,7 +149,7 @@ def test_activate_switches_the_served_model(client: TestClient, state: Inspector
 
 @pytest.mark.parametrize("body, words", [
     ({"depth": 2, "thresholds": [5, 15]}, ["depth 2 needs 3 thresholds", "got 2"]),
-    ({"depth": 9}, ["depth", "less than or equal to 5"]),
+    ({"depth": 9}, ["depth", "less than or equal to 6"]),
     ({"depth": 2, "thresholds": [10, 10, 30]}, ["duplicate"]),
     ({"depth": 1, "thresholds": [-3]}, ["positive number of mm/h"]),
     ({"depth": 1, "crop_size_m": 15}, ["need a session"]),
@@ -269,7 +269,7 @@ def test_filter_matches_the_evaluation_module(client: TestClient, state: Inspect
     assert client.get("/api/models/active/filter?split=all").json()["n"] == len(problem.y_train) + len(problem.y_val)
 
 
-@pytest.mark.parametrize("query, words", [("cutoff=1.5", ["cutoff", "less than or equal to 1"]),
+@pytest.mark.parametrize("query, words", [("cutoff=1.5", ["cutoff", "less than 1"]),
                                           ("cutoff=abc", ["cutoff"]), ("split=test", ["split", "'train'"])])
 def test_invalid_filter_queries(client: TestClient, query: str, words: list[str]) -> None:
     r = client.get(f"/api/models/m1/filter?{query}")

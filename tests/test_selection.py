@@ -121,7 +121,7 @@ def test_tune_section_parsing():
         parse_tune_section(Section({"metric": "r2"}, "t.toml [tune]"))
     with pytest.raises(ConfigError, match="whole numbers"):
         parse_tune_section(Section({"depths": [1.5]}, "t.toml [tune]"))
-    with pytest.raises(ConfigError, match="depths must be from 0 to 5"):
+    with pytest.raises(ConfigError, match="every depth must be >= 0 and <= 6"):
         TuneSettings(depths=(9,))
 
 
@@ -151,7 +151,7 @@ def test_cli_tune_writes_the_best_model_with_its_leaderboard(tmp_path, rng, caps
 
 @pytest.mark.parametrize("args, message", [
     (["--depths", "a"], "--depths: 'a' is not a whole number"),
-    (["--depths", "9"], "depths must be from 0 to 5"),
+    (["--depths", "9"], "every depth must be >= 0 and <= 6"),
     (["--budget", "0"], "budget must be > 0"),
     (["--folds", "1"], "folds must be >= 2"),
 ])

@@ -21,12 +21,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--curve", action="store_true",
                    help="with --json: also the RMSE-vs-retention curve of each split (every cutoff)")
-    p.add_argument("--cutoffs", default="0.25,0.10", help="comma-separated error-probability cutoffs (default 0.25,0.10)")
+    from rainfall_core.settings import CUTOFF, DEFAULT_CUTOFFS
+
+    default = ",".join(f"{c:g}" for c in DEFAULT_CUTOFFS)
+    p.add_argument("--cutoffs", default=default,
+                   help=f"comma-separated error-probability cutoffs, each {CUTOFF.rule()} (default {default})")
     p.set_defaults(func=run)
 
 
 def parse_cutoffs(text: str) -> tuple[float, ...]:
     from rainfall_core.errors import ConfigError
+    from rainfall_core.settings import check_cutoffs
 
     out = []
     for part in text.split(","):
@@ -34,10 +39,8 @@ def parse_cutoffs(text: str) -> tuple[float, ...]:
             c = float(part)
         except ValueError:
             raise ConfigError(f"--cutoffs: '{part.strip()}' is not a number") from None
-        if not 0.0 < c <= 1.0:
-            raise ConfigError(f"--cutoffs: {c} is not in (0, 1]")
         out.append(c)
-    return tuple(out)
+    return check_cutoffs(out, "--cutoffs")
 
 
 def run(args: argparse.Namespace) -> int:

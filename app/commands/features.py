@@ -14,7 +14,10 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from rainfall_core.preprocess.noise import NOISE_MODES
+    from rainfall_core import settings as S
+
+    def hlp(param: S.Param, text: str) -> str:
+        return f"{text} ({param.rule()}; default: the dataset's [features], else {param.default:g})"
 
     p = subparsers.add_parser(
         "features", help="build the regression problem (window features + rain rate) from bags",
@@ -22,10 +25,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "normalized MST) and their windowed mean/std; write PROBLEM.npz (or .csv).")
     p.add_argument("dataset", type=Path, help="session directory or dataset config TOML")
     p.add_argument("--out", type=Path, required=True, help="problem file to write (.npz or .csv)")
-    p.add_argument("--crop-size", type=float, default=None, metavar="M", help="crop box side in x/y (m)")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="sampling duration of a window (s)")
-    p.add_argument("--step", type=float, default=None, metavar="S", help="distance between window starts (s)")
-    p.add_argument("--noise", choices=NOISE_MODES, default=None, help="rain-noise extraction mode")
+    p.add_argument("--crop-size", type=float, default=None, metavar="M", help=hlp(S.CROP_SIZE_M, "crop box side in x/y, m"))
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help=hlp(S.DURATION_S, "sampling duration of a window, s"))
+    p.add_argument("--step", type=float, default=None, metavar="S", help=hlp(S.STEP_S, "distance between window starts, s"))
+    p.add_argument("--noise", choices=S.NOISE.choices, default=None,
+                   help=f"rain-noise extraction mode (default: the dataset's [features], else {S.NOISE.default})")
     p.add_argument("--recordings", default=None, help="comma-separated recording names (default: all)")
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                    help="run on a Dask distributed cluster (workers must see the bags at the same paths)")

@@ -21,7 +21,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "(depth 2: 20,10,40).")
     p.add_argument("problem", type=Path, help="regression problem file (.npz or .csv)")
     p.add_argument("--config", type=Path, default=None, help="TOML with a [model] section (e.g. sample_configs/primary.toml)")
-    p.add_argument("--depth", type=int, default=None, help="tree depth (0 = one expert); default from the config, else 2")
+    from rainfall_core.settings import DEPTH
+
+    p.add_argument("--depth", type=int, default=None,
+                   help=f"tree depth (0 = one expert; {DEPTH.rule()}); default from the config, else {DEPTH.default}")
     p.add_argument("--thresholds", default=None,
                    help="comma-separated gate thresholds in level order, mm/h (fixes the depth: 2^D - 1 values)")
     p.add_argument("--out", type=Path, required=True, help="model file to write (e.g. model.npz)")
@@ -32,15 +35,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from app.commands._model_io import parse_thresholds, tqdm_progress
-    from rainfall_core.errors import ConfigError
+    from rainfall_core import settings as S
     from rainfall_core.fileio import check_output_file
     from rainfall_core.model import ModelConfig, load_model_config, save_model
     from rainfall_core.problem import load_problem
 
     cfg = load_model_config(args.config) if args.config is not None else ModelConfig()
     thresholds = parse_thresholds(args.thresholds) if args.thresholds is not None else None
-    if args.depth is not None and not 0 <= args.depth <= 8:
-        raise ConfigError(f"--depth must be from 0 to 8, got {args.depth}")
+    if args.depth is not None:
+        S.DEPTH.check(args.depth, "--depth")
     model = cfg.build(depth=args.depth, thresholds=thresholds)  # settings checked before loading data
     check_output_file(args.out, force=args.force, inputs=(args.problem, args.config))
     problem = load_problem(args.problem)

@@ -84,12 +84,13 @@ def create_app(state: InspectorState, *, viser_port: int | None = None,
     @app.get("/api/config", response_model=schemas.ConfigResponse, tags=["service"],
              summary="What the page needs to start: viser port, active model, sessions")
     def config(state: StateDep) -> schemas.ConfigResponse:
-        from rainfall_core.model import default_thresholds
+        from rainfall_core.model.tree import PRESETS
+        from rainfall_core.settings import describe
 
         return schemas.ConfigResponse(
             viser_port=app.state.viser_port, active_model_id=state.active_model_id, session_ids=state.session_ids,
-            default_thresholds_mmh={str(d): [float(h) for h in default_thresholds(d)] for d in range(0, 5)},
-            limits={**limits.published(), "max_body_bytes": max_body_bytes})
+            default_thresholds_mmh={str(d): [float(h) for h in t] for d, t in sorted(PRESETS["primary"].items())},
+            limits={**limits.published(), "max_body_bytes": max_body_bytes}, settings=describe())
 
     root = static_dir()
     plotly_js = plotly_js_path()

@@ -13,8 +13,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, field_validator, model_validator
 
 from app.server.limits import MAX_PDF_GRID_POINTS, MAX_PDF_VALUES, MAX_PREDICT_ROWS
+from rainfall_core import settings as S
 Split = Literal["train", "val", "all"]
-NoiseMode = Literal["none", "label", "background", "map"]
+#: The noise modes of rainfall_core.settings (one home), as a pydantic type.
+NoiseMode = Literal[S.NOISE_MODES]  # type: ignore[valid-type]  # a Literal built from the settings' tuple
 
 
 class _Strict(BaseModel):
@@ -145,13 +147,13 @@ class PredictResponse(BaseModel):
 # ---- models and jobs -----------------------------------------------------------------------
 
 class TrainRequest(_Strict):
-    depth: int = Field(2, ge=0, le=5, description="gate tree depth (2**depth experts)")
+    depth: int = Field(S.DEPTH.default, description=S.DEPTH.help, **S.DEPTH.field_bounds())
     thresholds: list[float] | None = Field(
-        None, max_length=31,
+        None, max_length=S.MAX_THRESHOLDS,
         description="2**depth - 1 thresholds in mm/h, any order (arranged into the tree); default: primary preset")
     session_id: str | None = None
-    crop_size_m: float | None = Field(None, gt=0, le=100)
-    duration_s: float | None = Field(None, gt=0, le=120)
+    crop_size_m: float | None = Field(None, description=S.CROP_SIZE_M.help, **S.CROP_SIZE_M.field_bounds())
+    duration_s: float | None = Field(None, description=S.DURATION_S.help, **S.DURATION_S.field_bounds())
     noise: NoiseMode | None = None
     name: str = Field("", max_length=80)
     activate: bool = Field(False, description="make the trained model active when done")
@@ -197,13 +199,13 @@ class JobInfo(BaseModel):
 
 class TuneRequest(_Strict):
     session_id: str | None = None
-    crop_size_m: float | None = Field(None, gt=0, le=100)
-    duration_s: float | None = Field(None, gt=0, le=120)
+    crop_size_m: float | None = Field(None, description=S.CROP_SIZE_M.help, **S.CROP_SIZE_M.field_bounds())
+    duration_s: float | None = Field(None, description=S.DURATION_S.help, **S.DURATION_S.field_bounds())
     noise: NoiseMode | None = None
-    depths: list[Annotated[int, Field(ge=0, le=5)]] | None = Field(
-        None, min_length=1, max_length=6, description="tree depths to try (default 0, 1, 2, 3)")
-    degrees: list[Annotated[int, Field(ge=0, le=4)]] | None = Field(
-        None, min_length=1, max_length=5, description="basis degrees to try (default 1, 2)")
+    depths: list[Annotated[int, Field(**S.DEPTH.field_bounds())]] | None = Field(
+        None, min_length=1, max_length=int(S.DEPTH.maximum or 0) + 1, description="tree depths to try (default 0, 1, 2, 3)")
+    degrees: list[Annotated[int, Field(**S.DEGREE.field_bounds())]] | None = Field(
+        None, min_length=1, max_length=int(S.DEGREE.maximum or 0) + 1, description="basis degrees to try (default 1, 2)")
     metric: Literal["rmse", "lpd", "rmse25", "elbo"] | None = Field(None, description="ranking metric (default rmse)")
     budget_s: float | None = Field(None, gt=0, le=3600, description="wall-clock budget, s (default: none)")
 
@@ -291,3 +293,5 @@ class ConfigResponse(BaseModel):
     default_thresholds_mmh: dict[str, list[float]] = Field(description="primary preset per depth")
     limits: dict[str, int] = Field(description="bounds of the API: body bytes, predict rows, pdf grid points "
                                                "and values, frame points, curve points")
+    settings: dict = Field(description="every setting's default and rule (rainfall_core.settings.describe()): "
+                                       "the page builds its inputs from it")

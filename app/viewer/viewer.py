@@ -37,9 +37,10 @@ from typing import Any
 import numpy as np
 import viser
 
-from app.state import NOISE_MODES, DatasetSettings, InspectorState, Timeline, pdf_grid, support_of
+from app.state import DatasetSettings, InspectorState, Timeline, pdf_grid, support_of
 from app.viewer import panels
 from rainfall_core.errors import RainfallError
+from rainfall_core.settings import CROP_SIZE_M, NOISE_MODES
 from app.viewer.scene import (SENSOR_HEIGHT_M, VEHICLE_CENTER_M, VEHICLE_DIMENSIONS_M, box_edges,
                               intensity_colors, xyz)
 
@@ -48,7 +49,8 @@ SPEEDS = ("0.25", "0.5", "1", "2", "4", "8")
 PANEL_MIN_INTERVAL_S = 0.25
 #: Most raw (static) points drawn per frame.
 MAX_STATIC_POINTS = 60_000
-CROP_Z_RANGE_M = (-1.0, 4.0)
+#: Step of the crop-box slider, m (also its lowest value: the rule is CROP_SIZE_M's, > 0).
+CROP_SLIDER_STEP_M = 1.0
 
 
 class InspectorViewer:
@@ -132,7 +134,8 @@ class InspectorViewer:
                                                   precision="float32")
 
     def _box_points(self) -> np.ndarray:
-        return box_edges(self.settings.crop_size_m, *CROP_Z_RANGE_M)
+        box = self.state.dataset_config(self.settings).box  # the z range of the session's [features]
+        return box_edges(box.size_m, box.z_min_m, box.z_max_m)
 
     def _build_gui(self) -> None:
         gui = self.server.gui
@@ -148,7 +151,8 @@ class InspectorViewer:
         with gui.add_folder("View"):
             self.recording_dropdown = gui.add_dropdown("Recording", options=tuple(r.name for r in session.recordings),
                                                        initial_value=self.recording)
-            self.crop_slider = gui.add_slider("Crop box (m)", min=4.0, max=40.0, step=1.0,
+            self.crop_slider = gui.add_slider("Crop box (m)", min=CROP_SLIDER_STEP_M,
+                                              max=float(CROP_SIZE_M.maximum or 100.0), step=CROP_SLIDER_STEP_M,
                                               initial_value=float(self.settings.crop_size_m))
             modes = NOISE_MODES if session.map_file is not None else tuple(m for m in NOISE_MODES if m != "map")
             self.noise_dropdown = gui.add_dropdown("Noise extraction", options=modes,

@@ -89,10 +89,12 @@ class TuneSettings:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not self.depths or any(not 0 <= d <= 5 for d in self.depths):
-            raise ConfigError(f"tune: depths must be from 0 to 5, got {list(self.depths)}")
-        if not self.degrees or any(not 0 <= d <= 4 for d in self.degrees):
-            raise ConfigError(f"tune: degrees must be from 0 to 4, got {list(self.degrees)}")
+        from rainfall_core.settings import DEGREE, DEPTH
+
+        if not self.depths or not all(DEPTH.ok(d) for d in self.depths):
+            raise ConfigError(f"tune: every depth must be {DEPTH.rule()}, got {list(self.depths)}")
+        if not self.degrees or not all(DEGREE.ok(d) for d in self.degrees):
+            raise ConfigError(f"tune: every degree must be {DEGREE.rule()}, got {list(self.degrees)}")
         if not self.priors or any(len(p) != 4 or not all(math.isfinite(v) and v > 0 for v in p) for p in self.priors):
             raise ConfigError(f"tune: every prior must be four positive numbers (a0, b0, c0, d0), got {self.priors}")
         if self.metric not in METRICS:

@@ -4,24 +4,23 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from fastapi import APIRouter, Query, Request, Response
+from fastapi import APIRouter, Request, Response
 
 from app.server import schemas
 from app.server.builds import answer_when_built
 from app.server.convert import floats, optional_floats, settings_model
-from app.server.deps import StateDep
+from app.server.deps import DatasetQuery, DatasetQueryDep, StateDep
 from app.state import DatasetSettings, InspectorState
 
 router = APIRouter(prefix="/api/sessions/{session_id}/recordings/{recording}/features", tags=["features"])
 
 
-def settings_query(state: InspectorState, session_id: str, *, crop_size_m: float | None = None,
-                   duration_s: float | None = None, noise: str | None = None) -> DatasetSettings:
+def settings_query(state: InspectorState, session_id: str, query: DatasetQuery) -> DatasetSettings:
     """The session's current dataset settings with the query's overrides, validated."""
     base = state.default_settings(session_id)
-    s = replace(base, crop_size_m=base.crop_size_m if crop_size_m is None else float(crop_size_m),
-                duration_s=base.duration_s if duration_s is None else float(duration_s),
-                noise=base.noise if noise is None else noise)
+    s = replace(base, crop_size_m=base.crop_size_m if query.crop_size_m is None else float(query.crop_size_m),
+                duration_s=base.duration_s if query.duration_s is None else float(query.duration_s),
+                noise=base.noise if query.noise is None else query.noise)
     return state.validate_settings(s)
 
 
@@ -29,10 +28,8 @@ def settings_query(state: InspectorState, session_id: str, *, crop_size_m: float
             responses={202: {"description": "the features are being built: ask again after Retry-After"}},
             summary="Window features of one recording (a new crop box is built in the background)")
 async def get_features(request: Request, session_id: str, recording: str, state: StateDep,
-                       crop_size_m: float | None = Query(None, gt=0, le=100),
-                       duration_s: float | None = Query(None, gt=0, le=120),
-                       noise: schemas.NoiseMode | None = None) -> Response:
-    settings = settings_query(state, session_id, crop_size_m=crop_size_m, duration_s=duration_s, noise=noise)
+                       query: DatasetQueryDep) -> Response:
+    settings = settings_query(state, session_id, query)
     state.recording(session_id, recording)
 
     def build() -> schemas.WindowFeatures:

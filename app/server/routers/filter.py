@@ -18,6 +18,7 @@ from app.server.deps import StateDep
 from app.server.limits import MAX_CURVE_POINTS
 from app.server.routers.models import resolve_model_id
 from rainfall_core.evaluation import rmse
+from rainfall_core.settings import CUTOFF
 
 router = APIRouter(prefix="/api/models/{model_id}/filter", tags=["filter"])
 
@@ -26,7 +27,7 @@ BUILDING = {202: {"description": "the model's dataset is being built: ask again 
 
 @router.get("", response_model=schemas.FilterResponse, responses=BUILDING,
             summary="RMSE and retention at one cutoff")
-async def filter_at(request: Request, model_id: str, state: StateDep, cutoff: float = Query(0.25, ge=0.0, le=1.0),
+async def filter_at(request: Request, model_id: str, state: StateDep, cutoff: float = Query(CUTOFF.default, description=CUTOFF.help, **CUTOFF.field_bounds()),
                     split: schemas.Split = "val") -> Response:
     entry = state.model(resolve_model_id(state, model_id))
 

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from fastapi import APIRouter, Query, Request, Response, status
+from fastapi import APIRouter, Request, Response, status
 
 from app.server import schemas
 from app.server.builds import answer_when_built
 from app.server.convert import floats, job_info, settings_model
-from app.server.deps import StateDep
+from app.server.deps import DatasetQueryDep, StateDep
 from app.server.routers.models import dataset_settings
 from app.state import TuneJob
 
@@ -72,11 +72,9 @@ def train_row(job_id: str, rank: int, req: schemas.TrainRowRequest, state: State
 @router.get("/api/targets", response_model=schemas.TargetsResponse,
             responses={202: {"description": "the dataset is being built: ask again after Retry-After"}},
             summary="Training and validation targets of a dataset (for the threshold editor)")
-async def get_targets(request: Request, state: StateDep, session_id: str | None = None,
-                      crop_size_m: float | None = Query(None, gt=0, le=100),
-                      duration_s: float | None = Query(None, gt=0, le=120),
-                      noise: schemas.NoiseMode | None = None) -> Response:
-    settings = dataset_settings(state, session_id, crop_size_m, duration_s, noise)
+async def get_targets(request: Request, state: StateDep, query: DatasetQueryDep,
+                      session_id: str | None = None) -> Response:
+    settings = dataset_settings(state, session_id, query.crop_size_m, query.duration_s, query.noise)
 
     def build() -> schemas.TargetsResponse:
         t = state.training_targets(settings)
