@@ -798,24 +798,13 @@ class InspectorState:
             i -= 1
         return read_cloud_at(rec.bag, session.topics.cloud, int(times[i])).points
 
-    def disdrometer(self, session_id: str, recording: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(t_s, raw_mmh, filtered_mmh) of the disdrometer during ``recording`` (filtered: the
-        Savitzky-Golay filtered, trimmed ground truth; NaN where trimmed)."""
-        from rainfall_core.pipeline import ground_truth_for
-        from rainfall_core.preprocess import filter_ground_truth
+    def disdrometer(self, session_id: str, recording: str):
+        """The disdrometer trace of ``recording`` (:func:`rainfall_core.timeline.disdrometer_trace`), cached."""
+        from rainfall_core.timeline import disdrometer_trace
 
         session = self.session(session_id)
         rec = self.recording(session_id, recording)
-
-        def compute() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            t, rate, source = ground_truth_for(session, rec)
-            t = np.asarray(t, dtype=float)
-            rate = np.asarray(rate, dtype=float)
-            gt = filter_ground_truth(t, rate, session.segments_of(rec.name), where=source)
-            filtered, valid = gt.at(t)
-            return t, rate, np.where(valid, filtered, np.nan)
-
-        return self._disdro.get_or_compute((session_id, recording), compute)
+        return self._disdro.get_or_compute((session_id, recording), lambda: disdrometer_trace(session, rec))
 
     def timeline(self, settings: DatasetSettings, recording: str, model_id: str | None = None) -> Timeline:
         """Window features of ``recording`` and the posterior of a model (the active one) for each."""
@@ -825,48 +814,18 @@ class InspectorState:
         return self._timelines.get_or_compute(key, lambda: self._compute_timeline(settings, recording, entry))
 
     def _compute_timeline(self, settings: DatasetSettings, recording: str, entry: ModelEntry | None) -> Timeline:
-        from rainfall_core.features.windows import compute_windows
+        """The core's timeline (:func:`rainfall_core.timeline.recording_timeline`: the windows of
+        the problem files) of the whole recording, labelled with the settings and model."""
+        from rainfall_core.timeline import recording_timeline
 
         table = self.frame_table(settings, recording)
-        cfg = self.dataset_config(settings)
-        J = cfg.frames_per_window
-        frame_t = np.asarray(table.t_s, float)
-        # Windows over the whole recording (predictions also where the ground truth is trimmed);
-        # a window's target is the mean ground truth if all its frames have one, else NaN.
-        valid = np.asarray(table.valid, bool)
-        w = compute_windows(np.asarray(table.values, float), frame_t, np.zeros(len(frame_t)),
-                            frames_per_window=J, step_frames=cfg.step_frames)
-        X, t = np.asarray(w.X, dtype=float), w.t_s
-        c_rate = np.concatenate([[0.0], np.cumsum(np.where(valid, table.rate_mmh, 0.0))])
-        c_valid = np.concatenate([[0], np.cumsum(valid)])
-        s0 = w.start
-        y = np.where(c_valid[s0 + J] - c_valid[s0] == J, (c_rate[s0 + J] - c_rate[s0]) / J, np.nan)
-        window_end = frame_t[s0 + J - 1] if len(s0) else np.zeros(0)
-        n = len(t)
-        if entry is not None and n:
-            post = entry.model.posterior(X)
-            lo, hi = mixture_quantiles(post, (0.05, 0.95), support_mmh=post.support)
-            arrays = dict(prediction_mmh=post.prediction, error_prob=post.error_prob,
-                          window_lo_mmh=post.window_lo, window_hi_mmh=post.window_hi, mean_mmh=post.mean,
-                          std_mmh=post.std, band_lo_mmh=lo, band_hi_mmh=hi, gate_probs=post.gate_probs,
-                          expert_weights=post.expert_weights, expert_means=post.expert_means,
-                          expert_stds=post.expert_stds)
-        else:
-            nan = np.full(n, np.nan)
-            arrays = dict(prediction_mmh=nan, error_prob=nan, window_lo_mmh=nan, window_hi_mmh=nan, mean_mmh=nan,
-                          std_mmh=nan, band_lo_mmh=nan, band_hi_mmh=nan, gate_probs=np.zeros((n, 0)), expert_weights=np.zeros((n, 0)),
-                          expert_means=np.zeros((n, 0)), expert_stds=np.zeros((n, 0)))
-        d_t, d_raw, d_filt = self.disdrometer(settings.session_id, recording)  # type: ignore[arg-type]
-        if len(frame_t):
-            inside = (d_t >= frame_t[0] - 60.0) & (d_t <= frame_t[-1] + 60.0)
-            d_t, d_raw, d_filt = d_t[inside], d_raw[inside], d_filt[inside]
-        tl = Timeline(session_id=settings.session_id, recording=recording, settings=settings,  # type: ignore[arg-type]
-                      model_id=entry.id if entry else None, frame_t_s=frame_t,
-                      window_t_s=np.asarray(t, float), window_end_s=np.asarray(window_end, float), X=X,
-                      target_mmh=np.asarray(y, float),
-                      **{k: np.asarray(v, dtype=float) for k, v in arrays.items()},
-                      disdro_t_s=d_t, disdro_raw_mmh=d_raw, disdro_filtered_mmh=d_filt)
-        return tl
+        trace = self.disdrometer(settings.session_id, recording)  # type: ignore[arg-type]
+        core = recording_timeline(self.dataset_config(settings), table, entry.model if entry else None, trace)
+        return Timeline(session_id=settings.session_id, recording=recording, settings=settings,  # type: ignore[arg-type]
+                        model_id=entry.id if entry else None, frame_t_s=core.frame_t_s,
+                        window_t_s=core.window_t_s, window_end_s=core.window_end_s, X=core.X,
+                        target_mmh=core.target_mmh, **core.posterior, disdro_t_s=core.trace.t_s,
+                        disdro_raw_mmh=core.trace.raw_mmh, disdro_filtered_mmh=core.trace.filtered_mmh)
 
     def set_view_settings(self, settings: DatasetSettings) -> None:
         """Remember the crop box / noise mode the viewer switched to (new defaults for its session)."""
@@ -903,20 +862,6 @@ def pdf_grid(model: Any, n_points: int = PDF_GRID_POINTS) -> np.ndarray:
     """(G,) evenly spaced rain rates over the model's support, mm/h."""
     lo, hi = support_of(model)
     return np.linspace(lo, hi, n_points)
-
-
-def mixture_quantiles(posterior: Any, qs: Sequence[float], *, support_mmh: tuple[float, float],
-                      n_points: int = 800) -> tuple[np.ndarray, ...]:
-    """Quantiles of each sample's mixture, from its pdf on a grid over the support.
-
-    Returns one (N,) array per entry of ``qs`` (mm/h).
-    """
-    grid = np.linspace(support_mmh[0], support_mmh[1], n_points)
-    pdf = np.asarray(posterior.pdf(grid), dtype=float)  # (N, G)
-    cdf = np.cumsum(pdf, axis=1)
-    total = cdf[:, -1:]
-    cdf = cdf / np.where(total > 0, total, 1.0)
-    return tuple(grid[np.minimum((cdf < q).sum(axis=1), n_points - 1)] for q in qs)
 
 
 def support_of(model: Any) -> tuple[float, float]:

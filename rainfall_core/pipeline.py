@@ -40,7 +40,7 @@ from rainfall_core.features.frame import FRAME_FEATURES, check_feature_names, fr
 from rainfall_core.features.normalizer import SEED as MST_SEED
 from rainfall_core.features.normalizer import TABLE_VERSION as MST_VERSION
 from rainfall_core.features.normalizer import MstNormalizer, cache_root
-from rainfall_core.features.windows import compute_windows, window_feature_names
+from rainfall_core.features.windows import Windows, compute_windows, window_feature_names
 from rainfall_core.cachefile import discard, load_arrays, store_arrays
 from rainfall_core.io.bags import Frame, ReadLoss, iter_clouds, read_float_topic, read_poses, topic_message_count
 from rainfall_core.io.disdrometer import read_disdrometer_csv
@@ -562,6 +562,34 @@ def frame_table(session: Session, recording: Recording | str, cfg: DatasetConfig
     return _table(session, rec, cfg, arrays[rec.name])
 
 
+# ------------------------------------------------------------------------------------- windows
+
+def table_windows(table: FrameTable, cfg: DatasetConfig, *, kept_only: bool = True) -> Windows:
+    """The windows of one recording's frame table: the rule of every problem file and of the inspector.
+
+    A window lies inside one group, ``segment * 2 + split`` (one kept constant-rate piece of a
+    segment, training or validation: no window spans both), and never across a gap in time of
+    more than 1.5 frame intervals (a frame lost in the bag).
+
+    Args:
+        table: the recording's frame table (all frames, or only the kept ones).
+        kept_only: only the windows of kept frames (those with ground truth), as in
+            :func:`build_problem`. With False, also the windows outside the kept pieces (each
+            lies wholly outside them, the groups break at their edges), whose target is NaN:
+            the inspector's timeline. The windows inside the kept pieces are the same either way.
+    Returns:
+        :class:`~rainfall_core.features.windows.Windows`; ``group`` >= 0 for kept windows
+        (``group // 2`` the kept piece, ``group % 2`` the split).
+    """
+    group = table.segment * 2 + table.split
+    target = np.where(table.valid, table.rate_mmh, np.nan if kept_only else 0.0)
+    w = compute_windows(table.values, table.t_s, target, frames_per_window=cfg.frames_per_window,
+                        step_frames=cfg.step_frames, group=group, max_gap_s=1.5 / cfg.session.frame_rate_hz)
+    if not kept_only:  # a window outside the kept pieces has no target
+        w = replace(w, y=np.where(w.group >= 0, w.y, np.nan))
+    return w
+
+
 # ------------------------------------------------------------------------------------- problem
 
 @dataclass(frozen=True)
@@ -761,15 +789,11 @@ def build_problem(cfg: DatasetConfig, *, progress: bool = True, scheduler: Any =
     arrays = _compute_all(cfg, progress=progress, scheduler=scheduler, workers=workers, kept_only=True)
     session = cfg.session
     metadata = _loss_metadata(cfg, arrays)
-    J, S = cfg.frames_per_window, cfg.step_frames
     parts: dict[int, dict[str, list]] = {s: {"X": [], "y": [], "t": [], "src": [], "grp": []}
                                          for s in (SPLIT_TRAIN, SPLIT_VAL)}
     for name in cfg.recordings:
         table = _table(session, session.recording(name), cfg, arrays[name])
-        target = np.where(table.valid, table.rate_mmh, np.nan)
-        group = table.segment * 2 + table.split
-        w = compute_windows(table.values, table.t_s, target, frames_per_window=J, step_frames=S, group=group,
-                            max_gap_s=1.5 / session.frame_rate_hz)
+        w = table_windows(table, cfg)
         split = w.group % 2
         for s in (SPLIT_TRAIN, SPLIT_VAL):
             m = split == s

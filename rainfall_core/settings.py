@@ -165,8 +165,8 @@ WINDOW_FLOOR_MMH = Param("window_floor_mmh", 5.0, 0.0, minimum_open=True, unit="
 
 # ---- evaluation ------------------------------------------------------------------------------
 
-CUTOFF = Param("cutoff", 0.25, 0.0, 1.0, minimum_open=True, maximum_open=True,
-               help="error-probability cutoff: predictions below it are kept")
+CUTOFF = Param("cutoff", 0.25, 0.0, 1.0, minimum_open=True,
+               help="error-probability cutoff: predictions below it are kept (1: all of them)")
 #: The paper's cutoffs (Table I): below 25 % and below 10 % error probability.
 DEFAULT_CUTOFFS: tuple[float, ...] = (0.25, 0.10)
 

@@ -471,10 +471,28 @@ async function drawCurve(id, split, cutoff) {
 }
 
 // ------------------------------------------------------------------------------- start-up
+// The inputs' bounds come from the core's settings (/api/config), never from this page: an open
+// bound (> 0) becomes the input's step, the smallest value it offers.
+function applyRules(params) {
+  const bound = (input, p) => {
+    const step = Number(input.step) || 0;
+    if (p.minimum !== null) input.min = p.minimum_open ? p.minimum + step : p.minimum;
+    if (p.maximum !== null) input.max = p.maximum_open ? p.maximum - step : p.maximum;
+  };
+  bound(ui.crop, params.crop_size_m);
+  bound(ui.duration, params.duration_s);
+  bound(ui.cutoff, params.cutoff);
+  ui.cutoff.value = params.cutoff.default;
+  const depth = params.depth;
+  const depths = Array.from({ length: depth.maximum - depth.minimum + 1 }, (_, i) => depth.minimum + i);
+  ui.depth.replaceChildren(...depths.map(d => new Option(String(d), String(d), d === depth.default, d === depth.default)));
+}
+
 async function init() {
   for (const el of document.querySelectorAll("[id]")) ui[el.id] = el;
   try {
     page.config = await api("/api/config");
+    applyRules(page.config.settings.params);
     const sessions = await api("/api/sessions");
     page.session = sessions[0] || null;
     if (page.session) {

@@ -269,7 +269,7 @@ def test_filter_matches_the_evaluation_module(client: TestClient, state: Inspect
     assert client.get("/api/models/active/filter?split=all").json()["n"] == len(problem.y_train) + len(problem.y_val)
 
 
-@pytest.mark.parametrize("query, words", [("cutoff=1.5", ["cutoff", "less than 1"]),
+@pytest.mark.parametrize("query, words", [("cutoff=1.5", ["cutoff", "less than or equal to 1"]),
                                           ("cutoff=abc", ["cutoff"]), ("split=test", ["split", "'train'"])])
 def test_invalid_filter_queries(client: TestClient, query: str, words: list[str]) -> None:
     r = client.get(f"/api/models/m1/filter?{query}")

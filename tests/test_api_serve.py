@@ -109,7 +109,10 @@ def test_window_features_match_the_model_inputs(client: TestClient, state: Inspe
     X = np.array(body["X"])
     assert X.shape == (len(body["t_s"]), len(body["feature_names"])) and len(X) > 10
     targets = np.array([np.nan if v is None else v for v in body["target_mmh"]])
-    assert np.isfinite(targets).sum() > 0 and np.isnan(targets).sum() > 0  # trimmed ranges have none
+    # The kept windows are the problem's rows (tests/test_timeline.py); here the trimmed stretches
+    # are shorter than a 10 s window, so every window lies in a kept piece and has a target.
+    problem = state.problem(state.default_settings())
+    assert np.isfinite(targets).sum() == len(problem.y_train) + len(problem.y_val)
     # The posterior the viewer shows for a window is what /api/predict gives for its features.
     pred = client.post("/api/predict", json={"features": X[:3].tolist()}).json()["prediction_mmh"]
     np.testing.assert_allclose(pred, state.timeline(state.default_settings(), "stationary").prediction_mmh[:3])

@@ -1,0 +1,141 @@
+"""A recording's timeline: its windows, their targets, a model's posterior for each, the disdrometer.
+
+What the inspector shows along a recording, computed with the code of the problem files: the
+windows are :func:`rainfall_core.pipeline.table_windows` of the whole-recording frame table (so
+inside the kept ground-truth pieces they are exactly the rows :func:`~rainfall_core.pipeline.build_problem`
+writes, and outside them they carry a NaN target); the disdrometer trace is the raw log and the
+filtered, trimmed ground truth of :func:`rainfall_core.preprocess.filter_ground_truth`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from rainfall_core.io.session import Recording, Session
+
+__all__ = ["DisdrometerTrace", "RecordingTimeline", "disdrometer_trace", "mixture_quantiles", "posterior_summary",
+           "recording_timeline", "BAND_QUANTILES", "TRACE_MARGIN_S"]
+
+#: The posterior band of the timeline: the 5 %..95 % quantile range of the mixture.
+BAND_QUANTILES = (0.05, 0.95)
+#: Disdrometer readings kept before the first and after the last frame, s.
+TRACE_MARGIN_S = 60.0
+#: Grid points of the pdf the quantiles are read from.
+QUANTILE_GRID_POINTS = 800
+
+#: Posterior arrays of a timeline: (N,) each, except gate_probs (N, K) and expert_* (N, M).
+POSTERIOR_KEYS = ("prediction_mmh", "error_prob", "window_lo_mmh", "window_hi_mmh", "mean_mmh", "std_mmh",
+                  "band_lo_mmh", "band_hi_mmh", "gate_probs", "expert_weights", "expert_means", "expert_stds")
+
+
+@dataclass(frozen=True, eq=False)
+class DisdrometerTrace:
+    """The disdrometer during a recording: (T,) times (unix s), raw rate and the filtered ground
+    truth (mm/h; NaN where trimmed or outside every segment)."""
+
+    t_s: np.ndarray
+    raw_mmh: np.ndarray
+    filtered_mmh: np.ndarray
+
+    def around(self, t0_s: float, t1_s: float, margin_s: float = TRACE_MARGIN_S) -> DisdrometerTrace:
+        """The readings within ``[t0_s - margin_s, t1_s + margin_s]``."""
+        keep = (self.t_s >= t0_s - margin_s) & (self.t_s <= t1_s + margin_s)
+        return DisdrometerTrace(self.t_s[keep], self.raw_mmh[keep], self.filtered_mmh[keep])
+
+
+@dataclass(frozen=True, eq=False)
+class RecordingTimeline:
+    """Windows of one recording and a model's posterior for each (F frames, N windows).
+
+    Attributes:
+        recording: its name.
+        frame_t_s: (F,) frame times, s.
+        window_t_s: (N,) window centre times; window_end_s (N,) the time its last frame is logged.
+        group: (N,) ``kept piece * 2 + split`` (negative outside the kept pieces).
+        X: (N, D) window features; target_mmh (N,) the window target (NaN outside the kept pieces).
+        posterior: the arrays of :data:`POSTERIOR_KEYS` (NaN / empty without a model).
+        trace: the disdrometer around the recording.
+    """
+
+    recording: str
+    frame_t_s: np.ndarray
+    window_t_s: np.ndarray
+    window_end_s: np.ndarray
+    group: np.ndarray
+    X: np.ndarray
+    target_mmh: np.ndarray
+    posterior: dict[str, np.ndarray]
+    trace: DisdrometerTrace
+
+
+def disdrometer_trace(session: Session, rec: Recording) -> DisdrometerTrace:
+    """The whole disdrometer log for ``rec`` with its filtered, trimmed ground truth."""
+    from rainfall_core.pipeline import ground_truth_for
+    from rainfall_core.preprocess import filter_ground_truth
+
+    t, rate, source = ground_truth_for(session, rec)
+    t = np.asarray(t, dtype=float)
+    rate = np.asarray(rate, dtype=float)
+    gt = filter_ground_truth(t, rate, session.segments_of(rec.name), where=source)
+    filtered, valid = gt.at(t)
+    return DisdrometerTrace(t, rate, np.where(valid, filtered, np.nan))
+
+
+def mixture_quantiles(posterior: Any, qs: Sequence[float], *, support_mmh: tuple[float, float],
+                      n_points: int = QUANTILE_GRID_POINTS) -> tuple[np.ndarray, ...]:
+    """Quantiles of each sample's mixture, from its pdf on a grid over the support.
+
+    Returns one (N,) array per entry of ``qs`` (mm/h).
+    """
+    grid = np.linspace(support_mmh[0], support_mmh[1], n_points)
+    pdf = np.asarray(posterior.pdf(grid), dtype=float)  # (N, G)
+    cdf = np.cumsum(pdf, axis=1)
+    total = cdf[:, -1:]
+    cdf = cdf / np.where(total > 0, total, 1.0)
+    return tuple(grid[np.minimum((cdf < q).sum(axis=1), n_points - 1)] for q in qs)
+
+
+def posterior_summary(model: Any, X: np.ndarray) -> dict[str, np.ndarray]:
+    """The :data:`POSTERIOR_KEYS` arrays of ``model`` (a fitted mixture of experts) on windows ``X``
+    (N, D); NaN (and (N, 0) gate / expert arrays) when ``model`` is None or N = 0."""
+    n = len(X)
+    if model is None or n == 0:
+        nan = np.full(n, np.nan)
+        empty = np.zeros((n, 0))
+        return {k: (empty if k in ("gate_probs", "expert_weights", "expert_means", "expert_stds") else nan)
+                for k in POSTERIOR_KEYS}
+    post = model.posterior(X)
+    lo, hi = mixture_quantiles(post, BAND_QUANTILES, support_mmh=post.support)
+    arrays = {"prediction_mmh": post.prediction, "error_prob": post.error_prob, "window_lo_mmh": post.window_lo,
+              "window_hi_mmh": post.window_hi, "mean_mmh": post.mean, "std_mmh": post.std, "band_lo_mmh": lo,
+              "band_hi_mmh": hi, "gate_probs": post.gate_probs, "expert_weights": post.expert_weights,
+              "expert_means": post.expert_means, "expert_stds": post.expert_stds}
+    return {k: np.asarray(v, dtype=float) for k, v in arrays.items()}
+
+
+def recording_timeline(cfg: Any, table: Any, model: Any = None, trace: DisdrometerTrace | None = None
+                       ) -> RecordingTimeline:
+    """The timeline of the recording of ``table`` (a whole-recording
+    :class:`~rainfall_core.pipeline.FrameTable` of ``cfg``, a
+    :class:`~rainfall_core.pipeline.DatasetConfig`), with ``model``'s posterior if given.
+
+    ``trace``: the disdrometer trace (default: read now with :func:`disdrometer_trace`).
+    """
+    from rainfall_core.pipeline import table_windows
+
+    w = table_windows(table, cfg, kept_only=False)
+    frame_t = np.asarray(table.t_s, float)
+    J = cfg.frames_per_window
+    window_end = frame_t[w.start + J - 1] if len(w.start) else np.zeros(0)
+    X = np.asarray(w.X, dtype=float)
+    if trace is None:
+        trace = disdrometer_trace(cfg.session, cfg.session.recording(table.recording))
+    if len(frame_t):
+        trace = trace.around(float(frame_t[0]), float(frame_t[-1]))
+    return RecordingTimeline(recording=table.recording, frame_t_s=frame_t, window_t_s=np.asarray(w.t_s, float),
+                             window_end_s=np.asarray(window_end, float), group=np.asarray(w.group), X=X,
+                             target_mmh=np.asarray(w.y, float), posterior=posterior_summary(model, X), trace=trace)
