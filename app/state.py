@@ -95,18 +95,6 @@ class DatasetSettings:
                 "duration_s": self.duration_s, "noise": self.noise}
 
 
-@dataclass(frozen=True)
-class TrainSpec:
-    """A training request: tree depth, thresholds (level order, mm/h) and the dataset."""
-
-    depth: int
-    thresholds: tuple[float, ...]
-    settings: DatasetSettings
-    name: str = ""
-    degree: int = 2
-    prior: tuple[float, float, float, float] | None = None  # None: the model's default prior
-
-
 @dataclass
 class TuneJob:
     """A background model selection (:func:`rainfall_core.model.selection.tune`) on a dataset.
@@ -155,7 +143,9 @@ class TrainingJob:
     """A background training run. ``status``: queued | running | done | failed."""
 
     id: str
-    spec: TrainSpec
+    model_config: Any  # rainfall_core.model.ModelConfig: the one model-settings type
+    settings: DatasetSettings
+    name: str = ""
     status: str = "queued"
     progress: float = 0.0
     stage: str = "queued"
@@ -567,32 +557,32 @@ class InspectorState:
 
     # ---- training ---------------------------------------------------------------------------
 
-    def train(self, spec: TrainSpec, *, progress: Callable[[float, str], None] | None = None,
-              activate: bool | None = None) -> ModelEntry:
-        """Build (or reuse) the dataset, fit a model and register it; runs in the calling thread."""
-        from rainfall_core.model import MixtureOfExperts
-
+    def train(self, model_config: Any, settings: DatasetSettings, *, name: str = "",
+              progress: Callable[[float, str], None] | None = None, activate: bool | None = None) -> ModelEntry:
+        """Build (or reuse) the dataset, fit the model of ``model_config`` (a
+        :class:`rainfall_core.model.ModelConfig`) and register it; runs in the calling thread."""
         report = progress or (lambda fraction, stage: None)
+        model = model_config.build()  # settings checked before the dataset is built
         report(0.0, "building features")
-        problem = self.problem(spec.settings)
+        problem = self.problem(settings)
         report(0.1, "training")
-        prior = {} if spec.prior is None else {"prior": spec.prior}
-        model = MixtureOfExperts(depth=spec.depth, thresholds=list(spec.thresholds), degree=spec.degree, **prior)
         t0 = time.perf_counter()
         model.fit(problem.X_train, problem.y_train, feature_names=list(problem.feature_names),
                   progress=_FitProgress(lambda f, stage: report(0.1 + 0.8 * f, stage)))
         train_time_s = time.perf_counter() - t0
         report(0.9, "evaluating")
-        entry = self.add_model(model, settings=spec.settings, name=spec.name, source="trained",
+        entry = self.add_model(model, settings=settings, name=name, source="trained",
                                train_time_s=train_time_s, activate=activate)
         report(1.0, "done")
         return entry
 
-    def submit_training(self, spec: TrainSpec, *, activate: bool = False) -> TrainingJob:
-        """Queue ``spec`` on the training thread and return its job at once."""
-        self.validate_settings(spec.settings)
+    def submit_training(self, model_config: Any, settings: DatasetSettings, *, name: str = "",
+                        activate: bool = False) -> TrainingJob:
+        """Queue training ``model_config`` on ``settings`` on the training thread; return its job at once."""
+        self.validate_settings(settings)
+        model_config.build()  # a bad tree fails the request, not the job
         with self._lock:
-            job = TrainingJob(id=self._next_job_id(), spec=spec)
+            job = TrainingJob(id=self._next_job_id(), model_config=model_config, settings=settings, name=name)
             self._jobs[job.id] = job
         job.future = self._executor.submit(self._run_job, job, activate)
         return job
@@ -604,7 +594,7 @@ class InspectorState:
 
         job.status = "running"
         try:
-            entry = self.train(job.spec, progress=report, activate=activate)
+            entry = self.train(job.model_config, job.settings, name=job.name, progress=report, activate=activate)
         except Exception as exc:  # noqa: BLE001 - any failure is reported; the service keeps running
             job.error = str(exc) if isinstance(exc, RainfallError) else f"{type(exc).__name__}: {exc}"
             job.stage = "failed"
@@ -678,10 +668,12 @@ class InspectorState:
         row = rows[rank - 1]
         if row.get("error"):
             raise DataError(f"row {rank} of tuning job '{job_id}' failed in cross-validation: {row['error']}")
-        spec = TrainSpec(depth=int(row["depth"]), thresholds=tuple(float(h) for h in row["thresholds"]),
-                         settings=job.settings, name=name or f"{job_id} #{rank}", degree=int(row["degree"]),
-                         prior=tuple(float(v) for v in row["prior"]))  # type: ignore[arg-type]
-        return self.submit_training(spec, activate=activate)
+        from rainfall_core.model import ModelConfig
+
+        config = ModelConfig(degree=int(row["degree"]), prior=tuple(float(v) for v in row["prior"]),  # type: ignore[arg-type]
+                             source=f"tuning job '{job_id}' row {rank}")
+        config = config.with_tree(int(row["depth"]), [float(h) for h in row["thresholds"]])
+        return self.submit_training(config, job.settings, name=name or f"{job_id} #{rank}", activate=activate)
 
     def training_targets(self, settings: DatasetSettings) -> dict[str, Any]:
         """Where the training (and validation) targets of a dataset lie: sorted values (mm/h)

@@ -313,9 +313,9 @@ def bench_skipped(sessions: dict[str, Path]) -> None:
 
 
 def bench_crop_change(demo: Path) -> None:
-    from app.state import DatasetSettings, InspectorState, TrainSpec
+    from app.state import DatasetSettings, InspectorState
     from rainfall_core.io.session import load_session
-    from rainfall_core.model import default_thresholds
+    from rainfall_core.model import ModelConfig
 
     print(f"== crop-box change in the inspector: retrain on {demo.name} at new crop sizes (nothing cached); "
           f"load {load_avg()}")
@@ -325,8 +325,7 @@ def bench_crop_change(demo: Path) -> None:
     try:
         for size in (10.0, 8.0, 12.0):
             t0 = time.perf_counter()
-            entry = state.train(TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)),
-                                          settings=DatasetSettings(sid, crop_size_m=size)))
+            entry = state.train(ModelConfig(), DatasetSettings(sid, crop_size_m=size))
             print(f"  crop {size:4.1f} m: {time.perf_counter() - t0:.1f} s (features + fit; fit alone "
                   f"{entry.train_time_s:.2f} s)")
     finally:

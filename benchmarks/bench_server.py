@@ -151,18 +151,17 @@ def bench_predict(state, port: int) -> dict[str, float]:
 def bench_retrain(state, settings, repeats: int = 3) -> tuple[float, float, int]:
     """Seconds to retrain depth 2 from cached features (state.train: fit + evaluate + register),
     and the bare fit as the baseline."""
-    from app.state import TrainSpec
-    from rainfall_core.model import MixtureOfExperts, default_thresholds
+    from rainfall_core.model import ModelConfig
 
     problem = state.problem(settings)
-    spec = TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=settings)
+    config = ModelConfig()
     full, bare = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        state.train(spec, activate=False)
+        state.train(config, settings, activate=False)
         full.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        MixtureOfExperts(depth=2, thresholds=list(spec.thresholds)).fit(problem.X_train, problem.y_train)
+        config.build().fit(problem.X_train, problem.y_train)
         bare.append(time.perf_counter() - t0)
     return statistics.median(full), statistics.median(bare), len(problem.y_train)
 
@@ -436,8 +435,8 @@ def main() -> int:
     import uvicorn
 
     from app.server import create_app
-    from app.state import DatasetSettings, InspectorState, TrainSpec
-    from rainfall_core.model import default_thresholds
+    from app.state import DatasetSettings, InspectorState
+    from rainfall_core.model import ModelConfig
 
     # Figures on a shared 2-core machine move with its load: print it with them.
     print(f"load average at start: {os.getloadavg()[0]:.1f} ({os.cpu_count()} CPUs)")
@@ -454,7 +453,7 @@ def main() -> int:
         sessions = [load_session(args.session)]
     state = InspectorState(sessions, problem=synthetic_problem())
     synth = DatasetSettings(None)
-    state.train(TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=synth), activate=True)
+    state.train(ModelConfig(), synth, activate=True)
     viewer = None
     if sessions:
         from app.viewer import InspectorViewer

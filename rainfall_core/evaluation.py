@@ -17,10 +17,11 @@ from typing import Any
 
 import numpy as np
 
+from rainfall_core import settings as S
 from rainfall_core.errors import DataError
 from rainfall_core.model.mixture import window_bounds
 
-DEFAULT_CUTOFFS: tuple[float, ...] = (0.25, 0.10)
+DEFAULT_CUTOFFS: tuple[float, ...] = S.DEFAULT_CUTOFFS
 
 
 def _vectors(*arrays: Any, names: tuple[str, ...]) -> list[np.ndarray]:
@@ -124,8 +125,8 @@ class CalibrationRow:
         return d
 
 
-def calibration_table(y: Any, pred: Any, err: Any, bins: int = 10, *, window_rel: float = 0.05,
-                      window_floor_mmh: float = 5.0, support: tuple[float, float] = (0.0, 400.0)) -> list[CalibrationRow]:
+def calibration_table(y: Any, pred: Any, err: Any, bins: int = 10, *, window_rel: float = S.WINDOW_REL.default,
+                      window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default, support: tuple[float, float] = S.SUPPORT_MMH) -> list[CalibrationRow]:
     """Predicted error probability vs how often the target really falls outside the window.
 
     Args:
@@ -155,8 +156,8 @@ def calibration_table(y: Any, pred: Any, err: Any, bins: int = 10, *, window_rel
 
 
 def split_report(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, cutoffs: tuple[float, ...] = DEFAULT_CUTOFFS,
-                 window_rel: float = 0.05, window_floor_mmh: float = 5.0,
-                 support: tuple[float, float] = (0.0, 400.0), curve: bool = False,
+                 window_rel: float = S.WINDOW_REL.default, window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default,
+                 support: tuple[float, float] = S.SUPPORT_MMH, curve: bool = False,
                  log_density: np.ndarray | None = None) -> dict[str, Any]:
     """JSON-able figures of one split: n, rmse, mae, mean log predictive density (``lpd``, when
     ``log_density`` (N,) = log p(y_n | x_n) is given, else None), mean error probability,

@@ -10,7 +10,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.server import create_app
-from app.state import DatasetSettings, InspectorState, TrainSpec, level_order_thresholds
+from app.state import DatasetSettings, InspectorState, level_order_thresholds
+from rainfall_core.model import ModelConfig
 from rainfall_core.errors import DataError
 from rainfall_core.evaluation import filter_by_error_prob
 from rainfall_core.problem import make_problem
@@ -32,7 +33,7 @@ def state() -> InspectorState:
     Xt, yt = _windows(rng, 500)
     Xv, yv = _windows(rng, 120)
     s = InspectorState(problem=make_problem(Xt, yt, Xv, yv, NAMES))
-    s.train(TrainSpec(depth=2, thresholds=(20.0, 10.0, 40.0), settings=DatasetSettings(None), name="first"))
+    s.train(ModelConfig(), DatasetSettings(None), name="first")
     yield s
     s.close()
 

@@ -10,7 +10,8 @@ from fastapi.testclient import TestClient
 
 from app.server import create_app, limits
 from app.server.routers.filter import thin_indices
-from app.state import DatasetSettings, InspectorState, TrainSpec
+from app.state import DatasetSettings, InspectorState
+from rainfall_core.model import ModelConfig
 from rainfall_core.problem import make_problem
 
 NAMES = ["a", "b", "c", "d"]
@@ -23,7 +24,7 @@ def state() -> InspectorState:
     X = np.column_stack([20 * y ** 0.8 + rng.normal(0, 8, 400), 3 + 0.1 * y + rng.normal(0, 0.5, 400),
                          rng.normal(12, 0.4, 400), rng.normal(1, 0.2, 400)])
     s = InspectorState(problem=make_problem(X[:300], y[:300], X[300:], y[300:], NAMES))
-    s.train(TrainSpec(depth=1, thresholds=(20.0,), settings=DatasetSettings(None)))
+    s.train(ModelConfig(depth=1), DatasetSettings(None))
     yield s
     s.close()
 

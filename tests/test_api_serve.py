@@ -11,9 +11,9 @@ from fastapi.testclient import TestClient
 
 from app.cli import main
 from app.server import create_app
-from app.state import SESSION_MODEL_NAME, InspectorState, TrainSpec
+from app.state import SESSION_MODEL_NAME, InspectorState
 from rainfall_core.io.session import load_session
-from rainfall_core.model import default_thresholds, save_model
+from rainfall_core.model import ModelConfig, default_thresholds, save_model
 from netutil import free_port
 
 
@@ -21,7 +21,7 @@ from netutil import free_port
 @pytest.fixture(scope="module")
 def state(sim_session_dir) -> InspectorState:
     s = InspectorState([load_session(sim_session_dir)])
-    s.train(TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=s.default_settings(), name="default"))
+    s.train(ModelConfig(), s.default_settings(), name="default")
     yield s
     s.close()
 
@@ -135,7 +135,7 @@ def test_model_files_inside_the_session_only(client: TestClient, state: Inspecto
     models_dir = sim_session_dir / "models"
     models_dir.mkdir(exist_ok=True)
     path = models_dir / "d1.rfm"
-    entry = state.train(TrainSpec(depth=1, thresholds=(20.0,), settings=state.default_settings()), activate=False)
+    entry = state.train(ModelConfig(depth=1), state.default_settings(), activate=False)
     save_model(entry.model, path, extra={"dataset": state.default_settings().as_dict()})
     try:
         assert "models/d1.rfm" in client.get("/api/sessions/sim-fixture").json()["model_files"]

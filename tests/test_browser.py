@@ -25,14 +25,13 @@ def served(sim_session_dir):
     import uvicorn
 
     from app.server import create_app
-    from app.state import InspectorState, TrainSpec
+    from app.state import InspectorState
     from app.viewer import InspectorViewer
     from rainfall_core.io.session import load_session
-    from rainfall_core.model import default_thresholds
+    from rainfall_core.model import ModelConfig
 
     state = InspectorState([load_session(sim_session_dir)])
-    state.train(TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=state.default_settings(),
-                          name="default"), activate=True)
+    state.train(ModelConfig(), state.default_settings(), name="default", activate=True)
     viewer = InspectorViewer(state, port=free_port())
     port = free_port()
     server = uvicorn.Server(uvicorn.Config(create_app(state, viser_port=viewer.port), host="127.0.0.1", port=port,

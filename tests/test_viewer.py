@@ -9,13 +9,13 @@ import time
 import numpy as np
 import pytest
 
-from app.state import InspectorState, TrainSpec
+from app.state import InspectorState
 from app.viewer import InspectorViewer
 from app.viewer.panels import gates_figure, tree_layout
 from app.viewer.probe import ViserTestClient
 from app.viewer.scene import box_edges, intensity_colors, xyz
 from rainfall_core.io.session import load_session
-from rainfall_core.model import default_thresholds
+from rainfall_core.model import ModelConfig
 from netutil import free_port
 
 
@@ -23,7 +23,7 @@ from netutil import free_port
 @pytest.fixture(scope="module")
 def state(sim_session_dir) -> InspectorState:
     s = InspectorState([load_session(sim_session_dir)])
-    s.train(TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=s.default_settings()), activate=True)
+    s.train(ModelConfig(), s.default_settings(), activate=True)
     yield s
     s.close()
 
@@ -149,7 +149,7 @@ def test_crop_box_change_reruns_the_features_on_screen(viewer: InspectorViewer, 
 
 def test_activating_another_model_refreshes_the_timeline(viewer: InspectorViewer, state: InspectorState) -> None:
     first = state.active_model_id
-    other = state.train(TrainSpec(depth=1, thresholds=(20.0,), settings=state.default_settings()), activate=True)
+    other = state.train(ModelConfig(depth=1), state.default_settings(), activate=True)
     try:
         assert viewer.timeline.model_id == other.id
         assert viewer.timeline.gate_probs.shape[1] == 1

@@ -72,9 +72,10 @@ def prepare_state(session_dir: str | Path, *, model_path: str | Path | None = No
     now (and saved as the session's ``model.rfm`` when the folder is writable).
     Returns ``(state, model_entry)``.
     """
-    from app.state import SESSION_MODEL_NAME, InspectorState, TrainSpec
+    from app.state import SESSION_MODEL_NAME, InspectorState
+    from rainfall_core.model import ModelConfig
     from rainfall_core.io.session import load_session
-    from rainfall_core.model import default_thresholds, load_model, read_model_metadata, save_model
+    from rainfall_core.model import load_model, read_model_metadata, save_model
 
     session = load_session(session_dir)
     state = InspectorState([session], progress=progress)
@@ -92,10 +93,10 @@ def prepare_state(session_dir: str | Path, *, model_path: str | Path | None = No
         entry = state.add_model(model, settings=settings, name=path.name, source="file", activate=True)
         return state, entry
     settings = state.default_settings(sid)
-    spec = TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=settings, name="default")
-    _log(f"no model stored with the session: training the default model (depth 2, thresholds "
-         f"{list(spec.thresholds)}) on {_describe(settings)}")
-    entry = state.train(spec, progress=_stage_printer(), activate=True)
+    config = ModelConfig()  # the paper's primary settings
+    _log(f"no model stored with the session: training the default model (depth {config.depth}, thresholds "
+         f"{list(config.tree_thresholds)}) on {_describe(settings)}")
+    entry = state.train(config, settings, name="default", progress=_stage_printer(), activate=True)
     try:
         save_model(entry.model, stored, extra={"dataset": settings.as_dict(), "source": "rainfall serve"})
         _log(f"stored the model as {stored}")

@@ -38,8 +38,8 @@ def model_info(state: InspectorState, entry: ModelEntry) -> schemas.ModelInfo:
 def job_info(job: TrainingJob) -> schemas.JobInfo:
     return schemas.JobInfo(
         id=job.id, status=job.status, progress=round(job.progress, 4), stage=job.stage, error=job.error,
-        model_id=job.model_id, depth=job.spec.depth, thresholds_mmh=floats(job.spec.thresholds),
-        dataset=settings_model(job.spec.settings), created_s=job.created_s, finished_s=job.finished_s)
+        model_id=job.model_id, depth=job.model_config.depth, thresholds_mmh=floats(job.model_config.tree_thresholds),
+        dataset=settings_model(job.settings), created_s=job.created_s, finished_s=job.finished_s)
 
 
 def _json_safe(value):

@@ -20,6 +20,8 @@ plotly offline here (kaleido is not installed).
 
 from __future__ import annotations
 
+import itertools
+
 import shutil
 import subprocess
 import tempfile
@@ -33,6 +35,8 @@ from rainfall_core.fileio import atomic_write_text
 BOUND_REL = 0.05
 BOUND_FLOOR_MMH = 2.5
 COLORSCALE = "Viridis"
+#: Marker of each cutoff in the retention figure (cycled when there are more cutoffs).
+CUTOFF_SYMBOLS = ("circle", "diamond", "square", "triangle-up", "cross")
 CHROMIUM_CANDIDATES = ("/usr/bin/chromium", "chromium", "chromium-browser", "google-chrome")
 
 
@@ -166,7 +170,7 @@ def retention_figure(results: dict[str, Any]):
                 fig.add_trace(go.Scatter(x=100 * ret, y=rm, mode="lines", line=dict(color=colour, dash=dash),
                                          name=f"{run['label']} ({split})", legendgroup=sweep["name"],
                                          legendgrouptitle_text=sweep["title"], showlegend=True), row=1, col=j)
-            for cut, symbol in zip(results["cutoffs"], ("circle", "diamond", "square")):
+            for cut, symbol in zip(results["cutoffs"], itertools.cycle(CUTOFF_SYMBOLS)):  # every cutoff, however many
                 cell = run["metrics"]["train"]["cutoffs"][f"{cut:g}"]
                 if cell["rmse"] is not None:
                     fig.add_trace(go.Scatter(x=[100 * cell["retention"]], y=[cell["rmse"]], mode="markers",
@@ -177,8 +181,9 @@ def retention_figure(results: dict[str, Any]):
                                   row=1, col=j)
         fig.update_xaxes(title_text="samples kept [%]", range=[0, 101], row=1, col=j)
         fig.update_yaxes(title_text="RMSE of kept samples [mm/h]" if j == 1 else None, rangemode="tozero", row=1, col=j)
+    named = " and ".join(f"{100 * c:g} %" for c in results["cutoffs"])
     fig.update_layout(title="RMSE vs retention as the error-probability cutoff varies "
-                            "(solid: training, dashed: validation; markers: the 25 % and 10 % cutoffs)",
+                            f"(solid: training, dashed: validation; markers: the {named} cutoffs)",
                       template="plotly_white", width=max(600, 460 * len(sweeps)), height=520)
     return fig
 

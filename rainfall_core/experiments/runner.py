@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from rainfall_core import settings as S
 from rainfall_core.errors import DataError, OutputExistsError
 from rainfall_core.fileio import atomic_directory
 from rainfall_core.experiments.config import DatasetParams, ExperimentConfig, RunSpec
@@ -207,8 +208,8 @@ def retention_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray) -> dict[str
     return {"cutoffs": _list(c.cutoffs), "rmse": _list(c.rmse), "retention": _list(c.retention)}
 
 
-def calibration_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, bins: int, window_rel: float = 0.05,
-                     window_floor_mmh: float = 5.0, support: tuple[float, float] = (0.0, 400.0)) -> dict[str, Any]:
+def calibration_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, bins: int, window_rel: float = S.WINDOW_REL.default,
+                     window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default, support: tuple[float, float] = S.SUPPORT_MMH) -> dict[str, Any]:
     """Predicted error probability per bin vs the observed fraction of targets outside the window.
 
     The window is the model's own (+-max(window_rel * prediction, window_floor_mmh), shifted

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from scipy.special import expit
 
+from rainfall_core import settings as S
 from rainfall_core.errors import ConfigError, DataError
 from rainfall_core.model import mixture, tree
 from rainfall_core.model._threads import single_blas_thread
@@ -84,12 +85,13 @@ class MixtureOfExperts:
         window_rel, window_floor_mmh: the prediction window +-max(rel * y, floor).
     """
 
-    def __init__(self, depth: int = 2, thresholds: Sequence[float] | None = None, *, degree: int = 2,
-                 max_iter: int = 1000, tol: float = 1e-6, prior: Sequence[float] = (1.0, 1.0, 1.0, 1.0),
-                 seed: int = 0, support: Sequence[float] = (0.0, 400.0), window_rel: float = 0.05,
-                 window_floor_mmh: float = 5.0) -> None:
-        if isinstance(depth, bool) or not isinstance(depth, (int, np.integer)) or not 0 <= depth <= 8:
-            raise ConfigError(f"tree depth must be an integer from 0 to 8, got {depth!r}")
+    def __init__(self, depth: int = S.DEPTH.default, thresholds: Sequence[float] | None = None, *,
+                 degree: int = S.DEGREE.default, max_iter: int = S.MAX_ITER.default, tol: float = S.TOL.default,
+                 prior: Sequence[float] = S.PRIOR, seed: int = S.MODEL_SEED.default,
+                 support: Sequence[float] = S.SUPPORT_MMH, window_rel: float = S.WINDOW_REL.default,
+                 window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default) -> None:
+        if isinstance(depth, bool) or not isinstance(depth, (int, np.integer)) or not S.DEPTH.ok(int(depth)):
+            raise ConfigError(f"tree depth must be an integer {S.DEPTH.rule()}, got {depth!r}")
         self.depth = int(depth)
         if thresholds is None:
             thresholds = tree.default_thresholds(self.depth)

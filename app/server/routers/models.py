@@ -14,8 +14,9 @@ from fastapi import APIRouter, status
 from app.server import schemas
 from app.server.convert import job_info, model_info
 from app.server.deps import StateDep
-from app.state import DatasetSettings, ForbiddenPathError, InspectorState, TrainSpec, UnknownIdError, level_order_thresholds
+from app.state import DatasetSettings, ForbiddenPathError, InspectorState, UnknownIdError, level_order_thresholds
 from rainfall_core.errors import DataError, RainfallError
+from rainfall_core.model import ModelConfig
 
 router = APIRouter(tags=["models"])
 
@@ -25,8 +26,8 @@ def resolve_model_id(state: InspectorState, model_id: str) -> str | None:
     return None if model_id == "active" else model_id
 
 
-def train_spec(state: InspectorState, req: schemas.TrainRequest) -> TrainSpec:
-    """Turn a request into a validated :class:`TrainSpec` (DataError names the field at fault)."""
+def train_request(state: InspectorState, req: schemas.TrainRequest) -> tuple[ModelConfig, DatasetSettings]:
+    """Turn a request into a validated model config and dataset (DataError names the field at fault)."""
     if req.thresholds is None:
         from rainfall_core.model import default_thresholds
 
@@ -34,7 +35,7 @@ def train_spec(state: InspectorState, req: schemas.TrainRequest) -> TrainSpec:
     else:
         thresholds = level_order_thresholds(req.thresholds, req.depth)
     settings = dataset_settings(state, req.session_id, req.crop_size_m, req.duration_s, req.noise)
-    return TrainSpec(depth=req.depth, thresholds=thresholds, settings=settings, name=req.name)
+    return ModelConfig(source="the training request").with_tree(req.depth, thresholds), settings
 
 
 def dataset_settings(state: InspectorState, session_id: str | None, crop_size_m: float | None,
@@ -65,7 +66,8 @@ def list_models(state: StateDep) -> list[schemas.ModelInfo]:
 @router.post("/api/models", response_model=schemas.JobInfo, status_code=status.HTTP_202_ACCEPTED,
              summary="Train a model in the background (returns the job)")
 def train_model(req: schemas.TrainRequest, state: StateDep) -> schemas.JobInfo:
-    job = state.submit_training(train_spec(state, req), activate=req.activate)
+    config, settings = train_request(state, req)
+    job = state.submit_training(config, settings, name=req.name, activate=req.activate)
     return job_info(job)
 
 
