@@ -41,6 +41,7 @@ import numpy as np
 
 from app.cache import BoundedCache
 from rainfall_core import settings as S
+from rainfall_core.settings import DatasetSettings  # the one dataset-settings type (re-exported here)
 from rainfall_core.errors import DataError, RainfallError
 from rainfall_core.io.session import Session
 from rainfall_core.problem import RegressionProblem
@@ -72,27 +73,6 @@ class ForbiddenPathError(RainfallError):
 # --------------------------------------------------------------------------------------------
 # Settings and records
 # --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class DatasetSettings:
-    """What the window features of a dataset depend on (the cache key of problems and timelines).
-
-    Attributes:
-        session_id: the session the windows come from, or None for a problem given directly.
-        crop_size_m: side of the square crop box around the sensor, m.
-        duration_s: sampling duration of one window, s.
-        noise: noise extraction mode (``none | label | background | map``).
-    """
-
-    session_id: str | None
-    crop_size_m: float = S.CROP_SIZE_M.default
-    duration_s: float = S.DURATION_S.default
-    noise: str = S.NOISE.default
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"session_id": self.session_id, "crop_size_m": self.crop_size_m,
-                "duration_s": self.duration_s, "noise": self.noise}
 
 
 @dataclass
@@ -391,9 +371,7 @@ class InspectorState:
         """The pipeline's ``DatasetConfig`` of a session dataset setting."""
         from rainfall_core.pipeline import DatasetConfig
 
-        session = self.session(settings.session_id)  # type: ignore[arg-type]
-        return DatasetConfig.from_session(session, crop_size_m=settings.crop_size_m,
-                                          duration_s=settings.duration_s, noise=settings.noise)
+        return DatasetConfig.from_settings(self.session(settings.session_id), settings)  # type: ignore[arg-type]
 
     def problem(self, settings: DatasetSettings) -> RegressionProblem:
         """The regression problem of ``settings`` (built from the session's bags once, then cached;

@@ -126,6 +126,16 @@ class DatasetConfig:
         return _parse(session, table, f"{session.root / MANIFEST_NAME} [features]")
 
     @classmethod
+    def from_settings(cls, session: Session, settings: S.DatasetSettings) -> DatasetConfig:
+        """The config of :class:`~rainfall_core.settings.DatasetSettings` on ``session`` (its
+        ``[features]`` for everything the settings do not choose)."""
+        recordings = None
+        if settings.platforms is not None:
+            recordings = [r.name for r in session.recordings if r.platform in settings.platforms]
+        return cls.from_session(session, recordings=recordings, crop_size_m=settings.crop_size_m,
+                                duration_s=settings.duration_s, step_s=settings.step_s, noise=settings.noise)
+
+    @classmethod
     def load(cls, path: str | os.PathLike[str], **overrides: Any) -> DatasetConfig:
         """From a session directory or a dataset config TOML (the manifest format), plus overrides."""
         return cls.from_session(load_session(path), **overrides)

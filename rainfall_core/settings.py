@@ -24,7 +24,7 @@ __all__ = [
     "Param", "CROP_SIZE_M", "Z_MIN_M", "Z_MAX_M", "DURATION_S", "STEP_S", "NOISE", "NOISE_MODES", "RAIN_LABELS",
     "LABEL_FIELD", "VOXEL_M", "STATIC_FRACTION", "MAP_DISTANCE_M", "FRAME_FEATURES", "DEPTH", "DEGREE",
     "MAX_ITER", "TOL", "MODEL_SEED", "PRIOR", "SUPPORT_MMH", "WINDOW_REL", "WINDOW_FLOOR_MMH", "CUTOFF",
-    "DEFAULT_CUTOFFS", "MAX_THRESHOLDS", "DATASET_PARAMS", "MODEL_PARAMS", "describe", "check_cutoffs",
+    "DEFAULT_CUTOFFS", "MAX_THRESHOLDS", "DatasetSettings", "DATASET_PARAMS", "MODEL_PARAMS", "describe", "check_cutoffs",
 ]
 
 
@@ -173,6 +173,40 @@ DEFAULT_CUTOFFS: tuple[float, ...] = (0.25, 0.10)
 DATASET_PARAMS = (CROP_SIZE_M, Z_MIN_M, Z_MAX_M, DURATION_S, STEP_S, NOISE, VOXEL_M, STATIC_FRACTION,
                   MAP_DISTANCE_M)
 MODEL_PARAMS = (DEPTH, DEGREE, MAX_ITER, TOL, MODEL_SEED, WINDOW_REL, WINDOW_FLOOR_MMH)
+
+
+@dataclass(frozen=True)
+class DatasetSettings:
+    """The one dataset-settings type: the user's choices of a dataset, apart from the session's files.
+
+    The inspector keys its caches with it, the experiments name a run's dataset with it, and
+    :meth:`rainfall_core.pipeline.DatasetConfig.from_settings` turns it into a pipeline config.
+
+    Attributes:
+        session_id: the inspector's id of the session (None: the problem it was given, or, in
+            an experiment, the experiment's session).
+        crop_size_m, duration_s, step_s: see :data:`CROP_SIZE_M`, :data:`DURATION_S`, :data:`STEP_S`
+            (step_s None: the session's ``[features]`` choice).
+        noise: see :data:`NOISE`; None: the session's ``[features]`` choice.
+        platforms: only the recordings of these platforms (None: every recording).
+    """
+
+    session_id: str | None = None
+    crop_size_m: float = CROP_SIZE_M.default
+    duration_s: float = DURATION_S.default
+    noise: str | None = NOISE.default
+    step_s: float | None = None
+    platforms: tuple[str, ...] | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """What the API reports and model files record (``extra["dataset"]``)."""
+        return {"session_id": self.session_id, "crop_size_m": self.crop_size_m, "duration_s": self.duration_s,
+                "noise": self.noise}
+
+    def features_key(self) -> tuple:
+        """Settings with equal keys give the same regression problem (on one session)."""
+        step = None if self.step_s is None else round(self.step_s, 6)
+        return (round(self.duration_s, 6), round(self.crop_size_m, 6), step, self.noise, self.platforms)
 
 
 def check_cutoffs(values: Any, where: str = "") -> tuple[float, ...]:

@@ -61,6 +61,7 @@ from rainfall_core.config import Section, load_toml
 from rainfall_core.errors import ConfigError, RainfallError
 from rainfall_core.io.session import PLATFORMS, is_session_dir, load_session
 from rainfall_core import settings as S
+from rainfall_core.settings import DatasetSettings
 from rainfall_core.model.settings import ModelConfig, parse_model_section
 
 # Sample configs ship next to the package; presets named in a config are looked up there too.
@@ -104,22 +105,6 @@ class SessionSpec:
 
 
 @dataclass(frozen=True)
-class DatasetParams:
-    """Dataset parameters of one run. ``noise`` None means the session's default."""
-
-    duration_s: float
-    crop_size_m: float
-    step_s: float
-    noise: str | None
-    platforms: tuple[str, ...]
-
-    def features_key(self) -> tuple:
-        """Runs with equal keys train on the same regression problem."""
-        return (round(self.duration_s, 6), round(self.crop_size_m, 6), round(self.step_s, 6),
-                self.noise, self.platforms)
-
-
-@dataclass(frozen=True)
 class RunSpec:
     """One configuration: a value of a sweep's parameter with every other parameter static."""
 
@@ -128,7 +113,7 @@ class RunSpec:
     value: Any
     label: str
     model: ModelConfig
-    dataset: DatasetParams
+    dataset: DatasetSettings
 
     @property
     def run_id(self) -> str:
@@ -394,7 +379,7 @@ def _sweep(sec: Section, static_model: ModelConfig, static_data: dict) -> SweepS
         except ConfigError as exc:
             raise ConfigError(f"{sec.where}: {parameter} = {v}: {exc}") from None
         runs.append(RunSpec(sweep=name, parameter=parameter, value=v, label=value_label(parameter, v),
-                            model=run_model, dataset=DatasetParams(**d)))
+                            model=run_model, dataset=DatasetSettings(**d)))
     return SweepSpec(name=name, title=title, parameter=parameter, values=values, runs=tuple(runs))
 
 

@@ -32,7 +32,8 @@ import numpy as np
 from rainfall_core import settings as S
 from rainfall_core.errors import DataError, OutputExistsError
 from rainfall_core.fileio import atomic_directory
-from rainfall_core.experiments.config import DatasetParams, ExperimentConfig, RunSpec
+from rainfall_core.experiments.config import ExperimentConfig, RunSpec
+from rainfall_core.settings import DatasetSettings
 from rainfall_core.io.session import Session, is_session_dir, load_session
 from rainfall_core.problem import RegressionProblem
 
@@ -121,19 +122,14 @@ def ensure_session(cfg: ExperimentConfig, *, progress: bool = True) -> tuple[Ses
 
 # ----------------------------------------------------------------------------------- features
 
-def dataset_config(session: Session, params: DatasetParams):
+def dataset_config(session: Session, params: DatasetSettings):
     """The feature pipeline's DatasetConfig for ``params`` on ``session``."""
     from rainfall_core.pipeline import DatasetConfig
 
-    overrides: dict[str, Any] = {"duration_s": params.duration_s, "crop_size_m": params.crop_size_m,
-                                 "step_s": params.step_s}
-    if params.noise is not None:
-        overrides["noise"] = params.noise
-    recordings = tuple(r.name for r in session.recordings if r.platform in params.platforms)
-    return DatasetConfig.from_session(session, recordings=recordings, **overrides)
+    return DatasetConfig.from_settings(session, params)
 
 
-def build_dataset(session: Session, params: DatasetParams, *, progress: bool) -> RegressionProblem:
+def build_dataset(session: Session, params: DatasetSettings, *, progress: bool) -> RegressionProblem:
     """Regression problem of ``params`` (frame tables come from the pipeline's cache)."""
     from rainfall_core.pipeline import build_problem
 
@@ -330,7 +326,7 @@ def inference_timing(model, X: np.ndarray, *, max_samples: int = 200) -> dict[st
 
 # ----------------------------------------------------------------------------------------- run
 
-def dataset_key(params: DatasetParams, session: Session | None = None) -> tuple:
+def dataset_key(params: DatasetSettings, session: Session | None = None) -> tuple:
     """Key of a regression problem: with a session, platforms resolve to recording names, so
     "stationary only" on a session that has only stationary recordings shares "all data"."""
     if session is None:
@@ -356,13 +352,13 @@ def plan(cfg: ExperimentConfig, session: Session | None = None) -> tuple[list[tu
     return feature_keys, trained_by
 
 
-def frame_jobs(cfg: ExperimentConfig, session: Session) -> list[tuple[str, DatasetParams]]:
+def frame_jobs(cfg: ExperimentConfig, session: Session) -> list[tuple[str, DatasetSettings]]:
     """Distinct (recording, dataset params) whose frame tables the runs need, largest first.
 
     Frame tables depend on the recording, crop box and noise mode only (not on the sampling
     duration), so one job per such combination covers every run.
     """
-    seen: dict[tuple, tuple[str, DatasetParams]] = {}
+    seen: dict[tuple, tuple[str, DatasetSettings]] = {}
     for run in cfg.runs:
         d = run.dataset
         for rec in session.recordings:
@@ -373,7 +369,7 @@ def frame_jobs(cfg: ExperimentConfig, session: Session) -> list[tuple[str, Datas
     return sorted(seen.values(), key=lambda j: -(length[j[0]] * j[1].crop_size_m ** 2))
 
 
-def _frame_job(session: Session, recording: str, params: DatasetParams, progress: bool = False) -> dict[str, Any]:
+def _frame_job(session: Session, recording: str, params: DatasetSettings, progress: bool = False) -> dict[str, Any]:
     """Worker: fill the pipeline's frame-table cache for one recording; summary only (small).
 
     With ``progress`` the pipeline's per-frame bar of this recording is shown (on stderr).
@@ -485,7 +481,7 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
 
     problems: dict[tuple, RegressionProblem] = {}
     feature_timing: list[dict[str, Any]] = []
-    first_params: dict[tuple, DatasetParams] = {}
+    first_params: dict[tuple, DatasetSettings] = {}
     for run in cfg.runs:
         first_params.setdefault(dataset_key(run.dataset, session), run.dataset)
     for fk in feature_keys:
@@ -728,7 +724,7 @@ def _timing(cfg: ExperimentConfig, models: dict[str, Any], problems: dict[tuple,
     return out
 
 
-def session_feature_timing(frame_timing: list[dict[str, Any]], params: DatasetParams) -> dict[str, Any]:
+def session_feature_timing(frame_timing: list[dict[str, Any]], params: DatasetSettings) -> dict[str, Any]:
     """Feature time of the whole session at ``params``' crop box: the sum over its recordings of
     the time to compute (or load) their frame tables, run one recording per core."""
     jobs = [j for j in frame_timing if math.isclose(j["crop_size_m"], params.crop_size_m) and j["noise"] == params.noise]
