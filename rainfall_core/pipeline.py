@@ -509,19 +509,19 @@ def _load_cached(path: Path, n_features: int) -> dict[str, np.ndarray] | None:
     return out
 
 
-def cached_frame_features(session: Session, recording: str, cfg: DatasetConfig, *,
-                          progress: bool = False) -> dict[str, np.ndarray]:
-    """:func:`compute_frame_features` through the disk cache."""
-    rec = session.recording(recording)
-    path = _cache_path(session, rec, cfg)
-    if cfg.cache and path.is_file():
-        hit = _load_cached(path, len(cfg.frame_features))
-        if hit is not None:
-            return hit
-    arrays = compute_frame_features(session, recording, cfg, progress=progress)
-    if cfg.cache:
-        _store(path, arrays)
-    return arrays
+def problem_frame_features(cfg: DatasetConfig, recording: str, *, progress: bool = False
+                           ) -> tuple[dict[str, np.ndarray], bool]:
+    """Per-frame features of the frames of one recording a problem file uses (those in the kept
+    ranges: :func:`build_problem` featurizes no other), through the disk cache, in this process.
+
+    Returns:
+        ``({"t_s", "values", "n_points"}, cache_hit)``: ``cache_hit`` is True when the table
+        came from the disk cache (nothing was featurized), so callers never guess it from speed.
+    """
+    hits: set[str] = set()
+    arrays = _compute_all(cfg, progress=progress, scheduler=None, workers=1, kept_only=True, names=(recording,),
+                          hits=hits)
+    return arrays[recording], recording in hits
 
 
 def _store(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -662,13 +662,15 @@ def _default_workers(cfg: DatasetConfig, todo: dict[str, list[tuple[float, float
 
 
 def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers: int | None,
-                 kept_only: bool = False, names: Sequence[str] | None = None) -> dict[str, dict[str, np.ndarray]]:
+                 kept_only: bool = False, names: Sequence[str] | None = None, hits: set[str] | None = None
+                 ) -> dict[str, dict[str, np.ndarray]]:
     """Frame features of every selected recording (or of ``names``): cache hits first, the rest in parallel.
 
     ``kept_only``: only the frames in the ground truth's kept ranges are needed (a problem file):
     a cached table of all frames still serves, otherwise only the kept frames are computed and
     cached as a table of their own. The work is split into time chunks, so that even a single
-    recording keeps every worker busy; the assembled tables equal one serial pass.
+    recording keeps every worker busy; the assembled tables equal one serial pass. ``hits``
+    receives the names of the recordings served by the disk cache.
     """
     session = cfg.session
     out: dict[str, dict[str, np.ndarray]] = {}
@@ -684,6 +686,8 @@ def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers:
                 hit = _load_cached(path, len(cfg.frame_features))
         if hit is not None:
             out[name] = hit
+            if hits is not None:
+                hits.add(name)
         else:
             todo[name] = keep
             paths[name] = _cache_path(session, rec, cfg, keep=keep)

@@ -6,6 +6,17 @@ import numpy as np
 import pytest
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _cache_root(tmp_path_factory: pytest.TempPathFactory):
+    """Every cache of the library (frame tables, MST tables, simulated sessions, the demo session)
+    goes to this test session's temporary folder, never to the user's ~/.cache: a session-scoped
+    autouse fixture runs before every other fixture, module-scoped ones included."""
+    root = tmp_path_factory.getbasetemp() / "rainfall-cache"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("LIDAR_RAINFALL_CACHE", str(root))
+        yield root
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     """A seeded generator: tests are reproducible."""
@@ -64,3 +75,18 @@ def sim_session_dir(tmp_path_factory: pytest.TempPathFactory):
     out = root / "session"
     simulate_session(load_preset(preset_path), out, progress=False)
     return out
+
+
+@pytest.fixture(scope="module")
+def trained_state(sim_session_dir):
+    """An inspector state over the simulated session with the default model (the paper's primary
+    settings, named "default") trained on its default dataset and active; one per test module,
+    so that a module's changes (other models, crop boxes) never leak into another."""
+    from app.state import InspectorState
+    from rainfall_core.io.session import load_session
+    from rainfall_core.model import ModelConfig
+
+    state = InspectorState([load_session(sim_session_dir)])
+    state.train(ModelConfig(), state.default_settings(), name="default", activate=True)
+    yield state
+    state.close()

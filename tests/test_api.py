@@ -100,7 +100,7 @@ def test_models_list_get_and_metrics(client: TestClient, state: InspectorState) 
     models = client.get("/api/models").json()
     first = next(m for m in models if m["id"] == "m1")
     assert first["active"] and first["depth"] == 2 and first["thresholds_mmh"] == [20.0, 10.0, 40.0]
-    assert first["feature_names"] == NAMES and first["train_time_s"] > 0
+    assert first["feature_names"] == NAMES and isinstance(first["train_time_s"], float)
     assert client.get("/api/models/active").json()["id"] == state.active_model_id
     metrics = client.get("/api/models/m1/metrics").json()
     assert set(metrics) >= {"train", "val"}

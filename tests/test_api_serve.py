@@ -12,18 +12,14 @@ from fastapi.testclient import TestClient
 from app.cli import main
 from app.server import create_app
 from app.state import SESSION_MODEL_NAME, InspectorState
-from rainfall_core.io.session import load_session
 from rainfall_core.model import ModelConfig, default_thresholds, save_model
 from netutil import free_port
 
 
 
 @pytest.fixture(scope="module")
-def state(sim_session_dir) -> InspectorState:
-    s = InspectorState([load_session(sim_session_dir)])
-    s.train(ModelConfig(), s.default_settings(), name="default")
-    yield s
-    s.close()
+def state(trained_state) -> InspectorState:
+    return trained_state
 
 
 @pytest.fixture(scope="module")

@@ -20,18 +20,14 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networki
 
 
 @pytest.fixture(scope="module")
-def served(sim_session_dir):
+def served(trained_state):
     """uvicorn (page + API) and the viser viewer over the simulated session, on free ports."""
     import uvicorn
 
     from app.server import create_app
-    from app.state import InspectorState
     from app.viewer import InspectorViewer
-    from rainfall_core.io.session import load_session
-    from rainfall_core.model import ModelConfig
 
-    state = InspectorState([load_session(sim_session_dir)])
-    state.train(ModelConfig(), state.default_settings(), name="default", activate=True)
+    state = trained_state
     viewer = InspectorViewer(state, port=free_port())
     port = free_port()
     server = uvicorn.Server(uvicorn.Config(create_app(state, viser_port=viewer.port), host="127.0.0.1", port=port,
@@ -47,7 +43,6 @@ def served(sim_session_dir):
     server.should_exit = True
     thread.join(timeout=10)
     viewer.stop()
-    state.close()
 
 
 @pytest.fixture(scope="module")

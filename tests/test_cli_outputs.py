@@ -15,11 +15,6 @@ from rainfall_core.problem import make_problem, save_problem
 SIM_ARGS = ["--segment-duration", "3", "--rates", "10", "--quiet"]
 
 
-@pytest.fixture(autouse=True)
-def _cache(monkeypatch, tmp_path_factory):
-    monkeypatch.setenv("LIDAR_RAINFALL_CACHE", str(tmp_path_factory.getbasetemp() / "rainfall-cache"))
-
-
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     d = tmp_path_factory.mktemp("outputs")

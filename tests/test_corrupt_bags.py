@@ -24,11 +24,6 @@ N_MESSAGES = 24
 DT_NS = 100_000_000
 
 
-@pytest.fixture(autouse=True)
-def _cache(monkeypatch, tmp_path_factory):
-    monkeypatch.setenv("LIDAR_RAINFALL_CACHE", str(tmp_path_factory.getbasetemp() / "rainfall-cache-corrupt"))
-
-
 def _multi_chunk_bag(path: Path) -> Path:
     """An MCAP bag of 24 clouds of 20,000 points (320 kB each: ~4 messages per 1 MiB chunk)."""
     rng = np.random.default_rng(3)

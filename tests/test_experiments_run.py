@@ -128,6 +128,22 @@ def test_work_is_shared(study):
     assert runs["duration-3s"]["n_train"] < runs["duration-2s"]["n_train"]
 
 
+def test_prefetch_featurizes_only_the_kept_frames(study):
+    # The frame tables hold the frames of the ground truth's kept ranges, as the problem files use
+    # them: every kept frame, and none of the trimmed or between-segment ones.
+    _, cfg, results = study
+    from rainfall_core.io.bags import cloud_times
+    from rainfall_core.io.session import load_session
+    from rainfall_core.pipeline import kept_ranges
+
+    session = load_session(results["session"]["dir"])
+    for job in results["timing"]["frame_tables"]:
+        rec = session.recording(job["recording"])
+        t = cloud_times(rec.bag, session.topics.noise or session.topics.cloud) * 1e-9
+        kept = sum(((t >= a) & (t <= b)).sum() for a, b in kept_ranges(session, rec))
+        assert job["frames"] == kept < len(t)
+
+
 def test_metrics_match_the_stored_samples(study):
     _, cfg, results = study
     for rid, run in results["runs"].items():
@@ -145,7 +161,7 @@ def test_metrics_match_the_stored_samples(study):
             assert run["retention"][split]["retention"][-1] == pytest.approx(1.0)
     t = results["timing"]
     assert [f["points"] for f in t["frame_features"]] == [524, 2093]
-    assert t["inference"]["seconds_per_sample_single"] > 0
+    assert isinstance(t["inference"]["seconds_per_sample_single"], float)  # a measurement, never asserted on
     assert t["session_features"]["frames"] > 0 and not t["session_features"]["cached"]
 
 

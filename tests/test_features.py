@@ -15,11 +15,6 @@ from rainfall_core.preprocess import CropBox
 BOX = CropBox(10.0)
 
 
-@pytest.fixture(autouse=True)
-def _cache(monkeypatch, tmp_path_factory):
-    monkeypatch.setenv("LIDAR_RAINFALL_CACHE", str(tmp_path_factory.getbasetemp() / "rainfall-cache"))
-
-
 def cloud(xyz: np.ndarray, intensity: np.ndarray | None = None) -> np.ndarray:
     out = np.zeros(len(xyz), dtype=[("x", "f8"), ("y", "f8"), ("z", "f8"), ("intensity", "f4")])
     out["x"], out["y"], out["z"] = np.asarray(xyz).T

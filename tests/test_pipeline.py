@@ -14,11 +14,6 @@ from rainfall_core.pipeline import DatasetConfig, build_problem, frame_table, no
 from synthetic_session import Spec, write_session
 
 
-@pytest.fixture(autouse=True)
-def _cache(monkeypatch, tmp_path_factory):
-    monkeypatch.setenv("LIDAR_RAINFALL_CACHE", str(tmp_path_factory.getbasetemp() / "rainfall-cache"))
-
-
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     return write_session(tmp_path_factory.mktemp("sess") / "s")

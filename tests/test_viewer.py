@@ -14,18 +14,14 @@ from app.viewer import InspectorViewer
 from app.viewer.panels import gates_figure, tree_layout
 from app.viewer.probe import ViserTestClient
 from app.viewer.scene import box_edges, intensity_colors, xyz
-from rainfall_core.io.session import load_session
 from rainfall_core.model import ModelConfig
 from netutil import free_port
 
 
 
 @pytest.fixture(scope="module")
-def state(sim_session_dir) -> InspectorState:
-    s = InspectorState([load_session(sim_session_dir)])
-    s.train(ModelConfig(), s.default_settings(), activate=True)
-    yield s
-    s.close()
+def state(trained_state) -> InspectorState:
+    return trained_state
 
 
 @pytest.fixture(scope="module")

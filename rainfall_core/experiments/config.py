@@ -61,6 +61,7 @@ from rainfall_core.config import Section, load_toml
 from rainfall_core.errors import ConfigError, RainfallError
 from rainfall_core.io.session import PLATFORMS, is_session_dir, load_session
 from rainfall_core import settings as S
+from rainfall_core.preprocess.ground_truth import TRIM
 from rainfall_core.settings import DatasetSettings
 from rainfall_core.model.settings import ModelConfig, parse_model_section
 
@@ -75,9 +76,9 @@ PAPER_REFERENCES = ("table1", "secondary", "none")
 _PARAMS = {p.key: p for p in (S.DEPTH, S.DEGREE, S.MAX_ITER, S.TOL, S.MODEL_SEED, S.DURATION_S, S.CROP_SIZE_M,
                               S.STEP_S, S.NOISE)}
 
-# The ground-truth filter drops 10 disdrometer readings at each end of a segment (100 s at the
-# Parsivel's 0.1 Hz).
-TRIM_READINGS = 10
+# The ground-truth filter drops TRIM disdrometer readings at each end of a segment (10: 100 s at
+# the Parsivel's 0.1 Hz).
+TRIM_READINGS = TRIM  # the ground-truth filter's own constant (one home)
 DEFAULT_INTERVAL_S = 10.0
 
 

@@ -374,13 +374,14 @@ def _frame_job(session: Session, recording: str, params: DatasetSettings, progre
 
     With ``progress`` the pipeline's per-frame bar of this recording is shown (on stderr).
     """
-    from rainfall_core.pipeline import cached_frame_features
+    from rainfall_core.pipeline import problem_frame_features
 
     t0 = time.perf_counter()
-    arrays = cached_frame_features(session, recording, dataset_config(session, params), progress=progress)
+    # Only the frames the problems use (in the ground truth's kept ranges), as build_problem does.
+    arrays, hit = problem_frame_features(dataset_config(session, params), recording, progress=progress)
     n = arrays["n_points"]
     return {"recording": recording, "crop_size_m": params.crop_size_m, "noise": params.noise,
-            "frames": int(len(n)), "seconds": time.perf_counter() - t0,
+            "frames": int(len(n)), "seconds": time.perf_counter() - t0, "cached": hit,
             "mean_points": float(np.mean(n)) if len(n) else 0.0, "max_points": int(np.max(n)) if len(n) else 0}
 
 
@@ -731,8 +732,7 @@ def session_feature_timing(frame_timing: list[dict[str, Any]], params: DatasetSe
     frames = sum(j["frames"] for j in jobs)
     seconds = sum(j["seconds"] for j in jobs)
     per_frame = seconds / frames if frames else None
-    # Loading a cached table costs microseconds per frame; computing one costs milliseconds.
-    cached = per_frame is not None and per_frame < 1e-4
+    cached = bool(jobs) and all(j["cached"] for j in jobs)  # reported by the pipeline, not guessed from speed
     return {"seconds": seconds, "frames": frames, "seconds_per_frame": per_frame,
             "crop_size_m": params.crop_size_m, "recordings": [j["recording"] for j in jobs], "cached": cached,
             "mean_points": (sum(j["mean_points"] * j["frames"] for j in jobs) / frames) if frames else None}
