@@ -2,7 +2,8 @@
 
 RMSE and MAE on all samples (other work in the field reports MAE); the mean log predictive
 density of the targets (how much probability the whole predicted distribution, not only its
-prediction, puts on the truth: higher is better, in log(1/(mm/h))); RMSE and retention (fraction kept) after dropping the samples whose error
+prediction, puts on the truth: higher is better, in log(1/(mm/h))); RMSE and retention (fraction kept)
+after dropping the samples whose error
 probability is >= a cutoff (defaults 0.25 and 0.10); the whole RMSE-vs-retention curve; a
 calibration table (predicted error probability against the observed rate of misses, a miss
 being a target outside the prediction's +-max(rel * y, floor) window); train and validation
@@ -126,7 +127,8 @@ class CalibrationRow:
 
 
 def calibration_table(y: Any, pred: Any, err: Any, bins: int = 10, *, window_rel: float = S.WINDOW_REL.default,
-                      window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default, support: tuple[float, float] = S.SUPPORT_MMH) -> list[CalibrationRow]:
+                      window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default,
+                      support: tuple[float, float] = S.SUPPORT_MMH) -> list[CalibrationRow]:
     """Predicted error probability vs how often the target really falls outside the window.
 
     Args:

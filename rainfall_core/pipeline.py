@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from rainfall_core import settings as S
+from rainfall_core.cachefile import discard, load_arrays, store_arrays
 from rainfall_core.config import Section
 from rainfall_core.errors import BagError, ConfigError, DataError
 from rainfall_core.features.frame import FRAME_FEATURES, check_feature_names, frame_features
@@ -41,15 +42,13 @@ from rainfall_core.features.normalizer import SEED as MST_SEED
 from rainfall_core.features.normalizer import TABLE_VERSION as MST_VERSION
 from rainfall_core.features.normalizer import MstNormalizer, cache_root
 from rainfall_core.features.windows import Windows, compute_windows, window_feature_names
-from rainfall_core.cachefile import discard, load_arrays, store_arrays
 from rainfall_core.io.bags import Frame, ReadLoss, iter_clouds, read_float_topic, read_poses, topic_message_count
 from rainfall_core.io.disdrometer import read_disdrometer_csv
 from rainfall_core.io.poses import PoseTrack
 from rainfall_core.io.session import MANIFEST_NAME, Recording, Session, load_session
 from rainfall_core.preprocess.crop import CropBox
 from rainfall_core.preprocess.ground_truth import filter_ground_truth
-from rainfall_core.preprocess.noise import (BackgroundModel, MapFilter, NoiseSettings, extract_label,
-                                            load_map_cloud)
+from rainfall_core.preprocess.noise import BackgroundModel, MapFilter, NoiseSettings, extract_label, load_map_cloud
 from rainfall_core.problem import RegressionProblem, make_problem
 
 CACHE_VERSION = 1

@@ -24,7 +24,8 @@ __all__ = [
     "Param", "CROP_SIZE_M", "Z_MIN_M", "Z_MAX_M", "DURATION_S", "STEP_S", "NOISE", "NOISE_MODES", "RAIN_LABELS",
     "LABEL_FIELD", "VOXEL_M", "STATIC_FRACTION", "MAP_DISTANCE_M", "FRAME_FEATURES", "DEPTH", "DEGREE",
     "MAX_ITER", "TOL", "MODEL_SEED", "PRIOR", "SUPPORT_MMH", "WINDOW_REL", "WINDOW_FLOOR_MMH", "CUTOFF",
-    "DEFAULT_CUTOFFS", "MAX_THRESHOLDS", "DatasetSettings", "DATASET_PARAMS", "MODEL_PARAMS", "describe", "check_cutoffs",
+    "DEFAULT_CUTOFFS", "MAX_THRESHOLDS", "DatasetSettings", "DATASET_PARAMS", "MODEL_PARAMS", "describe",
+    "check_cutoffs",
 ]
 
 

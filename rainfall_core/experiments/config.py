@@ -57,13 +57,13 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from rainfall_core import settings as S
 from rainfall_core.config import Section, load_toml
 from rainfall_core.errors import ConfigError, RainfallError
 from rainfall_core.io.session import PLATFORMS, is_session_dir, load_session
-from rainfall_core import settings as S
+from rainfall_core.model.settings import ModelConfig, parse_model_section
 from rainfall_core.preprocess.ground_truth import TRIM
 from rainfall_core.settings import DatasetSettings
-from rainfall_core.model.settings import ModelConfig, parse_model_section
 
 # Sample configs ship next to the package; presets named in a config are looked up there too.
 SAMPLE_CONFIGS = Path(__file__).resolve().parents[2] / "sample_configs"

@@ -21,7 +21,6 @@ plotly offline here (kaleido is not installed).
 from __future__ import annotations
 
 import itertools
-
 import shutil
 import subprocess
 import tempfile
@@ -320,7 +319,8 @@ def figure_plan(results: dict[str, Any]) -> list[tuple[str, str, Any]]:
                                                 f"{run['dataset']['duration_s']:g} s, "
                                                 f"{run['dataset']['crop_size_m']:g} m crop box</sup>")))
     plan.append(("retention", "RMSE vs retention curves", lambda: retention_figure(results)))
-    plan.append(("calibration", "calibration: predicted error probability vs observed", lambda: calibration_figure(results)))
+    plan.append(("calibration", "calibration: predicted error probability vs observed",
+                 lambda: calibration_figure(results)))
     plan.append(("timing", "timing table", lambda: timing_figure(results)))
     return plan
 

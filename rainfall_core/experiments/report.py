@@ -206,7 +206,8 @@ def timing_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
                      _ms(ref) if ref is not None else "–"))
     inf = t.get("inference", {})
     if "seconds_per_sample_single" in inf:
-        rows.append(("Inference per sample (one at a time)", _ms(inf["seconds_per_sample_single"]), _ms(paper["inference_s"])))
+        rows.append(("Inference per sample (one at a time)", _ms(inf["seconds_per_sample_single"]),
+                     _ms(paper["inference_s"])))
         rows.append(("Inference per sample (batch)", _ms(inf["seconds_per_sample_batch"]), "–"))
     sf = t.get("session_features", {})
     if sf:
@@ -255,7 +256,8 @@ def _series(results: dict[str, Any], sweep: dict[str, Any]) -> str:
     for rid in sweep["runs"]:
         run = results["runs"][rid]
         val = _rmse(results, rid, "val")
-        parts.append(f"{run['label']}: {fmt_rmse(_rmse(results, rid))}" + (f" ({fmt_rmse(val)})" if val is not None else ""))
+        parts.append(f"{run['label']}: {fmt_rmse(_rmse(results, rid))}"
+                     + (f" ({fmt_rmse(val)})" if val is not None else ""))
     return "; ".join(parts)
 
 
@@ -289,7 +291,7 @@ def findings(results: dict[str, Any]) -> list[dict[str, Any]]:
                         "evidence": _series(results, depth)})
     cut = f"{results['cutoffs'][0]:g}"
     kept, lowered, total = [], 0, 0
-    for rid, run in results["runs"].items():
+    for run in results["runs"].values():
         if run.get("same_as"):
             continue
         m = run["metrics"]["train"]
@@ -304,7 +306,8 @@ def findings(results: dict[str, Any]) -> list[dict[str, Any]]:
         out.append({"finding": f"dropping predictions above {100 * float(cut):g} % error probability lowers RMSE "
                                "while keeping most (>= 50 %) samples",
                     "holds": lowered == total,
-                    "evidence": f"{lowered} of {total} configurations; kept {100 * min(kept):.1f}-{100 * max(kept):.1f} %"})
+                    "evidence": f"{lowered} of {total} configurations; "
+                                f"kept {100 * min(kept):.1f}-{100 * max(kept):.1f} %"})
     for parameter, text in (("duration_s", "longer sampling duration lowers RMSE"),
                             ("crop_size_m", "a larger crop box lowers RMSE (stationary data)")):
         sweep = _sweep_by_parameter(results, parameter)
@@ -371,7 +374,8 @@ def render_comparison_md(results: dict[str, Any]) -> str:
             for r, p in zip(runs, paper):
                 cell = results["runs"][r]["metrics"]["train"]["cutoffs"][key]
                 ref = p.get(key, {}).get("train") if p else None
-                cells.append(f"{fmt_cell(cell['rmse'], cell['retention'])} / {fmt_cell(ref[0], ref[1]) if ref else '–'}")
+                ours = fmt_cell(cell['rmse'], cell['retention'])
+                cells.append(f"{ours} / {fmt_cell(ref[0], ref[1]) if ref else '–'}")
             rows.append([f"< {100 * c:g} % train", *cells])
         lines += _md_table(["", *labels], rows)
         lines.append("")

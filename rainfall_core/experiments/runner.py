@@ -31,11 +31,11 @@ import numpy as np
 
 from rainfall_core import settings as S
 from rainfall_core.errors import DataError, OutputExistsError
-from rainfall_core.fileio import atomic_directory
 from rainfall_core.experiments.config import ExperimentConfig, RunSpec
-from rainfall_core.settings import DatasetSettings
+from rainfall_core.fileio import atomic_directory
 from rainfall_core.io.session import Session, is_session_dir, load_session
 from rainfall_core.problem import RegressionProblem
+from rainfall_core.settings import DatasetSettings
 
 COMPLETE_MARKER = ".simulation-complete"
 
@@ -204,8 +204,9 @@ def retention_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray) -> dict[str
     return {"cutoffs": _list(c.cutoffs), "rmse": _list(c.rmse), "retention": _list(c.retention)}
 
 
-def calibration_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, bins: int, window_rel: float = S.WINDOW_REL.default,
-                     window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default, support: tuple[float, float] = S.SUPPORT_MMH) -> dict[str, Any]:
+def calibration_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, bins: int,
+                     window_rel: float = S.WINDOW_REL.default, window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default,
+                     support: tuple[float, float] = S.SUPPORT_MMH) -> dict[str, Any]:
     """Predicted error probability per bin vs the observed fraction of targets outside the window.
 
     The window is the model's own (+-max(window_rel * prediction, window_floor_mmh), shifted
@@ -532,7 +533,7 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
     return {
         "format": RESULTS_FORMAT, "version": RESULTS_VERSION,
         "name": cfg.name, "title": cfg.title, "config": str(cfg.path),
-        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "session": {**session_info, "name": session.name, "sensor": session.sensor,
                     "recordings": [{"name": r.name, "platform": r.platform} for r in session.recordings]},
         "cutoffs": list(cfg.cutoffs),
@@ -719,7 +720,8 @@ def _timing(cfg: ExperimentConfig, models: dict[str, Any], problems: dict[tuple,
             rid = cand
             break
     model = models[rid]
-    problem = next(p for p in problems.values() if p.n_features == len(getattr(model, "feature_names_", p.feature_names)))
+    problem = next(p for p in problems.values()
+                   if p.n_features == len(getattr(model, "feature_names_", p.feature_names)))
     out["inference"] = {"run_id": rid, **inference_timing(model, problem.X_train)}
     out["session_features"] = session_feature_timing(frame_timing, first)
     return out
@@ -728,7 +730,8 @@ def _timing(cfg: ExperimentConfig, models: dict[str, Any], problems: dict[tuple,
 def session_feature_timing(frame_timing: list[dict[str, Any]], params: DatasetSettings) -> dict[str, Any]:
     """Feature time of the whole session at ``params``' crop box: the sum over its recordings of
     the time to compute (or load) their frame tables, run one recording per core."""
-    jobs = [j for j in frame_timing if math.isclose(j["crop_size_m"], params.crop_size_m) and j["noise"] == params.noise]
+    jobs = [j for j in frame_timing
+            if math.isclose(j["crop_size_m"], params.crop_size_m) and j["noise"] == params.noise]
     frames = sum(j["frames"] for j in jobs)
     seconds = sum(j["seconds"] for j in jobs)
     per_frame = seconds / frames if frames else None

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rainfall_core.features.mst import emst_length
 from rainfall_core.cachefile import json_checksum_ok, json_with_checksum
+from rainfall_core.features.mst import emst_length
 from rainfall_core.fileio import atomic_write_text
 from rainfall_core.preprocess.crop import CropBox
 

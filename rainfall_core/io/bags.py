@@ -224,7 +224,8 @@ def _messages(reader: Any, path: Path, topic: str, conns: list[Any], start_ns: i
     def lose(count: int, first_ns: int, why: str) -> None:
         if loss is None:
             at = f" (bag time {first_ns / 1e9:.3f} s)" if first_ns else ""
-            raise BagError(f"{path}: topic {topic}: message #{i + 1}{since}{at} and after cannot be read, the bag is corrupt there ({why}); "
+            raise BagError(f"{path}: topic {topic}: message #{i + 1}{since}{at} and after cannot be read, "
+                           f"the bag is corrupt there ({why}); "
                            "rainfall features --allow-partial reads on past it")
         if run:
             run[1] += count
@@ -271,7 +272,8 @@ def _messages(reader: Any, path: Path, topic: str, conns: list[Any], start_ns: i
                 if loss is None:
                     at = f" (bag time {int(expected[j]) / 1e9:.3f} s)" if expected is not None and j < len(expected) \
                         else ""
-                    raise BagError(f"{path}: topic {topic}: bag is truncated or corrupt at message #{i + 1}{since}{at}: "
+                    raise BagError(f"{path}: topic {topic}: bag is truncated or corrupt at message "
+                                   f"#{i + 1}{since}{at}: "
                                    f"{_reason(exc)}; rainfall features --allow-partial reads on past it") from None
                 # Nothing to resume from: the rest of the range is lost.
                 lose(max(total - seen, 0) if total is not None else 0, 0, _reason(exc))
@@ -301,7 +303,7 @@ def inspect_bag(path: str | Path) -> BagInfo:
         for name, info in sorted(reader.topics.items()):
             layout = None
             if info.msgtype == POINTCLOUD2 and info.msgcount:
-                for _, t_ns, msg in _messages(reader, p, name, list(info.connections)):
+                for _, _t_ns, msg in _messages(reader, p, name, list(info.connections)):
                     layout = {"fields": field_layout(msg), "point_step": int(msg.point_step),
                               "row_step": int(msg.row_step), "height": int(msg.height), "width": int(msg.width),
                               "is_bigendian": bool(msg.is_bigendian), "frame_id": str(msg.header.frame_id)}
@@ -450,7 +452,7 @@ def read_poses(path: str | Path, topic: str, *, child_frame: str | None = None) 
     with open_bag(p) as reader:
         conns = _connections(reader, p, topic, POSE_TYPES)
         children: set[str] = set()
-        for i, t_ns, msg in _messages(reader, p, topic, conns):
+        for _i, t_ns, msg in _messages(reader, p, topic, conns):
             if hasattr(msg, "transforms"):
                 for tr in msg.transforms:
                     children.add(tr.child_frame_id)

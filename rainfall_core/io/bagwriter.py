@@ -84,7 +84,8 @@ class BagWriter:
 
             self._writer = Writer1(target)
         else:
-            from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+            from rosbags.rosbag2 import StoragePlugin
+            from rosbags.rosbag2 import Writer as Writer2
 
             plugin = StoragePlugin.MCAP if self.fmt == "mcap" else StoragePlugin.SQLITE3
             self._writer = Writer2(target, version=9, storage_plugin=plugin)

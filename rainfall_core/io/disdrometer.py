@@ -15,7 +15,7 @@ from __future__ import annotations
 import csv
 import math
 import os
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +44,7 @@ def parse_time(text: str) -> float:
         s = s[:-1] + "+00:00"
     dt = datetime.fromisoformat(s)  # ValueError if not ISO 8601
     if dt.tzinfo is None:
-        dt = dt.replace(tzinfo=timezone.utc)
+        dt = dt.replace(tzinfo=UTC)
     return dt.timestamp()
 
 
@@ -73,7 +73,8 @@ def read_disdrometer_csv(path: str | os.PathLike[str], time_column: str = "time"
         raise DataError(f"{p}: not a UTF-8 text file") from None
     except OSError as exc:
         raise DataError(f"{p}: cannot read the disdrometer log ({exc.strerror or exc})") from None
-    lines = [(i, ln) for i, ln in enumerate(text.splitlines(), start=1) if ln.strip() and not ln.lstrip().startswith("#")]
+    lines = [(i, ln) for i, ln in enumerate(text.splitlines(), start=1)
+             if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise DataError(f"{p}: empty disdrometer log")
     header_line, header_text = lines[0]

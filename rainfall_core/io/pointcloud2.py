@@ -164,7 +164,8 @@ def _decode(msg: Any, where: str, bounds: Bounds | None, label_field: str) -> np
     present = raw.dtype.names or ()
     missing = [c for c in ("x", "y", "z") if c not in present]
     if missing:
-        raise BagError(f"{where}: PointCloud2 has no {'/'.join(missing)} field (fields: {', '.join(present) or 'none'})")
+        raise BagError(f"{where}: PointCloud2 has no {'/'.join(missing)} field "
+                       f"(fields: {', '.join(present) or 'none'})")
     # count > 1 on a field: the first element (each field on its own: counts may differ)
     xs, ys, zs = _first(raw["x"]), _first(raw["y"]), _first(raw["z"])
     f64 = any(raw.dtype.fields[c][0].base.itemsize == 8 for c in ("x", "y", "z"))

@@ -149,7 +149,8 @@ def _read(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         raise ModelFileError(f"{path}: the model header is not valid JSON (tampered or corrupted): "
                              f"{str(exc)[:200] or type(exc).__name__}") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
-        raise ModelFileError(f"{path}: not a lidar-rainfall model file (format is {header.get('format') if isinstance(header, dict) else None!r})")
+        found = header.get('format') if isinstance(header, dict) else None
+        raise ModelFileError(f"{path}: not a lidar-rainfall model file (format is {found!r})")
     version = header.get("version")
     if version != FORMAT_VERSION:
         raise ModelFileError(f"{path}: unsupported model file version {version!r} (this build reads version "

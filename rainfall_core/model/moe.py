@@ -1,6 +1,7 @@
 """The probabilistic mixture-of-experts tree (paper Sec. III): training and vectorized inference.
 
-Training (as in the paper and its authors' implementation): gate k learns p(y >= h_k) only from the samples whose target lies in
+Training (as in the paper and its authors' implementation): gate k learns p(y >= h_k) only from the
+samples whose target lies in
 its node's range (root [0, inf), children split their parent's range at its threshold), with the
 smaller class brought up to the size of the larger by duplicating randomly drawn samples (seeded);
 expert m learns from the samples in its range [h_(m-1), h_m). Each node fits its own polynomial
@@ -184,7 +185,8 @@ class MixtureOfExperts:
 
     def __repr__(self) -> str:
         state = "fitted" if self._fitted else "unfitted"
-        return f"MixtureOfExperts(depth={self.depth}, thresholds={list(self.thresholds)}, degree={self.degree}, {state})"
+        return (f"MixtureOfExperts(depth={self.depth}, thresholds={list(self.thresholds)}, degree={self.degree}, "
+                f"{state})")
 
     # ------------------------------------------------------------------ training
     def fit(self, X: np.ndarray, y: np.ndarray, feature_names: Sequence[str] | None = None,
@@ -421,7 +423,8 @@ def _fmt_range(lo: float, hi: float) -> str:
 
 
 def _gate_metrics(g: GateNode) -> dict[str, Any]:
-    out: dict[str, Any] = {"threshold": g.threshold, "range": [g.range[0], None if math.isinf(g.range[1]) else g.range[1]],
+    out: dict[str, Any] = {"threshold": g.threshold,
+                           "range": [g.range[0], None if math.isinf(g.range[1]) else g.range[1]],
                            "n_samples": g.n_samples, "n_balanced": g.n_balanced, "trained": g.trained,
                            "reason": g.reason}
     if g.model is not None:

@@ -195,7 +195,7 @@ def gap_positions(y: np.ndarray, groups: np.ndarray | None) -> np.ndarray:
     spans = sorted((float(np.median(y[g == n])), float(y[g == n].min()), float(y[g == n].max())) for n in np.unique(g))
     out = []
     hi_so_far = -math.inf
-    for (m0, lo0, hi0), (m1, lo1, hi1) in zip(spans, spans[1:]):
+    for (_m0, _lo0, hi0), (_m1, lo1, _hi1) in zip(spans, spans[1:]):
         hi_so_far = max(hi_so_far, hi0)
         if lo1 > hi_so_far:  # a clean gap: everything below ends before everything above starts
             out.append(round(0.5 * (hi_so_far + lo1), 3))
@@ -219,7 +219,8 @@ def _pick(positions: np.ndarray, y: np.ndarray, n: int) -> tuple[float, ...] | N
     return tuple(sorted(chosen)) if len(set(chosen)) == n else None
 
 
-def threshold_sets(depth: int, y: np.ndarray, groups: np.ndarray | None, base: ModelConfig) -> list[tuple[str, tuple[float, ...]]]:
+def threshold_sets(depth: int, y: np.ndarray, groups: np.ndarray | None, base: ModelConfig
+                   ) -> list[tuple[str, tuple[float, ...]]]:
     """Candidate threshold sets (level order) for one depth, with their origin; deduplicated."""
     n = tree.n_gates(depth)
     if n == 0:

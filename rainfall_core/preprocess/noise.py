@@ -41,10 +41,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from rainfall_core.arrayfile import read_npy
-from rainfall_core.errors import ConfigError, DataError
-from rainfall_core.io.poses import PoseTrack, transform_points
 from rainfall_core import settings as S
+from rainfall_core.arrayfile import read_npy
+from rainfall_core.errors import DataError
+from rainfall_core.io.poses import PoseTrack, transform_points
 from rainfall_core.preprocess.crop import CropBox
 
 NOISE_MODES = S.NOISE_MODES

@@ -17,8 +17,16 @@ last / dual), ``frame`` (one frame), ``schedule`` (rate segments, transitions, f
 from rainfall_core.simulation.frame import POINT_DTYPE, FrameOutput, FrameSimulator, RainOptions, RawCloudOptions
 from rainfall_core.simulation.preset import SimPreset, load_preset, parse_rates
 from rainfall_core.simulation.sensors import SENSOR_NAMES, SensorModel, load_sensor
-from rainfall_core.simulation.session import (TOPIC_DISDROMETER, TOPIC_NOISE, TOPIC_ODOM, TOPIC_RAW, TOPIC_TF,
-                                              estimate_bytes, plan_session, simulate_session)
+from rainfall_core.simulation.session import (
+                                              TOPIC_DISDROMETER,
+                                              TOPIC_NOISE,
+                                              TOPIC_ODOM,
+                                              TOPIC_RAW,
+                                              TOPIC_TF,
+                                              estimate_bytes,
+                                              plan_session,
+                                              simulate_session,
+)
 
 __all__ = ["POINT_DTYPE", "FrameOutput", "FrameSimulator", "RainOptions", "RawCloudOptions", "SimPreset",
            "load_preset", "parse_rates", "SENSOR_NAMES", "SensorModel", "load_sensor", "TOPIC_DISDROMETER",

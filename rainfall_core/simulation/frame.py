@@ -162,7 +162,8 @@ class FrameSimulator:
         beams = self._raw_beams
         radius = None
         if self.raw.mode == "cropped":
-            radius = float(np.hypot(self.raw.crop_size_m / 2 * np.sqrt(2), max(abs(self.raw.z_min_m), self.raw.z_max_m)))
+            radius = float(np.hypot(self.raw.crop_size_m / 2 * np.sqrt(2),
+                                    max(abs(self.raw.z_min_m), self.raw.z_max_m)))
         hit = self._cast(beams, pose, radius)
         if self.raw.mode == "cropped":
             # Keep only beams whose surface lies in the box (with a margin for range noise).

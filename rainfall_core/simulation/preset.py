@@ -73,8 +73,12 @@ from rainfall_core.simulation.disdrometer import DisdrometerModel
 from rainfall_core.simulation.frame import RAW_MODES, RainOptions, RawCloudOptions
 from rainfall_core.simulation.rain import DSD_KINDS
 from rainfall_core.simulation.scene import SCENE_NAMES
-from rainfall_core.simulation.schedule import (FLUCTUATION_REL, FLUCTUATION_TIME_S, LOCAL_FLUCTUATION_REL,
-                                               LOCAL_FLUCTUATION_TIME_S)
+from rainfall_core.simulation.schedule import (
+    FLUCTUATION_REL,
+    FLUCTUATION_TIME_S,
+    LOCAL_FLUCTUATION_REL,
+    LOCAL_FLUCTUATION_TIME_S,
+)
 from rainfall_core.simulation.sensors import SENSOR_NAMES, SensorModel, load_sensor
 
 FORMATS = ("mcap", "sqlite3", "ros1")
@@ -150,7 +154,8 @@ class SimPreset:
     @property
     def n_frames(self) -> int:
         """Frames the session will hold."""
-        return sum(int(math.floor(s.duration_s * self.sensor.frame_rate_hz)) for r in self.recordings for s in r.segments)
+        return sum(int(math.floor(s.duration_s * self.sensor.frame_rate_hz))
+                   for r in self.recordings for s in r.segments)
 
     def with_overrides(self, *, segment_duration_s: float | None = None, rates_mmh: tuple[float, ...] | None = None,
                        seed: int | None = None, fmt: str | None = None) -> SimPreset:
@@ -164,7 +169,8 @@ class SimPreset:
                 segs = tuple(SegmentSpec(rate_mmh=float(r), duration_s=dur) for r in rates_mmh)
             if segment_duration_s is not None:
                 if not (math.isfinite(segment_duration_s) and segment_duration_s > 0):
-                    raise ConfigError(f"--segment-duration must be > 0 seconds (a finite number), got {segment_duration_s}")
+                    raise ConfigError("--segment-duration must be > 0 seconds (a finite number), "
+                                      f"got {segment_duration_s}")
                 if segment_duration_s > MAX_SEGMENT_DURATION_S:
                     raise ConfigError(f"--segment-duration: {segment_duration_s:g} s is over the limit of "
                                       f"{MAX_SEGMENT_DURATION_S:g} s (one day) per segment")
@@ -309,7 +315,8 @@ def load_preset(path: str | os.PathLike[str]) -> SimPreset:
     rain = RainOptions(dsd=r.str("dsd", "marshall-palmer", choices=DSD_KINDS),
                        gamma_mu=r.float("gamma_mu", 2.0, minimum=-1.0, maximum=10.0),
                        max_diameter_mm=r.float("max_diameter_mm", 6.0, minimum=1.0, maximum=8.0),
-                       backscatter_efficiency=r.float("backscatter_efficiency", RainOptions.backscatter_efficiency, positive=True),
+                       backscatter_efficiency=r.float("backscatter_efficiency", RainOptions.backscatter_efficiency,
+                                                      positive=True),
                        wet_loss=r.float("wet_loss", 0.3, minimum=0.0, maximum=0.95),
                        wet_gloss=r.float("wet_gloss", 1.0, minimum=0.0),
                        wet_saturation_mmh=r.float("wet_saturation_mmh", 10.0, positive=True))

@@ -24,7 +24,8 @@ def single_echo_type(mode: str) -> int:
     return {"strongest": RT_STRONGEST, "last": RT_LAST}.get(mode, RT_BOTH)
 
 
-def select_returns(beam: np.ndarray, range_m: np.ndarray, power: np.ndarray, mode: str) -> tuple[np.ndarray, np.ndarray]:
+def select_returns(beam: np.ndarray, range_m: np.ndarray, power: np.ndarray, mode: str
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Pick the reported echoes among candidate echoes of several beams.
 
     Args:

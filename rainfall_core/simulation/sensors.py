@@ -13,7 +13,8 @@ reflectivity ``rho`` at range ``r`` returns ``rho * cos(incidence) * T(r) * O(r)
 two-way rain transmission ``T``, the wet exit window's transmission and the receiver's near-field
 overlap ``O``; a return is registered when that exceeds ``threshold``. Water on the window also
 spreads the beam, so in heavier rain drops far from the sensor are harder to see while the count
-near it still grows: the rain cloud's mean range and spread do not simply grow with the rate. The threshold is set from the range at which a 10 % target
+near it still grows: the rain cloud's mean range and spread do not simply grow with the rate. The
+threshold is set from the range at which a 10 % target
 is still detected: ``threshold = 0.1 / range_10pct_m**2``.
 """
 

@@ -15,7 +15,8 @@ label field, only when ``[output] raw_cloud`` is not ``none``), ``/ego/odom``
 
 Frames are generated and written one at a time, so memory stays bounded. Randomness comes from
 one ``numpy.random.SeedSequence(seed)``: the rate fluctuation (shared, then local), the
-disdrometer (drop counting and accuracy) and each recording have their own child stream, so a seed reproduces the session bit for bit.
+disdrometer (drop counting and accuracy) and each recording have their own child stream, so a seed
+reproduces the session bit for bit.
 """
 
 from __future__ import annotations
@@ -31,8 +32,15 @@ import numpy as np
 
 from rainfall_core.errors import ConfigError
 from rainfall_core.fileio import atomic_directory, check_output_dir
-from rainfall_core.io.session import (DisdrometerSource, Recording, Segment, Session, Topics, load_session,
-                                      write_session_manifest)
+from rainfall_core.io.session import (
+    DisdrometerSource,
+    Recording,
+    Segment,
+    Session,
+    Topics,
+    load_session,
+    write_session_manifest,
+)
 from rainfall_core.simulation.disdrometer import RATE_COLUMN, TIME_COLUMN, disdrometer_log, write_disdrometer_csv
 from rainfall_core.simulation.frame import POINT_DTYPE, FrameSimulator
 from rainfall_core.simulation.preset import RecordingSpec, SimPreset
