@@ -344,7 +344,8 @@ class InspectorState:
         from rainfall_core.pipeline import DatasetConfig
 
         cfg = DatasetConfig.from_session(self.session(session_id))  # the session's [features], parsed once
-        return DatasetSettings(session_id, crop_size_m=cfg.box.size_m, duration_s=cfg.duration_s, noise=cfg.noise.mode)
+        return DatasetSettings(session_id, crop_size_m=cfg.box.size_m, duration_s=cfg.duration_s, noise=cfg.noise.mode,
+                               step_s=cfg.step_s)
 
     def validate_settings(self, settings: DatasetSettings) -> DatasetSettings:
         """Check a dataset setting; raise :class:`DataError` / :class:`UnknownIdError` naming the field."""

@@ -16,7 +16,9 @@ from __future__ import annotations
 import math
 import zipfile
 import zlib
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -166,8 +168,9 @@ def _read_array(fp, size: int, name: str, bad, allow_structured: bool) -> np.nda
     header_bytes = fp.tell()
     if dtype.hasobject:
         raise bad(f"entry '{name}' holds Python objects (dtype {dtype}); refused (no pickle)")
+    fields: Mapping[str, Any] = dtype.fields or {}
     if dtype.subdtype is not None or (dtype.names is not None and not (
-            allow_structured and all(dtype.fields[f][0].kind in "iuf" and dtype.fields[f][0].subdtype is None
+            allow_structured and all(fields[f][0].kind in "iuf" and fields[f][0].subdtype is None
                                      for f in dtype.names))):
         raise bad(f"entry '{name}' has a structured dtype {dtype}; plain numbers or strings expected")
     if (dtype.kind not in ALLOWED_KINDS and dtype.names is None) or dtype.itemsize == 0:

@@ -37,14 +37,14 @@ def arrays_digest(arrays: Mapping[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def store_arrays(path: str | os.PathLike[str], arrays: Mapping[str, np.ndarray]) -> bool:
+def store_arrays(path: str | os.PathLike[str], arrays: Mapping[str, np.ndarray | np.generic]) -> bool:
     """Write ``arrays`` and their checksum to ``path`` atomically. False (nothing written) if the
     cache folder cannot be written: a read-only cache only costs time."""
     payload = {k: np.asarray(v) for k, v in arrays.items()}
     payload[CHECKSUM_KEY] = np.array(arrays_digest(payload))
     try:
         with atomic_open(path, "wb") as h:
-            np.savez(h, **payload)
+            np.savez(h, **payload)  # type: ignore[arg-type]  # numpy's stub types **kwds as its bool flag
     except OSError:
         return False
     return True

@@ -10,6 +10,7 @@ Each subsystem parses its own section into a frozen dataclass with :class:`Secti
 
 from __future__ import annotations
 
+import builtins
 import math
 import os
 import tomllib
@@ -112,14 +113,14 @@ class Section:
             raise ConfigError(f"{self.where}: '{key}' must be one of {', '.join(choices)}; got '{value}'")
         return value
 
-    def bool(self, key: str, default: Any = _MISSING) -> bool:
+    def bool(self, key: builtins.str, default: Any = _MISSING) -> builtins.bool:
         value = self._get(key, default)
         if not isinstance(value, bool):
             raise ConfigError(f"{self.where}: '{key}' must be true or false, got {value!r}")
         return value
 
-    def int(self, key: str, default: Any = _MISSING, *, minimum: int | None = None,
-            maximum: int | None = None) -> int:
+    def int(self, key: builtins.str, default: Any = _MISSING, *, minimum: builtins.int | None = None,
+            maximum: builtins.int | None = None) -> builtins.int:
         value = self._get(key, default)
         if value is None and default is None:
             return None  # type: ignore[return-value]
@@ -128,8 +129,8 @@ class Section:
         _check_range(self.where, key, value, minimum, maximum)
         return value
 
-    def float(self, key: str, default: Any = _MISSING, *, minimum: float | None = None,
-              maximum: float | None = None, positive: bool = False) -> float:
+    def float(self, key: builtins.str, default: Any = _MISSING, *, minimum: builtins.float | None = None,
+              maximum: builtins.float | None = None, positive: builtins.bool = False) -> builtins.float:
         value = self._get(key, default)
         if value is None and default is None:
             return None  # type: ignore[return-value]
@@ -139,7 +140,8 @@ class Section:
         _check_range(self.where, key, value, minimum, maximum)
         return value
 
-    def floats(self, key: str, default: Any = _MISSING, *, positive: bool = False) -> tuple[float, ...]:
+    def floats(self, key: builtins.str, default: Any = _MISSING, *,
+               positive: builtins.bool = False) -> tuple[builtins.float, ...]:
         value = self._get(key, default)
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{self.where}: '{key}' must be an array of numbers, got {value!r}")
@@ -148,7 +150,7 @@ class Section:
             raise ConfigError(f"{self.where}: every value of '{key}' must be > 0, got {list(out)}")
         return out
 
-    def strs(self, key: str, default: Any = _MISSING) -> tuple[str, ...]:
+    def strs(self, key: builtins.str, default: Any = _MISSING) -> tuple[builtins.str, ...]:
         value = self._get(key, default)
         if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
             raise ConfigError(f"{self.where}: '{key}' must be an array of strings, got {value!r}")

@@ -128,8 +128,8 @@ class DatasetConfig:
     def from_settings(cls, session: Session, settings: S.DatasetSettings) -> DatasetConfig:
         """The config of :class:`~rainfall_core.settings.DatasetSettings` on ``session`` (its
         ``[features]`` for everything the settings do not choose)."""
-        recordings = None
-        if settings.platforms is not None:
+        recordings = None  # every platform: the recordings the session's [features] selects
+        if set(settings.platforms) != set(S.PLATFORMS):
             recordings = [r.name for r in session.recordings if r.platform in settings.platforms]
         return cls.from_session(session, recordings=recordings, crop_size_m=settings.crop_size_m,
                                 duration_s=settings.duration_s, step_s=settings.step_s, noise=settings.noise)
@@ -301,7 +301,7 @@ def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, p
             model = BackgroundModel.from_static(box, noise.voxel_m, noise.static_fraction, hit["static"],
                                                 int(hit["frames"]), int(hit["lost"]),
                                                 tuple(str(n) for n in np.atleast_1d(hit["loss_notes"])))
-            if model.static.shape == (model.grid.size,):
+            if model.static is not None and model.static.shape == (model.grid.size,):
                 return model
         except (ValueError, TypeError):
             pass
@@ -318,7 +318,7 @@ def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, p
     model.finish()
     if loss is not None:
         model.lost, model.loss_notes = loss.lost, tuple(loss.notes)
-    if cfg.cache:
+    if cfg.cache and model.static is not None:  # finish() sets it
         store_arrays(path, {"static": model.static, "frames": np.int64(model.frames),
                             "lost": np.int64(model.lost), "loss_notes": np.asarray(model.loss_notes, dtype=str)})
     return model
@@ -446,7 +446,7 @@ def _assemble(session: Session, recording: str, cfg: DatasetConfig, chunks: Sequ
     values = np.concatenate([c["values"] for c in chunks])
     counts = np.concatenate([c["n_points"] for c in chunks])
     order = np.argsort(t, kind="stable")  # bag order is log time; features are indexed by stamp time
-    out = {"t_s": t[order], "values": values[order], "n_points": counts[order]}
+    out: dict[str, Any] = {"t_s": t[order], "values": values[order], "n_points": counts[order]}
     lost = sum(int(c.get("lost", 0)) for c in chunks)
     # One occupancy pass per recording, shared by its chunks: counted once, not per chunk.
     first_bg = max(chunks, key=lambda c: int(c.get("background_lost", 0)))
@@ -488,7 +488,8 @@ def chunk_bounds(spans: Sequence[tuple[float, float]], n: int) -> list[float]:
     total = sum(b - a for a, b in spans)
     if n <= 1 or total <= 0:
         return []
-    out, done = [], 0.0
+    out: list[float] = []
+    done = 0.0
     for a, b in spans:
         while len(out) < n - 1 and done + (b - a) >= total * (len(out) + 1) / n:
             out.append(a + total * (len(out) + 1) / n - done)
@@ -535,7 +536,11 @@ def ground_truth_for(session: Session, rec: Recording) -> tuple[np.ndarray, np.n
     if d.csv is not None:
         t, r = read_disdrometer_csv(d.csv, d.time_column, d.rate_column)
         return t, r, str(d.csv)
-    t, r = read_float_topic(rec.bag, session.topics.disdrometer)
+    topic = session.topics.disdrometer
+    if topic is None:  # the manifest check demands a CSV or a topic
+        raise ConfigError(f"{session.root / MANIFEST_NAME}: no disdrometer log: give [disdrometer].csv or "
+                          "[topics].disdrometer")
+    t, r = read_float_topic(rec.bag, topic)
     if np.any(np.diff(t) <= 0):
         k = int(np.argmax(np.diff(t) <= 0)) + 1
         raise BagError(f"{rec.bag}: topic {session.topics.disdrometer} message #{k}: time does not increase "
@@ -630,7 +635,7 @@ def _plan_chunks(cfg: DatasetConfig, todo: dict[str, list[tuple[float, float]] |
             frames[name] = _frames_to_featurize(cfg, name, keep)
     total = sum(frames.values())
     n_total = min(CHUNKS_PER_WORKER * n_workers, max(n_workers, int(total // MIN_FRAMES_PER_CHUNK)))
-    tasks = []
+    tasks: list[_Task] = []
     for name, keep in todo.items():
         n = max(1, round(n_total * frames[name] / total)) if frames.get(name) else 1
         cuts = chunk_bounds(spans[name], n) if n > 1 else []

@@ -167,7 +167,7 @@ def save_problem(problem: RegressionProblem, path: str | os.PathLike[str]) -> No
     if problem.metadata:
         arrays["metadata"] = np.frombuffer(json.dumps(problem.metadata, sort_keys=True).encode(), dtype=np.uint8)
     with atomic_open(path, "wb") as handle:
-        np.savez_compressed(handle, **arrays)
+        np.savez_compressed(handle, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds as its bool flag
 
 
 def load_problem(path: str | os.PathLike[str]) -> RegressionProblem:

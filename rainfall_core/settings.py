@@ -24,7 +24,7 @@ __all__ = [
     "Param", "CROP_SIZE_M", "Z_MIN_M", "Z_MAX_M", "DURATION_S", "STEP_S", "NOISE", "NOISE_MODES", "RAIN_LABELS",
     "LABEL_FIELD", "VOXEL_M", "STATIC_FRACTION", "MAP_DISTANCE_M", "FRAME_FEATURES", "DEPTH", "DEGREE",
     "MAX_ITER", "TOL", "MODEL_SEED", "PRIOR", "SUPPORT_MMH", "WINDOW_REL", "WINDOW_FLOOR_MMH", "CUTOFF",
-    "DEFAULT_CUTOFFS", "MAX_THRESHOLDS", "DatasetSettings", "DATASET_PARAMS", "MODEL_PARAMS", "describe",
+    "DEFAULT_CUTOFFS", "MAX_THRESHOLDS", "PLATFORMS", "DatasetSettings", "DATASET_PARAMS", "MODEL_PARAMS", "describe",
     "check_cutoffs",
 ]
 
@@ -95,6 +95,7 @@ class Param:
     def read(self, section: Section, default: Any = None) -> Any:
         """The value of :attr:`key` in a TOML table (``default``, else :attr:`default`, if absent)."""
         fallback = self.default if default is None else default
+        value: Any
         if self.choices is not None:
             value = section.str(self.key, fallback)
         elif self.integer:
@@ -147,6 +148,9 @@ MAP_DISTANCE_M = Param("map_distance_m", 0.2, 0.0, minimum_open=True, unit="m",
 #: keys of :data:`rainfall_core.features.frame.FEATURES`.
 FRAME_FEATURES: tuple[str, ...] = ("count", "intensity", "range", "mst")
 
+#: Platforms a recording can be on (a session manifest's ``platform``).
+PLATFORMS: tuple[str, ...] = ("stationary", "moving")
+
 # ---- model settings ([model] of a model or experiment config) -------------------------------
 
 DEPTH = Param("depth", 2, 0, 6, integer=True, help="gate tree depth (2**depth experts)")
@@ -186,18 +190,17 @@ class DatasetSettings:
     Attributes:
         session_id: the inspector's id of the session (None: the problem it was given, or, in
             an experiment, the experiment's session).
-        crop_size_m, duration_s, step_s: see :data:`CROP_SIZE_M`, :data:`DURATION_S`, :data:`STEP_S`
-            (step_s None: the session's ``[features]`` choice).
+        crop_size_m, duration_s, step_s: see :data:`CROP_SIZE_M`, :data:`DURATION_S`, :data:`STEP_S`.
         noise: see :data:`NOISE`; None: the session's ``[features]`` choice.
-        platforms: only the recordings of these platforms (None: every recording).
+        platforms: only the recordings of these platforms (:data:`PLATFORMS`: every recording).
     """
 
     session_id: str | None = None
     crop_size_m: float = CROP_SIZE_M.default
     duration_s: float = DURATION_S.default
     noise: str | None = NOISE.default
-    step_s: float | None = None
-    platforms: tuple[str, ...] | None = None
+    step_s: float = STEP_S.default
+    platforms: tuple[str, ...] = PLATFORMS
 
     def as_dict(self) -> dict[str, Any]:
         """What the API reports and model files record (``extra["dataset"]``)."""
@@ -206,8 +209,8 @@ class DatasetSettings:
 
     def features_key(self) -> tuple:
         """Settings with equal keys give the same regression problem (on one session)."""
-        step = None if self.step_s is None else round(self.step_s, 6)
-        return (round(self.duration_s, 6), round(self.crop_size_m, 6), step, self.noise, self.platforms)
+        return (round(self.duration_s, 6), round(self.crop_size_m, 6), round(self.step_s, 6), self.noise,
+                self.platforms)
 
 
 def check_cutoffs(values: Any, where: str = "") -> tuple[float, ...]:

@@ -83,12 +83,13 @@ class _Pool(ProcessPoolExecutor):
     """
 
     def _spawn_process(self) -> None:  # CPython 3.9+ internal, called for each new worker
+        # _spawn_process is private to CPython's ProcessPoolExecutor (absent from typeshed's stub).
         if threading.current_thread() is not threading.main_thread():
-            super()._spawn_process()
+            super()._spawn_process()  # type: ignore[misc]
             return
         previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
         try:
-            super()._spawn_process()
+            super()._spawn_process()  # type: ignore[misc]
         finally:
             signal.signal(signal.SIGINT, previous)
 

@@ -428,9 +428,10 @@ def _same(a: Any, b: Any) -> bool:
 
 def session_limits(spec: SessionSpec) -> SessionLimits:
     """Inspect the session directory, or the preset that will make it, without long work."""
-    if spec.simulated:
+    if spec.preset is not None:
         # The preset defines the session completely (and its scene, which a manifest does not).
         return limits_from_preset(spec.preset)
+    assert spec.dir is not None  # a SessionSpec has exactly one of them
     return limits_from_session(load_session(spec.dir))
 
 

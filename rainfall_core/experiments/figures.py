@@ -46,7 +46,7 @@ def bounds(target_mmh: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------------------ scatter panels
 
-def _panel_data(run: dict[str, Any], cutoff: float | None) -> dict[str, np.ndarray]:
+def _panel_data(run: dict[str, Any], cutoff: float | None) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     out = {}
     for split in ("train", "val"):
         s = run["samples"][split]
@@ -286,7 +286,8 @@ def figure_plan(results: dict[str, Any]) -> list[tuple[str, str, Any]]:
         plan.append(("fig5_depth", "prediction vs target per tree depth (Fig. 5)",
                      lambda d=depth: scatter_grid(results, [[(r, None) for r in d["runs"]]],
                                                   title=f"{d['title']} | {d['static']}")))
-    rows, row_titles = [], []
+    rows: list[list[tuple[str, float | None]]] = []
+    row_titles: list[str] = []
     for param in ("duration_s", "crop_size_m"):
         s = by_param.get(param)
         if s is not None and len(s["runs"]) > 1:

@@ -266,9 +266,10 @@ MIN_DECREASE_REL = 0.01
 
 
 def _decreasing(values: list[float | None]) -> bool | None:
-    if any(v is None for v in values):
+    known = [v for v in values if v is not None]
+    if len(known) != len(values):
         return None
-    return all(b < a * (1 - MIN_DECREASE_REL) for a, b in zip(values, values[1:]))
+    return all(b < a * (1 - MIN_DECREASE_REL) for a, b in zip(known, known[1:]))
 
 
 def findings(results: dict[str, Any]) -> list[dict[str, Any]]:
@@ -285,8 +286,9 @@ def findings(results: dict[str, Any]) -> list[dict[str, Any]]:
         if 0 in runs and len(runs) > 1:
             base = _rmse(results, runs[0])
             deeper = {d: _rmse(results, r) for d, r in runs.items() if d >= 1}
-            holds = (None if base is None or None in deeper.values() else
-                     all(v < base * (1 - MIN_DECREASE_REL) for v in deeper.values()))
+            known = [v for v in deeper.values() if v is not None]
+            holds = (None if base is None or len(known) != len(deeper) else
+                     all(v < base * (1 - MIN_DECREASE_REL) for v in known))
             out.append({"finding": "tree depth >= 1 beats a single expert (RMSE)", "holds": holds,
                         "evidence": _series(results, depth)})
     cut = f"{results['cutoffs'][0]:g}"
@@ -320,7 +322,7 @@ def findings(results: dict[str, Any]) -> list[dict[str, Any]]:
     eces = {rid: v for rid, v in eces.items() if v is not None}
     if eces:
         base = results.get("baseline")
-        worst = max(eces, key=eces.get)
+        worst = max(eces, key=lambda rid: eces[rid])
         ref = base if base in eces else worst
         cal = results["runs"][ref]["calibration"]["train"]
         out.append({"finding": "the error probability is roughly calibrated (bin-weighted |observed - predicted| "

@@ -52,7 +52,7 @@ class RunOutcome:
     evaluate: dict[str, Any]
     retention: dict[str, Any]
     calibration: dict[str, Any]
-    samples: dict[str, dict[str, list]]
+    samples: dict[str, dict[str, list | None]]
     timing: dict[str, float]
     model_summary: dict[str, Any]
 
@@ -101,7 +101,8 @@ def ensure_session(cfg: ExperimentConfig, *, progress: bool = True) -> tuple[Ses
     Returns the session and a description (simulated or not, seconds spent simulating).
     """
     spec = cfg.session
-    if not spec.simulated:
+    if spec.preset is None:
+        assert spec.dir is not None  # a SessionSpec has exactly one of them
         return load_session(spec.dir), {"simulated": False, "dir": str(spec.dir), "simulate_s": 0.0}
     target = spec.cache_dir / spec.cache_key()
     info: dict[str, Any] = {"simulated": True, "preset": str(spec.preset), "seed": spec.seed,
@@ -466,8 +467,9 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
     feature_keys, _ = plan(cfg)
     prog = Progress(progress, 2 + len(feature_keys) + 1 + 1)
 
-    prog.stage("session: " + (f"simulating {cfg.session.preset.name} (seed {cfg.session.seed})"
-                              if cfg.session.simulated else f"loading {cfg.session.dir}"))
+    preset = cfg.session.preset
+    prog.stage("session: " + (f"simulating {preset.name} (seed {cfg.session.seed})"
+                              if preset is not None else f"loading {cfg.session.dir}"))
     session, session_info = ensure_session(cfg, progress=progress)
     if session_info.get("simulated"):
         prog.note(("re-used cached session " if session_info["reused"] else

@@ -101,6 +101,7 @@ class BagWriter:
             writer.close()
             if self.path.exists():
                 raise BagError(f"{self.path}: appeared while writing, not overwriting")
+            assert self._tmpdir is not None  # set with the writer in open()
             os.replace(self._tmpdir / self.path.name, self.path)
         finally:
             self._cleanup()
@@ -162,7 +163,8 @@ class BagWriter:
         msg = encode_pointcloud2(points, stamp_ns=stamp_ns, frame_id=frame_id, typestore=self.typestore, **layout)
         self.write_message(topic, MSG_POINTCLOUD2, msg, stamp_ns)
 
-    def write_odometry(self, topic: str, stamp_ns: int, pos: Sequence[float], quat_xyzw: Sequence[float],
+    def write_odometry(self, topic: str, stamp_ns: int, pos: Sequence[float] | np.ndarray,
+                       quat_xyzw: Sequence[float],
                        frame_id: str = "map", child_frame_id: str = "base_link", *,
                        linear_velocity: Sequence[float] = (0.0, 0.0, 0.0),
                        angular_velocity: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
@@ -182,7 +184,8 @@ class BagWriter:
         self.write_transforms(topic, stamp_ns, [(frame_id, child_frame_id, pos, quat_xyzw)])
 
     def write_transforms(self, topic: str, stamp_ns: int,
-                         transforms: Sequence[tuple[str, str, Sequence[float], Sequence[float]]]) -> None:
+                         transforms: Sequence[tuple[str, str, Sequence[float] | np.ndarray, Sequence[float]]]
+                         ) -> None:
         """Write a ``tf2_msgs/TFMessage`` of several ``(frame_id, child_frame_id, pos, quat_xyzw)``."""
         t = self.typestore.types
         items = [t["geometry_msgs/msg/TransformStamped"](
@@ -196,12 +199,12 @@ class BagWriter:
         self.write_message(topic, MSG_FLOAT64, self.typestore.types[MSG_FLOAT64](data=float(value)), stamp_ns)
 
 
-def _vec(t: Mapping[str, Any], v: Sequence[float]) -> Any:
+def _vec(t: Mapping[str, Any], v: Sequence[float] | np.ndarray) -> Any:
     x, y, z = (float(a) for a in v)
     return t["geometry_msgs/msg/Vector3"](x=x, y=y, z=z)
 
 
-def _point(t: Mapping[str, Any], v: Sequence[float]) -> Any:
+def _point(t: Mapping[str, Any], v: Sequence[float] | np.ndarray) -> Any:
     x, y, z = (float(a) for a in v)
     return t["geometry_msgs/msg/Point"](x=x, y=y, z=z)
 

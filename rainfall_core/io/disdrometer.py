@@ -88,7 +88,8 @@ def read_disdrometer_csv(path: str | os.PathLike[str], time_column: str = "time"
         if col not in header:
             raise DataError(f"{p}:{header_line}: no column '{col}' (columns: {', '.join(header)})")
     it, ir = header.index(time_column), header.index(rate_column)
-    times, rates = [], []
+    times: list[float] = []
+    rates: list[float] = []
     for line_no, line in lines[1:]:
         row = _fields(p, line_no, line, delim)
         if len(row) != len(header):

@@ -23,7 +23,7 @@ Points whose x, y or z is not finite (NaN/inf: "no return" in organized clouds) 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -65,7 +65,7 @@ def empty_cloud(*, float64: bool = False) -> np.ndarray:
 def _layout_dtype(msg: Any, where: str) -> np.dtype:
     """The structured dtype of one point as laid out in ``msg`` (itemsize = point_step)."""
     names, formats, offsets = [], [], []
-    bo = ">" if bool(msg.is_bigendian) else "<"
+    bo: Literal[">", "<"] = ">" if bool(msg.is_bigendian) else "<"
     point_step = int(msg.point_step)
     for f in msg.fields:
         if not isinstance(f.name, str):
@@ -168,7 +168,7 @@ def _decode(msg: Any, where: str, bounds: Bounds | None, label_field: str) -> np
                        f"(fields: {', '.join(present) or 'none'})")
     # count > 1 on a field: the first element (each field on its own: counts may differ)
     xs, ys, zs = _first(raw["x"]), _first(raw["y"]), _first(raw["z"])
-    f64 = any(raw.dtype.fields[c][0].base.itemsize == 8 for c in ("x", "y", "z"))
+    f64 = any(_fields(raw.dtype)[c][0].base.itemsize == 8 for c in ("x", "y", "z"))
     with np.errstate(invalid="ignore"):
         keep = np.isfinite(xs) & np.isfinite(ys) & np.isfinite(zs)
         if bounds is not None:
@@ -185,6 +185,11 @@ def _decode(msg: Any, where: str, bounds: Bounds | None, label_field: str) -> np
     if has["label"]:
         out["label"] = _first(raw[label_field])[idx]
     return out
+
+
+def _fields(dtype: np.dtype) -> Mapping[str, Any]:
+    """``dtype.fields`` of a structured dtype (empty for a plain one)."""
+    return dtype.fields or {}
 
 
 def _first(a: np.ndarray) -> np.ndarray:
@@ -240,11 +245,11 @@ def encode_pointcloud2(points: np.ndarray | Mapping[str, np.ndarray], *, stamp_n
     for c in ("x", "y", "z"):
         if c not in (arr.dtype.names or ()):
             raise ValueError(f"points have no '{c}' field")
-    bo = ">" if big_endian else "<"
-    names = list(arr.dtype.names)
+    bo: Literal[">", "<"] = ">" if big_endian else "<"
+    names = list(arr.dtype.names or ())
     packed_fields, pf_codes = [], []
     for name in names:
-        base = arr.dtype.fields[name][0]
+        base = _fields(arr.dtype)[name][0]
         if base.kind == "b":
             base = np.dtype(np.uint8)
         key = base.base.str[1:]
@@ -257,7 +262,7 @@ def encode_pointcloud2(points: np.ndarray | Mapping[str, np.ndarray], *, stamp_n
     if step < packed.itemsize:
         raise ValueError(f"point_step {step} < packed point size {packed.itemsize}")
     layout = np.dtype({"names": names, "formats": [f[1] for f in packed_fields],
-                       "offsets": [packed.fields[n][1] for n in names], "itemsize": step})
+                       "offsets": [_fields(packed)[n][1] for n in names], "itemsize": step})
     n = len(arr)
     if height < 1 or n % height:
         raise ValueError(f"{n} points cannot be arranged in {height} rows")
@@ -271,7 +276,7 @@ def encode_pointcloud2(points: np.ndarray | Mapping[str, np.ndarray], *, stamp_n
             view[name] = flat[name]
     PointField = ts.types["sensor_msgs/msg/PointField"]
     PointCloud2 = ts.types["sensor_msgs/msg/PointCloud2"]
-    fields = [PointField(name=name, offset=int(packed.fields[name][1]), datatype=code, count=1)
+    fields = [PointField(name=name, offset=int(_fields(packed)[name][1]), datatype=code, count=1)
               for name, code in zip(names, pf_codes)]
     return PointCloud2(header=make_header(ts, stamp_ns, frame_id), height=height, width=width, fields=fields,
                        is_bigendian=bool(big_endian), point_step=step, row_step=row_step, data=buf,

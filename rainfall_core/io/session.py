@@ -62,11 +62,11 @@ from typing import Any
 from rainfall_core.config import Section, load_toml
 from rainfall_core.errors import ConfigError
 from rainfall_core.fileio import atomic_write_text
+from rainfall_core.settings import PLATFORMS  # re-exported: a manifest's platforms
 
 MANIFEST_NAME = "session.toml"
 FORMAT = "lidar-rainfall-session"
 VERSION = 1
-PLATFORMS = ("stationary", "moving")
 
 
 @dataclass(frozen=True)

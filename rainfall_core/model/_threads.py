@@ -14,7 +14,7 @@ from collections.abc import Iterator
 try:
     from threadpoolctl import ThreadpoolController
 except ImportError:  # pragma: no cover - optional at run time, a declared dependency
-    ThreadpoolController = None  # type: ignore[assignment,misc]
+    ThreadpoolController = None
 
 _controller = None
 

@@ -76,7 +76,8 @@ def _range_json(r: tuple[float, float]) -> list[float | None]:
     return [r[0], None if math.isinf(r[1]) else r[1]]
 
 
-def _range_from(r: list[float | None]) -> tuple[float, float]:
+def _range_from(r: list[Any]) -> tuple[float, float]:
+    """A node range from its JSON (a bad value raises, and the loader names the file)."""
     return float(r[0]), math.inf if r[1] is None else float(r[1])
 
 
@@ -126,7 +127,7 @@ def save_model(model: MixtureOfExperts, path: str | os.PathLike[str], *, extra: 
     header["checksum"] = _checksum(header, arrays)
     blob = np.frombuffer(json.dumps(header, indent=1, allow_nan=False).encode("utf-8"), dtype=np.uint8)
     with atomic_open(path, "wb") as handle:
-        np.savez(handle, **{_HEADER: blob}, **arrays)
+        np.savez(handle, **{_HEADER: blob}, **arrays)  # type: ignore[arg-type]  # numpy stub: **kwds as a bool
 
 
 def _read(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -201,7 +202,7 @@ def _node(cls: type, e: dict[str, Any], arrays: dict[str, np.ndarray], kind: str
     if e["trained"]:
         node.basis = PolynomialBasis(degree=int(e["basis_degree"]),
                                      **{f: arrays[f"{prefix}.basis.{f}"] for f in _BASIS_FIELDS})
-        common = {f: arrays[f"{prefix}.model.{f}"] for f in ("mean", "cov", "cov_factor")}
+        common: dict[str, Any] = {f: arrays[f"{prefix}.model.{f}"] for f in ("mean", "cov", "cov_factor")}
         common.update(a_n=float(e["a_n"]), b_n=float(e["b_n"]), n_iter=int(e["n_iter"]),
                       converged=bool(e["converged"]), bounds=arrays[f"{prefix}.model.bounds"].tolist())
         if cls is GateNode:

@@ -109,14 +109,14 @@ class MixtureOfExperts:
         prior_t = _floats(prior, "prior")
         if len(prior_t) != 4 or not all(math.isfinite(v) and v > 0 for v in prior_t):
             raise ConfigError(f"prior must be four positive numbers (a0, b0, c0, d0), got {list(prior)}")
-        self.prior: tuple[float, float, float, float] = prior_t  # type: ignore[assignment]
+        self.prior: tuple[float, float, float, float] = prior_t
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
         self.seed = int(seed)
         sup = _floats(support, "support")
         if len(sup) != 2 or not all(math.isfinite(v) for v in sup) or not 0 <= sup[0] < sup[1]:
             raise ConfigError(f"support must be [lo, hi] with 0 <= lo < hi (mm/h), got {list(support)}")
-        self.support: tuple[float, float] = sup  # type: ignore[assignment]
+        self.support: tuple[float, float] = sup
         window_rel, window_floor_mmh = _floats((window_rel, window_floor_mmh), "window_rel / window_floor_mmh")
         if not (math.isfinite(window_rel) and window_rel >= 0):
             raise ConfigError(f"window_rel must be >= 0, got {window_rel!r}")
@@ -164,7 +164,8 @@ class MixtureOfExperts:
         """Sum of the trained nodes' variational lower bounds (nats): each expert's bounds
         log p(y | X) of its range's samples, each gate's the log-likelihood of its (class-balanced)
         labels; the Bayesian evidence of the fitted tree, up to the gates' duplicated samples."""
-        return float(sum(n.model.bound for n in (*self.gates_, *self.experts_) if n.model is not None))
+        nodes: list[GateNode | ExpertNode] = [*self.gates_, *self.experts_]
+        return float(sum(n.model.bound for n in nodes if n.model is not None))
 
     @property
     def n_features_in_(self) -> int:
@@ -255,16 +256,17 @@ class MixtureOfExperts:
                 progress(done, total, f"gate {k + 1}/{self.n_gates} (y >= {h:g} mm/h)")
         experts: list[ExpertNode] = []
         for m, (lo, hi) in enumerate(tree.expert_ranges(self.thresholds)):
-            node = ExpertNode(index=m, range=(float(lo), float(hi)))
+            expert = ExpertNode(index=m, range=(float(lo), float(hi)))
             mask = tree.in_range(y, lo, hi)
-            node.n_samples = int(mask.sum())
-            if node.n_samples == 0:
-                node.reason = "no training samples in its range"
+            expert.n_samples = int(mask.sum())
+            if expert.n_samples == 0:
+                expert.reason = "no training samples in its range"
             else:
-                node.basis = PolynomialBasis.fit(X[mask], degree=self.degree)
-                node.model = VBLinearRegression.fit(node.basis.transform(X[mask]), y[mask], prior=(a0, b0, c0, d0),
-                                                    tol=self.tol, max_iter=self.max_iter)
-            experts.append(node)
+                expert.basis = PolynomialBasis.fit(X[mask], degree=self.degree)
+                expert.model = VBLinearRegression.fit(expert.basis.transform(X[mask]), y[mask],
+                                                      prior=(a0, b0, c0, d0),
+                                                      tol=self.tol, max_iter=self.max_iter)
+            experts.append(expert)
             done += 1
             if progress is not None:
                 progress(done, total, f"expert {m + 1}/{self.n_experts} ({_fmt_range(lo, hi)} mm/h)")
@@ -337,7 +339,7 @@ class MixtureOfExperts:
             blocks, cols, start = [], {}, 0
             for kind, node in trained:
                 W = np.column_stack([node.model.mean, node.model.cov_factor])  # type: ignore[union-attr]
-                block = node.basis.change_matrix(ref) @ node.basis.fold(W)  # type: ignore[union-attr]
+                block = node.basis.change_matrix(ref) @ node.basis.fold(W)  # type: ignore[union-attr, arg-type]  # trained nodes have a basis
                 blocks.append(block)
                 cols[(kind, node.index)] = slice(start, start + block.shape[1])
                 start += block.shape[1]

@@ -123,7 +123,7 @@ def parse_tune_section(section: Section, base: TuneSettings | None = None) -> Tu
     out = TuneSettings(
         depths=_ints(section, "depths", d.depths),
         degrees=_ints(section, "degrees", d.degrees),
-        priors=priors,  # type: ignore[arg-type]
+        priors=priors,
         folds=section.int("folds", default=d.folds, minimum=2),
         metric=section.str("metric", default=d.metric, choices=tuple(METRICS)),
         budget_s=budget or None,

@@ -137,7 +137,7 @@ def parse_model_section(section: Section) -> ModelConfig:
     cfg = ModelConfig(
         depth=S.DEPTH.read(section), thresholds=thresholds, degree=S.DEGREE.read(section),
         max_iter=S.MAX_ITER.read(section), tol=S.TOL.read(section),
-        prior=prior,  # type: ignore[arg-type]  # length checked above
+        prior=prior,  # length checked above
         seed=S.MODEL_SEED.read(section), support_mmh=support,
         window_rel=S.WINDOW_REL.read(section), window_floor_mmh=S.WINDOW_FLOOR_MMH.read(section),
         source=section.where,

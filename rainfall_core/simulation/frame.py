@@ -102,9 +102,8 @@ class FrameSimulator:
         # The vehicle moves with the sensor: cast it once for every beam, in the vehicle frame.
         self._ego = cast(scene.vehicle, mount, self.dirs, index_offset=self._nworld)
         self._mount = mount
-        if raw.mode == "none":
-            self._raw_beams = None
-        else:
+        self._raw_beams: np.ndarray | None = None  # mode "none": no raw cloud
+        if raw.mode != "none":
             k = 1 if raw.mode == "full" else max(int(raw.decimation), 1)
             steps = np.arange(sensor.azimuth_steps)[::k]
             self._raw_beams = (steps[:, None] * sensor.n_lasers + np.arange(sensor.n_lasers)[None, :]).reshape(-1)
@@ -160,6 +159,7 @@ class FrameSimulator:
         if self._raw_cache is not None and self._raw_cache[0] == key:
             return self._raw_cache[1]
         beams = self._raw_beams
+        assert beams is not None  # called only when a raw cloud is written
         radius = None
         if self.raw.mode == "cropped":
             radius = float(np.hypot(self.raw.crop_size_m / 2 * np.sqrt(2),

@@ -262,7 +262,7 @@ def _write_recording(bag: BagWriter, plan: RecordingPlan, sim: FrameSimulator, s
                                                    (FRAME_BASE, FRAME_LIDAR, mount, (0.0, 0.0, 0.0, 1.0))])
             if noise:
                 bag.write_cloud(TOPIC_NOISE, frame.noise, stamp_ns=stamp, frame_id=FRAME_LIDAR)
-            if raw:
+            if raw and frame.raw is not None:
                 bag.write_cloud(TOPIC_RAW, frame.raw, stamp_ns=stamp, frame_id=FRAME_LIDAR)
             if bar is not None:
                 bar.update(1)
