@@ -25,6 +25,18 @@ import numpy as np
 from rainfall_core.fileio import atomic_open
 
 CHECKSUM_KEY = "_sha256"
+#: Moves every cache of the project (frame tables, MST tables, simulated sessions, the demo's).
+CACHE_ENV = "LIDAR_RAINFALL_CACHE"
+
+
+def cache_root() -> Path:
+    """The project's one cache folder: ``$LIDAR_RAINFALL_CACHE``, else
+    ``$XDG_CACHE_HOME/lidar-rainfall``, else ``~/.cache/lidar-rainfall`` (created on first write)."""
+    env = os.environ.get(CACHE_ENV)
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "lidar-rainfall"
 
 
 def arrays_digest(arrays: Mapping[str, np.ndarray]) -> str:

@@ -34,13 +34,13 @@ from typing import Any
 import numpy as np
 
 from rainfall_core import settings as S
-from rainfall_core.cachefile import discard, load_arrays, store_arrays
+from rainfall_core.cachefile import cache_root, discard, load_arrays, store_arrays
 from rainfall_core.config import Section
 from rainfall_core.errors import BagError, ConfigError, DataError
 from rainfall_core.features.frame import FRAME_FEATURES, check_feature_names, frame_features
 from rainfall_core.features.normalizer import SEED as MST_SEED
 from rainfall_core.features.normalizer import TABLE_VERSION as MST_VERSION
-from rainfall_core.features.normalizer import MstNormalizer, cache_root
+from rainfall_core.features.normalizer import MstNormalizer
 from rainfall_core.features.windows import Windows, compute_windows, window_feature_names
 from rainfall_core.io.bags import Frame, ReadLoss, iter_clouds, read_float_topic, read_poses, topic_message_count
 from rainfall_core.io.disdrometer import read_disdrometer_csv

@@ -194,25 +194,41 @@ def test_serve_errors_are_one_line(tmp_path, capsys, sim_session_dir) -> None:
 
 
 def test_demo_reuses_a_complete_cached_session(tmp_path, monkeypatch) -> None:
-    import hashlib
-
     from app.commands import demo
+    from rainfall_core.simulation import cache
 
     preset = demo.demo_preset_path()
-    cached = tmp_path / demo.DEMO_DIR_NAME
+    cached = tmp_path / cache.session_key(preset, None)
     cached.mkdir()
-    (cached / demo.COMPLETE_MARKER).write_text(hashlib.sha256(preset.read_bytes()).hexdigest() + "\n")
+    (cached / cache.COMPLETE_MARKER).write_text(cache._marker_text(preset, None), encoding="utf-8")
 
     def must_not_run(*args, **kwargs):
         raise AssertionError("the complete cached session was simulated again")
 
     monkeypatch.setattr("rainfall_core.simulation.simulate_session", must_not_run)
     assert demo.ensure_demo_session(tmp_path, preset) == cached
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-    assert demo.cache_root() == tmp_path / "xdg" / "lidar-rainfall"
-    (cached / demo.COMPLETE_MARKER).write_text("stale\n")  # another preset: simulated again
+    (cached / cache.COMPLETE_MARKER).write_text("stale\n")  # another preset: simulated again
     with pytest.raises(AssertionError, match="simulated again"):
         demo.ensure_demo_session(tmp_path, preset)
+
+
+def test_one_cache_root_moves_the_demo_session_too(tmp_path, monkeypatch) -> None:
+    # The demo shares the experiments' session cache, under the one cache root.
+    from rainfall_core.cachefile import cache_root
+    from rainfall_core.experiments.config import SessionSpec
+    from rainfall_core.simulation import cache
+
+    monkeypatch.setenv("LIDAR_RAINFALL_CACHE", str(tmp_path / "moved"))
+    assert cache_root() == tmp_path / "moved" and cache.sessions_dir() == tmp_path / "moved" / "sessions"
+    monkeypatch.delenv("LIDAR_RAINFALL_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache.sessions_dir() == tmp_path / "xdg" / "lidar-rainfall" / "sessions"
+    # One key for the demo and the experiments: the same preset and seed share a folder.
+    from app.commands import demo
+
+    preset = demo.demo_preset_path()
+    spec = SessionSpec(dir=None, preset=preset, seed=3, cache_dir=tmp_path)
+    assert spec.cache_key() == cache.session_key(preset, 3)
 
 
 def test_serve_exits_2_when_the_port_is_taken_after_the_early_check(sim_session_dir, tmp_path, capsys, state,

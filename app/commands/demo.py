@@ -1,8 +1,10 @@
 """``rainfall demo``: simulate the demo session, build its features, train the default model, serve.
 
-Runs offline on a fresh machine. The simulated session is kept in the user cache folder
-(``$XDG_CACHE_HOME/lidar-rainfall/demo-session``, by default ``~/.cache/lidar-rainfall/...``) and
-reused on the next run once it is complete; ``--fresh`` simulates it again. ``--no-serve`` stops
+Runs offline on a fresh machine. The simulated session is kept in the project's cache with the
+experiments' simulated sessions (:mod:`rainfall_core.simulation.cache`: ``<cache>/sessions/``,
+the cache being ``$LIDAR_RAINFALL_CACHE``, else ``$XDG_CACHE_HOME/lidar-rainfall``, else
+``~/.cache/lidar-rainfall``) and reused on the next run once it is complete; ``--fresh``
+simulates it again. ``--no-serve`` stops
 after preparing (session, features, model), ``--exit-after SECONDS`` serves for that long: both
 are for scripted checks.
 """
@@ -10,36 +12,24 @@ are for scripted checks.
 from __future__ import annotations
 
 import argparse
-import hashlib
-import os
 import sys
 from pathlib import Path
 
 from app.commands.serve import add_server_options, check_ports, prepare_state, serve_state
 from rainfall_core.errors import ConfigError
-from rainfall_core.fileio import atomic_directory, atomic_write_text
 
 DEMO_PRESET = "sim_demo.toml"
-DEMO_DIR_NAME = "demo-session"
-#: Written last into the cached session: its presence means the simulation finished.
-COMPLETE_MARKER = ".demo-complete"
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("demo", help="simulate a demo session, train the default model and serve the inspector",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_server_options(p)
-    p.add_argument("--cache-dir", metavar="DIR", help="where the demo session is kept (default: the user cache folder)")
+    p.add_argument("--cache-dir", metavar="DIR",
+                   help="where the demo session is kept (default: <cache>/sessions, the cache being "
+                        "$LIDAR_RAINFALL_CACHE or ~/.cache/lidar-rainfall)")
     p.add_argument("--preset", metavar="TOML", help=f"simulator preset (default: sample_configs/{DEMO_PRESET})")
     p.add_argument("--fresh", action="store_true", help="simulate the session again even if it is cached")
     p.add_argument("--no-serve", action="store_true", help="prepare session, features and model, then exit")
     p.set_defaults(func=run)
-
-
-def cache_root() -> Path:
-    """``$XDG_CACHE_HOME/lidar-rainfall`` or ``~/.cache/lidar-rainfall``."""
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "lidar-rainfall"
 
 
 def demo_preset_path() -> Path:
@@ -61,30 +51,19 @@ def demo_preset_path() -> Path:
                       + " (give --preset)")
 
 
-def ensure_demo_session(cache_dir: Path, preset_path: Path, *, fresh: bool = False) -> Path:
-    """The cached demo session folder, simulated now if missing, incomplete, stale or ``fresh``.
+def ensure_demo_session(cache_dir: Path | None, preset_path: Path, *, fresh: bool = False) -> Path:
+    """The cached demo session folder (:func:`rainfall_core.simulation.cache.simulated_session`,
+    ``cache_dir`` None: the project's sessions cache), simulated now if missing, incomplete,
+    stale or ``fresh``."""
+    from rainfall_core.simulation.cache import simulated_session
 
-    The session is simulated into a temporary folder beside the target and renamed into place,
-    so an interrupted run never leaves a half-written session that looks complete.
-    """
-    from rainfall_core.simulation import load_preset, simulate_session
-
-    target = cache_dir / DEMO_DIR_NAME
-    digest = hashlib.sha256(preset_path.read_bytes()).hexdigest()
-    marker = target / COMPLETE_MARKER
-    if not fresh and marker.is_file() and marker.read_text(encoding="utf-8").strip() == digest:
-        print(f"rainfall: using the cached demo session {target}", file=sys.stderr)
-        return target
-    preset = load_preset(preset_path)
-    print(f"rainfall: simulating the demo session ({preset_path.name}) into {target}", file=sys.stderr)
-    with atomic_directory(target, replace=True) as tmp:  # the stale cached copy
-        simulate_session(preset, tmp, progress=True)
-        atomic_write_text(tmp / COMPLETE_MARKER, digest + "\n")
-    return target
+    folder, _reused = simulated_session(preset_path, cache_dir=cache_dir, fresh=fresh, progress=True,
+                                        note=lambda line: print(f"rainfall: demo: {line}", file=sys.stderr))
+    return folder
 
 
 def run(args: argparse.Namespace) -> int:
-    cache_dir = Path(args.cache_dir) if args.cache_dir else cache_root()
+    cache_dir = Path(args.cache_dir) if args.cache_dir else None
     preset = Path(args.preset) if args.preset else demo_preset_path()
     if not preset.is_file():
         raise ConfigError(f"{preset}: preset file not found")

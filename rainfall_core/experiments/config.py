@@ -50,7 +50,6 @@ validation range, platforms the session does not have. Each message names the fi
 
 from __future__ import annotations
 
-import hashlib
 import math
 import os
 from dataclasses import dataclass, field, replace
@@ -99,10 +98,11 @@ class SessionSpec:
         return self.preset is not None
 
     def cache_key(self) -> str:
-        """Folder name of the simulated session: preset name, seed and a hash of the preset text."""
+        """Folder name of the simulated session (:func:`rainfall_core.simulation.cache.session_key`)."""
+        from rainfall_core.simulation.cache import session_key
+
         assert self.preset is not None
-        digest = hashlib.sha256(self.preset.read_bytes()).hexdigest()[:12]
-        return f"{self.preset.stem}-seed{self.seed}-{digest}"
+        return session_key(self.preset, self.seed)
 
 
 @dataclass(frozen=True)
@@ -302,9 +302,9 @@ def _session_spec(sec: Section, path: Path, cache_override: str | os.PathLike[st
     elif cache_value is not None:
         cache_dir = _relative(cache_value, base)
     else:
-        from rainfall_core.features.normalizer import cache_root
+        from rainfall_core.simulation.cache import sessions_dir
 
-        cache_dir = cache_root() / "sessions"  # beside the frame-table cache (LIDAR_RAINFALL_CACHE)
+        cache_dir = sessions_dir()  # beside the frame-table cache (LIDAR_RAINFALL_CACHE)
     if dir_value is not None:
         if seed is not None:
             raise ConfigError(f"{sec.where}: 'seed' only applies to a simulator 'preset', not to 'dir'")

@@ -33,11 +33,9 @@ from rainfall_core import settings as S
 from rainfall_core.errors import DataError, OutputExistsError
 from rainfall_core.experiments.config import ExperimentConfig, RunSpec
 from rainfall_core.fileio import atomic_directory
-from rainfall_core.io.session import Session, is_session_dir, load_session
+from rainfall_core.io.session import Session, load_session
 from rainfall_core.problem import RegressionProblem
 from rainfall_core.settings import DatasetSettings
-
-COMPLETE_MARKER = ".simulation-complete"
 
 
 @dataclass
@@ -104,20 +102,12 @@ def ensure_session(cfg: ExperimentConfig, *, progress: bool = True) -> tuple[Ses
     if spec.preset is None:
         assert spec.dir is not None  # a SessionSpec has exactly one of them
         return load_session(spec.dir), {"simulated": False, "dir": str(spec.dir), "simulate_s": 0.0}
-    target = spec.cache_dir / spec.cache_key()
-    info: dict[str, Any] = {"simulated": True, "preset": str(spec.preset), "seed": spec.seed,
-                            "dir": str(target), "reused": True, "simulate_s": 0.0}
-    if is_session_dir(target) and (target / COMPLETE_MARKER).is_file():
-        return load_session(target), info
-    from rainfall_core.simulation import load_preset, simulate_session
+    from rainfall_core.simulation.cache import simulated_session
 
-    preset = load_preset(spec.preset)
-    # Simulate beside the target and rename: a killed simulation never looks like a cached one.
     t0 = time.perf_counter()
-    with atomic_directory(target, replace=True) as tmp:  # an incomplete cached copy
-        simulate_session(preset, tmp, seed=spec.seed, progress=progress)
-        (tmp / COMPLETE_MARKER).write_text(f"{spec.preset}\nseed {spec.seed}\n", encoding="utf-8")
-    info.update(reused=False, simulate_s=time.perf_counter() - t0)
+    target, reused = simulated_session(spec.preset, spec.seed, cache_dir=spec.cache_dir, progress=progress)
+    info: dict[str, Any] = {"simulated": True, "preset": str(spec.preset), "seed": spec.seed, "dir": str(target),
+                            "reused": reused, "simulate_s": 0.0 if reused else time.perf_counter() - t0}
     return load_session(target), info
 
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rainfall_core.cachefile import json_checksum_ok, json_with_checksum
+from rainfall_core.cachefile import cache_root, json_checksum_ok, json_with_checksum
 from rainfall_core.features.mst import emst_length
 from rainfall_core.fileio import atomic_write_text
 from rainfall_core.preprocess.crop import CropBox
@@ -36,15 +36,6 @@ N_COUNTS = 32
 
 _memory: dict[tuple, MstNormalizer] = {}
 _lock = threading.Lock()
-
-
-def cache_root() -> Path:
-    """The project's user cache folder (created on first write, not here)."""
-    env = os.environ.get("LIDAR_RAINFALL_CACHE")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "lidar-rainfall"
 
 
 def table_counts() -> np.ndarray:
