@@ -44,10 +44,11 @@ from rainfall_core import settings as S
 from rainfall_core.settings import DatasetSettings  # the one dataset-settings type (re-exported here)
 from rainfall_core.errors import DataError, RainfallError
 from rainfall_core.io.session import Session
+from rainfall_core.model.modelfile import MODEL_EXTENSION
 from rainfall_core.problem import RegressionProblem
 
 #: Name of the model stored with a session (`rainfall serve` reuses it; `rainfall demo` writes it).
-SESSION_MODEL_NAME = "model.rfm"
+SESSION_MODEL_NAME = "model" + MODEL_EXTENSION
 #: Grid points of the mixture pdf in API responses and panels (over the model support).
 PDF_GRID_POINTS = 400
 _MiB = 1024 * 1024

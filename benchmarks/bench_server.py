@@ -24,6 +24,12 @@ in the same run (the same work without the service around it) and their ratio.
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+# The headless viser client lives with the tests (tests/viser_probe.py).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
 import argparse
 import os
 import shutil
@@ -73,7 +79,7 @@ def bench_viser_push(n_points: int, n_frames: int = 40) -> float:
     counted when a connected client has received them."""
     import viser
 
-    from app.viewer.probe import ViserTestClient
+    from viser_probe import ViserTestClient  # tests/viser_probe.py
     from app.viewer.scene import intensity_colors
 
     rng = np.random.default_rng(0)
@@ -243,7 +249,7 @@ def bench_load(session_dir: str, *, seconds: float, rate: float, n_viewers: int,
 
     import httpx
 
-    from app.viewer.probe import ViserTestClient
+    from viser_probe import ViserTestClient  # tests/viser_probe.py
 
     port, vport = free_port(), free_port()
     ctx = mp.get_context("spawn")

@@ -26,6 +26,7 @@ import hashlib
 import json
 import os
 import sys
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -750,7 +751,8 @@ def _run_processes(cfg: DatasetConfig, tasks: list[_Task], n_workers: int, *, pr
     except BrokenProcessPool:
         # Worker processes could not start (e.g. a __main__ that spawn cannot re-import, as in an
         # interactive session): the same computation, in this process.
-        print("rainfall: worker processes failed to start; computing serially", file=sys.stderr)
+        warnings.warn("rainfall: worker processes failed to start; computing serially", RuntimeWarning,
+                      stacklevel=2)
         for i, t in enumerate(tasks):
             if i not in results:
                 results[i] = featurize_chunk(cfg.session, t.recording, cfg, t.start_s, t.stop_s, t.keep)

@@ -14,6 +14,7 @@ import pytest
 
 from rainfall_core.errors import OutputExistsError
 from rainfall_core.experiments import load_experiment_config, run_experiment
+from rainfall_core.model import MODEL_EXTENSION
 
 pytestmark = pytest.mark.slow
 
@@ -108,7 +109,7 @@ def test_outputs_are_written(study):
         html = (out / entry["html"]).read_text()
         assert "<script src=" not in html and "Plotly.newPlot" in html
     for rid in ("depth-0", "depth-2", "duration-3s", "crop-12m"):
-        assert (out / "models" / f"{rid}.model").is_file()
+        assert (out / "models" / f"{rid}{MODEL_EXTENSION}").is_file()
     assert not [p for p in root.iterdir() if p.name.startswith(".out.")]  # no partial output left
 
 

@@ -229,12 +229,14 @@ def test_secondary_rates_reach_the_disdrometer_overestimation(tmp_path: Path) ->
     assert preset.disdrometer.bias(np.array([300.0]))[0] > 0.25
 
 
-def test_size_estimate_printed_before_writing_matches_the_bags(tmp_path: Path, capsys) -> None:
+def test_size_estimate_reported_before_writing_matches_the_bags(tmp_path: Path) -> None:
     from rainfall_core.simulation import estimate_bytes
 
     preset = load_preset(write_preset(tmp_path, dur=5.0, extra=""))
-    s = simulate_session(preset, tmp_path / "s", progress=True)
-    assert "expected size about" in capsys.readouterr().err
+    lines: list[tuple[str, bool]] = []  # the note callback, never a print: (line, bags written yet?)
+    s = simulate_session(preset, tmp_path / "s", progress=False,
+                         note=lambda line: lines.append((line, (tmp_path / "s").exists())))
+    assert len(lines) == 1 and "expected size about" in lines[0][0] and not lines[0][1]
     actual = sum(f.stat().st_size for f in (s.root / "bags").rglob("*") if f.is_file())
     assert estimate_bytes(preset)["total"] == pytest.approx(actual, rel=0.3)
 

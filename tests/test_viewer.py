@@ -12,7 +12,7 @@ import pytest
 from app.state import InspectorState
 from app.viewer import InspectorViewer
 from app.viewer.panels import gates_figure, tree_layout
-from app.viewer.probe import ViserTestClient
+from viser_probe import ViserTestClient
 from app.viewer.scene import box_edges, intensity_colors, xyz
 from rainfall_core.model import ModelConfig
 from netutil import free_port

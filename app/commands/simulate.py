@@ -60,7 +60,9 @@ def run(args: argparse.Namespace) -> int:
     rates = parse_rates(args.rates) if args.rates is not None else None
     preset = load_preset(args.preset)
     preset = preset.with_overrides(segment_duration_s=duration, rates_mmh=rates, seed=seed, fmt=args.format)
-    session = simulate_session(preset, Path(args.out), progress=not args.quiet)
+    session = simulate_session(preset, Path(args.out), progress=not args.quiet,
+                               note=None if args.quiet else lambda line: print(f"rainfall simulate: {line}",
+                                                                               file=sys.stderr, flush=True))
     size = sum(f.stat().st_size for f in session.root.rglob("*") if f.is_file())
     n_seg = len(session.segments)
     print(f"wrote {session.root} ({size / 2**20:.1f} MB): {len(session.recordings)} recording(s), {n_seg} segment(s), "

@@ -34,6 +34,7 @@ from rainfall_core.errors import DataError, OutputExistsError
 from rainfall_core.experiments.config import ExperimentConfig, RunSpec
 from rainfall_core.fileio import atomic_directory
 from rainfall_core.io.session import Session, load_session
+from rainfall_core.model.modelfile import MODEL_EXTENSION
 from rainfall_core.problem import RegressionProblem
 from rainfall_core.settings import DatasetSettings
 
@@ -507,7 +508,7 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
         first = first_run[run_key(run, session)]
         outcome, model = trained[first.run_id]
         if first is run:
-            _save_model(model, run, models_dir / f"{run.run_id}.model")
+            _save_model(model, run, models_dir / f"{run.run_id}{MODEL_EXTENSION}")
             outcomes[run.run_id] = outcome
             models[run.run_id] = model
         else:

@@ -10,7 +10,7 @@ Public API::
 
 from rainfall_core.model.basis import PolynomialBasis
 from rainfall_core.model.mixture import window_bounds
-from rainfall_core.model.modelfile import FORMAT_VERSION, load_model, read_model_metadata, save_model
+from rainfall_core.model.modelfile import FORMAT_VERSION, MODEL_EXTENSION, load_model, read_model_metadata, save_model
 from rainfall_core.model.moe import ExpertNode, GateNode, MixtureOfExperts, ProgressCallback
 from rainfall_core.model.posterior import MixturePosterior
 from rainfall_core.model.settings import ModelConfig, load_model_config
@@ -19,7 +19,8 @@ from rainfall_core.model.vb_linear import VBLinearRegression
 from rainfall_core.model.vb_logistic import VBLogisticRegression
 
 __all__ = [
-    "FORMAT_VERSION", "PRESETS", "ExpertNode", "GateNode", "MixtureOfExperts", "MixturePosterior", "ModelConfig",
+    "FORMAT_VERSION", "MODEL_EXTENSION", "PRESETS", "ExpertNode", "GateNode", "MixtureOfExperts", "MixturePosterior",
+    "ModelConfig",
     "PolynomialBasis", "ProgressCallback", "VBLinearRegression", "VBLogisticRegression", "default_thresholds",
     "load_model", "load_model_config", "read_model_metadata", "save_model", "validate_thresholds", "window_bounds",
 ]

@@ -37,6 +37,8 @@ from rainfall_core.model.vb_logistic import VBLogisticRegression
 
 FORMAT_NAME = "lidar-rainfall-model"
 FORMAT_VERSION = 1
+#: The extension of model files the project writes (any name loads: the header says what it is).
+MODEL_EXTENSION = ".rfm"
 _HEADER = "header"
 _BASIS_FIELDS = ("x_mean", "x_std", "terms", "phi_mean", "phi_std")
 _MODEL_FIELDS = ("mean", "cov", "cov_factor", "bounds")

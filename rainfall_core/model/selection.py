@@ -29,8 +29,8 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -404,7 +404,8 @@ class _Runner:
             except BrokenProcessPool:
                 # Worker processes could not start or died (e.g. a __main__ that spawn cannot
                 # re-import): the same fits, in this process.
-                print("rainfall: tune worker processes failed; fitting in this process", file=sys.stderr)
+                warnings.warn("rainfall: tune worker processes failed; fitting in this process", RuntimeWarning,
+                              stacklevel=2)
                 self.pool.shutdown(wait=False, cancel_futures=True)
                 self.pool, self.workers = None, 1
                 _init_worker(*self._args)

@@ -77,6 +77,6 @@ def simulated_session(preset_path: Path, seed: int | None = None, *, cache_dir: 
     preset = load_preset(preset_path)
     tell(f"simulating {preset_path.name} into {target}")
     with atomic_directory(target, replace=True) as tmp:  # an incomplete or stale cached copy
-        simulate_session(preset, tmp, seed=seed, progress=progress)
+        simulate_session(preset, tmp, seed=seed, progress=progress, note=note)
         atomic_write_text(tmp / COMPLETE_MARKER, _marker_text(preset_path, seed))
     return target, False

@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -142,7 +143,8 @@ def _trajectory(spec: RecordingSpec) -> FigureOfEight | Stationary:
 
 
 def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed: int | None = None,
-                     fmt: str | None = None, progress: bool = True) -> Session:
+                     fmt: str | None = None, progress: bool = True,
+                     note: Callable[[str], None] | None = None) -> Session:
     """Simulate ``preset`` and write the session directory ``out_dir``.
 
     Args:
@@ -150,7 +152,8 @@ def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed
         out_dir: the session folder to create (must not exist or be empty).
         seed: overrides the preset's seed.
         fmt: ``mcap``, ``sqlite3`` or ``ros1``; overrides the preset's format.
-        progress: print the size estimate and a tqdm bar on stderr.
+        progress: a tqdm bar on stderr.
+        note: receives one line with the frame count and the expected size, before any work.
 
     Returns:
         The written session, as :func:`rainfall_core.io.session.load_session` reads it back.
@@ -173,12 +176,11 @@ def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed
     est = estimate_bytes(preset, sim)  # its detection tables are the simulation's own: little extra work
     # Free space for the expected size, before any work (the bags are written beside the target).
     check_output_dir(out, option="", force_option=None, expected_bytes=est["total"])
-    if progress:
+    if note is not None:
         mb = 1024 * 1024
-        print(f"rainfall simulate: {n_frames} frames ({n_frames / f_hz / 60:.1f} min of data, "
-              f"{len(plans)} recording(s)); expected size about {est['total'] / mb:.0f} MB "
-              f"(rain-noise cloud {est['noise'] / mb:.0f} MB, raw cloud {est['raw'] / mb:.0f} MB)",
-              file=sys.stderr, flush=True)
+        note(f"{n_frames} frames ({n_frames / f_hz / 60:.1f} min of data, "
+             f"{len(plans)} recording(s)); expected size about {est['total'] / mb:.0f} MB "
+             f"(rain-noise cloud {est['noise'] / mb:.0f} MB, raw cloud {est['raw'] / mb:.0f} MB)")
 
     root_seq = np.random.SeedSequence(preset.seed)
     seq_sched, seq_disdro, *seq_recs = root_seq.spawn(2 + len(plans))

@@ -8,9 +8,10 @@ from app.server import schemas
 from app.server.convert import settings_model
 from app.server.deps import StateDep
 from app.state import InspectorState
+from rainfall_core.model.modelfile import MODEL_EXTENSION
 
 router = APIRouter(prefix="/api/sessions", tags=["sessions"])
-MODEL_SUFFIXES = (".rfm", ".json", ".npz")
+MODEL_SUFFIXES = (MODEL_EXTENSION, ".json", ".npz")  # ours, and names users gave with --out
 
 
 def session_info(state: InspectorState, sid: str) -> schemas.SessionInfo:

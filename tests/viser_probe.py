@@ -1,8 +1,8 @@
 """A headless viser client: connects like the browser does and records what the server sends.
 
 It decodes viser's wire format (zstd-compressed msgpack followed by raw, 8-byte aligned binary
-buffers). Used by the tests and the benchmark to check what a viewer client actually receives,
-and handy for checking a running inspector from a script.
+buffers). Used by the tests and ``benchmarks/bench_server.py`` to check what a viewer client
+actually receives (a test client: it lives with the tests, not in the application).
 """
 
 from __future__ import annotations
