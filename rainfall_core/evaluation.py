@@ -221,3 +221,134 @@ def check_features(model: Any, problem: Any) -> None:
             detail.append("same names in a different order")
         raise DataError(f"{getattr(problem, 'origin', 'problem')}: features differ from the model's "
                         f"({'; '.join(detail)}); the model expects {', '.join(want)}")
+
+
+# ------------------------------------------------------- the experiments' schema (results.json)
+# One JSON schema of a split's scores: ``metrics`` (:func:`split_metrics`), ``retention``
+# (:func:`retention_json`) and ``calibration`` (:func:`calibration_json` with the PIT coverage of
+# :func:`coverage_json`); :func:`score_split` gives all three. The experiment reports and figures
+# read only these.
+
+
+def split_metrics(y: np.ndarray, pred: np.ndarray, err: np.ndarray, cutoffs: tuple[float, ...]) -> dict[str, Any]:
+    """RMSE of all samples and of those below each error-probability cutoff (Table I's cells)."""
+    out: dict[str, Any] = {"n": int(len(y)), "rmse": _finite(rmse(y, pred)) if len(y) else None,
+                           "mean_error_prob": _finite(float(np.mean(err))) if len(y) else None, "cutoffs": {}}
+    for c in cutoffs:
+        if len(y) == 0:
+            out["cutoffs"][cutoff_key(c)] = {"rmse": None, "retention": None, "n_kept": 0}
+            continue
+        r = filter_by_error_prob(y, pred, err, c)
+        out["cutoffs"][cutoff_key(c)] = {"rmse": _finite(r.rmse) if r.n_kept else None,
+                                         "retention": _finite(r.retention), "n_kept": int(r.n_kept)}
+    return out
+
+
+def cutoff_key(c: float) -> str:
+    return f"{c:g}"
+
+
+def retention_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray) -> dict[str, list]:
+    """RMSE of the samples kept vs the fraction kept, as error-probability cutoffs vary."""
+    if len(y) == 0:
+        return {"cutoffs": [], "rmse": [], "retention": []}
+    c = retention_curve(y, pred, err)
+    return {"cutoffs": _floats(c.cutoffs), "rmse": _floats(c.rmse), "retention": _floats(c.retention)}
+
+
+def calibration_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, bins: int,
+                     window_rel: float = S.WINDOW_REL.default, window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default,
+                     support: tuple[float, float] = S.SUPPORT_MMH) -> dict[str, Any]:
+    """Predicted error probability per bin vs the observed fraction of targets outside the window.
+
+    The window is the model's own (+-max(window_rel * prediction, window_floor_mmh), shifted
+    into the support), so a calibrated model has observed == predicted in every bin.
+
+    Returns:
+        ``{"window": {...}, "bins": [{"lo", "hi", "count", "mean_error_prob", "observed_outside"}]}``;
+        rates are None for empty bins.
+    """
+    window = {"rel": window_rel, "floor_mmh": window_floor_mmh, "support": list(support)}
+    if len(y) == 0:
+        return {"window": window, "bins": []}
+    rows = calibration_table(y, pred, err, bins=bins, window_rel=window_rel, window_floor_mmh=window_floor_mmh,
+                             support=support)
+    bins_json = [{"lo": r.lo, "hi": r.hi, "count": r.n, "mean_error_prob": _finite(r.mean_error_prob),
+                  "observed_outside": _finite(r.observed_miss_rate)} for r in rows]
+    # Expected calibration error: |observed - predicted| per bin, weighted by the bin's share.
+    n = sum(r.n for r in rows)
+    ece = sum(r.n * abs(r.observed_miss_rate - r.mean_error_prob) for r in rows if r.n) / n
+    lo, hi = window_bounds(np.asarray(pred, float), rel=window_rel, floor=window_floor_mmh, support=support)
+    y = np.asarray(y, float)
+    outside = float(np.mean((y < lo) | (y > hi)))
+    return {"window": window, "bins": bins_json, "ece": float(ece),
+            "mean_error_prob": float(np.mean(err)), "observed_outside": outside}
+
+
+def pit_values(y: np.ndarray, weights: np.ndarray, means: np.ndarray, stds: np.ndarray, *,
+               support: tuple[float, float]) -> np.ndarray:
+    """Probability integral transform: the predictive CDF of each sample at its target.
+
+    The predictive distribution is the mixture of the experts' Gaussians, each renormalised on
+    the support (as the model does). For a calibrated predictive distribution the values are
+    uniform on [0, 1]; this checks the whole distribution, not only the +-window mass.
+
+    Args:
+        y: (N,) targets, mm/h. weights, means, stds: (N, M) expert weights (rows sum to 1),
+            means and standard deviations (mm/h).
+    Returns:
+        (N,) values in [0, 1].
+    """
+    from scipy.special import ndtr
+
+    lo, hi = support
+    y = np.asarray(y, float)[:, None]
+    c_lo, c_hi = ndtr((lo - means) / stds), ndtr((hi - means) / stds)
+    mass = np.maximum(c_hi - c_lo, 1e-300)
+    cdf = np.clip((ndtr((np.clip(y, lo, hi) - means) / stds) - c_lo) / mass, 0.0, 1.0)
+    return np.clip(np.sum(weights * cdf, axis=1), 0.0, 1.0)
+
+
+COVERAGE_LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
+
+
+def coverage_json(pit: np.ndarray) -> dict[str, Any]:
+    """Observed coverage of the central predictive intervals at ``COVERAGE_LEVELS``, and a
+    10-bin PIT histogram. A target lies in the central p interval iff |PIT - 0.5| <= p / 2."""
+    pit = np.asarray(pit, float)
+    if pit.size == 0:
+        return {"coverage": {"nominal": list(COVERAGE_LEVELS), "observed": []}, "pit_histogram": []}
+    observed = [float(np.mean(np.abs(pit - 0.5) <= p / 2 + 1e-12)) for p in COVERAGE_LEVELS]
+    hist = np.histogram(pit, bins=10, range=(0.0, 1.0))[0]
+    return {"coverage": {"nominal": list(COVERAGE_LEVELS), "observed": observed},
+            "pit_histogram": [int(v) for v in hist]}
+
+
+def score_split(y: np.ndarray, pred: np.ndarray, err: np.ndarray, pit: np.ndarray, *,
+                cutoffs: tuple[float, ...], bins: int, window_rel: float, window_floor_mmh: float,
+                support: tuple[float, float]) -> dict[str, Any]:
+    """Every score of one split in the one schema: ``{"metrics", "retention", "calibration"}``.
+
+    Args:
+        y, pred, err, pit: (N,) targets, predictions (mm/h), error probabilities and PIT values
+            (:func:`pit_values`); N may be 0.
+        cutoffs, bins: error-probability cutoffs; calibration bins.
+        window_rel, window_floor_mmh, support: the model's error window and support.
+    """
+    return {"metrics": split_metrics(y, pred, err, cutoffs),
+            "retention": retention_json(y, pred, err),
+            "calibration": {**calibration_json(y, pred, err, bins=bins, window_rel=window_rel,
+                                               window_floor_mmh=window_floor_mmh, support=support),
+                            **coverage_json(pit)}}
+
+
+def _finite(v: Any) -> float | None:
+    v = float(v)
+    return v if np.isfinite(v) else None
+
+
+def _floats(a: Any, digits: int | None = None) -> list:
+    arr = np.asarray(a, dtype=float).reshape(-1)
+    if digits is not None:
+        arr = np.round(arr, digits)
+    return [float(v) if np.isfinite(v) else None for v in arr]

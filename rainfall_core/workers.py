@@ -10,6 +10,10 @@ comes from :func:`process_pool` / :func:`make_pool`. Compared with a plain
 * workers ignore SIGINT: Ctrl-C in a terminal goes to the whole process group, and only the
   parent should answer it (one "interrupted" line, not a KeyboardInterrupt traceback from each
   worker that is still importing modules);
+* every worker runs BLAS on one thread (:data:`BLAS_THREAD_VARS` set before any task, and
+  threadpoolctl limiting the libraries already loaded): the pools run one worker per core, and
+  two workers each starting a thread per core would fight over the cores (this is the one place
+  of that rule);
 * when the block using the pool raises (an error, KeyboardInterrupt, SIGTERM turned into one by
   the CLI), queued tasks are cancelled and running workers are terminated at once, instead of
   waiting for their tasks to finish as ``ProcessPoolExecutor.__exit__`` does.
@@ -37,6 +41,8 @@ PARENT_POLL_S = 0.5
 TERMINATE_WAIT_S = 5.0
 
 _PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
+#: The environment variables that size the BLAS / OpenMP thread pools; a worker sets each to 1.
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _die_with_parent(parent_pid: int) -> None:
@@ -66,9 +72,21 @@ def watch_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
 
 
+def one_blas_thread() -> None:
+    """In a worker process: BLAS and OpenMP on one thread, for the libraries loaded now (threadpoolctl)
+    and those loaded later (the environment variables)."""
+    os.environ.update({k: "1" for k in BLAS_THREAD_VARS})
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # the environment variables still hold for libraries loaded from now on
+        return
+    threadpool_limits(1)
+
+
 def _worker_start(parent_pid: int, initializer: Callable[..., Any] | None, initargs: tuple) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent(parent_pid)
+    one_blas_thread()
     if initializer is not None:
         initializer(*initargs)
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rainfall_core.experiments.figures import calibration_points
-from rainfall_core.experiments.runner import calibration_json, split_metrics
+from rainfall_core.evaluation import calibration_json, split_metrics
 
 
 def test_calibration_against_hand_computed_case():
@@ -70,7 +70,7 @@ def test_calibration_summary_numbers():
 def test_pit_and_coverage_against_hand_computed_case():
     from scipy.stats import norm
 
-    from rainfall_core.experiments.runner import coverage_json, pit_values
+    from rainfall_core.evaluation import coverage_json, pit_values
 
     # one expert N(20, 2) far from the support's edges: PIT = Phi((y - 20) / 2)
     y = np.array([20.0, 22.0, 16.0, 30.0])

@@ -98,3 +98,21 @@ def test_ctrl_c_stops_the_workers_at_once_without_their_tracebacks():
             if _alive(p):
                 os.kill(p, signal.SIGKILL)
         proc.kill()
+
+
+def _blas_threads() -> tuple[str | None, int]:
+    """In a worker: the OpenBLAS variable and the most threads any loaded BLAS/OpenMP pool uses."""
+    import numpy as np  # noqa: F401  (loads the BLAS library)
+    from threadpoolctl import threadpool_info
+
+    return os.environ.get("OPENBLAS_NUM_THREADS"), max((p["num_threads"] for p in threadpool_info()), default=1)
+
+
+def test_pool_workers_run_blas_on_one_thread(monkeypatch):
+    # The pool owns the rule: even with the parent asking for 2 threads, a worker uses one.
+    from rainfall_core.workers import process_pool
+
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
+    with process_pool(1) as pool:
+        env, threads = pool.submit(_blas_threads).result(timeout=120)
+    assert env == "1" and threads == 1

@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from rainfall_core import settings as S
-from rainfall_core.errors import DataError, OutputExistsError
+from rainfall_core.errors import OutputExistsError
+from rainfall_core.evaluation import cutoff_key
 from rainfall_core.experiments.config import ExperimentConfig, RunSpec
 from rainfall_core.fileio import atomic_directory
 from rainfall_core.io.session import Session, load_session
@@ -48,7 +48,6 @@ class RunOutcome:
     n_train: int
     n_val: int
     metrics: dict[str, Any]
-    evaluate: dict[str, Any]
     retention: dict[str, Any]
     calibration: dict[str, Any]
     samples: dict[str, dict[str, list | None]]
@@ -60,9 +59,11 @@ class RunOutcome:
         return {
             "run_id": s.run_id, "sweep": s.sweep, "parameter": s.parameter, "value": s.value,
             "label": s.label, "same_as": self.same_as,
-            "model": asdict(s.model), "dataset": asdict(s.dataset),
+            "model": {**{k: v for k, v in asdict(s.model).items() if k not in ("thresholds", "source")},
+                      "thresholds": list(s.model.tree_thresholds)},
+            "dataset": asdict(s.dataset),
             "n_train": self.n_train, "n_val": self.n_val,
-            "metrics": self.metrics, "evaluate": self.evaluate, "retention": self.retention,
+            "metrics": self.metrics, "retention": self.retention,
             "calibration": self.calibration, "model_summary": self.model_summary,
             "timing": self.timing, "samples": self.samples,
         }
@@ -162,110 +163,6 @@ def _fit_callback(bar) -> Callable[..., None]:
         else:
             bar.update(1)
     return cb
-
-
-# --------------------------------------------------------------------------------- evaluation
-
-def split_metrics(y: np.ndarray, pred: np.ndarray, err: np.ndarray, cutoffs: tuple[float, ...]) -> dict[str, Any]:
-    """RMSE of all samples and of those below each error-probability cutoff (Table I's cells)."""
-    from rainfall_core.evaluation import filter_by_error_prob, rmse
-
-    out: dict[str, Any] = {"n": int(len(y)), "rmse": _f(rmse(y, pred)) if len(y) else None,
-                           "mean_error_prob": _f(float(np.mean(err))) if len(y) else None, "cutoffs": {}}
-    for c in cutoffs:
-        if len(y) == 0:
-            out["cutoffs"][cutoff_key(c)] = {"rmse": None, "retention": None, "n_kept": 0}
-            continue
-        r = filter_by_error_prob(y, pred, err, c)
-        out["cutoffs"][cutoff_key(c)] = {"rmse": _f(r.rmse) if r.n_kept else None,
-                                         "retention": _f(r.retention), "n_kept": int(r.n_kept)}
-    return out
-
-
-def cutoff_key(c: float) -> str:
-    return f"{c:g}"
-
-
-def retention_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray) -> dict[str, list]:
-    """RMSE of the samples kept vs the fraction kept, as error-probability cutoffs vary."""
-    from rainfall_core.evaluation import retention_curve
-
-    if len(y) == 0:
-        return {"cutoffs": [], "rmse": [], "retention": []}
-    c = retention_curve(y, pred, err)
-    return {"cutoffs": _list(c.cutoffs), "rmse": _list(c.rmse), "retention": _list(c.retention)}
-
-
-def calibration_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, bins: int,
-                     window_rel: float = S.WINDOW_REL.default, window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default,
-                     support: tuple[float, float] = S.SUPPORT_MMH) -> dict[str, Any]:
-    """Predicted error probability per bin vs the observed fraction of targets outside the window.
-
-    The window is the model's own (+-max(window_rel * prediction, window_floor_mmh), shifted
-    into the support), so a calibrated model has observed == predicted in every bin.
-
-    Returns:
-        ``{"window": {...}, "bins": [{"lo", "hi", "count", "mean_error_prob", "observed_outside"}]}``;
-        rates are None for empty bins.
-    """
-    from rainfall_core.evaluation import calibration_table
-
-    window = {"rel": window_rel, "floor_mmh": window_floor_mmh, "support": list(support)}
-    if len(y) == 0:
-        return {"window": window, "bins": []}
-    rows = calibration_table(y, pred, err, bins=bins, window_rel=window_rel, window_floor_mmh=window_floor_mmh,
-                             support=support)
-    bins_json = [{"lo": r.lo, "hi": r.hi, "count": r.n, "mean_error_prob": _f(r.mean_error_prob),
-                  "observed_outside": _f(r.observed_miss_rate)} for r in rows]
-    # Expected calibration error: |observed - predicted| per bin, weighted by the bin's share.
-    n = sum(r.n for r in rows)
-    ece = sum(r.n * abs(r.observed_miss_rate - r.mean_error_prob) for r in rows if r.n) / n
-    from rainfall_core.model.mixture import window_bounds
-
-    lo, hi = window_bounds(np.asarray(pred, float), rel=window_rel, floor=window_floor_mmh, support=support)
-    y = np.asarray(y, float)
-    outside = float(np.mean((y < lo) | (y > hi)))
-    return {"window": window, "bins": bins_json, "ece": float(ece),
-            "mean_error_prob": float(np.mean(err)), "observed_outside": outside}
-
-
-def pit_values(y: np.ndarray, weights: np.ndarray, means: np.ndarray, stds: np.ndarray, *,
-               support: tuple[float, float]) -> np.ndarray:
-    """Probability integral transform: the predictive CDF of each sample at its target.
-
-    The predictive distribution is the mixture of the experts' Gaussians, each renormalised on
-    the support (as the model does). For a calibrated predictive distribution the values are
-    uniform on [0, 1]; this checks the whole distribution, not only the +-window mass.
-
-    Args:
-        y: (N,) targets, mm/h. weights, means, stds: (N, M) expert weights (rows sum to 1),
-            means and standard deviations (mm/h).
-    Returns:
-        (N,) values in [0, 1].
-    """
-    from scipy.special import ndtr
-
-    lo, hi = support
-    y = np.asarray(y, float)[:, None]
-    c_lo, c_hi = ndtr((lo - means) / stds), ndtr((hi - means) / stds)
-    mass = np.maximum(c_hi - c_lo, 1e-300)
-    cdf = np.clip((ndtr((np.clip(y, lo, hi) - means) / stds) - c_lo) / mass, 0.0, 1.0)
-    return np.clip(np.sum(weights * cdf, axis=1), 0.0, 1.0)
-
-
-COVERAGE_LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
-
-
-def coverage_json(pit: np.ndarray) -> dict[str, Any]:
-    """Observed coverage of the central predictive intervals at ``COVERAGE_LEVELS``, and a
-    10-bin PIT histogram. A target lies in the central p interval iff |PIT - 0.5| <= p / 2."""
-    pit = np.asarray(pit, float)
-    if pit.size == 0:
-        return {"coverage": {"nominal": list(COVERAGE_LEVELS), "observed": []}, "pit_histogram": []}
-    observed = [float(np.mean(np.abs(pit - 0.5) <= p / 2 + 1e-12)) for p in COVERAGE_LEVELS]
-    hist = np.histogram(pit, bins=10, range=(0.0, 1.0))[0]
-    return {"coverage": {"nominal": list(COVERAGE_LEVELS), "observed": observed},
-            "pit_histogram": [int(v) for v in hist]}
 
 
 # ------------------------------------------------------------------------------------- timing
@@ -551,7 +448,8 @@ def train_all(jobs: list[tuple[RunSpec, RegressionProblem]], *, cutoffs: tuple[f
               ) -> dict[str, tuple[RunOutcome, Any]]:
     """Train and evaluate every job, one process per core (models are independent).
 
-    BLAS is limited to one thread per worker so that two workers do not fight over two cores.
+    BLAS runs on one thread per worker (the pool's rule, :mod:`rainfall_core.workers`) so that two
+    workers do not fight over two cores.
     Returns ``{run_id: (outcome, fitted model)}``.
     """
     n_workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
@@ -574,10 +472,8 @@ def train_all(jobs: list[tuple[RunSpec, RegressionProblem]], *, cutoffs: tuple[f
         from tqdm import tqdm
 
         bar = tqdm(total=len(order), desc="models", unit="model", file=sys.stderr)
-    saved = {k: os.environ.get(k) for k in _BLAS_THREAD_VARS}
-    os.environ.update({k: "1" for k in _BLAS_THREAD_VARS})
     try:
-        with process_pool(n_workers) as pool:
+        with process_pool(n_workers) as pool:  # its workers run BLAS on one thread (workers.py)
             futures = {pool.submit(_train_job, run, problem, cutoffs, bins): run for run, problem in order}
             for fut in as_completed(futures):
                 run = futures[fut]
@@ -587,22 +483,14 @@ def train_all(jobs: list[tuple[RunSpec, RegressionProblem]], *, cutoffs: tuple[f
                     bar.update(1)
                     bar.write(f"      {msg}", file=sys.stderr)
     finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
         if bar is not None:
             bar.close()
     return out
 
 
-_BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-
-
 def _train_and_evaluate(run: RunSpec, problem: RegressionProblem, *, cutoffs: tuple[float, ...], bins: int,
                         progress: bool) -> tuple[RunOutcome, Any]:
-    from rainfall_core.evaluation import evaluate
+    from rainfall_core.evaluation import pit_values, score_split
 
     t0 = time.perf_counter()
     model = train_model(run, problem, progress=progress)
@@ -622,10 +510,8 @@ def _train_and_evaluate(run: RunSpec, problem: RegressionProblem, *, cutoffs: tu
             pits[split] = np.zeros(0)
         preds[split] = (y, np.asarray(pred, float), np.asarray(err, float))
     predict_s = time.perf_counter() - t0
-    try:
-        ev = _jsonable(evaluate(model, problem, cutoffs=cutoffs))
-    except DataError:
-        ev = {}
+    scores = {split: score_split(*preds[split], pits[split], cutoffs=cutoffs, bins=bins, window_rel=model.window_rel,
+                                 window_floor_mmh=model.window_floor_mmh, support=model.support) for split in preds}
     samples = {}
     for split, (y, pred, err) in preds.items():
         t = problem.t_train if split == "train" else problem.t_val
@@ -635,13 +521,9 @@ def _train_and_evaluate(run: RunSpec, problem: RegressionProblem, *, cutoffs: tu
                           "source": [str(s) for s in src] if src is not None else None}
     outcome = RunOutcome(
         spec=run, same_as=None, n_train=int(len(problem.y_train)), n_val=int(len(problem.y_val)),
-        metrics={split: split_metrics(*preds[split], cutoffs) for split in preds},
-        evaluate=ev,
-        retention={split: retention_json(*preds[split]) for split in preds},
-        calibration={split: {**calibration_json(*preds[split], bins=bins, window_rel=model.window_rel,
-                                                window_floor_mmh=model.window_floor_mmh, support=model.support),
-                             **coverage_json(pits[split])}
-                     for split in preds},
+        metrics={split: scores[split]["metrics"] for split in preds},
+        retention={split: scores[split]["retention"] for split in preds},
+        calibration={split: scores[split]["calibration"] for split in preds},
         samples=samples,
         timing={"train_s": train_s, "predict_s": predict_s},
         model_summary=_model_summary(model),
@@ -773,5 +655,4 @@ def _jsonable(obj: Any) -> Any:
     return str(obj)
 
 
-__all__ = ["run_experiment", "ensure_session", "plan", "split_metrics", "frame_feature_timing",
-           "inference_timing"]
+__all__ = ["run_experiment", "ensure_session", "plan", "frame_feature_timing", "inference_timing"]
