@@ -111,17 +111,19 @@ def retention_curve(y: Any, pred: Any, err: Any) -> RetentionCurve:
 
 @dataclass(frozen=True)
 class CalibrationRow:
-    """One error-probability bin: its range, sample count, mean predicted and observed miss rate."""
+    """One error-probability bin: its range, sample count, the mean predicted error probability and
+    the observed fraction of targets outside the prediction's window (the one calibration
+    vocabulary: ``count``, ``mean_error_prob``, ``observed_outside``, in every JSON too)."""
 
     lo: float
     hi: float
-    n: int
+    count: int
     mean_error_prob: float
-    observed_miss_rate: float
+    observed_outside: float
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        for k in ("mean_error_prob", "observed_miss_rate"):
+        for k in ("mean_error_prob", "observed_outside"):
             d[k] = None if math.isnan(d[k]) else d[k]
         return d
 
@@ -151,9 +153,9 @@ def calibration_table(y: Any, pred: Any, err: Any, bins: int = 10, *, window_rel
     for b in range(bins):
         sel = which == b
         n = int(np.count_nonzero(sel))
-        rows.append(CalibrationRow(lo=float(edges[b]), hi=float(edges[b + 1]), n=n,
+        rows.append(CalibrationRow(lo=float(edges[b]), hi=float(edges[b + 1]), count=n,
                                    mean_error_prob=float(np.mean(err[sel])) if n else math.nan,
-                                   observed_miss_rate=float(np.mean(miss[sel])) if n else math.nan))
+                                   observed_outside=float(np.mean(miss[sel])) if n else math.nan))
     return rows
 
 
@@ -273,11 +275,10 @@ def calibration_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, bins: 
         return {"window": window, "bins": []}
     rows = calibration_table(y, pred, err, bins=bins, window_rel=window_rel, window_floor_mmh=window_floor_mmh,
                              support=support)
-    bins_json = [{"lo": r.lo, "hi": r.hi, "count": r.n, "mean_error_prob": _finite(r.mean_error_prob),
-                  "observed_outside": _finite(r.observed_miss_rate)} for r in rows]
+    bins_json = [r.to_dict() for r in rows]
     # Expected calibration error: |observed - predicted| per bin, weighted by the bin's share.
-    n = sum(r.n for r in rows)
-    ece = sum(r.n * abs(r.observed_miss_rate - r.mean_error_prob) for r in rows if r.n) / n
+    n = sum(r.count for r in rows)
+    ece = sum(r.count * abs(r.observed_outside - r.mean_error_prob) for r in rows if r.count) / n
     lo, hi = window_bounds(np.asarray(pred, float), rel=window_rel, floor=window_floor_mmh, support=support)
     y = np.asarray(y, float)
     outside = float(np.mean((y < lo) | (y > hi)))

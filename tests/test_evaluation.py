@@ -62,9 +62,9 @@ def test_calibration_table_recovers_a_calibrated_predictor(rng):
     half = np.maximum(0.05 * pred, 5.0)
     y = np.where(miss, pred + 3 * half, pred + rng.uniform(-0.9, 0.9, n) * half)
     rows = calibration_table(y, pred, err, bins=5)
-    assert sum(r.n for r in rows) == n
+    assert sum(r.count for r in rows) == n
     for r in rows:
-        assert abs(r.observed_miss_rate - r.mean_error_prob) < 0.03, r
+        assert abs(r.observed_outside - r.mean_error_prob) < 0.03, r
 
 
 def _problem(rng, n_val=60, names=("a", "b")):
