@@ -26,7 +26,9 @@ import hashlib
 import json
 import os
 import sys
+import threading
 import warnings
+from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -363,7 +365,10 @@ def noise_frames(session: Session, recording: Recording | str, cfg: DatasetConfi
     return list(iter_noise_frames(session, recording, cfg))
 
 
-_TIMES: dict[tuple[str, str, str], np.ndarray] = {}
+#: Cloud times per (bag, topic, bag version), most recently used last; at most TIMES_CACHE_BAGS.
+_TIMES: OrderedDict[tuple[str, str, str], np.ndarray] = OrderedDict()
+_TIMES_LOCK = threading.Lock()
+TIMES_CACHE_BAGS = 32
 
 
 def noise_frame(session: Session, recording: Recording | str, cfg: DatasetConfig, index: int) -> Frame:
@@ -373,9 +378,16 @@ def noise_frame(session: Session, recording: Recording | str, cfg: DatasetConfig
     rec = session.recording(recording) if isinstance(recording, str) else recording
     topic = _source_topic(session, cfg.noise)
     key = (str(rec.bag), topic, json.dumps(_file_identity(rec.bag)))
-    times = _TIMES.get(key)
+    with _TIMES_LOCK:
+        times = _TIMES.get(key)
+        if times is not None:
+            _TIMES.move_to_end(key)
     if times is None:  # one pass over the topic's index per bag version, then random access
-        times = _TIMES[key] = cloud_times(rec.bag, topic)
+        times = cloud_times(rec.bag, topic)
+        with _TIMES_LOCK:
+            _TIMES[key] = times
+            while len(_TIMES) > TIMES_CACHE_BAGS:  # bounded: a long-running service sees many bags
+                _TIMES.popitem(last=False)
     if not 0 <= index < len(times):
         raise DataError(f"recording '{rec.name}' has frames 0..{len(times) - 1}, not {index}")
     f = read_cloud_at(rec.bag, topic, int(times[index]), bounds=cfg.box.bounds, label_field=cfg.noise.label_field)
