@@ -21,7 +21,7 @@ from rainfall_core.simulation.trajectory import FigureOfEight
 
 def test_marshall_palmer_concentration_and_extinction_match_the_literature() -> None:
     d15, d50 = make_dsd("marshall-palmer", 15.0), make_dsd("marshall-palmer", 50.0)
-    # physics-notes: ~3400 m^-3 at 15 mm/h, ~4400 at 50; alpha ~2e-3 and ~4e-3 m^-1.
+    # Marshall-Palmer (N0 = 8000 m^-3 mm^-1): ~3400 m^-3 at 15 mm/h, ~4400 at 50; alpha ~2e-3 and ~4e-3 m^-1.
     assert d15.total_per_m3() == pytest.approx(3400, rel=0.03)
     assert d50.total_per_m3() == pytest.approx(4400, rel=0.03)
     assert d15.extinction_per_m() == pytest.approx(math.pi * 8000 / d15.lam_per_mm ** 3 * 1e-6, rel=0.02)
