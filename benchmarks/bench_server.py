@@ -24,6 +24,12 @@ in the same run (the same work without the service around it) and their ratio.
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+# The headless viser client lives with the tests (tests/viser_probe.py).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
 import argparse
 import os
 import shutil
@@ -73,7 +79,7 @@ def bench_viser_push(n_points: int, n_frames: int = 40) -> float:
     counted when a connected client has received them."""
     import viser
 
-    from app.viewer.probe import ViserTestClient
+    from viser_probe import ViserTestClient  # tests/viser_probe.py
     from app.viewer.scene import intensity_colors
 
     rng = np.random.default_rng(0)
@@ -151,18 +157,17 @@ def bench_predict(state, port: int) -> dict[str, float]:
 def bench_retrain(state, settings, repeats: int = 3) -> tuple[float, float, int]:
     """Seconds to retrain depth 2 from cached features (state.train: fit + evaluate + register),
     and the bare fit as the baseline."""
-    from app.state import TrainSpec
-    from rainfall_core.model import MixtureOfExperts, default_thresholds
+    from rainfall_core.model import ModelConfig
 
     problem = state.problem(settings)
-    spec = TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=settings)
+    config = ModelConfig()
     full, bare = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        state.train(spec, activate=False)
+        state.train(config, settings, activate=False)
         full.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        MixtureOfExperts(depth=2, thresholds=list(spec.thresholds)).fit(problem.X_train, problem.y_train)
+        config.build().fit(problem.X_train, problem.y_train)
         bare.append(time.perf_counter() - t0)
     return statistics.median(full), statistics.median(bare), len(problem.y_train)
 
@@ -244,7 +249,7 @@ def bench_load(session_dir: str, *, seconds: float, rate: float, n_viewers: int,
 
     import httpx
 
-    from app.viewer.probe import ViserTestClient
+    from viser_probe import ViserTestClient  # tests/viser_probe.py
 
     port, vport = free_port(), free_port()
     ctx = mp.get_context("spawn")
@@ -436,8 +441,8 @@ def main() -> int:
     import uvicorn
 
     from app.server import create_app
-    from app.state import DatasetSettings, InspectorState, TrainSpec
-    from rainfall_core.model import default_thresholds
+    from app.state import DatasetSettings, InspectorState
+    from rainfall_core.model import ModelConfig
 
     # Figures on a shared 2-core machine move with its load: print it with them.
     print(f"load average at start: {os.getloadavg()[0]:.1f} ({os.cpu_count()} CPUs)")
@@ -454,7 +459,7 @@ def main() -> int:
         sessions = [load_session(args.session)]
     state = InspectorState(sessions, problem=synthetic_problem())
     synth = DatasetSettings(None)
-    state.train(TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=synth), activate=True)
+    state.train(ModelConfig(), synth, activate=True)
     viewer = None
     if sessions:
         from app.viewer import InspectorViewer

@@ -206,7 +206,8 @@ def timing_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
                      _ms(ref) if ref is not None else "–"))
     inf = t.get("inference", {})
     if "seconds_per_sample_single" in inf:
-        rows.append(("Inference per sample (one at a time)", _ms(inf["seconds_per_sample_single"]), _ms(paper["inference_s"])))
+        rows.append(("Inference per sample (one at a time)", _ms(inf["seconds_per_sample_single"]),
+                     _ms(paper["inference_s"])))
         rows.append(("Inference per sample (batch)", _ms(inf["seconds_per_sample_batch"]), "–"))
     sf = t.get("session_features", {})
     if sf:
@@ -255,7 +256,8 @@ def _series(results: dict[str, Any], sweep: dict[str, Any]) -> str:
     for rid in sweep["runs"]:
         run = results["runs"][rid]
         val = _rmse(results, rid, "val")
-        parts.append(f"{run['label']}: {fmt_rmse(_rmse(results, rid))}" + (f" ({fmt_rmse(val)})" if val is not None else ""))
+        parts.append(f"{run['label']}: {fmt_rmse(_rmse(results, rid))}"
+                     + (f" ({fmt_rmse(val)})" if val is not None else ""))
     return "; ".join(parts)
 
 
@@ -264,9 +266,10 @@ MIN_DECREASE_REL = 0.01
 
 
 def _decreasing(values: list[float | None]) -> bool | None:
-    if any(v is None for v in values):
+    known = [v for v in values if v is not None]
+    if len(known) != len(values):
         return None
-    return all(b < a * (1 - MIN_DECREASE_REL) for a, b in zip(values, values[1:]))
+    return all(b < a * (1 - MIN_DECREASE_REL) for a, b in zip(known, known[1:]))
 
 
 def findings(results: dict[str, Any]) -> list[dict[str, Any]]:
@@ -283,13 +286,14 @@ def findings(results: dict[str, Any]) -> list[dict[str, Any]]:
         if 0 in runs and len(runs) > 1:
             base = _rmse(results, runs[0])
             deeper = {d: _rmse(results, r) for d, r in runs.items() if d >= 1}
-            holds = (None if base is None or None in deeper.values() else
-                     all(v < base * (1 - MIN_DECREASE_REL) for v in deeper.values()))
+            known = [v for v in deeper.values() if v is not None]
+            holds = (None if base is None or len(known) != len(deeper) else
+                     all(v < base * (1 - MIN_DECREASE_REL) for v in known))
             out.append({"finding": "tree depth >= 1 beats a single expert (RMSE)", "holds": holds,
                         "evidence": _series(results, depth)})
     cut = f"{results['cutoffs'][0]:g}"
     kept, lowered, total = [], 0, 0
-    for rid, run in results["runs"].items():
+    for run in results["runs"].values():
         if run.get("same_as"):
             continue
         m = run["metrics"]["train"]
@@ -304,7 +308,8 @@ def findings(results: dict[str, Any]) -> list[dict[str, Any]]:
         out.append({"finding": f"dropping predictions above {100 * float(cut):g} % error probability lowers RMSE "
                                "while keeping most (>= 50 %) samples",
                     "holds": lowered == total,
-                    "evidence": f"{lowered} of {total} configurations; kept {100 * min(kept):.1f}-{100 * max(kept):.1f} %"})
+                    "evidence": f"{lowered} of {total} configurations; "
+                                f"kept {100 * min(kept):.1f}-{100 * max(kept):.1f} %"})
     for parameter, text in (("duration_s", "longer sampling duration lowers RMSE"),
                             ("crop_size_m", "a larger crop box lowers RMSE (stationary data)")):
         sweep = _sweep_by_parameter(results, parameter)
@@ -317,7 +322,7 @@ def findings(results: dict[str, Any]) -> list[dict[str, Any]]:
     eces = {rid: v for rid, v in eces.items() if v is not None}
     if eces:
         base = results.get("baseline")
-        worst = max(eces, key=eces.get)
+        worst = max(eces, key=lambda rid: eces[rid])
         ref = base if base in eces else worst
         cal = results["runs"][ref]["calibration"]["train"]
         out.append({"finding": "the error probability is roughly calibrated (bin-weighted |observed - predicted| "
@@ -371,7 +376,8 @@ def render_comparison_md(results: dict[str, Any]) -> str:
             for r, p in zip(runs, paper):
                 cell = results["runs"][r]["metrics"]["train"]["cutoffs"][key]
                 ref = p.get(key, {}).get("train") if p else None
-                cells.append(f"{fmt_cell(cell['rmse'], cell['retention'])} / {fmt_cell(ref[0], ref[1]) if ref else '–'}")
+                ours = fmt_cell(cell['rmse'], cell['retention'])
+                cells.append(f"{ours} / {fmt_cell(ref[0], ref[1]) if ref else '–'}")
             rows.append([f"< {100 * c:g} % train", *cells])
         lines += _md_table(["", *labels], rows)
         lines.append("")

@@ -16,55 +16,27 @@ interrupted run leaves nothing half-written.
 
 from __future__ import annotations
 
-import contextlib
 import datetime as _dt
-import math
 import os
 import sys
 import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from rainfall_core.errors import DataError, OutputExistsError
+from rainfall_core.errors import OutputExistsError
+from rainfall_core.evaluation import cutoff_key
+from rainfall_core.experiments.config import ExperimentConfig, RunSpec
+from rainfall_core.experiments.planning import build_dataset, dataset_key, frame_jobs, plan, prefetch_frames, run_key
+from rainfall_core.experiments.timing import frame_feature_timing, inference_timing, session_feature_timing
+from rainfall_core.experiments.training import RunOutcome, save_run_model, train_all
 from rainfall_core.fileio import atomic_directory
-from rainfall_core.experiments.config import DatasetParams, ExperimentConfig, RunSpec
-from rainfall_core.io.session import Session, is_session_dir, load_session
+from rainfall_core.io.session import Session, load_session
+from rainfall_core.model.modelfile import MODEL_EXTENSION
 from rainfall_core.problem import RegressionProblem
-
-COMPLETE_MARKER = ".simulation-complete"
-
-
-@dataclass
-class RunOutcome:
-    """Everything measured for one run (JSON-able through :meth:`to_json`)."""
-
-    spec: RunSpec
-    same_as: str | None
-    n_train: int
-    n_val: int
-    metrics: dict[str, Any]
-    evaluate: dict[str, Any]
-    retention: dict[str, Any]
-    calibration: dict[str, Any]
-    samples: dict[str, dict[str, list]]
-    timing: dict[str, float]
-    model_summary: dict[str, Any]
-
-    def to_json(self) -> dict[str, Any]:
-        s = self.spec
-        return {
-            "run_id": s.run_id, "sweep": s.sweep, "parameter": s.parameter, "value": s.value,
-            "label": s.label, "same_as": self.same_as,
-            "model": asdict(s.model), "dataset": asdict(s.dataset),
-            "n_train": self.n_train, "n_val": self.n_val,
-            "metrics": self.metrics, "evaluate": self.evaluate, "retention": self.retention,
-            "calibration": self.calibration, "model_summary": self.model_summary,
-            "timing": self.timing, "samples": self.samples,
-        }
+from rainfall_core.settings import DatasetSettings
 
 
 class Progress:
@@ -99,342 +71,19 @@ def ensure_session(cfg: ExperimentConfig, *, progress: bool = True) -> tuple[Ses
     Returns the session and a description (simulated or not, seconds spent simulating).
     """
     spec = cfg.session
-    if not spec.simulated:
+    if spec.preset is None:
+        assert spec.dir is not None  # a SessionSpec has exactly one of them
         return load_session(spec.dir), {"simulated": False, "dir": str(spec.dir), "simulate_s": 0.0}
-    target = spec.cache_dir / spec.cache_key()
-    info: dict[str, Any] = {"simulated": True, "preset": str(spec.preset), "seed": spec.seed,
-                            "dir": str(target), "reused": True, "simulate_s": 0.0}
-    if is_session_dir(target) and (target / COMPLETE_MARKER).is_file():
-        return load_session(target), info
-    from rainfall_core.simulation import load_preset, simulate_session
+    from rainfall_core.simulation.cache import simulated_session
 
-    preset = load_preset(spec.preset)
-    # Simulate beside the target and rename: a killed simulation never looks like a cached one.
     t0 = time.perf_counter()
-    with atomic_directory(target, replace=True) as tmp:  # an incomplete cached copy
-        simulate_session(preset, tmp, seed=spec.seed, progress=progress)
-        (tmp / COMPLETE_MARKER).write_text(f"{spec.preset}\nseed {spec.seed}\n", encoding="utf-8")
-    info.update(reused=False, simulate_s=time.perf_counter() - t0)
+    target, reused = simulated_session(spec.preset, spec.seed, cache_dir=spec.cache_dir, progress=progress)
+    info: dict[str, Any] = {"simulated": True, "preset": str(spec.preset), "seed": spec.seed, "dir": str(target),
+                            "reused": reused, "simulate_s": 0.0 if reused else time.perf_counter() - t0}
     return load_session(target), info
 
 
-# ----------------------------------------------------------------------------------- features
-
-def dataset_config(session: Session, params: DatasetParams):
-    """The feature pipeline's DatasetConfig for ``params`` on ``session``."""
-    from rainfall_core.pipeline import DatasetConfig
-
-    overrides: dict[str, Any] = {"duration_s": params.duration_s, "crop_size_m": params.crop_size_m,
-                                 "step_s": params.step_s}
-    if params.noise is not None:
-        overrides["noise"] = params.noise
-    recordings = tuple(r.name for r in session.recordings if r.platform in params.platforms)
-    return DatasetConfig.from_session(session, recordings=recordings, **overrides)
-
-
-def build_dataset(session: Session, params: DatasetParams, *, progress: bool) -> RegressionProblem:
-    """Regression problem of ``params`` (frame tables come from the pipeline's cache)."""
-    from rainfall_core.pipeline import build_problem
-
-    # The config selects the recordings of the run's platforms, so nothing needs filtering here.
-    return build_problem(dataset_config(session, params), progress=progress)
-
-
-# ----------------------------------------------------------------------------------- training
-
-def train_model(spec: RunSpec, problem: RegressionProblem, *, progress: bool):
-    """Fit the run's mixture of experts on the training split."""
-    from rainfall_core.model import MixtureOfExperts
-
-    m = spec.model
-    model = MixtureOfExperts(depth=m.depth, thresholds=list(m.thresholds),
-                             degree=m.degree, max_iter=m.max_iter, tol=m.tol, seed=m.seed, support=m.support_mmh)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(desc=f"train {spec.run_id}", unit="node", file=sys.stderr, leave=False)
-    try:
-        model.fit(problem.X_train, problem.y_train, feature_names=list(problem.feature_names),
-                  progress=_fit_callback(bar) if bar is not None else None)
-    finally:
-        if bar is not None:
-            bar.close()
-    return model
-
-
-def _fit_callback(bar) -> Callable[..., None]:
-    """Adapter from the model's progress callback to a tqdm bar (tolerant of its arguments)."""
-    def cb(*args: Any, **kwargs: Any) -> None:
-        done = kwargs.get("done", args[0] if args and isinstance(args[0], int) else None)
-        total = kwargs.get("total", args[1] if len(args) > 1 and isinstance(args[1], int) else None)
-        if total is not None and bar.total != total:
-            bar.total = total
-        if done is not None:
-            bar.n = done
-            bar.refresh()
-        else:
-            bar.update(1)
-    return cb
-
-
-# --------------------------------------------------------------------------------- evaluation
-
-def split_metrics(y: np.ndarray, pred: np.ndarray, err: np.ndarray, cutoffs: tuple[float, ...]) -> dict[str, Any]:
-    """RMSE of all samples and of those below each error-probability cutoff (Table I's cells)."""
-    from rainfall_core.evaluation import filter_by_error_prob, rmse
-
-    out: dict[str, Any] = {"n": int(len(y)), "rmse": _f(rmse(y, pred)) if len(y) else None,
-                           "mean_error_prob": _f(float(np.mean(err))) if len(y) else None, "cutoffs": {}}
-    for c in cutoffs:
-        if len(y) == 0:
-            out["cutoffs"][cutoff_key(c)] = {"rmse": None, "retention": None, "n_kept": 0}
-            continue
-        r = filter_by_error_prob(y, pred, err, c)
-        out["cutoffs"][cutoff_key(c)] = {"rmse": _f(r.rmse) if r.n_kept else None,
-                                         "retention": _f(r.retention), "n_kept": int(r.n_kept)}
-    return out
-
-
-def cutoff_key(c: float) -> str:
-    return f"{c:g}"
-
-
-def retention_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray) -> dict[str, list]:
-    """RMSE of the samples kept vs the fraction kept, as error-probability cutoffs vary."""
-    from rainfall_core.evaluation import retention_curve
-
-    if len(y) == 0:
-        return {"cutoffs": [], "rmse": [], "retention": []}
-    c = retention_curve(y, pred, err)
-    return {"cutoffs": _list(c.cutoffs), "rmse": _list(c.rmse), "retention": _list(c.retention)}
-
-
-def calibration_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, bins: int, window_rel: float = 0.05,
-                     window_floor_mmh: float = 5.0, support: tuple[float, float] = (0.0, 400.0)) -> dict[str, Any]:
-    """Predicted error probability per bin vs the observed fraction of targets outside the window.
-
-    The window is the model's own (+-max(window_rel * prediction, window_floor_mmh), shifted
-    into the support), so a calibrated model has observed == predicted in every bin.
-
-    Returns:
-        ``{"window": {...}, "bins": [{"lo", "hi", "count", "mean_error_prob", "observed_outside"}]}``;
-        rates are None for empty bins.
-    """
-    from rainfall_core.evaluation import calibration_table
-
-    window = {"rel": window_rel, "floor_mmh": window_floor_mmh, "support": list(support)}
-    if len(y) == 0:
-        return {"window": window, "bins": []}
-    rows = calibration_table(y, pred, err, bins=bins, window_rel=window_rel, window_floor_mmh=window_floor_mmh,
-                             support=support)
-    bins_json = [{"lo": r.lo, "hi": r.hi, "count": r.n, "mean_error_prob": _f(r.mean_error_prob),
-                  "observed_outside": _f(r.observed_miss_rate)} for r in rows]
-    # Expected calibration error: |observed - predicted| per bin, weighted by the bin's share.
-    n = sum(r.n for r in rows)
-    ece = sum(r.n * abs(r.observed_miss_rate - r.mean_error_prob) for r in rows if r.n) / n
-    from rainfall_core.model.mixture import window_bounds
-
-    lo, hi = window_bounds(np.asarray(pred, float), rel=window_rel, floor=window_floor_mmh, support=support)
-    y = np.asarray(y, float)
-    outside = float(np.mean((y < lo) | (y > hi)))
-    return {"window": window, "bins": bins_json, "ece": float(ece),
-            "mean_error_prob": float(np.mean(err)), "observed_outside": outside}
-
-
-def pit_values(y: np.ndarray, weights: np.ndarray, means: np.ndarray, stds: np.ndarray, *,
-               support: tuple[float, float]) -> np.ndarray:
-    """Probability integral transform: the predictive CDF of each sample at its target.
-
-    The predictive distribution is the mixture of the experts' Gaussians, each renormalised on
-    the support (as the model does). For a calibrated predictive distribution the values are
-    uniform on [0, 1]; this checks the whole distribution, not only the +-window mass.
-
-    Args:
-        y: (N,) targets, mm/h. weights, means, stds: (N, M) expert weights (rows sum to 1),
-            means and standard deviations (mm/h).
-    Returns:
-        (N,) values in [0, 1].
-    """
-    from scipy.special import ndtr
-
-    lo, hi = support
-    y = np.asarray(y, float)[:, None]
-    c_lo, c_hi = ndtr((lo - means) / stds), ndtr((hi - means) / stds)
-    mass = np.maximum(c_hi - c_lo, 1e-300)
-    cdf = np.clip((ndtr((np.clip(y, lo, hi) - means) / stds) - c_lo) / mass, 0.0, 1.0)
-    return np.clip(np.sum(weights * cdf, axis=1), 0.0, 1.0)
-
-
-COVERAGE_LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
-
-
-def coverage_json(pit: np.ndarray) -> dict[str, Any]:
-    """Observed coverage of the central predictive intervals at ``COVERAGE_LEVELS``, and a
-    10-bin PIT histogram. A target lies in the central p interval iff |PIT - 0.5| <= p / 2."""
-    pit = np.asarray(pit, float)
-    if pit.size == 0:
-        return {"coverage": {"nominal": list(COVERAGE_LEVELS), "observed": []}, "pit_histogram": []}
-    observed = [float(np.mean(np.abs(pit - 0.5) <= p / 2 + 1e-12)) for p in COVERAGE_LEVELS]
-    hist = np.histogram(pit, bins=10, range=(0.0, 1.0))[0]
-    return {"coverage": {"nominal": list(COVERAGE_LEVELS), "observed": observed},
-            "pit_histogram": [int(v) for v in hist]}
-
-
-# ------------------------------------------------------------------------------------- timing
-
-def frame_feature_timing(crop_size_m: float, n_points: tuple[int, ...], *, repeats: int,
-                         rng: np.random.Generator) -> list[dict[str, float]]:
-    """Seconds per frame for the per-frame features at ``n_points`` points (uniform in the box).
-
-    Uniform points are used because the MST dominates and its cost depends on the number of
-    points, not on where they are; the paper quotes 524 (moderate) and 2093 (dense) points.
-    """
-    from rainfall_core.features import FRAME_FEATURES, MstNormalizer, frame_features
-    from rainfall_core.preprocess import CropBox
-
-    box = CropBox(size_m=crop_size_m)
-    normalizer = MstNormalizer.for_box(box)
-    out = []
-    for n in n_points:
-        pts = np.zeros(n, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f4")])
-        half = crop_size_m / 2
-        pts["x"] = rng.uniform(-half, half, n)
-        pts["y"] = rng.uniform(-half, half, n)
-        pts["z"] = rng.uniform(box.z_min_m, box.z_max_m, n)
-        pts["intensity"] = rng.uniform(0, 10, n)
-        frame_features(pts, box, normalizer, FRAME_FEATURES)  # warm-up (imports, first table use)
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            frame_features(pts, box, normalizer, FRAME_FEATURES)
-            times.append(time.perf_counter() - t0)
-        out.append({"points": int(n), "seconds_median": float(np.median(times)), "seconds_min": float(min(times)),
-                    "repeats": int(repeats)})
-    return out
-
-
-def inference_timing(model, X: np.ndarray, *, max_samples: int = 200) -> dict[str, float]:
-    """Seconds per sample, one sample at a time (as a live system would) and in one batch."""
-    X = X[:max_samples]
-    if len(X) == 0:
-        return {}
-    model.predict(X[:1])
-    t0 = time.perf_counter()
-    for i in range(len(X)):
-        model.predict(X[i:i + 1])
-    single = (time.perf_counter() - t0) / len(X)
-    t0 = time.perf_counter()
-    model.predict(X)
-    batch = (time.perf_counter() - t0) / len(X)
-    return {"seconds_per_sample_single": single, "seconds_per_sample_batch": batch, "samples": int(len(X))}
-
-
 # ----------------------------------------------------------------------------------------- run
-
-def dataset_key(params: DatasetParams, session: Session | None = None) -> tuple:
-    """Key of a regression problem: with a session, platforms resolve to recording names, so
-    "stationary only" on a session that has only stationary recordings shares "all data"."""
-    if session is None:
-        return params.features_key()
-    recs = tuple(r.name for r in session.recordings if r.platform in params.platforms)
-    return (round(params.duration_s, 6), round(params.crop_size_m, 6), round(params.step_s, 6), params.noise, recs)
-
-
-def run_key(run: RunSpec, session: Session | None = None) -> tuple:
-    """Runs with equal keys give identical results (training is seeded): train once."""
-    return (dataset_key(run.dataset, session), run.model)
-
-
-def plan(cfg: ExperimentConfig, session: Session | None = None) -> tuple[list[tuple], dict[tuple, str]]:
-    """Distinct feature sets (in first-use order) and, per model key, the run that trains it."""
-    feature_keys: list[tuple] = []
-    trained_by: dict[tuple, str] = {}
-    for run in cfg.runs:
-        fk = dataset_key(run.dataset, session)
-        if fk not in feature_keys:
-            feature_keys.append(fk)
-        trained_by.setdefault(run_key(run, session), run.run_id)
-    return feature_keys, trained_by
-
-
-def frame_jobs(cfg: ExperimentConfig, session: Session) -> list[tuple[str, DatasetParams]]:
-    """Distinct (recording, dataset params) whose frame tables the runs need, largest first.
-
-    Frame tables depend on the recording, crop box and noise mode only (not on the sampling
-    duration), so one job per such combination covers every run.
-    """
-    seen: dict[tuple, tuple[str, DatasetParams]] = {}
-    for run in cfg.runs:
-        d = run.dataset
-        for rec in session.recordings:
-            if rec.platform in d.platforms:
-                seen.setdefault((rec.name, round(d.crop_size_m, 6), d.noise), (rec.name, d))
-    length = {r.name: sum(s.duration_s for s in session.segments_of(r.name)) for r in session.recordings}
-    # Longest-first keeps both cores busy to the end (bigger boxes hold more points per frame).
-    return sorted(seen.values(), key=lambda j: -(length[j[0]] * j[1].crop_size_m ** 2))
-
-
-def _frame_job(session: Session, recording: str, params: DatasetParams, progress: bool = False) -> dict[str, Any]:
-    """Worker: fill the pipeline's frame-table cache for one recording; summary only (small).
-
-    With ``progress`` the pipeline's per-frame bar of this recording is shown (on stderr).
-    """
-    from rainfall_core.pipeline import cached_frame_features
-
-    t0 = time.perf_counter()
-    arrays = cached_frame_features(session, recording, dataset_config(session, params), progress=progress)
-    n = arrays["n_points"]
-    return {"recording": recording, "crop_size_m": params.crop_size_m, "noise": params.noise,
-            "frames": int(len(n)), "seconds": time.perf_counter() - t0,
-            "mean_points": float(np.mean(n)) if len(n) else 0.0, "max_points": int(np.max(n)) if len(n) else 0}
-
-
-def prefetch_frames(cfg: ExperimentConfig, session: Session, *, workers: int | None = None,
-                    progress: bool = True) -> list[dict[str, Any]]:
-    """Compute every needed frame table once, in parallel over (recording, crop box) jobs.
-
-    The pipeline parallelises over the recordings of one build; the crop-box sweep builds
-    stationary-only problems (one recording each), which would leave a core idle. Running all
-    jobs of the experiment in one pool keeps both cores busy. Cached tables return at once.
-    """
-    jobs = frame_jobs(cfg, session)
-    n_workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(jobs), desc="frame features (recording x crop box)", unit="table", file=sys.stderr)
-    out: list[dict[str, Any]] = []
-    try:
-        if n_workers == 1:
-            for rec, params in jobs:
-                out.append(_frame_job(session, rec, params, progress))
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix_str(_job_text(out[-1]))
-        else:
-            from concurrent.futures import as_completed
-
-            from rainfall_core.workers import process_pool
-
-            with process_pool(n_workers) as pool:
-                # Each worker shows its recording's per-frame bar; this bar counts finished tables.
-                futures = [pool.submit(_frame_job, session, rec, params, progress) for rec, params in jobs]
-                for fut in as_completed(futures):
-                    out.append(fut.result())
-                    if bar is not None:
-                        bar.update(1)
-                        bar.set_postfix_str(_job_text(out[-1]))
-    finally:
-        if bar is not None:
-            bar.close()
-    return out
-
-
-def _job_text(j: dict[str, Any]) -> str:
-    return f"{j['recording']} {j['crop_size_m']:g} m: {j['frames']} frames in {j['seconds']:.0f} s"
-
 
 def run_experiment(cfg: ExperimentConfig, out_dir: str | os.PathLike[str], *, progress: bool = True,
                    force: bool = False, png: bool = False) -> dict[str, Any]:
@@ -470,8 +119,9 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
     feature_keys, _ = plan(cfg)
     prog = Progress(progress, 2 + len(feature_keys) + 1 + 1)
 
-    prog.stage("session: " + (f"simulating {cfg.session.preset.name} (seed {cfg.session.seed})"
-                              if cfg.session.simulated else f"loading {cfg.session.dir}"))
+    preset = cfg.session.preset
+    prog.stage("session: " + (f"simulating {preset.name} (seed {cfg.session.seed})"
+                              if preset is not None else f"loading {cfg.session.dir}"))
     session, session_info = ensure_session(cfg, progress=progress)
     if session_info.get("simulated"):
         prog.note(("re-used cached session " if session_info["reused"] else
@@ -487,7 +137,7 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
 
     problems: dict[tuple, RegressionProblem] = {}
     feature_timing: list[dict[str, Any]] = []
-    first_params: dict[tuple, DatasetParams] = {}
+    first_params: dict[tuple, DatasetSettings] = {}
     for run in cfg.runs:
         first_params.setdefault(dataset_key(run.dataset, session), run.dataset)
     for fk in feature_keys:
@@ -519,7 +169,7 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
         first = first_run[run_key(run, session)]
         outcome, model = trained[first.run_id]
         if first is run:
-            _save_model(model, run, models_dir / f"{run.run_id}.model")
+            save_run_model(model, run, models_dir / f"{run.run_id}{MODEL_EXTENSION}")
             outcomes[run.run_id] = outcome
             models[run.run_id] = model
         else:
@@ -537,7 +187,7 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
     return {
         "format": RESULTS_FORMAT, "version": RESULTS_VERSION,
         "name": cfg.name, "title": cfg.title, "config": str(cfg.path),
-        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "session": {**session_info, "name": session.name, "sensor": session.sensor,
                     "recordings": [{"name": r.name, "platform": r.platform} for r in session.recordings]},
         "cutoffs": list(cfg.cutoffs),
@@ -549,147 +199,6 @@ def _run(cfg: ExperimentConfig, out: Path, *, progress: bool) -> dict[str, Any]:
         "timing": timing,
         "paper": PAPER_TABLE,
     }
-
-
-def _train_job(run: RunSpec, problem: RegressionProblem, cutoffs: tuple[float, ...],
-               bins: int) -> tuple[RunOutcome, Any]:
-    """Worker: train and evaluate one run (no progress bar: several run at once)."""
-    return _train_and_evaluate(run, problem, cutoffs=cutoffs, bins=bins, progress=False)
-
-
-def train_all(jobs: list[tuple[RunSpec, RegressionProblem]], *, cutoffs: tuple[float, ...], bins: int,
-              progress: bool, note: Callable[[str], None], workers: int | None = None
-              ) -> dict[str, tuple[RunOutcome, Any]]:
-    """Train and evaluate every job, one process per core (models are independent).
-
-    BLAS is limited to one thread per worker so that two workers do not fight over two cores.
-    Returns ``{run_id: (outcome, fitted model)}``.
-    """
-    n_workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
-    out: dict[str, tuple[RunOutcome, Any]] = {}
-    if n_workers == 1:
-        for run, problem in jobs:
-            note(f"model {run.run_id}: depth {run.model.depth}, {run.dataset.duration_s:g} s, "
-                 f"{run.dataset.crop_size_m:g} m")
-            out[run.run_id] = _train_and_evaluate(run, problem, cutoffs=cutoffs, bins=bins, progress=progress)
-            note(f"{run.run_id}: " + _summary_line(out[run.run_id][0], cutoffs))
-        return out
-    from concurrent.futures import as_completed
-
-    from rainfall_core.workers import process_pool
-
-    # Deeper trees and bigger problems first, so that the last job to finish is a short one.
-    order = sorted(jobs, key=lambda j: -(2 ** j[0].model.depth) * len(j[1].y_train))
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(order), desc="models", unit="model", file=sys.stderr)
-    saved = {k: os.environ.get(k) for k in _BLAS_THREAD_VARS}
-    os.environ.update({k: "1" for k in _BLAS_THREAD_VARS})
-    try:
-        with process_pool(n_workers) as pool:
-            futures = {pool.submit(_train_job, run, problem, cutoffs, bins): run for run, problem in order}
-            for fut in as_completed(futures):
-                run = futures[fut]
-                out[run.run_id] = fut.result()
-                msg = f"{run.run_id}: " + _summary_line(out[run.run_id][0], cutoffs)
-                if bar is not None:
-                    bar.update(1)
-                    bar.write(f"      {msg}", file=sys.stderr)
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-        if bar is not None:
-            bar.close()
-    return out
-
-
-_BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-
-
-def _train_and_evaluate(run: RunSpec, problem: RegressionProblem, *, cutoffs: tuple[float, ...], bins: int,
-                        progress: bool) -> tuple[RunOutcome, Any]:
-    from rainfall_core.evaluation import evaluate
-
-    t0 = time.perf_counter()
-    model = train_model(run, problem, progress=progress)
-    train_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    preds = {}
-    pits = {}
-    for split in ("train", "val"):
-        X, y = problem.split(split)
-        if len(y):
-            post = model.posterior(X)
-            pred, err = post.prediction, post.error_prob
-            pits[split] = pit_values(y, post.expert_weights, post.expert_means, post.expert_stds,
-                                     support=model.support)
-        else:
-            pred, err = np.zeros(0), np.zeros(0)
-            pits[split] = np.zeros(0)
-        preds[split] = (y, np.asarray(pred, float), np.asarray(err, float))
-    predict_s = time.perf_counter() - t0
-    try:
-        ev = _jsonable(evaluate(model, problem, cutoffs=cutoffs))
-    except DataError:
-        ev = {}
-    samples = {}
-    for split, (y, pred, err) in preds.items():
-        t = problem.t_train if split == "train" else problem.t_val
-        src = problem.source_train if split == "train" else problem.source_val
-        samples[split] = {"y": _list(y, 4), "pred": _list(pred, 4), "err": _list(err, 5),
-                          "t": _list(t, 2) if t is not None else None,
-                          "source": [str(s) for s in src] if src is not None else None}
-    outcome = RunOutcome(
-        spec=run, same_as=None, n_train=int(len(problem.y_train)), n_val=int(len(problem.y_val)),
-        metrics={split: split_metrics(*preds[split], cutoffs) for split in preds},
-        evaluate=ev,
-        retention={split: retention_json(*preds[split]) for split in preds},
-        calibration={split: {**calibration_json(*preds[split], bins=bins, window_rel=model.window_rel,
-                                                window_floor_mmh=model.window_floor_mmh, support=model.support),
-                             **coverage_json(pits[split])}
-                     for split in preds},
-        samples=samples,
-        timing={"train_s": train_s, "predict_s": predict_s},
-        model_summary=_model_summary(model),
-    )
-    return outcome, model
-
-
-def _model_summary(model) -> dict[str, Any]:
-    out: dict[str, Any] = {"depth": int(getattr(model, "depth", 0))}
-    for attr in ("thresholds_", "expert_ranges_", "gate_alive_", "expert_alive_", "training_metrics_"):
-        if hasattr(model, attr):
-            out[attr.rstrip("_")] = _jsonable(getattr(model, attr))
-    out["support_warning"] = getattr(model, "support_warning", None)
-    return out
-
-
-def _save_model(model, run: RunSpec, path: Path) -> None:
-    from rainfall_core.model import save_model
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    save_model(model, path, extra={"experiment_run": run.run_id, "dataset": asdict(run.dataset)})
-
-
-def _summary_line(o: RunOutcome, cutoffs: tuple[float, ...]) -> str:
-    def fmt(split: str) -> str:
-        m = o.metrics[split]
-        if not m["n"]:
-            return f"{split}: no samples"
-        parts = [f"{split} RMSE {m['rmse']:.2f}"]
-        for c in cutoffs:
-            cell = m["cutoffs"][cutoff_key(c)]
-            r = "-" if cell["rmse"] is None else f"{cell['rmse']:.2f}"
-            parts.append(f"<{c:.0%} {r} ({cell['retention']:.1%})")
-        return " ".join(parts)
-    line = f"{fmt('train')}; {fmt('val')}; trained in {o.timing['train_s']:.1f} s"
-    warning = o.model_summary.get("support_warning")
-    return f"{line}\n  warning: {warning}" if warning else line
 
 
 def _baseline(cfg: ExperimentConfig, outcomes: dict[str, RunOutcome]) -> str | None:
@@ -724,64 +233,11 @@ def _timing(cfg: ExperimentConfig, models: dict[str, Any], problems: dict[tuple,
             rid = cand
             break
     model = models[rid]
-    problem = next(p for p in problems.values() if p.n_features == len(getattr(model, "feature_names_", p.feature_names)))
+    problem = next(p for p in problems.values()
+                   if p.n_features == len(getattr(model, "feature_names_", p.feature_names)))
     out["inference"] = {"run_id": rid, **inference_timing(model, problem.X_train)}
     out["session_features"] = session_feature_timing(frame_timing, first)
     return out
 
 
-def session_feature_timing(frame_timing: list[dict[str, Any]], params: DatasetParams) -> dict[str, Any]:
-    """Feature time of the whole session at ``params``' crop box: the sum over its recordings of
-    the time to compute (or load) their frame tables, run one recording per core."""
-    jobs = [j for j in frame_timing if math.isclose(j["crop_size_m"], params.crop_size_m) and j["noise"] == params.noise]
-    frames = sum(j["frames"] for j in jobs)
-    seconds = sum(j["seconds"] for j in jobs)
-    per_frame = seconds / frames if frames else None
-    # Loading a cached table costs microseconds per frame; computing one costs milliseconds.
-    cached = per_frame is not None and per_frame < 1e-4
-    return {"seconds": seconds, "frames": frames, "seconds_per_frame": per_frame,
-            "crop_size_m": params.crop_size_m, "recordings": [j["recording"] for j in jobs], "cached": cached,
-            "mean_points": (sum(j["mean_points"] * j["frames"] for j in jobs) / frames) if frames else None}
-
-
-# ------------------------------------------------------------------------------------ helpers
-
-def _f(v: Any) -> float | None:
-    v = float(v)
-    return v if np.isfinite(v) else None
-
-
-def _list(a: Any, digits: int | None = None) -> list:
-    arr = np.asarray(a, dtype=float).reshape(-1)
-    if digits is not None:
-        arr = np.round(arr, digits)
-    return [float(v) if np.isfinite(v) else None for v in arr]
-
-
-def _jsonable(obj: Any) -> Any:
-    """Convert numpy scalars/arrays, dataclasses, named tuples and NaN to JSON-able values."""
-    if obj is None or isinstance(obj, (bool, str)):
-        return obj
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return _f(obj)
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.kind in "biuf":
-            return _jsonable(obj.tolist())
-        return [str(v) for v in obj.reshape(-1)]
-    if hasattr(obj, "_asdict"):
-        return _jsonable(obj._asdict())
-    if hasattr(obj, "__dataclass_fields__"):
-        return _jsonable({k: getattr(obj, k) for k in obj.__dataclass_fields__})
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    with contextlib.suppress(TypeError, ValueError):
-        return _f(obj)
-    return str(obj)
-
-
-__all__ = ["run_experiment", "ensure_session", "plan", "split_metrics", "frame_feature_timing",
-           "inference_timing"]
+__all__ = ["run_experiment", "ensure_session", "plan", "frame_feature_timing", "inference_timing"]

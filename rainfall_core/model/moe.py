@@ -1,6 +1,7 @@
 """The probabilistic mixture-of-experts tree (paper Sec. III): training and vectorized inference.
 
-Training (as in the paper and its authors' implementation): gate k learns p(y >= h_k) only from the samples whose target lies in
+Training (as in the paper and its authors' implementation): gate k learns p(y >= h_k) only from the
+samples whose target lies in
 its node's range (root [0, inf), children split their parent's range at its threshold), with the
 smaller class brought up to the size of the larger by duplicating randomly drawn samples (seeded);
 expert m learns from the samples in its range [h_(m-1), h_m). Each node fits its own polynomial
@@ -19,6 +20,7 @@ from typing import Any
 import numpy as np
 from scipy.special import expit
 
+from rainfall_core import settings as S
 from rainfall_core.errors import ConfigError, DataError
 from rainfall_core.model import mixture, tree
 from rainfall_core.model._threads import single_blas_thread
@@ -84,12 +86,13 @@ class MixtureOfExperts:
         window_rel, window_floor_mmh: the prediction window +-max(rel * y, floor).
     """
 
-    def __init__(self, depth: int = 2, thresholds: Sequence[float] | None = None, *, degree: int = 2,
-                 max_iter: int = 1000, tol: float = 1e-6, prior: Sequence[float] = (1.0, 1.0, 1.0, 1.0),
-                 seed: int = 0, support: Sequence[float] = (0.0, 400.0), window_rel: float = 0.05,
-                 window_floor_mmh: float = 5.0) -> None:
-        if isinstance(depth, bool) or not isinstance(depth, (int, np.integer)) or not 0 <= depth <= 8:
-            raise ConfigError(f"tree depth must be an integer from 0 to 8, got {depth!r}")
+    def __init__(self, depth: int = S.DEPTH.default, thresholds: Sequence[float] | None = None, *,
+                 degree: int = S.DEGREE.default, max_iter: int = S.MAX_ITER.default, tol: float = S.TOL.default,
+                 prior: Sequence[float] = S.PRIOR, seed: int = S.MODEL_SEED.default,
+                 support: Sequence[float] = S.SUPPORT_MMH, window_rel: float = S.WINDOW_REL.default,
+                 window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default) -> None:
+        if isinstance(depth, bool) or not isinstance(depth, (int, np.integer)) or not S.DEPTH.ok(int(depth)):
+            raise ConfigError(f"tree depth must be an integer {S.DEPTH.rule()}, got {depth!r}")
         self.depth = int(depth)
         if thresholds is None:
             thresholds = tree.default_thresholds(self.depth)
@@ -106,14 +109,14 @@ class MixtureOfExperts:
         prior_t = _floats(prior, "prior")
         if len(prior_t) != 4 or not all(math.isfinite(v) and v > 0 for v in prior_t):
             raise ConfigError(f"prior must be four positive numbers (a0, b0, c0, d0), got {list(prior)}")
-        self.prior: tuple[float, float, float, float] = prior_t  # type: ignore[assignment]
+        self.prior: tuple[float, float, float, float] = prior_t
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
         self.seed = int(seed)
         sup = _floats(support, "support")
         if len(sup) != 2 or not all(math.isfinite(v) for v in sup) or not 0 <= sup[0] < sup[1]:
             raise ConfigError(f"support must be [lo, hi] with 0 <= lo < hi (mm/h), got {list(support)}")
-        self.support: tuple[float, float] = sup  # type: ignore[assignment]
+        self.support: tuple[float, float] = sup
         window_rel, window_floor_mmh = _floats((window_rel, window_floor_mmh), "window_rel / window_floor_mmh")
         if not (math.isfinite(window_rel) and window_rel >= 0):
             raise ConfigError(f"window_rel must be >= 0, got {window_rel!r}")
@@ -161,7 +164,8 @@ class MixtureOfExperts:
         """Sum of the trained nodes' variational lower bounds (nats): each expert's bounds
         log p(y | X) of its range's samples, each gate's the log-likelihood of its (class-balanced)
         labels; the Bayesian evidence of the fitted tree, up to the gates' duplicated samples."""
-        return float(sum(n.model.bound for n in (*self.gates_, *self.experts_) if n.model is not None))
+        nodes: list[GateNode | ExpertNode] = [*self.gates_, *self.experts_]
+        return float(sum(n.model.bound for n in nodes if n.model is not None))
 
     @property
     def n_features_in_(self) -> int:
@@ -182,7 +186,8 @@ class MixtureOfExperts:
 
     def __repr__(self) -> str:
         state = "fitted" if self._fitted else "unfitted"
-        return f"MixtureOfExperts(depth={self.depth}, thresholds={list(self.thresholds)}, degree={self.degree}, {state})"
+        return (f"MixtureOfExperts(depth={self.depth}, thresholds={list(self.thresholds)}, degree={self.degree}, "
+                f"{state})")
 
     # ------------------------------------------------------------------ training
     def fit(self, X: np.ndarray, y: np.ndarray, feature_names: Sequence[str] | None = None,
@@ -251,16 +256,17 @@ class MixtureOfExperts:
                 progress(done, total, f"gate {k + 1}/{self.n_gates} (y >= {h:g} mm/h)")
         experts: list[ExpertNode] = []
         for m, (lo, hi) in enumerate(tree.expert_ranges(self.thresholds)):
-            node = ExpertNode(index=m, range=(float(lo), float(hi)))
+            expert = ExpertNode(index=m, range=(float(lo), float(hi)))
             mask = tree.in_range(y, lo, hi)
-            node.n_samples = int(mask.sum())
-            if node.n_samples == 0:
-                node.reason = "no training samples in its range"
+            expert.n_samples = int(mask.sum())
+            if expert.n_samples == 0:
+                expert.reason = "no training samples in its range"
             else:
-                node.basis = PolynomialBasis.fit(X[mask], degree=self.degree)
-                node.model = VBLinearRegression.fit(node.basis.transform(X[mask]), y[mask], prior=(a0, b0, c0, d0),
-                                                    tol=self.tol, max_iter=self.max_iter)
-            experts.append(node)
+                expert.basis = PolynomialBasis.fit(X[mask], degree=self.degree)
+                expert.model = VBLinearRegression.fit(expert.basis.transform(X[mask]), y[mask],
+                                                      prior=(a0, b0, c0, d0),
+                                                      tol=self.tol, max_iter=self.max_iter)
+            experts.append(expert)
             done += 1
             if progress is not None:
                 progress(done, total, f"expert {m + 1}/{self.n_experts} ({_fmt_range(lo, hi)} mm/h)")
@@ -333,7 +339,7 @@ class MixtureOfExperts:
             blocks, cols, start = [], {}, 0
             for kind, node in trained:
                 W = np.column_stack([node.model.mean, node.model.cov_factor])  # type: ignore[union-attr]
-                block = node.basis.change_matrix(ref) @ node.basis.fold(W)  # type: ignore[union-attr]
+                block = node.basis.change_matrix(ref) @ node.basis.fold(W)  # type: ignore[union-attr, arg-type]  # trained nodes have a basis
                 blocks.append(block)
                 cols[(kind, node.index)] = slice(start, start + block.shape[1])
                 start += block.shape[1]
@@ -419,7 +425,8 @@ def _fmt_range(lo: float, hi: float) -> str:
 
 
 def _gate_metrics(g: GateNode) -> dict[str, Any]:
-    out: dict[str, Any] = {"threshold": g.threshold, "range": [g.range[0], None if math.isinf(g.range[1]) else g.range[1]],
+    out: dict[str, Any] = {"threshold": g.threshold,
+                           "range": [g.range[0], None if math.isinf(g.range[1]) else g.range[1]],
                            "n_samples": g.n_samples, "n_balanced": g.n_balanced, "trained": g.trained,
                            "reason": g.reason}
     if g.model is not None:
