@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from mst_oracle import prim_dense_mst_length
 
 from rainfall_core.features import mst
-from rainfall_core.features.mst import DENSE_MAX, emst_edges, emst_length, prim_dense_mst_length
+from rainfall_core.features.mst import DENSE_MAX, emst_edges, emst_length
 
 
 @pytest.fixture(params=["prim", "boruvka"])

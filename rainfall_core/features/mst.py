@@ -404,27 +404,3 @@ def emst_length(points: np.ndarray) -> float:
     """Total length (metres) of the exact Euclidean MST of ``points`` (P, D); 0 for P < 2."""
     return float(emst_edges(points)[1].sum())
 
-
-def prim_dense_mst_length(points: np.ndarray) -> float:
-    """Total MST length by textbook Prim on the dense distance matrix: O(P^2) time and memory.
-
-    The reference the exact fast MST is tested and benchmarked against (the paper's authors
-    compute it this way); not used on the feature path. ``points`` (P, 3) in m; returns m.
-    """
-    from scipy.spatial.distance import cdist
-
-    p = np.asarray(points, dtype=np.float64)
-    n = len(p)
-    if n < 2:
-        return 0.0
-    d = cdist(p, p)
-    in_tree = np.zeros(n, bool)
-    key = np.full(n, np.inf)
-    key[0] = 0.0
-    total = 0.0
-    for _ in range(n):
-        u = int(np.argmin(np.where(in_tree, np.inf, key)))
-        total += key[u]
-        in_tree[u] = True
-        np.minimum(key, d[u], out=key)
-    return float(total)
