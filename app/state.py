@@ -218,24 +218,6 @@ def slug(text: str) -> str:
     return s or "session"
 
 
-def level_order_thresholds(values: Sequence[float], depth: int) -> tuple[float, ...]:
-    """Arrange ``2**depth - 1`` distinct thresholds (any order) into the gate tree's level order.
-
-    The gate tree is a complete binary search tree: the root holds the median, its left subtree
-    the lower half. The result is checked by :func:`rainfall_core.model.tree.validate_thresholds`;
-    a wrong count or a repeated value raises :class:`DataError`.
-    """
-    from rainfall_core.model.tree import level_order
-
-    n_needed = 2 ** depth - 1
-    s = sorted(float(v) for v in values)
-    if len(s) != n_needed:
-        raise DataError(f"thresholds: a tree of depth {depth} needs {n_needed} thresholds, got {len(s)}")
-    if any(a == b for a, b in zip(s, s[1:])):
-        raise DataError(f"thresholds: duplicate threshold in {list(values)}")
-    return level_order(s)
-
-
 def _new_ids(prefix: str) -> Callable[[], str]:
     counter = itertools.count(1)
     return lambda: f"{prefix}{next(counter)}"

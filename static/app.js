@@ -41,6 +41,9 @@ function toast(message) {
 
 const fmt = (v, digits = 2) => (v === null || v === undefined || Number.isNaN(v)) ? "–" : Number(v).toFixed(digits);
 const needed = depth => 2 ** depth - 1;
+// The editor keeps thresholds ascending; the API takes the tree's level order. The arrangement is the
+// core's (rainfall_core.model.tree.level_order_positions), served by /api/config, not restated here.
+const levelOrder = (sorted, depth) => page.config.threshold_level_order[String(depth)].map(i => sorted[i]);
 function debounce(fn, ms) { let t; return (...a) => { clearTimeout(t); t = setTimeout(() => fn(...a), ms); }; }
 
 // ------------------------------------------------------------------------ threshold editor
@@ -286,7 +289,7 @@ async function trainRow(jobId, row, button) {
 }
 
 async function retrain() {
-  const body = { depth: page.depth, thresholds: page.thresholds, name: ui["model-name"].value.trim(),
+  const body = { depth: page.depth, thresholds: levelOrder(page.thresholds, page.depth), name: ui["model-name"].value.trim(),
                  activate: ui["activate-new"].checked };
   if (page.session) {
     body.crop_size_m = Number(ui.crop.value);

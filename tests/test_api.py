@@ -10,9 +10,10 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.server import create_app
-from app.state import DatasetSettings, InspectorState, level_order_thresholds
+from app.state import DatasetSettings, InspectorState
 from rainfall_core.model import ModelConfig
-from rainfall_core.errors import DataError
+from rainfall_core.model.tree import PRESETS, level_order, validate_thresholds
+from rainfall_core.errors import ConfigError, DataError
 from rainfall_core.evaluation import filter_by_error_prob
 from rainfall_core.problem import make_problem
 
@@ -61,6 +62,13 @@ def test_health_config_and_openapi(client: TestClient) -> None:
     cfg = client.get("/api/config").json()
     assert cfg["viser_port"] == 8765 and cfg["active_model_id"] == "m1" and cfg["session_ids"] == []
     assert cfg["default_thresholds_mmh"]["2"] == [20.0, 10.0, 40.0]
+    # The arrangement the page applies to its ascending thresholds is the core's level order.
+    assert set(cfg["threshold_level_order"]) == {str(d) for d in range(7)}
+    for d, positions in cfg["threshold_level_order"].items():
+        ascending = [float(10 * (i + 1)) for i in range(2 ** int(d) - 1)]
+        assert [ascending[i] for i in positions] == list(level_order(ascending))
+    for d, preset in PRESETS["primary"].items():
+        assert [sorted(preset)[i] for i in cfg["threshold_level_order"][str(d)]] == list(preset)
     paths = client.get("/openapi.json").json()["paths"]
     for p in ("/api/sessions", "/api/predict", "/api/models", "/api/jobs/{job_id}", "/api/models/{model_id}/filter",
               "/api/models/{model_id}/filter/curve", "/api/models/{model_id}/points",
@@ -129,12 +137,17 @@ def test_training_job_reports_progress_and_adds_a_model(client: TestClient, stat
     assert any(j["id"] == job["id"] for j in client.get("/api/jobs").json())
 
 
-def test_thresholds_in_any_order_are_arranged_into_the_tree(client: TestClient) -> None:
-    job = _wait_job(client, client.post("/api/models", json={"depth": 2, "thresholds": [45, 8, 18]}).json()["id"])
+def test_thresholds_are_taken_in_level_order_with_the_cores_rule(client: TestClient) -> None:
+    job = _wait_job(client, client.post("/api/models", json={"depth": 2, "thresholds": [18, 8, 45]}).json()["id"])
     assert client.get(f"/api/models/{job['model_id']}").json()["thresholds_mmh"] == [18.0, 8.0, 45.0]
-    assert level_order_thresholds([1, 2, 3, 4, 5, 6, 7], 3) == (4, 2, 6, 1, 3, 5, 7)
-    with pytest.raises(DataError, match="duplicate"):
-        level_order_thresholds([5, 5, 7], 2)
+    n_jobs = len(client.get("/api/jobs").json())
+    for wrong in ([45, 8, 18], [8, 18, 45]):  # any other order is refused, with the core's own message
+        r = client.post("/api/models", json={"depth": 2, "thresholds": wrong})
+        assert r.status_code == 422
+        with pytest.raises(ConfigError) as core:
+            validate_thresholds(wrong, 2)
+        assert r.json()["detail"] == f"thresholds: {core.value}"
+    assert len(client.get("/api/jobs").json()) == n_jobs  # nothing was queued
 
 
 def test_activate_switches_the_served_model(client: TestClient, state: InspectorState) -> None:
@@ -151,7 +164,7 @@ def test_activate_switches_the_served_model(client: TestClient, state: Inspector
 @pytest.mark.parametrize("body, words", [
     ({"depth": 2, "thresholds": [5, 15]}, ["depth 2 needs 3 thresholds", "got 2"]),
     ({"depth": 9}, ["depth", "less than or equal to 6"]),
-    ({"depth": 2, "thresholds": [10, 10, 30]}, ["duplicate"]),
+    ({"depth": 2, "thresholds": [10, 10, 30]}, ["thresholds: threshold 2 (level order) = 10", "left subtree"]),
     ({"depth": 1, "thresholds": [-3]}, ["positive number of mm/h"]),
     ({"depth": 1, "crop_size_m": 15}, ["need a session"]),
     ({"depth": 1, "noise": "sometimes"}, ["noise"]),

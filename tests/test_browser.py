@@ -11,6 +11,8 @@ import pytest
 
 from netutil import free_port
 
+from rainfall_core.model.tree import level_order
+
 pytestmark = pytest.mark.browser
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -115,7 +117,7 @@ def test_editing_a_threshold_retrains_and_shows_the_new_metrics(page, served) ->
     page.wait_for_function("document.querySelector('#job-status').textContent.includes('done')", timeout=60_000)
     assert len(state.models()) == n_models + 1
     new = state.models()[-1]
-    assert sorted(new.thresholds) == sorted(values)
+    assert new.thresholds == level_order(values)  # the page sent its ascending values in the core's level order
     col = page.locator(f"#compare .model-col[data-model='{new.id}']")
     col.wait_for(timeout=10_000)
     expect = state.filter_at(float(page.input_value("#cutoff")), split=page.input_value("#split"), model_id=new.id)

@@ -84,12 +84,15 @@ def create_app(state: InspectorState, *, viser_port: int | None = None,
     @app.get("/api/config", response_model=schemas.ConfigResponse, tags=["service"],
              summary="What the page needs to start: viser port, active model, sessions")
     def config(state: StateDep) -> schemas.ConfigResponse:
-        from rainfall_core.model.tree import PRESETS
+        from rainfall_core import settings as S
+        from rainfall_core.model.tree import PRESETS, level_order_positions
         from rainfall_core.settings import describe
 
         return schemas.ConfigResponse(
             viser_port=app.state.viser_port, active_model_id=state.active_model_id, session_ids=state.session_ids,
             default_thresholds_mmh={str(d): [float(h) for h in t] for d, t in sorted(PRESETS["primary"].items())},
+            threshold_level_order={str(d): list(level_order_positions(d))
+                                   for d in range(int(S.DEPTH.minimum or 0), int(S.DEPTH.maximum or 0) + 1)},
             limits={**limits.published(), "max_body_bytes": max_body_bytes}, settings=describe())
 
     root = static_dir()

@@ -10,10 +10,12 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, ValidationInfo, field_validator, model_validator
 
 from app.server.limits import MAX_PDF_GRID_POINTS, MAX_PDF_VALUES, MAX_PREDICT_ROWS
 from rainfall_core import settings as S
+from rainfall_core.errors import ConfigError
+from rainfall_core.model.tree import validate_thresholds
 Split = Literal["train", "val", "all"]
 #: The noise modes of rainfall_core.settings (one home), as a pydantic type.
 NoiseMode = Literal[S.NOISE_MODES]  # type: ignore[valid-type]  # a Literal built from the settings' tuple
@@ -150,13 +152,27 @@ class TrainRequest(_Strict):
     depth: int = Field(S.DEPTH.default, description=S.DEPTH.help, **S.DEPTH.field_bounds())
     thresholds: list[float] | None = Field(
         None, max_length=S.MAX_THRESHOLDS,
-        description="2**depth - 1 thresholds in mm/h, any order (arranged into the tree); default: primary preset")
+        description="2**depth - 1 thresholds in mm/h in level order (root first, breadth first: each left "
+                    "subtree below its ancestors, each right subtree above; /api/config's "
+                    "threshold_level_order arranges sorted values); default: primary preset")
     session_id: str | None = None
     crop_size_m: float | None = Field(None, description=S.CROP_SIZE_M.help, **S.CROP_SIZE_M.field_bounds())
     duration_s: float | None = Field(None, description=S.DURATION_S.help, **S.DURATION_S.field_bounds())
     noise: NoiseMode | None = None
     name: str = Field("", max_length=80)
     activate: bool = Field(False, description="make the trained model active when done")
+
+    @field_validator("thresholds")
+    @classmethod
+    def _level_order(cls, values: list[float] | None, info: ValidationInfo) -> list[float] | None:
+        """The core's rule (rainfall_core.model.tree.validate_thresholds) and its message."""
+        depth = info.data.get("depth")
+        if values is None or depth is None:  # no valid depth: its own error is already reported
+            return values
+        try:
+            return list(validate_thresholds(values, depth))
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
 
 
 class ImportModelRequest(_Strict):
@@ -291,6 +307,10 @@ class ConfigResponse(BaseModel):
     active_model_id: str | None
     session_ids: list[str]
     default_thresholds_mmh: dict[str, list[float]] = Field(description="primary preset per depth")
+    threshold_level_order: dict[str, list[int]] = Field(
+        description="per depth, the index into the ascending thresholds of each gate in level order "
+                    "(rainfall_core.model.tree.level_order_positions): sorted[i] for i in the list is the "
+                    "level order the API takes")
     limits: dict[str, int] = Field(description="bounds of the API: body bytes, predict rows, pdf grid points "
                                                "and values, frame points, curve points")
     settings: dict = Field(description="every setting's default and rule (rainfall_core.settings.describe()): "

@@ -91,26 +91,37 @@ def validate_thresholds(thresholds: Sequence[float], depth: int) -> tuple[float,
     return values
 
 
-def level_order(values: Sequence[float]) -> tuple[float, ...]:
-    """Arrange 2^D - 1 distinct thresholds (any order) into the gate tree's level order.
+def level_order_positions(depth: int) -> tuple[int, ...]:
+    """Where each gate's threshold sits among the tree's thresholds sorted ascending.
 
     The gate tree is a complete binary search tree: the root holds the median, its left subtree
-    the lower half, and so on breadth first. The result is checked by :func:`validate_thresholds`
-    (ConfigError for a count that fills no tree or a repeated value).
+    the lower half, and so on breadth first. Entry k is the index into the ascending list of gate
+    k's (level order) threshold: depth 2 gives (1, 0, 2), so [10, 20, 40] becomes [20, 10, 40].
+    The one arrangement rule: :func:`level_order` applies it, ``/api/config`` serves it to the page.
     """
-    s = sorted(float(v) for v in values)
-    depth = depth_for(len(s))
-    out: list[float] = []
-    ranges = [(0, len(s))]
-    while ranges:  # breadth first: each range contributes its middle value, then its two halves
+    if depth < 0:
+        raise ConfigError(f"tree depth must be >= 0, got {depth}")
+    out: list[int] = []
+    ranges = [(0, n_gates(depth))]
+    while ranges:  # breadth first: each range contributes its middle index, then its two halves
         nxt = []
         for lo, hi in ranges:
             if lo < hi:
                 mid = (lo + hi) // 2
-                out.append(s[mid])
+                out.append(mid)
                 nxt += [(lo, mid), (mid + 1, hi)]
         ranges = nxt
-    return validate_thresholds(out, depth)
+    return tuple(out)
+
+
+def level_order(values: Sequence[float]) -> tuple[float, ...]:
+    """Arrange 2^D - 1 distinct thresholds (any order) into the gate tree's level order
+    (:func:`level_order_positions`). The result is checked by :func:`validate_thresholds`
+    (ConfigError for a count that fills no tree or a repeated value).
+    """
+    s = sorted(float(v) for v in values)
+    depth = depth_for(len(s))
+    return validate_thresholds([s[i] for i in level_order_positions(depth)], depth)
 
 
 def gate_ranges(thresholds: Sequence[float]) -> list[tuple[float, float]]:

@@ -14,7 +14,7 @@ from fastapi import APIRouter, status
 from app.server import schemas
 from app.server.convert import job_info, model_info
 from app.server.deps import StateDep
-from app.state import DatasetSettings, ForbiddenPathError, InspectorState, UnknownIdError, level_order_thresholds
+from app.state import DatasetSettings, ForbiddenPathError, InspectorState, UnknownIdError
 from rainfall_core.errors import DataError, RainfallError
 from rainfall_core.model import ModelConfig
 
@@ -32,8 +32,8 @@ def train_request(state: InspectorState, req: schemas.TrainRequest) -> tuple[Mod
         from rainfall_core.model import default_thresholds
 
         thresholds = tuple(float(h) for h in default_thresholds(req.depth))
-    else:
-        thresholds = level_order_thresholds(req.thresholds, req.depth)
+    else:  # level order, checked by the schema with the core's rule
+        thresholds = tuple(float(h) for h in req.thresholds)
     settings = dataset_settings(state, req.session_id, req.crop_size_m, req.duration_s, req.noise)
     return ModelConfig(source="the training request").with_tree(req.depth, thresholds), settings
 
