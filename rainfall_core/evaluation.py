@@ -23,6 +23,8 @@ from rainfall_core.errors import DataError
 from rainfall_core.model.mixture import window_bounds
 
 DEFAULT_CUTOFFS: tuple[float, ...] = S.DEFAULT_CUTOFFS
+#: Error-probability bins of a calibration table (experiments: ``[evaluation] calibration_bins``).
+CALIBRATION_BINS = 10
 
 
 def _vectors(*arrays: Any, names: tuple[str, ...]) -> list[np.ndarray]:
@@ -128,8 +130,8 @@ class CalibrationRow:
         return d
 
 
-def calibration_table(y: Any, pred: Any, err: Any, bins: int = 10, *, window_rel: float = S.WINDOW_REL.default,
-                      window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default,
+def calibration_table(y: Any, pred: Any, err: Any, bins: int = CALIBRATION_BINS, *,
+                      window_rel: float = S.WINDOW_REL.default, window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default,
                       support: tuple[float, float] = S.SUPPORT_MMH) -> list[CalibrationRow]:
     """Predicted error probability vs how often the target really falls outside the window.
 
@@ -159,53 +161,44 @@ def calibration_table(y: Any, pred: Any, err: Any, bins: int = 10, *, window_rel
     return rows
 
 
-def split_report(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, cutoffs: tuple[float, ...] = DEFAULT_CUTOFFS,
-                 window_rel: float = S.WINDOW_REL.default, window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default,
-                 support: tuple[float, float] = S.SUPPORT_MMH, curve: bool = False,
-                 log_density: np.ndarray | None = None) -> dict[str, Any]:
-    """JSON-able figures of one split: n, rmse, mae, mean log predictive density (``lpd``, when
-    ``log_density`` (N,) = log p(y_n | x_n) is given, else None), mean error probability,
-    per-cutoff filter results, calibration table and (``curve=True``) the retention curve."""
-    out: dict[str, Any] = {
-        "n": int(len(y)),
-        "rmse": rmse(y, pred),
-        "mae": mae(y, pred),
-        "lpd": None if log_density is None else float(np.mean(log_density)),
-        "mean_error_prob": float(np.mean(err)),
-        "cutoffs": [filter_by_error_prob(y, pred, err, c).to_dict() for c in cutoffs],
-        "calibration": [r.to_dict() for r in calibration_table(
-            y, pred, err, window_rel=window_rel, window_floor_mmh=window_floor_mmh, support=support)],
-    }
-    if curve:
-        out["retention_curve"] = retention_curve(y, pred, err).to_dict()
-    return out
-
-
 def evaluate(model: Any, problem: Any, cutoffs: tuple[float, ...] = DEFAULT_CUTOFFS, *,
-             curve: bool = False) -> dict[str, Any]:
-    """Evaluate a fitted model on both splits of a regression problem.
+             bins: int = CALIBRATION_BINS) -> dict[str, Any]:
+    """Score a fitted model on both splits of a regression problem, in the one schema.
 
     Args:
         model: a fitted ``MixtureOfExperts``.
         problem: a ``RegressionProblem`` whose feature names equal the model's.
         cutoffs: error-probability cutoffs.
-        curve: include the retention curve of each split.
+        bins: calibration bins.
     Returns:
-        ``{"train": {...}, "val": {...} or None (empty split), "model": {...}}``, JSON-able.
+        ``{"model": {depth, thresholds, feature_names}, "train": ..., "val": ...}``, JSON-able; each
+        split is :func:`score_split`'s ``{"metrics", "retention", "calibration"}`` (the per-split
+        schema of the experiments' results.json; an empty split has ``n`` 0 and null scores).
     """
     check_features(model, problem)
     result: dict[str, Any] = {"model": {"depth": model.depth, "thresholds": list(model.thresholds),
                                         "feature_names": list(model.feature_names_)}}
     for split in ("train", "val"):
         X, y = problem.split(split)
-        if len(y) == 0:
-            result[split] = None
-            continue
-        post = model.posterior(X)
-        result[split] = split_report(y, post.prediction, post.error_prob, cutoffs=cutoffs,
-                                     window_rel=model.window_rel, window_floor_mmh=model.window_floor_mmh,
-                                     support=model.support, curve=curve, log_density=post.log_pdf(y))
+        result[split] = score_model(model, X, y, cutoffs=cutoffs, bins=bins)[0]
     return result
+
+
+def score_model(model: Any, X: np.ndarray, y: np.ndarray, *, cutoffs: tuple[float, ...],
+                bins: int = CALIBRATION_BINS) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
+    """:func:`score_split` of a fitted model's posterior on ``X`` (N, F) against ``y`` (N,) mm/h,
+    with the model's window and support; also returns the predictions and error probabilities (N,)."""
+    y = np.asarray(y, float).reshape(-1)
+    if len(y):
+        post = model.posterior(X)
+        pred, err = np.asarray(post.prediction, float), np.asarray(post.error_prob, float)
+        pit = pit_values(y, post.expert_weights, post.expert_means, post.expert_stds, support=model.support)
+        log_density = post.log_pdf(y)
+    else:
+        pred, err, pit, log_density = np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0)
+    scores = score_split(y, pred, err, pit, cutoffs=cutoffs, bins=bins, window_rel=model.window_rel,
+                         window_floor_mmh=model.window_floor_mmh, support=model.support, log_density=log_density)
+    return scores, pred, err
 
 
 def check_features(model: Any, problem: Any) -> None:
@@ -232,10 +225,16 @@ def check_features(model: Any, problem: Any) -> None:
 # read only these.
 
 
-def split_metrics(y: np.ndarray, pred: np.ndarray, err: np.ndarray, cutoffs: tuple[float, ...]) -> dict[str, Any]:
-    """RMSE of all samples and of those below each error-probability cutoff (Table I's cells)."""
-    out: dict[str, Any] = {"n": int(len(y)), "rmse": _finite(rmse(y, pred)) if len(y) else None,
-                           "mean_error_prob": _finite(float(np.mean(err))) if len(y) else None, "cutoffs": {}}
+def split_metrics(y: np.ndarray, pred: np.ndarray, err: np.ndarray, cutoffs: tuple[float, ...], *,
+                  log_density: np.ndarray | None = None) -> dict[str, Any]:
+    """RMSE of all samples and of those below each error-probability cutoff (Table I's cells),
+    MAE, and the mean log predictive density ``lpd`` (when ``log_density`` (N,) = log p(y_n | x_n)
+    is given; else None). Cutoffs are keyed by :func:`cutoff_key`."""
+    n = len(y)
+    out: dict[str, Any] = {"n": int(n), "rmse": _finite(rmse(y, pred)) if n else None,
+                           "mae": _finite(mae(y, pred)) if n else None,
+                           "lpd": _finite(float(np.mean(log_density))) if n and log_density is not None else None,
+                           "mean_error_prob": _finite(float(np.mean(err))) if n else None, "cutoffs": {}}
     for c in cutoffs:
         if len(y) == 0:
             out["cutoffs"][cutoff_key(c)] = {"rmse": None, "retention": None, "n_kept": 0}
@@ -327,7 +326,7 @@ def coverage_json(pit: np.ndarray) -> dict[str, Any]:
 
 def score_split(y: np.ndarray, pred: np.ndarray, err: np.ndarray, pit: np.ndarray, *,
                 cutoffs: tuple[float, ...], bins: int, window_rel: float, window_floor_mmh: float,
-                support: tuple[float, float]) -> dict[str, Any]:
+                support: tuple[float, float], log_density: np.ndarray | None = None) -> dict[str, Any]:
     """Every score of one split in the one schema: ``{"metrics", "retention", "calibration"}``.
 
     Args:
@@ -335,8 +334,9 @@ def score_split(y: np.ndarray, pred: np.ndarray, err: np.ndarray, pit: np.ndarra
             (:func:`pit_values`); N may be 0.
         cutoffs, bins: error-probability cutoffs; calibration bins.
         window_rel, window_floor_mmh, support: the model's error window and support.
+        log_density: (N,) log predictive density of each target (``metrics["lpd"]``), if known.
     """
-    return {"metrics": split_metrics(y, pred, err, cutoffs),
+    return {"metrics": split_metrics(y, pred, err, cutoffs, log_density=log_density),
             "retention": retention_json(y, pred, err),
             "calibration": {**calibration_json(y, pred, err, bins=bins, window_rel=window_rel,
                                                window_floor_mmh=window_floor_mmh, support=support),

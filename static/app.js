@@ -329,7 +329,7 @@ async function retrain() {
 
 // -------------------------------------------------------------------------------- models
 function valRmse(m) {
-  const v = m.metrics && (m.metrics.val || m.metrics.train);
+  const v = m.metrics && [m.metrics.val, m.metrics.train].find(b => b && b.n > 0);  // val, else train
   return v ? v.rmse : null;
 }
 

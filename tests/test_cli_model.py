@@ -67,14 +67,17 @@ def test_evaluate_table_and_json(files, capsys):
     assert main(["evaluate", str(files / "model.npz"), str(files / "problem.npz"), "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     expected = evaluate(load_model(files / "model.npz"), load_problem(files / "problem.npz"))
+    # --json is the one schema: per split score_split's {metrics, retention, calibration}
+    assert set(result) == {"model_file", "problem", "model", "train", "val"}
     for split in ("train", "val"):
-        assert result[split]["rmse"] == pytest.approx(expected[split]["rmse"])
-        assert [c["retention"] for c in result[split]["cutoffs"]] == \
-            pytest.approx([c["retention"] for c in expected[split]["cutoffs"]])
-    assert f"{expected['val']['rmse']:.3f}" in table
-    assert main(["evaluate", str(files / "model.npz"), str(files / "problem.npz"), "--json", "--curve"]) == 0
-    curve = json.loads(capsys.readouterr().out)["val"]["retention_curve"]
-    assert curve["retention"][-1] == 1.0 and curve["rmse"][-1] == pytest.approx(expected["val"]["rmse"])
+        assert set(result[split]) == {"metrics", "retention", "calibration"}
+        assert result[split] == json.loads(json.dumps(expected[split]))
+    val = expected["val"]["metrics"]
+    assert f"{val['rmse']:.3f}" in table and f"{val['mae']:.3f}" in table and f"{val['lpd']:.3f}" in table
+    assert f"{val['cutoffs']['0.25']['rmse']:.3f} ({100 * val['cutoffs']['0.25']['retention']:.1f} %)" in table
+    curve = result["val"]["retention"]
+    assert curve["retention"][-1] == 1.0 and curve["rmse"][-1] == pytest.approx(val["rmse"])
+    assert {"bins", "ece", "coverage", "pit_histogram"} <= set(result["val"]["calibration"])
 
 
 def test_predict_writes_one_row_per_sample(files, capsys):

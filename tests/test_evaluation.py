@@ -10,7 +10,7 @@ import pytest
 
 from rainfall_core.errors import DataError
 from rainfall_core.evaluation import (calibration_table, check_features, evaluate, filter_by_error_prob,
-                                      mae, retention_curve, rmse)
+                                      mae, pit_values, retention_curve, rmse, score_split)
 from rainfall_core.model import MixtureOfExperts
 from rainfall_core.problem import make_problem
 
@@ -76,21 +76,28 @@ def _problem(rng, n_val=60, names=("a", "b")):
 def test_evaluate_reports_train_and_val_separately(rng):
     p = _problem(rng)
     model = MixtureOfExperts(1).fit(p.X_train, p.y_train, p.feature_names)
-    result = evaluate(model, p, curve=True)
+    result = evaluate(model, p)
     json.dumps(result, allow_nan=False)
-    assert result["train"]["n"] == 240 and result["val"]["n"] == 60
+    val = result["val"]["metrics"]
+    assert result["train"]["metrics"]["n"] == 240 and val["n"] == 60
     pred, err = model.predict(p.X_val)
-    assert result["val"]["rmse"] == pytest.approx(rmse(p.y_val, pred))
-    assert result["val"]["mae"] == pytest.approx(np.mean(np.abs(p.y_val - pred)))
+    assert val["rmse"] == pytest.approx(rmse(p.y_val, pred))
+    assert val["mae"] == pytest.approx(np.mean(np.abs(p.y_val - pred)))
     grid = np.linspace(0, 400, 400001)  # the mean log density of the targets, from the pdf on a grid
     pdf = model.posterior(p.X_val).pdf(grid)
     dens = np.array([np.interp(y, grid, row) for y, row in zip(p.y_val, pdf)])
-    assert result["val"]["lpd"] == pytest.approx(np.mean(np.log(dens)), abs=1e-4)
-    assert [c["cutoff"] for c in result["val"]["cutoffs"]] == [0.25, 0.10]
-    assert result["val"]["cutoffs"][0]["retention"] == pytest.approx(np.mean(err < 0.25))
-    assert result["train"]["retention_curve"]["retention"][-1] == 1.0
-    empty_val = _problem(rng, n_val=0)
-    assert evaluate(model, empty_val)["val"] is None
+    assert val["lpd"] == pytest.approx(np.mean(np.log(dens)), abs=1e-4)
+    assert list(val["cutoffs"]) == ["0.25", "0.1"]
+    assert val["cutoffs"]["0.25"]["retention"] == pytest.approx(np.mean(err < 0.25))
+    assert result["train"]["retention"]["retention"][-1] == 1.0
+    # The one schema: each split is exactly what score_split gives the experiments' results.json.
+    post = model.posterior(p.X_val)
+    pit = pit_values(p.y_val, post.expert_weights, post.expert_means, post.expert_stds, support=model.support)
+    assert result["val"] == score_split(p.y_val, pred, err, pit, cutoffs=(0.25, 0.10), bins=10,
+                                        window_rel=model.window_rel, window_floor_mmh=model.window_floor_mmh,
+                                        support=model.support, log_density=post.log_pdf(p.y_val))
+    empty = evaluate(model, _problem(rng, n_val=0))["val"]
+    assert empty["metrics"]["n"] == 0 and empty["metrics"]["rmse"] is None and empty["retention"]["retention"] == []
 
 
 def test_features_must_match_the_model(rng):

@@ -141,7 +141,7 @@ def test_cli_tune_writes_the_best_model_with_its_leaderboard(tmp_path, rng, caps
     model = load_model(out)
     assert (model.depth, model.degree) == (lb[0]["depth"], lb[0]["degree"])
     assert read_model_metadata(out)["extra"]["tune"]["leaderboard"] == lb
-    assert report["evaluation"]["val"]["mae"] > 0
+    assert report["evaluation"]["val"]["metrics"]["mae"] > 0  # the one scoring schema (evaluation.score_split)
     # the table form
     assert main(["tune", str(tmp_path / "p.csv"), "--out", str(tmp_path / "b2.rfm"), "--depths", "0",
                  "--workers", "1", "--quiet"]) == 0

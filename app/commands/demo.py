@@ -71,8 +71,8 @@ def run(args: argparse.Namespace) -> int:
         check_ports(host=args.host, port=args.port, viser_port=args.viser_port)
     session_dir = ensure_demo_session(cache_dir, preset, fresh=args.fresh)
     state, entry = prepare_state(session_dir)
-    val = (entry.metrics or {}).get("val", {})
-    if isinstance(val, dict) and "rmse" in val:
+    val = ((entry.metrics or {}).get("val") or {}).get("metrics", {})
+    if val.get("rmse") is not None:
         print(f"rainfall: model {entry.id}: validation RMSE {val['rmse']:.2f} mm/h", file=sys.stderr)
     if args.no_serve:
         print(f"demo session ready: {session_dir}")

@@ -1,6 +1,7 @@
 """`rainfall evaluate MODEL PROBLEM [--json]`: RMSE, MAE, mean log predictive density, and RMSE
 with retention below each error-probability cutoff (0.25, 0.10), for the train and validation
-splits."""
+splits. ``--json`` prints :func:`rainfall_core.evaluation.evaluate`: per split the one schema of
+``score_split`` (the experiments' results.json per split)."""
 
 from __future__ import annotations
 
@@ -18,9 +19,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "samples whose error probability is below each cutoff, with the fraction kept.")
     p.add_argument("model", type=Path, help="model file written by `rainfall train`")
     p.add_argument("problem", type=Path, help="regression problem file (.npz or .csv) with the model's features")
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    p.add_argument("--curve", action="store_true",
-                   help="with --json: also the RMSE-vs-retention curve of each split (every cutoff)")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object instead of a table: per split metrics, retention curve and "
+                        "calibration, the schema of the experiments' results.json")
     from rainfall_core.settings import CUTOFF, DEFAULT_CUTOFFS
 
     default = ",".join(f"{c:g}" for c in DEFAULT_CUTOFFS)
@@ -51,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     cutoffs = parse_cutoffs(args.cutoffs)
     model = load_model(args.model)
     problem = load_problem(args.problem)
-    result = evaluate(model, problem, cutoffs=cutoffs, curve=args.curve)
+    result = evaluate(model, problem, cutoffs=cutoffs)
     if args.json:
         print(json.dumps({"model_file": str(args.model), "problem": str(args.problem), **result}, allow_nan=False))
         return 0
@@ -60,22 +61,27 @@ def run(args: argparse.Namespace) -> int:
 
 
 def format_table(result: dict[str, Any], cutoffs: tuple[float, ...]) -> str:
-    """The evaluation as a small text table (one row per split)."""
+    """The evaluation as a small text table (one row per split), from each split's ``metrics``."""
+    from rainfall_core.evaluation import cutoff_key
+
     head = ["split", "n", "RMSE mm/h", "MAE mm/h", "log dens.", "mean err.p"] + [f"< {c:g}: RMSE (kept)" for c in cutoffs]
     rows = [head]
     for split in ("train", "val"):
-        r = result[split]
-        if r is None:
+        r = result[split]["metrics"]
+        if r["n"] == 0:
             rows.append([split, "0", "(empty split)", "", "", ""] + [""] * len(cutoffs))
             continue
-        lpd = "-" if r.get("lpd") is None else f"{r['lpd']:.3f}"
-        cells = [split, str(r["n"]), f"{r['rmse']:.3f}", f"{r['mae']:.3f}", lpd, f"{r['mean_error_prob']:.3f}"]
-        for f in r["cutoffs"]:
-            value = "-" if f["rmse"] is None else f"{f['rmse']:.3f}"
-            cells.append(f"{value} ({100 * f['retention']:.1f} %)")
+        cells = [split, str(r["n"])] + [_cell(r[k]) for k in ("rmse", "mae", "lpd", "mean_error_prob")]
+        for c in cutoffs:
+            f = r["cutoffs"][cutoff_key(c)]
+            cells.append(f"{_cell(f['rmse'])} ({100 * f['retention']:.1f} %)")
         rows.append(cells)
     widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
     lines = ["  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in rows]
     m = result["model"]
     lines.insert(0, f"depth {m['depth']}, thresholds {', '.join(f'{h:g}' for h in m['thresholds']) or 'none'} mm/h")
     return "\n".join(lines)
+
+
+def _cell(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f}"

@@ -111,8 +111,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(format_leaderboard(result))
     best = result.best
-    val = evaluation["val"]
-    tail = (f"; validation split: RMSE {val['rmse']:.3f} mm/h, MAE {val['mae']:.3f} mm/h" if val else
+    val = evaluation["val"]["metrics"]
+    tail = (f"; validation split: RMSE {val['rmse']:.3f} mm/h, MAE {val['mae']:.3f} mm/h" if val["n"] else
             "; the problem has no validation split")
     print(f"best: {best.candidate.describe()} (CV {result.metric} {_fmt(getattr(best, _metric_key(result.metric)))})"
           f"{tail}; wrote {args.out}")

@@ -31,7 +31,8 @@ def model_info(state: InspectorState, entry: ModelEntry) -> schemas.ModelInfo:
         depth=entry.depth, thresholds_mmh=floats(entry.thresholds), degree=int(getattr(entry.model, "degree", 2)),
         feature_names=[str(n) for n in (getattr(entry.model, "feature_names_", None) or [])],
         dataset=settings_model(entry.settings), created_s=entry.created_s, train_time_s=entry.train_time_s,
-        metrics=_json_safe(entry.metrics),
+        metrics=json_safe({split: block["metrics"] for split, block in entry.metrics.items()
+                            if split in ("train", "val") and block}),
         warnings=[w for w in (getattr(entry.model, "support_warning", None),) if w])
 
 
@@ -42,12 +43,12 @@ def job_info(job: TrainingJob) -> schemas.JobInfo:
         dataset=settings_model(job.settings), created_s=job.created_s, finished_s=job.finished_s)
 
 
-def _json_safe(value):
+def json_safe(value):
     """Metrics dicts may hold numpy scalars or NaN: make them plain JSON values."""
     if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
+        return {str(k): json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple, np.ndarray)):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     if isinstance(value, (np.floating, float)):
         v = float(value)
         return v if math.isfinite(v) else None

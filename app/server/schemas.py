@@ -193,7 +193,9 @@ class ModelInfo(BaseModel):
     dataset: DatasetSettingsModel
     created_s: float
     train_time_s: float | None
-    metrics: dict
+    metrics: dict = Field(description="per split (train, val) the metrics block of the one evaluation schema "
+                                      "(rainfall_core.evaluation.split_metrics: n, rmse, mae, lpd, mean_error_prob, "
+                                      "cutoffs); the whole schema is GET /api/models/{id}/metrics")
     warnings: list[str] = []
 
 

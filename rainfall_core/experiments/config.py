@@ -59,6 +59,7 @@ from typing import Any
 from rainfall_core import settings as S
 from rainfall_core.config import Section, load_toml
 from rainfall_core.errors import ConfigError, RainfallError
+from rainfall_core.evaluation import CALIBRATION_BINS
 from rainfall_core.io.session import PLATFORMS, is_session_dir, load_session
 from rainfall_core.model.settings import ModelConfig, parse_model_section
 from rainfall_core.preprocess.ground_truth import TRIM
@@ -238,7 +239,7 @@ def load_experiment_config(path: str | os.PathLike[str], *, cache_dir: str | os.
 
     ev = raw.sub("evaluation")
     cutoffs = S.check_cutoffs(ev.floats("cutoffs", S.DEFAULT_CUTOFFS), f"{ev.where} cutoffs")
-    bins = ev.int("calibration_bins", 10, minimum=2, maximum=100)
+    bins = ev.int("calibration_bins", CALIBRATION_BINS, minimum=2, maximum=100)
     ev.reject_unknown()
 
     timing = raw.sub("timing")

@@ -146,6 +146,7 @@ def _train_and_evaluate(run: RunSpec, problem: RegressionProblem, *, cutoffs: tu
     t0 = time.perf_counter()
     preds = {}
     pits = {}
+    log_density = {}
     for split in ("train", "val"):
         X, y = problem.split(split)
         if len(y):
@@ -153,13 +154,15 @@ def _train_and_evaluate(run: RunSpec, problem: RegressionProblem, *, cutoffs: tu
             pred, err = post.prediction, post.error_prob
             pits[split] = pit_values(y, post.expert_weights, post.expert_means, post.expert_stds,
                                      support=model.support)
+            log_density[split] = post.log_pdf(y)
         else:
             pred, err = np.zeros(0), np.zeros(0)
-            pits[split] = np.zeros(0)
+            pits[split] = log_density[split] = np.zeros(0)
         preds[split] = (y, np.asarray(pred, float), np.asarray(err, float))
     predict_s = time.perf_counter() - t0
     scores = {split: score_split(*preds[split], pits[split], cutoffs=cutoffs, bins=bins, window_rel=model.window_rel,
-                                 window_floor_mmh=model.window_floor_mmh, support=model.support) for split in preds}
+                                 window_floor_mmh=model.window_floor_mmh, support=model.support,
+                                 log_density=log_density[split]) for split in preds}
     samples = {}
     for split, (y, pred, err) in preds.items():
         t = problem.t_train if split == "train" else problem.t_val

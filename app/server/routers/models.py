@@ -12,7 +12,7 @@ from dataclasses import replace
 from fastapi import APIRouter, status
 
 from app.server import schemas
-from app.server.convert import job_info, model_info
+from app.server.convert import json_safe, job_info, model_info
 from app.server.deps import StateDep
 from app.state import DatasetSettings, ForbiddenPathError, InspectorState, UnknownIdError
 from rainfall_core.errors import DataError, RainfallError
@@ -90,9 +90,11 @@ def get_model(model_id: str, state: StateDep) -> schemas.ModelInfo:
     return model_info(state, state.model(resolve_model_id(state, model_id)))
 
 
-@router.get("/api/models/{model_id}/metrics", summary="RMSE and filter metrics on train and val")
+@router.get("/api/models/{model_id}/metrics",
+            summary="Scores on train and val: rainfall_core.evaluation.evaluate (per split metrics, retention, "
+                    "calibration)")
 def get_metrics(model_id: str, state: StateDep) -> dict:
-    return model_info(state, state.model(resolve_model_id(state, model_id))).metrics
+    return json_safe(state.model(resolve_model_id(state, model_id)).metrics)
 
 
 @router.post("/api/models/{model_id}/activate", response_model=schemas.ModelInfo,
