@@ -43,6 +43,7 @@ from app.cache import BoundedCache
 from rainfall_core import settings as S
 from rainfall_core.settings import DatasetSettings  # the one dataset-settings type (re-exported here)
 from rainfall_core.errors import DataError, RainfallError
+from rainfall_core.evaluation import EvaluationPoints, evaluation_points  # re-exported here
 from rainfall_core.io.session import Session
 from rainfall_core.model.modelfile import MODEL_EXTENSION
 from rainfall_core.problem import RegressionProblem
@@ -135,27 +136,6 @@ class TrainingJob:
     created_s: float = field(default_factory=time.time)
     finished_s: float | None = None
     future: Future | None = field(default=None, repr=False)
-
-
-@dataclass(frozen=True)
-class EvaluationPoints:
-    """Target, prediction and error probability of every window of a model's dataset.
-
-    Arrays (N,): ``target_mmh``, ``prediction_mmh``, ``error_prob``; ``split`` holds "train"/"val".
-    """
-
-    target_mmh: np.ndarray
-    prediction_mmh: np.ndarray
-    error_prob: np.ndarray
-    split: np.ndarray
-    t_s: np.ndarray | None
-
-    def select(self, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(target, prediction, error_prob) of ``"train"``, ``"val"`` or ``"all"``."""
-        if split == "all":
-            return self.target_mmh, self.prediction_mmh, self.error_prob
-        keep = self.split == split
-        return self.target_mmh[keep], self.prediction_mmh[keep], self.error_prob[keep]
 
 
 @dataclass(frozen=True)
@@ -638,13 +618,11 @@ class InspectorState:
         return self.submit_training(config, job.settings, name=name or f"{job_id} #{rank}", activate=activate)
 
     def training_targets(self, settings: DatasetSettings) -> dict[str, Any]:
-        """Where the training (and validation) targets of a dataset lie: sorted values (mm/h)
-        and the median of each segment (the set points), for the threshold editor."""
-        from rainfall_core.model.selection import set_points
+        """Where the targets of a dataset lie, for the threshold editor
+        (:func:`rainfall_core.model.selection.training_targets`)."""
+        from rainfall_core.model.selection import training_targets
 
-        problem = self.problem(settings)
-        return {"train_mmh": np.sort(problem.y_train), "val_mmh": np.sort(problem.y_val),
-                "set_points_mmh": set_points(problem.y_train, problem.group_train)}
+        return training_targets(self.problem(settings))
 
     def job(self, job_id: str) -> TrainingJob:
         with self._lock:
@@ -663,19 +641,8 @@ class InspectorState:
         """Predictions of a model on every training and validation window of its dataset."""
         entry = self.model(model_id)
 
-        def compute() -> EvaluationPoints:
-            problem = self.problem(entry.settings)
-            X = np.vstack([problem.X_train, problem.X_val])
-            pred, err = entry.model.predict(X)
-            t = None
-            if problem.t_train is not None and problem.t_val is not None:
-                t = np.concatenate([problem.t_train, problem.t_val])
-            return EvaluationPoints(
-                target_mmh=np.concatenate([problem.y_train, problem.y_val]),
-                prediction_mmh=np.asarray(pred, dtype=float), error_prob=np.asarray(err, dtype=float),
-                split=np.array(["train"] * len(problem.y_train) + ["val"] * len(problem.y_val)), t_s=t)
-
-        return self._eval_cache.get_or_compute(entry.id, compute)
+        return self._eval_cache.get_or_compute(
+            entry.id, lambda: evaluation_points(entry.model, self.problem(entry.settings)))
 
     def evaluation_points_ready(self, model_id: str | None = None) -> bool:
         """Whether asking for the evaluation points of a model is cheap: they are in memory, or its

@@ -201,6 +201,43 @@ def score_model(model: Any, X: np.ndarray, y: np.ndarray, *, cutoffs: tuple[floa
     return scores, pred, err
 
 
+@dataclass(frozen=True, eq=False)
+class EvaluationPoints:
+    """Target, prediction and error probability of every window of a problem, training rows first.
+
+    Arrays (N,): ``target_mmh``, ``prediction_mmh`` (mm/h), ``error_prob``; ``split`` holds
+    "train"/"val"; ``t_s`` the window times (s) when the problem has them for both splits, else None.
+    """
+
+    target_mmh: np.ndarray
+    prediction_mmh: np.ndarray
+    error_prob: np.ndarray
+    split: np.ndarray
+    t_s: np.ndarray | None
+
+    def select(self, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(target, prediction, error_prob) of ``"train"``, ``"val"`` or ``"all"``."""
+        if split == "all":
+            return self.target_mmh, self.prediction_mmh, self.error_prob
+        keep = self.split == split
+        return self.target_mmh[keep], self.prediction_mmh[keep], self.error_prob[keep]
+
+
+def evaluation_points(model: Any, problem: Any) -> EvaluationPoints:
+    """A fitted model's prediction and error probability on every training and validation window
+    of ``problem`` (a ``RegressionProblem`` with the model's features: DataError otherwise)."""
+    check_features(model, problem)
+    X = np.vstack([problem.X_train, problem.X_val])
+    pred, err = model.predict(X)
+    t = None
+    if problem.t_train is not None and problem.t_val is not None:
+        t = np.concatenate([problem.t_train, problem.t_val])
+    return EvaluationPoints(
+        target_mmh=np.concatenate([problem.y_train, problem.y_val]),
+        prediction_mmh=np.asarray(pred, dtype=float), error_prob=np.asarray(err, dtype=float),
+        split=np.array(["train"] * len(problem.y_train) + ["val"] * len(problem.y_val)), t_s=t)
+
+
 def check_features(model: Any, problem: Any) -> None:
     """DataError unless the problem's feature columns are exactly the model's, in order."""
     have, want = tuple(problem.feature_names), tuple(model.feature_names_)

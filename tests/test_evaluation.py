@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from rainfall_core.errors import DataError
-from rainfall_core.evaluation import (calibration_table, check_features, evaluate, filter_by_error_prob,
-                                      mae, pit_values, retention_curve, rmse, score_split)
+from rainfall_core.evaluation import (calibration_table, check_features, evaluate, evaluation_points,
+                                      filter_by_error_prob, mae, pit_values, retention_curve, rmse, score_split)
 from rainfall_core.model import MixtureOfExperts
 from rainfall_core.problem import make_problem
 
@@ -107,3 +107,18 @@ def test_features_must_match_the_model(rng):
         check_features(model, _problem(rng, names=("a", "c")))
     with pytest.raises(DataError, match="different order"):
         evaluate(model, _problem(rng, names=("b", "a")))
+
+
+def test_evaluation_points_cover_every_window_training_rows_first(rng):
+    p = _problem(rng)
+    model = MixtureOfExperts(1).fit(p.X_train, p.y_train, p.feature_names)
+    pts = evaluation_points(model, p)
+    assert pts.split.tolist() == ["train"] * 240 + ["val"] * 60 and pts.t_s is None
+    pred, err = model.predict(p.X_val)
+    y, got_pred, got_err = pts.select("val")
+    np.testing.assert_array_equal(y, p.y_val)
+    np.testing.assert_allclose(got_pred, pred)
+    np.testing.assert_allclose(got_err, err)
+    assert len(pts.select("all")[0]) == 300 and np.array_equal(pts.select("train")[0], p.y_train)
+    with pytest.raises(DataError, match="features differ"):
+        evaluation_points(model, _problem(rng, names=("a", "c")))

@@ -12,7 +12,7 @@ from rainfall_core.errors import ConfigError, DataError
 from rainfall_core.model import MixtureOfExperts, load_model, read_model_metadata, tree
 from rainfall_core.model.crossval import grouped_folds, make_folds
 from rainfall_core.model.selection import (Candidate, TuneSettings, build_best, gap_positions, neighbours,
-                                           parse_tune_section, threshold_sets, tune)
+                                           parse_tune_section, threshold_sets, training_targets, tune)
 from rainfall_core.model.settings import ModelConfig
 from rainfall_core.problem import make_problem, save_problem
 from selection_data import overfit_problem, regime_problem
@@ -176,3 +176,14 @@ def test_the_sample_tune_config_parses():
     base, s = settings_from_args(args)
     assert s.depths == (0, 1, 2, 3) and s.degrees == (2,) and s.budget_s == 120 and len(s.priors) == 2
     assert base.window_floor_mmh == 5.0
+
+
+def test_training_targets_are_the_sorted_targets_and_the_segments_set_points():
+    y = np.array([31.0, 5.0, 29.0, 6.0, 30.0, 4.0])
+    groups = np.array(["r:1", "r:0", "r:1", "r:0", "r:1", "r:0"])
+    p = make_problem(np.zeros((6, 1)), y, np.zeros((2, 1)), np.array([12.0, 3.0]), ["a"], group_train=groups)
+    t = training_targets(p)
+    assert t["train_mmh"].tolist() == [4.0, 5.0, 6.0, 29.0, 30.0, 31.0] and t["val_mmh"].tolist() == [3.0, 12.0]
+    assert t["set_points_mmh"].tolist() == [5.0, 30.0]  # the median of each segment, sorted
+    no_groups = make_problem(np.zeros((6, 1)), y, np.zeros((2, 1)), np.array([12.0, 3.0]), ["a"])
+    assert training_targets(no_groups)["set_points_mmh"].size == 0

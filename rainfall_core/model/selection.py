@@ -186,6 +186,13 @@ def set_points(y: np.ndarray, groups: np.ndarray | None) -> np.ndarray:
     return np.sort(np.array([np.median(y[g == name]) for name in np.unique(g)]))
 
 
+def training_targets(problem: RegressionProblem) -> dict[str, np.ndarray]:
+    """Where a problem's targets lie, for choosing thresholds: ``train_mmh`` and ``val_mmh`` (sorted
+    targets of each split, mm/h) and ``set_points_mmh`` (:func:`set_points` of the training split)."""
+    return {"train_mmh": np.sort(problem.y_train), "val_mmh": np.sort(problem.y_val),
+            "set_points_mmh": set_points(problem.y_train, problem.group_train)}
+
+
 def gap_positions(y: np.ndarray, groups: np.ndarray | None) -> np.ndarray:
     """Thresholds that cut no segment: midpoints between neighbouring set points whose segments'
     target ranges do not overlap (sorted, mm/h)."""
