@@ -1,0 +1,425 @@
+"""Velodyne VLS-128 / VLP-32C packets: the encoder the simulator streams with, and the decoder
+wrapper (``velodyne-decoder``) every live source reads with.
+
+Data packet (1206 bytes, UDP port 2368), per the sensors' user manuals::
+
+    12 firing blocks x 100 bytes:  uint16 block id (0xFFEE, 0xFFDD, 0xFFCC, 0xFFBB: lasers 0-31,
+                                   32-63, 64-95, 96-127; little-endian on the wire, so the bytes
+                                   read FF EE ...), uint16 azimuth (0.01 deg, 0..35999),
+                                   32 x (uint16 distance in 4 mm units, uint8 reflectivity)
+    uint32 timestamp               microseconds past the top of the hour of the first firing
+    uint8  return mode             0x37 strongest, 0x38 last, 0x39 dual
+    uint8  product id ("factory")  0xA1 VLS-128, 0x28 VLP-32C
+
+Columns (one firing of every laser at one azimuth) per packet:
+
+* VLS-128 single return: 3 columns x 4 banks = 12 blocks; dual return: 1 column, blocks 2k / 2k+1
+  = bank k's last / strongest return, blocks 8-11 empty (no returns; they repeat the column's
+  azimuth and bank ids, since decoders find revolutions by the last block's azimuth).
+* VLP-32C single return: 12 columns, one block each; dual return: 6 columns, blocks 2k / 2k+1 =
+  last / strongest return of column k.
+
+In dual mode a beam holding one echo reports it in both blocks, and when the strongest echo is
+also the last the strongest block holds the second strongest (``simulation.returns``).
+
+Azimuth increases clockwise seen from above (the head spins clockwise); the ROS frame's angle is
+``rot_correction - azimuth``. The simulator's column ``k`` (counter-clockwise, ``2 pi k / steps``)
+therefore goes out at azimuth slot ``s = -k mod steps``, in increasing azimuth.
+
+Lasers of one column do not fire at once: the VLS-128 fires 8 lasers per 2.665 us group (laser
+``l`` in group ``l // 8 + 2 (l // 64)``, 20 groups a sequence), the VLP-32C two lasers per
+2.304 us. The decoder turns each laser's delay into extra azimuth (``firing_delay_s``); the
+simulator's column fires every laser at the column's azimuth, so decoded points of a simulated
+frame are rotated by ``omega * delay`` (<= 0.12 deg) against it.
+
+Position packets (512 bytes, UDP port 8308): uint32 microseconds past the hour at byte 198, PPS
+status at 202, the NMEA ``$GPRMC`` sentence from byte 206. They give the hour the data packets'
+timestamps count from.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from rainfall_core.errors import ConfigError, DataError
+
+PACKET_BYTES = 1206
+POSITION_PACKET_BYTES = 512
+DATA_PORT = 2368
+POSITION_PORT = 8308
+BLOCKS = 12
+LASERS_PER_BLOCK = 32
+AZIMUTH_UNITS_PER_DEG = 100  # 0.01 deg
+BANK_IDS = (0xEEFF, 0xDDFF, 0xCCFF, 0xBBFF)
+RETURN_MODE_BYTES = {"strongest": 0x37, "last": 0x38, "dual": 0x39}
+PPS_LOCKED = 2
+#: ``return_type`` of the decoded points (velodyne-decoder 3): 0 unknown, then these bits.
+DECODED_RETURN_STRONGEST = 1
+DECODED_RETURN_LAST = 2
+
+_BLOCK = np.dtype([("bank", "<u2"), ("azimuth", "<u2"),
+                   ("measurements", [("distance", "<u2"), ("reflectivity", "u1")], (LASERS_PER_BLOCK,))])
+PACKET_DTYPE = np.dtype([("blocks", _BLOCK, (BLOCKS,)), ("stamp_us", "<u4"), ("return_mode", "u1"),
+                         ("product_id", "u1")])
+assert PACKET_DTYPE.itemsize == PACKET_BYTES
+
+
+@dataclass(frozen=True)
+class PacketFormat:
+    """Packet layout and timing of one sensor model.
+
+    Attributes:
+        model: the name users write (``VLS-128`` / ``VLP-32C``).
+        sensor: the simulator's sensor preset (``simulation.load_sensor``).
+        product_id: byte 1205 of every data packet.
+        n_lasers: lasers (channels).
+        distance_unit_m: range quantum of the distance field.
+        group_s, lasers_per_group: firing group duration and size (timing per the manual).
+    """
+
+    model: str
+    sensor: str
+    product_id: int
+    n_lasers: int
+    distance_unit_m: float
+    group_s: float
+    lasers_per_group: int
+
+    def columns_per_packet(self, return_mode: str) -> int:
+        """Columns (azimuth firings of every laser) in one data packet."""
+        dual = return_mode == "dual"
+        if self.n_lasers == 128:
+            return 1 if dual else 3
+        return 6 if dual else 12
+
+    def firing_delay_s(self) -> np.ndarray:
+        """(L,) seconds from a column's first firing to each laser's firing."""
+        lasers = np.arange(self.n_lasers)
+        group = lasers // self.lasers_per_group
+        if self.n_lasers == 128:
+            group = group + 2 * (lasers // 64)  # two recharge slots after lasers 0-63
+        return group * self.group_s
+
+    def decoder_model(self):
+        """The ``velodyne_decoder.Model`` of this sensor."""
+        import velodyne_decoder as vd
+        return vd.Model.VLS128 if self.n_lasers == 128 else vd.Model.VLP32C
+
+
+FORMATS = {
+    "VLS-128": PacketFormat("VLS-128", "vls128", 0xA1, 128, 0.004, 2.665e-6, 8),
+    "VLP-32C": PacketFormat("VLP-32C", "vlp32c", 0x28, 32, 0.004, 2.304e-6, 2),
+}
+PRODUCT_IDS = {f.product_id: f for f in FORMATS.values()}
+
+
+def packet_format(name: str, *, where: str = "model") -> PacketFormat:
+    """The format named ``name`` (``VLS-128``, ``vls128``, ``VLP-32C``, ``vlp32c``, any case).
+
+    Raises :class:`ConfigError` naming ``where`` and the known models otherwise.
+    """
+    key = name.strip().upper().replace("_", "-")
+    for fmt in FORMATS.values():
+        if key in (fmt.model, fmt.sensor.upper(), fmt.model.replace("-", "")):
+            return fmt
+    raise ConfigError(f"{where}: unknown sensor model '{name}' (known: {', '.join(FORMATS)})")
+
+
+def format_for_sensor(sensor) -> PacketFormat:
+    """The packet format of a simulator ``SensorModel`` (by its preset name)."""
+    return packet_format(sensor.name, where="sensor")
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoding (the simulator as a sensor)
+
+
+@dataclass
+class ColumnGrid:
+    """A frame on the sensor's firing grid, in azimuth-slot order.
+
+    ``distance`` / ``reflectivity``: (steps, L, R) uint16 / uint8, R = 1 (single return) or 2
+    (dual: index 0 last, 1 strongest); distance 0 = no return. ``unplaced``: points that did not
+    fall on a beam of the grid (should be 0 for simulator frames).
+    """
+
+    distance: np.ndarray
+    reflectivity: np.ndarray
+    unplaced: int
+
+
+def frame_to_grid(points: np.ndarray, sensor, fmt: PacketFormat, return_mode: str) -> ColumnGrid:
+    """Place a sensor-frame cloud (fields x y z intensity ring return_type) on the firing grid.
+
+    Each point's laser comes from its ring (rank of the laser's elevation), its column from its
+    angle minus the laser's azimuth offset; the distance field is the range in ``distance_unit_m``.
+    """
+    steps, n_l = sensor.azimuth_steps, sensor.n_lasers
+    n_ret = 2 if return_mode == "dual" else 1
+    dist = np.zeros((steps, n_l, n_ret), dtype=np.uint16)
+    refl = np.zeros((steps, n_l, n_ret), dtype=np.uint8)
+    if len(points) == 0:
+        return ColumnGrid(dist, refl, 0)
+    laser_of_ring = np.argsort(sensor.elevation_rad, kind="stable")
+    ring = points["ring"].astype(np.int64)
+    ok = ring < n_l
+    laser = laser_of_ring[np.minimum(ring, n_l - 1)]
+    x = points["x"].astype(np.float64)
+    y = points["y"].astype(np.float64)
+    z = points["z"].astype(np.float64)
+    angle = np.arctan2(y, x) - sensor.azimuth_offset_rad[laser]
+    column = np.rint(angle * steps / (2 * np.pi)).astype(np.int64) % steps
+    slot = (-column) % steps
+    units = np.rint(np.sqrt(x * x + y * y + z * z) / fmt.distance_unit_m)
+    ok &= (units > 0) & (units <= 65535)
+    units = units.astype(np.uint16)
+    inten = np.clip(np.rint(points["intensity"].astype(np.float64)), 0, 255).astype(np.uint8)
+    rtype = points["return_type"] if "return_type" in points.dtype.names else np.full(len(points), 3, np.uint8)
+    slot, laser, units, inten, rtype = slot[ok], laser[ok], units[ok], inten[ok], rtype[ok]
+    if n_ret == 1:
+        dist[slot, laser, 0] = units
+        refl[slot, laser, 0] = inten
+    else:
+        # 1 strongest -> strongest block, 2 last -> last block, 3 both -> both, 4 second strongest
+        # -> the strongest block (its strongest echo is the last one).
+        last = (rtype == 2) | (rtype == 3)
+        strong = (rtype == 1) | (rtype == 3) | (rtype == 4)
+        dist[slot[last], laser[last], 0] = units[last]
+        refl[slot[last], laser[last], 0] = inten[last]
+        dist[slot[strong], laser[strong], 1] = units[strong]
+        refl[slot[strong], laser[strong], 1] = inten[strong]
+    return ColumnGrid(dist, refl, int((~ok).sum()))
+
+
+def encode_grid(grid: ColumnGrid, fmt: PacketFormat, return_mode: str, *, frame_start_s: float,
+                frame_rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """Data packets of one revolution.
+
+    Returns ``(packets (P,) PACKET_DTYPE, send_times_s (P,))``: packet ``p``'s first column fires
+    at ``send_times_s[p]`` (unix s); its timestamp field is that time in us past the hour.
+    """
+    steps, n_l, n_ret = grid.distance.shape
+    cpp = fmt.columns_per_packet(return_mode)
+    if steps % cpp:
+        raise ConfigError(f"sensor azimuth_steps = {steps} is not a multiple of the {cpp} columns of a "
+                          f"{fmt.model} {return_mode}-return packet")
+    n_p = steps // cpp
+    pk = np.zeros(n_p, dtype=PACKET_DTYPE)
+    az_slot = np.rint(np.arange(steps) * 36000.0 / steps).astype(np.int64) % 36000
+    d, r = grid.distance, grid.reflectivity
+    blocks = pk["blocks"]
+    if fmt.n_lasers == 128:
+        if n_ret == 1:
+            # (P, 3 columns, 4 banks, 32) -> 12 blocks
+            blocks["measurements"]["distance"][:] = d[:, :, 0].reshape(n_p, 3 * 4, 32)
+            blocks["measurements"]["reflectivity"][:] = r[:, :, 0].reshape(n_p, 3 * 4, 32)
+            blocks["bank"][:] = np.tile(np.array(BANK_IDS, dtype=np.uint16), 3)
+            blocks["azimuth"][:] = np.repeat(az_slot.reshape(n_p, 3), 4, axis=1)
+        else:
+            # (P, 4 banks, 32, 2 returns) -> (P, 4, 2, 32) -> blocks 0..7
+            blocks["measurements"]["distance"][:, :8] = d.reshape(n_p, 4, 32, 2).transpose(0, 1, 3, 2).reshape(n_p, 8, 32)
+            blocks["measurements"]["reflectivity"][:, :8] = r.reshape(n_p, 4, 32, 2).transpose(0, 1, 3, 2).reshape(n_p, 8, 32)
+            blocks["bank"][:, :8] = np.repeat(np.array(BANK_IDS, dtype=np.uint16), 2)
+            blocks["bank"][:, 8:] = np.array(BANK_IDS, dtype=np.uint16)
+            blocks["azimuth"][:] = az_slot[:, None]
+    else:
+        if n_ret == 1:
+            blocks["measurements"]["distance"][:] = d[:, :, 0].reshape(n_p, 12, 32)
+            blocks["measurements"]["reflectivity"][:] = r[:, :, 0].reshape(n_p, 12, 32)
+            blocks["azimuth"][:] = az_slot.reshape(n_p, 12)
+        else:
+            blocks["measurements"]["distance"][:] = d.reshape(n_p, 6, 32, 2).transpose(0, 1, 3, 2).reshape(n_p, 12, 32)
+            blocks["measurements"]["reflectivity"][:] = r.reshape(n_p, 6, 32, 2).transpose(0, 1, 3, 2).reshape(n_p, 12, 32)
+            blocks["azimuth"][:] = np.repeat(az_slot.reshape(n_p, 6), 2, axis=1)
+        blocks["bank"][:] = BANK_IDS[0]
+    t = frame_start_s + np.arange(n_p) * cpp / (steps * frame_rate_hz)
+    pk["stamp_us"] = np.floor(np.mod(t, 3600.0) * 1e6).astype(np.uint32)
+    pk["return_mode"] = RETURN_MODE_BYTES[return_mode]
+    pk["product_id"] = fmt.product_id
+    return pk, t
+
+
+def position_packet(t_s: float) -> bytes:
+    """A 512-byte position packet for unix time ``t_s`` (PPS locked, ``$GPRMC`` with date)."""
+    buf = bytearray(POSITION_PACKET_BYTES)
+    us = int(math.floor(math.fmod(t_s, 3600.0) * 1e6))
+    buf[0xC6:0xCA] = us.to_bytes(4, "little")
+    buf[0xCA] = PPS_LOCKED
+    tm = time.gmtime(t_s)
+    frac = t_s - math.floor(t_s)
+    body = (f"GPRMC,{tm.tm_hour:02d}{tm.tm_min:02d}{tm.tm_sec + frac:06.3f},A,5824.0000,N,02643.0000,E,"
+            f"000.0,000.0,{tm.tm_mday:02d}{tm.tm_mon:02d}{tm.tm_year % 100:02d},,,A")
+    check = 0
+    for ch in body.encode("ascii"):
+        check ^= ch
+    sentence = f"${body}*{check:02X}\r\n".encode("ascii")
+    buf[0xCE:0xCE + len(sentence)] = sentence
+    return bytes(buf)
+
+
+def hour_start_from_position(packet: bytes) -> float | None:
+    """Unix time of the top of the hour a position packet's NMEA sentence names (None if absent
+    or invalid)."""
+    import velodyne_decoder as vd
+    if len(packet) != POSITION_PACKET_BYTES:
+        return None
+    tel = vd.TelemetryPacket(packet)
+    info = tel.parse_nmea()
+    if info is None:
+        return None
+    import calendar
+    try:
+        t = calendar.timegm((int(info.utc_year), int(info.utc_month), int(info.utc_day), int(info.utc_hours), 0, 0))
+    except (ValueError, OverflowError):  # a malformed sentence is "no time", not a crash
+        return None
+    return float(t) if info.utc_year > 0 else None
+
+
+# ---------------------------------------------------------------------------------------------
+# Decoding (velodyne-decoder)
+
+
+def sensor_calibration(sensor):
+    """A ``velodyne_decoder.Calibration`` of the simulator's sensor: its per-laser elevation and
+    azimuth offset, beams from one origin.
+
+    The decoder's built-in factory tables also hold each laser's vertical optical offset (up to
+    2 cm): decoded with those, a simulated point moves by that offset, well inside a rain drop's
+    footprint. A stream from ``rainfall simulate`` decodes exactly with this calibration
+    (``velodyne://...&calibration=simulator``).
+    """
+    import velodyne_decoder as vd
+    lines = [f"num_lasers: {sensor.n_lasers}", f"distance_resolution: {format_for_sensor(sensor).distance_unit_m}",
+             "lasers:"]
+    for i, (rot, vert) in enumerate(zip(sensor.azimuth_offset_rad, sensor.elevation_rad)):
+        lines += [f"  - laser_id: {i}", f"    rot_correction: {float(rot)!r}", f"    vert_correction: {float(vert)!r}"]
+    return vd.Calibration.from_string("\n".join(lines) + "\n")
+
+#: Fields of the decoded clouds (the pipeline's point layout: ``io.pointcloud2``).
+DECODED_DTYPE = np.dtype([("x", np.float32), ("y", np.float32), ("z", np.float32), ("intensity", np.float32),
+                          ("ring", np.uint16), ("return_type", np.uint8)])
+
+
+def check_packet(data: bytes, fmt: PacketFormat) -> str | None:
+    """Why ``data`` is not a data packet of ``fmt`` (None when it is one).
+
+    Checked before the decoder sees it: size, product id, return mode byte and block ids.
+    """
+    if len(data) != PACKET_BYTES:
+        return f"{len(data)} bytes, expected {PACKET_BYTES}"
+    pid = data[-1]
+    if pid != fmt.product_id:
+        other = PRODUCT_IDS.get(pid)
+        named = f" ({other.model})" if other else ""
+        return f"product id 0x{pid:02X}{named}, expected 0x{fmt.product_id:02X} ({fmt.model}): wrong model=?"
+    if data[-2] not in RETURN_MODE_BYTES.values():
+        return f"return mode byte 0x{data[-2]:02X} is none of 0x37/0x38/0x39"
+    bank = int.from_bytes(data[0:2], "little")
+    if bank not in BANK_IDS:
+        return f"first block id 0x{bank:04X} is not a Velodyne block id"
+    return None
+
+
+class PacketDecoder:
+    """Packets in, whole revolutions out (``velodyne_decoder.StreamDecoder``).
+
+    ``feed(host_time_s, data)`` returns ``(stamp_s, points DECODED_DTYPE)`` when ``data`` closes
+    a revolution, else None. Malformed packets are refused before the decoder (``check_packet``)
+    and counted in ``rejected`` with the last reason in ``last_error``. ``stamp_s`` is the
+    revolution's first packet time: the sensor's own timestamp (us past the hour) on the hour of
+    the last position packet when one was seen (``set_hour``), else the host's receive time.
+    """
+
+    def __init__(self, fmt: PacketFormat, *, calibration=None, max_range_m: float = 250.0) -> None:
+        import velodyne_decoder as vd
+        self.fmt = fmt
+        cfg = vd.Config()
+        cfg.model = fmt.decoder_model()
+        if calibration is not None:
+            cfg.calibration = calibration
+        cfg.max_range = float(max_range_m)
+        cfg.min_range = 0.0
+        cfg.timestamp_first_packet = True
+        self._vd = vd
+        self._config = cfg
+        self._decoder = vd.StreamDecoder(cfg)
+        self.hour_start_s: float | None = None
+        self.rejected = 0
+        self.accepted = 0
+        self.last_error: str | None = None
+        self._first_stamp: float | None = None
+
+    def set_hour(self, hour_start_s: float) -> None:
+        self.hour_start_s = hour_start_s
+
+    def packet_time(self, host_time_s: float, data: bytes) -> float:
+        """The packet's time: the sensor's timestamp on the known hour, else ``host_time_s``."""
+        if self.hour_start_s is None:
+            return host_time_s
+        us = int.from_bytes(data[1200:1204], "little")
+        t = self.hour_start_s + us * 1e-6
+        # The hour rolled over after the last position packet.
+        if t < host_time_s - 1800.0:
+            t += 3600.0
+        return t
+
+    def feed(self, host_time_s: float, data: bytes):
+        reason = check_packet(data, self.fmt)
+        if reason is not None:
+            self.rejected += 1
+            self.last_error = reason
+            return None
+        self.accepted += 1
+        t = self.packet_time(host_time_s, data)
+        try:
+            result = self._decoder.decode(t, data, True)
+        except Exception as exc:  # noqa: BLE001 - the C++ decoder raises RuntimeError subclasses
+            self.rejected += 1
+            self.last_error = f"decoder: {exc}"
+            self._decoder = self._vd.StreamDecoder(self._config)
+            return None
+        if result is None:
+            return None
+        return self._convert(result)
+
+    def finish(self):
+        """The last, partial revolution (None if there is none)."""
+        result = self._decoder.finish(True)
+        return None if result is None else self._convert(result)
+
+    def _convert(self, result):
+        stamp, cloud = result
+        t = _host_stamp(stamp)
+        out = np.empty(len(cloud), dtype=DECODED_DTYPE)
+        for name in ("x", "y", "z", "intensity", "ring", "return_type"):
+            out[name] = cloud[name]
+        return t, out
+
+
+def _host_stamp(stamp) -> float:
+    """Seconds of a velodyne-decoder ``TimePair`` (or a float): the time we fed it."""
+    for attr in ("host",):
+        v = getattr(stamp, attr, None)
+        if v is not None:
+            return float(v)
+    return float(stamp)
+
+
+def decode_packets(packets, fmt: PacketFormat, times_s=None, *, calibration=None) -> list[tuple[float, np.ndarray]]:
+    """Decode a sequence of packets (bytes or PACKET_DTYPE records) into revolutions."""
+    dec = PacketDecoder(fmt, calibration=calibration)
+    out = []
+    for i, p in enumerate(packets):
+        data = p.tobytes() if isinstance(p, np.void) else bytes(p)
+        t = float(times_s[i]) if times_s is not None else 0.0
+        r = dec.feed(t, data)
+        if r is not None:
+            out.append(r)
+    r = dec.finish()
+    if r is not None:
+        out.append(r)
+    return out
