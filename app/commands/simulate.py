@@ -10,6 +10,11 @@ Examples::
     rainfall simulate sample_configs/sim_demo.toml --out /tmp/demo-session
     rainfall simulate sample_configs/sim_primary.toml --out sessions/primary --seed 3
     rainfall simulate sample_configs/sim_demo.toml --out /tmp/s --rates 10,20,40 --segment-duration 120
+
+The simulator as a sensor (Velodyne data packets, ``rainfall_core.live.simsensor``)::
+
+    rainfall simulate sample_configs/sim_demo.toml --stream udp://127.0.0.1:2368 --realtime
+    rainfall simulate sample_configs/sim_demo.toml --format pcap --out /tmp/pcap-session --segment-duration 5
 """
 
 from __future__ import annotations
@@ -25,14 +30,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("simulate", help="simulate a rain facility session (bags + disdrometer log + manifest)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("preset", metavar="PRESET.toml", help="simulator preset (see sample_configs/sim_*.toml)")
-    p.add_argument("--out", required=True, metavar="DIR", help="session folder to create (must not exist or be empty)")
+    p.add_argument("--out", metavar="DIR", help="session folder to create (must not exist or be empty)")
+    p.add_argument("--stream", metavar="udp://HOST:PORT", default=None,
+                   help="send the frames as Velodyne data packets instead of writing a session")
+    p.add_argument("--realtime", action="store_true", help="with --stream: pace the packets at the sensor's rate")
     p.add_argument("--segment-duration", metavar="S", type=str, default=None,
                    help="seconds of every constant-rate segment (overrides the preset)")
     p.add_argument("--rates", metavar="R1,R2,...", default=None,
                    help="rain rates in mm/h of the segments of every recording (overrides the preset)")
     p.add_argument("--seed", metavar="N", type=str, default=None, help="random seed (overrides the preset)")
-    p.add_argument("--format", choices=("mcap", "sqlite3", "ros1"), default=None,
-                   help="bag format (default: the preset's, normally mcap)")
+    p.add_argument("--format", choices=("mcap", "sqlite3", "ros1", "pcap"), default=None,
+                   help="bag format (default: the preset's, normally mcap); pcap: Velodyne packets, one .pcap "
+                        "per recording")
     p.add_argument("--quiet", action="store_true", help="no size estimate or progress bar")
     p.set_defaults(func=run)
 
@@ -51,7 +60,12 @@ def run(args: argparse.Namespace) -> int:
     from rainfall_core.fileio import check_output_dir
     from rainfall_core.simulation import load_preset, parse_rates, simulate_session
 
-    check_output_dir(args.out, inputs=(args.preset,), force_option=None)  # before any work
+    if args.stream is None and args.out is None:
+        raise ConfigError("simulate: give --out DIR (a session) or --stream udp://HOST:PORT (a live sensor)")
+    if args.stream is not None and (args.out is not None or args.format is not None):
+        raise ConfigError("simulate: --stream sends packets; it takes no --out or --format")
+    if args.out is not None:
+        check_output_dir(args.out, inputs=(args.preset,), force_option=None)  # before any work
 
     seed = _number(args.seed, "--seed", int)
     if seed is not None and seed < 0:
@@ -59,11 +73,40 @@ def run(args: argparse.Namespace) -> int:
     duration = _number(args.segment_duration, "--segment-duration", float)
     rates = parse_rates(args.rates) if args.rates is not None else None
     preset = load_preset(args.preset)
-    preset = preset.with_overrides(segment_duration_s=duration, rates_mmh=rates, seed=seed, fmt=args.format)
-    session = simulate_session(preset, Path(args.out), progress=not args.quiet)
+    fmt = None if args.format == "pcap" else args.format
+    preset = preset.with_overrides(segment_duration_s=duration, rates_mmh=rates, seed=seed, fmt=fmt)
+    if args.stream is not None:
+        return _stream(preset, args)
+    if args.format == "pcap":
+        from rainfall_core.live.simsensor import write_pcap_session
+        session = write_pcap_session(preset, Path(args.out), progress=not args.quiet)
+    else:
+        session = simulate_session(preset, Path(args.out), progress=not args.quiet)
     size = sum(f.stat().st_size for f in session.root.rglob("*") if f.is_file())
     n_seg = len(session.segments)
     print(f"wrote {session.root} ({size / 2**20:.1f} MB): {len(session.recordings)} recording(s), {n_seg} segment(s), "
-          f"sensor {session.sensor}, format {preset.fmt}")
+          f"sensor {session.sensor}, format {args.format or preset.fmt}")
     print(f"next: rainfall features {session.root}", file=sys.stderr)
+    return 0
+
+
+def _stream(preset, args: argparse.Namespace) -> int:
+    import time
+
+    from rainfall_core.live.simsensor import parse_udp_target, sensor_frames, stream_udp
+    from rainfall_core.live.velodyne import format_for_sensor
+
+    host, port = parse_udp_target(args.stream)
+    fmt = format_for_sensor(preset.sensor)
+    if not args.quiet:
+        print(f"rainfall simulate: streaming {fmt.model} packets ({preset.sensor.return_mode} return) to "
+              f"{host}:{port}{' in real time' if args.realtime else ''}; Ctrl-C stops", file=sys.stderr, flush=True)
+    # The session clock starts now, so the packets' timestamps are the wall clock's.
+    frames = sensor_frames(preset, start_time_s=time.time())
+    try:
+        stats = stream_udp(frames, preset.sensor, host, port, realtime=args.realtime)
+    except KeyboardInterrupt:
+        print("rainfall simulate: stopped", file=sys.stderr)
+        return 130
+    print(f"sent {stats.frames} frames, {stats.packets} packets ({stats.bytes / 2**20:.1f} MB) to {host}:{port}")
     return 0

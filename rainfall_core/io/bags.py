@@ -7,6 +7,9 @@ with the ROS 2 Humble / ROS 1 Noetic definitions as fallback.
 Every failure is a :class:`~rainfall_core.errors.BagError` naming the bag, and the topic and
 message where it happened: a missing, truncated or corrupt bag, an unknown topic (the message
 lists the topics the bag has), a topic of the wrong type, a message that does not decode.
+
+A Velodyne pcap file (``.pcap``) reads as a bag with one cloud topic (any name): the cloud
+functions below hand it to ``rainfall_core.live.pcap``.
 """
 
 from __future__ import annotations
@@ -295,6 +298,13 @@ def _messages(reader: Any, path: Path, topic: str, conns: list[Any], start_ns: i
 
 def inspect_bag(path: str | Path) -> BagInfo:
     """Topics (type, message count), time range and the PointCloud2 layout of each cloud topic."""
+    if _pcap(path):
+        from rainfall_core.live import pcap
+        times = pcap.pcap_frame_times_ns(path)
+        fmt = pcap.detect_format(path)
+        start, end = (times[0] / 1e9, times[-1] / 1e9) if len(times) else (0.0, 0.0)
+        return BagInfo(path=Path(path), storage=f"pcap ({fmt.model})", start_s=start, end_s=end,
+                       message_count=len(times), topics=(TopicInfo(pcap.PCAP_TOPIC, POINTCLOUD2, len(times)),))
     p, storage = _resolve(path)
     with open_bag(p) as reader:
         topics = []
@@ -312,6 +322,11 @@ def inspect_bag(path: str | Path) -> BagInfo:
         start = reader.start_time / 1e9 if count else 0.0
         end = reader.end_time / 1e9 if count else 0.0
     return BagInfo(path=p, storage=storage, start_s=start, end_s=end, message_count=count, topics=tuple(topics))
+
+
+def _pcap(path: str | Path) -> bool:
+    from rainfall_core.live.pcap import is_pcap
+    return is_pcap(path)
 
 
 def _ns(t_s: float | None) -> int | None:
@@ -340,6 +355,10 @@ def iter_clouds(path: str | Path, topic: str, start_s: float | None = None, stop
         :class:`Frame` with ``t_s`` from ``header.stamp`` (the bag time if the stamp is zero) and
         the decoded points (non-finite points dropped).
     """
+    if _pcap(path):
+        from rainfall_core.live.pcap import iter_pcap_frames
+        yield from iter_pcap_frames(path, start_s, stop_s, bounds=bounds, select=select)
+        return
     p, _ = _resolve(path)
     with open_bag(p) as reader:
         conns = _connections(reader, p, topic, (POINTCLOUD2,))
@@ -363,6 +382,10 @@ def iter_clouds(path: str | Path, topic: str, start_s: float | None = None, stop
 
 def bag_time_span_s(path: str | Path) -> tuple[float, float]:
     """(first, last) bag time of any message (unix s), from the bag's index; (0, 0) if empty."""
+    if _pcap(path):
+        from rainfall_core.live.pcap import pcap_frame_times_ns
+        t = pcap_frame_times_ns(path)
+        return (t[0] / 1e9, t[-1] / 1e9) if len(t) else (0.0, 0.0)
     p, _ = _resolve(path)
     with open_bag(p) as reader:
         if not reader.message_count:
@@ -372,6 +395,9 @@ def bag_time_span_s(path: str | Path) -> tuple[float, float]:
 
 def topic_message_count(path: str | Path, topic: str) -> int:
     """Number of messages of ``topic`` (0 if the bag does not have it), from the bag's index."""
+    if _pcap(path):
+        from rainfall_core.live.pcap import pcap_frame_times_ns
+        return len(pcap_frame_times_ns(path))
     with open_bag(path) as reader:
         info = reader.topics.get(topic)
         return int(info.msgcount) if info is not None else 0
@@ -379,6 +405,9 @@ def topic_message_count(path: str | Path, topic: str) -> int:
 
 def cloud_times(path: str | Path, topic: str) -> np.ndarray:
     """(F,) int64 bag times (ns) of the messages of a PointCloud2 topic, in order (no decoding)."""
+    if _pcap(path):
+        from rainfall_core.live.pcap import pcap_frame_times_ns
+        return pcap_frame_times_ns(path)
     p, _ = _resolve(path)
     with open_bag(p) as reader:
         conns = _connections(reader, p, topic, (POINTCLOUD2,))
@@ -398,6 +427,9 @@ def cloud_times(path: str | Path, topic: str) -> np.ndarray:
 def read_cloud_at(path: str | Path, topic: str, bag_time_ns: int, *, bounds: Bounds | None = None,
                   label_field: str = "label") -> Frame:
     """The cloud of ``topic`` logged at ``bag_time_ns`` (random access through the bag index)."""
+    if _pcap(path):
+        from rainfall_core.live.pcap import read_pcap_frame_at
+        return read_pcap_frame_at(path, bag_time_ns, bounds=bounds)
     for frame in _clouds_between(path, topic, bag_time_ns, bounds, label_field):
         return frame
     raise BagError(f"{path}: topic {topic} has no message at bag time {bag_time_ns / 1e9:.6f} s")

@@ -1,0 +1,263 @@
+"""The rain-facility simulator as a Velodyne sensor: its frames as UDP packets or a pcap file.
+
+``sensor_frames(preset)`` walks the preset's recordings on the session clock like
+``simulation.simulate_session`` does (same schedule, same seeds, same disdrometer log) and yields
+every frame's full raw cloud (every beam: the sensor sends everything) with the disdrometer
+readings that fall before it. ``stream_udp`` sends them as data packets (and a position packet a
+second) to ``HOST:PORT``, paced in real time or as fast as the machine goes; ``write_pcap_session``
+writes them as a session directory with one pcap recording per preset recording, a
+``disdrometer.csv`` and a ``session.toml`` that ``rainfall features`` reads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import socket
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rainfall_core.errors import ConfigError, RainfallError
+from rainfall_core.live.velodyne import (DATA_PORT, POSITION_PORT, PACKET_BYTES, encode_grid, format_for_sensor,
+                                         frame_to_grid, position_packet)
+
+
+@dataclass
+class SensorFrame:
+    """One simulated revolution: start time (unix s), set rate, raw cloud, disdrometer readings
+    (``(t_s, rate_mmh)`` arrays of the readings since the previous frame), recording name."""
+
+    t_s: float
+    rate_mmh: float
+    points: np.ndarray
+    readings: tuple[np.ndarray, np.ndarray]
+    recording: str
+
+
+def _full_raw(preset):
+    from rainfall_core.simulation.frame import RawCloudOptions
+    return dataclasses.replace(preset.raw, mode="full", decimation=1) if preset.raw.mode != "full" else preset.raw
+
+
+def sensor_frames(preset, *, seed: int | None = None, start_time_s: float | None = None,
+                  max_frames: int | None = None) -> Iterator[SensorFrame]:
+    """Every frame of ``preset`` (all recordings in order), full raw cloud.
+
+    ``start_time_s`` moves the session clock (e.g. to now, for a live demo); ``max_frames`` stops
+    early.
+    """
+    from rainfall_core.simulation.disdrometer import disdrometer_log
+    from rainfall_core.simulation.frame import FrameSimulator
+    from rainfall_core.simulation.scene import make_scene
+    from rainfall_core.simulation.schedule import RateSchedule
+    from rainfall_core.simulation.session import _trajectory, frame_times, plan_session
+
+    if seed is not None or start_time_s is not None:
+        preset = dataclasses.replace(preset, seed=preset.seed if seed is None else seed,
+                                     start_time_s=preset.start_time_s if start_time_s is None else start_time_s)
+    plans = plan_session(preset)
+    all_segs = [s for p in plans for s in p.segments]
+    sim = FrameSimulator(preset.sensor, make_scene(preset.scene), rain=preset.rain, raw=_full_raw(preset))
+    root = np.random.SeedSequence(preset.seed)
+    seq_sched, seq_disdro, *seq_recs = root.spawn(2 + len(plans))
+    schedule = RateSchedule(all_segs, np.random.default_rng(seq_sched), transition_s=preset.transition_s,
+                            fluctuation_rel=preset.fluctuation.fluctuation_rel,
+                            fluctuation_time_s=preset.fluctuation.fluctuation_time_s,
+                            local_fluctuation_rel=preset.fluctuation.local_fluctuation_rel,
+                            local_fluctuation_time_s=preset.fluctuation.local_fluctuation_time_s)
+    log_t, log_rate = disdrometer_log(preset.disdrometer, schedule, all_segs[0].settle_start_s, all_segs[-1].end_s,
+                                      np.random.default_rng(seq_disdro))
+    f_hz = preset.sensor.frame_rate_hz
+    k = 0
+    n = 0
+    for plan, seq in zip(plans, seq_recs):
+        rng = np.random.default_rng(seq)
+        traj = _trajectory(plan.spec)
+        for seg in plan.segments:
+            times = frame_times(seg, f_hz)
+            for t, rate in zip(times, schedule.rate(times)):
+                k0 = k
+                while k < len(log_t) and log_t[k] <= t:
+                    k += 1
+                frame = sim.frame(rng, float(rate), traj.pose(t - plan.drive_start_s))
+                yield SensorFrame(float(t), float(rate), frame.raw, (log_t[k0:k], log_rate[k0:k]), plan.spec.name)
+                n += 1
+                if max_frames is not None and n >= max_frames:
+                    return
+
+
+def frame_packets(frame: SensorFrame, sensor) -> tuple[np.ndarray, np.ndarray]:
+    """Data packets (PACKET_DTYPE) of one frame and their send times (unix s)."""
+    fmt = format_for_sensor(sensor)
+    grid = frame_to_grid(frame.points, sensor, fmt, sensor.return_mode)
+    return encode_grid(grid, fmt, sensor.return_mode, frame_start_s=frame.t_s, frame_rate_hz=sensor.frame_rate_hz)
+
+
+def parse_udp_target(text: str) -> tuple[str, int]:
+    """``udp://HOST:PORT`` -> (host, port). Only loopback and private hosts are the user's call;
+    the default is 127.0.0.1."""
+    if not text.startswith("udp://"):
+        raise ConfigError(f"--stream: '{text}' is not udp://HOST:PORT")
+    rest = text[len("udp://"):]
+    host, _, port = rest.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"--stream: '{text}' is not udp://HOST:PORT with a port in 1..65535")
+    return host.strip("[]"), int(port)
+
+
+@dataclass
+class StreamStats:
+    frames: int = 0
+    packets: int = 0
+    bytes: int = 0
+    late_s: float = 0.0  # how far behind real time the sender fell at worst
+
+
+def stream_udp(frames: Iterator[SensorFrame], sensor, host: str, port: int = DATA_PORT, *, realtime: bool = True,
+               position_port: int | None = POSITION_PORT, on_frame: Callable[[SensorFrame], None] | None = None,
+               stop: Callable[[], bool] | None = None) -> StreamStats:
+    """Send every frame's packets to ``host:port`` (a position packet each second to
+    ``position_port``). ``realtime``: each packet leaves at its firing time relative to the
+    first (the stream's clock starts now); else as fast as possible. ``on_frame`` sees each frame
+    before it is sent (e.g. to pass the disdrometer readings on)."""
+    stats = StreamStats()
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+    except socket.gaierror as exc:
+        raise ConfigError(f"--stream: cannot resolve '{host}': {exc}") from None
+    family, _, _, _, addr = infos[0]
+    sock = socket.socket(family, socket.SOCK_DGRAM)
+    pos_addr = (addr[0], position_port) if position_port else None
+    wall0 = None
+    t0 = None
+    next_position = None
+    try:
+        for frame in frames:
+            if stop is not None and stop():
+                break
+            if on_frame is not None:
+                on_frame(frame)
+            packets, times = frame_packets(frame, sensor)
+            raw = packets.tobytes()
+            if wall0 is None:
+                wall0, t0 = time.monotonic(), float(times[0])
+                next_position = math.floor(t0)
+            for i in range(len(packets)):
+                if realtime:
+                    due = wall0 + (times[i] - t0)
+                    lag = time.monotonic() - due
+                    if lag < 0:
+                        if lag < -0.002:  # sleep in ~ms steps; the socket buffer evens out the rest
+                            time.sleep(-lag)
+                    else:
+                        stats.late_s = max(stats.late_s, lag)
+                if pos_addr is not None and times[i] >= next_position:
+                    sock.sendto(position_packet(float(times[i])), pos_addr)
+                    next_position += 1.0
+                try:
+                    sock.sendto(raw[i * PACKET_BYTES:(i + 1) * PACKET_BYTES], addr)
+                except OSError as exc:  # nobody listening (ICMP port unreachable on loopback): keep going
+                    if exc.errno not in (111, 113):
+                        raise
+                stats.packets += 1
+                stats.bytes += PACKET_BYTES
+            stats.frames += 1
+    finally:
+        sock.close()
+    return stats
+
+
+def pcap_bytes_per_frame(sensor) -> int:
+    """Bytes one revolution takes in a pcap file (data packets with their frame headers)."""
+    fmt = format_for_sensor(sensor)
+    n = sensor.azimuth_steps // fmt.columns_per_packet(sensor.return_mode)
+    return n * (PACKET_BYTES + 42 + 16)
+
+
+def write_pcap_session(preset, out_dir: str | Path, *, seed: int | None = None, progress: bool = True):
+    """Write ``preset`` as a session of pcap recordings (``DIR/<recording>.pcap``), the
+    disdrometer CSV and ``session.toml``; returns the loaded session.
+
+    The packets carry no labels: the manifest's ``[features] noise`` is ``background``.
+    """
+    from rainfall_core.fileio import atomic_directory, check_output_dir
+    from rainfall_core.io.session import (DisdrometerSource, Recording, Segment, Session, Topics, load_session,
+                                          write_session_manifest)
+    from rainfall_core.live.pcap import PCAP_TOPIC, PcapWriter
+    from rainfall_core.simulation.disdrometer import RATE_COLUMN, TIME_COLUMN, write_disdrometer_csv
+    from rainfall_core.simulation.session import frame_times, plan_session
+
+    out = Path(out_dir).absolute()
+    check_output_dir(out, option="", force_option=None)
+    sensor = preset.sensor
+    plans = plan_session(preset)
+    n_frames = sum(len(frame_times(s, sensor.frame_rate_hz)) for p in plans for s in p.segments)
+    expected = n_frames * pcap_bytes_per_frame(sensor)
+    check_output_dir(out, option="", force_option=None, expected_bytes=expected)
+    if progress:
+        print(f"rainfall simulate: {n_frames} frames as {format_for_sensor(sensor).model} packets "
+              f"({sensor.return_mode} return); expected size about {expected / 2**20:.0f} MB", file=sys.stderr,
+              flush=True)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n_frames, unit="frame", desc="simulate", file=sys.stderr, dynamic_ncols=True)
+    log_t: list[np.ndarray] = []
+    log_r: list[np.ndarray] = []
+    try:
+        with atomic_directory(out) as tmp:
+            writers: dict[str, PcapWriter] = {}
+            try:
+                next_position: dict[str, float] = {}
+                for frame in sensor_frames(preset, seed=seed):
+                    w = writers.get(frame.recording)
+                    if w is None:
+                        w = writers[frame.recording] = PcapWriter(tmp / f"{frame.recording}.pcap")
+                        next_position[frame.recording] = math.floor(frame.t_s)
+                    log_t.append(frame.readings[0])
+                    log_r.append(frame.readings[1])
+                    packets, times = frame_packets(frame, sensor)
+                    raw = packets.tobytes()
+                    for i, t in enumerate(times):
+                        if t >= next_position[frame.recording]:
+                            w.write(float(t), position_packet(float(t)), POSITION_PORT)
+                            next_position[frame.recording] += 1.0
+                        w.write(float(t), raw[i * PACKET_BYTES:(i + 1) * PACKET_BYTES])
+                    if bar is not None:
+                        bar.update(1)
+            except BaseException:
+                for w in writers.values():
+                    w.abort()
+                raise
+            for w in writers.values():
+                w.close()
+            t_all = np.concatenate(log_t) if log_t else np.zeros(0)
+            r_all = np.concatenate(log_r) if log_r else np.zeros(0)
+            write_disdrometer_csv(tmp / "disdrometer.csv", t_all, r_all)
+            segments, validation = [], []
+            for p in plans:
+                for s in p.segments:
+                    segments.append(Segment(recording=s.recording, start_s=s.start_s, end_s=s.end_s, name=s.name,
+                                            nominal_rate_mmh=s.rate_mmh))
+                    half = min(preset.validation_s, (s.end_s - s.start_s) / 2.0) / 2.0
+                    mid = 0.5 * (s.start_s + s.end_s)
+                    validation.append(Segment(recording=s.recording, start_s=mid - half, end_s=mid + half,
+                                              name=f"{s.name}-validation"))
+            session = Session(root=tmp, name=preset.name, sensor=sensor.name, frame_rate_hz=sensor.frame_rate_hz,
+                              topics=Topics(cloud=PCAP_TOPIC),
+                              disdrometer=DisdrometerSource(csv=tmp / "disdrometer.csv", time_column=TIME_COLUMN,
+                                                            rate_column=RATE_COLUMN),
+                              recordings=tuple(Recording(name=p.spec.name, bag=tmp / f"{p.spec.name}.pcap",
+                                                         platform=p.spec.platform) for p in plans),
+                              segments=tuple(segments), validation=tuple(validation),
+                              feature_defaults={"noise": "background"})
+            write_session_manifest(session)
+    finally:
+        if bar is not None:
+            bar.close()
+    return load_session(out)
