@@ -23,7 +23,7 @@ import numpy as np
 
 from rainfall_core.errors import BagError
 from rainfall_core.live.velodyne import (DATA_PORT, PACKET_BYTES, POSITION_PACKET_BYTES, POSITION_PORT, PRODUCT_IDS,
-                                         PacketDecoder, PacketFormat, hour_start_from_position)
+                                         PacketDecoder, PacketFormat)
 
 PCAP_SUFFIXES = (".pcap", ".pcapng")
 SENSOR_IP = "192.168.1.201"   # Velodyne factory address (written into the files' IP headers only)
@@ -179,9 +179,7 @@ def iter_pcap_revolutions(path: str | os.PathLike[str], fmt: PacketFormat | None
     for t, port, data in iter_udp(path, stats):
         if len(data) == POSITION_PACKET_BYTES:
             stats.position_packets += 1
-            hour = hour_start_from_position(data)
-            if hour is not None:
-                dec.set_hour(hour)
+            dec.set_position(data)
             continue
         stats.data_packets += 1
         out = dec.feed(t, data)

@@ -261,22 +261,28 @@ def position_packet(t_s: float) -> bytes:
     return bytes(buf)
 
 
-def hour_start_from_position(packet: bytes) -> float | None:
-    """Unix time of the top of the hour a position packet's NMEA sentence names (None if absent
-    or invalid)."""
+def position_time(packet: bytes) -> float | None:
+    """Unix time a position packet's NMEA ``$GPRMC`` sentence gives (None if absent or invalid)."""
+    import calendar
+
     import velodyne_decoder as vd
     if len(packet) != POSITION_PACKET_BYTES:
         return None
-    tel = vd.TelemetryPacket(packet)
-    info = tel.parse_nmea()
-    if info is None:
+    info = vd.TelemetryPacket(packet).parse_nmea()
+    if info is None or info.utc_year <= 0:
         return None
-    import calendar
     try:
-        t = calendar.timegm((int(info.utc_year), int(info.utc_month), int(info.utc_day), int(info.utc_hours), 0, 0))
+        t = calendar.timegm((int(info.utc_year), int(info.utc_month), int(info.utc_day), int(info.utc_hours),
+                             int(info.utc_minutes), 0))
     except (ValueError, OverflowError):  # a malformed sentence is "no time", not a crash
         return None
-    return float(t) if info.utc_year > 0 else None
+    return float(t) + float(info.utc_seconds)
+
+
+def hour_start_from_position(packet: bytes) -> float | None:
+    """Unix time of the top of the hour a position packet names (None if absent or invalid)."""
+    t = position_time(packet)
+    return None if t is None else math.floor(t / 3600.0) * 3600.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -348,23 +354,37 @@ class PacketDecoder:
         self._config = cfg
         self._decoder = vd.StreamDecoder(cfg)
         self.hour_start_s: float | None = None
+        self.position_s: float | None = None
         self.rejected = 0
         self.accepted = 0
         self.last_error: str | None = None
         self._first_stamp: float | None = None
 
+    def set_position(self, packet: bytes) -> bool:
+        """Take the time of a position packet (True if it had one)."""
+        t = position_time(packet)
+        if t is None:
+            return False
+        self.position_s = t
+        self.hour_start_s = math.floor(t / 3600.0) * 3600.0
+        return True
+
     def set_hour(self, hour_start_s: float) -> None:
         self.hour_start_s = hour_start_s
+        self.position_s = hour_start_s
 
     def packet_time(self, host_time_s: float, data: bytes) -> float:
-        """The packet's time: the sensor's timestamp on the known hour, else ``host_time_s``."""
+        """The packet's time: the sensor's timestamp on the hour of the last position packet,
+        else ``host_time_s``."""
         if self.hour_start_s is None:
             return host_time_s
         us = int.from_bytes(data[1200:1204], "little")
         t = self.hour_start_s + us * 1e-6
-        # The hour rolled over after the last position packet.
-        if t < host_time_s - 1800.0:
+        # The hour rolled over between the position packet and this one (or just before it).
+        if t < self.position_s - 1800.0:
             t += 3600.0
+        elif t > self.position_s + 1800.0:
+            t -= 3600.0
         return t
 
     def feed(self, host_time_s: float, data: bytes):

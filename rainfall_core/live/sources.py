@@ -1,0 +1,394 @@
+"""Sources of frames behind one interface, named by one string (``--source`` / ``--live``).
+
+==============================================  ==================================================
+``velodyne://HOST:PORT?model=VLS-128``           UDP data packets of a VLS-128 or VLP-32C (any
+                                                 return mode); ``&calibration=simulator`` decodes
+                                                 with the simulator's beam table,
+                                                 ``&calibration=FILE.yml`` with a factory file;
+                                                 ``&position_port=8308`` (0: none) for the hour
+``pcap:FILE[?rate=realtime|fast]``               a Velodyne pcap recording, replayed at the
+                                                 capture's pace (default) or as fast as it decodes
+``bag:PATH[?topic=/lidar/points&rate=...]``      a bag's PointCloud2 topic, or a session
+                                                 directory's cloud topic (``&recording=NAME``)
+==============================================  ==================================================
+
+Every source has ``frames(stop)`` (an iterator of :class:`LiveFrame`, ending when ``stop`` is set
+or the recording ends) and ``stats`` (:class:`SourceStats`: packets, refused packets and why,
+packets lost by azimuth gaps, reordered packets, frames, seconds since the last packet). Bad
+packets, silence and loss are counted and shown, never raised; only what the user must fix
+(a port in use, an unknown model, a missing file) raises :class:`ConfigError` before streaming.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
+
+import numpy as np
+
+from rainfall_core.errors import ConfigError, RainfallError
+from rainfall_core.live.velodyne import (DATA_PORT, PACKET_BYTES, POSITION_PACKET_BYTES, POSITION_PORT, PacketDecoder,
+                                         PacketFormat, packet_format)
+
+RATES = ("realtime", "fast")
+#: Seconds without a packet after which a network source reports itself silent.
+SILENT_AFTER_S = 2.0
+#: Socket receive buffer asked for (the kernel may grant less): ~0.4 s of a dual-return VLS-128.
+RECEIVE_BUFFER_BYTES = 8 * 2**20
+
+
+@dataclass
+class LiveFrame:
+    """One revolution: time (unix s, the sensor's), points (x y z intensity ring return_type
+    [label]), and the wall time its last packet arrived (monotonic s) for latency figures."""
+
+    t_s: float
+    points: np.ndarray
+    received_s: float
+
+
+@dataclass
+class SourceStats:
+    """Counters every source keeps (JSON-able with ``as_dict``)."""
+
+    kind: str = ""
+    description: str = ""
+    packets: int = 0
+    bytes: int = 0
+    rejected_packets: int = 0
+    lost_packets: int = 0
+    reordered_packets: int = 0
+    position_packets: int = 0
+    frames: int = 0
+    last_error: str | None = None
+    last_packet_age_s: float | None = None
+    silent: bool = False
+    ended: bool = False
+    message: str = ""
+    _last_packet_mono: float | None = field(default=None, repr=False)
+
+    def as_dict(self) -> dict:
+        d = {k: v for k, v in asdict(self).items() if not k.startswith("_")}
+        if self._last_packet_mono is not None:
+            d["last_packet_age_s"] = round(time.monotonic() - self._last_packet_mono, 3)
+        return d
+
+
+class LossCounter:
+    """Lost and reordered packets from the first block's azimuth sequence.
+
+    The azimuth advances by a fixed step per packet at a constant spin rate; a jump of k steps
+    means k - 1 packets lost, a step backwards (not a revolution's wrap) a reordered packet.
+    """
+
+    def __init__(self) -> None:
+        self.prev: int | None = None
+        self.step: float | None = None
+        self.lost = 0
+        self.reordered = 0
+
+    def add(self, data: bytes) -> None:
+        az = int.from_bytes(data[2:4], "little")
+        if self.prev is None:
+            self.prev = az
+            return
+        d = (az - self.prev) % 36000
+        if d > 18000:  # backwards
+            self.reordered += 1
+            return
+        self.prev = az
+        if d == 0:
+            return
+        if self.step is None or d < self.step:
+            self.step = float(d) if self.step is None else 0.9 * self.step + 0.1 * d
+        else:
+            self.step = 0.99 * self.step + 0.01 * min(d, 1.5 * self.step)
+        k = int(round(d / self.step))
+        if k > 1 and d > 1.5 * self.step:
+            self.lost += k - 1
+
+
+def _query(url: str) -> tuple[str, dict[str, str]]:
+    head, _, q = url.partition("?")
+    params = {k: v[-1] for k, v in parse_qs(q, keep_blank_values=True).items()}
+    return head, params
+
+
+def _reject_unknown(params: dict, known: tuple[str, ...], spec: str) -> None:
+    extra = sorted(set(params) - set(known))
+    if extra:
+        raise ConfigError(f"source '{spec}': unknown option(s) {', '.join(extra)} (known: {', '.join(known)})")
+
+
+def _rate(params: dict, spec: str) -> str:
+    rate = params.get("rate", "realtime")
+    if rate not in RATES:
+        raise ConfigError(f"source '{spec}': rate must be one of {', '.join(RATES)}, got '{rate}'")
+    return rate
+
+
+def parse_source(spec: str):
+    """The source named by ``spec`` (see the module docstring). ConfigError for a bad name."""
+    spec = spec.strip()
+    if spec.startswith("velodyne://"):
+        u = urlsplit(spec)
+        _, params = _query(spec)
+        _reject_unknown(params, ("model", "calibration", "position_port"), spec)
+        if "model" not in params:
+            raise ConfigError(f"source '{spec}': say which sensor: ?model=VLS-128 or ?model=VLP-32C")
+        fmt = packet_format(params["model"], where=f"source '{spec}': model=")
+        try:
+            port = u.port or DATA_PORT
+        except ValueError:
+            raise ConfigError(f"source '{spec}': the port must be a number in 1..65535") from None
+        host = u.hostname or "127.0.0.1"
+        pos = params.get("position_port", str(POSITION_PORT))
+        if not pos.isdigit() or int(pos) > 65535:
+            raise ConfigError(f"source '{spec}': position_port must be a port number (0: none)")
+        return UdpSource(host, port, fmt, calibration=params.get("calibration"), position_port=int(pos) or None)
+    if spec.startswith("pcap:"):
+        head, params = _query(spec[len("pcap:"):])
+        _reject_unknown(params, ("rate", "calibration"), spec)
+        path = Path(head)
+        if not path.is_file():
+            raise ConfigError(f"source '{spec}': pcap file '{path}' not found")
+        return PcapSource(path, rate=_rate(params, spec), calibration=params.get("calibration"))
+    if spec.startswith("bag:"):
+        head, params = _query(spec[len("bag:"):])
+        _reject_unknown(params, ("topic", "rate", "recording"), spec)
+        return BagSource(Path(head), topic=params.get("topic"), recording=params.get("recording"),
+                         rate=_rate(params, spec))
+    raise ConfigError(f"source '{spec}' is none of velodyne://HOST:PORT?model=..., pcap:FILE, bag:PATH")
+
+
+def _calibration(value: str | None, fmt: PacketFormat):
+    if value is None:
+        return None
+    if value == "simulator":
+        from rainfall_core.live.velodyne import sensor_calibration
+        from rainfall_core.simulation import load_sensor
+        return sensor_calibration(load_sensor(fmt.sensor))
+    import velodyne_decoder as vd
+    p = Path(value)
+    if not p.is_file():
+        raise ConfigError(f"calibration file '{p}' not found (or say calibration=simulator)")
+    try:
+        return vd.Calibration.read(str(p))
+    except Exception as exc:  # noqa: BLE001 - the library's YAML errors
+        raise ConfigError(f"{p}: not a Velodyne calibration file ({exc})") from None
+
+
+def _bind_udp(host: str, port: int, what: str) -> socket.socket:
+    s = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+        s.bind((host, port))
+    except OSError as exc:
+        s.close()
+        raise ConfigError(f"cannot receive {what} on UDP {host}:{port} ({exc.strerror}): another program (a driver, "
+                          f"VeloView, a second inspector) is using the port; stop it or choose another port") from None
+    s.settimeout(0.2)
+    return s
+
+
+class UdpSource:
+    """Velodyne packets from the network (see the module docstring)."""
+
+    def __init__(self, host: str, port: int, fmt: PacketFormat, *, calibration: str | None = None,
+                 position_port: int | None = POSITION_PORT) -> None:
+        self.fmt = fmt
+        self.host, self.port = host, port
+        self.decoder = PacketDecoder(fmt, calibration=_calibration(calibration, fmt))
+        self.stats = SourceStats(kind="velodyne", description=f"{fmt.model} packets on udp://{host}:{port}")
+        self.loss = LossCounter()
+        self.sock = _bind_udp(host, port, f"{fmt.model} data packets")
+        self.pos_sock = None
+        self._note = "" if position_port else "no position port: frame times from the sensor's clock on this host's hour"
+        if position_port:
+            try:
+                self.pos_sock = _bind_udp(host, position_port, "position packets")
+                self.pos_sock.setblocking(False)
+            except ConfigError as exc:
+                # Frame times then come from the host clock: say so, keep going.
+                self._note = f"no position packets: {exc}"
+        self.stats.message = self._note
+
+    @property
+    def bound_port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def close(self) -> None:
+        self.sock.close()
+        if self.pos_sock is not None:
+            self.pos_sock.close()
+
+    def _positions(self) -> None:
+        if self.pos_sock is None:
+            return
+        while True:
+            try:
+                data = self.pos_sock.recv(2048)
+            except (BlockingIOError, socket.timeout, OSError):
+                return
+            self.stats.position_packets += 1
+            self.decoder.set_position(data)
+
+    def frames(self, stop: threading.Event) -> Iterator[LiveFrame]:
+        st = self.stats
+        buf = bytearray(2048)
+        view = memoryview(buf)
+        last_pos_check = 0.0
+        while not stop.is_set():
+            try:
+                n = self.sock.recv_into(buf)
+            except socket.timeout:
+                self._silence()
+                continue
+            except OSError as exc:
+                st.last_error = f"receive failed: {exc.strerror or exc}"
+                self._silence()
+                continue
+            now = time.monotonic()
+            st._last_packet_mono = now
+            if st.silent or not st.frames:
+                st.silent = False
+                st.message = self._note
+            st.packets += 1
+            st.bytes += n
+            if now - last_pos_check > 0.5:
+                self._positions()
+                last_pos_check = now
+            data = bytes(view[:n])
+            before = self.decoder.rejected
+            out = self.decoder.feed(time.time(), data)
+            st.rejected_packets = self.decoder.rejected
+            st.last_error = self.decoder.last_error
+            if self.decoder.rejected == before:
+                self.loss.add(data)
+                st.lost_packets, st.reordered_packets = self.loss.lost, self.loss.reordered
+            if out is not None:
+                st.frames += 1
+                yield LiveFrame(out[0], out[1], time.monotonic())
+
+    def _silence(self) -> None:
+        st = self.stats
+        age = None if st._last_packet_mono is None else time.monotonic() - st._last_packet_mono
+        if age is None or age > SILENT_AFTER_S:
+            st.silent = True
+            st.message = (f"no packets on udp://{self.host}:{self.port} "
+                          f"{'yet' if age is None else f'for {age:.0f} s'}: is the sensor on and sending to "
+                          f"this address and port?")
+
+
+def _pace(rate: str, t_s: float, t0: list, stop: threading.Event) -> bool:
+    """Sleep until ``t_s`` (recording time) is due on the wall clock; False when stopped."""
+    if rate != "realtime":
+        return not stop.is_set()
+    now = time.monotonic()
+    if not t0:
+        t0.extend((now, t_s))
+        return not stop.is_set()
+    due = t0[0] + (t_s - t0[1])
+    while due - time.monotonic() > 0:
+        if stop.wait(min(0.05, due - time.monotonic())):
+            return False
+    return True
+
+
+class PcapSource:
+    """A pcap recording replayed (see the module docstring)."""
+
+    def __init__(self, path: Path, *, rate: str = "realtime", calibration: str | None = None) -> None:
+        from rainfall_core.live.pcap import detect_format
+        self.path = path
+        try:
+            self.fmt = detect_format(path)
+        except RainfallError as exc:
+            raise ConfigError(str(exc)) from None
+        self.rate = rate
+        self.calibration = _calibration(calibration, self.fmt)
+        self.stats = SourceStats(kind="pcap", description=f"{self.fmt.model} pcap {path} ({rate})")
+
+    def close(self) -> None:
+        pass
+
+    def frames(self, stop: threading.Event) -> Iterator[LiveFrame]:
+        from rainfall_core.live.pcap import iter_udp
+        st = self.stats
+        dec = PacketDecoder(self.fmt, calibration=self.calibration)
+        loss = LossCounter()
+        t0: list = []
+        try:
+            for t, _port, data in iter_udp(self.path):
+                if not _pace(self.rate, t, t0, stop):
+                    return
+                st.packets += 1
+                st.bytes += len(data)
+                st._last_packet_mono = time.monotonic()
+                if len(data) == POSITION_PACKET_BYTES:
+                    st.position_packets += 1
+                    dec.set_position(data)
+                    continue
+                before = dec.rejected
+                out = dec.feed(t, data)
+                st.rejected_packets, st.last_error = dec.rejected, dec.last_error
+                if dec.rejected == before:
+                    loss.add(data)
+                    st.lost_packets, st.reordered_packets = loss.lost, loss.reordered
+                if out is not None:
+                    st.frames += 1
+                    yield LiveFrame(out[0], out[1], time.monotonic())
+            out = dec.finish()
+            if out is not None:
+                st.frames += 1
+                yield LiveFrame(out[0], out[1], time.monotonic())
+        except RainfallError as exc:
+            st.last_error = str(exc)
+        st.ended = True
+        st.message = "recording ended"
+
+
+class BagSource:
+    """A bag's cloud topic replayed (see the module docstring)."""
+
+    def __init__(self, path: Path, *, topic: str | None = None, recording: str | None = None,
+                 rate: str = "realtime") -> None:
+        from rainfall_core.io.session import is_session_dir, load_session
+        if not path.exists():
+            raise ConfigError(f"bag or session '{path}' not found")
+        self.session = None
+        if is_session_dir(path):
+            session = load_session(path)
+            rec = session.recording(recording) if recording else session.recordings[0]
+            self.session = session
+            path, topic = rec.bag, topic or session.topics.cloud
+        if topic is None:
+            raise ConfigError(f"source 'bag:{path}': say which cloud topic (?topic=/lidar/points)")
+        self.path, self.topic, self.rate = path, topic, rate
+        self.stats = SourceStats(kind="bag", description=f"bag {path} topic {topic} ({rate})")
+
+    def close(self) -> None:
+        pass
+
+    def frames(self, stop: threading.Event) -> Iterator[LiveFrame]:
+        from rainfall_core.io.bags import iter_clouds
+        st = self.stats
+        t0: list = []
+        try:
+            for f in iter_clouds(self.path, self.topic):
+                if not _pace(self.rate, f.t_s, t0, stop):
+                    return
+                st.frames += 1
+                st.packets += 1
+                st._last_packet_mono = time.monotonic()
+                yield LiveFrame(f.t_s, f.points, time.monotonic())
+        except RainfallError as exc:
+            st.last_error = str(exc)
+        st.ended = True
+        st.message = "recording ended"
