@@ -59,6 +59,9 @@ def read_disdrometer_csv(path: str | os.PathLike[str], time_column: str = "time"
 
     Returns:
         ``(t_s (M,), rate_mmh (M,))`` float64, strictly increasing times.
+
+    A log of OTT Parsivel2 telegrams (one numbered telegram per line, ``io.parsivel``) in place
+    of the CSV is read as such (the columns do not apply).
     """
     p = Path(path)
     if not p.is_file():
@@ -68,6 +71,9 @@ def read_disdrometer_csv(path: str | os.PathLike[str], time_column: str = "time"
         if size > MAX_LOG_BYTES:
             raise DataError(f"{p}: disdrometer log of {size / 2**20:.0f} MiB is over the limit of "
                             f"{MAX_LOG_BYTES // 2**20} MiB; split it by session")
+        from rainfall_core.io.parsivel import looks_like_telegrams, read_telegram_log
+        if looks_like_telegrams(p):
+            return read_telegram_log(p)
         text = p.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError:
         raise DataError(f"{p}: not a UTF-8 text file") from None

@@ -20,7 +20,8 @@ Example::
     disdrometer = "/disdrometer/rain_rate" # optional: std_msgs/Float64 (or Float32), mm/h
 
     [disdrometer]
-    csv = "disdrometer.csv"      # optional when [topics].disdrometer is given
+    csv = "disdrometer.csv"      # optional when [topics].disdrometer is given; may also be a log
+                                 # of OTT Parsivel2 telegrams (rainfall_core.io.parsivel)
     time_column = "time"         # unix seconds or ISO 8601
     rate_column = "rain_rate_mmh"
 
