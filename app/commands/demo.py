@@ -5,6 +5,10 @@ Runs offline on a fresh machine. The simulated session is kept in the user cache
 reused on the next run once it is complete; ``--fresh`` simulates it again. ``--no-serve`` stops
 after preparing (session, features, model), ``--exit-after SECONDS`` serves for that long: both
 are for scripted checks.
+
+``--live``: the simulator streams the demo preset as VLS-128 packets over loopback
+(``--udp-port``) and the inspector follows the stream (``/live`` page, 3D view), see
+``app.live.demo``.
 """
 
 from __future__ import annotations
@@ -33,6 +37,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", metavar="TOML", help=f"simulator preset (default: sample_configs/{DEMO_PRESET})")
     p.add_argument("--fresh", action="store_true", help="simulate the session again even if it is cached")
     p.add_argument("--no-serve", action="store_true", help="prepare session, features and model, then exit")
+    p.add_argument("--live", action="store_true",
+                   help="stream the simulator as a Velodyne sensor over loopback and follow it live")
+    p.add_argument("--udp-port", type=int, default=2368, help="with --live: the packets' UDP port (default 2368; "
+                   "position packets go to the next port)")
     p.set_defaults(func=run)
 
 
@@ -91,6 +99,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_serve:
         check_ports(host=args.host, port=args.port, viser_port=args.viser_port)
     session_dir = ensure_demo_session(cache_dir, preset, fresh=args.fresh)
+    if args.live:
+        return _run_live(args, session_dir, preset)
     state, entry = prepare_state(session_dir)
     val = (entry.metrics or {}).get("val", {})
     if isinstance(val, dict) and "rmse" in val:
@@ -101,3 +111,28 @@ def run(args: argparse.Namespace) -> int:
         return 0
     return serve_state(state, host=args.host, port=args.port, viser_port=args.viser_port,
                        exit_after_s=args.exit_after)
+
+
+def _run_live(args: argparse.Namespace, session_dir: Path, preset: Path) -> int:
+    import threading
+    from types import SimpleNamespace
+
+    from app.commands.serve import run_live
+    from app.live.demo import SimulatedParsivel, ensure_live_model, start_simulator
+
+    model = ensure_live_model(session_dir)
+    if args.no_serve:
+        print(f"demo session and live model ready: {model}")
+        return 0
+    udp, pos = args.udp_port, args.udp_port + 1
+    source = f"velodyne://127.0.0.1:{udp}?model=VLS-128&calibration=simulator&position_port={pos}"
+    stop = threading.Event()
+    parsivel = SimulatedParsivel()
+    live_args = SimpleNamespace(session=None, model=str(model), live=source, disdrometer=parsivel, record=None,
+                                noise=None, ring_minutes=5.0, host=args.host, port=args.port,
+                                viser_port=args.viser_port, exit_after=args.exit_after)
+    try:
+        return run_live(live_args, before_serving=lambda _svc: start_simulator(preset, "127.0.0.1", udp, pos, stop,
+                                                                              disdrometer=parsivel))
+    finally:
+        stop.set()

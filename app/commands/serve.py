@@ -3,6 +3,12 @@
 Without ``--model`` the model stored with the session (``SESSION/model.rfm``) is used; if there is
 none, the default model (depth 2, the paper's primary thresholds) is trained from the session's
 features first, with progress on stderr, and stored there for the next start.
+
+Live facility mode (``--live SOURCE``, see ``rainfall_core.live.sources``) follows a sensor
+stream instead: the page at ``/live`` and the 3D view show the estimate as it comes::
+
+    rainfall serve --live "velodyne://127.0.0.1:2368?model=VLS-128" --model model.rfm
+    rainfall serve SESSION --live "pcap:run.pcap?rate=fast" --disdrometer serial:/dev/ttyUSB0 --record /data/demo-1
 """
 
 from __future__ import annotations
@@ -22,10 +28,29 @@ DEFAULT_HOST = "127.0.0.1"
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("serve", help="serve the inspector (web page, API, 3D view) for a session",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("session", metavar="SESSION", help="session directory (holds session.toml)")
+    p.add_argument("session", metavar="SESSION", nargs="?", default=None,
+                   help="session directory (holds session.toml); optional with --live and --model")
     add_server_options(p)
     p.add_argument("--model", metavar="MODEL", help="model file (.rfm) to serve instead of the session's")
+    add_live_options(p)
     p.set_defaults(func=run)
+
+
+def add_live_options(p: argparse.ArgumentParser) -> None:
+    """The live options of ``serve`` (``demo --live`` sets them itself)."""
+    g = p.add_argument_group("live facility mode")
+    g.add_argument("--live", metavar="SOURCE", default=None,
+                   help='follow a stream: "velodyne://HOST:PORT?model=VLS-128|VLP-32C", "pcap:FILE[?rate=fast]", '
+                        '"bag:PATH"')
+    g.add_argument("--disdrometer", metavar="SRC", default=None,
+                   help="live ground truth: serial:PORT[?baud=19200], tcp://HOST:PORT (Parsivel2 telegrams), "
+                        "telegrams:FILE, csv:FILE")
+    g.add_argument("--record", metavar="DIR", default=None,
+                   help="write the run as a session directory (MCAP + disdrometer CSV + session.toml)")
+    g.add_argument("--noise", choices=("none", "label", "background"), default=None,
+                   help="noise extraction on the stream (default: background for packets, the model's for bags)")
+    g.add_argument("--ring-minutes", type=float, default=5.0, metavar="MIN",
+                   help="minutes of the stream kept to scrub back (default 5)")
 
 
 def add_server_options(p: argparse.ArgumentParser) -> None:
@@ -176,7 +201,79 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.live is not None:
+        return run_live(args)
+    if args.session is None:
+        raise ConfigError("serve: give a SESSION directory (or --live SOURCE with --model)")
+    for opt in ("disdrometer", "record", "noise"):
+        if getattr(args, opt) is not None:
+            raise ConfigError(f"--{opt} works with --live only")
     check_ports(host=args.host, port=args.port, viser_port=args.viser_port)
     state, _ = prepare_state(args.session, model_path=args.model)
     return serve_state(state, host=args.host, port=args.port, viser_port=args.viser_port,
                        exit_after_s=args.exit_after)
+
+
+def run_live(args: argparse.Namespace, *, before_serving=None) -> int:
+    """``serve --live``: the live service, its page and 3D view (and the session's API if one is
+    given). ``before_serving(service)`` runs once the stream is listening (``demo --live`` starts
+    its simulator there)."""
+    from app.live.service import LiveService, load_live_model
+    from app.state import InspectorState
+
+    check_ports(host=args.host, port=args.port, viser_port=args.viser_port)
+    if not 0 < args.ring_minutes <= 60:
+        raise ConfigError(f"--ring-minutes must be within 0..60, got {args.ring_minutes:g}")
+    if args.session is not None:
+        state, _ = prepare_state(args.session, model_path=args.model)  # trains and stores a model if none
+    else:
+        state = InspectorState(())
+    try:
+        model, extra, name = load_live_model(args.model, args.session)
+        service = LiveService(args.live, model, extra, model_name=name, noise=args.noise,
+                              disdrometer=args.disdrometer, record_dir=args.record, ring_s=60.0 * args.ring_minutes)
+    except BaseException:
+        state.close()
+        raise
+    return serve_live(service, state, host=args.host, port=args.port, viser_port=args.viser_port,
+                      exit_after_s=args.exit_after, before_serving=before_serving)
+
+
+def serve_live(service, state, *, host: str, port: int, viser_port: int, exit_after_s: float | None = None,
+               before_serving=None) -> int:
+    """Run the live service with uvicorn (API + ``/live``) and the live viser view."""
+    import uvicorn
+
+    from app.live.viewer import LiveViewer
+    from app.server import create_app
+    from app.server.routers import live as live_router
+
+    sock = _listen(host, port, "--port")
+    viewer = None
+    try:
+        viewer = LiveViewer(service, host=host, port=viser_port)
+        app = create_app(state, viser_port=viewer.port)
+        app.state.live = service
+        app.include_router(live_router.router)
+        service.start()
+        if before_serving is not None:
+            before_serving(service)
+        server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False))
+        shown = "localhost" if host in ("127.0.0.1", "0.0.0.0", "::") else host
+        print(f"live page:       http://{shown}:{port}/live", flush=True)
+        print(f"3D view (viser): http://{shown}:{viewer.port}/", flush=True)
+        print(f"API docs:        http://{shown}:{port}/docs", flush=True)
+        if exit_after_s is not None:
+            def stop_later() -> None:
+                time.sleep(max(0.0, exit_after_s))
+                server.should_exit = True
+
+            threading.Thread(target=stop_later, daemon=True).start()
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
+        service.stop()
+        if viewer is not None:
+            viewer.stop()
+        state.close()
+    return 0

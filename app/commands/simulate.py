@@ -96,7 +96,7 @@ def _stream(preset, args: argparse.Namespace) -> int:
     from rainfall_core.live.simsensor import parse_udp_target, sensor_frames, stream_udp
     from rainfall_core.live.velodyne import format_for_sensor
 
-    host, port = parse_udp_target(args.stream)
+    host, port, position_port = parse_udp_target(args.stream)
     fmt = format_for_sensor(preset.sensor)
     if not args.quiet:
         print(f"rainfall simulate: streaming {fmt.model} packets ({preset.sensor.return_mode} return) to "
@@ -104,7 +104,7 @@ def _stream(preset, args: argparse.Namespace) -> int:
     # The session clock starts now, so the packets' timestamps are the wall clock's.
     frames = sensor_frames(preset, start_time_s=time.time())
     try:
-        stats = stream_udp(frames, preset.sensor, host, port, realtime=args.realtime)
+        stats = stream_udp(frames, preset.sensor, host, port, realtime=args.realtime, position_port=position_port)
     except KeyboardInterrupt:
         print("rainfall simulate: stopped", file=sys.stderr)
         return 130

@@ -98,16 +98,24 @@ def frame_packets(frame: SensorFrame, sensor) -> tuple[np.ndarray, np.ndarray]:
     return encode_grid(grid, fmt, sensor.return_mode, frame_start_s=frame.t_s, frame_rate_hz=sensor.frame_rate_hz)
 
 
-def parse_udp_target(text: str) -> tuple[str, int]:
-    """``udp://HOST:PORT`` -> (host, port). Only loopback and private hosts are the user's call;
-    the default is 127.0.0.1."""
+def parse_udp_target(text: str) -> tuple[str, int, int | None]:
+    """``udp://HOST:PORT[?position_port=P]`` -> (host, port, position port or None for 0).
+
+    The position packets go to ``POSITION_PORT`` (8308) unless ``position_port`` says otherwise.
+    """
     if not text.startswith("udp://"):
         raise ConfigError(f"--stream: '{text}' is not udp://HOST:PORT")
-    rest = text[len("udp://"):]
+    rest, _, query = text[len("udp://"):].partition("?")
     host, _, port = rest.rpartition(":")
     if not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise ConfigError(f"--stream: '{text}' is not udp://HOST:PORT with a port in 1..65535")
-    return host.strip("[]"), int(port)
+    pos: int | None = POSITION_PORT
+    if query:
+        key, _, value = query.partition("=")
+        if key != "position_port" or not value.isdigit() or int(value) > 65535:
+            raise ConfigError(f"--stream: '{text}': the only option is position_port=PORT (0: none)")
+        pos = int(value) or None
+    return host.strip("[]"), int(port), pos
 
 
 @dataclass

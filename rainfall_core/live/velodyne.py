@@ -310,11 +310,18 @@ DECODED_DTYPE = np.dtype([("x", np.float32), ("y", np.float32), ("z", np.float32
                           ("ring", np.uint16), ("return_type", np.uint8)])
 
 
+_MODE_BYTES = frozenset(RETURN_MODE_BYTES.values())
+_BANK_BYTES = frozenset(b.to_bytes(2, "little") for b in BANK_IDS)
+
+
 def check_packet(data: bytes, fmt: PacketFormat) -> str | None:
     """Why ``data`` is not a data packet of ``fmt`` (None when it is one).
 
     Checked before the decoder sees it: size, product id, return mode byte and block ids.
     """
+    # The common case first, in a few byte comparisons (18,000 packets a second).
+    if len(data) == PACKET_BYTES and data[-1] == fmt.product_id and data[-2] in _MODE_BYTES and data[0:2] in _BANK_BYTES:
+        return None
     if len(data) != PACKET_BYTES:
         return f"{len(data)} bytes, expected {PACKET_BYTES}"
     pid = data[-1]
@@ -396,7 +403,7 @@ class PacketDecoder:
         self.accepted += 1
         t = self.packet_time(host_time_s, data)
         try:
-            result = self._decoder.decode(t, data, True)
+            result = self._decoder.decode(t, data, False)
         except Exception as exc:  # noqa: BLE001 - the C++ decoder raises RuntimeError subclasses
             self.rejected += 1
             self.last_error = f"decoder: {exc}"
@@ -408,15 +415,18 @@ class PacketDecoder:
 
     def finish(self):
         """The last, partial revolution (None if there is none)."""
-        result = self._decoder.finish(True)
+        result = self._decoder.finish(False)
         return None if result is None else self._convert(result)
 
     def _convert(self, result):
+        # The decoder's contiguous float32 layout (x y z intensity time column ring return_type,
+        # ``velodyne_decoder.PointField``) is 3-4x faster to produce than its structs.
         stamp, cloud = result
         t = _host_stamp(stamp)
+        cloud = np.asarray(cloud, dtype=np.float32).reshape(-1, 8)
         out = np.empty(len(cloud), dtype=DECODED_DTYPE)
-        for name in ("x", "y", "z", "intensity", "ring", "return_type"):
-            out[name] = cloud[name]
+        for i, name in ((0, "x"), (1, "y"), (2, "z"), (3, "intensity"), (6, "ring"), (7, "return_type")):
+            out[name] = cloud[:, i]
         return t, out
 
 

@@ -1,0 +1,140 @@
+"""``LiveService``: what ``rainfall serve --live`` runs.
+
+The dataset settings of the stream (crop box, window duration and step, noise mode, frame
+features) come from the model's file (``extra["dataset"]``, what ``rainfall serve`` and
+``rainfall train`` store) and fall back to the defaults of ``pipeline.DatasetConfig`` and
+``preprocess.CropBox`` / ``NoiseSettings``; ``noise`` can be overridden (a packet stream carries
+no labels: ``label`` only works on bags that have them, ``background`` is the default for
+packet sources).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+from rainfall_core.errors import ConfigError
+
+PACKET_SOURCES = ("velodyne", "pcap")
+
+
+def _log(message: str) -> None:
+    print(f"rainfall: {message}", file=sys.stderr, flush=True)
+
+
+def _dataset_default(name: str):
+    from rainfall_core.pipeline import DatasetConfig
+    return DatasetConfig.__dataclass_fields__[name].default
+
+
+@dataclasses.dataclass(frozen=True)
+class LiveSettings:
+    """The stream's feature settings (see the module docstring)."""
+
+    crop_size_m: float
+    duration_s: float
+    step_s: float
+    noise: str
+    frame_features: tuple[str, ...]
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def settings_for_model(model, extra: dict | None, *, noise: str | None, packet_source: bool) -> LiveSettings:
+    from rainfall_core.features import FRAME_FEATURES
+    from rainfall_core.preprocess import CropBox
+    ds = (extra or {}).get("dataset", {}) if isinstance(extra, dict) else {}
+    names = tuple(getattr(model, "feature_names_", None) or ())
+    frame_names = tuple(n[len("mean_"):] for n in names[0::2] if n.startswith("mean_")) or FRAME_FEATURES
+    trained_noise = str(ds.get("noise", "none"))
+    if noise is None:
+        noise = "background" if packet_source else ("label" if trained_noise in ("label", "background", "map") else trained_noise)
+    return LiveSettings(crop_size_m=float(ds.get("crop_size_m", CropBox().size_m)),
+                        duration_s=float(ds.get("duration_s", _dataset_default("duration_s"))),
+                        step_s=float(ds.get("step_s", _dataset_default("step_s"))), noise=noise,
+                        frame_features=frame_names)
+
+
+class LiveService:
+    """A running live pipeline (source -> estimator -> ring buffer) and what it was built from."""
+
+    def __init__(self, source_spec: str, model, model_extra: dict | None, *, model_name: str = "model",
+                 noise: str | None = None, disdrometer: str | None = None, record_dir: str | None = None,
+                 ring_s: float = 300.0, learn_s: float | None = None, frame_rate_hz: float = 10.0) -> None:
+        from rainfall_core.live.disdrometer import open_disdrometer
+        from rainfall_core.live.record import SessionRecorder
+        from rainfall_core.live.runner import LiveRunner
+        from rainfall_core.live.sources import parse_source
+        from rainfall_core.live.stream import DEFAULT_LEARN_S, StreamingEstimator
+        from rainfall_core.preprocess import CropBox, NoiseSettings
+
+        self.source_spec = source_spec
+        self.model_name = model_name
+        kind = source_spec.split(":", 1)[0]
+        packet = kind in PACKET_SOURCES
+        self.settings = settings_for_model(model, model_extra, noise=noise, packet_source=packet)
+        if packet and self.settings.noise == "label":
+            raise ConfigError("--noise label: Velodyne packets carry no labels; use background (default) or none")
+        self.box = CropBox(size_m=self.settings.crop_size_m)
+        j = max(int(round(self.settings.duration_s * frame_rate_hz)), 1)
+        s = max(int(round(self.settings.step_s * frame_rate_hz)), 1)
+        self.source = parse_source(source_spec)
+        try:
+            self.estimator = StreamingEstimator(
+                box=self.box, noise=NoiseSettings(mode=self.settings.noise), frame_features_names=self.settings.frame_features,
+                frames_per_window=j, step_frames=s, frame_rate_hz=frame_rate_hz, model=model,
+                learn_s=DEFAULT_LEARN_S if learn_s is None else learn_s)
+            # A spec string, or a reader object (poll(), stats, close()) such as the demo's.
+            self.disdrometer = open_disdrometer(disdrometer) if isinstance(disdrometer, str) else disdrometer
+            sensor = getattr(self.source, "fmt", None)
+            self.recorder = (SessionRecorder(record_dir, box=self.box, sensor=sensor.sensor if sensor else "unknown",
+                                             frame_rate_hz=frame_rate_hz,
+                                             noise="background" if packet else self.settings.noise)
+                             if record_dir else None)
+        except BaseException:
+            self.source.close()
+            raise
+        self.runner = LiveRunner(self.source, self.estimator, ring_s=ring_s, frame_rate_hz=frame_rate_hz,
+                                 disdrometer=self.disdrometer, recorder=self.recorder)
+        self.model = model
+        self.frame_rate_hz = frame_rate_hz
+
+    def start(self) -> LiveService:
+        self.runner.start()
+        _log(f"live: {self.source.stats.description}; crop box {self.box.size_m:g} m, {self.settings.duration_s:g} s "
+             f"windows every {self.settings.step_s:g} s, noise '{self.settings.noise}'")
+        return self
+
+    def stop(self) -> None:
+        self.runner.stop()
+        if self.disdrometer is not None:
+            self.disdrometer.close()
+        if self.recorder is not None:
+            out = self.recorder.root if self.recorder.frames else None
+            if out is not None:
+                _log(f"recorded {self.recorder.frames} frames as the session {out} (rainfall features {out})")
+
+    def describe(self) -> dict:
+        m = self.model
+        return {"source": self.source_spec, "model": self.model_name, "settings": self.settings.as_dict(),
+                "thresholds_mmh": [float(h) for h in getattr(m, "thresholds_", ())], "depth": int(m.depth),
+                "record_dir": str(self.recorder.root) if self.recorder else None,
+                "ring_s": self.runner.steps.maxlen / self.frame_rate_hz}
+
+
+def load_live_model(model_path: str | None, session_dir: str | None):
+    """``(model, extra, name)``: ``--model`` if given, else the session's stored ``model.rfm``."""
+    from rainfall_core.model import load_model, read_model_metadata
+    if model_path is None and session_dir is not None:
+        from app.state import SESSION_MODEL_NAME
+        p = Path(session_dir) / SESSION_MODEL_NAME
+        if p.is_file():
+            model_path = str(p)
+    if model_path is None:
+        raise ConfigError("--live needs a model: give --model MODEL.rfm or a SESSION that has one")
+    p = Path(model_path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: model file not found")
+    return load_model(p), read_model_metadata(p).get("extra", {}), p.name
