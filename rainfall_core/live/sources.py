@@ -84,7 +84,8 @@ class LossCounter:
     """Lost and reordered packets from the first block's azimuth sequence.
 
     The azimuth advances by a fixed step per packet at a constant spin rate; a jump of k steps
-    means k - 1 packets lost, a step backwards (not a revolution's wrap) a reordered packet.
+    means k - 1 packets lost, a step backwards (not a revolution's wrap) a reordered packet (one
+    of the lost ones, arriving late).
     """
 
     def __init__(self) -> None:
@@ -99,8 +100,9 @@ class LossCounter:
             self.prev = az
             return
         d = (az - self.prev) % 36000
-        if d > 18000:  # backwards
+        if d > 18000:  # backwards: a late packet, counted as lost when its gap opened
             self.reordered += 1
+            self.lost = max(self.lost - 1, 0)
             return
         self.prev = az
         if d == 0:
