@@ -59,7 +59,8 @@ function drawStep(step) {
 
 async function pollTrace() {
   try {
-    const tr = await getJSON(`/api/live/trace?since=${state.since}`);
+    // A long poll: the answer comes as soon as the next frame is processed.
+    const tr = await getJSON(`/api/live/trace?since=${state.since}&wait_s=2`);
     for (const s of tr.steps) { state.steps.push(s); state.since = s.seq; }
     if (state.steps.length > state.capacity) state.steps.splice(0, state.steps.length - state.capacity);
     state.readings = tr.readings;
@@ -113,8 +114,10 @@ async function start() {
     const s2 = w[Number(e.target.value)];
     if (s2) { state.selected = s2; drawStep(await getJSON(`/api/live/step?seq=${s2.seq}`).catch(() => null)); drawTrace(); }
   });
-  pollTrace(); pollStatus();
-  setInterval(pollTrace, 500);
+  (async function traceLoop() {
+    for (;;) { const t0 = Date.now(); await pollTrace(); if (Date.now() - t0 < 100) await new Promise(r => setTimeout(r, 100)); }
+  })();
+  pollStatus();
   setInterval(pollStatus, 1000);
 }
 

@@ -67,7 +67,7 @@ class LiveService:
         from rainfall_core.live.record import SessionRecorder
         from rainfall_core.live.runner import LiveRunner
         from rainfall_core.live.sources import parse_source
-        from rainfall_core.live.stream import DEFAULT_LEARN_S, StreamingEstimator
+        from rainfall_core.live.stream import DEFAULT_LEARN_S, LIVE_STATIC_FRACTION, StreamingEstimator
         from rainfall_core.preprocess import CropBox, NoiseSettings
 
         self.source_spec = source_spec
@@ -83,7 +83,8 @@ class LiveService:
         self.source = parse_source(source_spec)
         try:
             self.estimator = StreamingEstimator(
-                box=self.box, noise=NoiseSettings(mode=self.settings.noise), frame_features_names=self.settings.frame_features,
+                box=self.box, noise=NoiseSettings(mode=self.settings.noise, static_fraction=LIVE_STATIC_FRACTION),
+                frame_features_names=self.settings.frame_features,
                 frames_per_window=j, step_frames=s, frame_rate_hz=frame_rate_hz, model=model,
                 learn_s=DEFAULT_LEARN_S if learn_s is None else learn_s)
             # A spec string, or a reader object (poll(), stats, close()) such as the demo's.

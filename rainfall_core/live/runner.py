@@ -62,6 +62,7 @@ class LiveRunner:
         self.steps: deque[Step] = deque(maxlen=n)
         self.readings: deque[tuple[float, float]] = deque(maxlen=max(int(ring_s * 10), 100))
         self._lock = threading.Lock()
+        self._new_step = threading.Condition(self._lock)
         self._mail: object = None
         self._mail_cv = threading.Condition()
         self._stop = threading.Event()
@@ -161,6 +162,7 @@ class LiveRunner:
                 self._fps_times.append(now)
                 self._latency.append(step.latency_s)
                 self._cpu.append(time.process_time() - c0)
+                self._new_step.notify_all()
 
     # -- readers
     def status(self) -> dict:
@@ -182,9 +184,15 @@ class LiveRunner:
             out["disdrometer"] = self.disdrometer.stats.as_dict()
         return out
 
-    def trace(self, since_seq: int = -1, *, limit: int = 5000) -> dict:
-        """Steps with ``seq > since_seq`` (oldest first, at most ``limit``) and the readings."""
+    def trace(self, since_seq: int = -1, *, limit: int = 5000, wait_s: float = 0.0) -> dict:
+        """Steps with ``seq > since_seq`` (oldest first, at most ``limit``) and the readings.
+
+        ``wait_s`` > 0: wait up to that long for a first new step (a long poll: the page sees a
+        frame as soon as it is processed, not at its next poll)."""
         with self._lock:
+            if wait_s > 0 and not (self.steps and self.steps[-1].seq > since_seq):
+                self._new_step.wait_for(lambda: bool(self.steps) and self.steps[-1].seq > since_seq or
+                                        self._stop.is_set(), timeout=wait_s)
             steps = [s for s in self.steps if s.seq > since_seq][-limit:]
             readings = list(self.readings)
         return {"steps": [s.as_dict() for s in steps], "readings": readings}

@@ -33,6 +33,12 @@ ONLINE_NOISE_MODES = ("none", "label", "background")
 DEFAULT_LEARN_S = 5.0
 #: Time constant (s) of the online background model's forgetting.
 DEFAULT_UPDATE_S = 60.0
+#: Occupancy above which a voxel is background on a live stream. Lower than the batch default
+#: (``NoiseSettings.static_fraction``, 0.5): on a full packet stream weak surfaces at the edge
+#: of detection (the car's roof just outside the blind zone) show in 10-50 % of the frames and
+#: would pass as rain at 0.5, pulling the mean range down; rain fills a 0.1 m voxel in ~1e-4 of
+#: the frames even at 100 mm/h, so 0.1 keeps it all.
+LIVE_STATIC_FRACTION = 0.1
 
 
 class OnlineBackground:

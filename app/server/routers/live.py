@@ -15,6 +15,8 @@ from app.server.static_files import static_dir
 router = APIRouter(tags=["live"])
 #: Most points ``/api/live/points`` returns (evenly thinned above).
 MAX_LIVE_POINTS = 20000
+#: Longest a long-polling trace request waits (s).
+MAX_WAIT_S = 5.0
 
 
 def _live(request: Request):
@@ -40,8 +42,10 @@ def live_status(request: Request) -> dict:
 
 
 @router.get("/api/live/trace", summary="Steps after `since` (per frame: noise count; per window: posterior)")
-def live_trace(request: Request, since: int = Query(-1, ge=-1), limit: int = Query(5000, ge=1, le=20000)) -> dict:
-    return _live(request).runner.trace(since, limit=limit)
+def live_trace(request: Request, since: int = Query(-1, ge=-1), limit: int = Query(5000, ge=1, le=20000),
+               wait_s: float = Query(0.0, ge=0.0, le=MAX_WAIT_S)) -> dict:
+    """With ``wait_s`` the request waits (a long poll) until a step after ``since`` exists."""
+    return _live(request).runner.trace(since, limit=limit, wait_s=wait_s)
 
 
 @router.get("/api/live/step", summary="One step with its mixture pdf (latest window step without `seq`)")
