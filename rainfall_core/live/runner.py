@@ -39,6 +39,7 @@ class Step:
     latency_s: float
     window_t_s: float | None = None
     posterior: dict | None = None
+    received_s: float = 0.0  # monotonic time the frame's last packet arrived (this process)
 
     def as_dict(self, *, pdf: bool = False) -> dict:
         d = {"seq": self.seq, "t_s": self.t_s, "n_points": self.n_points, "n_noise": self.n_noise,
@@ -152,7 +153,7 @@ class LiveRunner:
             now = time.monotonic()
             step = Step(seq=self.seq, t_s=frame.t_s, n_points=res.n_points, n_noise=res.n_noise,
                         learning=res.learning, latency_s=now - frame.received_s, window_t_s=res.window_t_s,
-                        posterior=res.posterior)
+                        posterior=res.posterior, received_s=frame.received_s)
             with self._lock:
                 self.seq += 1
                 self.frames_done += 1

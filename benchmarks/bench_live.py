@@ -1,0 +1,199 @@
+"""Live path benchmark: a full VLS-128 stream through decode, crop, features and posterior.
+
+Part 1, CPU per frame (no network): simulated full-resolution VLS-128 revolutions (the hall at
+the given rate, every beam: ~170k returns single, ~230k points dual with the rain) are encoded
+into the sensor's packets once; then each revolution's packets go through
+``live.velodyne.PacketDecoder`` (velodyne-decoder), the crop box, online background
+extraction, frame features, the rolling window and the posterior (``live.stream``). Reported:
+CPU ms per frame (``time.process_time``) per stage, single and dual return, and as a baseline
+measured in the same run the batch pipeline's own per-frame feature cost on the same frames.
+
+Part 2, frame-to-panel latency and memory over a run (loopback): the simulator streams in real
+time from a child process (``rainfall simulate --stream``) to an in-process ``LiveService``
+served by uvicorn; a client long-polls ``/api/live/trace`` like the page and records, for each
+frame, the time from its last packet's arrival to the client having it (same clock). RSS of
+this process is sampled every 10 s; the slope over the second half of the run is reported.
+
+    PYTHONPATH=$PWD python3 benchmarks/bench_live.py --frames 40 --run-s 180 --model MODEL.rfm
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def cpu_part(n_frames: int, model, rate_mmh: float) -> dict:
+    from rainfall_core.features import MstNormalizer, frame_features
+    from rainfall_core.live.stream import LIVE_STATIC_FRACTION, StreamingEstimator
+    from rainfall_core.live.velodyne import (PacketDecoder, encode_grid, format_for_sensor, frame_to_grid,
+                                             sensor_calibration)
+    from rainfall_core.preprocess import CropBox, NoiseSettings, crop
+    from rainfall_core.simulation import load_sensor
+    from rainfall_core.simulation.frame import FrameSimulator, RawCloudOptions
+    from rainfall_core.simulation.scene import make_scene
+    from rainfall_core.simulation.trajectory import Stationary
+
+    out = {}
+    names = tuple(n[len("mean_"):] for n in model.feature_names_[0::2])
+    for mode in ("strongest", "dual"):
+        sensor = dataclasses.replace(load_sensor("vls128"), return_mode=mode)
+        fmt = format_for_sensor(sensor)
+        sim = FrameSimulator(sensor, make_scene("hall"), raw=RawCloudOptions(mode="full"))
+        rng = np.random.default_rng(1)
+        frames = []
+        for k in range(n_frames):
+            pts = sim.frame(rng, rate_mmh, Stationary().pose(0.0)).raw
+            pk, ts = encode_grid(frame_to_grid(pts, sensor, fmt, mode), fmt, mode, frame_start_s=1772582400.0 + 0.1 * k,
+                                 frame_rate_hz=10.0)
+            frames.append(([p.tobytes() for p in pk], ts))
+        box = CropBox(size_m=10.0)
+        est = StreamingEstimator(box=box, noise=NoiseSettings(mode="background", static_fraction=LIVE_STATIC_FRACTION),
+                                 frame_features_names=names, frames_per_window=10, step_frames=1, frame_rate_hz=10.0,
+                                 model=model, learn_s=1.0)
+        dec = PacketDecoder(fmt, calibration=sensor_calibration(sensor))
+        norm = MstNormalizer.for_box(box)
+        t_dec, t_est, t_base, n_pts = [], [], [], []
+        for raws, ts in frames:
+            c0 = time.process_time()
+            rev = None
+            for r, t in zip(raws, ts):
+                got = dec.feed(float(t), r)
+                rev = got if got is not None else rev
+            c1 = time.process_time()
+            if rev is None:
+                continue
+            res = est.push(rev[0], rev[1])
+            c2 = time.process_time()
+            t_dec.append(c1 - c0)
+            t_est.append(c2 - c1)
+            n_pts.append(len(rev[1]))
+            if res.noise_points is not None:
+                b0 = time.process_time()
+                frame_features(crop(rev[1], box)[: len(res.noise_points)], box, norm, names)
+                t_base.append(time.process_time() - b0)
+        skip = 12  # the background's learning second and the first window
+        d, e = np.array(t_dec[skip:]) * 1e3, np.array(t_est[skip:]) * 1e3
+        out[mode] = {"frames": len(d), "points_per_frame": int(np.mean(n_pts[skip:])), "packets_per_frame": len(frames[0][0]),
+                     "decode_ms_mean": round(float(d.mean()), 1), "decode_ms_p95": round(float(np.percentile(d, 95)), 1),
+                     "crop_noise_features_posterior_ms_mean": round(float(e.mean()), 1),
+                     "total_ms_mean": round(float((d + e).mean()), 1),
+                     "total_ms_p95": round(float(np.percentile(d + e, 95)), 1),
+                     "baseline_batch_frame_features_ms_mean": round(1e3 * float(np.mean(t_base[skip:])), 2) if t_base else None}
+    return out
+
+
+def free_port(kind=socket.SOCK_STREAM) -> int:
+    s = socket.socket(socket.AF_INET, kind)
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+def run_part(run_s: float, model_path: str, preset: str) -> dict:
+    import uvicorn
+
+    from app.live.service import LiveService, load_live_model
+    from app.server import create_app
+    from app.server.routers import live as live_router
+    from app.state import InspectorState
+
+    udp, pos, http = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM), free_port()
+    model, extra, name = load_live_model(model_path, None)
+    svc = LiveService(f"velodyne://127.0.0.1:{udp}?model=VLS-128&calibration=simulator&position_port={pos}", model, extra,
+                      model_name=name)
+    app = create_app(InspectorState(()))
+    app.state.live = svc
+    app.include_router(live_router.router)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=http, log_level="warning"))
+    threading.Thread(target=server.run, daemon=True).start()
+    while not server.started:
+        time.sleep(0.05)
+    svc.start()
+    sim = subprocess.Popen([sys.executable, "-m", "app.cli", "simulate", preset, "--stream",
+                            f"udp://127.0.0.1:{udp}?position_port={pos}", "--realtime", "--quiet"],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=os.environ.copy())
+    lat, rss, since = [], [], -1
+    t_end = time.monotonic() + run_s
+    next_rss = time.monotonic()
+    runner = svc.runner
+    try:
+        while time.monotonic() < t_end:
+            with urllib.request.urlopen(f"http://127.0.0.1:{http}/api/live/trace?since={since}&wait_s=2", timeout=10) as r:
+                body = json.loads(r.read())
+            got = time.monotonic()
+            for s in body["steps"]:
+                since = s["seq"]
+            # Frame-to-panel: from the arrival of a frame's last packet (the runner keeps it per
+            # step, monotonic clock of this process) to the client holding the step.
+            seqs = {s["seq"] for s in body["steps"]}
+            with runner._lock:
+                arrived = [x.received_s for x in runner.steps if x.seq in seqs]
+            lat.extend(got - a for a in arrived)
+            if time.monotonic() >= next_rss:
+                rss.append((time.monotonic(), rss_mb()))
+                next_rss += 10.0
+    finally:
+        sim.terminate()
+        sim.wait(10)
+        status = runner.status()
+        server.should_exit = True
+        svc.stop()
+    return {"status": status, "rss": rss, "lat": lat}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=40, help="revolutions per return mode in part 1")
+    ap.add_argument("--rate", type=float, default=30.0, help="rain rate of part 1 (mm/h)")
+    ap.add_argument("--run-s", type=float, default=180.0, help="seconds of the loopback run (0: skip part 2)")
+    ap.add_argument("--model", required=True, help="a model file (e.g. the live demo's model-live.rfm)")
+    ap.add_argument("--preset", default="sample_configs/sim_demo.toml")
+    args = ap.parse_args()
+    from rainfall_core.model import load_model
+    model = load_model(args.model)
+    print(f"machine: {os.cpu_count()} CPUs; load average {os.getloadavg()}", flush=True)
+    cpu = cpu_part(args.frames, model, args.rate)
+    for mode, r in cpu.items():
+        print(f"[cpu] VLS-128 {mode}: {r}", flush=True)
+    if args.run_s > 0:
+        run = run_part(args.run_s, args.model, args.preset)
+        lat = np.array(run["lat"]) * 1e3
+        st = run["status"]
+        print(f"[run] {args.run_s:.0f} s loopback, frames {st['frames']}, dropped {st['frames_dropped']}, "
+              f"lost packets {st['source']['lost_packets']}, reordered {st['source']['reordered_packets']}, "
+              f"fps {st['frame_rate_hz']}, service CPU {st['cpu_ms_per_frame']} ms/frame")
+        if len(lat):
+            print(f"[run] frame-to-panel latency: median {np.median(lat):.0f} ms, p95 {np.percentile(lat, 95):.0f} ms, "
+                  f"max {lat.max():.0f} ms over {len(lat)} frames")
+        rss = np.array(run["rss"])
+        if len(rss) >= 4:
+            half = rss[len(rss) // 2:]
+            slope = np.polyfit((half[:, 0] - half[0, 0]) / 60.0, half[:, 1], 1)[0]
+            print(f"[run] RSS MB: start {rss[0, 1]:.0f}, end {rss[-1, 1]:.0f}, max {rss[:, 1].max():.0f}; "
+                  f"slope over the second half {slope:+.2f} MB/min")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

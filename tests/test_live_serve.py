@@ -1,0 +1,109 @@
+"""serve --live on a pcap replay: the API and page follow the stream, --record writes a session
+that the feature pipeline reads as is."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from rainfall_core.io.session import load_session
+from rainfall_core.live.simsensor import write_pcap_session
+from rainfall_core.model import save_model
+from rainfall_core.model.moe import MixtureOfExperts
+from rainfall_core.simulation import load_preset
+
+from test_live_sources import PRESET
+
+
+@pytest.fixture(scope="module")
+def pcap_session(tmp_path_factory):
+    root = tmp_path_factory.mktemp("live-serve")
+    (root / "tiny.toml").write_text(PRESET)
+    return write_pcap_session(load_preset(root / "tiny.toml"), root / "session", progress=False)
+
+
+@pytest.fixture(scope="module")
+def model_file(tmp_path_factory):
+    rng = np.random.default_rng(0)
+    names = ["mean_count", "std_count", "mean_range", "std_range", "mean_mst", "std_mst"]
+    X = np.column_stack([rng.uniform(0, 400, 300), rng.uniform(0, 20, 300), rng.uniform(3, 6, 300),
+                         rng.uniform(0, 0.2, 300), rng.uniform(0.5, 0.7, 300), rng.uniform(0, 0.05, 300)])
+    y = X[:, 0] / 10 + rng.normal(0, 1, 300)
+    m = MixtureOfExperts(depth=1, thresholds=(20.0,), max_iter=100).fit(X, np.clip(y, 0, None), feature_names=names)
+    path = tmp_path_factory.mktemp("model") / "live.rfm"
+    save_model(m, path, extra={"dataset": {"crop_size_m": 10.0, "duration_s": 2.0, "step_s": 1.0, "noise": "background"}})
+    return path
+
+
+def _wait(pred, timeout_s=60.0):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def test_live_api_and_record(pcap_session, model_file, tmp_path):
+    from app.live.service import LiveService, load_live_model
+    from app.server import create_app
+    from app.server.routers import live as live_router
+    from app.state import InspectorState
+    from rainfall_core import pipeline
+
+    pcap = pcap_session.recordings[0].bag
+    csv = tmp_path / "disdro.csv"
+    t0 = float(load_session(pcap_session.root).segments[0].start_s)
+    csv.write_text("time,rain_rate_mmh\n" + "".join(f"{t0 + 0.2 * k:.1f},{20 + (k % 3)}\n" for k in range(55)))
+    model, extra, name = load_live_model(str(model_file), None)
+    record = tmp_path / "recorded"
+    svc = LiveService(f"pcap:{pcap}?rate=fast", model, extra, model_name=name, disdrometer=f"csv:{csv}",
+                      record_dir=str(record), learn_s=1.0)
+    app = create_app(InspectorState(()))
+    app.state.live = svc
+    app.include_router(live_router.router)
+    client = TestClient(app)
+    svc.start()
+    try:
+        assert _wait(lambda: svc.source.stats.ended and svc.runner.frames_done + svc.runner.frames_dropped >= 95)
+        info = client.get("/api/live").json()
+        assert info["settings"]["noise"] == "background" and info["settings"]["duration_s"] == 2.0
+        st = client.get("/api/live/status").json()
+        assert st["source"]["kind"] == "pcap" and st["source"]["rejected_packets"] == 0
+        assert st["disdrometer"]["readings"] == 55
+        tr = client.get("/api/live/trace", params={"since": -1}).json()
+        windows = [s for s in tr["steps"] if "posterior" in s]
+        assert len(windows) >= 3 and len(tr["readings"]) == 55
+        p = windows[-1]["posterior"]
+        assert 0.0 <= p["error_prob"] <= 1.0 and len(p["gate_probs"]) == 1
+        step = client.get("/api/live/step").json()
+        assert len(step["posterior"]["pdf"]) == len(step["posterior"]["grid_mmh"])
+        assert client.get("/api/live/step", params={"seq": 10**6}).status_code == 404
+        assert client.get("/api/live/trace", params={"since": 10**6, "wait_s": 0.2}).json()["steps"] == []
+        assert client.get("/api/live/trace", params={"wait_s": 99}).status_code == 422
+        pts = client.get("/api/live/points", params={"max_points": 5}).json()
+        assert len(pts["x_m"]) <= 5
+        page = client.get("/live")
+        assert page.status_code == 200 and "live.js" in page.text
+        assert client.get("/static/live.js").status_code == 200
+    finally:
+        svc.stop()
+    # The recording is a session the batch pipeline reads as is.
+    rec = load_session(record)
+    assert rec.topics.cloud == "/lidar/points" and rec.feature_defaults["noise"] == "background"
+    cfg = pipeline.DatasetConfig.load(record, duration_s=2.0, step_s=1.0, cache=False)
+    problem = pipeline.build_problem(cfg, progress=False, workers=1)
+    assert problem.X_train.shape[0] >= 3 and np.all(np.isfinite(problem.X_train))
+
+
+def test_live_router_without_stream():
+    from app.server import create_app
+    from app.server.routers import live as live_router
+    from app.state import InspectorState
+    app = create_app(InspectorState(()))
+    app.include_router(live_router.router)
+    r = TestClient(app).get("/api/live/status")
+    assert r.status_code == 404 and "serve --live" in r.json()["detail"]
