@@ -8,11 +8,14 @@ extraction, frame features, the rolling window and the posterior (``live.stream`
 CPU ms per frame (``time.process_time``) per stage, single and dual return, and as a baseline
 measured in the same run the batch pipeline's own per-frame feature cost on the same frames.
 
-Part 2, frame-to-panel latency and memory over a run (loopback): the simulator streams in real
-time from a child process (``rainfall simulate --stream``) to an in-process ``LiveService``
-served by uvicorn; a client long-polls ``/api/live/trace`` like the page and records, for each
-frame, the time from its last packet's arrival to the client having it (same clock). RSS of
-this process is sampled every 10 s; the slope over the second half of the run is reported.
+Part 2, frame-to-panel latency and memory over a run (loopback): a child process sends a full
+dual-return VLS-128 stream in real time (18,000 packets/s: ``--sender replay`` pre-encodes 20
+simulated revolutions and sends them round and round with fresh timestamps, so the sender costs
+only its ``sendto`` calls; ``--sender simulate`` runs ``rainfall simulate --stream`` instead,
+which on this machine cannot simulate 10 full frames a second) to an in-process
+``LiveService`` served by uvicorn; a client long-polls ``/api/live/trace`` like the page and
+records, for each frame, the time from its last packet's arrival to the client having it (same
+clock). RSS of this process is sampled every 10 s; the slope over the second half is reported.
 
     PYTHONPATH=$PWD python3 benchmarks/bench_live.py --frames 40 --run-s 180 --model MODEL.rfm
 """
@@ -110,7 +113,43 @@ def free_port(kind=socket.SOCK_STREAM) -> int:
     return p
 
 
-def run_part(run_s: float, model_path: str, preset: str) -> dict:
+def replay_sender(port: int, position_port: int, run_s: float) -> None:
+    """Child process: a full VLS-128 dual-return stream in real time (see the module docstring)."""
+    from rainfall_core.live.velodyne import (PACKET_BYTES, encode_grid, format_for_sensor, frame_to_grid,
+                                             position_packet)
+    from rainfall_core.simulation import load_sensor
+    from rainfall_core.simulation.frame import FrameSimulator, RawCloudOptions
+    from rainfall_core.simulation.scene import make_scene
+    from rainfall_core.simulation.trajectory import Stationary
+
+    sensor = dataclasses.replace(load_sensor("vls128"), return_mode="dual")
+    fmt = format_for_sensor(sensor)
+    sim = FrameSimulator(sensor, make_scene("hall"), raw=RawCloudOptions(mode="full"))
+    rng = np.random.default_rng(2)
+    rates = np.linspace(5.0, 50.0, 20)
+    grids = [frame_to_grid(sim.frame(rng, float(r), Stationary().pose(0.0)).raw, sensor, fmt, "dual") for r in rates]
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    t_wall0, t_sensor0 = time.monotonic(), time.time()
+    k, next_pos = 0, 0.0
+    while time.monotonic() - t_wall0 < run_s:
+        t_frame = t_sensor0 + 0.1 * k
+        pk, ts = encode_grid(grids[k % len(grids)], fmt, "dual", frame_start_s=t_frame, frame_rate_hz=10.0)
+        raw = pk.tobytes()
+        for i in range(len(pk)):
+            due = t_wall0 + (ts[i] - t_sensor0)
+            if due - time.monotonic() > 0.002:
+                time.sleep(due - time.monotonic())
+            if ts[i] >= next_pos:
+                sock.sendto(position_packet(float(ts[i])), ("127.0.0.1", position_port))
+                next_pos = float(np.floor(ts[i])) + 1.0
+            try:
+                sock.sendto(raw[i * PACKET_BYTES:(i + 1) * PACKET_BYTES], ("127.0.0.1", port))
+            except OSError:
+                pass
+        k += 1
+
+
+def run_part(run_s: float, model_path: str, preset: str, sender: str = "replay") -> dict:
     import uvicorn
 
     from app.live.service import LiveService, load_live_model
@@ -130,9 +169,12 @@ def run_part(run_s: float, model_path: str, preset: str) -> dict:
     while not server.started:
         time.sleep(0.05)
     svc.start()
-    sim = subprocess.Popen([sys.executable, "-m", "app.cli", "simulate", preset, "--stream",
-                            f"udp://127.0.0.1:{udp}?position_port={pos}", "--realtime", "--quiet"],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=os.environ.copy())
+    if sender == "simulate":
+        cmd = [sys.executable, "-m", "app.cli", "simulate", preset, "--stream",
+               f"udp://127.0.0.1:{udp}?position_port={pos}", "--realtime", "--quiet"]
+    else:
+        cmd = [sys.executable, __file__, "--child-sender", str(udp), str(pos), str(run_s + 30)]
+    sim = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=os.environ.copy())
     lat, rss, since = [], [], -1
     t_end = time.monotonic() + run_s
     next_rss = time.monotonic()
@@ -159,6 +201,7 @@ def run_part(run_s: float, model_path: str, preset: str) -> dict:
         status = runner.status()
         server.should_exit = True
         svc.stop()
+        app.state.live = None
     return {"status": status, "rss": rss, "lat": lat}
 
 
@@ -167,9 +210,16 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=40, help="revolutions per return mode in part 1")
     ap.add_argument("--rate", type=float, default=30.0, help="rain rate of part 1 (mm/h)")
     ap.add_argument("--run-s", type=float, default=180.0, help="seconds of the loopback run (0: skip part 2)")
-    ap.add_argument("--model", required=True, help="a model file (e.g. the live demo's model-live.rfm)")
+    ap.add_argument("--model", help="a model file (e.g. the live demo's model-live.rfm)")
     ap.add_argument("--preset", default="sample_configs/sim_demo.toml")
+    ap.add_argument("--sender", choices=("replay", "simulate"), default="replay")
+    ap.add_argument("--child-sender", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.child_sender:
+        replay_sender(int(args.child_sender[0]), int(args.child_sender[1]), float(args.child_sender[2]))
+        return 0
+    if not args.model:
+        ap.error("--model is required")
     from rainfall_core.model import load_model
     model = load_model(args.model)
     print(f"machine: {os.cpu_count()} CPUs; load average {os.getloadavg()}", flush=True)
@@ -177,10 +227,10 @@ def main() -> int:
     for mode, r in cpu.items():
         print(f"[cpu] VLS-128 {mode}: {r}", flush=True)
     if args.run_s > 0:
-        run = run_part(args.run_s, args.model, args.preset)
+        run = run_part(args.run_s, args.model, args.preset, args.sender)
         lat = np.array(run["lat"]) * 1e3
         st = run["status"]
-        print(f"[run] {args.run_s:.0f} s loopback, frames {st['frames']}, dropped {st['frames_dropped']}, "
+        print(f"[run] sender {args.sender}, {args.run_s:.0f} s loopback, frames {st['frames']}, dropped {st['frames_dropped']}, "
               f"lost packets {st['source']['lost_packets']}, reordered {st['source']['reordered_packets']}, "
               f"fps {st['frame_rate_hz']}, service CPU {st['cpu_ms_per_frame']} ms/frame")
         if len(lat):

@@ -187,3 +187,15 @@ def test_pcap_writer_is_atomic(tmp_path):
             w.write(1.0, position_packet(1.0), 8308)
             raise RuntimeError("boom")
     assert not path.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_bag_source_replays_a_session(sim_session_dir):
+    from rainfall_core.io.bags import topic_message_count
+    from rainfall_core.io.session import load_session
+    session = load_session(sim_session_dir)
+    src = parse_source(f"bag:{sim_session_dir}?rate=fast&topic={session.topics.noise}")
+    frames = list(src.frames(threading.Event()))
+    assert len(frames) == topic_message_count(session.recordings[0].bag, session.topics.noise)
+    assert src.stats.ended and np.all(np.diff([f.t_s for f in frames]) > 0)
+    with pytest.raises(ConfigError, match="no recording named 'nope'"):
+        parse_source(f"bag:{sim_session_dir}?recording=nope")
