@@ -74,13 +74,15 @@ class LiveService:
         self.model_name = model_name
         kind = source_spec.split(":", 1)[0]
         packet = kind in PACKET_SOURCES
-        self.settings = settings_for_model(model, model_extra, noise=noise, packet_source=packet)
-        if packet and self.settings.noise == "label":
+        if packet and noise == "label":
             raise ConfigError("--noise label: Velodyne packets carry no labels; use background (default) or none")
+        self.source = parse_source(source_spec)
+        if noise is None and getattr(self.source, "rain_only", False):
+            noise = "none"  # a session's rain-only topic
+        self.settings = settings_for_model(model, model_extra, noise=noise, packet_source=packet)
         self.box = CropBox(size_m=self.settings.crop_size_m)
         j = max(int(round(self.settings.duration_s * frame_rate_hz)), 1)
         s = max(int(round(self.settings.step_s * frame_rate_hz)), 1)
-        self.source = parse_source(source_spec)
         try:
             self.estimator = StreamingEstimator(
                 box=self.box, noise=NoiseSettings(mode=self.settings.noise, static_fraction=LIVE_STATIC_FRACTION),

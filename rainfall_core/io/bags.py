@@ -88,7 +88,8 @@ def _resolve(path: str | Path) -> tuple[Path, str]:
         p = p.parent
     if p.is_file():
         if p.suffix != ".bag":
-            raise BagError(f"{p}: not a bag (a ROS 1 file ends in .bag; a ROS 2 bag is a folder with metadata.yaml)")
+            raise BagError(f"{p}: not a bag (a ROS 1 file ends in .bag; a ROS 2 bag is a folder with metadata.yaml; "
+                           "a Velodyne capture ends in .pcap)")
         return p, "ros1"
     if not (p / "metadata.yaml").is_file():
         raise BagError(f"{p}: not a ROS 2 bag folder (no metadata.yaml)")

@@ -369,10 +369,13 @@ class BagSource:
             session = load_session(path)
             rec = session.recording(recording) if recording else session.recordings[0]
             self.session = session
-            path, topic = rec.bag, topic or session.topics.cloud
+            # A rain-only topic is what the features are made of when the session has one.
+            path, topic = rec.bag, topic or session.topics.noise or session.topics.cloud
         if topic is None:
             raise ConfigError(f"source 'bag:{path}': say which cloud topic (?topic=/lidar/points)")
         self.path, self.topic, self.rate = path, topic, rate
+        #: Whether the topic holds only rain points (noise mode ``none`` then fits).
+        self.rain_only = self.session is not None and topic == self.session.topics.noise
         self.stats = SourceStats(kind="bag", description=f"bag {path} topic {topic} ({rate})")
 
     def close(self) -> None:
