@@ -223,7 +223,7 @@ def main() -> int:
     from rainfall_core.model import load_model
     model = load_model(args.model)
     print(f"machine: {os.cpu_count()} CPUs; load average {os.getloadavg()}", flush=True)
-    cpu = cpu_part(args.frames, model, args.rate)
+    cpu = cpu_part(args.frames, model, args.rate) if args.frames > 0 else {}
     for mode, r in cpu.items():
         print(f"[cpu] VLS-128 {mode}: {r}", flush=True)
     if args.run_s > 0:

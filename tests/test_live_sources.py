@@ -146,16 +146,18 @@ def test_malformed_packets_wrong_model_and_silence(preset):
 
 
 def test_loss_and_reordering_are_counted():
-    def pkt(az):
+    def pkt(k):
         b = bytearray(PACKET_BYTES)
-        b[2:4] = int(az % 36000).to_bytes(2, "little")
+        us = (3_599_990_000 + round(k * 53.33)) % 3_600_000_000  # crosses the top of the hour
+        b[1200:1204] = us.to_bytes(4, "little")
         return bytes(b)
 
     lc = LossCounter()
-    order = list(range(0, 40)) + [45, 46, 44] + list(range(47, 60))  # 40-43 lost, 44 late
-    for k in order:
-        lc.add(pkt(k * 20))
-    assert lc.lost == 4 and lc.reordered == 1
+    order = list(range(0, 40)) + [45, 46, 44] + list(range(47, 300)) + list(range(1300, 1310))
+    for k in order:  # 40-43 lost, 44 late; 300-1299 lost (a long stall)
+        lc.add(pkt(k))
+    assert lc.reordered == 1
+    assert lc.lost == 4 + 1000
 
 
 def test_pcap_session_replay_and_damage(preset, tmp_path):

@@ -81,12 +81,15 @@ class SourceStats:
 
 
 class LossCounter:
-    """Lost and reordered packets from the first block's azimuth sequence.
+    """Lost and reordered packets from the packets' own timestamps (us past the hour).
 
-    The azimuth advances by a fixed step per packet at a constant spin rate; a jump of k steps
-    means k - 1 packets lost, a step backwards (not a revolution's wrap) a reordered packet (one
-    of the lost ones, arriving late).
+    Packets leave at a fixed interval (53.3 us x columns per packet for the VLS-128, 55.3 us x
+    columns for the VLP-32C); a jump of k intervals means k - 1 packets lost, a timestamp before
+    the previous one a reordered packet (one of the lost ones, arriving late). The interval is
+    learned from the stream (the smallest step seen, smoothed), so any model and spin rate works.
     """
+
+    HOUR_US = 3_600_000_000
 
     def __init__(self) -> None:
         self.prev: int | None = None
@@ -95,25 +98,24 @@ class LossCounter:
         self.reordered = 0
 
     def add(self, data: bytes) -> None:
-        az = int.from_bytes(data[2:4], "little")
+        us = int.from_bytes(data[1200:1204], "little")
         if self.prev is None:
-            self.prev = az
+            self.prev = us
             return
-        d = (az - self.prev) % 36000
-        if d > 18000:  # backwards: a late packet, counted as lost when its gap opened
+        d = (us - self.prev) % self.HOUR_US  # the hour wraps
+        if d > self.HOUR_US // 2:  # backwards
             self.reordered += 1
             self.lost = max(self.lost - 1, 0)
             return
-        self.prev = az
+        self.prev = us
         if d == 0:
             return
-        if self.step is None or d < self.step:
-            self.step = float(d) if self.step is None else 0.9 * self.step + 0.1 * d
+        if self.step is None or d < 0.75 * self.step:
+            self.step = float(d)
+        elif d < 1.5 * self.step:
+            self.step = 0.99 * self.step + 0.01 * d
         else:
-            self.step = 0.99 * self.step + 0.01 * min(d, 1.5 * self.step)
-        k = int(round(d / self.step))
-        if k > 1 and d > 1.5 * self.step:
-            self.lost += k - 1
+            self.lost += int(round(d / self.step)) - 1
 
 
 def _query(url: str) -> tuple[str, dict[str, str]]:
