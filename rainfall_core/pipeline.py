@@ -26,6 +26,9 @@ import hashlib
 import json
 import os
 import sys
+import threading
+import warnings
+from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -33,22 +36,22 @@ from typing import Any
 
 import numpy as np
 
+from rainfall_core import settings as S
+from rainfall_core.cachefile import cache_root, discard, load_arrays, store_arrays
 from rainfall_core.config import Section
 from rainfall_core.errors import BagError, ConfigError, DataError
 from rainfall_core.features.frame import FRAME_FEATURES, check_feature_names, frame_features
 from rainfall_core.features.normalizer import SEED as MST_SEED
 from rainfall_core.features.normalizer import TABLE_VERSION as MST_VERSION
-from rainfall_core.features.normalizer import MstNormalizer, cache_root
-from rainfall_core.features.windows import compute_windows, window_feature_names
-from rainfall_core.cachefile import discard, load_arrays, store_arrays
+from rainfall_core.features.normalizer import MstNormalizer
+from rainfall_core.features.windows import Windows, compute_windows, window_feature_names
 from rainfall_core.io.bags import Frame, ReadLoss, iter_clouds, read_float_topic, read_poses, topic_message_count
 from rainfall_core.io.disdrometer import read_disdrometer_csv
 from rainfall_core.io.poses import PoseTrack
 from rainfall_core.io.session import MANIFEST_NAME, Recording, Session, load_session
 from rainfall_core.preprocess.crop import CropBox
 from rainfall_core.preprocess.ground_truth import filter_ground_truth
-from rainfall_core.preprocess.noise import (NOISE_MODES, BackgroundModel, MapFilter, NoiseSettings, extract_label,
-                                            load_map_cloud)
+from rainfall_core.preprocess.noise import BackgroundModel, MapFilter, NoiseSettings, extract_label, load_map_cloud
 from rainfall_core.problem import RegressionProblem, make_problem
 
 CACHE_VERSION = 1
@@ -92,8 +95,8 @@ class DatasetConfig:
     session: Session
     recordings: tuple[str, ...]
     box: CropBox = CropBox()
-    duration_s: float = 10.0
-    step_s: float = 1.0
+    duration_s: float = S.DURATION_S.default
+    step_s: float = S.STEP_S.default
     noise: NoiseSettings = NoiseSettings()
     frame_features: tuple[str, ...] = FRAME_FEATURES
     workers: int | None = None
@@ -125,6 +128,16 @@ class DatasetConfig:
         return _parse(session, table, f"{session.root / MANIFEST_NAME} [features]")
 
     @classmethod
+    def from_settings(cls, session: Session, settings: S.DatasetSettings) -> DatasetConfig:
+        """The config of :class:`~rainfall_core.settings.DatasetSettings` on ``session`` (its
+        ``[features]`` for everything the settings do not choose)."""
+        recordings = None  # every platform: the recordings the session's [features] selects
+        if set(settings.platforms) != set(S.PLATFORMS):
+            recordings = [r.name for r in session.recordings if r.platform in settings.platforms]
+        return cls.from_session(session, recordings=recordings, crop_size_m=settings.crop_size_m,
+                                duration_s=settings.duration_s, step_s=settings.step_s, noise=settings.noise)
+
+    @classmethod
     def load(cls, path: str | os.PathLike[str], **overrides: Any) -> DatasetConfig:
         """From a session directory or a dataset config TOML (the manifest format), plus overrides."""
         return cls.from_session(load_session(path), **overrides)
@@ -149,19 +162,16 @@ def _parse(session: Session, table: dict[str, Any], where: str) -> DatasetConfig
         raise ConfigError(f"{where}: unknown recording(s) {', '.join(unknown)} (known: {', '.join(names)})")
     if not recs:
         raise ConfigError(f"{where}: no recordings selected")
-    box = CropBox(size_m=sec.float("crop_size_m", 10.0, positive=True), z_min_m=sec.float("z_min_m", -1.0),
-                  z_max_m=sec.float("z_max_m", 4.0))
-    noise = NoiseSettings(mode=sec.str("noise", "none", choices=NOISE_MODES),
-                          rain_labels=tuple(int(v) for v in sec.floats("rain_labels", (1,))),
-                          label_field=sec.str("label_field", "label"),
-                          voxel_m=sec.float("voxel_m", 0.1, positive=True),
-                          static_fraction=sec.float("static_fraction", 0.5, minimum=0.0, maximum=1.0),
-                          map_distance_m=sec.float("map_distance_m", 0.2, positive=True))
-    frame_names = check_feature_names(sec.strs("frame_features", FRAME_FEATURES), where=f"{where} frame_features")
+    box = CropBox(size_m=S.CROP_SIZE_M.read(sec), z_min_m=S.Z_MIN_M.read(sec), z_max_m=S.Z_MAX_M.read(sec))
+    noise = NoiseSettings(mode=S.NOISE.read(sec),
+                          rain_labels=tuple(int(v) for v in sec.floats("rain_labels", S.RAIN_LABELS)),
+                          label_field=sec.str("label_field", S.LABEL_FIELD),
+                          voxel_m=S.VOXEL_M.read(sec), static_fraction=S.STATIC_FRACTION.read(sec),
+                          map_distance_m=S.MAP_DISTANCE_M.read(sec))
+    frame_names = check_feature_names(sec.strs("frame_features", S.FRAME_FEATURES), where=f"{where} frame_features")
     workers = sec.int("workers", None, minimum=1)
-    cfg = DatasetConfig(session=session, recordings=recs, box=box,
-                        duration_s=sec.float("duration_s", 10.0, positive=True),
-                        step_s=sec.float("step_s", 1.0, positive=True), noise=noise, frame_features=frame_names,
+    cfg = DatasetConfig(session=session, recordings=recs, box=box, duration_s=S.DURATION_S.read(sec),
+                        step_s=S.STEP_S.read(sec), noise=noise, frame_features=frame_names,
                         workers=workers, cache=sec.bool("cache", True))
     sec.reject_unknown()
     cfg.frames_per_window, cfg.step_frames  # noqa: B018  (validate now, not deep inside a worker)
@@ -294,7 +304,7 @@ def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, p
             model = BackgroundModel.from_static(box, noise.voxel_m, noise.static_fraction, hit["static"],
                                                 int(hit["frames"]), int(hit["lost"]),
                                                 tuple(str(n) for n in np.atleast_1d(hit["loss_notes"])))
-            if model.static.shape == (model.grid.size,):
+            if model.static is not None and model.static.shape == (model.grid.size,):
                 return model
         except (ValueError, TypeError):
             pass
@@ -311,7 +321,7 @@ def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, p
     model.finish()
     if loss is not None:
         model.lost, model.loss_notes = loss.lost, tuple(loss.notes)
-    if cfg.cache:
+    if cfg.cache and model.static is not None:  # finish() sets it
         store_arrays(path, {"static": model.static, "frames": np.int64(model.frames),
                             "lost": np.int64(model.lost), "loss_notes": np.asarray(model.loss_notes, dtype=str)})
     return model
@@ -355,7 +365,10 @@ def noise_frames(session: Session, recording: Recording | str, cfg: DatasetConfi
     return list(iter_noise_frames(session, recording, cfg))
 
 
-_TIMES: dict[tuple[str, str, str], np.ndarray] = {}
+#: Cloud times per (bag, topic, bag version), most recently used last; at most TIMES_CACHE_BAGS.
+_TIMES: OrderedDict[tuple[str, str, str], np.ndarray] = OrderedDict()
+_TIMES_LOCK = threading.Lock()
+TIMES_CACHE_BAGS = 32
 
 
 def noise_frame(session: Session, recording: Recording | str, cfg: DatasetConfig, index: int) -> Frame:
@@ -365,9 +378,16 @@ def noise_frame(session: Session, recording: Recording | str, cfg: DatasetConfig
     rec = session.recording(recording) if isinstance(recording, str) else recording
     topic = _source_topic(session, cfg.noise)
     key = (str(rec.bag), topic, json.dumps(_file_identity(rec.bag)))
-    times = _TIMES.get(key)
+    with _TIMES_LOCK:
+        times = _TIMES.get(key)
+        if times is not None:
+            _TIMES.move_to_end(key)
     if times is None:  # one pass over the topic's index per bag version, then random access
-        times = _TIMES[key] = cloud_times(rec.bag, topic)
+        times = cloud_times(rec.bag, topic)
+        with _TIMES_LOCK:
+            _TIMES[key] = times
+            while len(_TIMES) > TIMES_CACHE_BAGS:  # bounded: a long-running service sees many bags
+                _TIMES.popitem(last=False)
     if not 0 <= index < len(times):
         raise DataError(f"recording '{rec.name}' has frames 0..{len(times) - 1}, not {index}")
     f = read_cloud_at(rec.bag, topic, int(times[index]), bounds=cfg.box.bounds, label_field=cfg.noise.label_field)
@@ -439,7 +459,7 @@ def _assemble(session: Session, recording: str, cfg: DatasetConfig, chunks: Sequ
     values = np.concatenate([c["values"] for c in chunks])
     counts = np.concatenate([c["n_points"] for c in chunks])
     order = np.argsort(t, kind="stable")  # bag order is log time; features are indexed by stamp time
-    out = {"t_s": t[order], "values": values[order], "n_points": counts[order]}
+    out: dict[str, Any] = {"t_s": t[order], "values": values[order], "n_points": counts[order]}
     lost = sum(int(c.get("lost", 0)) for c in chunks)
     # One occupancy pass per recording, shared by its chunks: counted once, not per chunk.
     first_bg = max(chunks, key=lambda c: int(c.get("background_lost", 0)))
@@ -481,7 +501,8 @@ def chunk_bounds(spans: Sequence[tuple[float, float]], n: int) -> list[float]:
     total = sum(b - a for a, b in spans)
     if n <= 1 or total <= 0:
         return []
-    out, done = [], 0.0
+    out: list[float] = []
+    done = 0.0
     for a, b in spans:
         while len(out) < n - 1 and done + (b - a) >= total * (len(out) + 1) / n:
             out.append(a + total * (len(out) + 1) / n - done)
@@ -501,19 +522,19 @@ def _load_cached(path: Path, n_features: int) -> dict[str, np.ndarray] | None:
     return out
 
 
-def cached_frame_features(session: Session, recording: str, cfg: DatasetConfig, *,
-                          progress: bool = False) -> dict[str, np.ndarray]:
-    """:func:`compute_frame_features` through the disk cache."""
-    rec = session.recording(recording)
-    path = _cache_path(session, rec, cfg)
-    if cfg.cache and path.is_file():
-        hit = _load_cached(path, len(cfg.frame_features))
-        if hit is not None:
-            return hit
-    arrays = compute_frame_features(session, recording, cfg, progress=progress)
-    if cfg.cache:
-        _store(path, arrays)
-    return arrays
+def problem_frame_features(cfg: DatasetConfig, recording: str, *, progress: bool = False
+                           ) -> tuple[dict[str, np.ndarray], bool]:
+    """Per-frame features of the frames of one recording a problem file uses (those in the kept
+    ranges: :func:`build_problem` featurizes no other), through the disk cache, in this process.
+
+    Returns:
+        ``({"t_s", "values", "n_points"}, cache_hit)``: ``cache_hit`` is True when the table
+        came from the disk cache (nothing was featurized), so callers never guess it from speed.
+    """
+    hits: set[str] = set()
+    arrays = _compute_all(cfg, progress=progress, scheduler=None, workers=1, kept_only=True, names=(recording,),
+                          hits=hits)
+    return arrays[recording], recording in hits
 
 
 def _store(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -528,7 +549,11 @@ def ground_truth_for(session: Session, rec: Recording) -> tuple[np.ndarray, np.n
     if d.csv is not None:
         t, r = read_disdrometer_csv(d.csv, d.time_column, d.rate_column)
         return t, r, str(d.csv)
-    t, r = read_float_topic(rec.bag, session.topics.disdrometer)
+    topic = session.topics.disdrometer
+    if topic is None:  # the manifest check demands a CSV or a topic
+        raise ConfigError(f"{session.root / MANIFEST_NAME}: no disdrometer log: give [disdrometer].csv or "
+                          "[topics].disdrometer")
+    t, r = read_float_topic(rec.bag, topic)
     if np.any(np.diff(t) <= 0):
         k = int(np.argmax(np.diff(t) <= 0)) + 1
         raise BagError(f"{rec.bag}: topic {session.topics.disdrometer} message #{k}: time does not increase "
@@ -564,6 +589,34 @@ def frame_table(session: Session, recording: Recording | str, cfg: DatasetConfig
     return _table(session, rec, cfg, arrays[rec.name])
 
 
+# ------------------------------------------------------------------------------------- windows
+
+def table_windows(table: FrameTable, cfg: DatasetConfig, *, kept_only: bool = True) -> Windows:
+    """The windows of one recording's frame table: the rule of every problem file and of the inspector.
+
+    A window lies inside one group, ``segment * 2 + split`` (one kept constant-rate piece of a
+    segment, training or validation: no window spans both), and never across a gap in time of
+    more than 1.5 frame intervals (a frame lost in the bag).
+
+    Args:
+        table: the recording's frame table (all frames, or only the kept ones).
+        kept_only: only the windows of kept frames (those with ground truth), as in
+            :func:`build_problem`. With False, also the windows outside the kept pieces (each
+            lies wholly outside them, the groups break at their edges), whose target is NaN:
+            the inspector's timeline. The windows inside the kept pieces are the same either way.
+    Returns:
+        :class:`~rainfall_core.features.windows.Windows`; ``group`` >= 0 for kept windows
+        (``group // 2`` the kept piece, ``group % 2`` the split).
+    """
+    group = table.segment * 2 + table.split
+    target = np.where(table.valid, table.rate_mmh, np.nan if kept_only else 0.0)
+    w = compute_windows(table.values, table.t_s, target, frames_per_window=cfg.frames_per_window,
+                        step_frames=cfg.step_frames, group=group, max_gap_s=1.5 / cfg.session.frame_rate_hz)
+    if not kept_only:  # a window outside the kept pieces has no target
+        w = replace(w, y=np.where(w.group >= 0, w.y, np.nan))
+    return w
+
+
 # ------------------------------------------------------------------------------------- problem
 
 @dataclass(frozen=True)
@@ -595,7 +648,7 @@ def _plan_chunks(cfg: DatasetConfig, todo: dict[str, list[tuple[float, float]] |
             frames[name] = _frames_to_featurize(cfg, name, keep)
     total = sum(frames.values())
     n_total = min(CHUNKS_PER_WORKER * n_workers, max(n_workers, int(total // MIN_FRAMES_PER_CHUNK)))
-    tasks = []
+    tasks: list[_Task] = []
     for name, keep in todo.items():
         n = max(1, round(n_total * frames[name] / total)) if frames.get(name) else 1
         cuts = chunk_bounds(spans[name], n) if n > 1 else []
@@ -626,13 +679,15 @@ def _default_workers(cfg: DatasetConfig, todo: dict[str, list[tuple[float, float
 
 
 def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers: int | None,
-                 kept_only: bool = False, names: Sequence[str] | None = None) -> dict[str, dict[str, np.ndarray]]:
+                 kept_only: bool = False, names: Sequence[str] | None = None, hits: set[str] | None = None
+                 ) -> dict[str, dict[str, np.ndarray]]:
     """Frame features of every selected recording (or of ``names``): cache hits first, the rest in parallel.
 
     ``kept_only``: only the frames in the ground truth's kept ranges are needed (a problem file):
     a cached table of all frames still serves, otherwise only the kept frames are computed and
     cached as a table of their own. The work is split into time chunks, so that even a single
-    recording keeps every worker busy; the assembled tables equal one serial pass.
+    recording keeps every worker busy; the assembled tables equal one serial pass. ``hits``
+    receives the names of the recordings served by the disk cache.
     """
     session = cfg.session
     out: dict[str, dict[str, np.ndarray]] = {}
@@ -648,6 +703,8 @@ def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers:
                 hit = _load_cached(path, len(cfg.frame_features))
         if hit is not None:
             out[name] = hit
+            if hits is not None:
+                hits.add(name)
         else:
             todo[name] = keep
             paths[name] = _cache_path(session, rec, cfg, keep=keep)
@@ -706,7 +763,8 @@ def _run_processes(cfg: DatasetConfig, tasks: list[_Task], n_workers: int, *, pr
     except BrokenProcessPool:
         # Worker processes could not start (e.g. a __main__ that spawn cannot re-import, as in an
         # interactive session): the same computation, in this process.
-        print("rainfall: worker processes failed to start; computing serially", file=sys.stderr)
+        warnings.warn("rainfall: worker processes failed to start; computing serially", RuntimeWarning,
+                      stacklevel=2)
         for i, t in enumerate(tasks):
             if i not in results:
                 results[i] = featurize_chunk(cfg.session, t.recording, cfg, t.start_s, t.stop_s, t.keep)
@@ -763,15 +821,11 @@ def build_problem(cfg: DatasetConfig, *, progress: bool = True, scheduler: Any =
     arrays = _compute_all(cfg, progress=progress, scheduler=scheduler, workers=workers, kept_only=True)
     session = cfg.session
     metadata = _loss_metadata(cfg, arrays)
-    J, S = cfg.frames_per_window, cfg.step_frames
     parts: dict[int, dict[str, list]] = {s: {"X": [], "y": [], "t": [], "src": [], "grp": []}
                                          for s in (SPLIT_TRAIN, SPLIT_VAL)}
     for name in cfg.recordings:
         table = _table(session, session.recording(name), cfg, arrays[name])
-        target = np.where(table.valid, table.rate_mmh, np.nan)
-        group = table.segment * 2 + table.split
-        w = compute_windows(table.values, table.t_s, target, frames_per_window=J, step_frames=S, group=group,
-                            max_gap_s=1.5 / session.frame_rate_hz)
+        w = table_windows(table, cfg)
         split = w.group % 2
         for s in (SPLIT_TRAIN, SPLIT_VAL):
             m = split == s

@@ -81,7 +81,9 @@ def run(args: argparse.Namespace) -> int:
         from rainfall_core.live.simsensor import write_pcap_session
         session = write_pcap_session(preset, Path(args.out), progress=not args.quiet)
     else:
-        session = simulate_session(preset, Path(args.out), progress=not args.quiet)
+        session = simulate_session(preset, Path(args.out), progress=not args.quiet,
+                                   note=None if args.quiet else lambda line: print(f"rainfall simulate: {line}",
+                                                                                   file=sys.stderr, flush=True))
     size = sum(f.stat().st_size for f in session.root.rglob("*") if f.is_file())
     n_seg = len(session.segments)
     print(f"wrote {session.root} ({size / 2**20:.1f} MB): {len(session.recordings)} recording(s), {n_seg} segment(s), "

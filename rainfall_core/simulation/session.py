@@ -15,7 +15,8 @@ label field, only when ``[output] raw_cloud`` is not ``none``), ``/ego/odom``
 
 Frames are generated and written one at a time, so memory stays bounded. Randomness comes from
 one ``numpy.random.SeedSequence(seed)``: the rate fluctuation (shared, then local), the
-disdrometer (drop counting and accuracy) and each recording have their own child stream, so a seed reproduces the session bit for bit.
+disdrometer (drop counting and accuracy) and each recording have their own child stream, so a seed
+reproduces the session bit for bit.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -31,8 +33,15 @@ import numpy as np
 
 from rainfall_core.errors import ConfigError
 from rainfall_core.fileio import atomic_directory, check_output_dir
-from rainfall_core.io.session import (DisdrometerSource, Recording, Segment, Session, Topics, load_session,
-                                      write_session_manifest)
+from rainfall_core.io.session import (
+    DisdrometerSource,
+    Recording,
+    Segment,
+    Session,
+    Topics,
+    load_session,
+    write_session_manifest,
+)
 from rainfall_core.simulation.disdrometer import RATE_COLUMN, TIME_COLUMN, disdrometer_log, write_disdrometer_csv
 from rainfall_core.simulation.frame import POINT_DTYPE, FrameSimulator
 from rainfall_core.simulation.preset import RecordingSpec, SimPreset
@@ -134,7 +143,8 @@ def _trajectory(spec: RecordingSpec) -> FigureOfEight | Stationary:
 
 
 def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed: int | None = None,
-                     fmt: str | None = None, progress: bool = True) -> Session:
+                     fmt: str | None = None, progress: bool = True,
+                     note: Callable[[str], None] | None = None) -> Session:
     """Simulate ``preset`` and write the session directory ``out_dir``.
 
     Args:
@@ -142,7 +152,8 @@ def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed
         out_dir: the session folder to create (must not exist or be empty).
         seed: overrides the preset's seed.
         fmt: ``mcap``, ``sqlite3`` or ``ros1``; overrides the preset's format.
-        progress: print the size estimate and a tqdm bar on stderr.
+        progress: a tqdm bar on stderr.
+        note: receives one line with the frame count and the expected size, before any work.
 
     Returns:
         The written session, as :func:`rainfall_core.io.session.load_session` reads it back.
@@ -165,12 +176,11 @@ def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed
     est = estimate_bytes(preset, sim)  # its detection tables are the simulation's own: little extra work
     # Free space for the expected size, before any work (the bags are written beside the target).
     check_output_dir(out, option="", force_option=None, expected_bytes=est["total"])
-    if progress:
+    if note is not None:
         mb = 1024 * 1024
-        print(f"rainfall simulate: {n_frames} frames ({n_frames / f_hz / 60:.1f} min of data, "
-              f"{len(plans)} recording(s)); expected size about {est['total'] / mb:.0f} MB "
-              f"(rain-noise cloud {est['noise'] / mb:.0f} MB, raw cloud {est['raw'] / mb:.0f} MB)",
-              file=sys.stderr, flush=True)
+        note(f"{n_frames} frames ({n_frames / f_hz / 60:.1f} min of data, "
+             f"{len(plans)} recording(s)); expected size about {est['total'] / mb:.0f} MB "
+             f"(rain-noise cloud {est['noise'] / mb:.0f} MB, raw cloud {est['raw'] / mb:.0f} MB)")
 
     root_seq = np.random.SeedSequence(preset.seed)
     seq_sched, seq_disdro, *seq_recs = root_seq.spawn(2 + len(plans))
@@ -254,7 +264,7 @@ def _write_recording(bag: BagWriter, plan: RecordingPlan, sim: FrameSimulator, s
                                                    (FRAME_BASE, FRAME_LIDAR, mount, (0.0, 0.0, 0.0, 1.0))])
             if noise:
                 bag.write_cloud(TOPIC_NOISE, frame.noise, stamp_ns=stamp, frame_id=FRAME_LIDAR)
-            if raw:
+            if raw and frame.raw is not None:
                 bag.write_cloud(TOPIC_RAW, frame.raw, stamp_ns=stamp, frame_id=FRAME_LIDAR)
             if bar is not None:
                 bar.update(1)
