@@ -47,7 +47,8 @@ def add_live_options(p: argparse.ArgumentParser) -> None:
                         "telegrams:FILE, csv:FILE")
     g.add_argument("--record", metavar="DIR", default=None,
                    help="write the run as a session directory (MCAP + disdrometer CSV + session.toml)")
-    g.add_argument("--noise", choices=("none", "label", "background"), default=None,
+    from rainfall_core.live.stream import ONLINE_NOISE_MODES
+    g.add_argument("--noise", choices=ONLINE_NOISE_MODES, default=None,
                    help="noise extraction on the stream (default: background for packets, the model's for bags)")
     g.add_argument("--ring-minutes", type=float, default=5.0, metavar="MIN",
                    help="minutes of the stream kept to scrub back (default 5)")

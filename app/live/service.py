@@ -2,8 +2,7 @@
 
 The dataset settings of the stream (crop box, window duration and step, noise mode, frame
 features) come from the model's file (``extra["dataset"]``, what ``rainfall serve`` and
-``rainfall train`` store) and fall back to the defaults of ``pipeline.DatasetConfig`` and
-``preprocess.CropBox`` / ``NoiseSettings``; ``noise`` can be overridden (a packet stream carries
+``rainfall train`` store) and fall back to their defaults in ``rainfall_core.settings``; ``noise`` can be overridden (a packet stream carries
 no labels: ``label`` only works on bags that have them, ``background`` is the default for
 packet sources).
 """
@@ -23,11 +22,6 @@ def _log(message: str) -> None:
     print(f"rainfall: {message}", file=sys.stderr, flush=True)
 
 
-def _dataset_default(name: str):
-    from rainfall_core.pipeline import DatasetConfig
-    return DatasetConfig.__dataclass_fields__[name].default
-
-
 @dataclasses.dataclass(frozen=True)
 class LiveSettings:
     """The stream's feature settings (see the module docstring)."""
@@ -43,17 +37,16 @@ class LiveSettings:
 
 
 def settings_for_model(model, extra: dict | None, *, noise: str | None, packet_source: bool) -> LiveSettings:
-    from rainfall_core.features import FRAME_FEATURES
-    from rainfall_core.preprocess import CropBox
+    from rainfall_core import settings as S
     ds = (extra or {}).get("dataset", {}) if isinstance(extra, dict) else {}
     names = tuple(getattr(model, "feature_names_", None) or ())
-    frame_names = tuple(n[len("mean_"):] for n in names[0::2] if n.startswith("mean_")) or FRAME_FEATURES
-    trained_noise = str(ds.get("noise", "none"))
+    frame_names = tuple(n[len("mean_"):] for n in names[0::2] if n.startswith("mean_")) or tuple(S.FRAME_FEATURES)
+    trained_noise = str(ds.get("noise", S.NOISE.default))
     if noise is None:
         noise = "background" if packet_source else ("label" if trained_noise in ("label", "background", "map") else trained_noise)
-    return LiveSettings(crop_size_m=float(ds.get("crop_size_m", CropBox().size_m)),
-                        duration_s=float(ds.get("duration_s", _dataset_default("duration_s"))),
-                        step_s=float(ds.get("step_s", _dataset_default("step_s"))), noise=noise,
+    return LiveSettings(crop_size_m=float(ds.get("crop_size_m", S.CROP_SIZE_M.default)),
+                        duration_s=float(ds.get("duration_s", S.DURATION_S.default)),
+                        step_s=float(ds.get("step_s", S.STEP_S.default)), noise=noise,
                         frame_features=frame_names)
 
 

@@ -147,7 +147,8 @@ def read_telegram_log(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndar
     """``(t_s, rate_mmh)`` of a log of telegrams, one per line (DataError naming file:line for
     a telegram that does not parse, has no time, or is not later than the one before)."""
     p = Path(path)
-    ts, rates = [], []
+    ts: list[float] = []
+    rates: list[float] = []
     try:
         f = open(p, "rb")
     except OSError as exc:

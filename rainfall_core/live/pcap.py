@@ -16,14 +16,20 @@ import os
 import socket
 import struct
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from rainfall_core.errors import BagError
-from rainfall_core.live.velodyne import (DATA_PORT, PACKET_BYTES, POSITION_PACKET_BYTES, POSITION_PORT, PRODUCT_IDS,
-                                         PacketDecoder, PacketFormat)
+from rainfall_core.live.velodyne import (
+    DATA_PORT,
+    PACKET_BYTES,
+    POSITION_PACKET_BYTES,
+    PRODUCT_IDS,
+    PacketDecoder,
+    PacketFormat,
+)
 
 PCAP_SUFFIXES = (".pcap", ".pcapng")
 SENSOR_IP = "192.168.1.201"   # Velodyne factory address (written into the files' IP headers only)
@@ -217,7 +223,7 @@ def iter_pcap_frames(path, start_s: float | None = None, stop_s: float | None = 
             break
         if select is not None and not select(t):
             from rainfall_core.io.bags import Frame
-            yield Frame(t_s=t, points=None, index=i, bag_time_ns=int(round(t * 1e9)))
+            yield Frame(t_s=t, points=None, index=i, bag_time_ns=int(round(t * 1e9)))  # type: ignore[arg-type]
             continue
         yield _frame(t, pts, i, bounds)
 

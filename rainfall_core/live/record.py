@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-from rainfall_core.errors import ConfigError
 from rainfall_core.preprocess import CropBox, crop
 
 TOPIC = "/lidar/points"
@@ -53,7 +52,8 @@ class SessionRecorder:
 
     def frame(self, t_s: float, points: np.ndarray) -> None:
         inside = crop(points, self.box)
-        cols = {k: inside[k] for k in ("x", "y", "z", "intensity", "ring", "return_type") if k in inside.dtype.names}
+        names = inside.dtype.names or ()
+        cols = {k: inside[k] for k in ("x", "y", "z", "intensity", "ring", "return_type") if k in names}
         arr = np.empty(len(inside), dtype=[(k, inside.dtype[k]) for k in cols])
         for k, v in cols.items():
             arr[k] = v
@@ -72,13 +72,20 @@ class SessionRecorder:
 
     def close(self) -> Path | None:
         """Finish the bag and write the CSV and manifest (None when no frame was recorded)."""
-        from rainfall_core.io.session import DisdrometerSource, Recording, Segment, Session, Topics, write_session_manifest
+        from rainfall_core.io.session import (
+            DisdrometerSource,
+            Recording,
+            Segment,
+            Session,
+            Topics,
+            write_session_manifest,
+        )
         from rainfall_core.simulation.disdrometer import write_disdrometer_csv
         with self._lock:
             if self.closed:
                 return self.root
             self.closed = True
-            if self.frames == 0:
+            if self.frames == 0 or self.first_s is None or self.last_s is None:
                 self._bag.__exit__(RuntimeError, RuntimeError("no frames"), None)  # nothing appears
                 return None
             self._bag.__exit__(None, None, None)

@@ -42,7 +42,7 @@ class Step:
     received_s: float = 0.0  # monotonic time the frame's last packet arrived (this process)
 
     def as_dict(self, *, pdf: bool = False) -> dict:
-        d = {"seq": self.seq, "t_s": self.t_s, "n_points": self.n_points, "n_noise": self.n_noise,
+        d: dict = {"seq": self.seq, "t_s": self.t_s, "n_points": self.n_points, "n_noise": self.n_noise,
              "learning": self.learning, "latency_ms": round(1000 * self.latency_s, 1), "window_t_s": self.window_t_s}
         if self.posterior is not None:
             p = self.posterior if pdf else {k: v for k, v in self.posterior.items() if k not in ("pdf", "grid_mmh")}

@@ -22,9 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
-from rainfall_core.errors import ConfigError, RainfallError
-from rainfall_core.live.velodyne import (DATA_PORT, POSITION_PORT, PACKET_BYTES, encode_grid, format_for_sensor,
-                                         frame_to_grid, position_packet)
+from rainfall_core.errors import ConfigError
+from rainfall_core.live.velodyne import (
+    DATA_PORT,
+    PACKET_BYTES,
+    POSITION_PORT,
+    encode_grid,
+    format_for_sensor,
+    frame_to_grid,
+    position_packet,
+)
 
 
 @dataclass
@@ -40,7 +47,6 @@ class SensorFrame:
 
 
 def _full_raw(preset):
-    from rainfall_core.simulation.frame import RawCloudOptions
     return dataclasses.replace(preset.raw, mode="full", decimation=1) if preset.raw.mode != "full" else preset.raw
 
 
@@ -85,6 +91,7 @@ def sensor_frames(preset, *, seed: int | None = None, start_time_s: float | None
                 while k < len(log_t) and log_t[k] <= t:
                     k += 1
                 frame = sim.frame(rng, float(rate), traj.pose(t - plan.drive_start_s))
+                assert frame.raw is not None  # the raw mode is "full"
                 yield SensorFrame(float(t), float(rate), frame.raw, (log_t[k0:k], log_rate[k0:k]), plan.spec.name)
                 n += 1
                 if max_frames is not None and n >= max_frames:
@@ -141,9 +148,8 @@ def stream_udp(frames: Iterator[SensorFrame], sensor, host: str, port: int = DAT
     family, _, _, _, addr = infos[0]
     sock = socket.socket(family, socket.SOCK_DGRAM)
     pos_addr = (addr[0], position_port) if position_port else None
-    wall0 = None
-    t0 = None
-    next_position = None
+    wall0 = t0 = next_position = 0.0
+    started = False
     try:
         for frame in frames:
             if stop is not None and stop():
@@ -152,9 +158,10 @@ def stream_udp(frames: Iterator[SensorFrame], sensor, host: str, port: int = DAT
                 on_frame(frame)
             packets, times = frame_packets(frame, sensor)
             raw = packets.tobytes()
-            if wall0 is None:
+            if not started:
                 wall0, t0 = time.monotonic(), float(times[0])
-                next_position = math.floor(t0)
+                next_position = float(math.floor(t0))
+                started = True
             for i in range(len(packets)):
                 if realtime:
                     due = wall0 + (times[i] - t0)
@@ -194,8 +201,15 @@ def write_pcap_session(preset, out_dir: str | Path, *, seed: int | None = None, 
     The packets carry no labels: the manifest's ``[features] noise`` is ``background``.
     """
     from rainfall_core.fileio import atomic_directory, check_output_dir
-    from rainfall_core.io.session import (DisdrometerSource, Recording, Segment, Session, Topics, load_session,
-                                          write_session_manifest)
+    from rainfall_core.io.session import (
+        DisdrometerSource,
+        Recording,
+        Segment,
+        Session,
+        Topics,
+        load_session,
+        write_session_manifest,
+    )
     from rainfall_core.live.pcap import PCAP_TOPIC, PcapWriter
     from rainfall_core.simulation.disdrometer import RATE_COLUMN, TIME_COLUMN, write_disdrometer_csv
     from rainfall_core.simulation.session import frame_times, plan_session

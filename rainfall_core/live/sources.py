@@ -21,7 +21,6 @@ packets, silence and loss are counted and shown, never raised; only what the use
 
 from __future__ import annotations
 
-import math
 import socket
 import threading
 import time
@@ -33,8 +32,14 @@ from urllib.parse import parse_qs, urlsplit
 import numpy as np
 
 from rainfall_core.errors import ConfigError, RainfallError
-from rainfall_core.live.velodyne import (DATA_PORT, PACKET_BYTES, POSITION_PACKET_BYTES, POSITION_PORT, PacketDecoder,
-                                         PacketFormat, packet_format)
+from rainfall_core.live.velodyne import (
+    DATA_PORT,
+    POSITION_PACKET_BYTES,
+    POSITION_PORT,
+    PacketDecoder,
+    PacketFormat,
+    packet_format,
+)
 
 RATES = ("realtime", "fast")
 #: Seconds without a packet after which a network source reports itself silent.
@@ -213,7 +218,8 @@ class UdpSource:
         self.loss = LossCounter()
         self.sock = _bind_udp(host, port, f"{fmt.model} data packets")
         self.pos_sock = None
-        self._note = "" if position_port else "no position port: frame times from the sensor's clock on this host's hour"
+        self._note = ("" if position_port else
+                      "no position port: frame times from the sensor's clock on this host's hour")
         if position_port:
             try:
                 self.pos_sock = _bind_udp(host, position_port, "position packets")
@@ -238,7 +244,7 @@ class UdpSource:
         while True:
             try:
                 data = self.pos_sock.recv(2048)
-            except (BlockingIOError, socket.timeout, OSError):
+            except (TimeoutError, BlockingIOError, OSError):
                 return
             self.stats.position_packets += 1
             self.decoder.set_position(data)
@@ -251,7 +257,7 @@ class UdpSource:
         while not stop.is_set():
             try:
                 n = self.sock.recv_into(buf)
-            except socket.timeout:
+            except TimeoutError:
                 self._silence()
                 continue
             except OSError as exc:

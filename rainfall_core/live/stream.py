@@ -27,14 +27,16 @@ import numpy as np
 from rainfall_core.errors import ConfigError
 from rainfall_core.features import MstNormalizer, frame_features
 from rainfall_core.preprocess import BackgroundModel, CropBox, crop, extract_label
+from rainfall_core.settings import NOISE_MODES
 
-ONLINE_NOISE_MODES = ("none", "label", "background")
+#: The noise modes that work on a stream: all but ``map`` (it needs the vehicle's poses).
+ONLINE_NOISE_MODES = tuple(m for m in NOISE_MODES if m != "map")
 #: Seconds the online background model learns before the first features.
 DEFAULT_LEARN_S = 5.0
 #: Time constant (s) of the online background model's forgetting.
 DEFAULT_UPDATE_S = 60.0
 #: Occupancy above which a voxel is background on a live stream. Lower than the batch default
-#: (``NoiseSettings.static_fraction``, 0.5): on a full packet stream weak surfaces at the edge
+#: (``settings.STATIC_FRACTION``, 0.5): on a full packet stream weak surfaces at the edge
 #: of detection (the car's roof just outside the blind zone) show in 10-50 % of the frames and
 #: would pass as rain at 0.5, pulling the mean range down; rain fills a 0.1 m voxel in ~1e-4 of
 #: the frames even at 100 mm/h, so 0.1 keeps it all.
@@ -160,6 +162,7 @@ class StreamingEstimator:
             return points
         if mode == "label":
             return extract_label(points, self.noise.rain_labels, where="live stream")
+        assert self.background is not None  # mode "background"
         return self.background.push(points)
 
     def push(self, t_s: float, points: np.ndarray, *, cropped: bool = False) -> StepResult:

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rainfall_core.errors import ConfigError, DataError
+from rainfall_core.errors import ConfigError
 
 PACKET_BYTES = 1206
 POSITION_PACKET_BYTES = 512
@@ -178,7 +178,8 @@ def frame_to_grid(points: np.ndarray, sensor, fmt: PacketFormat, return_mode: st
     ok &= (units > 0) & (units <= 65535)
     units = units.astype(np.uint16)
     inten = np.clip(np.rint(points["intensity"].astype(np.float64)), 0, 255).astype(np.uint8)
-    rtype = points["return_type"] if "return_type" in points.dtype.names else np.full(len(points), 3, np.uint8)
+    names = points.dtype.names or ()
+    rtype = points["return_type"] if "return_type" in names else np.full(len(points), 3, np.uint8)
     slot, laser, units, inten, rtype = slot[ok], laser[ok], units[ok], inten[ok], rtype[ok]
     if n_ret == 1:
         dist[slot, laser, 0] = units
@@ -221,8 +222,11 @@ def encode_grid(grid: ColumnGrid, fmt: PacketFormat, return_mode: str, *, frame_
             blocks["azimuth"][:] = np.repeat(az_slot.reshape(n_p, 3), 4, axis=1)
         else:
             # (P, 4 banks, 32, 2 returns) -> (P, 4, 2, 32) -> blocks 0..7
-            blocks["measurements"]["distance"][:, :8] = d.reshape(n_p, 4, 32, 2).transpose(0, 1, 3, 2).reshape(n_p, 8, 32)
-            blocks["measurements"]["reflectivity"][:, :8] = r.reshape(n_p, 4, 32, 2).transpose(0, 1, 3, 2).reshape(n_p, 8, 32)
+            def banks(a: np.ndarray) -> np.ndarray:
+                return a.reshape(n_p, 4, 32, 2).transpose(0, 1, 3, 2).reshape(n_p, 8, 32)
+
+            blocks["measurements"]["distance"][:, :8] = banks(d)
+            blocks["measurements"]["reflectivity"][:, :8] = banks(r)
             blocks["bank"][:, :8] = np.repeat(np.array(BANK_IDS, dtype=np.uint16), 2)
             blocks["bank"][:, 8:] = np.array(BANK_IDS, dtype=np.uint16)
             blocks["azimuth"][:] = az_slot[:, None]
@@ -232,8 +236,11 @@ def encode_grid(grid: ColumnGrid, fmt: PacketFormat, return_mode: str, *, frame_
             blocks["measurements"]["reflectivity"][:] = r[:, :, 0].reshape(n_p, 12, 32)
             blocks["azimuth"][:] = az_slot.reshape(n_p, 12)
         else:
-            blocks["measurements"]["distance"][:] = d.reshape(n_p, 6, 32, 2).transpose(0, 1, 3, 2).reshape(n_p, 12, 32)
-            blocks["measurements"]["reflectivity"][:] = r.reshape(n_p, 6, 32, 2).transpose(0, 1, 3, 2).reshape(n_p, 12, 32)
+            def pairs(a: np.ndarray) -> np.ndarray:
+                return a.reshape(n_p, 6, 32, 2).transpose(0, 1, 3, 2).reshape(n_p, 12, 32)
+
+            blocks["measurements"]["distance"][:] = pairs(d)
+            blocks["measurements"]["reflectivity"][:] = pairs(r)
             blocks["azimuth"][:] = np.repeat(az_slot.reshape(n_p, 6), 2, axis=1)
         blocks["bank"][:] = BANK_IDS[0]
     t = frame_start_s + np.arange(n_p) * cpp / (steps * frame_rate_hz)
@@ -320,7 +327,8 @@ def check_packet(data: bytes, fmt: PacketFormat) -> str | None:
     Checked before the decoder sees it: size, product id, return mode byte and block ids.
     """
     # The common case first, in a few byte comparisons (18,000 packets a second).
-    if len(data) == PACKET_BYTES and data[-1] == fmt.product_id and data[-2] in _MODE_BYTES and data[0:2] in _BANK_BYTES:
+    if (len(data) == PACKET_BYTES and data[-1] == fmt.product_id and data[-2] in _MODE_BYTES
+            and data[0:2] in _BANK_BYTES):
         return None
     if len(data) != PACKET_BYTES:
         return f"{len(data)} bytes, expected {PACKET_BYTES}"
@@ -383,7 +391,7 @@ class PacketDecoder:
     def packet_time(self, host_time_s: float, data: bytes) -> float:
         """The packet's time: the sensor's timestamp on the hour of the last position packet,
         else ``host_time_s``."""
-        if self.hour_start_s is None:
+        if self.hour_start_s is None or self.position_s is None:
             return host_time_s
         us = int.from_bytes(data[1200:1204], "little")
         t = self.hour_start_s + us * 1e-6
