@@ -89,6 +89,8 @@ async function pollStatus() {
       `buffer ${st.ring_frames}/${st.ring_capacity} frames`];
     if (st.learning_background) parts.unshift("learning the background…");
     if (st.disdrometer) parts.push(`disdrometer ${st.disdrometer.readings} readings, ${st.disdrometer.rejected} refused`);
+    if (st.recording) parts.push(`recording ${st.recording.frames} frames, ${st.recording.mb} MB` +
+      (st.recording.mb_per_min !== null ? ` (${st.recording.mb_per_min} MB/min)` : ""));
     const problems = [st.error, src.silent ? src.message : null, src.last_error,
       st.disdrometer && st.disdrometer.last_error].filter(Boolean);
     const line = document.getElementById("status-line");

@@ -68,12 +68,15 @@ def test_live_api_and_record(pcap_session, model_file, tmp_path):
     client = TestClient(app)
     svc.start()
     try:
-        assert _wait(lambda: svc.source.stats.ended and svc.runner.frames_done + svc.runner.frames_dropped >= 95)
+        # A fast replay is lossless: every frame is processed, none dropped.
+        assert _wait(lambda: svc.source.stats.ended and svc.runner.frames_done >= 95)
+        assert svc.runner.frames_dropped == 0
         info = client.get("/api/live").json()
         assert info["settings"]["noise"] == "background" and info["settings"]["duration_s"] == 2.0
         st = client.get("/api/live/status").json()
         assert st["source"]["kind"] == "pcap" and st["source"]["rejected_packets"] == 0
         assert st["disdrometer"]["readings"] == 55
+        assert st["recording"]["frames"] >= 90 and st["recording"]["mb"] > 0
         tr = client.get("/api/live/trace", params={"since": -1}).json()
         windows = [s for s in tr["steps"] if "posterior" in s]
         assert len(windows) >= 3 and len(tr["readings"]) == 55

@@ -45,6 +45,7 @@ class SessionRecorder:
         self._bag.__enter__()
         self._lock = threading.Lock()
         self.frames = 0
+        self.bytes = 0
         self.first_s: float | None = None
         self.last_s: float | None = None
         self.readings: list[tuple[float, float]] = []
@@ -62,6 +63,7 @@ class SessionRecorder:
                 return
             self._bag.write_cloud(TOPIC, arr, stamp_ns=int(round(t_s * 1e9)), frame_id="lidar")
             self.frames += 1
+            self.bytes += arr.nbytes
             self.first_s = t_s if self.first_s is None else self.first_s
             self.last_s = t_s
 
@@ -69,6 +71,14 @@ class SessionRecorder:
         with self._lock:
             if not self.readings or t_s > self.readings[-1][0]:
                 self.readings.append((float(t_s), float(rate_mmh)))
+
+    def stats(self) -> dict:
+        """Frames and point bytes written so far, and the rate (MB per minute of stream)."""
+        with self._lock:
+            span = (self.last_s - self.first_s) if self.first_s is not None and self.last_s is not None else 0.0
+            rate = self.bytes / 2**20 / (span / 60.0) if span > 0 else None
+            return {"dir": str(self.root), "frames": self.frames, "mb": round(self.bytes / 2**20, 1),
+                    "mb_per_min": None if rate is None else round(rate, 1)}
 
     def close(self) -> Path | None:
         """Finish the bag and write the CSV and manifest (None when no frame was recorded)."""

@@ -3,8 +3,10 @@
 ``LiveRunner(source, estimator)`` runs two threads: the receiver (``source.frames``), which
 hands each revolution over through a one-slot mailbox (a newer frame replaces one not yet taken:
 counted in ``frames_dropped``, so a slow machine falls behind by at most one frame and memory
-stays bounded), and the worker, which pushes frames through the estimator and appends a
-:class:`Step` per frame to the ring buffer (the last ``ring_s`` seconds). Readers take snapshots
+stays bounded; a source replayed as fast as possible, ``source.lossless``, waits for the
+worker instead, so every frame of a recording is processed), and the worker, which pushes
+frames through the estimator and appends a :class:`Step` per frame to the ring buffer (the last
+``ring_s`` seconds). Readers take snapshots
 (``status()``, ``trace(since)``, ``latest_noise()``); nothing a reader does blocks the loop.
 
 Disdrometer readings (``disdrometer``: an object with ``poll() -> list[(t_s, rate_mmh)]`` and
@@ -100,8 +102,11 @@ class LiveRunner:
 
     def _receive(self) -> None:
         try:
+            lossless = bool(getattr(self.source, "lossless", False))
             for frame in self.source.frames(self._stop):
                 with self._mail_cv:
+                    while lossless and self._mail is not None and not self._stop.is_set():
+                        self._mail_cv.wait(0.2)
                     if self._mail is not None:
                         self.frames_dropped += 1
                     self._mail = frame
@@ -120,6 +125,7 @@ class LiveRunner:
                 self._mail_cv.wait(0.2)
                 self._poll_disdrometer()
             frame, self._mail = self._mail, None
+            self._mail_cv.notify_all()  # a lossless receiver waits for the slot
             return frame
 
     def _poll_disdrometer(self) -> None:
@@ -183,6 +189,8 @@ class LiveRunner:
                    "error": self.error, "source": self.source.stats.as_dict(), "running": not self._stop.is_set()}
         if self.disdrometer is not None:
             out["disdrometer"] = self.disdrometer.stats.as_dict()
+        if self.recorder is not None:
+            out["recording"] = self.recorder.stats()
         return out
 
     def trace(self, since_seq: int = -1, *, limit: int = 5000, wait_s: float = 0.0) -> dict:

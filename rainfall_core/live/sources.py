@@ -322,6 +322,8 @@ class PcapSource:
         except RainfallError as exc:
             raise ConfigError(str(exc)) from None
         self.rate = rate
+        #: Replayed as fast as possible: the live loop processes every frame (no dropping).
+        self.lossless = rate == "fast"
         self.calibration = _calibration(calibration, self.fmt)
         self.stats = SourceStats(kind="pcap", description=f"{self.fmt.model} pcap {path} ({rate})")
 
@@ -382,6 +384,7 @@ class BagSource:
         if topic is None:
             raise ConfigError(f"source 'bag:{path}': say which cloud topic (?topic=/lidar/points)")
         self.path, self.topic, self.rate = path, topic, rate
+        self.lossless = rate == "fast"
         #: Whether the topic holds only rain points (noise mode ``none`` then fits).
         self.rain_only = self.session is not None and topic == self.session.topics.noise
         self.stats = SourceStats(kind="bag", description=f"bag {path} topic {topic} ({rate})")
