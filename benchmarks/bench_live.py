@@ -215,6 +215,8 @@ def main() -> int:
     ap.add_argument("--sender", choices=("replay", "simulate"), default="replay")
     ap.add_argument("--child-sender", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.frames <= 12 and not args.child_sender:
+        ap.error("--frames must be above 12: the first 12 revolutions (background learning, first window) are not timed")
     if args.child_sender:
         replay_sender(int(args.child_sender[0]), int(args.child_sender[1]), float(args.child_sender[2]))
         return 0
