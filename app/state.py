@@ -66,6 +66,10 @@ class UnknownIdError(RainfallError):
     """A session, recording, model, job or frame id that does not exist (the API answers 404)."""
 
 
+class ModelNotReadyError(UnknownIdError):
+    """No model is active yet (``rainfall serve`` is still preparing one: the API answers 503)."""
+
+
 class ForbiddenPathError(RainfallError):
     """A path outside every configured session folder (the API answers 403)."""
 
@@ -516,7 +520,7 @@ class InspectorState:
             if model_id is None:
                 model_id = self._active_model_id
                 if model_id is None:
-                    raise UnknownIdError("no model is loaded yet")
+                    raise ModelNotReadyError("no model is loaded yet")
             try:
                 return self._models[model_id]
             except KeyError:

@@ -358,21 +358,44 @@ def noise_frames(session: Session, recording: Recording | str, cfg: DatasetConfi
 _TIMES: dict[tuple[str, str, str], np.ndarray] = {}
 
 
-def noise_frame(session: Session, recording: Recording | str, cfg: DatasetConfig, index: int) -> Frame:
-    """Frame ``index`` of ``recording`` (cropped noise points), read through the bag index."""
-    from rainfall_core.io.bags import cloud_times, read_cloud_at
+def frame_times_ns(session: Session, recording: Recording | str, cfg: DatasetConfig) -> np.ndarray:
+    """(F,) int64 bag times (ns) of the frames :func:`noise_frame` reads (no decoding; one pass over
+    the topic's index per bag version, remembered)."""
+    from rainfall_core.io.bags import cloud_times
 
     rec = session.recording(recording) if isinstance(recording, str) else recording
     topic = _source_topic(session, cfg.noise)
     key = (str(rec.bag), topic, json.dumps(_file_identity(rec.bag)))
     times = _TIMES.get(key)
-    if times is None:  # one pass over the topic's index per bag version, then random access
+    if times is None:
         times = _TIMES[key] = cloud_times(rec.bag, topic)
-    if not 0 <= index < len(times):
-        raise DataError(f"recording '{rec.name}' has frames 0..{len(times) - 1}, not {index}")
-    f = read_cloud_at(rec.bag, topic, int(times[index]), bounds=cfg.box.bounds, label_field=cfg.noise.label_field)
-    f = replace(f, index=index)
-    return replace(f, points=_noise_extractor(session, rec, cfg, progress=False)(f))
+    return times
+
+
+def noise_frame(session: Session, recording: Recording | str, cfg: DatasetConfig, index: int) -> Frame:
+    """Frame ``index`` of ``recording`` (cropped noise points), read through the bag index."""
+    return noise_reader(session, recording, cfg)(index)
+
+
+def noise_reader(session: Session, recording: Recording | str, cfg: DatasetConfig) -> Callable[[int], Frame]:
+    """A function ``index -> Frame`` (cropped noise points of that frame, read through the bag
+    index): the noise extraction is set up once (a ``background`` occupancy model, a ``map``),
+    then each call decodes one message. For viewers that decode frames on demand."""
+    from rainfall_core.io.bags import read_cloud_at
+
+    rec = session.recording(recording) if isinstance(recording, str) else recording
+    topic = _source_topic(session, cfg.noise)
+    times = frame_times_ns(session, rec, cfg)
+    extract = _noise_extractor(session, rec, cfg, progress=False)
+
+    def read(index: int) -> Frame:
+        if not 0 <= index < len(times):
+            raise DataError(f"recording '{rec.name}' has frames 0..{len(times) - 1}, not {index}")
+        f = read_cloud_at(rec.bag, topic, int(times[index]), bounds=cfg.box.bounds, label_field=cfg.noise.label_field)
+        f = replace(f, index=index)
+        return replace(f, points=extract(f))
+
+    return read
 
 
 def _selector(keep: Sequence[tuple[float, float]]) -> Callable[[float], bool]:

@@ -18,7 +18,8 @@ async function api(path, options = {}) {
   let resp = await fetch(path, opts);
   let body = await resp.json().catch(() => ({}));
   // A feature build runs in the background: the server answers 202 {building: true}; ask again.
-  while (resp.status === 202 && body.building) {
+  // The model is being prepared at start-up: 503 {starting: true}; ask again.
+  while ((resp.status === 202 && body.building) || (resp.status === 503 && body.starting)) {
     toast(body.detail || "building…");
     await new Promise((r) => setTimeout(r, 1000 * (body.retry_after_s || 2)));
     resp = await fetch(path, opts);
@@ -471,6 +472,25 @@ async function drawCurve(id, split, cutoff) {
 }
 
 // ------------------------------------------------------------------------------- start-up
+// `rainfall serve` answers at once and prepares features and the default model in the
+// background: show its progress until it is done, then load the models.
+async function watchStartup(info) {
+  while (info && info.status === "running") {
+    ui.startup.hidden = false;
+    ui.startup.textContent = `preparing the model: ${info.stage} (${Math.round(100 * info.progress)} %, ${Math.round(info.elapsed_s)} s)`;
+    await new Promise((r) => setTimeout(r, 1000));
+    info = await api("/api/startup");
+  }
+  if (info && info.status === "failed") {
+    ui.startup.hidden = false;
+    ui.startup.textContent = `start-up failed: ${info.error}`;
+    ui.startup.classList.add("warning");
+    return false;
+  }
+  ui.startup.hidden = true;
+  return true;
+}
+
 async function init() {
   for (const el of document.querySelectorAll("[id]")) ui[el.id] = el;
   try {
@@ -491,11 +511,21 @@ async function init() {
     } else {
       ui["viewer-card"].hidden = true;
     }
-    await loadModels();
-    const active = page.models.find(m => m.active);
-    if (active) { page.depth = active.depth; ui.depth.value = String(active.depth); setThresholds(active.thresholds_mmh); }
-    else loadDefaults();
-    await loadTargets();
+    const starting = page.config.startup && page.config.startup.status === "running";
+    const showModels = async () => {
+      await loadModels();
+      const active = page.models.find(m => m.active);
+      if (active) { page.depth = active.depth; ui.depth.value = String(active.depth); setThresholds(active.thresholds_mmh); }
+      else loadDefaults();
+    };
+    if (starting) {
+      loadDefaults();
+      watchStartup(page.config.startup).then(ok => ok && showModels().then(loadTargets))
+        .catch(e => toast(`could not load: ${e.message}`));
+    } else {
+      await showModels();
+      await loadTargets();
+    }
   } catch (e) {
     toast(`could not load: ${e.message}`);
   }

@@ -31,6 +31,7 @@ def state(sim_session_dir) -> InspectorState:
 @pytest.fixture(scope="module")
 def viewer(state: InspectorState) -> InspectorViewer:
     v = InspectorViewer(state, port=free_port())
+    assert v.wait_ready(120)
     yield v
     v.stop()
 

@@ -3,8 +3,9 @@
 Runs offline on a fresh machine. The simulated session is kept in the user cache folder
 (``$XDG_CACHE_HOME/lidar-rainfall/demo-session``, by default ``~/.cache/lidar-rainfall/...``) and
 reused on the next run once it is complete; ``--fresh`` simulates it again. ``--no-serve`` stops
-after preparing (session, features, model), ``--exit-after SECONDS`` serves for that long: both
-are for scripted checks.
+after preparing (session, features, model); otherwise the inspector is served at once and the
+features and model are prepared in the background (progress on the page and in the view).
+``--exit-after SECONDS`` serves for that long: both are for scripted checks.
 """
 
 from __future__ import annotations
@@ -91,13 +92,16 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_serve:
         check_ports(host=args.host, port=args.port, viser_port=args.viser_port)
     session_dir = ensure_demo_session(cache_dir, preset, fresh=args.fresh)
+    if not args.no_serve:  # the page and the view answer at once; features and model follow
+        from app.startup import start_in_background
+
+        state, startup = start_in_background(session_dir)
+        return serve_state(state, host=args.host, port=args.port, viser_port=args.viser_port,
+                           exit_after_s=args.exit_after, startup=startup)
     state, entry = prepare_state(session_dir)
     val = (entry.metrics or {}).get("val", {})
     if isinstance(val, dict) and "rmse" in val:
         print(f"rainfall: model {entry.id}: validation RMSE {val['rmse']:.2f} mm/h", file=sys.stderr)
-    if args.no_serve:
-        print(f"demo session ready: {session_dir}")
-        state.close()
-        return 0
-    return serve_state(state, host=args.host, port=args.port, viser_port=args.viser_port,
-                       exit_after_s=args.exit_after)
+    print(f"demo session ready: {session_dir}")
+    state.close()
+    return 0

@@ -2,7 +2,9 @@
 
 Without ``--model`` the model stored with the session (``SESSION/model.rfm``) is used; if there is
 none, the default model (depth 2, the paper's primary thresholds) is trained from the session's
-features first, with progress on stderr, and stored there for the next start.
+features and stored there for the next start. The page and the 3D view answer at once: features
+and the model are prepared in the background, with progress on the page, in the view and on
+stderr; requests needing the model answer 503 with that progress until it is ready.
 """
 
 from __future__ import annotations
@@ -134,8 +136,12 @@ def _stage_printer():
     return report
 
 
-def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: float | None = None) -> int:
-    """Run the viser viewer and uvicorn over ``state`` until interrupted (or ``exit_after_s``)."""
+def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: float | None = None,
+                startup=None) -> int:
+    """Run the viser viewer and uvicorn over ``state`` until interrupted (or ``exit_after_s``).
+
+    ``startup``: the background preparation (:func:`app.startup.start_in_background`) the page and
+    the view report on; None for a state prepared already."""
     import uvicorn
 
     from app.server import create_app
@@ -148,12 +154,12 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
     try:
         # From here on, feature builds for a new crop box run in a low-priority worker process.
         state.isolate_builds()
-        viewer = InspectorViewer(state, host=host, port=viser_port)
+        viewer = InspectorViewer(state, host=host, port=viser_port, startup=startup)
     except BaseException:
         sock.close()
         raise
     try:
-        app = create_app(state, viser_port=viewer.port)
+        app = create_app(state, viser_port=viewer.port, startup=startup)
         server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False))
         shown = "localhost" if host in ("127.0.0.1", "0.0.0.0", "::") else host
         print(f"inspector page: http://{shown}:{port}/", flush=True)
@@ -176,7 +182,9 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
 
 
 def run(args: argparse.Namespace) -> int:
+    from app.startup import start_in_background
+
     check_ports(host=args.host, port=args.port, viser_port=args.viser_port)
-    state, _ = prepare_state(args.session, model_path=args.model)
+    state, startup = start_in_background(args.session, model_path=args.model)
     return serve_state(state, host=args.host, port=args.port, viser_port=args.viser_port,
-                       exit_after_s=args.exit_after)
+                       exit_after_s=args.exit_after, startup=startup)

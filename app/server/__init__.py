@@ -24,11 +24,14 @@ from app.server import limits
 from app.server.limits import BUILD_WAIT_S, MAX_BODY_BYTES, BodySizeLimit
 from app.server.routers import features, filter as filter_router, frames, models, points, predict, sessions, tune
 from app.server.static_files import plotly_js_path, static_dir
-from app.state import ForbiddenPathError, InspectorState, UnknownIdError
+from app.state import ForbiddenPathError, InspectorState, ModelNotReadyError, UnknownIdError
 from rainfall_core import __version__
 from rainfall_core.errors import RainfallError
 
 
+
+#: Seconds a client is told to wait before asking again while the model is being prepared.
+STARTUP_RETRY_AFTER_S = 2
 
 #: Most problems one 422 message lists (10,000 rows of booleans are 90,000 problems).
 MAX_LISTED_PROBLEMS = 10
@@ -56,19 +59,37 @@ def _answer_with(status_code: int):
 
 
 def create_app(state: InspectorState, *, viser_port: int | None = None,
-               max_body_bytes: int = MAX_BODY_BYTES, build_wait_s: float = BUILD_WAIT_S) -> FastAPI:
+               max_body_bytes: int = MAX_BODY_BYTES, build_wait_s: float = BUILD_WAIT_S,
+               startup=None) -> FastAPI:
     """The FastAPI app over ``state``; ``viser_port`` is where the page finds the 3D view; a request
-    needing a feature build waits ``build_wait_s`` for it, then is answered 202 (ask again)."""
+    needing a feature build waits ``build_wait_s`` for it, then is answered 202 (ask again).
+
+    ``startup``: the :class:`app.startup.Startup` preparing the model in the background (``rainfall
+    serve``); while it runs, requests needing the active model answer 503 with its progress."""
+    from app.startup import finished_startup
+
+    startup = startup if startup is not None else finished_startup()
     app = FastAPI(title="lidar-rainfall inspector", version=__version__,
                   description="Rain noise, mixture-of-experts posteriors, training and the uncertainty filter.")
     app.state.inspector = state
     app.state.viser_port = viser_port
     app.state.build_wait_s = build_wait_s
+    app.state.startup = startup
 
     # Starlette picks the handler of the most specific class, so the subclasses come first here
     # only for the reader: every user-facing error gets its status and its own message.
     for exc_type, status_code in ((UnknownIdError, 404), (ForbiddenPathError, 403), (RainfallError, 422)):
         app.add_exception_handler(exc_type, _answer_with(status_code))
+
+    @app.exception_handler(ModelNotReadyError)
+    async def _not_ready(request: Request, exc: ModelNotReadyError) -> JSONResponse:
+        if startup.status != "running":  # nothing is coming: the plain 404 (or why start-up failed)
+            detail = str(exc) if startup.error is None else f"{exc}: start-up failed: {startup.error}"
+            return JSONResponse(status_code=404, content={"detail": detail})
+        return JSONResponse(status_code=503, headers={"Retry-After": str(STARTUP_RETRY_AFTER_S)},
+                            content={"detail": f"the model is being prepared: {startup.describe()}",
+                                     "starting": True, "startup": startup.snapshot(),
+                                     "retry_after_s": STARTUP_RETRY_AFTER_S})
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -81,6 +102,11 @@ def create_app(state: InspectorState, *, viser_port: int | None = None,
     def health() -> dict:
         return {"status": "ok", "version": __version__}
 
+    @app.get("/api/startup", response_model=schemas.StartupInfo, tags=["service"],
+             summary="Progress of the background start (features and the default model)")
+    def startup_info() -> schemas.StartupInfo:
+        return schemas.StartupInfo(**startup.snapshot())
+
     @app.get("/api/config", response_model=schemas.ConfigResponse, tags=["service"],
              summary="What the page needs to start: viser port, active model, sessions")
     def config(state: StateDep) -> schemas.ConfigResponse:
@@ -89,7 +115,8 @@ def create_app(state: InspectorState, *, viser_port: int | None = None,
         return schemas.ConfigResponse(
             viser_port=app.state.viser_port, active_model_id=state.active_model_id, session_ids=state.session_ids,
             default_thresholds_mmh={str(d): [float(h) for h in default_thresholds(d)] for d in range(0, 5)},
-            limits={**limits.published(), "max_body_bytes": max_body_bytes})
+            limits={**limits.published(), "max_body_bytes": max_body_bytes},
+            startup=schemas.StartupInfo(**startup.snapshot()))
 
     root = static_dir()
     plotly_js = plotly_js_path()

@@ -284,6 +284,15 @@ class PointsResponse(BaseModel):
     t_s: list[float] | None
 
 
+class StartupInfo(BaseModel):
+    status: str = Field(description="running | done | failed")
+    stage: str
+    progress: float = Field(description="0..1")
+    error: str | None = None
+    model_ready: bool = Field(description="a model is active (predictions can be served)")
+    elapsed_s: float
+
+
 class ConfigResponse(BaseModel):
     viser_port: int | None
     active_model_id: str | None
@@ -291,3 +300,4 @@ class ConfigResponse(BaseModel):
     default_thresholds_mmh: dict[str, list[float]] = Field(description="primary preset per depth")
     limits: dict[str, int] = Field(description="bounds of the API: body bytes, predict rows, pdf grid points "
                                                "and values, frame points, curve points")
+    startup: StartupInfo | None = Field(default=None, description="the background start's progress")

@@ -19,6 +19,13 @@ on screen (the state caches them).
 All scene and GUI updates go through one lock, so the playback thread, GUI callbacks and the
 state's model-change notifications never interleave half an update.
 
+Start without waiting: the constructor returns at once; the frames are decoded on demand
+(:class:`app.viewer.frames.LazyFrames`: one pass over the bag index, then one message per frame
+shown, a bounded cache), and the timeline (window features of the whole recording and the model's
+posterior) is built on a background thread, after the service's ``startup`` (features and the
+default model, see :mod:`app.startup`) is done; until then the status line and a progress bar
+show how far it is.
+
 Viewers (browser tabs) share the scene; what the server holds for one viewer is released when it
 disconnects (``InspectorViewer._on_disconnect``): its record here, and once the last viewer
 has gone the static-scene cache, with the freed heap handed back to the OS.
@@ -39,6 +46,7 @@ import viser
 
 from app.state import NOISE_MODES, DatasetSettings, InspectorState, Timeline, pdf_grid, support_of
 from app.viewer import panels
+from app.viewer.frames import LazyFrames
 from rainfall_core.errors import RainfallError
 from app.viewer.scene import (SENSOR_HEIGHT_M, VEHICLE_CENTER_M, VEHICLE_DIMENSIONS_M, box_edges,
                               intensity_colors, xyz)
@@ -60,11 +68,14 @@ class InspectorViewer:
         recording: the recording to start with (default: the first one).
         host, port: where viser listens (127.0.0.1 unless told otherwise).
         start_playing: start playback at once.
+        startup: the service's background preparation (:class:`app.startup.Startup`) whose
+            progress the view shows; the timeline is built once it is done.
     """
 
     def __init__(self, state: InspectorState, *, session_id: str | None = None, recording: str | None = None,
-                 host: str = "127.0.0.1", port: int = 8080, start_playing: bool = False) -> None:
+                 host: str = "127.0.0.1", port: int = 8080, start_playing: bool = False, startup: Any = None) -> None:
         self.state = state
+        self.startup = startup
         self.session_id = session_id or state.session_ids[0]
         session = state.session(self.session_id)
         self.recording = recording or session.recordings[0].name
@@ -84,6 +95,13 @@ class InspectorViewer:
         self._setting_slider = False
         self._static_cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
         self._first_load = True
+        self.frames: LazyFrames | list = []
+        self._frame_t = np.zeros(0)
+        self._t0 = 0.0
+        self.timeline: Timeline | None = None
+        #: Set once the timeline of the recording on screen is loaded (or failed to).
+        self.ready = threading.Event()
+        self._load_generation = 0
         #: Connected viewers: client id -> connect time (monotonic s); released on disconnect.
         self.clients: dict[int, float] = {}
         self.released = 0
@@ -96,7 +114,7 @@ class InspectorViewer:
         self._build_gui()
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
-        self._load_recording()
+        self._load_recording(background=True)
         state.on_active_model_changed(lambda _mid: self._reload_timeline())
         self._thread = threading.Thread(target=self._playback_loop, name="rainfall-playback", daemon=True)
         self._thread.start()
@@ -217,38 +235,100 @@ class InspectorViewer:
 
     # ---- data -------------------------------------------------------------------------------
 
-    def _load_recording(self) -> None:
-        """(Re)load frames and the timeline of the current recording and settings."""
+    def _load_recording(self, *, background: bool = False) -> None:
+        """(Re)load the frames (lazily) and the timeline of the current recording and settings.
+
+        ``background``: build a timeline that is not in memory yet on a thread (after the
+        service's start-up) and return at once; the panels follow when it is there."""
         with self._lock:
+            self._load_generation += 1
+            generation = self._load_generation
             self.busy.visible = True
-            self.status_md.content = f"computing features of **{self.recording}** (crop {self.settings.crop_size_m:g} m, " \
+            self.status_md.content = f"reading **{self.recording}** (crop {self.settings.crop_size_m:g} m, " \
                                      f"noise {self.settings.noise})…"
             try:
-                self.frames = self.state.noise_frames(self.settings, self.recording)
-                self.timeline: Timeline = self.state.timeline(self.settings, self.recording)
-                self._frame_t = np.array([float(f.t_s) for f in self.frames])
+                self.frames = LazyFrames.open(self.state.session(self.session_id), self.recording,
+                                              self.state.dataset_config(self.settings))
+                self._frame_t = self.frames.t_s
                 self._t0 = float(self._frame_t[0]) if len(self._frame_t) else 0.0
-                self._refresh_model_cache()
-                span = float(self._frame_t[-1] - self._t0) if len(self._frame_t) > 1 else 1.0
-                self._setting_slider = True
-                try:
-                    self.time_slider.max = max(span, 0.1)
-                finally:
-                    self._setting_slider = False
-                if self._first_load:
-                    self.index = self._first_useful_frame()
-                    self._first_load = False
-                self.index = min(self.index, max(0, len(self.frames) - 1))
+                self._set_slider_span()
                 self._static_cache.clear()
                 self.crop_box.points = self._box_points()
-                self._show_frame(self.index, force_panels=True)
+                self.ready.clear()
+                later = background and (self._starting() or not self.state.timeline_ready(self.settings, self.recording))
+                if later:
+                    self.timeline = None
+                    self._refresh_model_cache()
+                    self.index = min(self.index, max(0, len(self.frames) - 1))
+                    self._show_frame(self.index, force_panels=True)
+                else:
+                    self._install_timeline(self.state.timeline(self.settings, self.recording))
             finally:
-                self.busy.visible = False
+                if not background:
+                    self.busy.visible = False
+        if later:
+            threading.Thread(target=self._load_timeline_later, args=(generation,), name="rainfall-view-load",
+                             daemon=True).start()
+
+    def _starting(self) -> bool:
+        return self.startup is not None and not self.startup.done.is_set()
+
+    def _set_slider_span(self) -> None:
+        span = float(self._frame_t[-1] - self._t0) if len(self._frame_t) > 1 else 1.0
+        self._setting_slider = True
+        try:
+            self.time_slider.max = max(span, 0.1)
+        finally:
+            self._setting_slider = False
+
+    def _install_timeline(self, timeline: Timeline) -> None:
+        """Show ``timeline`` (caller holds the lock): frame times, model, panels."""
+        self.timeline = timeline
+        if isinstance(self.frames, LazyFrames):
+            self.frames.set_times(timeline.frame_t_s)
+            self._frame_t = self.frames.t_s
+            self._t0 = float(self._frame_t[0]) if len(self._frame_t) else 0.0
+            self._set_slider_span()
+        self._refresh_model_cache()
+        if self._first_load:
+            self.index = self._first_useful_frame()
+            self._first_load = False
+        self.index = min(self.index, max(0, len(self.frames) - 1))
+        self._show_frame(self.index, force_panels=True)
+        self.ready.set()
+
+    def _load_timeline_later(self, generation: int) -> None:
+        """Wait for the service's start-up (showing its progress), then build and show the timeline."""
+        try:
+            while self._starting():
+                with self._lock:
+                    self.busy.visible = True
+                    self.busy.value = 100.0 * float(self.startup.progress)
+                    self._show_status()
+                self.startup.wait(1.0)
+            timeline = self.state.timeline(self.settings, self.recording)  # outside the lock: may take long
+            with self._lock:
+                if generation == self._load_generation:
+                    self._install_timeline(timeline)
+        except Exception as exc:  # noqa: BLE001 - the view keeps running and says why
+            with self._lock:
+                self.status_md.content = f"**could not build the timeline:** {exc}"
+            self.ready.set()
+        finally:
+            with self._lock:
+                if generation == self._load_generation:
+                    self.busy.visible = False
+
+    def wait_ready(self, timeout_s: float | None = None) -> bool:
+        """Block until the timeline of the recording on screen is shown (True) or ``timeout_s``."""
+        return self.ready.wait(timeout_s)
 
     def _first_useful_frame(self) -> int:
         """Where playback starts: the end of the first window with ground truth, so that the
         panels have something to show at once (recordings often start in a transition)."""
         tl = self.timeline
+        if tl is None:
+            return 0
         ok = np.flatnonzero(np.isfinite(tl.target_mmh))
         if not len(ok) or not len(self._frame_t):
             return 0
@@ -265,9 +345,15 @@ class InspectorViewer:
 
     def _reload_timeline(self) -> None:
         with self._lock:
-            self.timeline = self.state.timeline(self.settings, self.recording)
-            self._refresh_model_cache()
-            self._show_frame(self.index, force_panels=True)
+            if self.timeline is None:  # the background load installs it
+                return
+            settings, recording, generation = self.settings, self.recording, self._load_generation
+        timeline = self.state.timeline(settings, recording)  # outside the lock: playback goes on
+        with self._lock:
+            if generation == self._load_generation:
+                self.timeline = timeline
+                self._refresh_model_cache()
+                self._show_frame(self.index, force_panels=True)
 
     def set_recording(self, name: str) -> None:
         """Show another recording of the session (from its start)."""
@@ -293,10 +379,10 @@ class InspectorViewer:
         old = (self.recording, self.settings, self.index)
         self.recording, self.settings, self.index = recording, settings, index
         try:
-            self._load_recording()
+            self._load_recording(background=self._starting())
         except RainfallError as exc:
             self.recording, self.settings, self.index = old
-            self._load_recording()
+            self._load_recording(background=self._starting())
             self._sync_view_widgets()
             self.status_md.content = f"**could not switch:** {exc}"
             raise
@@ -399,10 +485,9 @@ class InspectorViewer:
             self.time_slider.value = round(t - self._t0, 1)
         finally:
             self._setting_slider = False
-        self.status_md.content = (f"**{self.recording}** · frame {i + 1}/{len(self.frames)} · t = {t - self._t0:.1f} s · "
-                                  f"{len(pts)} noise points · crop {self.settings.crop_size_m:g} m · "
-                                  f"noise {self.settings.noise}")
-        w = self.timeline.window_at(t)
+        self._n_points = len(pts)
+        self._show_status()
+        w = self.timeline.window_at(t) if self.timeline is not None else None
         if w != self.window_index or force_panels:
             self.window_index = w
             self._panel_pending = True
@@ -410,6 +495,21 @@ class InspectorViewer:
             now = time.perf_counter()
             if force_panels or now - self._last_panel_s >= PANEL_MIN_INTERVAL_S:
                 self._update_panels()
+
+    def _show_status(self) -> None:
+        """The status line: recording, frame, time, points, settings; the start-up's progress while it runs."""
+        if not len(self.frames):
+            return
+        i = self.index
+        t = float(self._frame_t[i]) if i < len(self._frame_t) else self._t0
+        line = (f"**{self.recording}** · frame {i + 1}/{len(self.frames)} · t = {t - self._t0:.1f} s · "
+                f"{getattr(self, '_n_points', 0)} noise points · crop {self.settings.crop_size_m:g} m · "
+                f"noise {self.settings.noise}")
+        if self._starting():
+            line += f"  \npreparing the model: {self.startup.describe()}"
+        elif self.timeline is None:
+            line += "  \nbuilding the timeline of this recording…"
+        self.status_md.content = line
 
     def _draw_static(self, i: int, bag_time_ns: int) -> None:
         key = (self.recording, i)
@@ -433,6 +533,15 @@ class InspectorViewer:
         """Re-send the prediction text and the three plotly panels for the current window."""
         tl, w = self.timeline, self.window_index
         t = float(self._frame_t[self.index]) if len(self._frame_t) else 0.0
+        if tl is None:
+            why = self.startup.describe() if self._starting() else "building the timeline…"
+            self.prediction_md.content = f"**Prediction**: waiting for the model ({why})"
+            self.gates_plot.figure = panels._empty("Gate probabilities", why)
+            self.mixture_plot.figure = panels._empty("Mixture pdf", why)
+            self.trace_plot.figure = panels._empty("Rain rate over time", why)
+            self._panel_pending = False
+            self._last_panel_s = time.perf_counter()
+            return
         self.prediction_md.content = panels.prediction_markdown(tl, w, t)
         pdfs = None
         if w is not None and self.state.active_model_id is not None and tl.model_id is not None:

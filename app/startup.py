@@ -1,0 +1,149 @@
+"""The background start of ``rainfall serve``: the page and the 3D view answer at once while the
+session's features and its model are prepared behind them.
+
+:func:`start_in_background` loads the session (a manifest read: fast) and returns a fresh
+:class:`app.state.InspectorState` plus a :class:`Startup` whose thread
+
+- loads the given model file or the one stored with the session (``SESSION/model.rfm``), makes
+  it active at once and then builds its dataset (the features) for its metrics; or
+- builds the default dataset and trains the default model (depth 2, the paper's primary
+  thresholds), makes it active and stores it with the session for the next start.
+
+``Startup.snapshot()`` is what ``GET /api/startup`` returns and what the page and the viewer
+show as progress; until the model is active the endpoints needing it answer 503 with the same
+progress (see ``app.server``).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rainfall_core.errors import ConfigError, RainfallError
+
+
+@dataclass
+class Startup:
+    """Progress of the background preparation. ``status``: running | done | failed.
+
+    ``progress`` is 0..1; ``stage`` a short phrase (``building features``, ``training``, ...);
+    ``error`` the one-line reason when failed; ``model_ready`` whether a model is active.
+    """
+
+    status: str = "running"
+    stage: str = "starting"
+    progress: float = 0.0
+    error: str | None = None
+    model_ready: bool = False
+    started_s: float = field(default_factory=time.monotonic)
+    finished_s: float | None = None
+    done: threading.Event = field(default_factory=threading.Event, repr=False)
+    thread: threading.Thread | None = field(default=None, repr=False)
+
+    def report(self, fraction: float, stage: str) -> None:
+        self.progress = max(self.progress, min(1.0, float(fraction)))
+        self.stage = stage
+
+    @property
+    def elapsed_s(self) -> float:
+        end = self.finished_s if self.finished_s is not None else time.monotonic()
+        return end - self.started_s
+
+    def snapshot(self) -> dict[str, Any]:
+        """JSON-ready progress: status, stage, progress, error, model_ready, elapsed_s."""
+        return {"status": self.status, "stage": self.stage, "progress": round(self.progress, 3),
+                "error": self.error, "model_ready": self.model_ready, "elapsed_s": round(self.elapsed_s, 1)}
+
+    def describe(self) -> str:
+        """One line for a status bar: ``training (45 %, 12 s)``."""
+        if self.status == "failed":
+            return f"start-up failed: {self.error}"
+        if self.status == "done":
+            return "ready"
+        return f"{self.stage} ({100 * self.progress:.0f} %, {self.elapsed_s:.0f} s)"
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        return self.done.wait(timeout_s)
+
+
+def finished_startup() -> Startup:
+    """A :class:`Startup` that is already done (a state prepared in the foreground)."""
+    s = Startup(status="done", stage="done", progress=1.0, model_ready=True)
+    s.finished_s = s.started_s
+    s.done.set()
+    return s
+
+
+def start_in_background(session_dir: str | Path, *, model_path: str | Path | None = None,
+                        log: bool = True) -> tuple[Any, Startup]:
+    """The state of ``session_dir`` at once and its preparation on a background thread.
+
+    A missing ``model_path`` is refused here (one-line error before any server starts); everything
+    slower (loading the model, features, training) runs on the thread. Returns ``(state, startup)``.
+    """
+    from app.state import InspectorState
+    from rainfall_core.io.session import load_session
+
+    session = load_session(session_dir)
+    if model_path is not None and not Path(model_path).is_file():
+        raise ConfigError(f"{model_path}: model file not found")
+    state = InspectorState([session], progress=False)
+    state.isolate_builds()  # the features build in the low-priority worker, not in the service
+    startup = Startup()
+    startup.thread = threading.Thread(target=_prepare, args=(state, startup, model_path, log),
+                                      name="rainfall-startup", daemon=True)
+    startup.thread.start()
+    return state, startup
+
+
+def _prepare(state: Any, startup: Startup, model_path: str | Path | None, log: bool) -> None:
+    from app.state import SESSION_MODEL_NAME, TrainSpec
+    from rainfall_core.evaluation import evaluate
+    from rainfall_core.model import default_thresholds, load_model, read_model_metadata, save_model
+
+    say = _log if log else (lambda message: None)
+    sid = state.session_ids[0]
+    stored = state.session(sid).root / SESSION_MODEL_NAME
+    path = Path(model_path) if model_path is not None else (stored if stored.is_file() else None)
+    try:
+        if path is not None:
+            startup.report(0.05, "loading the model")
+            model = load_model(path)
+            settings = state.settings_from_model_extra(sid, read_model_metadata(path).get("extra", {}))
+            entry = state.add_model(model, settings=settings, name=path.name, source="file", activate=True)
+            startup.model_ready = True
+            say(f"model {path} (depth {model.depth}, thresholds {list(model.thresholds_)}); "
+                f"building its features in the background")
+            startup.report(0.1, "building features")
+            problem = state.problem(settings)
+            entry.metrics = evaluate(model, problem)
+        else:
+            settings = state.default_settings(sid)
+            spec = TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=settings, name="default")
+            say(f"no model stored with the session: training the default model (depth 2, thresholds "
+                f"{list(spec.thresholds)}) in the background")
+            entry = state.train(spec, progress=startup.report, activate=True)
+            startup.model_ready = True
+            try:
+                save_model(entry.model, stored, extra={"dataset": settings.as_dict(), "source": "rainfall serve"})
+                say(f"stored the model as {stored}")
+            except OSError as exc:
+                say(f"could not store the model in the session folder ({exc.strerror}); it is used for this run only")
+    except Exception as exc:  # noqa: BLE001 - reported on the page, the view and stderr; the servers keep running
+        startup.error = str(exc) if isinstance(exc, RainfallError) else f"{type(exc).__name__}: {exc}"
+        startup.status, startup.stage = "failed", "failed"
+        say(f"start-up failed: {startup.error}")
+    else:
+        startup.status, startup.stage, startup.progress = "done", "done", 1.0
+        say(f"ready after {startup.elapsed_s:.1f} s")
+    finally:
+        startup.finished_s = time.monotonic()
+        startup.done.set()
+
+
+def _log(message: str) -> None:
+    print(f"rainfall: {message}", file=sys.stderr, flush=True)

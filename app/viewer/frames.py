@@ -1,0 +1,93 @@
+"""The frames of one recording for the viewer, decoded on demand.
+
+:class:`LazyFrames` is a sequence of :class:`rainfall_core.io.bags.Frame` (cropped rain-noise
+points) over a recording: opening it costs one pass over the bag's index (the frame times, no
+decoding); ``frames[i]`` decodes message ``i`` through the bag index and keeps the most recent
+``max_cached`` decoded frames (LRU), so memory stays bounded however long the recording is and
+the first frame is on screen without waiting for the whole recording.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Sequence
+
+import numpy as np
+
+from rainfall_core.io.bags import Frame
+
+#: Decoded frames kept per recording (a VLS-128 noise-only frame is a few kB to ~1 MB).
+MAX_CACHED_FRAMES = 64
+
+
+class LazyFrames(Sequence):
+    """Frames of one recording, decoded when asked for.
+
+    Args:
+        read: ``index -> Frame`` (e.g. :func:`rainfall_core.pipeline.noise_reader`).
+        bag_times_ns: (F,) int64 bag times of the frames (their order).
+        max_cached: most decoded frames kept.
+    """
+
+    def __init__(self, read: Callable[[int], Frame], bag_times_ns: np.ndarray, *,
+                 max_cached: int = MAX_CACHED_FRAMES) -> None:
+        self._read = read
+        self.bag_times_ns = np.asarray(bag_times_ns, dtype=np.int64)
+        #: (F,) frame times, s: bag times until :meth:`set_times` gives the header stamps.
+        self.t_s = self.bag_times_ns / 1e9
+        self.max_cached = int(max_cached)
+        self._cache: OrderedDict[int, Frame] = OrderedDict()
+        self._lock = threading.Lock()
+        #: Frames decoded so far (for tests and the benchmark).
+        self.decoded = 0
+
+    @classmethod
+    def open(cls, session, recording, cfg, *, max_cached: int = MAX_CACHED_FRAMES) -> "LazyFrames":
+        """The frames of ``recording`` of ``session`` under the dataset config ``cfg``."""
+        from rainfall_core.pipeline import frame_times_ns, noise_reader
+
+        return cls(noise_reader(session, recording, cfg), frame_times_ns(session, recording, cfg),
+                   max_cached=max_cached)
+
+    def set_times(self, t_s: np.ndarray) -> None:
+        """Use these (F,) frame times (the header stamps of the frame table) from now on."""
+        t = np.asarray(t_s, dtype=float)
+        if t.shape == self.t_s.shape:
+            self.t_s = t
+
+    def __len__(self) -> int:
+        return len(self.bag_times_ns)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        n = len(self)
+        i = int(i)
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError(f"frame {i} of {n}")
+        with self._lock:
+            f = self._cache.get(i)
+            if f is not None:
+                self._cache.move_to_end(i)
+                return f
+        f = self._read(i)  # outside the lock: decoding may take a while
+        with self._lock:
+            self._cache[i] = f
+            self._cache.move_to_end(i)
+            self.decoded += 1
+            while len(self._cache) > self.max_cached:
+                self._cache.popitem(last=False)
+        return f
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self)):
+            yield self[i]
+
+    @property
+    def cached(self) -> int:
+        """Decoded frames held now."""
+        with self._lock:
+            return len(self._cache)
