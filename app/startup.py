@@ -39,6 +39,8 @@ class Startup:
     progress: float = 0.0
     error: str | None = None
     model_ready: bool = False
+    #: Warnings of the session checks (e.g. an empty validation split), also shown on the page.
+    warnings: list[str] = field(default_factory=list)
     started_s: float = field(default_factory=time.monotonic)
     finished_s: float | None = None
     done: threading.Event = field(default_factory=threading.Event, repr=False)
@@ -110,6 +112,12 @@ def _prepare(state: Any, startup: Startup, model_path: str | Path | None, log: b
     stored = state.session(sid).root / SESSION_MODEL_NAME
     path = Path(model_path) if model_path is not None else (stored if stored.is_file() else None)
     try:
+        startup.report(0.01, "checking the session")
+        from rainfall_core.session_checks import check_session
+
+        for warning in check_session(state.dataset_config(state.default_settings(sid))).warnings:
+            startup.warnings.append(warning)
+            say(f"warning: {warning}")
         if path is not None:
             startup.report(0.05, "loading the model")
             model = load_model(path)

@@ -44,7 +44,7 @@ from rainfall_core.cachefile import discard, load_arrays, store_arrays
 from rainfall_core.io.bags import Frame, ReadLoss, iter_clouds, read_float_topic, read_poses, topic_message_count
 from rainfall_core.io.disdrometer import read_disdrometer_csv
 from rainfall_core.io.poses import PoseTrack
-from rainfall_core.io.session import MANIFEST_NAME, Recording, Session, load_session
+from rainfall_core.io.session import Recording, Session, load_session
 from rainfall_core.preprocess.crop import CropBox
 from rainfall_core.preprocess.ground_truth import filter_ground_truth
 from rainfall_core.preprocess.noise import (NOISE_MODES, BackgroundModel, MapFilter, NoiseSettings, extract_label,
@@ -122,7 +122,7 @@ class DatasetConfig:
         table.update({k: v for k, v in overrides.items() if v is not None})
         if recordings is not None:
             table["recordings"] = list(recordings)
-        return _parse(session, table, f"{session.root / MANIFEST_NAME} [features]")
+        return _parse(session, table, f"{session.manifest_path} [features]")
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], **overrides: Any) -> DatasetConfig:
@@ -265,7 +265,7 @@ def _noise_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *, pr
         return lambda f: model.remove(f.points)
     # map
     if session.map_file is None:
-        raise ConfigError(f"{session.root / MANIFEST_NAME}: noise mode 'map' needs a static map cloud "
+        raise ConfigError(f"{session.manifest_path}: noise mode 'map' needs a static map cloud "
                           "('map = \"file.npy\"' in the manifest)")
     if session.topics.odometry:
         poses = read_poses(rec.bag, session.topics.odometry)

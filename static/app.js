@@ -491,6 +491,20 @@ async function watchStartup(info) {
   return true;
 }
 
+// Session checks: an empty split (e.g. validation ranges inside the ground-truth trim) is said at once.
+async function showChecks(sid) {
+  const c = await api(`/api/sessions/${sid}/checks`);
+  page.checks = c;
+  ui["session-warnings"].replaceChildren(...c.warnings.map(w => {
+    const s = document.createElement("span");
+    s.className = "warning session-warning";
+    s.textContent = `⚠ ${w.replace(/^[^:]*: /, "")}`;
+    s.title = w;
+    return s;
+  }));
+  ui["session-name"].title = `windows: ${c.windows.train} training, ${c.windows.val} validation`;
+}
+
 async function init() {
   for (const el of document.querySelectorAll("[id]")) ui[el.id] = el;
   try {
@@ -504,6 +518,7 @@ async function init() {
     } else {
       ui.crop.disabled = ui.duration.disabled = true;
     }
+    if (page.session) showChecks(page.session.id).catch(e => toast(`session checks: ${e.message}`));
     if (page.config.viser_port) {
       const url = `${location.protocol}//${location.hostname}:${page.config.viser_port}/`;
       ui.viewer.src = url;

@@ -29,8 +29,10 @@ def test_inspect_prints_topics_and_layout(session, capsys):
     assert "point_step 20" in out and "ring           offset  16  uint16" in out
     assert main(["inspect", str(session.root), "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
-    assert data["storage"] == "mcap" and data["recording"] == "run"
-    assert {t["name"] for t in data["topics"]} == {"/lidar/points", "/lidar/rain_noise", "/ego/odom"}
+    bag = data["bags"][0]
+    assert bag["storage"] == "mcap" and bag["recording"] == "run"
+    assert {t["name"] for t in bag["topics"]} == {"/lidar/points", "/lidar/rain_noise", "/ego/odom"}
+    assert data["manifest"] == str(session.root / "session.toml") and "windows" in data["checks"]
 
 
 def test_features_writes_the_problem_with_overrides(session, tmp_path, capsys):

@@ -220,3 +220,19 @@ def test_viewer_state_is_released_on_disconnect(viewer: InspectorViewer) -> None
     assert _wait(lambda: not viewer.clients and viewer.released == released + 3)
     assert _wait(lambda: not viewer._static_cache)  # the last one gone: released
     assert viewer._thread.is_alive()
+
+
+def test_the_vehicle_is_drawn_only_when_the_manifest_declares_it(viewer: InspectorViewer, state: InspectorState) -> None:
+    from dataclasses import replace
+
+    declared = state.session(viewer.session_id).vehicle
+    assert declared is not None and viewer.vehicle is not None  # the simulator declares its car
+    assert tuple(viewer.vehicle.dimensions) == pytest.approx(declared.dimensions_m)
+    bare = InspectorState([replace(state.session(viewer.session_id), vehicle=None)])
+    v = InspectorViewer(bare, port=free_port())
+    try:
+        assert v.vehicle is None
+        assert v.wait_ready(120)
+    finally:
+        v.stop()
+        bare.close()

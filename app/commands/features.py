@@ -63,8 +63,12 @@ def run(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, allow_partial=True)
     # Again with every file the session names: the problem file may not replace a bag or a log.
     session = cfg.session
-    check_output_file(out, force=args.force, inputs=(args.dataset, session.root / "session.toml", session.map_file,
+    check_output_file(out, force=args.force, inputs=(args.dataset, session.manifest_path, session.map_file,
                                                      session.disdrometer.csv, *(r.bag for r in session.recordings)))
+    from rainfall_core.session_checks import check_session
+
+    for warning in check_session(cfg).warnings:  # before the long build: an empty split is known now
+        print(f"rainfall: warning: {warning}", file=sys.stderr)
     problem = build_problem(cfg, progress=not args.quiet, scheduler=args.scheduler, workers=args.workers)
     save_problem(problem, out)
     print(f"wrote {out}: {len(problem.y_train)} training and {len(problem.y_val)} validation windows, "

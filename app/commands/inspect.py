@@ -1,4 +1,10 @@
-"""`rainfall inspect BAG`: topics, types, message counts, time range and PointCloud2 layouts."""
+"""`rainfall inspect BAG|SESSION`: topics, types, message counts, time range and PointCloud2
+layouts of a bag; for a session directory also the dataset checks
+(:mod:`rainfall_core.session_checks`): segments, validation ranges, the parts the ground truth
+keeps after its trim and the windows each split will get, with a warning for an empty split.
+
+``--json`` prints one object: a bag's description, or for a session ``{"manifest", "bags",
+"checks"}``."""
 
 from __future__ import annotations
 
@@ -10,11 +16,16 @@ from pathlib import Path
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "inspect", help="list a bag's topics, message counts, time range and PointCloud2 field layout",
+        "inspect", help="list a bag's topics, message counts, time range and PointCloud2 field layout; "
+                        "a session's segments, kept parts and windows per split",
         description="Read a ROS 1 .bag, a ROS 2 bag folder (sqlite3 or MCAP) or a session directory and "
-                    "print what it holds.")
+                    "print what it holds; for a session also the segments, validation ranges, the parts kept "
+                    "after the ground-truth trim and the training/validation windows each split will get.")
     p.add_argument("bag", type=Path, help="bag file/folder, or a session directory (every recording)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="window length the session checks count windows of (default: the session's)")
+    p.add_argument("--step", type=float, default=None, metavar="S", help="window step of the checks (default: the session's)")
     p.set_defaults(func=run)
 
 
@@ -60,18 +71,25 @@ def run(args: argparse.Namespace) -> int:
     from rainfall_core.io.session import is_session_dir, load_session
 
     path: Path = args.bag
-    if is_session_dir(path):
-        session = load_session(path)
-        items = [_describe(r.bag) | {"recording": r.name} for r in session.recordings]
-    else:
-        items = [_describe(path)]
-    if args.json:
-        print(json.dumps(items if len(items) > 1 else items[0], indent=2))
+    if not is_session_dir(path):
+        d = _describe(path)
+        if args.json:
+            print(json.dumps(d, indent=2))
+        else:
+            _print(d)
         return 0
-    for i, d in enumerate(items):
-        if i:
-            print()
-        if "recording" in d:
-            print(f"recording '{d['recording']}':")
+    from rainfall_core.pipeline import DatasetConfig
+    from rainfall_core.session_checks import check_session, format_check
+
+    session = load_session(path)
+    bags = [_describe(r.bag) | {"recording": r.name} for r in session.recordings]
+    check = check_session(DatasetConfig.from_session(session, duration_s=args.duration, step_s=args.step))
+    if args.json:
+        print(json.dumps({"manifest": str(session.manifest_path), "bags": bags, "checks": check.to_dict()}, indent=2))
+        return 0
+    for d in bags:
+        print(f"recording '{d['recording']}':")
         _print(d)
+        print()
+    print(format_check(check))
     return 0

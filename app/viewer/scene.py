@@ -1,4 +1,4 @@
-"""Geometry and colours of the 3D view: intensity colours, crop box edges, the vehicle."""
+"""Geometry and colours of the 3D view: intensity colours, crop box edges."""
 
 from __future__ import annotations
 
@@ -12,9 +12,7 @@ _LUT_SIZE = 256
 _LUT = (np.array([colorsys.hsv_to_rgb(h, 1.0, 1.0) for h in np.linspace(0.0, _PURPLE_HUE, _LUT_SIZE)]) * 255
         ).astype(np.uint8)
 
-#: Vehicle body relative to the roof-mounted sensor (m): length, width, height and the centre.
-VEHICLE_DIMENSIONS_M = (4.6, 1.9, 1.45)
-VEHICLE_CENTER_M = (-0.4, 0.0, -1.2)
+#: Height of the sensor above the ground grid drawn in the view (m; a roof-mounted sensor).
 SENSOR_HEIGHT_M = 1.95
 
 

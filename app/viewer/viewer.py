@@ -5,7 +5,8 @@ What it shows (all in the sensor frame, x forward, y left, z up; camera top-down
 - the current frame's rain noise points inside the crop box, coloured by intensity from red at
   the scan's minimum to purple at its maximum (the paper's Fig. 2);
 - optionally the raw cloud of the frame, dimmed grey (the static scene);
-- the crop box as a wireframe, the sensor (axes) and the vehicle body (translucent);
+- the crop box as a wireframe, the sensor (axes) and, when the manifest declares one
+  (``[vehicle]``), the vehicle body (translucent);
 - side panels, in step with playback: the prediction with its +- window and error probability,
   the gate probabilities laid out as the tree, the mixture pdf with each expert's weighted
   Gaussian, and the disdrometer trace (raw, filtered) with the predicted rain, its 5-95 % band
@@ -48,8 +49,7 @@ from app.state import NOISE_MODES, DatasetSettings, InspectorState, Timeline, pd
 from app.viewer import panels
 from app.viewer.frames import LazyFrames
 from rainfall_core.errors import RainfallError
-from app.viewer.scene import (SENSOR_HEIGHT_M, VEHICLE_CENTER_M, VEHICLE_DIMENSIONS_M, box_edges,
-                              intensity_colors, xyz)
+from app.viewer.scene import SENSOR_HEIGHT_M, box_edges, intensity_colors, xyz
 
 SPEEDS = ("0.25", "0.5", "1", "2", "4", "8")
 #: Most often the plotly panels are re-sent during fast playback (their JSON is ~10-50 kB each).
@@ -137,9 +137,11 @@ class InspectorViewer:
         scene.add_grid("/ground", width=60.0, height=60.0, cell_size=1.0, section_size=5.0,
                        position=(0.0, 0.0, -SENSOR_HEIGHT_M), cell_color=(225, 225, 225),
                        section_color=(190, 190, 190))
-        self.vehicle = scene.add_box("/vehicle", color=(70, 90, 120), dimensions=VEHICLE_DIMENSIONS_M,
-                                     position=VEHICLE_CENTER_M, opacity=0.35, cast_shadow=False,
-                                     receive_shadow=False)
+        body = self.state.session(self.session_id).vehicle
+        # Only a declared vehicle is drawn: a made-up car around a tripod-mounted sensor misleads.
+        self.vehicle = None if body is None else scene.add_box(
+            "/vehicle", color=(70, 90, 120), dimensions=body.dimensions_m, position=body.center_m, opacity=0.35,
+            cast_shadow=False, receive_shadow=False)
         self.sensor = scene.add_frame("/sensor", axes_length=0.6, axes_radius=0.04, origin_radius=0.12)
         self.crop_box = scene.add_line_segments("/crop_box", self._box_points(), colors=(30, 30, 30),
                                                 thickness=2.0, thickness_units="screen")

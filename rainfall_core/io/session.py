@@ -47,6 +47,10 @@ Example::
     start_s = 1767225890.0
     end_s = 1767225910.0
 
+    [vehicle]                    # optional: the vehicle body (sensor frame, m); drawn in the 3D view
+    box_min_m = [-2.3, -0.9, -1.7]
+    box_max_m = [2.3, 0.9, -0.1]
+
 The ``[features]`` table is passed through as a plain dict (``Session.feature_defaults``); the
 feature pipeline validates it, so this module does not need to know every feature option.
 """
@@ -114,8 +118,27 @@ class DisdrometerSource:
 
 
 @dataclass(frozen=True)
+class Vehicle:
+    """The vehicle body the sensor is mounted on, as an axis-aligned box in the sensor frame (m):
+    ``box_min_m`` and ``box_max_m`` (x forward, y left, z up). Only a manifest that declares one
+    (``[vehicle]``) gets a vehicle drawn in the 3D view."""
+
+    box_min_m: tuple[float, float, float]
+    box_max_m: tuple[float, float, float]
+
+    @property
+    def center_m(self) -> tuple[float, float, float]:
+        return tuple(0.5 * (a + b) for a, b in zip(self.box_min_m, self.box_max_m))  # type: ignore[return-value]
+
+    @property
+    def dimensions_m(self) -> tuple[float, float, float]:
+        return tuple(b - a for a, b in zip(self.box_min_m, self.box_max_m))  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
 class Session:
-    """A parsed session manifest. ``root`` is the session directory."""
+    """A parsed session manifest. ``root`` is the session directory; ``manifest`` the file it was
+    read from (a dataset config TOML may have another name than ``session.toml``)."""
 
     root: Path
     name: str
@@ -128,12 +151,19 @@ class Session:
     validation: tuple[Segment, ...]
     feature_defaults: dict[str, Any] = field(default_factory=dict)
     map_file: Path | None = None
+    vehicle: Vehicle | None = None
+    manifest: Path | None = field(default=None, compare=False)
+
+    @property
+    def manifest_path(self) -> Path:
+        """The manifest file errors about the session name (``root/session.toml`` if not read from a file)."""
+        return self.manifest if self.manifest is not None else self.root / MANIFEST_NAME
 
     def recording(self, name: str) -> Recording:
         for rec in self.recordings:
             if rec.name == name:
                 return rec
-        raise ConfigError(f"{self.root / MANIFEST_NAME}: no recording named '{name}'")
+        raise ConfigError(f"{self.manifest_path}: no recording named '{name}'")
 
     def segments_of(self, recording: str) -> tuple[Segment, ...]:
         return tuple(s for s in self.segments if s.recording == recording)
@@ -214,6 +244,15 @@ def load_session(path: str | os.PathLike[str]) -> Session:
         if not any(s.recording == v.recording and s.start_s <= v.start_s and v.end_s <= s.end_s for s in segments):
             raise ConfigError(f"{manifest}: validation range {v.start_s}..{v.end_s} of '{v.recording}' "
                               "lies outside every segment")
+    vehicle = None
+    v = raw.sub("vehicle")
+    if v.table:
+        lo, hi = v.floats("box_min_m"), v.floats("box_max_m")
+        if len(lo) != 3 or len(hi) != 3 or not all(a < b for a, b in zip(lo, hi)):
+            raise ConfigError(f"{v.where}: box_min_m and box_max_m must be [x, y, z] (m, sensor frame) "
+                              f"with each minimum below its maximum, got {list(lo)} and {list(hi)}")
+        vehicle = Vehicle(box_min_m=tuple(lo), box_max_m=tuple(hi))  # type: ignore[arg-type]
+        v.reject_unknown()
     features = raw.table.get("features", {})
     raw._seen.add("features")
     if not isinstance(features, dict):
@@ -221,7 +260,8 @@ def load_session(path: str | os.PathLike[str]) -> Session:
     raw.reject_unknown()
     return Session(root=root, name=name, sensor=sensor, frame_rate_hz=frame_rate, topics=topics,
                    disdrometer=disdro, recordings=tuple(recordings), segments=segments,
-                   validation=validation, feature_defaults=dict(features), map_file=map_file)
+                   validation=validation, feature_defaults=dict(features), map_file=map_file, vehicle=vehicle,
+                   manifest=manifest.resolve())
 
 
 def _path_in(root: Path, name: str, where: str, key: str) -> Path:
@@ -302,6 +342,9 @@ def manifest_text(session: Session) -> str:
         lines.append(f"csv = {_toml_value(rel(session.disdrometer.csv))}")
     lines.append(f"time_column = {_toml_value(session.disdrometer.time_column)}")
     lines.append(f"rate_column = {_toml_value(session.disdrometer.rate_column)}")
+    if session.vehicle is not None:
+        lines += ["", "[vehicle]", f"box_min_m = {_toml_value([float(x) for x in session.vehicle.box_min_m])}",
+                  f"box_max_m = {_toml_value([float(x) for x in session.vehicle.box_max_m])}"]
     if session.feature_defaults:
         lines += ["", "[features]"]
         lines += [f"{k} = {_toml_value(v)}" for k, v in session.feature_defaults.items()]

@@ -189,6 +189,18 @@ def cast(prims: tuple[Primitive, ...], origin: np.ndarray, dirs: np.ndarray, *, 
     return Hit(range_m=best, index=idx, cos_inc=cos)
 
 
+def vehicle_box_in_sensor_frame(scene: "Scene") -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+    """(box_min_m, box_max_m): the bounding box of the scene's vehicle boxes relative to the
+    sensor (what a session manifest's ``[vehicle]`` declares), or None without a vehicle body."""
+    boxes = [p for p in scene.vehicle if isinstance(p, Box)]
+    if not boxes:
+        return None
+    mount = np.asarray(scene.sensor_mount_m, float)
+    lo = np.min([b.lo for b in boxes], axis=0) - mount
+    hi = np.max([b.hi for b in boxes], axis=0) - mount
+    return tuple(round(float(v), 6) for v in lo), tuple(round(float(v), 6) for v in hi)
+
+
 def _vehicle() -> tuple[tuple[Primitive, ...], tuple[float, float, float]]:
     # A mid-size test car; the sensor sits on a roof rack 2.0 m above the ground.
     body = Box("vehicle-body", (-2.3, -0.9, 0.3), (2.3, 0.9, 1.45), reflectivity=0.5, label=LABEL_EGO)

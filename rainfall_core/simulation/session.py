@@ -31,12 +31,12 @@ import numpy as np
 
 from rainfall_core.errors import ConfigError
 from rainfall_core.fileio import atomic_directory, check_output_dir
-from rainfall_core.io.session import (DisdrometerSource, Recording, Segment, Session, Topics, load_session,
+from rainfall_core.io.session import (DisdrometerSource, Recording, Segment, Session, Topics, Vehicle, load_session,
                                       write_session_manifest)
 from rainfall_core.simulation.disdrometer import RATE_COLUMN, TIME_COLUMN, disdrometer_log, write_disdrometer_csv
 from rainfall_core.simulation.frame import POINT_DTYPE, FrameSimulator
 from rainfall_core.simulation.preset import RecordingSpec, SimPreset
-from rainfall_core.simulation.scene import make_scene
+from rainfall_core.simulation.scene import make_scene, vehicle_box_in_sensor_frame
 from rainfall_core.simulation.schedule import RateSchedule, TimedSegment
 from rainfall_core.simulation.trajectory import FigureOfEight, Stationary
 
@@ -209,6 +209,7 @@ def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed
                 validation.append(Segment(recording=s.recording, start_s=mid - half, end_s=mid + half,
                                           name=f"{s.name}-validation"))
             has_raw = preset.raw.mode != "none"
+            body = vehicle_box_in_sensor_frame(scene)
             session = Session(root=tmp, name=preset.name, sensor=sensor.name, frame_rate_hz=f_hz,
                               topics=Topics(cloud=TOPIC_RAW if has_raw else TOPIC_NOISE,
                                             noise=TOPIC_NOISE if preset.raw.noise_topic else None,
@@ -218,7 +219,8 @@ def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed
                               recordings=tuple(recordings),
                               segments=tuple(segments), validation=tuple(validation),
                               # The rain-only topic needs no extraction; without it the raw cloud's labels do.
-                              feature_defaults={"noise": "none" if preset.raw.noise_topic else "label"})
+                              feature_defaults={"noise": "none" if preset.raw.noise_topic else "label"},
+                              vehicle=None if body is None else Vehicle(box_min_m=body[0], box_max_m=body[1]))
             write_session_manifest(session)
     finally:
         if bar is not None:
