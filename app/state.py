@@ -908,18 +908,14 @@ def pdf_grid(model: Any, n_points: int = PDF_GRID_POINTS) -> np.ndarray:
     return np.linspace(lo, hi, n_points)
 
 
-def mixture_quantiles(posterior: Any, qs: Sequence[float], *, support_mmh: tuple[float, float],
-                      n_points: int = 800) -> tuple[np.ndarray, ...]:
-    """Quantiles of each sample's mixture, from its pdf on a grid over the support.
+def mixture_quantiles(posterior: Any, qs: Sequence[float], *, support_mmh: tuple[float, float]) -> tuple[np.ndarray, ...]:
+    """Quantiles of each sample's mixture (exact CDF, :func:`rainfall_core.model.pdf_grid.mixture_quantiles`).
 
     Returns one (N,) array per entry of ``qs`` (mm/h).
     """
-    grid = np.linspace(support_mmh[0], support_mmh[1], n_points)
-    pdf = np.asarray(posterior.pdf(grid), dtype=float)  # (N, G)
-    cdf = np.cumsum(pdf, axis=1)
-    total = cdf[:, -1:]
-    cdf = cdf / np.where(total > 0, total, 1.0)
-    return tuple(grid[np.minimum((cdf < q).sum(axis=1), n_points - 1)] for q in qs)
+    from rainfall_core.model.pdf_grid import mixture_quantiles as quantiles
+
+    return quantiles(posterior.expert_weights, posterior.expert_means, posterior.expert_stds, support_mmh, qs)
 
 
 def support_of(model: Any) -> tuple[float, float]:

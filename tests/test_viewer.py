@@ -236,3 +236,17 @@ def test_the_vehicle_is_drawn_only_when_the_manifest_declares_it(viewer: Inspect
     finally:
         v.stop()
         bare.close()
+
+
+def test_the_mixture_panel_draws_the_models_own_pdf(viewer: InspectorViewer, state: InspectorState) -> None:
+    viewer.set_playing(False)
+    viewer.step(_frame_in_next_window(viewer) - viewer.index)
+    tl, w = viewer.timeline, viewer.window_index
+    fig = viewer.mixture_plot.figure
+    mixture = next(t for t in fig.data if t.name == "mixture")
+    x, y = np.asarray(mixture.x, float), np.asarray(mixture.y, float)
+    post = state.model(tl.model_id).model.posterior(tl.X[w:w + 1])
+    np.testing.assert_allclose(y, np.asarray(post.pdf(x), float)[0], rtol=1e-9, atol=1e-12)
+    assert tl.prediction_mmh[w] in x  # the prediction line meets the curve at a computed point
+    for m in np.flatnonzero(post.expert_weights[0] > 1e-4):
+        assert np.abs(x - post.expert_means[0, m]).min() <= 0.25 * post.expert_stds[0, m] + 1e-9

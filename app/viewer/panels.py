@@ -114,10 +114,7 @@ def mixture_figure(tl: Timeline, index: int | None, *, grid_mmh: np.ndarray, sup
         return _empty("Mixture pdf", "waiting for the first complete window")
     pred, err = tl.prediction_mmh[index], tl.error_prob[index]
     total = pdfs.sum(axis=0)
-    # Show where most of the mixture lies, not all of 0..400 mm/h (broad tails would squash the peak).
-    cdf = np.cumsum(total)
-    q95 = grid_mmh[min(int(np.searchsorted(cdf, 0.95 * cdf[-1])), len(grid_mmh) - 1)] if cdf[-1] > 0 else support_mmh[1]
-    x_hi = min(support_mmh[1], max(1.2 * q95, 1.5 * pred, 20.0))
+    x_lo, x_hi = mixture_view(tl, index, support_mmh)
     fig = _fig("Mixture pdf and experts")
     lo, hi = _window(tl, index, pred)
     fig.add_vrect(x0=lo, x1=hi, fillcolor="#ffd54f", opacity=0.35, line_width=0)
@@ -133,9 +130,18 @@ def mixture_figure(tl: Timeline, index: int | None, *, grid_mmh: np.ndarray, sup
         fig.add_vline(x=target, line=dict(color="#2e7d32", width=1, dash="dot"))
     fig.add_annotation(x=pred, y=1.0, yref="paper", text=f"{pred:.1f} mm/h, P(err)={err:.0%}", showarrow=False,
                        xanchor="left", font=dict(size=9, color="#c62828"))
-    fig.update_xaxes(range=[support_mmh[0], x_hi], title=dict(text="rain rate (mm/h)", font=dict(size=9)))
+    fig.update_xaxes(range=[x_lo, x_hi], title=dict(text="rain rate (mm/h)", font=dict(size=9)))
     fig.update_yaxes(title=dict(text="pdf", font=dict(size=9)))
     return fig
+
+
+def mixture_view(tl: Timeline, index: int, support_mmh: tuple[float, float]) -> tuple[float, float]:
+    """The rain-rate range the mixture panel shows: where most of the mixture lies (up to 1.2 x its
+    95 % quantile, at least 1.5 x the prediction and 20 mm/h), not all of the support (broad tails
+    would squash the peak)."""
+    pred = float(tl.prediction_mmh[index])
+    q95 = float(tl.band_hi_mmh[index]) if np.isfinite(tl.band_hi_mmh[index]) else support_mmh[1]
+    return float(support_mmh[0]), float(min(support_mmh[1], max(1.2 * q95, 1.5 * pred, 20.0)))
 
 
 def _window(tl: Timeline, index: int, pred: float) -> tuple[float, float]:

@@ -48,6 +48,7 @@ import viser
 from app.state import NOISE_MODES, DatasetSettings, InspectorState, Timeline, pdf_grid, support_of
 from app.viewer import panels
 from app.viewer.frames import LazyFrames
+from rainfall_core.model.pdf_grid import adaptive_grid
 from rainfall_core.errors import RainfallError
 from app.viewer.scene import SENSOR_HEIGHT_M, box_edges, intensity_colors, xyz
 
@@ -545,12 +546,17 @@ class InspectorViewer:
             self._last_panel_s = time.perf_counter()
             return
         self.prediction_md.content = panels.prediction_markdown(tl, w, t)
-        pdfs = None
+        pdfs, grid = None, self._grid
         if w is not None and self.state.active_model_id is not None and tl.model_id is not None:
             post = self.state.model(tl.model_id).model.posterior(tl.X[w:w + 1])
-            pdfs = np.asarray(post.component_pdfs(self._grid), float)[0]
+            # Dense around each expert, so the drawn pdf peaks where the model's numbers say.
+            grid = adaptive_grid(post.expert_weights[0], post.expert_means[0], post.expert_stds[0], self._support,
+                                 view=panels.mixture_view(tl, w, self._support),
+                                 marks=(tl.prediction_mmh[w], tl.window_lo_mmh[w], tl.window_hi_mmh[w],
+                                        tl.target_mmh[w]))
+            pdfs = np.asarray(post.component_pdfs(grid), float)[0]
         self.gates_plot.figure = panels.gates_figure(tl, w, self._thresholds)
-        self.mixture_plot.figure = panels.mixture_figure(tl, w, grid_mmh=self._grid, support_mmh=self._support,
+        self.mixture_plot.figure = panels.mixture_figure(tl, w, grid_mmh=grid, support_mmh=self._support,
                                                          pdfs=pdfs)
         self.trace_plot.figure = panels.trace_figure(tl, w, t)
         self._panel_pending = False
