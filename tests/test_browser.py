@@ -33,8 +33,7 @@ def served(sim_session_dir):
     state = InspectorState([load_session(sim_session_dir)])
     state.train(TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=state.default_settings(),
                           name="default"), activate=True)
-    viewer = InspectorViewer(state, port=free_port())
-    assert viewer.wait_ready(120)
+    viewer = InspectorViewer(state, port=free_port())  # one playback per browser
     port = free_port()
     server = uvicorn.Server(uvicorn.Config(create_app(state, viser_port=viewer.port), host="127.0.0.1", port=port,
                                            log_level="warning"))

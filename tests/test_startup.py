@@ -52,7 +52,7 @@ def test_api_and_view_answer_while_the_default_model_is_prepared(sim_session_dir
         assert "being prepared" in body["detail"]
         assert client.get("/api/models/active").status_code == 503
         # The view is up (its constructor returned while the training is held) and says why it waits.
-        viewer = InspectorViewer(state, port=free_port(), startup=startup)
+        viewer = InspectorViewer(state, port=free_port(), startup=startup, per_client=False)
         assert viewer.timeline is None and len(viewer.frames) > 0
         assert "preparing the model" in viewer.status_md.content
         assert "waiting for the model" in viewer.prediction_md.content

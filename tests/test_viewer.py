@@ -30,7 +30,7 @@ def state(sim_session_dir) -> InspectorState:
 
 @pytest.fixture(scope="module")
 def viewer(state: InspectorState) -> InspectorViewer:
-    v = InspectorViewer(state, port=free_port())
+    v = InspectorViewer(state, port=free_port(), per_client=False)
     assert v.wait_ready(120)
     yield v
     v.stop()
@@ -229,7 +229,7 @@ def test_the_vehicle_is_drawn_only_when_the_manifest_declares_it(viewer: Inspect
     assert declared is not None and viewer.vehicle is not None  # the simulator declares its car
     assert tuple(viewer.vehicle.dimensions) == pytest.approx(declared.dimensions_m)
     bare = InspectorState([replace(state.session(viewer.session_id), vehicle=None)])
-    v = InspectorViewer(bare, port=free_port())
+    v = InspectorViewer(bare, port=free_port(), per_client=False)
     try:
         assert v.vehicle is None
         assert v.wait_ready(120)

@@ -2,15 +2,7 @@
 
 from __future__ import annotations
 
-import colorsys
-
 import numpy as np
-
-#: Hue of the highest intensity of a scan: 0 is red, 0.8 purple (the paper's Fig. 2 scale).
-_PURPLE_HUE = 0.8
-_LUT_SIZE = 256
-_LUT = (np.array([colorsys.hsv_to_rgb(h, 1.0, 1.0) for h in np.linspace(0.0, _PURPLE_HUE, _LUT_SIZE)]) * 255
-        ).astype(np.uint8)
 
 #: Height of the sensor above the ground grid drawn in the view (m; a roof-mounted sensor).
 SENSOR_HEIGHT_M = 1.95
@@ -18,15 +10,13 @@ SENSOR_HEIGHT_M = 1.95
 
 def intensity_colors(intensity: np.ndarray) -> np.ndarray:
     """(N,) intensities -> (N, 3) uint8 colours, scaled per scan from red at the minimum to
-    purple at the maximum (a scan of equal intensities is all red)."""
+    purple at the maximum (the paper's Fig. 2; a scan of equal intensities is all red)."""
+    from app.viewer.colouring import colour_values
+
     v = np.asarray(intensity, dtype=np.float32)
     if v.size == 0:
         return np.zeros((0, 3), np.uint8)
-    lo, hi = float(v.min()), float(v.max())
-    if hi <= lo:
-        return np.broadcast_to(_LUT[0], (v.size, 3)).copy()
-    idx = ((v - lo) * ((_LUT_SIZE - 1) / (hi - lo))).astype(np.intp)
-    return _LUT[idx]
+    return colour_values(v, float(v.min()), float(v.max()), "paper")
 
 
 def box_edges(size_m: float, z_min_m: float, z_max_m: float) -> np.ndarray:

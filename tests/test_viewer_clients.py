@@ -1,0 +1,144 @@
+"""Per-client playback in the viser view: each browser its own time and colouring, a presenter the
+others follow, colour by any field with a fixed range, accumulation, the compare layout."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from app.state import InspectorState, TrainSpec
+from app.viewer import InspectorViewer
+from app.viewer.colouring import colour_values, field_values
+from app.viewer.probe import ViserTestClient
+from app.viewer.scene import xyz
+from netutil import free_port
+from rainfall_core.io.session import load_session
+from rainfall_core.model import default_thresholds
+
+
+@pytest.fixture(scope="module")
+def state(sim_session_dir) -> InspectorState:
+    s = InspectorState([load_session(sim_session_dir)])
+    s.train(TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=s.default_settings()), activate=True)
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def two(state):
+    """The viewer (per-client playback) and two connected clients with their views."""
+    viewer = InspectorViewer(state, port=free_port())
+    clients, views = [], []
+    for k in range(2):
+        c = ViserTestClient(viewer.port)
+        c.send_camera()
+        views = viewer.wait_for_view(k + 1)
+        clients.append(c)
+    for v in views:
+        assert v.wait_ready(120)
+    yield viewer, clients, views
+    for c in clients:
+        c.close()
+    viewer.stop()
+
+
+def _noise_points(m: dict) -> bool:
+    return m.get("type") == "SceneNodeUpdateMessage" and m.get("name") == "/noise" and "points" in m["updates"]
+
+
+def _wait(predicate, timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_each_client_has_its_own_playback(two) -> None:
+    viewer, (a, b), (va, vb) = two
+    assert va.client_id != vb.client_id and viewer.presenter_id is None
+    va.set_playing(False)
+    vb.set_playing(False)
+    before_b = vb.index
+    start_a, start_b = a.count(), b.count()
+    va.step(15)
+    assert va.index != before_b and vb.index == before_b
+    msg = a.wait_for(_noise_points, start=start_a)
+    np.testing.assert_allclose(np.asarray(msg["updates"]["points"], np.float32).reshape(-1, 3),
+                               xyz(va.frames[va.index].points), atol=1e-5)
+    time.sleep(0.5)
+    with b._lock:  # the other browser got none of it
+        assert not any(_noise_points(m) for m in b.messages[start_b:])
+
+
+def test_the_others_follow_a_presenter_until_released(two) -> None:
+    viewer, _, (va, vb) = two
+    viewer.set_presenter(va.client_id)
+    try:
+        assert va.presenter_checkbox.value and not vb.presenter_checkbox.value
+        va.step(7)
+        assert _wait(lambda: vb.index == va.index and vb.following == va.client_id
+                     and "following the presenter" in vb.status_md.content)
+        assert vb.play_button.disabled and vb.time_slider.disabled
+    finally:
+        viewer.set_presenter(None)
+    assert vb.following is None and not vb.play_button.disabled
+    held = vb.index
+    va.step(3)
+    time.sleep(0.3)
+    assert vb.index == held
+
+
+def test_colour_by_range_with_a_fixed_range_and_accumulation(two) -> None:
+    _, (a, _), (va, _) = two
+    va.set_playing(False)
+    i = max(va.index, 5)
+    va.step(i - va.index)
+    start = a.count()
+    va.set_colouring(field="range", colour_map="viridis", range_mode="fixed", lo=0.0, hi=8.0, accumulate=5)
+    try:
+        expect = np.concatenate([va.frames[j].points for j in range(i - 4, i + 1)])
+        msg = a.wait_for(lambda m: m.get("name") == "/noise" and "colors" in m.get("updates", {})
+                         and len(m["updates"]["colors"]) == 3 * len(expect), start=start)
+        colours = np.asarray(msg["updates"]["colors"], np.uint8).reshape(-1, 3)
+        np.testing.assert_array_equal(colours, colour_values(field_values(expect, "range"), 0.0, 8.0, "viridis"))
+        assert va.colour_range == (0.0, 8.0)
+        assert va.colour_bar.figure.layout.title.text == "range (m) · fixed"
+        assert va.colour_field.value == "range" and va.accumulate_slider.value == 5
+    finally:
+        va.set_colouring(field="intensity", colour_map="paper", range_mode="scan", accumulate=1)
+
+
+def test_compare_puts_two_rain_rates_side_by_side(two) -> None:
+    _, (a, _), (va, _) = two
+    start = a.count()
+    va.set_compare(["stationary-5", "stationary-50"])
+    try:
+        def cloud(k):
+            return a.wait_for(lambda m: m.get("type") == "PointCloudMessage" and m.get("name") == f"/compare/{k}/points",
+                              start=start)
+
+        low, high = (np.asarray(cloud(k)["props"]["points"], np.float32).reshape(-1, 3) for k in (0, 1))
+        assert len(high) > 2 * len(low) > 0  # 50 mm/h makes far more rain points than 5 mm/h
+        assert low[:, 1].min() > high[:, 1].max()  # slot 0 left of slot 1 on screen (+y is left)
+        labels = [m["props"]["text"] for m in a.messages[start:] if m.get("type") == "LabelMessage"]
+        assert any("stationary-5 · 5 mm/h" in t for t in labels) and any("50 mm/h" in t for t in labels)
+        assert not va.noise_points.visible
+    finally:
+        va.set_compare([])
+    assert va.noise_points.visible and va.compare_layout.slots == ()
+
+
+def test_a_closed_browser_releases_its_view(state) -> None:
+    viewer = InspectorViewer(state, port=free_port())
+    try:
+        c = ViserTestClient(viewer.port)
+        c.send_camera()
+        (view,) = viewer.wait_for_view(1)
+        c.close()
+        assert _wait(lambda: not viewer.views and view.stopped and not view._thread.is_alive())
+    finally:
+        viewer.stop()
