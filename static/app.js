@@ -9,6 +9,8 @@ const page = {
   config: null, session: null, models: [], depth: 2, thresholds: [],
   compare: new Set(), filterModel: null, points: new Map(), scatterFor: null,
   targets: null,            // {train_mmh, val_mmh, set_points_mmh} of the editor's dataset
+  view: null,               // where the 3D view is: GET /api/view's primary {recording, t_s, colouring}
+  url: new URLSearchParams(location.search),   // the state the page was opened with
 };
 const BOUND_REL = 0.05, BOUND_FLOOR_MMH = 2.5;   // Fig. 1 error bounds: +-max(5 %, 2.5 mm/h)
 
@@ -335,6 +337,7 @@ async function loadModels() {
   page.models = await api("/api/models");
   const active = page.models.find(m => m.active);
   ui["active-model"].textContent = active ? `${active.id} ${active.name !== active.id ? "(" + active.name + ")" : ""}` : "none";
+  if (page.filterModel && !page.models.some(m => m.id === page.filterModel)) page.filterModel = null;  // e.g. an old link
   if (!page.filterModel && active) page.filterModel = active.id;
   if (page.compare.size === 0 && active) page.compare.add(active.id);
   const tbody = ui["models-table"].querySelector("tbody");
@@ -434,7 +437,7 @@ async function drawScatter(id, split, cutoff) {
       line: { color: "#444", width: 1, dash: "dot" }, name: "±max(5 %, 2.5 mm/h)", hoverinfo: "skip" },
     { x: dense, y: dense.map(v => v - Math.max(BOUND_REL * v, BOUND_FLOOR_MMH)), mode: "lines",
       line: { color: "#444", width: 1, dash: "dot" }, showlegend: false, hoverinfo: "skip" },
-    { x, y, mode: "markers", type: "scattergl", name: "windows",
+    { x, y, mode: "markers", type: "scattergl", name: "windows", customdata: idx,
       text: idx.map(i => `${p.split[i]}: target ${p.target_mmh[i].toFixed(1)}, pred ${p.prediction_mmh[i].toFixed(1)}, P(err) ${p.error_prob[i].toFixed(2)}`),
       hoverinfo: "text",
       marker: { size: 7, color: page.scatterErr, cmin: 0, cmax: 1, colorscale: "Viridis",
@@ -448,6 +451,13 @@ async function drawScatter(id, split, cutoff) {
     yaxis: { title: { text: "predicted rain rate (mm/h)" }, range: [0, top] },
     legend: { x: 0.01, y: 0.99, bgcolor: "rgba(255,255,255,0.7)" },
   }, { displaylogo: false, responsive: true });
+  ui.scatter.removeAllListeners && ui.scatter.removeAllListeners("plotly_click");
+  ui.scatter.on("plotly_click", ev => {
+    const pt = ev.points.find(q => q.customdata !== undefined);
+    if (pt) seekWindow(p, pt.customdata);
+  });
+  page.scatterPoints = p;
+  markViewTime();
 }
 
 function opacities(cutoff) { return page.scatterErr.map(e => (e < cutoff ? 0.95 : 0.3)); }
@@ -469,6 +479,163 @@ async function drawCurve(id, split, cutoff) {
     shapes: [{ type: "line", x0: cutoff, x1: cutoff, y0: 0, y1: 1, yref: "paper", line: { color: "#333", dash: "dash" } }],
     legend: { orientation: "h", y: -0.25 },
   }, { displaylogo: false, responsive: true });
+  ui.curve.removeAllListeners && ui.curve.removeAllListeners("plotly_click");
+  // A point of the curve: that cutoff, and the view moves to the window the cutoff lets in last.
+  ui.curve.on("plotly_click", ev => {
+    if (!ev.points.length) return;
+    const c = Math.min(1, Math.max(0, Number(ev.points[0].x)));
+    ui.cutoff.value = String(c.toFixed(2));
+    ui.cutoff.dispatchEvent(new Event("input"));
+    const p = page.scatterPoints;
+    if (!p) return;
+    let best = null;
+    for (const i of page.scatterIdx) if (p.error_prob[i] < c && (best === null || p.error_prob[i] > p.error_prob[best])) best = i;
+    if (best !== null) seekWindow(p, best);
+  });
+  await drawTrace(id);
+}
+
+// ------------------------------------------------------------------- one time cursor (3D view)
+// The trace: target and prediction of every window over time (the view's recording), with a
+// cursor at the view's time; a click moves the view to that window.
+async function drawTrace(id) {
+  const p = await points(id);
+  if (!p.t_s) { ui.trace.hidden = true; return; }
+  const rec = (page.view && page.view.recording) || (p.recording ? p.recording[0] : null);
+  const idx = p.t_s.map((_, i) => i).filter(i => !p.recording || p.recording[i] === rec).sort((a, b) => p.t_s[a] - p.t_s[b]);
+  const t0 = recordingStart(rec, p);
+  page.trace = { id, rec, t0 };
+  const seg = s => idx.filter(i => p.split[i] === s);
+  const traces = [];
+  for (const [s, name, color] of [["train", "training windows", "#1f77b4"], ["val", "validation windows", "#d62728"]]) {
+    const k = seg(s);
+    traces.push({ x: k.map(i => p.t_s[i] - t0), y: k.map(i => p.target_mmh[i]), customdata: k, mode: "markers",
+                  name: `target (${name})`, marker: { size: 4, color } });
+  }
+  traces.push({ x: idx.map(i => p.t_s[i] - t0), y: idx.map(i => p.prediction_mmh[i]), customdata: idx, mode: "markers",
+                name: "prediction", marker: { size: 3, color: "#333", symbol: "x" } });
+  await Plotly.react(ui.trace, traces, {
+    margin: { l: 50, r: 10, t: 30, b: 40 }, title: { text: `Rain rate over time · ${rec || ""}`, font: { size: 13 } },
+    xaxis: { title: { text: "time from the recording start (s)" } }, yaxis: { title: { text: "mm/h" }, rangemode: "tozero" },
+    shapes: [viewCursor()], legend: { orientation: "h", y: -0.3 },
+  }, { displaylogo: false, responsive: true });
+  ui.trace.removeAllListeners && ui.trace.removeAllListeners("plotly_click");
+  ui.trace.on("plotly_click", ev => {
+    const pt = ev.points.find(q => q.customdata !== undefined);
+    if (pt) seekWindow(p, pt.customdata);
+  });
+}
+
+function recordingStart(rec, p) {
+  const r = page.session && page.session.recordings.find(x => x.name === rec);
+  if (r && r.start_s !== null && r.start_s !== undefined) return r.start_s;
+  return p.t_s.length ? Math.min(...p.t_s) : 0;
+}
+
+function viewCursor() {
+  const t = page.view && page.view.t_s, tr = page.trace;
+  const known = t !== null && t !== undefined && tr;
+  const x = known ? t - tr.t0 : 0;  // an unknown time draws nothing (and does not stretch the axis)
+  return { type: "line", x0: x, x1: x, y0: 0, y1: 1, yref: "paper", visible: Boolean(known),
+           line: { color: "#000", width: 1.5 } };
+}
+
+// Move the 3D view to window i of the points p (its recording and time).
+async function seekWindow(p, i) {
+  if (!page.config.viser_port || !p.t_s) return;
+  const body = { t_s: p.t_s[i] };
+  if (p.recording) body.recording = p.recording[i];
+  try {
+    const v = await api("/api/view", { method: "POST", body: JSON.stringify(body) });
+    showView(v.primary);
+  } catch (e) { toast(`could not move the 3D view: ${e.message}`); }
+}
+
+// The view's time on the page: the header of the 3D view card, the trace's cursor, a ring on
+// the scatter's window at that time; and in the address.
+function showView(v) {
+  const changedRec = v && page.view && v.recording !== page.view.recording;
+  page.view = v;
+  if (!v || v.t_s === null) { ui["view-time"].textContent = ""; return; }
+  ui["view-time"].textContent = `at ${v.recording} · t = ${v.t_rel_s.toFixed(1)} s${v.presenter ? " (presenter)" : ""}`;
+  if (changedRec && page.trace) drawTrace(page.trace.id).catch(() => {});
+  else if (page.trace) Plotly.relayout(ui.trace, { shapes: [viewCursor()] });
+  markViewTime();
+  saveUrl();
+}
+
+function markViewTime() {
+  const p = page.scatterPoints, v = page.view;
+  if (!p || !p.t_s || !v || v.t_s === null || !ui.scatter.data) return;
+  let best = null;
+  for (const i of page.scatterIdx) {
+    if (p.recording && p.recording[i] !== v.recording) continue;
+    if (best === null || Math.abs(p.t_s[i] - v.t_s) < Math.abs(p.t_s[best] - v.t_s)) best = i;
+  }
+  const ring = { x: best === null ? [] : [p.target_mmh[best]], y: best === null ? [] : [p.prediction_mmh[best]],
+                 mode: "markers", name: "3D view's window", hoverinfo: "skip",
+                 marker: { size: 16, color: "rgba(0,0,0,0)", line: { color: "#000", width: 2.5 } } };
+  const at = ui.scatter.data.findIndex(t => t.name === "3D view's window");
+  if (at >= 0) Plotly.deleteTraces(ui.scatter, at);
+  Plotly.addTraces(ui.scatter, ring);
+}
+
+async function pollView() {
+  if (!page.config.viser_port) return;
+  try {
+    const v = await api("/api/view");
+    const p = v.primary;
+    const old = page.view;
+    if (!old || !p || p.t_s !== old.t_s || p.recording !== old.recording) showView(p);
+  } catch (e) { /* no view yet */ }
+}
+
+// The page's state in its address (history.replaceState: no new history entries).
+function saveUrl() {
+  const q = new URLSearchParams();
+  if (page.session) q.set("session", page.session.id);
+  if (page.filterModel) q.set("model", page.filterModel);
+  q.set("split", ui.split.value);
+  q.set("cutoff", ui.cutoff.value);
+  const v = page.view;
+  if (v && v.t_s !== null) {
+    q.set("recording", v.recording);
+    q.set("t", v.t_rel_s.toFixed(1));
+    q.set("colour", v.colouring.field);
+    q.set("cmap", v.colouring.colour_map);
+    if (v.colouring.accumulate > 1) q.set("accumulate", String(v.colouring.accumulate));
+  }
+  const next = `${location.pathname}?${q}`;
+  if (next !== `${location.pathname}${location.search}`) history.replaceState(null, "", next);
+}
+
+// Put the view where the address says (once it is up): recording, time, colouring.
+async function applyUrlToView() {
+  const u = page.url;
+  if (!page.config.viser_port || !(u.has("t") || u.has("colour") || u.has("recording"))) return;
+  for (let k = 0; k < 60; k++) {  // the 3D view's browser client connects after the page
+    const v = await api("/api/view").catch(() => null);
+    if (v && v.primary && v.primary.t_s !== null) {
+      const body = {};
+      const rec = u.get("recording") || v.primary.recording;
+      if (u.has("recording")) body.recording = rec;
+      if (u.has("t")) {
+        const r = page.session && page.session.recordings.find(x => x.name === rec);
+        const t0 = r && r.start_s !== null ? r.start_s : v.primary.t_s - v.primary.t_rel_s;
+        body.t_s = t0 + Number(u.get("t"));
+      }
+      const colouring = {};
+      if (u.has("colour")) colouring.field = u.get("colour");
+      if (u.has("cmap")) colouring.colour_map = u.get("cmap");
+      if (u.has("accumulate")) colouring.accumulate = Number(u.get("accumulate"));
+      if (Object.keys(colouring).length) body.colouring = colouring;
+      const moved = await api("/api/view", { method: "POST", body: JSON.stringify(body) })
+        .catch(e => { toast(`address: ${e.message}`); return null; });
+      if (moved) showView(moved.primary);
+      return;
+    }
+    await new Promise(r => setTimeout(r, 500));
+  }
 }
 
 // ------------------------------------------------------------------------------- start-up
@@ -519,6 +686,10 @@ async function init() {
       ui.crop.disabled = ui.duration.disabled = true;
     }
     if (page.session) showChecks(page.session.id).catch(e => toast(`session checks: ${e.message}`));
+    const u = page.url;
+    if (u.has("cutoff")) { ui.cutoff.value = u.get("cutoff"); ui["cutoff-value"].textContent = Number(u.get("cutoff")).toFixed(2); }
+    if (u.has("split")) ui.split.value = u.get("split");
+    if (u.has("model")) page.filterModel = u.get("model");
     if (page.config.viser_port) {
       const url = `${location.protocol}//${location.hostname}:${page.config.viser_port}/`;
       ui.viewer.src = url;
@@ -562,6 +733,10 @@ async function init() {
   ui.cutoff.addEventListener("input", onCutoff);
   ui.split.addEventListener("change", () => Promise.all([refreshFilter(true), renderCompare()]).catch(e => toast(e.message)));
   ui["filter-model"].addEventListener("change", () => { page.filterModel = ui["filter-model"].value; refreshFilter(true).catch(e => toast(e.message)); });
+  for (const el of [ui.cutoff, ui.split, ui["filter-model"]]) el.addEventListener("change", saveUrl);
+  ui.cutoff.addEventListener("input", debounce(saveUrl, 200));
+  setInterval(pollView, 1000);
+  applyUrlToView().catch(() => {});
   document.body.dataset.ready = "1";
 }
 

@@ -1,5 +1,7 @@
 """The inspector page in a real browser (Debian chromium driven by Playwright for Python): the
-uncertainty-filter explorer, the threshold editor with retraining, the embedded viser view."""
+uncertainty-filter explorer, the threshold editor with retraining, the embedded viser view, the
+time cursor shared by page and view (clicks, the address), per-browser playback, the presenter,
+colouring, and the start-up progress of `rainfall serve`."""
 
 from __future__ import annotations
 
@@ -7,6 +9,7 @@ import shutil
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from netutil import free_port
@@ -35,8 +38,8 @@ def served(sim_session_dir):
                           name="default"), activate=True)
     viewer = InspectorViewer(state, port=free_port())  # one playback per browser
     port = free_port()
-    server = uvicorn.Server(uvicorn.Config(create_app(state, viser_port=viewer.port), host="127.0.0.1", port=port,
-                                           log_level="warning"))
+    server = uvicorn.Server(uvicorn.Config(create_app(state, viser_port=viewer.port, viewer=viewer), host="127.0.0.1",
+                                           port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     deadline = time.monotonic() + 20
@@ -181,3 +184,194 @@ def test_suggest_a_tree_shows_a_leaderboard_and_trains_a_row(page, served) -> No
     assert (new.depth, new.model.degree) == (best["depth"], best["degree"])
     assert state.active_model_id == new.id  # "make a trained row active" is ticked by default
     page.locator(f"#models-table tr[data-model='{new.id}']").wait_for(timeout=10_000)
+
+
+# ---- the 3D view: per-browser playback, presenter, colouring -----------------------------------
+
+def _open_view(browser, served):
+    """A browser tab on the viser view and the PlaybackView the server made for it."""
+    viewer = served["viewer"]
+    before = set(viewer.views)
+    pg = browser.new_page(viewport={"width": 1200, "height": 900})
+    pg.goto(served["viser_url"])
+    pg.get_by_text("Gate probabilities").first.wait_for(timeout=30_000)
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and not set(viewer.views) - before:
+        time.sleep(0.05)
+    (cid,) = set(viewer.views) - before
+    view = viewer.view_of(cid)
+    assert view.wait_ready(60)
+    return pg, view
+
+
+def _wait(predicate, timeout_s: float = 15.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_two_browsers_play_independently_and_one_can_present(browser, served) -> None:
+    a, va = _open_view(browser, served)
+    b, vb = _open_view(browser, served)
+    try:
+        va.set_playing(False)
+        vb.set_playing(False)
+        held = vb.index
+        start = va.index
+        for _ in range(3):
+            a.get_by_role("button", name="frame ▶").click()
+        assert _wait(lambda: va.index == start + 3)
+        assert vb.index == held  # the other browser's playback did not move
+        # Tick "Presenter" in browser a: b follows a.
+        a.get_by_text("Presenter", exact=True).locator("xpath=ancestor::div[1]/following-sibling::*//input").first.check()
+        assert _wait(lambda: served["viewer"].presenter_id == va.client_id)
+        a.get_by_role("button", name="frame ▶").click()
+        assert _wait(lambda: vb.index == va.index and vb.following == va.client_id)
+        b.get_by_text("following the presenter").first.wait_for(timeout=10_000)
+        served["viewer"].set_presenter(None)
+        assert _wait(lambda: vb.following is None)
+    finally:
+        a.close()
+        b.close()
+
+
+def test_colour_by_another_field_from_the_view(browser, served) -> None:
+    pg, view = _open_view(browser, served)
+    try:
+        pg.get_by_text("Colour", exact=True).first.wait_for(timeout=10_000)
+        box = pg.get_by_text("Colour by", exact=True).locator("xpath=ancestor::div[1]/following-sibling::*").first
+        box.locator("input, select, button").first.click()
+        pg.get_by_role("option", name="range").click()
+        assert _wait(lambda: view.colouring.field == "range")
+        pg.get_by_text("range (m) · per scan").first.wait_for(timeout=10_000)  # the colour bar says so
+    finally:
+        pg.close()
+
+
+# ---- one time cursor: page <-> view, state in the address --------------------------------------
+
+def _page_view(page, served):
+    """The view of the page's embedded 3D view (its browser client connects once it is on screen)."""
+    viewer = served["viewer"]
+    page.locator("#viewer").scroll_into_view_if_needed()
+    assert _wait(lambda: len(viewer.views) > 0, 30)
+    view = viewer.primary
+    assert view.wait_ready(60)
+    return view
+
+
+def test_a_click_on_the_trace_moves_the_view_and_the_page_shows_its_time(page, served) -> None:
+    view = _page_view(page, served)
+    view.set_playing(False)
+    page.wait_for_selector("#trace .scatterlayer .point", timeout=30_000)
+    points = page.locator("#trace .scatterlayer .trace").nth(1).locator(".point")  # validation windows
+    target = points.nth(points.count() // 2)
+    target.scroll_into_view_if_needed()
+    box = target.bounding_box()
+    # Plotly takes clicks on its drag layer and picks the nearest point: click where the point is drawn.
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    # The view went to a validation window's time, and the page's header and address say where it is.
+    p = served["state"].evaluation_points()
+    val_t = set(np.round(p.t_s[p.split == "val"], 3))
+    assert _wait(lambda: view.current_time_s() is not None and any(abs(view.current_time_s() - t) < 0.15 for t in val_t))
+    t_rel = view.current_time_s() - view._t0
+    page.wait_for_function(f"document.querySelector('#view-time').textContent.includes('t = {t_rel:.1f} s')",
+                           timeout=10_000)
+    page.wait_for_function(f"location.search.includes('t={t_rel:.1f}')", timeout=10_000)
+    assert "cutoff=" in page.evaluate("location.search") and "colour=intensity" in page.evaluate("location.search")
+    # and back: the view moves on its own, the page follows
+    view.step(25)
+    t2 = view.current_time_s() - view._t0
+    page.wait_for_function(f"document.querySelector('#view-time').textContent.includes('t = {t2:.1f} s')",
+                           timeout=10_000)
+
+
+def test_a_click_on_the_filter_curve_sets_the_cutoff_and_moves_the_view(page, served) -> None:
+    view = _page_view(page, served)
+    view.set_playing(False)
+    page.wait_for_selector("#curve .scatterlayer path.js-line", timeout=30_000)
+    page.locator("#curve").scroll_into_view_if_needed()
+    # Where a point of the RMSE line is drawn (plotly picks the data point nearest the click).
+    x, y, cut = page.evaluate("""() => {
+        const gd = document.getElementById('curve'), L = gd._fullLayout, tr = gd.data[0];
+        const k = Math.floor(tr.x.length / 2), r = gd.getBoundingClientRect();
+        return [r.left + L._size.l + L.xaxis.l2p(tr.x[k]), r.top + L._size.t + L.yaxis.l2p(tr.y[k]), tr.x[k]];
+    }""")
+    before = view.current_time_s()
+    page.mouse.move(x, y)
+    page.mouse.click(x, y)
+    page.wait_for_function(f"Math.abs(Number(document.querySelector('#cutoff').value) - {cut}) < 0.006", timeout=10_000)
+    page.wait_for_function(f"location.search.includes('cutoff={float(page.input_value('#cutoff')):g}')", timeout=10_000)
+    cut = float(page.input_value("#cutoff"))
+    p = served["state"].evaluation_points()
+    err = p.error_prob[p.split == "val"]
+    if np.any(err < cut):  # the view went to the window the cutoff lets in last
+        last = p.t_s[p.split == "val"][np.argmax(np.where(err < cut, err, -1))]
+        assert _wait(lambda: abs(view.current_time_s() - last) < 0.15)
+    else:
+        assert view.current_time_s() == before
+
+
+def test_an_address_with_state_opens_there(browser, served) -> None:
+    pg = browser.new_page(viewport={"width": 1400, "height": 1000})
+    try:
+        pg.goto(served["url"] + "?split=all&cutoff=0.40&t=31.5&colour=height&cmap=viridis")
+        pg.wait_for_selector("body[data-ready='1']", timeout=30_000)
+        view = _page_view(pg, served)
+        view.set_playing(False)
+        assert pg.input_value("#split") == "all" and pg.input_value("#cutoff") == "0.4"
+        assert _wait(lambda: view.colouring.field == "height" and view.colouring.colour_map == "viridis", 30)
+        assert _wait(lambda: abs(view.current_time_s() - view._t0 - 31.5) < 0.11, 30)
+    finally:
+        pg.close()
+
+
+# ---- rainfall serve's background start ----------------------------------------------------------
+
+def test_the_page_shows_the_start_up_progress_then_the_model(browser, sim_session_dir, monkeypatch) -> None:
+    import uvicorn
+
+    from app.server import create_app
+    from app.startup import start_in_background
+    from app.state import SESSION_MODEL_NAME, InspectorState
+
+    release = threading.Event()
+    original = InspectorState.train
+
+    def held(self, spec, **kwargs):
+        kwargs["progress"](0.05, "building features")
+        assert release.wait(120)
+        return original(self, spec, **kwargs)
+
+    monkeypatch.setattr(InspectorState, "train", held)
+    state, startup = start_in_background(sim_session_dir, log=False)
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(create_app(state, startup=startup), host="127.0.0.1", port=port,
+                                           log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    pg = browser.new_page(viewport={"width": 1400, "height": 900})
+    try:
+        assert _wait(lambda: server.started, 20)
+        pg.goto(f"http://127.0.0.1:{port}/")
+        pg.wait_for_selector("body[data-ready='1']", timeout=30_000)
+        banner = pg.locator("#startup")
+        banner.wait_for(state="visible", timeout=10_000)
+        assert "preparing the model: building features" in banner.inner_text()
+        assert pg.locator("#models-table tbody tr").count() == 0
+        release.set()
+        banner.wait_for(state="hidden", timeout=120_000)
+        pg.locator("#models-table tbody tr").first.wait_for(timeout=30_000)
+        assert "default" in pg.inner_text("#models-table")
+    finally:
+        release.set()
+        pg.close()
+        startup.wait(120)
+        server.should_exit = True
+        thread.join(timeout=10)
+        state.close()
+        (sim_session_dir / SESSION_MODEL_NAME).unlink(missing_ok=True)

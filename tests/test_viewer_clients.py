@@ -142,3 +142,30 @@ def test_a_closed_browser_releases_its_view(state) -> None:
         assert _wait(lambda: not viewer.views and view.stopped and not view._thread.is_alive())
     finally:
         viewer.stop()
+
+
+def test_the_api_reads_and_moves_the_views_linked_to_the_page(two, state) -> None:
+    from fastapi.testclient import TestClient
+
+    from app.server import create_app
+
+    viewer, _, (va, vb) = two
+    client = TestClient(create_app(state, viewer=viewer))
+    body = client.get("/api/view").json()
+    assert {v["client_id"] for v in body["views"]} == {va.client_id, vb.client_id}
+    target = float(va.frames.t_s[40])
+    moved = client.post("/api/view", json={"t_s": target, "colouring": {"field": "height"}}).json()
+    assert abs(va.current_time_s() - target) < 1e-6 and abs(vb.current_time_s() - target) < 1e-6  # both linked
+    assert moved["primary"]["colouring"]["field"] == "height" and vb.colouring.field == "height"
+    vb.linked_checkbox.value = False  # b unlinks: only a moves
+    held = vb.current_time_s()
+    client.post("/api/view", json={"t_s": float(va.frames.t_s[60])})
+    assert abs(va.current_time_s() - float(va.frames.t_s[60])) < 1e-6 and vb.current_time_s() == held
+    vb.linked_checkbox.value = True
+    r = client.post("/api/view", json={"colouring": {"field": "colour"}})
+    assert r.status_code == 422 and "colour field must be one of" in r.json()["detail"]
+    r = client.post("/api/view", json={"recording": "nope"})
+    assert r.status_code == 404 and "stationary" in r.json()["detail"]
+    for v in (va, vb):
+        v.set_colouring(field="intensity")
+    assert TestClient(create_app(state)).get("/api/view").status_code == 404

@@ -159,7 +159,7 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
         sock.close()
         raise
     try:
-        app = create_app(state, viser_port=viewer.port, startup=startup)
+        app = create_app(state, viser_port=viewer.port, startup=startup, viewer=viewer)
         server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False))
         shown = "localhost" if host in ("127.0.0.1", "0.0.0.0", "::") else host
         print(f"inspector page: http://{shown}:{port}/", flush=True)

@@ -22,7 +22,8 @@ from app.server import schemas
 from app.server.deps import StateDep
 from app.server import limits
 from app.server.limits import BUILD_WAIT_S, MAX_BODY_BYTES, BodySizeLimit
-from app.server.routers import checks, features, filter as filter_router, frames, models, points, predict, sessions, tune
+from app.server.routers import (checks, features, filter as filter_router, frames, models, points, predict, sessions,
+                                tune, view)
 from app.server.static_files import plotly_js_path, static_dir
 from app.state import ForbiddenPathError, InspectorState, ModelNotReadyError, UnknownIdError
 from rainfall_core import __version__
@@ -60,12 +61,13 @@ def _answer_with(status_code: int):
 
 def create_app(state: InspectorState, *, viser_port: int | None = None,
                max_body_bytes: int = MAX_BODY_BYTES, build_wait_s: float = BUILD_WAIT_S,
-               startup=None) -> FastAPI:
+               startup=None, viewer=None) -> FastAPI:
     """The FastAPI app over ``state``; ``viser_port`` is where the page finds the 3D view; a request
     needing a feature build waits ``build_wait_s`` for it, then is answered 202 (ask again).
 
     ``startup``: the :class:`app.startup.Startup` preparing the model in the background (``rainfall
-    serve``); while it runs, requests needing the active model answer 503 with its progress."""
+    serve``); while it runs, requests needing the active model answer 503 with its progress.
+    ``viewer``: the :class:`app.viewer.InspectorViewer` whose time ``/api/view`` reads and moves."""
     from app.startup import finished_startup
 
     startup = startup if startup is not None else finished_startup()
@@ -75,6 +77,7 @@ def create_app(state: InspectorState, *, viser_port: int | None = None,
     app.state.viser_port = viser_port
     app.state.build_wait_s = build_wait_s
     app.state.startup = startup
+    app.state.viewer = viewer
 
     # Starlette picks the handler of the most specific class, so the subclasses come first here
     # only for the reader: every user-facing error gets its status and its own message.
@@ -95,7 +98,7 @@ def create_app(state: InspectorState, *, viser_port: int | None = None,
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         return JSONResponse(status_code=422, content={"detail": _readable(exc)})
 
-    for module in (sessions, checks, frames, features, predict, models, tune, filter_router, points):
+    for module in (sessions, checks, frames, features, predict, models, tune, filter_router, points, view):
         app.include_router(module.router)
 
     @app.get("/api/health", tags=["service"], summary="Liveness")

@@ -282,6 +282,7 @@ class PointsResponse(BaseModel):
     error_prob: list[float]
     split: list[Literal["train", "val"]]
     t_s: list[float] | None
+    recording: list[str] | None = Field(default=None, description="recording of each window (session datasets)")
 
 
 class StartupInfo(BaseModel):

@@ -169,6 +169,9 @@ class PlaybackView:
             self.speed_dropdown = gui.add_dropdown("Speed", options=SPEEDS, initial_value="1")
             self.follow_checkbox = gui.add_checkbox("Follow live", initial_value=False,
                                                     hint="real-time playback showing the newest frame")
+            self.linked_checkbox = gui.add_checkbox(
+                "Linked to the page", initial_value=True,
+                hint="a window clicked in the inspector page's scatter, filter curve or trace moves this view there")
             self.presenter_checkbox = None
             if self.client_id is not None:
                 self.presenter_checkbox = gui.add_checkbox(
@@ -343,6 +346,9 @@ class PlaybackView:
     def _install_timeline(self, timeline: Timeline) -> None:
         """Show ``timeline`` (caller holds the lock): frame times, model, panels."""
         self.timeline = timeline
+        if self.stopped:  # its browser is gone: nothing to draw on
+            self.ready.set()
+            return
         if isinstance(self.frames, LazyFrames):
             self.frames.set_times(timeline.frame_t_s)
             self._frame_t = self.frames.t_s
@@ -359,7 +365,7 @@ class PlaybackView:
     def _load_timeline_later(self, generation: int) -> None:
         """Wait for the service's start-up (showing its progress), then build and show the timeline."""
         try:
-            while self._starting():
+            while self._starting() and not self.stopped:
                 with self._lock:
                     self.busy.visible = True
                     self.busy.value = 100.0 * float(self.startup.progress)
@@ -375,7 +381,7 @@ class PlaybackView:
             self.ready.set()
         finally:
             with self._lock:
-                if generation == self._load_generation:
+                if generation == self._load_generation and not self.stopped:
                     self.busy.visible = False
 
     def wait_ready(self, timeout_s: float | None = None) -> bool:
@@ -566,7 +572,7 @@ class PlaybackView:
 
     def _show_status(self) -> None:
         """The status line: recording, frame, time, points, settings; the start-up's progress while it runs."""
-        if not len(self.frames):
+        if not len(self.frames) or self.stopped:
             return
         i = self.index
         t = float(self._frame_t[i]) if i < len(self._frame_t) else self._t0
@@ -601,6 +607,8 @@ class PlaybackView:
 
     def _update_panels(self) -> None:
         """Re-send the prediction text and the three plotly panels for the current window."""
+        if self.stopped:
+            return
         tl, w = self.timeline, self.window_index
         t = float(self._frame_t[self.index]) if len(self._frame_t) else 0.0
         if tl is None:
@@ -775,6 +783,10 @@ class PlaybackView:
             self.step_buttons.visible = True
             self.time_slider.disabled = self.speed_dropdown.disabled = self.follow_live
             self._show_status()
+
+    @property
+    def linked_to_page(self) -> bool:
+        return bool(self.linked_checkbox.value)
 
     def _own_controls(self) -> tuple:
         """The widgets of this view's own playback (off while it follows a presenter)."""

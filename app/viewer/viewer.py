@@ -178,6 +178,16 @@ class InspectorViewer:
         v = self.primary
         return v.wait_ready(timeout_s) if v is not None else False
 
+    def page_targets(self) -> list[PlaybackView]:
+        """The views a click on the page moves: the shared one; else the presenter's (the others
+        follow it); else every view whose *Linked to the page* box is ticked."""
+        if self.shared is not None:
+            return [self.shared]
+        with self._clients_lock:
+            if self.presenter_id is not None and self.presenter_id in self.views:
+                return [self.views[self.presenter_id]]
+            return [v for v in self.views.values() if v.linked_to_page and not v.stopped]
+
     # ---- presenter ----------------------------------------------------------------------------
 
     def set_presenter(self, client_id: int | None, *, requested_by: int | None = None) -> None:

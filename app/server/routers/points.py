@@ -24,9 +24,14 @@ async def get_points(request: Request, model_id: str, state: StateDep) -> Respon
 
     def build() -> schemas.PointsResponse:
         p = state.evaluation_points(entry.id)
+        problem = state.problem(entry.settings)  # in memory: the points were computed from it
+        recording = None
+        if problem.source_train is not None and problem.source_val is not None:
+            recording = [str(s) for s in list(problem.source_train) + list(problem.source_val)]
         return schemas.PointsResponse(model_id=entry.id, target_mmh=floats(p.target_mmh),
                                       prediction_mmh=floats(p.prediction_mmh), error_prob=floats(p.error_prob),
-                                      split=[str(s) for s in p.split], t_s=None if p.t_s is None else floats(p.t_s))
+                                      split=[str(s) for s in p.split], t_s=None if p.t_s is None else floats(p.t_s),
+                                      recording=recording)
 
     return await answer_when_built(request, state, ("points", entry.id), "the model's evaluation points", build,
                                    ready=state.evaluation_points_ready(entry.id))
