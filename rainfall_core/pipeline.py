@@ -46,6 +46,7 @@ from rainfall_core.io.disdrometer import read_disdrometer_csv
 from rainfall_core.io.poses import PoseTrack
 from rainfall_core.io.session import Recording, Session, load_session
 from rainfall_core.preprocess.crop import CropBox
+from rainfall_core.preprocess.exclusion import PointGate, parse_gate
 from rainfall_core.preprocess.ground_truth import filter_ground_truth
 from rainfall_core.preprocess.noise import (NOISE_MODES, BackgroundModel, MapFilter, NoiseSettings, extract_label,
                                             load_map_cloud)
@@ -66,7 +67,7 @@ MIN_FRAMES_PER_WORKER = 1500
 #: Keys of ``[features]`` (manifest or dataset config) and of the overrides.
 FEATURE_KEYS = ("noise", "crop_size_m", "z_min_m", "z_max_m", "duration_s", "step_s", "frame_features",
                 "rain_labels", "label_field", "voxel_m", "static_fraction", "map_distance_m", "workers", "cache",
-                "recordings")
+                "recordings", "exclude_boxes", "intensity_min", "intensity_max")
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,8 @@ class DatasetConfig:
         duration_s: sampling duration of a window (s); J = duration_s x frame rate.
         step_s: distance between consecutive window starts (s).
         noise: noise extraction settings.
+        gate: exclusion boxes and intensity range applied to the noise points after the crop
+            (:class:`rainfall_core.preprocess.exclusion.PointGate`).
         frame_features: per-frame feature names (window features are mean/std of each).
         workers: parallel processes (None: one per recording, at most the CPU count).
         cache: use the on-disk frame-table cache.
@@ -95,6 +98,7 @@ class DatasetConfig:
     duration_s: float = 10.0
     step_s: float = 1.0
     noise: NoiseSettings = NoiseSettings()
+    gate: PointGate = PointGate()
     frame_features: tuple[str, ...] = FRAME_FEATURES
     workers: int | None = None
     cache: bool = True
@@ -157,11 +161,14 @@ def _parse(session: Session, table: dict[str, Any], where: str) -> DatasetConfig
                           voxel_m=sec.float("voxel_m", 0.1, positive=True),
                           static_fraction=sec.float("static_fraction", 0.5, minimum=0.0, maximum=1.0),
                           map_distance_m=sec.float("map_distance_m", 0.2, positive=True))
+    gate = parse_gate(sec._get("exclude_boxes", []), sec.float("intensity_min", None), sec.float("intensity_max", None),
+                      where)
     frame_names = check_feature_names(sec.strs("frame_features", FRAME_FEATURES), where=f"{where} frame_features")
     workers = sec.int("workers", None, minimum=1)
     cfg = DatasetConfig(session=session, recordings=recs, box=box,
                         duration_s=sec.float("duration_s", 10.0, positive=True),
-                        step_s=sec.float("step_s", 1.0, positive=True), noise=noise, frame_features=frame_names,
+                        step_s=sec.float("step_s", 1.0, positive=True), noise=noise, gate=gate,
+                        frame_features=frame_names,
                         workers=workers, cache=sec.bool("cache", True))
     sec.reject_unknown()
     cfg.frames_per_window, cfg.step_frames  # noqa: B018  (validate now, not deep inside a worker)
@@ -223,6 +230,8 @@ def _cache_key(session: Session, rec: Recording, cfg: DatasetConfig,
         "box": [cfg.box.size_m, cfg.box.z_min_m, cfg.box.z_max_m], "noise": noise.key,
         "features": list(cfg.frame_features), "mst": [MST_VERSION, MST_SEED],
     }
+    if cfg.gate.active:  # only then: the tables of ungated settings keep their keys
+        ident["gate"] = cfg.gate.key
     if noise.mode == "map":
         ident["map"] = _file_identity(session.map_file) if session.map_file else None
         ident["poses"] = session.topics.odometry
@@ -242,7 +251,18 @@ def _cache_path(session: Session, rec: Recording, cfg: DatasetConfig, kind: str 
 
 def _noise_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *, progress: bool,
                      background_loss: ReadLoss | None = None) -> Callable[[Frame], np.ndarray]:
-    """A function frame -> its rain-noise points (the frame is already cropped).
+    """A function frame -> its rain-noise points (the frame is already cropped), then the point
+    gate (exclusion boxes, intensity range) applied."""
+    extract = _mode_extractor(session, rec, cfg, progress=progress, background_loss=background_loss)
+    if not cfg.gate.active:
+        return extract
+    gate = cfg.gate
+    return lambda f: gate.apply(extract(f))
+
+
+def _mode_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *, progress: bool,
+                    background_loss: ReadLoss | None = None) -> Callable[[Frame], np.ndarray]:
+    """A function frame -> its rain-noise points by the noise mode (the frame is already cropped).
 
     ``background_loss``: receives what the ``background`` mode's occupancy pass could not read
     (under ``cfg.allow_partial``; otherwise a damaged bag raises there).

@@ -328,6 +328,69 @@ async function retrain() {
 }
 
 // -------------------------------------------------------------------------------- models
+// What a model's windows depend on, so that the comparison is not blind.
+function detailCells(d) {
+  if (!d) return `<td class="detail" colspan="5">problem given directly</td>`;
+  const g = d.gate;
+  const gate = [g.exclude_boxes.length ? `${g.exclude_boxes.length} excl. box${g.exclude_boxes.length > 1 ? "es" : ""}` : "",
+                g.intensity_range ? `int. ${g.intensity_range[0]}–${g.intensity_range[1]}` : ""].filter(Boolean).join(", ") || "none";
+  const boxes = g.exclude_boxes.map(b => `[${b.join(", ")}]`).join(" ");
+  const w = (v) => v === null || v === undefined ? "?" : v;
+  return `<td class="detail">${d.crop_size_m} · z ${d.z_min_m}..${d.z_max_m}</td>
+    <td class="detail">${d.duration_s} / ${d.step_s}</td><td class="detail">${escapeHtml(d.noise)}</td>
+    <td class="detail" title="${escapeHtml(boxes)}">${gate}</td><td class="detail">${w(d.windows_train)} / ${w(d.windows_val)}</td>`;
+}
+
+// ------------------------------------------------------------------------------ crop sweep
+async function cropSweep() {
+  const sizes = ui["sweep-sizes"].value.split(/[ ,;]+/).filter(Boolean).map(Number);
+  if (!sizes.length || sizes.some(v => !(v > 0))) { toast("sizes: crop-box sides in m, e.g. 6, 8, 10"); return; }
+  ui["sweep-start"].disabled = true;
+  ui["sweep-job"].hidden = false;
+  try {
+    let job = await api("/api/crop-sweep", { method: "POST", body: JSON.stringify({ sizes_m: sizes }) });
+    while (job.status === "queued" || job.status === "running") {
+      ui["sweep-progress"].value = job.progress;
+      ui["sweep-status"].textContent = `${job.stage} (${job.rows.length} of ${job.sizes_m.length} sizes done)`;
+      renderSweep(job);
+      await new Promise(r => setTimeout(r, 1000));
+      job = await api(`/api/crop-sweep/${job.id}`);
+    }
+    ui["sweep-progress"].value = job.progress;
+    ui["sweep-status"].textContent = job.status === "done" ? `done: ${job.rows.length} sizes` : `failed: ${job.error}`;
+    renderSweep(job);
+    await loadModels();
+  } catch (e) {
+    ui["sweep-status"].textContent = `failed: ${e.message}`;
+  } finally {
+    ui["sweep-start"].disabled = false;
+  }
+}
+
+function renderSweep(job) {
+  if (!job.rows.length) return;
+  ui["sweep-table"].hidden = ui["sweep-plot"].hidden = false;
+  ui["sweep-table"].querySelector("tbody").replaceChildren(...job.rows.map(r => {
+    const tr = document.createElement("tr");
+    tr.dataset.size = r.crop_size_m;
+    const per = Object.entries(r.points_per_frame_by_rate).map(([k, v]) => `${k} mm/h: ${v}`).join(", ");
+    tr.innerHTML = `<td>${r.crop_size_m}</td><td title="${per}">${fmt(r.points_per_frame, 1)}</td>
+      <td>${r.windows_train} / ${r.windows_val}</td><td class="rmse-val">${fmt(r.rmse_val_mmh)}</td>
+      <td>${fmt(r.rmse_train_mmh)}</td><td>${r.model_id}</td>`;
+    return tr;
+  }));
+  const x = job.rows.map(r => r.crop_size_m);
+  Plotly.react(ui["sweep-plot"], [
+    { x, y: job.rows.map(r => r.points_per_frame), mode: "lines+markers", name: "rain points / frame", line: { color: "#ef6c00" } },
+    { x, y: job.rows.map(r => r.rmse_val_mmh), mode: "lines+markers", name: "val RMSE (mm/h)", yaxis: "y2", line: { color: "#c62828" } },
+  ], {
+    margin: { l: 50, r: 50, t: 10, b: 40 }, xaxis: { title: { text: "crop box side (m)" } },
+    yaxis: { title: { text: "points / frame" }, rangemode: "tozero" },
+    yaxis2: { title: { text: "RMSE (mm/h)" }, overlaying: "y", side: "right", rangemode: "tozero" },
+    legend: { orientation: "h", y: -0.35 },
+  }, { displaylogo: false, responsive: true });
+}
+
 function valRmse(m) {
   const v = m.metrics && (m.metrics.val || m.metrics.train);
   return v ? v.rmse : null;
@@ -348,6 +411,7 @@ async function loadModels() {
     tr.innerHTML = `<td><input type="checkbox" class="compare-box" ${page.compare.has(m.id) ? "checked" : ""}></td>
       <td>${m.id}</td><td>${escapeHtml(m.name)}${(m.warnings || []).map(w =>
         ` <span class="warning" title="${escapeHtml(w)}">⚠ targets outside the support</span>`).join("")}</td><td>${m.depth}</td><td>${m.thresholds_mmh.join(", ")}</td><td>${m.degree}</td>
+      ${detailCells(m.details)}
       <td>${fmt(valRmse(m))}</td><td>${fmt(m.train_time_s, 2)}</td>
       <td>${m.active ? "●" : `<button type="button" class="activate">activate</button>`}</td>`;
     tr.querySelector(".compare-box").addEventListener("change", e => {
@@ -726,6 +790,7 @@ async function init() {
   ui["threshold-bar"].addEventListener("click", addThresholdFromBar);
   ui.retrain.addEventListener("click", retrain);
   ui["tune-start"].addEventListener("click", suggestTree);
+  ui["sweep-start"].addEventListener("click", cropSweep);
   const reloadTargets = debounce(loadTargets, 300);
   ui.crop.addEventListener("change", reloadTargets);
   ui.duration.addEventListener("change", reloadTargets);

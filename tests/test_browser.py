@@ -375,3 +375,23 @@ def test_the_page_shows_the_start_up_progress_then_the_model(browser, sim_sessio
         thread.join(timeout=10)
         state.close()
         (sim_session_dir / SESSION_MODEL_NAME).unlink(missing_ok=True)
+
+
+def test_crop_sweep_and_the_models_table_show_what_each_model_was_trained_on(page, served) -> None:
+    state = served["state"]
+    n_models = len(state.models())
+    page.fill("#sweep-sizes", "8")
+    page.click("#sweep-start")
+    page.wait_for_function("document.querySelector('#sweep-status').textContent.startsWith('done')", timeout=120_000)
+    row = page.locator("#sweep-table tbody tr[data-size='8']")
+    assert row.count() == 1
+    new = state.models()[-1]
+    assert len(state.models()) == n_models + 1 and new.settings.crop_size_m == 8.0
+    assert row.locator(".rmse-val").inner_text() == f"{new.metrics['val']['rmse']:.2f}"
+    assert page.locator("#sweep-plot .scatterlayer .trace").count() == 2
+    cells = page.locator(f"#models-table tr[data-model='{new.id}'] td.detail")
+    cells.first.wait_for(timeout=10_000)
+    texts = [cells.nth(k).inner_text() for k in range(cells.count())]
+    problem = state.problem(new.settings)
+    assert texts[0] == "8 · z -1..4" and texts[1] == "10 / 1" and texts[3] == "none"
+    assert texts[4] == f"{len(problem.y_train)} / {len(problem.y_val)}"

@@ -22,8 +22,8 @@ from app.server import schemas
 from app.server.deps import StateDep
 from app.server import limits
 from app.server.limits import BUILD_WAIT_S, MAX_BODY_BYTES, BodySizeLimit
-from app.server.routers import (checks, features, filter as filter_router, frames, models, points, predict, sessions,
-                                tune, view)
+from app.server.routers import (checks, crop_sweep, features, filter as filter_router, frames, models, points,
+                                predict, sessions, tune, view)
 from app.server.static_files import plotly_js_path, static_dir
 from app.state import ForbiddenPathError, InspectorState, ModelNotReadyError, UnknownIdError
 from rainfall_core import __version__
@@ -98,7 +98,7 @@ def create_app(state: InspectorState, *, viser_port: int | None = None,
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         return JSONResponse(status_code=422, content={"detail": _readable(exc)})
 
-    for module in (sessions, checks, frames, features, predict, models, tune, filter_router, points, view):
+    for module in (sessions, checks, crop_sweep, frames, features, predict, models, tune, filter_router, points, view):
         app.include_router(module.router)
 
     @app.get("/api/health", tags=["service"], summary="Liveness")

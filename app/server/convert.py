@@ -32,7 +32,31 @@ def model_info(state: InspectorState, entry: ModelEntry) -> schemas.ModelInfo:
         feature_names=[str(n) for n in (getattr(entry.model, "feature_names_", None) or [])],
         dataset=settings_model(entry.settings), created_s=entry.created_s, train_time_s=entry.train_time_s,
         metrics=_json_safe(entry.metrics),
-        warnings=[w for w in (getattr(entry.model, "support_warning", None),) if w])
+        warnings=[w for w in (getattr(entry.model, "support_warning", None),) if w],
+        details=dataset_details(state, entry))
+
+
+def gate_info(gate) -> schemas.PointGateInfo:
+    return schemas.PointGateInfo(exclude_boxes=[b.as_list() for b in gate.exclusions],
+                                 intensity_range=None if gate.intensity_range is None else floats(gate.intensity_range))
+
+
+def dataset_details(state: InspectorState, entry: ModelEntry) -> schemas.DatasetDetails | None:
+    """Crop box, z range, sampling, step, noise mode, exclusions and window counts of a model's
+    dataset (None for a problem given without a session)."""
+    if entry.settings.session_id is None:
+        return None
+    cfg = state.dataset_config(entry.settings)
+
+    def n(split: str) -> int | None:
+        m = entry.metrics.get(split) if isinstance(entry.metrics, dict) else None
+        if split in (entry.metrics or {}) and m is None:
+            return 0  # evaluated: the split is empty
+        return int(m["n"]) if isinstance(m, dict) and "n" in m else None
+
+    return schemas.DatasetDetails(crop_size_m=cfg.box.size_m, z_min_m=cfg.box.z_min_m, z_max_m=cfg.box.z_max_m,
+                                  duration_s=cfg.duration_s, step_s=cfg.step_s, noise=cfg.noise.mode,
+                                  gate=gate_info(cfg.gate), windows_train=n("train"), windows_val=n("val"))
 
 
 def job_info(job: TrainingJob) -> schemas.JobInfo:

@@ -45,6 +45,25 @@ class DatasetSettingsModel(BaseModel):
     noise: str
 
 
+class PointGateInfo(BaseModel):
+    exclude_boxes: list[list[float]] = Field(description="[x_min, y_min, z_min, x_max, y_max, z_max] per box, m")
+    intensity_range: list[float] | None = Field(description="[min, max] kept (closed), or null: every intensity")
+
+
+class DatasetDetails(BaseModel):
+    """Everything a model's windows depend on, for comparing models."""
+
+    crop_size_m: float
+    z_min_m: float
+    z_max_m: float
+    duration_s: float
+    step_s: float
+    noise: str
+    gate: PointGateInfo
+    windows_train: int | None
+    windows_val: int | None
+
+
 class SessionInfo(BaseModel):
     id: str
     name: str
@@ -55,6 +74,8 @@ class SessionInfo(BaseModel):
     validation: list[SegmentInfo]
     feature_defaults: DatasetSettingsModel
     model_files: list[str] = Field(description="model files inside the session folder (relative paths)")
+    point_gate: PointGateInfo | None = Field(default=None, description="exclusion boxes and intensity range of the "
+                                                                         "session's [features]")
 
 
 class FrameList(BaseModel):
@@ -177,6 +198,8 @@ class ModelInfo(BaseModel):
     train_time_s: float | None
     metrics: dict
     warnings: list[str] = []
+    details: DatasetDetails | None = Field(default=None, description="crop box, z range, sampling, step, noise mode, "
+                                                                      "exclusions and windows of the model's dataset")
 
 
 class JobInfo(BaseModel):

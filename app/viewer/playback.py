@@ -49,7 +49,7 @@ from app.viewer.colouring import (COLOUR_MAPS, MAX_ACCUMULATE, Colouring, availa
                                   colour_points, colour_values, field_values, value_range)
 from app.viewer.compare import COMPARE_FRAMES, MAX_COMPARE, NONE, NOW, CompareLayout, Slot, compare_options
 from app.viewer.frames import LazyFrames
-from app.viewer.scene import box_edges, xyz
+from app.viewer.scene import box_edges, box_edges_between, xyz
 from rainfall_core.errors import RainfallError
 from rainfall_core.model.pdf_grid import adaptive_grid
 
@@ -154,6 +154,20 @@ class PlaybackView:
                                                   point_size=0.07, point_shape="circle", point_shading="flat",
                                                   precision="float32")
         self.compare_layout = CompareLayout(scene)
+        self.exclusion_boxes = scene.add_line_segments("/exclusions", np.zeros((1, 2, 3), np.float32),
+                                                       colors=(200, 30, 30), thickness=2.0, thickness_units="screen",
+                                                       visible=False)
+
+    def _draw_exclusions(self) -> None:
+        """The exclusion boxes of the dataset on screen (red wireframes; hidden without any)."""
+        gate = self.state.dataset_config(self.settings).gate
+        if gate.exclusions:
+            self.exclusion_boxes.points = np.concatenate([box_edges_between(b.lower, b.upper) for b in gate.exclusions])
+        self.exclusion_boxes.visible = bool(gate.exclusions)
+        self.gate_note = ("" if not gate.active else
+                          " · excluded: " + ", ".join(f"box {k + 1}" for k in range(len(gate.exclusions)))
+                          + ("" if gate.intensity_range is None else
+                             f" · intensity {gate.intensity_range[0]:g}..{gate.intensity_range[1]:g}"))
 
     def _box_points(self) -> np.ndarray:
         return box_edges(self.settings.crop_size_m, *CROP_Z_RANGE_M)
@@ -316,6 +330,7 @@ class PlaybackView:
                 self._set_slider_span()
                 self._static_cache.clear()
                 self.crop_box.points = self._box_points()
+                self._draw_exclusions()
                 self.ready.clear()
                 later = background and (self._starting() or not self.state.timeline_ready(self.settings, self.recording))
                 if later:
@@ -578,7 +593,7 @@ class PlaybackView:
         t = float(self._frame_t[i]) if i < len(self._frame_t) else self._t0
         line = (f"**{self.recording}** · frame {i + 1}/{len(self.frames)} · t = {t - self._t0:.1f} s · "
                 f"{getattr(self, '_n_points', 0)} noise points · crop {self.settings.crop_size_m:g} m · "
-                f"noise {self.settings.noise}")
+                f"noise {self.settings.noise}{getattr(self, 'gate_note', '')}")
         if self.following is not None:
             line += "  \nfollowing the presenter (untick *Presenter* there, or tick it here, to take over)"
         if self._starting():

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from app.server import schemas
-from app.server.convert import settings_model
+from app.server.convert import gate_info, settings_model
 from app.server.deps import StateDep
 from app.state import InspectorState
 
@@ -34,7 +34,8 @@ def session_info(state: InspectorState, sid: str) -> schemas.SessionInfo:
     return schemas.SessionInfo(
         id=sid, name=s.name, sensor=s.sensor, frame_rate_hz=s.frame_rate_hz, recordings=recordings,
         segments=[seg(x) for x in s.segments], validation=[seg(x) for x in s.validation],
-        feature_defaults=settings_model(state.default_settings(sid)), model_files=model_files)
+        feature_defaults=settings_model(state.default_settings(sid)), model_files=model_files,
+        point_gate=gate_info(state.dataset_config(state.default_settings(sid)).gate))
 
 
 @router.get("", response_model=list[schemas.SessionInfo], summary="List the configured sessions")

@@ -1,0 +1,147 @@
+"""Crop tuning from evidence: a *crop sweep* retrains the model at several crop-box sizes and
+reports, for each, the rain points per frame and the RMSE.
+
+For every size the session's dataset is built with that crop box (the rest of the dataset
+setting, exclusion boxes and intensity range included, as the session has them), a model with the
+active model's depth, thresholds and degree (the default tree when none is active) is trained
+on it and registered (not activated, named ``crop <size> m``) so that it appears in the models
+table beside the others, and a row is reported: crop box, rain points per frame (mean over the
+dataset's windows of the window feature ``mean_count``, i.e. over the kept frames; per segment
+set point too), training and validation windows, validation and training RMSE, the model id.
+
+Sweeps run one at a time on their own thread (the features of a new size build in the state's
+low-priority worker under ``rainfall serve``); the API answers 202 with the job and reports its
+progress (``/api/crop-sweep/{id}``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from rainfall_core.errors import DataError, RainfallError
+
+#: Sizes a sweep may ask for (m) and at most how many.
+MIN_SIZE_M, MAX_SIZE_M, MAX_SIZES = 2.0, 60.0, 8
+DEFAULT_SIZES_M = (6.0, 8.0, 10.0, 12.0, 15.0, 20.0)
+
+
+@dataclass
+class CropSweepJob:
+    """A crop sweep. ``status``: queued | running | done | failed; ``rows`` one dict per finished size."""
+
+    id: str
+    session_id: str
+    sizes_m: tuple[float, ...]
+    status: str = "queued"
+    progress: float = 0.0
+    stage: str = "queued"
+    error: str | None = None
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    created_s: float = field(default_factory=time.time)
+    finished_s: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"id": self.id, "session_id": self.session_id, "sizes_m": list(self.sizes_m), "status": self.status,
+                "progress": round(self.progress, 4), "stage": self.stage, "error": self.error, "rows": self.rows,
+                "created_s": self.created_s, "finished_s": self.finished_s}
+
+
+class CropSweeps:
+    """The crop sweeps of one inspector state (one runs at a time)."""
+
+    def __init__(self, state: Any) -> None:
+        self.state = state
+        self._jobs: dict[str, CropSweepJob] = {}
+        self._lock = threading.Lock()
+        self._one_at_a_time = threading.Lock()
+        self._ids = (f"c{i}" for i in itertools.count(1))
+
+    def submit(self, session_id: str | None, sizes_m: list[float] | None = None) -> CropSweepJob:
+        """Queue a sweep over ``sizes_m`` (default :data:`DEFAULT_SIZES_M`); DataError naming the bound."""
+        sid = session_id or (self.state.session_ids[0] if self.state.session_ids else None)
+        if sid is None:
+            raise DataError("session_id: a crop sweep needs a session (this service has none)")
+        self.state.session(sid)
+        sizes = tuple(sorted({float(s) for s in (sizes_m or DEFAULT_SIZES_M)}))
+        if not 1 <= len(sizes) <= MAX_SIZES:
+            raise DataError(f"sizes_m: give 1..{MAX_SIZES} crop-box sizes, got {len(sizes)}")
+        bad = [s for s in sizes if not MIN_SIZE_M <= s <= MAX_SIZE_M]
+        if bad:
+            raise DataError(f"sizes_m: crop-box sizes must be within {MIN_SIZE_M:g}..{MAX_SIZE_M:g} m, got {bad}")
+        with self._lock:
+            job = CropSweepJob(id=next(self._ids), session_id=sid, sizes_m=sizes)
+            self._jobs[job.id] = job
+        threading.Thread(target=self._run, args=(job,), name=f"rainfall-crop-sweep-{job.id}", daemon=True).start()
+        return job
+
+    def job(self, job_id: str) -> CropSweepJob:
+        from app.state import UnknownIdError
+
+        with self._lock:
+            try:
+                return self._jobs[job_id]
+            except KeyError:
+                raise UnknownIdError(f"unknown crop sweep '{job_id}'") from None
+
+    def jobs(self) -> list[CropSweepJob]:
+        with self._lock:
+            return list(self._jobs.values())
+
+    def _run(self, job: CropSweepJob) -> None:
+        from app.state import TrainSpec
+        from rainfall_core.model import default_thresholds
+
+        with self._one_at_a_time:
+            job.status = "running"
+            try:
+                base = self.state.default_settings(job.session_id)
+                active = self.state.model() if self.state.active_model_id else None
+                depth = active.depth if active else 2
+                thresholds = active.thresholds if active else tuple(default_thresholds(2))
+                degree = int(getattr(active.model, "degree", 2)) if active else 2
+                for k, size in enumerate(job.sizes_m):
+                    settings = self.state.validate_settings(replace(base, crop_size_m=size))
+                    job.stage = f"{size:g} m: building features"
+                    problem = self.state.problem(settings)
+                    job.stage = f"{size:g} m: training"
+                    entry = self.state.train(TrainSpec(depth=depth, thresholds=thresholds, settings=settings,
+                                                       name=f"crop {size:g} m", degree=degree), activate=False)
+                    job.rows.append(_row(size, problem, entry))
+                    job.progress = (k + 1) / len(job.sizes_m)
+            except Exception as exc:  # noqa: BLE001 - reported in the job; the service keeps running
+                job.error = str(exc) if isinstance(exc, RainfallError) else f"{type(exc).__name__}: {exc}"
+                job.status, job.stage = "failed", "failed"
+            else:
+                job.status, job.stage, job.progress = "done", "done", 1.0
+            finally:
+                job.finished_s = time.time()
+
+
+def _row(size_m: float, problem: Any, entry: Any) -> dict[str, Any]:
+    """One sweep row: rain points per frame (overall and per set point), windows, RMSE, model id."""
+    names = list(problem.feature_names)
+    counts = np.concatenate([problem.X_train, problem.X_val])[:, names.index("mean_count")] \
+        if "mean_count" in names else np.zeros(0)
+    by_rate: dict[str, float] = {}
+    if "mean_count" in names and problem.group_train is not None:
+        col = problem.X_train[:, names.index("mean_count")]
+        for g in np.unique(problem.group_train):
+            sel = problem.group_train == g
+            # keyed by the segment's set point: the median target of its training windows
+            by_rate[f"{float(np.median(problem.y_train[sel])):.1f}"] = round(float(col[sel].mean()), 2)
+    m = entry.metrics or {}
+
+    def rmse(split: str) -> float | None:
+        v = m.get(split)
+        return None if not isinstance(v, dict) else float(v["rmse"])
+
+    return {"crop_size_m": size_m, "points_per_frame": round(float(counts.mean()), 2) if counts.size else None,
+            "points_per_frame_by_rate": dict(sorted(by_rate.items(), key=lambda kv: float(kv[0]))),
+            "windows_train": int(len(problem.y_train)), "windows_val": int(len(problem.y_val)),
+            "rmse_val_mmh": rmse("val"), "rmse_train_mmh": rmse("train"), "model_id": entry.id}
