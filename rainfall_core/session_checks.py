@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from rainfall_core.errors import BagError
+
 SPLITS = ("train", "val")
 
 
@@ -103,7 +105,15 @@ def check_session(cfg: Any) -> SessionCheck:
         seg_checks = tuple(SegmentCheck(s.name or f"{s.start_s:.0f}", s.start_s, s.end_s, s.nominal_rate_mmh,
                                         kept_by_segment.get(s)) for s in segments)
         kept = tuple((float(a), float(b)) for a, b in gt.kept_ranges_s)
-        t = np.asarray(frame_times_ns(session, rec, cfg), dtype=np.float64) / 1e9
+        rec_warnings = []
+        try:
+            t = np.asarray(frame_times_ns(session, rec, cfg), dtype=np.float64) / 1e9
+        except BagError as exc:
+            # A damaged bag: count on the nominal frame times of the segments (the feature build
+            # reports the damage itself, and --allow-partial may still read past it).
+            rec_warnings.append(f"{exc}; windows counted at {session.frame_rate_hz:g} Hz over the segments instead")
+            dt = 1.0 / session.frame_rate_hz
+            t = np.concatenate([np.arange(s.start_s, s.end_s, dt) for s in segments]) if segments else np.zeros(0)
         rate, valid = gt.at(t)
         split = np.zeros(len(t), np.int64)
         validation = session.validation_of(name)
@@ -114,7 +124,6 @@ def check_session(cfg: Any) -> SessionCheck:
                             step_frames=S, group=group, max_gap_s=1.5 / session.frame_rate_hz)
         n_val = int(np.count_nonzero(w.group % 2 == SPLIT_VAL))
         windows = {"train": int(len(w.group)) - n_val, "val": n_val}
-        rec_warnings = []
         for s in seg_checks:
             if s.kept_s is None:
                 rec_warnings.append(f"{manifest}: segment '{s.name}' of recording '{name}' keeps no ground truth "
