@@ -213,10 +213,21 @@ def _wait(predicate, timeout_s: float = 15.0) -> bool:
     return False
 
 
-def test_two_browsers_play_independently_and_one_can_present(browser, served) -> None:
+def test_two_viewers_play_independently_one_presents_and_each_colours(browser, served) -> None:
+    """Browser a is driven by clicks; viewer b is a second client (the headless probe, which
+    costs no second software-WebGL page) whose view must not move with a's, then follow it."""
+    from app.viewer.probe import ViserTestClient
+
+    viewer = served["viewer"]
     a, va = _open_view(browser, served)
-    b, vb = _open_view(browser, served)
+    before = set(viewer.views)
+    probe = ViserTestClient(viewer.port)
     try:
+        probe.send_camera()
+        assert _wait(lambda: set(viewer.views) - before)
+        (cid,) = set(viewer.views) - before
+        vb = viewer.view_of(cid)
+        assert vb.wait_ready(60)
         va.set_playing(False)
         vb.set_playing(False)
         held = vb.index
@@ -224,31 +235,25 @@ def test_two_browsers_play_independently_and_one_can_present(browser, served) ->
         for _ in range(3):
             a.get_by_role("button", name="frame ▶").click()
         assert _wait(lambda: va.index == start + 3)
-        assert vb.index == held  # the other browser's playback did not move
+        assert vb.index == held  # the other viewer's playback did not move
         # Tick "Presenter" in browser a: b follows a.
         a.get_by_text("Presenter", exact=True).locator("xpath=ancestor::div[1]/following-sibling::*//input").first.check()
-        assert _wait(lambda: served["viewer"].presenter_id == va.client_id)
+        assert _wait(lambda: viewer.presenter_id == va.client_id)
         a.get_by_role("button", name="frame ▶").click()
-        assert _wait(lambda: vb.index == va.index and vb.following == va.client_id)
-        b.get_by_text("following the presenter").first.wait_for(timeout=10_000)
-        served["viewer"].set_presenter(None)
-        assert _wait(lambda: vb.following is None)
-    finally:
-        a.close()
-        b.close()
-
-
-def test_colour_by_another_field_from_the_view(browser, served) -> None:
-    pg, view = _open_view(browser, served)
-    try:
-        pg.get_by_text("Colour", exact=True).first.wait_for(timeout=10_000)
-        box = pg.get_by_text("Colour by", exact=True).locator("xpath=ancestor::div[1]/following-sibling::*").first
+        assert _wait(lambda: vb.index == va.index and vb.following == va.client_id
+                     and "following the presenter" in vb.status_md.content)
+        a.get_by_text("Presenter", exact=True).locator("xpath=ancestor::div[1]/following-sibling::*//input").first.uncheck()
+        assert _wait(lambda: vb.following is None and viewer.presenter_id is None)
+        # Colour by another field in browser a: its colour bar says so, b keeps the paper's default.
+        box = a.get_by_text("Colour by", exact=True).locator("xpath=ancestor::div[1]/following-sibling::*").first
         box.locator("input, select, button").first.click()
-        pg.get_by_role("option", name="range").click()
-        assert _wait(lambda: view.colouring.field == "range")
-        pg.get_by_text("range (m) · per scan").first.wait_for(timeout=10_000)  # the colour bar says so
+        a.get_by_role("option", name="range").click()
+        assert _wait(lambda: va.colouring.field == "range")
+        a.get_by_text("range (m) · per scan").first.wait_for(timeout=10_000)
+        assert vb.colouring.field == "intensity"
     finally:
-        pg.close()
+        probe.close()
+        a.close()
 
 
 # ---- one time cursor: page <-> view, state in the address --------------------------------------
@@ -263,7 +268,7 @@ def _page_view(page, served):
     return view
 
 
-def test_a_click_on_the_trace_moves_the_view_and_the_page_shows_its_time(page, served) -> None:
+def test_clicks_on_the_trace_and_the_filter_curve_move_the_view_and_the_page_shows_its_time(page, served) -> None:
     view = _page_view(page, served)
     view.set_playing(False)
     page.wait_for_selector("#trace .scatterlayer .point", timeout=30_000)
@@ -288,11 +293,7 @@ def test_a_click_on_the_trace_moves_the_view_and_the_page_shows_its_time(page, s
     t2 = view.current_time_s() - view._t0
     page.wait_for_function(f"document.querySelector('#view-time').textContent.includes('t = {t2:.1f} s')",
                            timeout=10_000)
-
-
-def test_a_click_on_the_filter_curve_sets_the_cutoff_and_moves_the_view(page, served) -> None:
-    view = _page_view(page, served)
-    view.set_playing(False)
+    # A point of the filter curve: that cutoff, and the view goes to the window it lets in last.
     page.wait_for_selector("#curve .scatterlayer path.js-line", timeout=30_000)
     page.locator("#curve").scroll_into_view_if_needed()
     # Where a point of the RMSE line is drawn (plotly picks the data point nearest the click).

@@ -121,4 +121,8 @@ def test_lazy_frames_decode_on_demand_within_a_bounded_cache(sim_session_dir) ->
     assert frames.cached == 4
     with pytest.raises(IndexError):
         frames[len(frames)]
+    decoded = frames.decoded
+    streamed = list(frames)  # one pass over the bag, not one opening per frame; the cache is untouched
+    assert len(streamed) == len(all_frames) and frames.decoded == decoded
+    np.testing.assert_array_equal(streamed[9].points, all_frames[9].points)
     state.close()

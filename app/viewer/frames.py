@@ -28,11 +28,14 @@ class LazyFrames(Sequence):
         read: ``index -> Frame`` (e.g. :func:`rainfall_core.pipeline.noise_reader`).
         bag_times_ns: (F,) int64 bag times of the frames (their order).
         max_cached: most decoded frames kept.
+        stream: optionally, all frames in order in one pass (iterating uses it: one bag opening
+            instead of one per frame; the streamed frames are not cached).
     """
 
     def __init__(self, read: Callable[[int], Frame], bag_times_ns: np.ndarray, *,
-                 max_cached: int = MAX_CACHED_FRAMES) -> None:
+                 max_cached: int = MAX_CACHED_FRAMES, stream: Callable[[], Iterator[Frame]] | None = None) -> None:
         self._read = read
+        self._stream = stream
         self.bag_times_ns = np.asarray(bag_times_ns, dtype=np.int64)
         #: (F,) frame times, s: bag times until :meth:`set_times` gives the header stamps.
         self.t_s = self.bag_times_ns / 1e9
@@ -45,10 +48,10 @@ class LazyFrames(Sequence):
     @classmethod
     def open(cls, session, recording, cfg, *, max_cached: int = MAX_CACHED_FRAMES) -> "LazyFrames":
         """The frames of ``recording`` of ``session`` under the dataset config ``cfg``."""
-        from rainfall_core.pipeline import frame_times_ns, noise_reader
+        from rainfall_core.pipeline import frame_times_ns, iter_noise_frames, noise_reader
 
         return cls(noise_reader(session, recording, cfg), frame_times_ns(session, recording, cfg),
-                   max_cached=max_cached)
+                   max_cached=max_cached, stream=lambda: iter_noise_frames(session, recording, cfg))
 
     def set_times(self, t_s: np.ndarray) -> None:
         """Use these (F,) frame times (the header stamps of the frame table) from now on."""
@@ -83,6 +86,9 @@ class LazyFrames(Sequence):
         return f
 
     def __iter__(self) -> Iterator[Frame]:
+        if self._stream is not None:
+            yield from self._stream()
+            return
         for i in range(len(self)):
             yield self[i]
 
