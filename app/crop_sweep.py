@@ -94,24 +94,23 @@ class CropSweeps:
             return list(self._jobs.values())
 
     def _run(self, job: CropSweepJob) -> None:
-        from app.state import TrainSpec
-        from rainfall_core.model import default_thresholds
+        from rainfall_core.model import ModelConfig
 
         with self._one_at_a_time:
             job.status = "running"
             try:
                 base = self.state.default_settings(job.session_id)
                 active = self.state.model() if self.state.active_model_id else None
-                depth = active.depth if active else 2
-                thresholds = active.thresholds if active else tuple(default_thresholds(2))
-                degree = int(getattr(active.model, "degree", 2)) if active else 2
+                config = ModelConfig(source="crop sweep")  # the paper's primary tree, or the active one's
+                if active is not None:
+                    config = ModelConfig(degree=int(getattr(active.model, "degree", config.degree)),
+                                         source="crop sweep").with_tree(active.depth, list(active.thresholds))
                 for k, size in enumerate(job.sizes_m):
                     settings = self.state.validate_settings(replace(base, crop_size_m=size))
                     job.stage = f"{size:g} m: building features"
                     problem = self.state.problem(settings)
                     job.stage = f"{size:g} m: training"
-                    entry = self.state.train(TrainSpec(depth=depth, thresholds=thresholds, settings=settings,
-                                                       name=f"crop {size:g} m", degree=degree), activate=False)
+                    entry = self.state.train(config, settings, name=f"crop {size:g} m", activate=False)
                     job.rows.append(_row(size, problem, entry))
                     job.progress = (k + 1) / len(job.sizes_m)
             except Exception as exc:  # noqa: BLE001 - reported in the job; the service keeps running

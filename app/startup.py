@@ -103,9 +103,9 @@ def start_in_background(session_dir: str | Path, *, model_path: str | Path | Non
 
 
 def _prepare(state: Any, startup: Startup, model_path: str | Path | None, log: bool) -> None:
-    from app.state import SESSION_MODEL_NAME, TrainSpec
+    from app.state import SESSION_MODEL_NAME
     from rainfall_core.evaluation import evaluate
-    from rainfall_core.model import default_thresholds, load_model, read_model_metadata, save_model
+    from rainfall_core.model import ModelConfig, load_model, read_model_metadata, save_model
 
     say = _log if log else (lambda message: None)
     sid = state.session_ids[0]
@@ -131,10 +131,10 @@ def _prepare(state: Any, startup: Startup, model_path: str | Path | None, log: b
             entry.metrics = evaluate(model, problem)
         else:
             settings = state.default_settings(sid)
-            spec = TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=settings, name="default")
-            say(f"no model stored with the session: training the default model (depth 2, thresholds "
-                f"{list(spec.thresholds)}) in the background")
-            entry = state.train(spec, progress=startup.report, activate=True)
+            config = ModelConfig()  # the paper's primary settings
+            say(f"no model stored with the session: training the default model (depth {config.depth}, thresholds "
+                f"{list(config.tree_thresholds)}) in the background")
+            entry = state.train(config, settings, name="default", progress=startup.report, activate=True)
             startup.model_ready = True
             try:
                 save_model(entry.model, stored, extra={"dataset": settings.as_dict(), "source": "rainfall serve"})

@@ -40,14 +40,15 @@ from typing import Any
 import numpy as np
 
 from app.cache import BoundedCache
+from rainfall_core import settings as S
+from rainfall_core.settings import DatasetSettings  # the one dataset-settings type (re-exported here)
 from rainfall_core.errors import DataError, RainfallError
 from rainfall_core.io.session import Session
+from rainfall_core.model.modelfile import MODEL_EXTENSION
 from rainfall_core.problem import RegressionProblem
 
 #: Name of the model stored with a session (`rainfall serve` reuses it; `rainfall demo` writes it).
-SESSION_MODEL_NAME = "model.rfm"
-NOISE_MODES = ("none", "label", "background", "map")
-MAX_DEPTH = 5
+SESSION_MODEL_NAME = "model" + MODEL_EXTENSION
 #: Grid points of the mixture pdf in API responses and panels (over the model support).
 PDF_GRID_POINTS = 400
 _MiB = 1024 * 1024
@@ -77,39 +78,6 @@ class ForbiddenPathError(RainfallError):
 # --------------------------------------------------------------------------------------------
 # Settings and records
 # --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class DatasetSettings:
-    """What the window features of a dataset depend on (the cache key of problems and timelines).
-
-    Attributes:
-        session_id: the session the windows come from, or None for a problem given directly.
-        crop_size_m: side of the square crop box around the sensor, m.
-        duration_s: sampling duration of one window, s.
-        noise: noise extraction mode (``none | label | background | map``).
-    """
-
-    session_id: str | None
-    crop_size_m: float = 10.0
-    duration_s: float = 10.0
-    noise: str = "none"
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"session_id": self.session_id, "crop_size_m": self.crop_size_m,
-                "duration_s": self.duration_s, "noise": self.noise}
-
-
-@dataclass(frozen=True)
-class TrainSpec:
-    """A training request: tree depth, thresholds (level order, mm/h) and the dataset."""
-
-    depth: int
-    thresholds: tuple[float, ...]
-    settings: DatasetSettings
-    name: str = ""
-    degree: int = 2
-    prior: tuple[float, float, float, float] | None = None  # None: the model's default prior
 
 
 @dataclass
@@ -160,7 +128,9 @@ class TrainingJob:
     """A background training run. ``status``: queued | running | done | failed."""
 
     id: str
-    spec: TrainSpec
+    model_config: Any  # rainfall_core.model.ModelConfig: the one model-settings type
+    settings: DatasetSettings
+    name: str = ""
     status: str = "queued"
     progress: float = 0.0
     stage: str = "queued"
@@ -376,9 +346,11 @@ class InspectorState:
         with self._lock:
             if session_id in self._settings_overrides:
                 return self._settings_overrides[session_id]
-        fd = self.session(session_id).feature_defaults
-        return DatasetSettings(session_id, crop_size_m=float(fd.get("crop_size_m", 10.0)),
-                               duration_s=float(fd.get("duration_s", 10.0)), noise=str(fd.get("noise", "none")))
+        from rainfall_core.pipeline import DatasetConfig
+
+        cfg = DatasetConfig.from_session(self.session(session_id))  # the session's [features], parsed once
+        return DatasetSettings(session_id, crop_size_m=cfg.box.size_m, duration_s=cfg.duration_s, noise=cfg.noise.mode,
+                               step_s=cfg.step_s)
 
     def validate_settings(self, settings: DatasetSettings) -> DatasetSettings:
         """Check a dataset setting; raise :class:`DataError` / :class:`UnknownIdError` naming the field."""
@@ -389,13 +361,14 @@ class InspectorState:
                 raise DataError("crop_size_m, duration_s and noise can only change for a session dataset")
             return settings
         session = self.session(settings.session_id)
-        if settings.noise not in NOISE_MODES:
-            raise DataError(f"noise must be one of {', '.join(NOISE_MODES)}, got '{settings.noise}'")
-        if not 1.0 <= settings.crop_size_m <= 100.0:
-            raise DataError(f"crop_size_m must be within 1..100 m, got {settings.crop_size_m}")
+        # The rules of rainfall_core.settings (the API's pydantic bounds are the same ones).
+        S.NOISE.check(settings.noise)
+        S.CROP_SIZE_M.check(settings.crop_size_m)
+        S.DURATION_S.check(settings.duration_s)
         frames = settings.duration_s * session.frame_rate_hz
-        if not 0.5 <= settings.duration_s <= 120.0 or abs(frames - round(frames)) > 1e-6:
-            raise DataError(f"duration_s must be within 0.5..120 s and a whole number of frames, got {settings.duration_s}")
+        if abs(frames - round(frames)) > 1e-6:
+            raise DataError(f"duration_s = {settings.duration_s} s is not a whole number of frames at "
+                            f"{session.frame_rate_hz:g} Hz")
         return settings
 
     # ---- datasets (window features) ---------------------------------------------------------
@@ -404,9 +377,7 @@ class InspectorState:
         """The pipeline's ``DatasetConfig`` of a session dataset setting."""
         from rainfall_core.pipeline import DatasetConfig
 
-        session = self.session(settings.session_id)  # type: ignore[arg-type]
-        return DatasetConfig.from_session(session, crop_size_m=settings.crop_size_m,
-                                          duration_s=settings.duration_s, noise=settings.noise)
+        return DatasetConfig.from_settings(self.session(settings.session_id), settings)  # type: ignore[arg-type]
 
     def problem(self, settings: DatasetSettings) -> RegressionProblem:
         """The regression problem of ``settings`` (built from the session's bags once, then cached;
@@ -570,32 +541,32 @@ class InspectorState:
 
     # ---- training ---------------------------------------------------------------------------
 
-    def train(self, spec: TrainSpec, *, progress: Callable[[float, str], None] | None = None,
-              activate: bool | None = None) -> ModelEntry:
-        """Build (or reuse) the dataset, fit a model and register it; runs in the calling thread."""
-        from rainfall_core.model import MixtureOfExperts
-
+    def train(self, model_config: Any, settings: DatasetSettings, *, name: str = "",
+              progress: Callable[[float, str], None] | None = None, activate: bool | None = None) -> ModelEntry:
+        """Build (or reuse) the dataset, fit the model of ``model_config`` (a
+        :class:`rainfall_core.model.ModelConfig`) and register it; runs in the calling thread."""
         report = progress or (lambda fraction, stage: None)
+        model = model_config.build()  # settings checked before the dataset is built
         report(0.0, "building features")
-        problem = self.problem(spec.settings)
+        problem = self.problem(settings)
         report(0.1, "training")
-        prior = {} if spec.prior is None else {"prior": spec.prior}
-        model = MixtureOfExperts(depth=spec.depth, thresholds=list(spec.thresholds), degree=spec.degree, **prior)
         t0 = time.perf_counter()
         model.fit(problem.X_train, problem.y_train, feature_names=list(problem.feature_names),
                   progress=_FitProgress(lambda f, stage: report(0.1 + 0.8 * f, stage)))
         train_time_s = time.perf_counter() - t0
         report(0.9, "evaluating")
-        entry = self.add_model(model, settings=spec.settings, name=spec.name, source="trained",
+        entry = self.add_model(model, settings=settings, name=name, source="trained",
                                train_time_s=train_time_s, activate=activate)
         report(1.0, "done")
         return entry
 
-    def submit_training(self, spec: TrainSpec, *, activate: bool = False) -> TrainingJob:
-        """Queue ``spec`` on the training thread and return its job at once."""
-        self.validate_settings(spec.settings)
+    def submit_training(self, model_config: Any, settings: DatasetSettings, *, name: str = "",
+                        activate: bool = False) -> TrainingJob:
+        """Queue training ``model_config`` on ``settings`` on the training thread; return its job at once."""
+        self.validate_settings(settings)
+        model_config.build()  # a bad tree fails the request, not the job
         with self._lock:
-            job = TrainingJob(id=self._next_job_id(), spec=spec)
+            job = TrainingJob(id=self._next_job_id(), model_config=model_config, settings=settings, name=name)
             self._jobs[job.id] = job
         job.future = self._executor.submit(self._run_job, job, activate)
         return job
@@ -607,7 +578,7 @@ class InspectorState:
 
         job.status = "running"
         try:
-            entry = self.train(job.spec, progress=report, activate=activate)
+            entry = self.train(job.model_config, job.settings, name=job.name, progress=report, activate=activate)
         except Exception as exc:  # noqa: BLE001 - any failure is reported; the service keeps running
             job.error = str(exc) if isinstance(exc, RainfallError) else f"{type(exc).__name__}: {exc}"
             job.stage = "failed"
@@ -681,10 +652,12 @@ class InspectorState:
         row = rows[rank - 1]
         if row.get("error"):
             raise DataError(f"row {rank} of tuning job '{job_id}' failed in cross-validation: {row['error']}")
-        spec = TrainSpec(depth=int(row["depth"]), thresholds=tuple(float(h) for h in row["thresholds"]),
-                         settings=job.settings, name=name or f"{job_id} #{rank}", degree=int(row["degree"]),
-                         prior=tuple(float(v) for v in row["prior"]))  # type: ignore[arg-type]
-        return self.submit_training(spec, activate=activate)
+        from rainfall_core.model import ModelConfig
+
+        config = ModelConfig(degree=int(row["degree"]), prior=tuple(float(v) for v in row["prior"]),  # type: ignore[arg-type]
+                             source=f"tuning job '{job_id}' row {rank}")
+        config = config.with_tree(int(row["depth"]), [float(h) for h in row["thresholds"]])
+        return self.submit_training(config, job.settings, name=name or f"{job_id} #{rank}", activate=activate)
 
     def training_targets(self, settings: DatasetSettings) -> dict[str, Any]:
         """Where the training (and validation) targets of a dataset lie: sorted values (mm/h)
@@ -801,24 +774,13 @@ class InspectorState:
             i -= 1
         return read_cloud_at(rec.bag, session.topics.cloud, int(times[i])).points
 
-    def disdrometer(self, session_id: str, recording: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(t_s, raw_mmh, filtered_mmh) of the disdrometer during ``recording`` (filtered: the
-        Savitzky-Golay filtered, trimmed ground truth; NaN where trimmed)."""
-        from rainfall_core.pipeline import ground_truth_for
-        from rainfall_core.preprocess import filter_ground_truth
+    def disdrometer(self, session_id: str, recording: str):
+        """The disdrometer trace of ``recording`` (:func:`rainfall_core.timeline.disdrometer_trace`), cached."""
+        from rainfall_core.timeline import disdrometer_trace
 
         session = self.session(session_id)
         rec = self.recording(session_id, recording)
-
-        def compute() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            t, rate, source = ground_truth_for(session, rec)
-            t = np.asarray(t, dtype=float)
-            rate = np.asarray(rate, dtype=float)
-            gt = filter_ground_truth(t, rate, session.segments_of(rec.name), where=source)
-            filtered, valid = gt.at(t)
-            return t, rate, np.where(valid, filtered, np.nan)
-
-        return self._disdro.get_or_compute((session_id, recording), compute)
+        return self._disdro.get_or_compute((session_id, recording), lambda: disdrometer_trace(session, rec))
 
     def timeline(self, settings: DatasetSettings, recording: str, model_id: str | None = None) -> Timeline:
         """Window features of ``recording`` and the posterior of a model (the active one) for each."""
@@ -828,48 +790,18 @@ class InspectorState:
         return self._timelines.get_or_compute(key, lambda: self._compute_timeline(settings, recording, entry))
 
     def _compute_timeline(self, settings: DatasetSettings, recording: str, entry: ModelEntry | None) -> Timeline:
-        from rainfall_core.features.windows import compute_windows
+        """The core's timeline (:func:`rainfall_core.timeline.recording_timeline`: the windows of
+        the problem files) of the whole recording, labelled with the settings and model."""
+        from rainfall_core.timeline import recording_timeline
 
         table = self.frame_table(settings, recording)
-        cfg = self.dataset_config(settings)
-        J = cfg.frames_per_window
-        frame_t = np.asarray(table.t_s, float)
-        # Windows over the whole recording (predictions also where the ground truth is trimmed);
-        # a window's target is the mean ground truth if all its frames have one, else NaN.
-        valid = np.asarray(table.valid, bool)
-        w = compute_windows(np.asarray(table.values, float), frame_t, np.zeros(len(frame_t)),
-                            frames_per_window=J, step_frames=cfg.step_frames)
-        X, t = np.asarray(w.X, dtype=float), w.t_s
-        c_rate = np.concatenate([[0.0], np.cumsum(np.where(valid, table.rate_mmh, 0.0))])
-        c_valid = np.concatenate([[0], np.cumsum(valid)])
-        s0 = w.start
-        y = np.where(c_valid[s0 + J] - c_valid[s0] == J, (c_rate[s0 + J] - c_rate[s0]) / J, np.nan)
-        window_end = frame_t[s0 + J - 1] if len(s0) else np.zeros(0)
-        n = len(t)
-        if entry is not None and n:
-            post = entry.model.posterior(X)
-            lo, hi = mixture_quantiles(post, (0.05, 0.95), support_mmh=post.support)
-            arrays = dict(prediction_mmh=post.prediction, error_prob=post.error_prob,
-                          window_lo_mmh=post.window_lo, window_hi_mmh=post.window_hi, mean_mmh=post.mean,
-                          std_mmh=post.std, band_lo_mmh=lo, band_hi_mmh=hi, gate_probs=post.gate_probs,
-                          expert_weights=post.expert_weights, expert_means=post.expert_means,
-                          expert_stds=post.expert_stds)
-        else:
-            nan = np.full(n, np.nan)
-            arrays = dict(prediction_mmh=nan, error_prob=nan, window_lo_mmh=nan, window_hi_mmh=nan, mean_mmh=nan,
-                          std_mmh=nan, band_lo_mmh=nan, band_hi_mmh=nan, gate_probs=np.zeros((n, 0)), expert_weights=np.zeros((n, 0)),
-                          expert_means=np.zeros((n, 0)), expert_stds=np.zeros((n, 0)))
-        d_t, d_raw, d_filt = self.disdrometer(settings.session_id, recording)  # type: ignore[arg-type]
-        if len(frame_t):
-            inside = (d_t >= frame_t[0] - 60.0) & (d_t <= frame_t[-1] + 60.0)
-            d_t, d_raw, d_filt = d_t[inside], d_raw[inside], d_filt[inside]
-        tl = Timeline(session_id=settings.session_id, recording=recording, settings=settings,  # type: ignore[arg-type]
-                      model_id=entry.id if entry else None, frame_t_s=frame_t,
-                      window_t_s=np.asarray(t, float), window_end_s=np.asarray(window_end, float), X=X,
-                      target_mmh=np.asarray(y, float),
-                      **{k: np.asarray(v, dtype=float) for k, v in arrays.items()},
-                      disdro_t_s=d_t, disdro_raw_mmh=d_raw, disdro_filtered_mmh=d_filt)
-        return tl
+        trace = self.disdrometer(settings.session_id, recording)  # type: ignore[arg-type]
+        core = recording_timeline(self.dataset_config(settings), table, entry.model if entry else None, trace)
+        return Timeline(session_id=settings.session_id, recording=recording, settings=settings,  # type: ignore[arg-type]
+                        model_id=entry.id if entry else None, frame_t_s=core.frame_t_s,
+                        window_t_s=core.window_t_s, window_end_s=core.window_end_s, X=core.X,
+                        target_mmh=core.target_mmh, **core.posterior, disdro_t_s=core.trace.t_s,
+                        disdro_raw_mmh=core.trace.raw_mmh, disdro_filtered_mmh=core.trace.filtered_mmh)
 
     def set_view_settings(self, settings: DatasetSettings) -> None:
         """Remember the crop box / noise mode the viewer switched to (new defaults for its session)."""
@@ -906,16 +838,6 @@ def pdf_grid(model: Any, n_points: int = PDF_GRID_POINTS) -> np.ndarray:
     """(G,) evenly spaced rain rates over the model's support, mm/h."""
     lo, hi = support_of(model)
     return np.linspace(lo, hi, n_points)
-
-
-def mixture_quantiles(posterior: Any, qs: Sequence[float], *, support_mmh: tuple[float, float]) -> tuple[np.ndarray, ...]:
-    """Quantiles of each sample's mixture (exact CDF, :func:`rainfall_core.model.pdf_grid.mixture_quantiles`).
-
-    Returns one (N,) array per entry of ``qs`` (mm/h).
-    """
-    from rainfall_core.model.pdf_grid import mixture_quantiles as quantiles
-
-    return quantiles(posterior.expert_weights, posterior.expert_means, posterior.expert_stds, support_mmh, qs)
 
 
 def support_of(model: Any) -> tuple[float, float]:

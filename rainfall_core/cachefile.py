@@ -25,6 +25,18 @@ import numpy as np
 from rainfall_core.fileio import atomic_open
 
 CHECKSUM_KEY = "_sha256"
+#: Moves every cache of the project (frame tables, MST tables, simulated sessions, the demo's).
+CACHE_ENV = "LIDAR_RAINFALL_CACHE"
+
+
+def cache_root() -> Path:
+    """The project's one cache folder: ``$LIDAR_RAINFALL_CACHE``, else
+    ``$XDG_CACHE_HOME/lidar-rainfall``, else ``~/.cache/lidar-rainfall`` (created on first write)."""
+    env = os.environ.get(CACHE_ENV)
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "lidar-rainfall"
 
 
 def arrays_digest(arrays: Mapping[str, np.ndarray]) -> str:
@@ -37,14 +49,14 @@ def arrays_digest(arrays: Mapping[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def store_arrays(path: str | os.PathLike[str], arrays: Mapping[str, np.ndarray]) -> bool:
+def store_arrays(path: str | os.PathLike[str], arrays: Mapping[str, np.ndarray | np.generic]) -> bool:
     """Write ``arrays`` and their checksum to ``path`` atomically. False (nothing written) if the
     cache folder cannot be written: a read-only cache only costs time."""
     payload = {k: np.asarray(v) for k, v in arrays.items()}
     payload[CHECKSUM_KEY] = np.array(arrays_digest(payload))
     try:
         with atomic_open(path, "wb") as h:
-            np.savez(h, **payload)
+            np.savez(h, **payload)  # type: ignore[arg-type]  # numpy's stub types **kwds as its bool flag
     except OSError:
         return False
     return True

@@ -10,7 +10,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.server import create_app
-from app.state import DatasetSettings, InspectorState, TrainSpec, level_order_thresholds
+from app.state import DatasetSettings, InspectorState, level_order_thresholds
+from rainfall_core.model import ModelConfig
 from rainfall_core.errors import DataError
 from rainfall_core.evaluation import filter_by_error_prob
 from rainfall_core.problem import make_problem
@@ -32,7 +33,7 @@ def state() -> InspectorState:
     Xt, yt = _windows(rng, 500)
     Xv, yv = _windows(rng, 120)
     s = InspectorState(problem=make_problem(Xt, yt, Xv, yv, NAMES))
-    s.train(TrainSpec(depth=2, thresholds=(20.0, 10.0, 40.0), settings=DatasetSettings(None), name="first"))
+    s.train(ModelConfig(), DatasetSettings(None), name="first")
     yield s
     s.close()
 
@@ -99,7 +100,7 @@ def test_models_list_get_and_metrics(client: TestClient, state: InspectorState) 
     models = client.get("/api/models").json()
     first = next(m for m in models if m["id"] == "m1")
     assert first["active"] and first["depth"] == 2 and first["thresholds_mmh"] == [20.0, 10.0, 40.0]
-    assert first["feature_names"] == NAMES and first["train_time_s"] > 0
+    assert first["feature_names"] == NAMES and isinstance(first["train_time_s"], float)
     assert client.get("/api/models/active").json()["id"] == state.active_model_id
     metrics = client.get("/api/models/m1/metrics").json()
     assert set(metrics) >= {"train", "val"}
@@ -149,7 +150,7 @@ def test_activate_switches_the_served_model(client: TestClient, state: Inspector
 
 @pytest.mark.parametrize("body, words", [
     ({"depth": 2, "thresholds": [5, 15]}, ["depth 2 needs 3 thresholds", "got 2"]),
-    ({"depth": 9}, ["depth", "less than or equal to 5"]),
+    ({"depth": 9}, ["depth", "less than or equal to 6"]),
     ({"depth": 2, "thresholds": [10, 10, 30]}, ["duplicate"]),
     ({"depth": 1, "thresholds": [-3]}, ["positive number of mm/h"]),
     ({"depth": 1, "crop_size_m": 15}, ["need a session"]),

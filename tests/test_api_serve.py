@@ -11,24 +11,22 @@ from fastapi.testclient import TestClient
 
 from app.cli import main
 from app.server import create_app
-from app.state import SESSION_MODEL_NAME, InspectorState, TrainSpec
-from rainfall_core.io.session import load_session
-from rainfall_core.model import default_thresholds, save_model
+from app.state import SESSION_MODEL_NAME, InspectorState
+from rainfall_core.model import ModelConfig, default_thresholds, save_model
 from netutil import free_port
 
 
 
 @pytest.fixture(scope="module")
-def state(sim_session_dir) -> InspectorState:
-    s = InspectorState([load_session(sim_session_dir)])
-    s.train(TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=s.default_settings(), name="default"))
-    yield s
-    s.close()
+def state(trained_state) -> InspectorState:
+    return trained_state
 
 
 @pytest.fixture(scope="module")
 def client(state: InspectorState) -> TestClient:
-    with TestClient(create_app(state)) as c:
+    # Generous build wait: these tests read results; the 202 path is tests/test_api_load.py's (a loaded
+    # machine can take longer than the default 5 s to build a whole-recording frame table).
+    with TestClient(create_app(state, build_wait_s=120)) as c:
         yield c
 
 
@@ -109,7 +107,10 @@ def test_window_features_match_the_model_inputs(client: TestClient, state: Inspe
     X = np.array(body["X"])
     assert X.shape == (len(body["t_s"]), len(body["feature_names"])) and len(X) > 10
     targets = np.array([np.nan if v is None else v for v in body["target_mmh"]])
-    assert np.isfinite(targets).sum() > 0 and np.isnan(targets).sum() > 0  # trimmed ranges have none
+    # The kept windows are the problem's rows (tests/test_timeline.py); here the trimmed stretches
+    # are shorter than a 10 s window, so every window lies in a kept piece and has a target.
+    problem = state.problem(state.default_settings())
+    assert np.isfinite(targets).sum() == len(problem.y_train) + len(problem.y_val)
     # The posterior the viewer shows for a window is what /api/predict gives for its features.
     pred = client.post("/api/predict", json={"features": X[:3].tolist()}).json()["prediction_mmh"]
     np.testing.assert_allclose(pred, state.timeline(state.default_settings(), "stationary").prediction_mmh[:3])
@@ -132,7 +133,7 @@ def test_model_files_inside_the_session_only(client: TestClient, state: Inspecto
     models_dir = sim_session_dir / "models"
     models_dir.mkdir(exist_ok=True)
     path = models_dir / "d1.rfm"
-    entry = state.train(TrainSpec(depth=1, thresholds=(20.0,), settings=state.default_settings()), activate=False)
+    entry = state.train(ModelConfig(depth=1), state.default_settings(), activate=False)
     save_model(entry.model, path, extra={"dataset": state.default_settings().as_dict()})
     try:
         assert "models/d1.rfm" in client.get("/api/sessions/sim-fixture").json()["model_files"]
@@ -195,25 +196,41 @@ def test_serve_errors_are_one_line(tmp_path, capsys, sim_session_dir) -> None:
 
 
 def test_demo_reuses_a_complete_cached_session(tmp_path, monkeypatch) -> None:
-    import hashlib
-
     from app.commands import demo
+    from rainfall_core.simulation import cache
 
     preset = demo.demo_preset_path()
-    cached = tmp_path / demo.DEMO_DIR_NAME
+    cached = tmp_path / cache.session_key(preset, None)
     cached.mkdir()
-    (cached / demo.COMPLETE_MARKER).write_text(hashlib.sha256(preset.read_bytes()).hexdigest() + "\n")
+    (cached / cache.COMPLETE_MARKER).write_text(cache._marker_text(preset, None), encoding="utf-8")
 
     def must_not_run(*args, **kwargs):
         raise AssertionError("the complete cached session was simulated again")
 
     monkeypatch.setattr("rainfall_core.simulation.simulate_session", must_not_run)
     assert demo.ensure_demo_session(tmp_path, preset) == cached
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-    assert demo.cache_root() == tmp_path / "xdg" / "lidar-rainfall"
-    (cached / demo.COMPLETE_MARKER).write_text("stale\n")  # another preset: simulated again
+    (cached / cache.COMPLETE_MARKER).write_text("stale\n")  # another preset: simulated again
     with pytest.raises(AssertionError, match="simulated again"):
         demo.ensure_demo_session(tmp_path, preset)
+
+
+def test_one_cache_root_moves_the_demo_session_too(tmp_path, monkeypatch) -> None:
+    # The demo shares the experiments' session cache, under the one cache root.
+    from rainfall_core.cachefile import cache_root
+    from rainfall_core.experiments.config import SessionSpec
+    from rainfall_core.simulation import cache
+
+    monkeypatch.setenv("LIDAR_RAINFALL_CACHE", str(tmp_path / "moved"))
+    assert cache_root() == tmp_path / "moved" and cache.sessions_dir() == tmp_path / "moved" / "sessions"
+    monkeypatch.delenv("LIDAR_RAINFALL_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache.sessions_dir() == tmp_path / "xdg" / "lidar-rainfall" / "sessions"
+    # One key for the demo and the experiments: the same preset and seed share a folder.
+    from app.commands import demo
+
+    preset = demo.demo_preset_path()
+    spec = SessionSpec(dir=None, preset=preset, seed=3, cache_dir=tmp_path)
+    assert spec.cache_key() == cache.session_key(preset, 3)
 
 
 def test_serve_exits_2_when_the_port_is_taken_after_the_early_check(sim_session_dir, tmp_path, capsys, state,

@@ -23,19 +23,14 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networki
 
 
 @pytest.fixture(scope="module")
-def served(sim_session_dir):
+def served(trained_state):
     """uvicorn (page + API) and the viser viewer over the simulated session, on free ports."""
     import uvicorn
 
     from app.server import create_app
-    from app.state import InspectorState, TrainSpec
     from app.viewer import InspectorViewer
-    from rainfall_core.io.session import load_session
-    from rainfall_core.model import default_thresholds
 
-    state = InspectorState([load_session(sim_session_dir)])
-    state.train(TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=state.default_settings(),
-                          name="default"), activate=True)
+    state = trained_state
     viewer = InspectorViewer(state, port=free_port())  # one playback per browser
     port = free_port()
     server = uvicorn.Server(uvicorn.Config(create_app(state, viser_port=viewer.port, viewer=viewer), host="127.0.0.1",
@@ -51,7 +46,6 @@ def served(sim_session_dir):
     server.should_exit = True
     thread.join(timeout=10)
     viewer.stop()
-    state.close()
 
 
 @pytest.fixture(scope="module")
@@ -216,7 +210,7 @@ def _wait(predicate, timeout_s: float = 15.0) -> bool:
 def test_two_viewers_play_independently_one_presents_and_each_colours(browser, served) -> None:
     """Browser a is driven by clicks; viewer b is a second client (the headless probe, which
     costs no second software-WebGL page) whose view must not move with a's, then follow it."""
-    from app.viewer.probe import ViserTestClient
+    from viser_probe import ViserTestClient
 
     viewer = served["viewer"]
     a, va = _open_view(browser, served)
@@ -343,10 +337,10 @@ def test_the_page_shows_the_start_up_progress_then_the_model(browser, sim_sessio
     release = threading.Event()
     original = InspectorState.train
 
-    def held(self, spec, **kwargs):
+    def held(self, *args, **kwargs):
         kwargs["progress"](0.05, "building features")
         assert release.wait(120)
-        return original(self, spec, **kwargs)
+        return original(self, *args, **kwargs)
 
     monkeypatch.setattr(InspectorState, "train", held)
     state, startup = start_in_background(sim_session_dir, log=False)

@@ -61,16 +61,15 @@ def test_the_manifest_gate_reaches_the_features(sim_session_dir) -> None:
 
 def test_the_api_shows_the_gate_and_each_models_dataset(sim_session_dir) -> None:
     from app.server import create_app
-    from app.state import InspectorState, TrainSpec
-    from rainfall_core.model import default_thresholds
+    from app.state import InspectorState
+    from rainfall_core.model import ModelConfig
 
     session = load_session(sim_session_dir)
     gated = replace(session, feature_defaults={**session.feature_defaults, "exclude_boxes": [BOX],
                                                "intensity_min": 0.0, "intensity_max": 1e9})
     state = InspectorState([gated])
     try:
-        state.train(TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=state.default_settings()),
-                    activate=True)
+        state.train(ModelConfig(), state.default_settings(), activate=True)
         client = TestClient(create_app(state))
         info = client.get("/api/sessions/sim-fixture").json()
         assert info["point_gate"] == {"exclude_boxes": [BOX], "intensity_range": [0.0, 1e9]}

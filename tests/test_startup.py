@@ -16,14 +16,16 @@ from netutil import free_port
 def held_training(monkeypatch):
     """Training waits for the returned event (the start-up is caught mid-way, deterministically)."""
     release = threading.Event()
+    release.entered = threading.Event()  # the start-up reached the training
     original = InspectorState.train
 
-    def train(self, spec, **kwargs):
+    def train(self, *args, **kwargs):
         report = kwargs.get("progress")
         if report:
             report(0.05, "building features")
+        release.entered.set()
         assert release.wait(120), "the test never released the training"
-        return original(self, spec, **kwargs)
+        return original(self, *args, **kwargs)
 
     monkeypatch.setattr(InspectorState, "train", train)
     yield release
@@ -40,6 +42,7 @@ def test_api_and_view_answer_while_the_default_model_is_prepared(sim_session_dir
     state, startup = start_in_background(sim_session_dir, log=False)
     viewer = None
     try:
+        assert held_training.entered.wait(60)
         client = TestClient(create_app(state, startup=startup))
         assert client.get("/api/startup").json()["status"] == "running"
         assert client.get("/api/config").json()["startup"]["stage"] == "building features"
@@ -82,7 +85,7 @@ def test_a_failed_start_is_reported_and_requests_get_404_naming_it(sim_session_d
     from app.startup import start_in_background
     from rainfall_core.errors import DataError
 
-    def fail(self, spec, **kwargs):
+    def fail(self, *args, **kwargs):
         raise DataError("disdrometer.csv: no readings")
 
     monkeypatch.setattr(InspectorState, "train", fail)

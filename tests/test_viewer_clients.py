@@ -8,22 +8,17 @@ import time
 import numpy as np
 import pytest
 
-from app.state import InspectorState, TrainSpec
+from app.state import InspectorState
 from app.viewer import InspectorViewer
 from app.viewer.colouring import colour_values, field_values
-from app.viewer.probe import ViserTestClient
 from app.viewer.scene import xyz
 from netutil import free_port
-from rainfall_core.io.session import load_session
-from rainfall_core.model import default_thresholds
+from viser_probe import ViserTestClient
 
 
 @pytest.fixture(scope="module")
-def state(sim_session_dir) -> InspectorState:
-    s = InspectorState([load_session(sim_session_dir)])
-    s.train(TrainSpec(depth=2, thresholds=tuple(default_thresholds(2)), settings=s.default_settings()), activate=True)
-    yield s
-    s.close()
+def state(trained_state) -> InspectorState:
+    return trained_state
 
 
 @pytest.fixture(scope="module")

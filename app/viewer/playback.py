@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import viser
 
-from app.state import NOISE_MODES, DatasetSettings, InspectorState, Timeline, pdf_grid, support_of
+from app.state import DatasetSettings, InspectorState, Timeline, pdf_grid, support_of
 from app.viewer import panels
 from app.viewer.colouring import (COLOUR_MAPS, MAX_ACCUMULATE, Colouring, available_fields, colour_bar_figure,
                                   colour_points, colour_values, field_values, value_range)
@@ -52,13 +52,15 @@ from app.viewer.frames import LazyFrames
 from app.viewer.scene import box_edges, box_edges_between, xyz
 from rainfall_core.errors import RainfallError
 from rainfall_core.model.pdf_grid import adaptive_grid
+from rainfall_core.settings import CROP_SIZE_M, NOISE_MODES
 
 SPEEDS = ("0.25", "0.5", "1", "2", "4", "8")
 #: Most often the plotly panels are re-sent during fast playback (their JSON is ~10-50 kB each).
 PANEL_MIN_INTERVAL_S = 0.25
 #: Most raw (static) points drawn per frame.
 MAX_STATIC_POINTS = 60_000
-CROP_Z_RANGE_M = (-1.0, 4.0)
+#: Step of the crop-box slider, m (also its lowest value: the rule is CROP_SIZE_M's, > 0).
+CROP_SLIDER_STEP_M = 1.0
 
 
 def available_fields_of(session: Any) -> tuple[str, ...]:
@@ -170,7 +172,8 @@ class PlaybackView:
                              f" · intensity {gate.intensity_range[0]:g}..{gate.intensity_range[1]:g}"))
 
     def _box_points(self) -> np.ndarray:
-        return box_edges(self.settings.crop_size_m, *CROP_Z_RANGE_M)
+        box = self.state.dataset_config(self.settings).box  # the z range of the session's [features]
+        return box_edges(box.size_m, box.z_min_m, box.z_max_m)
 
     def _build_gui(self) -> None:
         gui = self.target.gui
@@ -194,7 +197,8 @@ class PlaybackView:
         with gui.add_folder("View"):
             self.recording_dropdown = gui.add_dropdown("Recording", options=tuple(r.name for r in session.recordings),
                                                        initial_value=self.recording)
-            self.crop_slider = gui.add_slider("Crop box (m)", min=4.0, max=40.0, step=1.0,
+            self.crop_slider = gui.add_slider("Crop box (m)", min=CROP_SLIDER_STEP_M,
+                                              max=float(CROP_SIZE_M.maximum or 100.0), step=CROP_SLIDER_STEP_M,
                                               initial_value=float(self.settings.crop_size_m))
             modes = NOISE_MODES if session.map_file is not None else tuple(m for m in NOISE_MODES if m != "map")
             self.noise_dropdown = gui.add_dropdown("Noise extraction", options=modes,
@@ -767,7 +771,8 @@ class PlaybackView:
             self.noise_points.visible = False
             self.static_points.visible = False
             self.crop_box.visible = False
-            self.compare_layout.show(slots, colours, self.settings.crop_size_m, CROP_Z_RANGE_M)
+            box = self.state.dataset_config(self.settings).box
+            self.compare_layout.show(slots, colours, box.size_m, (box.z_min_m, box.z_max_m))
         self.colour_range = (lo, hi)
         self._update_colour_bar()
 

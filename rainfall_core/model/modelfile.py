@@ -37,6 +37,8 @@ from rainfall_core.model.vb_logistic import VBLogisticRegression
 
 FORMAT_NAME = "lidar-rainfall-model"
 FORMAT_VERSION = 1
+#: The extension of model files the project writes (any name loads: the header says what it is).
+MODEL_EXTENSION = ".rfm"
 _HEADER = "header"
 _BASIS_FIELDS = ("x_mean", "x_std", "terms", "phi_mean", "phi_std")
 _MODEL_FIELDS = ("mean", "cov", "cov_factor", "bounds")
@@ -76,7 +78,8 @@ def _range_json(r: tuple[float, float]) -> list[float | None]:
     return [r[0], None if math.isinf(r[1]) else r[1]]
 
 
-def _range_from(r: list[float | None]) -> tuple[float, float]:
+def _range_from(r: list[Any]) -> tuple[float, float]:
+    """A node range from its JSON (a bad value raises, and the loader names the file)."""
     return float(r[0]), math.inf if r[1] is None else float(r[1])
 
 
@@ -126,7 +129,7 @@ def save_model(model: MixtureOfExperts, path: str | os.PathLike[str], *, extra: 
     header["checksum"] = _checksum(header, arrays)
     blob = np.frombuffer(json.dumps(header, indent=1, allow_nan=False).encode("utf-8"), dtype=np.uint8)
     with atomic_open(path, "wb") as handle:
-        np.savez(handle, **{_HEADER: blob}, **arrays)
+        np.savez(handle, **{_HEADER: blob}, **arrays)  # type: ignore[arg-type]  # numpy stub: **kwds as a bool
 
 
 def _read(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -149,7 +152,8 @@ def _read(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         raise ModelFileError(f"{path}: the model header is not valid JSON (tampered or corrupted): "
                              f"{str(exc)[:200] or type(exc).__name__}") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
-        raise ModelFileError(f"{path}: not a lidar-rainfall model file (format is {header.get('format') if isinstance(header, dict) else None!r})")
+        found = header.get('format') if isinstance(header, dict) else None
+        raise ModelFileError(f"{path}: not a lidar-rainfall model file (format is {found!r})")
     version = header.get("version")
     if version != FORMAT_VERSION:
         raise ModelFileError(f"{path}: unsupported model file version {version!r} (this build reads version "
@@ -200,7 +204,7 @@ def _node(cls: type, e: dict[str, Any], arrays: dict[str, np.ndarray], kind: str
     if e["trained"]:
         node.basis = PolynomialBasis(degree=int(e["basis_degree"]),
                                      **{f: arrays[f"{prefix}.basis.{f}"] for f in _BASIS_FIELDS})
-        common = {f: arrays[f"{prefix}.model.{f}"] for f in ("mean", "cov", "cov_factor")}
+        common: dict[str, Any] = {f: arrays[f"{prefix}.model.{f}"] for f in ("mean", "cov", "cov_factor")}
         common.update(a_n=float(e["a_n"]), b_n=float(e["b_n"]), n_iter=int(e["n_iter"]),
                       converged=bool(e["converged"]), bounds=arrays[f"{prefix}.model.bounds"].tolist())
         if cls is GateNode:

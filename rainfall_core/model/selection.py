@@ -29,8 +29,8 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -89,10 +89,12 @@ class TuneSettings:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not self.depths or any(not 0 <= d <= 5 for d in self.depths):
-            raise ConfigError(f"tune: depths must be from 0 to 5, got {list(self.depths)}")
-        if not self.degrees or any(not 0 <= d <= 4 for d in self.degrees):
-            raise ConfigError(f"tune: degrees must be from 0 to 4, got {list(self.degrees)}")
+        from rainfall_core.settings import DEGREE, DEPTH
+
+        if not self.depths or not all(DEPTH.ok(d) for d in self.depths):
+            raise ConfigError(f"tune: every depth must be {DEPTH.rule()}, got {list(self.depths)}")
+        if not self.degrees or not all(DEGREE.ok(d) for d in self.degrees):
+            raise ConfigError(f"tune: every degree must be {DEGREE.rule()}, got {list(self.degrees)}")
         if not self.priors or any(len(p) != 4 or not all(math.isfinite(v) and v > 0 for v in p) for p in self.priors):
             raise ConfigError(f"tune: every prior must be four positive numbers (a0, b0, c0, d0), got {self.priors}")
         if self.metric not in METRICS:
@@ -121,7 +123,7 @@ def parse_tune_section(section: Section, base: TuneSettings | None = None) -> Tu
     out = TuneSettings(
         depths=_ints(section, "depths", d.depths),
         degrees=_ints(section, "degrees", d.degrees),
-        priors=priors,  # type: ignore[arg-type]
+        priors=priors,
         folds=section.int("folds", default=d.folds, minimum=2),
         metric=section.str("metric", default=d.metric, choices=tuple(METRICS)),
         budget_s=budget or None,
@@ -193,7 +195,7 @@ def gap_positions(y: np.ndarray, groups: np.ndarray | None) -> np.ndarray:
     spans = sorted((float(np.median(y[g == n])), float(y[g == n].min()), float(y[g == n].max())) for n in np.unique(g))
     out = []
     hi_so_far = -math.inf
-    for (m0, lo0, hi0), (m1, lo1, hi1) in zip(spans, spans[1:]):
+    for (_m0, _lo0, hi0), (_m1, lo1, _hi1) in zip(spans, spans[1:]):
         hi_so_far = max(hi_so_far, hi0)
         if lo1 > hi_so_far:  # a clean gap: everything below ends before everything above starts
             out.append(round(0.5 * (hi_so_far + lo1), 3))
@@ -217,7 +219,8 @@ def _pick(positions: np.ndarray, y: np.ndarray, n: int) -> tuple[float, ...] | N
     return tuple(sorted(chosen)) if len(set(chosen)) == n else None
 
 
-def threshold_sets(depth: int, y: np.ndarray, groups: np.ndarray | None, base: ModelConfig) -> list[tuple[str, tuple[float, ...]]]:
+def threshold_sets(depth: int, y: np.ndarray, groups: np.ndarray | None, base: ModelConfig
+                   ) -> list[tuple[str, tuple[float, ...]]]:
     """Candidate threshold sets (level order) for one depth, with their origin; deduplicated."""
     n = tree.n_gates(depth)
     if n == 0:
@@ -401,7 +404,8 @@ class _Runner:
             except BrokenProcessPool:
                 # Worker processes could not start or died (e.g. a __main__ that spawn cannot
                 # re-import): the same fits, in this process.
-                print("rainfall: tune worker processes failed; fitting in this process", file=sys.stderr)
+                warnings.warn("rainfall: tune worker processes failed; fitting in this process", RuntimeWarning,
+                              stacklevel=2)
                 self.pool.shutdown(wait=False, cancel_futures=True)
                 self.pool, self.workers = None, 1
                 _init_worker(*self._args)
