@@ -593,7 +593,7 @@ def ground_truth_for(session: Session, rec: Recording) -> tuple[np.ndarray, np.n
         return t, r, str(d.csv)
     topic = session.topics.disdrometer
     if topic is None:  # the manifest check demands a CSV or a topic
-        raise ConfigError(f"{session.root / MANIFEST_NAME}: no disdrometer log: give [disdrometer].csv or "
+        raise ConfigError(f"{session.manifest_path}: no disdrometer log: give [disdrometer].csv or "
                           "[topics].disdrometer")
     t, r = read_float_topic(rec.bag, topic)
     if np.any(np.diff(t) <= 0):

@@ -146,9 +146,10 @@ def check_session(cfg: Any) -> SessionCheck:
     result = SessionCheck(manifest=manifest, duration_s=cfg.duration_s, step_s=cfg.step_s,
                           recordings=tuple(checks))
     totals = result.windows
-    for s, what in (("train", "training"), ("val", "validation")):
-        if totals[s] == 0:
-            why = " (the manifest declares no [[validation]] range)" if s == "val" and not session.validation else ""
+    for split_name, what in (("train", "training"), ("val", "validation")):
+        if totals[split_name] == 0:
+            none_declared = split_name == "val" and not session.validation
+            why = " (the manifest declares no [[validation]] range)" if none_declared else ""
             warnings.append(f"{manifest}: the {what} split is empty: 0 {what} windows of {cfg.duration_s:g} s{why}")
     return SessionCheck(manifest=manifest, duration_s=cfg.duration_s, step_s=cfg.step_s,
                         recordings=tuple(checks), warnings=tuple(warnings))
@@ -156,10 +157,10 @@ def check_session(cfg: Any) -> SessionCheck:
 
 def format_check(check: SessionCheck) -> str:
     """The human-readable report ``rainfall inspect SESSION`` prints."""
-    from datetime import datetime, timezone
+    from datetime import UTC, datetime
 
     def clock(t: float) -> str:
-        return datetime.fromtimestamp(t, tz=timezone.utc).strftime("%H:%M:%S")
+        return datetime.fromtimestamp(t, tz=UTC).strftime("%H:%M:%S")
 
     def span(a: float, b: float) -> str:
         return f"{clock(a)}..{clock(b)} ({b - a:.0f} s)"

@@ -83,7 +83,8 @@ def disdrometer_trace(session: Session, rec: Recording) -> DisdrometerTrace:
     return DisdrometerTrace(t, rate, np.where(valid, filtered, np.nan))
 
 
-def mixture_quantiles(posterior: Any, qs: Sequence[float], *, support_mmh: tuple[float, float]) -> tuple[np.ndarray, ...]:
+def mixture_quantiles(posterior: Any, qs: Sequence[float], *,
+                      support_mmh: tuple[float, float]) -> tuple[np.ndarray, ...]:
     """Quantiles of each sample's mixture: bisection on its exact CDF
     (:func:`rainfall_core.model.pdf_grid.mixture_quantiles`; a grid over the support misses narrow
     experts).

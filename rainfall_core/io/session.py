@@ -245,14 +245,14 @@ def load_session(path: str | os.PathLike[str]) -> Session:
             raise ConfigError(f"{manifest}: validation range {v.start_s}..{v.end_s} of '{v.recording}' "
                               "lies outside every segment")
     vehicle = None
-    v = raw.sub("vehicle")
-    if v.table:
-        lo, hi = v.floats("box_min_m"), v.floats("box_max_m")
+    vsec = raw.sub("vehicle")
+    if vsec.table:
+        lo, hi = vsec.floats("box_min_m"), vsec.floats("box_max_m")
         if len(lo) != 3 or len(hi) != 3 or not all(a < b for a, b in zip(lo, hi)):
-            raise ConfigError(f"{v.where}: box_min_m and box_max_m must be [x, y, z] (m, sensor frame) "
+            raise ConfigError(f"{vsec.where}: box_min_m and box_max_m must be [x, y, z] (m, sensor frame) "
                               f"with each minimum below its maximum, got {list(lo)} and {list(hi)}")
-        vehicle = Vehicle(box_min_m=tuple(lo), box_max_m=tuple(hi))  # type: ignore[arg-type]
-        v.reject_unknown()
+        vehicle = Vehicle(box_min_m=(lo[0], lo[1], lo[2]), box_max_m=(hi[0], hi[1], hi[2]))
+        vsec.reject_unknown()
     features = raw.table.get("features", {})
     raw._seen.add("features")
     if not isinstance(features, dict):

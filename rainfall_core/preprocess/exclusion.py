@@ -108,7 +108,9 @@ def parse_gate(exclude_boxes: Sequence[Sequence[float]], intensity_min: float | 
         raise ConfigError(f"{where}: 'exclude_boxes' must be an array of [x_min, y_min, z_min, x_max, y_max, z_max]")
     boxes = []
     for i, b in enumerate(exclude_boxes):
-        if not isinstance(b, (list, tuple)) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in b):
+        numbers = isinstance(b, (list, tuple)) and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in b)
+        if not numbers:
             raise ConfigError(f"{where}: exclude_boxes[{i}] must be 6 numbers [x_min, y_min, z_min, x_max, y_max, "
                               f"z_max], got {b!r}")
         boxes.append(ExclusionBox.from_list(b, f"{where} exclude_boxes[{i}]"))

@@ -189,16 +189,16 @@ def cast(prims: tuple[Primitive, ...], origin: np.ndarray, dirs: np.ndarray, *, 
     return Hit(range_m=best, index=idx, cos_inc=cos)
 
 
-def vehicle_box_in_sensor_frame(scene: "Scene") -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+def vehicle_box_in_sensor_frame(scene: Scene) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None:
     """(box_min_m, box_max_m): the bounding box of the scene's vehicle boxes relative to the
     sensor (what a session manifest's ``[vehicle]`` declares), or None without a vehicle body."""
     boxes = [p for p in scene.vehicle if isinstance(p, Box)]
     if not boxes:
         return None
     mount = np.asarray(scene.sensor_mount_m, float)
-    lo = np.min([b.lo for b in boxes], axis=0) - mount
-    hi = np.max([b.hi for b in boxes], axis=0) - mount
-    return tuple(round(float(v), 6) for v in lo), tuple(round(float(v), 6) for v in hi)
+    lo = [round(float(v), 6) for v in np.min([b.lo for b in boxes], axis=0) - mount]
+    hi = [round(float(v), 6) for v in np.max([b.hi for b in boxes], axis=0) - mount]
+    return (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])
 
 
 def _vehicle() -> tuple[tuple[Primitive, ...], tuple[float, float, float]]:
