@@ -416,25 +416,54 @@ def noise_frame(session: Session, recording: Recording | str, cfg: DatasetConfig
     return noise_reader(session, recording, cfg)(index)
 
 
-def noise_reader(session: Session, recording: Recording | str, cfg: DatasetConfig) -> Callable[[int], Frame]:
-    """A function ``index -> Frame`` (cropped noise points of that frame, read through the bag
-    index): the noise extraction is set up once (a ``background`` occupancy model, a ``map``),
-    then each call decodes one message. For viewers that decode frames on demand."""
-    from rainfall_core.io.bags import read_cloud_at
-
+def noise_reader(session: Session, recording: Recording | str, cfg: DatasetConfig) -> NoiseReader:
+    """The frames of ``recording`` by index (cropped noise points, read through the bag index):
+    the noise extraction is set up once (a ``background`` occupancy model, a ``map``); for
+    viewers that decode frames on demand. See :class:`NoiseReader`."""
     rec = session.recording(recording) if isinstance(recording, str) else recording
-    topic = _source_topic(session, cfg.noise)
-    times = frame_times_ns(session, rec, cfg)
-    extract = _noise_extractor(session, rec, cfg, progress=False)
+    return NoiseReader(rec, _source_topic(session, cfg.noise), frame_times_ns(session, rec, cfg), cfg,
+                       _noise_extractor(session, rec, cfg, progress=False))
 
-    def read(index: int) -> Frame:
-        if not 0 <= index < len(times):
-            raise DataError(f"recording '{rec.name}' has frames 0..{len(times) - 1}, not {index}")
-        f = read_cloud_at(rec.bag, topic, int(times[index]), bounds=cfg.box.bounds, label_field=cfg.noise.label_field)
-        f = replace(f, index=index)
-        return replace(f, points=extract(f))
 
-    return read
+class NoiseReader:
+    """``reader(i)``: frame ``i`` (one random access); ``reader.block(start, stop)``: frames
+    ``start..stop-1`` in one pass over the bag (one opening for all of them: playback reads ahead
+    this way, since opening a large bag costs far more than decoding one frame)."""
+
+    def __init__(self, rec: Recording, topic: str, times_ns: np.ndarray, cfg: DatasetConfig,
+                 extract: Callable[[Frame], np.ndarray]) -> None:
+        self.rec, self.topic, self.times_ns, self.cfg, self._extract = rec, topic, times_ns, cfg, extract
+
+    def __len__(self) -> int:
+        return len(self.times_ns)
+
+    def _check(self, index: int) -> None:
+        if not 0 <= index < len(self.times_ns):
+            raise DataError(f"recording '{self.rec.name}' has frames 0..{len(self.times_ns) - 1}, not {index}")
+
+    def __call__(self, index: int) -> Frame:
+        from rainfall_core.io.bags import read_cloud_at
+
+        self._check(index)
+        f = read_cloud_at(self.rec.bag, self.topic, int(self.times_ns[index]), bounds=self.cfg.box.bounds,
+                          label_field=self.cfg.noise.label_field)
+        return replace(f, index=index, points=self._extract(f))
+
+    def block(self, start: int, stop: int) -> list[Frame]:
+        """Frames ``start..stop-1`` (clipped to the recording), decoded in one pass."""
+        self._check(start)
+        stop = min(int(stop), len(self.times_ns))
+        t = self.times_ns
+        # Bag-time bounds half a gap before each frame: exact frames, whatever the float rounding.
+        lead_ns = int(np.min(np.diff(t[start:stop + 1]))) // 2 if stop - start > 1 or stop < len(t) else 0
+        lead_ns = max(1, min(lead_ns, 1_000_000))
+        lo = (int(t[start]) - lead_ns) / 1e9
+        hi = None if stop >= len(t) else (int(t[stop]) - lead_ns) / 1e9
+        frames = list(iter_clouds(self.rec.bag, self.topic, lo, hi, bounds=self.cfg.box.bounds,
+                                  label_field=self.cfg.noise.label_field))
+        if len(frames) != stop - start:  # messages sharing a bag time: fall back to one by one
+            return [self(i) for i in range(start, stop)]
+        return [replace(f, index=start + k, points=self._extract(f)) for k, f in enumerate(frames)]
 
 
 def _selector(keep: Sequence[tuple[float, float]]) -> Callable[[float], bool]:

@@ -111,17 +111,30 @@ def test_lazy_frames_decode_on_demand_within_a_bounded_cache(sim_session_dir) ->
     settings = state.default_settings()
     session = state.session(settings.session_id)
     rec = session.recordings[0]
-    frames = LazyFrames.open(session, rec, state.dataset_config(settings), max_cached=4)
+    frames = LazyFrames.open(session, rec, state.dataset_config(settings), max_cached=40)
     assert frames.decoded == 0 and len(frames) > 10
     all_frames = noise_frames(session, rec, state.dataset_config(settings))
     assert len(frames) == len(all_frames)
-    for i in (0, 7, len(frames) - 1, 7):
+    last = len(frames) - 1
+    for i in (0, 7, last, 7, 3):
         np.testing.assert_array_equal(frames[i].points, all_frames[i].points)
-        assert frames[i].t_s == all_frames[i].t_s
-    assert frames.decoded == 3  # frame 7 asked twice, decoded once
-    for i in range(10):
+        assert frames[i].t_s == all_frames[i].t_s and frames[i].index == i
+    block = frames.block
+    # A miss decodes its aligned block in one pass; 7 and 3 were in the first block already.
+    assert frames.decoded == block + (last + 1 - (last // block) * block)
+    for i in range(0, 80, 5):
         frames[i]
-    assert frames.cached == 4
+    # Past the middle of block 64..79 the next block is read ahead on a thread.
+    deadline = __import__("time").monotonic() + 30
+    while (frames._prefetching or 80 not in frames._cache) and __import__("time").monotonic() < deadline:
+        __import__("time").sleep(0.02)
+    assert 80 in frames._cache and 95 in frames._cache
+    assert frames.cached <= 40
+    # The read-ahead gives exactly the frames random access gives (bounds between frames).
+    reader_block = frames._read_block(block, 2 * block)
+    assert [f.index for f in reader_block] == list(range(block, 2 * block))
+    for f in reader_block:
+        np.testing.assert_array_equal(f.points, all_frames[f.index].points)
     with pytest.raises(IndexError):
         frames[len(frames)]
     decoded = frames.decoded

@@ -17,8 +17,11 @@ import numpy as np
 
 from rainfall_core.io.bags import Frame
 
-#: Decoded frames kept per recording (a VLS-128 noise-only frame is a few kB to ~1 MB).
-MAX_CACHED_FRAMES = 64
+#: Decoded frames kept per recording (a VLS-128 noise-only frame is a few kB to ~1 MB); more than
+#: the longest accumulation (colouring.MAX_ACCUMULATE) plus one read-ahead block.
+MAX_CACHED_FRAMES = 96
+#: Frames decoded together on a miss (one bag opening for all: it costs ~0.2 s on a large bag).
+READ_AHEAD_FRAMES = 16
 
 
 class LazyFrames(Sequence):
@@ -30,11 +33,17 @@ class LazyFrames(Sequence):
         max_cached: most decoded frames kept.
         stream: optionally, all frames in order in one pass (iterating uses it: one bag opening
             instead of one per frame; the streamed frames are not cached).
+        read_block: optionally ``(start, stop) -> frames start..stop-1`` in one pass: a miss then
+            decodes the aligned block of ``block`` frames around it (playback reads ahead).
     """
 
     def __init__(self, read: Callable[[int], Frame], bag_times_ns: np.ndarray, *,
-                 max_cached: int = MAX_CACHED_FRAMES, stream: Callable[[], Iterator[Frame]] | None = None) -> None:
+                 max_cached: int = MAX_CACHED_FRAMES, stream: Callable[[], Iterator[Frame]] | None = None,
+                 read_block: Callable[[int, int], list[Frame]] | None = None,
+                 block: int = READ_AHEAD_FRAMES) -> None:
         self._read = read
+        self._read_block = read_block
+        self.block = max(1, int(block))
         self._stream = stream
         self.bag_times_ns = np.asarray(bag_times_ns, dtype=np.int64)
         #: (F,) frame times, s: bag times until :meth:`set_times` gives the header stamps.
@@ -42,6 +51,7 @@ class LazyFrames(Sequence):
         self.max_cached = int(max_cached)
         self._cache: OrderedDict[int, Frame] = OrderedDict()
         self._lock = threading.Lock()
+        self._prefetching: dict[int, threading.Event] = {}
         #: Frames decoded so far (for tests and the benchmark).
         self.decoded = 0
 
@@ -50,8 +60,9 @@ class LazyFrames(Sequence):
         """The frames of ``recording`` of ``session`` under the dataset config ``cfg``."""
         from rainfall_core.pipeline import frame_times_ns, iter_noise_frames, noise_reader
 
-        return cls(noise_reader(session, recording, cfg), frame_times_ns(session, recording, cfg),
-                   max_cached=max_cached, stream=lambda: iter_noise_frames(session, recording, cfg))
+        reader = noise_reader(session, recording, cfg)
+        return cls(reader, frame_times_ns(session, recording, cfg), max_cached=max_cached,
+                   stream=lambda: iter_noise_frames(session, recording, cfg), read_block=reader.block)
 
     def set_times(self, t_s: np.ndarray) -> None:
         """Use these (F,) frame times (the header stamps of the frame table) from now on."""
@@ -75,15 +86,60 @@ class LazyFrames(Sequence):
             f = self._cache.get(i)
             if f is not None:
                 self._cache.move_to_end(i)
-                return f
-        f = self._read(i)  # outside the lock: decoding may take a while
+        if f is not None:
+            self._prefetch_after(i)
+            return f
+        # Outside the lock: decoding may take a while.
+        if self._read_block is not None and self.block > 1:
+            start = (i // self.block) * self.block
+            with self._lock:
+                ahead = self._prefetching.get(start)
+            if ahead is not None and ahead.wait(30):  # being read ahead: wait for it, do not read it twice
+                with self._lock:
+                    f = self._cache.get(i)
+                if f is not None:
+                    return f
+            decoded = dict(zip(range(start, start + self.block), self._read_block(start, start + self.block)))
+        else:
+            decoded = {i: self._read(i)}
         with self._lock:
-            self._cache[i] = f
+            for j, frame in decoded.items():
+                self._cache[j] = frame
+                self._cache.move_to_end(j)
             self._cache.move_to_end(i)
-            self.decoded += 1
+            self.decoded += len(decoded)
             while len(self._cache) > self.max_cached:
                 self._cache.popitem(last=False)
-        return f
+        return decoded[i]
+
+    def _prefetch_after(self, i: int) -> None:
+        """Past the middle of a block, decode the next one on a thread: playback never waits for
+        a bag opening."""
+        if self._read_block is None or self.block <= 1 or i % self.block < self.block // 2:
+            return
+        nxt = (i // self.block + 1) * self.block
+        with self._lock:
+            if nxt >= len(self) or nxt in self._cache or nxt in self._prefetching:
+                return
+            done = self._prefetching[nxt] = threading.Event()
+
+        def run() -> None:
+            try:
+                frames = self._read_block(nxt, nxt + self.block)
+                with self._lock:
+                    for k, frame in enumerate(frames):
+                        self._cache.setdefault(nxt + k, frame)
+                    self.decoded += len(frames)
+                    while len(self._cache) > self.max_cached:
+                        self._cache.popitem(last=False)
+            except Exception:  # noqa: BLE001 - a failed read-ahead is read again (and reported) on demand
+                pass
+            finally:
+                with self._lock:
+                    self._prefetching.pop(nxt, None)
+                done.set()
+
+        threading.Thread(target=run, name="rainfall-frames-ahead", daemon=True).start()
 
     def __iter__(self) -> Iterator[Frame]:
         if self._stream is not None:
