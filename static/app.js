@@ -809,6 +809,9 @@ async function init() {
   ui.retrain.addEventListener("click", retrain);
   ui["tune-start"].addEventListener("click", suggestTree);
   ui["sweep-start"].addEventListener("click", cropSweep);
+  // The latest sweep of this run (another viewer may have run it).
+  api("/api/crop-sweep").then(jobs => { const done = jobs.filter(j => j.rows.length).at(-1); if (done) renderSweep(done); })
+    .catch(() => {});
   const reloadTargets = debounce(loadTargets, 300);
   ui.crop.addEventListener("change", reloadTargets);
   ui.duration.addEventListener("change", reloadTargets);

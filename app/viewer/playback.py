@@ -47,7 +47,7 @@ from app.state import DatasetSettings, InspectorState, Timeline, pdf_grid, suppo
 from app.viewer import panels
 from app.viewer.colouring import (COLOUR_MAPS, MAX_ACCUMULATE, Colouring, available_fields, colour_bar_figure,
                                   colour_points, colour_values, field_values, value_range)
-from app.viewer.compare import COMPARE_FRAMES, MAX_COMPARE, NONE, NOW, CompareLayout, Slot, compare_options
+from app.viewer.compare import COMPARE_FRAMES, GAP_M, MAX_COMPARE, NONE, NOW, CompareLayout, Slot, compare_options
 from app.viewer.frames import LazyFrames
 from app.viewer.scene import box_edges, box_edges_between, xyz
 from rainfall_core.errors import RainfallError
@@ -724,8 +724,23 @@ class PlaybackView:
                 self.compare_layout.clear()
                 self.noise_points.visible = True
                 self.crop_box.visible = True
+                self._frame_camera(None)
                 if len(self.frames):
                     self._show_frame(self.index, force_panels=False)
+
+    def _frame_camera(self, width_m: float | None) -> None:
+        """Top-down camera over ``width_m`` of layout (None: the crop box, as at the start); the
+        layout sits left of the GUI panel. Only a client's own camera is moved."""
+        camera = getattr(self.target, "camera", None)
+        if camera is None or isinstance(self.target, viser.ViserServer):
+            return
+        base = max(25.0, 4.0 * self.settings.crop_size_m)
+        height = base if width_m is None else max(base, 3.2 * width_m)
+        shift = 0.0 if width_m is None else -0.12 * width_m  # screen right is -y: the panel covers the right
+        with contextlib.suppress(Exception):  # a client that is going away
+            camera.up_direction = (1.0, 0.0, 0.0)
+            camera.look_at = (0.0, shift, 0.0)
+            camera.position = (0.0, shift, height)
 
     def _slot(self, name: str) -> Slot:
         """The accumulated frames of one compare slot (caller holds the lock)."""
@@ -773,6 +788,7 @@ class PlaybackView:
             self.crop_box.visible = False
             box = self.state.dataset_config(self.settings).box
             self.compare_layout.show(slots, colours, box.size_m, (box.z_min_m, box.z_max_m))
+        self._frame_camera(len(slots) * (self.settings.crop_size_m + GAP_M))
         self.colour_range = (lo, hi)
         self._update_colour_bar()
 
