@@ -48,8 +48,9 @@ from rainfall_core.features.windows import Windows, compute_windows, window_feat
 from rainfall_core.io.bags import Frame, ReadLoss, iter_clouds, read_float_topic, read_poses, topic_message_count
 from rainfall_core.io.disdrometer import read_disdrometer_csv
 from rainfall_core.io.poses import PoseTrack
-from rainfall_core.io.session import MANIFEST_NAME, Recording, Session, load_session
+from rainfall_core.io.session import Recording, Session, load_session
 from rainfall_core.preprocess.crop import CropBox
+from rainfall_core.preprocess.exclusion import PointGate, parse_gate
 from rainfall_core.preprocess.ground_truth import filter_ground_truth
 from rainfall_core.preprocess.noise import BackgroundModel, MapFilter, NoiseSettings, extract_label, load_map_cloud
 from rainfall_core.problem import RegressionProblem, make_problem
@@ -69,7 +70,7 @@ MIN_FRAMES_PER_WORKER = 1500
 #: Keys of ``[features]`` (manifest or dataset config) and of the overrides.
 FEATURE_KEYS = ("noise", "crop_size_m", "z_min_m", "z_max_m", "duration_s", "step_s", "frame_features",
                 "rain_labels", "label_field", "voxel_m", "static_fraction", "map_distance_m", "workers", "cache",
-                "recordings")
+                "recordings", "exclude_boxes", "intensity_min", "intensity_max")
 
 
 @dataclass(frozen=True)
@@ -83,6 +84,8 @@ class DatasetConfig:
         duration_s: sampling duration of a window (s); J = duration_s x frame rate.
         step_s: distance between consecutive window starts (s).
         noise: noise extraction settings.
+        gate: exclusion boxes and intensity range applied to the noise points after the crop
+            (:class:`rainfall_core.preprocess.exclusion.PointGate`).
         frame_features: per-frame feature names (window features are mean/std of each).
         workers: parallel processes (None: one per recording, at most the CPU count).
         cache: use the on-disk frame-table cache.
@@ -98,6 +101,7 @@ class DatasetConfig:
     duration_s: float = S.DURATION_S.default
     step_s: float = S.STEP_S.default
     noise: NoiseSettings = NoiseSettings()
+    gate: PointGate = PointGate()
     frame_features: tuple[str, ...] = FRAME_FEATURES
     workers: int | None = None
     cache: bool = True
@@ -125,7 +129,7 @@ class DatasetConfig:
         table.update({k: v for k, v in overrides.items() if v is not None})
         if recordings is not None:
             table["recordings"] = list(recordings)
-        return _parse(session, table, f"{session.root / MANIFEST_NAME} [features]")
+        return _parse(session, table, f"{session.manifest_path} [features]")
 
     @classmethod
     def from_settings(cls, session: Session, settings: S.DatasetSettings) -> DatasetConfig:
@@ -168,10 +172,12 @@ def _parse(session: Session, table: dict[str, Any], where: str) -> DatasetConfig
                           label_field=sec.str("label_field", S.LABEL_FIELD),
                           voxel_m=S.VOXEL_M.read(sec), static_fraction=S.STATIC_FRACTION.read(sec),
                           map_distance_m=S.MAP_DISTANCE_M.read(sec))
+    gate = parse_gate(sec._get("exclude_boxes", []), sec.float("intensity_min", None), sec.float("intensity_max", None),
+                      where)
     frame_names = check_feature_names(sec.strs("frame_features", S.FRAME_FEATURES), where=f"{where} frame_features")
     workers = sec.int("workers", None, minimum=1)
     cfg = DatasetConfig(session=session, recordings=recs, box=box, duration_s=S.DURATION_S.read(sec),
-                        step_s=S.STEP_S.read(sec), noise=noise, frame_features=frame_names,
+                        step_s=S.STEP_S.read(sec), noise=noise, gate=gate, frame_features=frame_names,
                         workers=workers, cache=sec.bool("cache", True))
     sec.reject_unknown()
     cfg.frames_per_window, cfg.step_frames  # noqa: B018  (validate now, not deep inside a worker)
@@ -233,6 +239,8 @@ def _cache_key(session: Session, rec: Recording, cfg: DatasetConfig,
         "box": [cfg.box.size_m, cfg.box.z_min_m, cfg.box.z_max_m], "noise": noise.key,
         "features": list(cfg.frame_features), "mst": [MST_VERSION, MST_SEED],
     }
+    if cfg.gate.active:  # only then: the tables of ungated settings keep their keys
+        ident["gate"] = cfg.gate.key
     if noise.mode == "map":
         ident["map"] = _file_identity(session.map_file) if session.map_file else None
         ident["poses"] = session.topics.odometry
@@ -252,7 +260,18 @@ def _cache_path(session: Session, rec: Recording, cfg: DatasetConfig, kind: str 
 
 def _noise_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *, progress: bool,
                      background_loss: ReadLoss | None = None) -> Callable[[Frame], np.ndarray]:
-    """A function frame -> its rain-noise points (the frame is already cropped).
+    """A function frame -> its rain-noise points (the frame is already cropped), then the point
+    gate (exclusion boxes, intensity range) applied."""
+    extract = _mode_extractor(session, rec, cfg, progress=progress, background_loss=background_loss)
+    if not cfg.gate.active:
+        return extract
+    gate = cfg.gate
+    return lambda f: gate.apply(extract(f))
+
+
+def _mode_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *, progress: bool,
+                    background_loss: ReadLoss | None = None) -> Callable[[Frame], np.ndarray]:
+    """A function frame -> its rain-noise points by the noise mode (the frame is already cropped).
 
     ``background_loss``: receives what the ``background`` mode's occupancy pass could not read
     (under ``cfg.allow_partial``; otherwise a damaged bag raises there).
@@ -275,7 +294,7 @@ def _noise_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *, pr
         return lambda f: model.remove(f.points)
     # map
     if session.map_file is None:
-        raise ConfigError(f"{session.root / MANIFEST_NAME}: noise mode 'map' needs a static map cloud "
+        raise ConfigError(f"{session.manifest_path}: noise mode 'map' needs a static map cloud "
                           "('map = \"file.npy\"' in the manifest)")
     if session.topics.odometry:
         poses = read_poses(rec.bag, session.topics.odometry)
@@ -371,9 +390,10 @@ _TIMES_LOCK = threading.Lock()
 TIMES_CACHE_BAGS = 32
 
 
-def noise_frame(session: Session, recording: Recording | str, cfg: DatasetConfig, index: int) -> Frame:
-    """Frame ``index`` of ``recording`` (cropped noise points), read through the bag index."""
-    from rainfall_core.io.bags import cloud_times, read_cloud_at
+def frame_times_ns(session: Session, recording: Recording | str, cfg: DatasetConfig) -> np.ndarray:
+    """(F,) int64 bag times (ns) of the frames :func:`noise_frame` reads (no decoding; one pass over
+    the topic's index per bag version, remembered)."""
+    from rainfall_core.io.bags import cloud_times
 
     rec = session.recording(recording) if isinstance(recording, str) else recording
     topic = _source_topic(session, cfg.noise)
@@ -388,11 +408,62 @@ def noise_frame(session: Session, recording: Recording | str, cfg: DatasetConfig
             _TIMES[key] = times
             while len(_TIMES) > TIMES_CACHE_BAGS:  # bounded: a long-running service sees many bags
                 _TIMES.popitem(last=False)
-    if not 0 <= index < len(times):
-        raise DataError(f"recording '{rec.name}' has frames 0..{len(times) - 1}, not {index}")
-    f = read_cloud_at(rec.bag, topic, int(times[index]), bounds=cfg.box.bounds, label_field=cfg.noise.label_field)
-    f = replace(f, index=index)
-    return replace(f, points=_noise_extractor(session, rec, cfg, progress=False)(f))
+    return times
+
+
+def noise_frame(session: Session, recording: Recording | str, cfg: DatasetConfig, index: int) -> Frame:
+    """Frame ``index`` of ``recording`` (cropped noise points), read through the bag index."""
+    return noise_reader(session, recording, cfg)(index)
+
+
+def noise_reader(session: Session, recording: Recording | str, cfg: DatasetConfig) -> NoiseReader:
+    """The frames of ``recording`` by index (cropped noise points, read through the bag index):
+    the noise extraction is set up once (a ``background`` occupancy model, a ``map``); for
+    viewers that decode frames on demand. See :class:`NoiseReader`."""
+    rec = session.recording(recording) if isinstance(recording, str) else recording
+    return NoiseReader(rec, _source_topic(session, cfg.noise), frame_times_ns(session, rec, cfg), cfg,
+                       _noise_extractor(session, rec, cfg, progress=False))
+
+
+class NoiseReader:
+    """``reader(i)``: frame ``i`` (one random access); ``reader.block(start, stop)``: frames
+    ``start..stop-1`` in one pass over the bag (one opening for all of them: playback reads ahead
+    this way, since opening a large bag costs far more than decoding one frame)."""
+
+    def __init__(self, rec: Recording, topic: str, times_ns: np.ndarray, cfg: DatasetConfig,
+                 extract: Callable[[Frame], np.ndarray]) -> None:
+        self.rec, self.topic, self.times_ns, self.cfg, self._extract = rec, topic, times_ns, cfg, extract
+
+    def __len__(self) -> int:
+        return len(self.times_ns)
+
+    def _check(self, index: int) -> None:
+        if not 0 <= index < len(self.times_ns):
+            raise DataError(f"recording '{self.rec.name}' has frames 0..{len(self.times_ns) - 1}, not {index}")
+
+    def __call__(self, index: int) -> Frame:
+        from rainfall_core.io.bags import read_cloud_at
+
+        self._check(index)
+        f = read_cloud_at(self.rec.bag, self.topic, int(self.times_ns[index]), bounds=self.cfg.box.bounds,
+                          label_field=self.cfg.noise.label_field)
+        return replace(f, index=index, points=self._extract(f))
+
+    def block(self, start: int, stop: int) -> list[Frame]:
+        """Frames ``start..stop-1`` (clipped to the recording), decoded in one pass."""
+        self._check(start)
+        stop = min(int(stop), len(self.times_ns))
+        t = self.times_ns
+        # Bag-time bounds half a gap before each frame: exact frames, whatever the float rounding.
+        lead_ns = int(np.min(np.diff(t[start:stop + 1]))) // 2 if stop - start > 1 or stop < len(t) else 0
+        lead_ns = max(1, min(lead_ns, 1_000_000))
+        lo = (int(t[start]) - lead_ns) / 1e9
+        hi = None if stop >= len(t) else (int(t[stop]) - lead_ns) / 1e9
+        frames = list(iter_clouds(self.rec.bag, self.topic, lo, hi, bounds=self.cfg.box.bounds,
+                                  label_field=self.cfg.noise.label_field))
+        if len(frames) != stop - start:  # messages sharing a bag time: fall back to one by one
+            return [self(i) for i in range(start, stop)]
+        return [replace(f, index=start + k, points=self._extract(f)) for k, f in enumerate(frames)]
 
 
 def _selector(keep: Sequence[tuple[float, float]]) -> Callable[[float], bool]:
@@ -551,7 +622,7 @@ def ground_truth_for(session: Session, rec: Recording) -> tuple[np.ndarray, np.n
         return t, r, str(d.csv)
     topic = session.topics.disdrometer
     if topic is None:  # the manifest check demands a CSV or a topic
-        raise ConfigError(f"{session.root / MANIFEST_NAME}: no disdrometer log: give [disdrometer].csv or "
+        raise ConfigError(f"{session.manifest_path}: no disdrometer log: give [disdrometer].csv or "
                           "[topics].disdrometer")
     t, r = read_float_topic(rec.bag, topic)
     if np.any(np.diff(t) <= 0):

@@ -24,8 +24,6 @@ __all__ = ["DisdrometerTrace", "RecordingTimeline", "disdrometer_trace", "mixtur
 BAND_QUANTILES = (0.05, 0.95)
 #: Disdrometer readings kept before the first and after the last frame, s.
 TRACE_MARGIN_S = 60.0
-#: Grid points of the pdf the quantiles are read from.
-QUANTILE_GRID_POINTS = 800
 
 #: Posterior arrays of a timeline: (N,) each, except gate_probs (N, K) and expert_* (N, M).
 POSTERIOR_KEYS = ("prediction_mmh", "error_prob", "window_lo_mmh", "window_hi_mmh", "mean_mmh", "std_mmh",
@@ -85,18 +83,17 @@ def disdrometer_trace(session: Session, rec: Recording) -> DisdrometerTrace:
     return DisdrometerTrace(t, rate, np.where(valid, filtered, np.nan))
 
 
-def mixture_quantiles(posterior: Any, qs: Sequence[float], *, support_mmh: tuple[float, float],
-                      n_points: int = QUANTILE_GRID_POINTS) -> tuple[np.ndarray, ...]:
-    """Quantiles of each sample's mixture, from its pdf on a grid over the support.
+def mixture_quantiles(posterior: Any, qs: Sequence[float], *,
+                      support_mmh: tuple[float, float]) -> tuple[np.ndarray, ...]:
+    """Quantiles of each sample's mixture: bisection on its exact CDF
+    (:func:`rainfall_core.model.pdf_grid.mixture_quantiles`; a grid over the support misses narrow
+    experts).
 
     Returns one (N,) array per entry of ``qs`` (mm/h).
     """
-    grid = np.linspace(support_mmh[0], support_mmh[1], n_points)
-    pdf = np.asarray(posterior.pdf(grid), dtype=float)  # (N, G)
-    cdf = np.cumsum(pdf, axis=1)
-    total = cdf[:, -1:]
-    cdf = cdf / np.where(total > 0, total, 1.0)
-    return tuple(grid[np.minimum((cdf < q).sum(axis=1), n_points - 1)] for q in qs)
+    from rainfall_core.model.pdf_grid import mixture_quantiles as quantiles
+
+    return quantiles(posterior.expert_weights, posterior.expert_means, posterior.expert_stds, support_mmh, qs)
 
 
 def posterior_summary(model: Any, X: np.ndarray) -> dict[str, np.ndarray]:

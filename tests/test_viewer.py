@@ -26,7 +26,8 @@ def state(trained_state) -> InspectorState:
 
 @pytest.fixture(scope="module")
 def viewer(state: InspectorState) -> InspectorViewer:
-    v = InspectorViewer(state, port=free_port())
+    v = InspectorViewer(state, port=free_port(), per_client=False)
+    assert v.wait_ready(120)
     yield v
     v.stop()
 
@@ -215,3 +216,33 @@ def test_viewer_state_is_released_on_disconnect(viewer: InspectorViewer) -> None
     assert _wait(lambda: not viewer.clients and viewer.released == released + 3)
     assert _wait(lambda: not viewer._static_cache)  # the last one gone: released
     assert viewer._thread.is_alive()
+
+
+def test_the_vehicle_is_drawn_only_when_the_manifest_declares_it(viewer: InspectorViewer, state: InspectorState) -> None:
+    from dataclasses import replace
+
+    declared = state.session(viewer.session_id).vehicle
+    assert declared is not None and viewer.vehicle is not None  # the simulator declares its car
+    assert tuple(viewer.vehicle.dimensions) == pytest.approx(declared.dimensions_m)
+    bare = InspectorState([replace(state.session(viewer.session_id), vehicle=None)])
+    v = InspectorViewer(bare, port=free_port(), per_client=False)
+    try:
+        assert v.vehicle is None
+        assert v.wait_ready(120)
+    finally:
+        v.stop()
+        bare.close()
+
+
+def test_the_mixture_panel_draws_the_models_own_pdf(viewer: InspectorViewer, state: InspectorState) -> None:
+    viewer.set_playing(False)
+    viewer.step(_frame_in_next_window(viewer) - viewer.index)
+    tl, w = viewer.timeline, viewer.window_index
+    fig = viewer.mixture_plot.figure
+    mixture = next(t for t in fig.data if t.name == "mixture")
+    x, y = np.asarray(mixture.x, float), np.asarray(mixture.y, float)
+    post = state.model(tl.model_id).model.posterior(tl.X[w:w + 1])
+    np.testing.assert_allclose(y, np.asarray(post.pdf(x), float)[0], rtol=1e-9, atol=1e-12)
+    assert tl.prediction_mmh[w] in x  # the prediction line meets the curve at a computed point
+    for m in np.flatnonzero(post.expert_weights[0] > 1e-4):
+        assert np.abs(x - post.expert_means[0, m]).min() <= 0.25 * post.expert_stds[0, m] + 1e-9
