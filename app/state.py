@@ -358,7 +358,8 @@ class InspectorState:
             if DatasetSettings(None) not in self._problems:
                 raise DataError("no session is configured: give session_id")
             if settings != DatasetSettings(None):
-                raise DataError("crop_size_m, duration_s and noise can only change for a session dataset")
+                raise DataError("crop_size_m, duration_s, noise, exclude_boxes and the intensity range can only change "
+                                "for a session dataset")
             return settings
         session = self.session(settings.session_id)
         # The rules of rainfall_core.settings (the API's pydantic bounds are the same ones).
@@ -369,6 +370,14 @@ class InspectorState:
         if abs(frames - round(frames)) > 1e-6:
             raise DataError(f"duration_s = {settings.duration_s} s is not a whole number of frames at "
                             f"{session.frame_rate_hz:g} Hz")
+        if settings.gate_overridden:  # merged with the manifest's gate (e.g. only intensity_max given)
+            from rainfall_core.errors import ConfigError
+            from rainfall_core.pipeline import DatasetConfig
+
+            try:
+                DatasetConfig.from_settings(session, settings)
+            except ConfigError as exc:
+                raise DataError(f"exclude_boxes / intensity range with the session's [features]: {exc}") from None
         return settings
 
     # ---- datasets (window features) ---------------------------------------------------------
@@ -737,7 +746,7 @@ class InspectorState:
     def noise_frames(self, settings: DatasetSettings, recording: str) -> list:
         """Cropped noise points of every frame of ``recording`` (list of ``Frame(t_s, points)``)."""
         self.recording(settings.session_id, recording)  # type: ignore[arg-type]
-        key = (settings.session_id, settings.crop_size_m, settings.noise, recording)
+        key = (settings.session_id, settings.crop_size_m, settings.noise, recording, *settings.gate_key())
         from rainfall_core.pipeline import noise_frames
 
         session = self.session(settings.session_id)  # type: ignore[arg-type]
@@ -752,7 +761,8 @@ class InspectorState:
 
     def noise_frames_ready(self, settings: DatasetSettings, recording: str) -> bool:
         """Whether the noise frames of ``recording`` are in memory (asking for them is cheap)."""
-        return (settings.session_id, settings.crop_size_m, settings.noise, recording) in self._frames
+        key = (settings.session_id, settings.crop_size_m, settings.noise, recording, *settings.gate_key())
+        return key in self._frames
 
     def timeline_ready(self, settings: DatasetSettings, recording: str, model_id: str | None = None) -> bool:
         """Whether the timeline of ``recording`` (for the model, default the active one) is in memory."""

@@ -138,8 +138,10 @@ class DatasetConfig:
         recordings = None  # every platform: the recordings the session's [features] selects
         if set(settings.platforms) != set(S.PLATFORMS):
             recordings = [r.name for r in session.recordings if r.platform in settings.platforms]
+        # the gate keys the settings set replace the manifest's (merged key by key, then checked)
         return cls.from_session(session, recordings=recordings, crop_size_m=settings.crop_size_m,
-                                duration_s=settings.duration_s, step_s=settings.step_s, noise=settings.noise)
+                                duration_s=settings.duration_s, step_s=settings.step_s, noise=settings.noise,
+                                **settings.gate_overrides())
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], **overrides: Any) -> DatasetConfig:

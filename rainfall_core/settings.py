@@ -25,7 +25,8 @@ __all__ = [
     "LABEL_FIELD", "VOXEL_M", "STATIC_FRACTION", "MAP_DISTANCE_M", "FRAME_FEATURES", "DEPTH", "DEGREE",
     "MAX_ITER", "TOL", "MODEL_SEED", "PRIOR", "SUPPORT_MMH", "WINDOW_REL", "WINDOW_FLOOR_MMH", "CUTOFF",
     "DEFAULT_CUTOFFS", "MAX_THRESHOLDS", "PLATFORMS", "DatasetSettings", "DATASET_PARAMS", "MODEL_PARAMS", "describe",
-    "check_cutoffs",
+    "check_cutoffs", "INTENSITY_MIN", "INTENSITY_MAX", "EXCLUDE_BOX_M", "MAX_EXCLUDE_BOXES", "check_exclude_boxes",
+    "check_intensity_range",
 ]
 
 
@@ -144,6 +145,18 @@ STATIC_FRACTION = Param("static_fraction", 0.5, 0.0, 1.0, minimum_open=True, max
                         help="noise = background: a voxel occupied in more frames than this is static")
 MAP_DISTANCE_M = Param("map_distance_m", 0.2, 0.0, minimum_open=True, unit="m",
                        help="noise = map: points closer than this to the map are removed")
+#: The point gate after the crop box (:mod:`rainfall_core.preprocess.exclusion`): exclusion boxes
+#: [x_min, y_min, z_min, x_max, y_max, z_max] in the sensor frame (each corner coordinate obeys
+#: EXCLUDE_BOX_M, each minimum below its maximum, at most MAX_EXCLUDE_BOXES boxes) and the kept
+#: intensity range (closed, within the sensor's 0..255; intensity_min <= intensity_max). Unset
+#: (None): the manifest's [features] choice.
+EXCLUDE_BOX_M = Param("exclude_boxes", None, -100.0, 100.0, unit="m",
+                      help="boxes whose points are removed: [x_min, y_min, z_min, x_max, y_max, z_max] each, sensor "
+                           "frame")
+MAX_EXCLUDE_BOXES = 16
+INTENSITY_MIN = Param("intensity_min", None, 0.0, 255.0, help="lowest intensity kept (closed range)")
+INTENSITY_MAX = Param("intensity_max", None, 0.0, 255.0, help="highest intensity kept (closed range)")
+
 #: Default per-frame features (window features are mean/std of each); the allowed names are the
 #: keys of :data:`rainfall_core.features.frame.FEATURES`.
 FRAME_FEATURES: tuple[str, ...] = ("count", "intensity", "range", "mst")
@@ -176,7 +189,40 @@ CUTOFF = Param("cutoff", 0.25, 0.0, 1.0, minimum_open=True,
 DEFAULT_CUTOFFS: tuple[float, ...] = (0.25, 0.10)
 
 DATASET_PARAMS = (CROP_SIZE_M, Z_MIN_M, Z_MAX_M, DURATION_S, STEP_S, NOISE, VOXEL_M, STATIC_FRACTION,
-                  MAP_DISTANCE_M)
+                  MAP_DISTANCE_M, EXCLUDE_BOX_M, INTENSITY_MIN, INTENSITY_MAX)
+
+
+def check_exclude_boxes(values: Any, where: str = "") -> tuple[tuple[float, ...], ...]:
+    """Exclusion boxes as a tuple of 6-tuples (m), each obeying :data:`EXCLUDE_BOX_M` with every
+    minimum below its maximum, at most :data:`MAX_EXCLUDE_BOXES`; ConfigError naming ``where``."""
+    prefix = f"{where}: " if where else ""
+    if not isinstance(values, (list, tuple)):
+        raise ConfigError(f"{prefix}'exclude_boxes' must be a list of [x_min, y_min, z_min, x_max, y_max, z_max]")
+    if len(values) > MAX_EXCLUDE_BOXES:
+        raise ConfigError(f"{prefix}at most {MAX_EXCLUDE_BOXES} exclusion boxes, got {len(values)}")
+    out = []
+    for i, box in enumerate(values):
+        if not isinstance(box, (list, tuple)) or len(box) != 6 or not all(EXCLUDE_BOX_M.ok(v) for v in box):
+            raise ConfigError(f"{prefix}exclude_boxes[{i}] must be 6 numbers [x_min, y_min, z_min, x_max, y_max, "
+                              f"z_max], each {EXCLUDE_BOX_M.rule()} m, got {box!r}")
+        b = tuple(float(v) for v in box)
+        bad = [axis for axis, lo, hi in zip("xyz", b[:3], b[3:]) if not lo < hi]
+        if bad:
+            raise ConfigError(f"{prefix}exclude_boxes[{i}] = {list(b)}: {', '.join(bad)}_min must be below "
+                              f"{', '.join(bad)}_max")
+        out.append(b)
+    return tuple(out)
+
+
+def check_intensity_range(lo: Any, hi: Any, where: str = "") -> tuple[float | None, float | None]:
+    """``(intensity_min, intensity_max)``, each None or obeying :data:`INTENSITY_MIN` /
+    :data:`INTENSITY_MAX`, and min <= max when both are given; ConfigError naming ``where``."""
+    lo = None if lo is None else INTENSITY_MIN.check(lo, where)
+    hi = None if hi is None else INTENSITY_MAX.check(hi, where)
+    if lo is not None and hi is not None and lo > hi:
+        raise ConfigError(f"{where + ': ' if where else ''}intensity_min ({lo:g}) must not be above intensity_max "
+                          f"({hi:g})")
+    return lo, hi
 MODEL_PARAMS = (DEPTH, DEGREE, MAX_ITER, TOL, MODEL_SEED, WINDOW_REL, WINDOW_FLOOR_MMH)
 
 
@@ -193,6 +239,13 @@ class DatasetSettings:
         crop_size_m, duration_s, step_s: see :data:`CROP_SIZE_M`, :data:`DURATION_S`, :data:`STEP_S`.
         noise: see :data:`NOISE`; None: the session's ``[features]`` choice.
         platforms: only the recordings of these platforms (:data:`PLATFORMS`: every recording).
+        exclude_boxes: exclusion boxes, sensor frame, m (:func:`check_exclude_boxes`); None: the
+            session's ``[features]`` boxes; ``()``: none.
+        intensity_min, intensity_max: kept intensity range (:func:`check_intensity_range`); None:
+            the session's ``[features]`` choice (give 0 and 255 to keep every intensity).
+
+    Invalid gate values raise :class:`ConfigError` on construction; lists become tuples (the
+    settings are a cache key).
     """
 
     session_id: str | None = None
@@ -201,16 +254,50 @@ class DatasetSettings:
     noise: str | None = NOISE.default
     step_s: float = STEP_S.default
     platforms: tuple[str, ...] = PLATFORMS
+    exclude_boxes: tuple[tuple[float, ...], ...] | None = None
+    intensity_min: float | None = None
+    intensity_max: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.exclude_boxes is not None:
+            object.__setattr__(self, "exclude_boxes", check_exclude_boxes(self.exclude_boxes, "dataset settings"))
+        lo, hi = check_intensity_range(self.intensity_min, self.intensity_max, "dataset settings")
+        object.__setattr__(self, "intensity_min", lo)
+        object.__setattr__(self, "intensity_max", hi)
+
+    @property
+    def gate_overridden(self) -> bool:
+        """Whether the settings choose exclusion boxes or an intensity bound (else: the manifest's)."""
+        return self.exclude_boxes is not None or self.intensity_min is not None or self.intensity_max is not None
+
+    def gate_overrides(self) -> dict[str, Any]:
+        """The gate keys the settings choose, as ``[features]`` keys (empty: the manifest's gate)."""
+        out: dict[str, Any] = {}
+        if self.exclude_boxes is not None:
+            out["exclude_boxes"] = [list(b) for b in self.exclude_boxes]
+        if self.intensity_min is not None:
+            out["intensity_min"] = self.intensity_min
+        if self.intensity_max is not None:
+            out["intensity_max"] = self.intensity_max
+        return out
 
     def as_dict(self) -> dict[str, Any]:
-        """What the API reports and model files record (``extra["dataset"]``)."""
+        """What the API reports and model files record (``extra["dataset"]``); the gate keys only
+        when set, so records of the manifest's gate read as before."""
         return {"session_id": self.session_id, "crop_size_m": self.crop_size_m, "duration_s": self.duration_s,
-                "noise": self.noise}
+                "noise": self.noise, **self.gate_overrides()}
+
+    def gate_key(self) -> tuple:
+        """The gate part of :meth:`features_key` (empty when the manifest's gate is used)."""
+        if not self.gate_overridden:
+            return ()
+        return (("gate", self.exclude_boxes, self.intensity_min, self.intensity_max),)
 
     def features_key(self) -> tuple:
-        """Settings with equal keys give the same regression problem (on one session)."""
+        """Settings with equal keys give the same regression problem (on one session). The gate
+        enters only when set: keys of settings without it stay what they were."""
         return (round(self.duration_s, 6), round(self.crop_size_m, 6), round(self.step_s, 6), self.noise,
-                self.platforms)
+                self.platforms, *self.gate_key())
 
 
 def check_cutoffs(values: Any, where: str = "") -> tuple[float, ...]:
@@ -228,4 +315,4 @@ def describe() -> dict[str, Any]:
     params = {p.key: p.as_dict() for p in (*DATASET_PARAMS, *MODEL_PARAMS, CUTOFF)}
     return {"params": params, "frame_features": {"default": list(FRAME_FEATURES), "choices": list(FEATURES)},
             "prior": list(PRIOR), "support_mmh": list(SUPPORT_MMH), "cutoffs": list(DEFAULT_CUTOFFS),
-            "max_thresholds": MAX_THRESHOLDS}
+            "max_thresholds": MAX_THRESHOLDS, "max_exclude_boxes": MAX_EXCLUDE_BOXES}

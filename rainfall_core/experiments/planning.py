@@ -40,7 +40,8 @@ def dataset_key(params: DatasetSettings, session: Session | None = None) -> tupl
     if session is None:
         return params.features_key()
     recs = tuple(r.name for r in session.recordings if r.platform in params.platforms)
-    return (round(params.duration_s, 6), round(params.crop_size_m, 6), round(params.step_s, 6), params.noise, recs)
+    return (round(params.duration_s, 6), round(params.crop_size_m, 6), round(params.step_s, 6), params.noise, recs,
+            *params.gate_key())
 
 
 def run_key(run: RunSpec, session: Session | None = None) -> tuple:
