@@ -2,7 +2,8 @@
 reports, for each, the rain points per frame and the RMSE.
 
 For every size the session's dataset is built with that crop box (the rest of the dataset
-setting, exclusion boxes and intensity range included, as the session has them), a model with the
+setting as the session has it; exclusion boxes and intensity range as the request overrides them,
+else the session's), a model with the
 active model's depth, thresholds and degree (the default tree when none is active) is trained
 on it and registered (not activated, named ``crop <size> m``) so that it appears in the models
 table beside the others, and a row is reported: crop box, rain points per frame (mean over the
@@ -24,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from rainfall_core.errors import DataError, RainfallError
+from rainfall_core.errors import ConfigError, DataError, RainfallError
 
 #: Sizes a sweep may ask for (m) and at most how many.
 MIN_SIZE_M, MAX_SIZE_M, MAX_SIZES = 2.0, 60.0, 8
@@ -38,6 +39,8 @@ class CropSweepJob:
     id: str
     session_id: str
     sizes_m: tuple[float, ...]
+    #: gate overrides of the sweep (DatasetSettings keywords; empty: the session's gate)
+    gate: dict[str, Any] = field(default_factory=dict)
     status: str = "queued"
     progress: float = 0.0
     stage: str = "queued"
@@ -47,7 +50,9 @@ class CropSweepJob:
     finished_s: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {"id": self.id, "session_id": self.session_id, "sizes_m": list(self.sizes_m), "status": self.status,
+        return {"id": self.id, "session_id": self.session_id, "sizes_m": list(self.sizes_m),
+                "gate": {k: [list(b) for b in v] if k == "exclude_boxes" else v for k, v in self.gate.items()},
+                "status": self.status,
                 "progress": round(self.progress, 4), "stage": self.stage, "error": self.error, "rows": self.rows,
                 "created_s": self.created_s, "finished_s": self.finished_s}
 
@@ -62,8 +67,11 @@ class CropSweeps:
         self._one_at_a_time = threading.Lock()
         self._ids = (f"c{i}" for i in itertools.count(1))
 
-    def submit(self, session_id: str | None, sizes_m: list[float] | None = None) -> CropSweepJob:
-        """Queue a sweep over ``sizes_m`` (default :data:`DEFAULT_SIZES_M`); DataError naming the bound."""
+    def submit(self, session_id: str | None, sizes_m: list[float] | None = None, *,
+               gate: dict[str, Any] | None = None) -> CropSweepJob:
+        """Queue a sweep over ``sizes_m`` (default :data:`DEFAULT_SIZES_M`) with the gate overrides
+        ``gate`` (``exclude_boxes``, ``intensity_min``, ``intensity_max``; None values: the
+        session's); DataError naming the bound."""
         sid = session_id or (self.state.session_ids[0] if self.state.session_ids else None)
         if sid is None:
             raise DataError("session_id: a crop sweep needs a session (this service has none)")
@@ -74,8 +82,13 @@ class CropSweeps:
         bad = [s for s in sizes if not MIN_SIZE_M <= s <= MAX_SIZE_M]
         if bad:
             raise DataError(f"sizes_m: crop-box sizes must be within {MIN_SIZE_M:g}..{MAX_SIZE_M:g} m, got {bad}")
+        gate = {k: v for k, v in (gate or {}).items() if v is not None}
+        try:  # checked now (DatasetSettings applies the settings home's rules), not in the thread
+            self.state.validate_settings(replace(self.state.default_settings(sid), **gate))
+        except ConfigError as exc:
+            raise DataError(str(exc)) from None
         with self._lock:
-            job = CropSweepJob(id=next(self._ids), session_id=sid, sizes_m=sizes)
+            job = CropSweepJob(id=next(self._ids), session_id=sid, sizes_m=sizes, gate=gate)
             self._jobs[job.id] = job
         threading.Thread(target=self._run, args=(job,), name=f"rainfall-crop-sweep-{job.id}", daemon=True).start()
         return job
@@ -106,7 +119,7 @@ class CropSweeps:
                     config = ModelConfig(degree=int(getattr(active.model, "degree", config.degree)),
                                          source="crop sweep").with_tree(active.depth, list(active.thresholds))
                 for k, size in enumerate(job.sizes_m):
-                    settings = self.state.validate_settings(replace(base, crop_size_m=size))
+                    settings = self.state.validate_settings(replace(base, crop_size_m=size, **job.gate))
                     job.stage = f"{size:g} m: building features"
                     problem = self.state.problem(settings)
                     job.stage = f"{size:g} m: training"

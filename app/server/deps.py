@@ -12,6 +12,7 @@ from fastapi import Depends, Query, Request
 from app.server.schemas import NoiseMode
 from app.state import InspectorState
 from rainfall_core import settings as S
+from rainfall_core.errors import ConfigError, DataError
 
 
 def get_state(request: Request) -> InspectorState:
@@ -29,21 +30,61 @@ class DatasetQuery:
     crop_size_m: float | None = None
     duration_s: float | None = None
     noise: str | None = None
+    exclude_boxes: tuple[tuple[float, ...], ...] | None = None
+    intensity_min: float | None = None
+    intensity_max: float | None = None
+
+    def gate(self) -> dict:
+        """The gate overrides given, as DatasetSettings keywords."""
+        return {k: v for k, v in (("exclude_boxes", self.exclude_boxes), ("intensity_min", self.intensity_min),
+                                  ("intensity_max", self.intensity_max)) if v is not None}
+
+
+def _gate_query(exclude_boxes: str | None, intensity_min: float | None, intensity_max: float | None) -> dict:
+    """Parse and check the gate query (``exclude_boxes`` is JSON: ``[[x0,y0,z0,x1,y1,z1], ...]``,
+    ``[]`` for none); a DataError (422) names the parameter and the rule of rainfall_core.settings."""
+    import json
+
+    boxes = None
+    try:
+        if exclude_boxes is not None:
+            try:
+                parsed = json.loads(exclude_boxes)
+            except ValueError:
+                raise ConfigError(f"query parameter exclude_boxes: not JSON: {exclude_boxes[:80]!r} (give "
+                                  "[[x_min, y_min, z_min, x_max, y_max, z_max], ...])") from None
+            boxes = S.check_exclude_boxes(parsed, "query parameter exclude_boxes")
+        S.check_intensity_range(intensity_min, intensity_max, "query parameters intensity_min/intensity_max")
+    except ConfigError as exc:
+        raise DataError(str(exc)) from None
+    return {"exclude_boxes": boxes, "intensity_min": intensity_min, "intensity_max": intensity_max}
+
+
+_BOXES_QUERY = Query(None, max_length=4000, description="JSON list of exclusion boxes [[x_min, y_min, z_min, "
+                                                        "x_max, y_max, z_max], ...] (m, sensor frame; [] for none)")
+_IMIN_QUERY = Query(None, description=S.INTENSITY_MIN.help, **S.INTENSITY_MIN.field_bounds())
+_IMAX_QUERY = Query(None, description=S.INTENSITY_MAX.help, **S.INTENSITY_MAX.field_bounds())
 
 
 def dataset_query(crop_size_m: float | None = Query(None, description=S.CROP_SIZE_M.help,
                                                     **S.CROP_SIZE_M.field_bounds()),
                   duration_s: float | None = Query(None, description=S.DURATION_S.help, **S.DURATION_S.field_bounds()),
-                  noise: NoiseMode | None = Query(None, description=S.NOISE.help)) -> DatasetQuery:
-    """``?crop_size_m=&duration_s=&noise=`` of the window endpoints (features, targets)."""
-    return DatasetQuery(crop_size_m, duration_s, noise)
+                  noise: NoiseMode | None = Query(None, description=S.NOISE.help),
+                  exclude_boxes: str | None = _BOXES_QUERY, intensity_min: float | None = _IMIN_QUERY,
+                  intensity_max: float | None = _IMAX_QUERY) -> DatasetQuery:
+    """``?crop_size_m=&duration_s=&noise=&exclude_boxes=&intensity_min=&intensity_max=`` of the
+    window endpoints (features, targets)."""
+    return DatasetQuery(crop_size_m, duration_s, noise, **_gate_query(exclude_boxes, intensity_min, intensity_max))
 
 
 def frames_query(crop_size_m: float | None = Query(None, description=S.CROP_SIZE_M.help,
                                                    **S.CROP_SIZE_M.field_bounds()),
-                 noise: NoiseMode | None = Query(None, description=S.NOISE.help)) -> DatasetQuery:
-    """``?crop_size_m=&noise=`` of the frame endpoints (frames do not depend on the duration)."""
-    return DatasetQuery(crop_size_m, None, noise)
+                 noise: NoiseMode | None = Query(None, description=S.NOISE.help),
+                 exclude_boxes: str | None = _BOXES_QUERY, intensity_min: float | None = _IMIN_QUERY,
+                 intensity_max: float | None = _IMAX_QUERY) -> DatasetQuery:
+    """``?crop_size_m=&noise=&exclude_boxes=&intensity_min=&intensity_max=`` of the frame
+    endpoints (frames do not depend on the duration)."""
+    return DatasetQuery(crop_size_m, None, noise, **_gate_query(exclude_boxes, intensity_min, intensity_max))
 
 
 DatasetQueryDep = Annotated[DatasetQuery, Depends(dataset_query)]

@@ -23,6 +23,41 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+# ---- the point gate of a dataset (bounds and rules: rainfall_core.settings) -----------------
+
+#: One exclusion box: 6 numbers within EXCLUDE_BOX_M's bounds (each minimum below its maximum is
+#: checked by rainfall_core.settings.check_exclude_boxes in GateFields).
+ExcludeBox = Annotated[list[Annotated[float, Field(**S.EXCLUDE_BOX_M.field_bounds())]],
+                       Field(min_length=6, max_length=6)]
+
+
+class GateFields(BaseModel):
+    """Exclusion boxes and intensity range of a request's dataset (None: the manifest's)."""
+
+    exclude_boxes: list[ExcludeBox] | None = Field(
+        None, max_length=S.MAX_EXCLUDE_BOXES,
+        description=f"{S.EXCLUDE_BOX_M.help}; [] removes none; null: the session's [features] boxes")
+    intensity_min: float | None = Field(None, description=S.INTENSITY_MIN.help, **S.INTENSITY_MIN.field_bounds())
+    intensity_max: float | None = Field(None, description=S.INTENSITY_MAX.help, **S.INTENSITY_MAX.field_bounds())
+
+    @model_validator(mode="after")
+    def _gate_rules(self):
+        from rainfall_core.errors import ConfigError
+
+        try:  # the settings home's rules (min < max per axis, intensity_min <= intensity_max)
+            if self.exclude_boxes is not None:
+                S.check_exclude_boxes(self.exclude_boxes)
+            S.check_intensity_range(self.intensity_min, self.intensity_max)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
+    def gate(self) -> dict:
+        """The gate fields as DatasetSettings keywords."""
+        return {"exclude_boxes": self.exclude_boxes, "intensity_min": self.intensity_min,
+                "intensity_max": self.intensity_max}
+
+
 # ---- sessions, frames, features ------------------------------------------------------------
 
 class RecordingInfo(BaseModel):
@@ -45,6 +80,10 @@ class DatasetSettingsModel(BaseModel):
     crop_size_m: float
     duration_s: float
     noise: str
+    exclude_boxes: list[list[float]] | None = Field(None, description="exclusion boxes chosen for this dataset "
+                                                                        "(null: the session's [features] ones)")
+    intensity_min: float | None = Field(None, description="null: the session's [features] choice")
+    intensity_max: float | None = Field(None, description="null: the session's [features] choice")
 
 
 class PointGateInfo(BaseModel):
@@ -167,7 +206,7 @@ class PredictResponse(BaseModel):
 
 # ---- models and jobs -----------------------------------------------------------------------
 
-class TrainRequest(_Strict):
+class TrainRequest(GateFields, _Strict):
     depth: int = Field(S.DEPTH.default, description=S.DEPTH.help, **S.DEPTH.field_bounds())
     thresholds: list[float] | None = Field(
         None, max_length=S.MAX_THRESHOLDS,
@@ -220,7 +259,7 @@ class JobInfo(BaseModel):
 
 # ---- model selection (tune) and training targets ------------------------------------------
 
-class TuneRequest(_Strict):
+class TuneRequest(GateFields, _Strict):
     session_id: str | None = None
     crop_size_m: float | None = Field(None, description=S.CROP_SIZE_M.help, **S.CROP_SIZE_M.field_bounds())
     duration_s: float | None = Field(None, description=S.DURATION_S.help, **S.DURATION_S.field_bounds())

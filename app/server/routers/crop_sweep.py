@@ -10,11 +10,12 @@ from fastapi import APIRouter, Request, status
 from pydantic import BaseModel, Field
 
 from app.crop_sweep import MAX_SIZES, CropSweeps
+from app.server.schemas import GateFields
 
 router = APIRouter(prefix="/api/crop-sweep", tags=["models"])
 
 
-class CropSweepRequest(BaseModel):
+class CropSweepRequest(GateFields, BaseModel):
     session_id: str | None = None
     sizes_m: list[float] | None = Field(None, max_length=MAX_SIZES,
                                         description="crop-box sides to try, m (default 6, 8, 10, 12, 15, 20)")
@@ -29,7 +30,7 @@ def sweeps(request: Request) -> CropSweeps:
 
 @router.post("", status_code=status.HTTP_202_ACCEPTED, summary="Start a crop sweep (returns the job)")
 def start(req: CropSweepRequest, request: Request) -> dict[str, Any]:
-    return sweeps(request).submit(req.session_id, req.sizes_m).to_dict()
+    return sweeps(request).submit(req.session_id, req.sizes_m, gate=req.gate()).to_dict()
 
 
 @router.get("", summary="Every crop sweep of this run")

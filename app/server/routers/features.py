@@ -20,7 +20,7 @@ def settings_query(state: InspectorState, session_id: str, query: DatasetQuery) 
     base = state.default_settings(session_id)
     s = replace(base, crop_size_m=base.crop_size_m if query.crop_size_m is None else float(query.crop_size_m),
                 duration_s=base.duration_s if query.duration_s is None else float(query.duration_s),
-                noise=base.noise if query.noise is None else query.noise)
+                noise=base.noise if query.noise is None else query.noise, **query.gate())
     return state.validate_settings(s)
 
 

@@ -34,27 +34,33 @@ def train_request(state: InspectorState, req: schemas.TrainRequest) -> tuple[Mod
         thresholds = tuple(float(h) for h in default_thresholds(req.depth))
     else:
         thresholds = level_order_thresholds(req.thresholds, req.depth)
-    settings = dataset_settings(state, req.session_id, req.crop_size_m, req.duration_s, req.noise)
+    settings = dataset_settings(state, req.session_id, req.crop_size_m, req.duration_s, req.noise, **req.gate())
     return ModelConfig(source="the training request").with_tree(req.depth, thresholds), settings
 
 
 def dataset_settings(state: InspectorState, session_id: str | None, crop_size_m: float | None,
-                     duration_s: float | None, noise: str | None) -> DatasetSettings:
+                     duration_s: float | None, noise: str | None, *,
+                     exclude_boxes: list[list[float]] | None = None, intensity_min: float | None = None,
+                     intensity_max: float | None = None) -> DatasetSettings:
     """The validated dataset of a request: the given fields over the session's defaults (the first
-    session when none is named; the service's problem when it has no session)."""
+    session when none is named; the service's problem when it has no session). Gate fields left
+    out keep the defaults' gate (the manifest's, or what the viewer switched to)."""
     sid = session_id
     if sid is None and state.session_ids:
         sid = state.session_ids[0]
+    gate = {k: v for k, v in (("exclude_boxes", exclude_boxes), ("intensity_min", intensity_min),
+                              ("intensity_max", intensity_max)) if v is not None}
     if sid is None:
-        if any(v is not None for v in (crop_size_m, duration_s, noise)):
-            raise DataError("crop_size_m, duration_s and noise need a session: this service has none")
+        if any(v is not None for v in (crop_size_m, duration_s, noise)) or gate:
+            raise DataError("crop_size_m, duration_s, noise, exclude_boxes and the intensity range need a session: "
+                            "this service has none")
         settings = DatasetSettings(None)
     else:
         base = state.default_settings(sid)
         settings = replace(base,
                            crop_size_m=base.crop_size_m if crop_size_m is None else crop_size_m,
                            duration_s=base.duration_s if duration_s is None else duration_s,
-                           noise=base.noise if noise is None else noise)
+                           noise=base.noise if noise is None else noise, **gate)
     return state.validate_settings(settings)
 
 

@@ -42,7 +42,7 @@ def tune_job_info(job: TuneJob) -> schemas.TuneJobInfo:
 def start_tune(req: schemas.TuneRequest, state: StateDep) -> schemas.TuneJobInfo:
     from rainfall_core.model.selection import TuneSettings
 
-    settings = dataset_settings(state, req.session_id, req.crop_size_m, req.duration_s, req.noise)
+    settings = dataset_settings(state, req.session_id, req.crop_size_m, req.duration_s, req.noise, **req.gate())
     changes = {k: v for k, v in (("depths", req.depths), ("degrees", req.degrees), ("metric", req.metric),
                                  ("budget_s", req.budget_s)) if v is not None}
     if "depths" in changes:
@@ -74,7 +74,7 @@ def train_row(job_id: str, rank: int, req: schemas.TrainRowRequest, state: State
             summary="Training and validation targets of a dataset (for the threshold editor)")
 async def get_targets(request: Request, state: StateDep, query: DatasetQueryDep,
                       session_id: str | None = None) -> Response:
-    settings = dataset_settings(state, session_id, query.crop_size_m, query.duration_s, query.noise)
+    settings = dataset_settings(state, session_id, query.crop_size_m, query.duration_s, query.noise, **query.gate())
 
     def build() -> schemas.TargetsResponse:
         t = state.training_targets(settings)
