@@ -208,12 +208,52 @@ async function pollJob(path, job, onUpdate) {
 }
 
 function datasetBody() {
-  return page.session ? { crop_size_m: Number(ui.crop.value), duration_s: Number(ui.duration.value) } : {};
+  return page.session ? { crop_size_m: Number(ui.crop.value), duration_s: Number(ui.duration.value), ...gateBody() } : {};
+}
+
+// ------------------------------------------------------------- exclusion boxes, intensity range
+// The inputs hold the session's gate (its [features]); a request carries only what was changed, so
+// an unchanged gate keeps the session's dataset (and its cached features).
+function boxesText(boxes) { return boxes.map(b => b.join(" ")).join("; "); }
+
+function parseBoxes(text) {
+  const parts = text.split(";").map(t => t.trim()).filter(Boolean);
+  return parts.map((part, i) => {
+    const v = part.split(/[\s,]+/).filter(Boolean).map(Number);
+    if (v.length !== 6 || v.some(x => !Number.isFinite(x)))
+      throw new Error(`exclusion box ${i + 1}: give 6 numbers x_min y_min z_min x_max y_max z_max (m), got "${part}"`);
+    return v;
+  });
+}
+
+function showGate(g) {
+  ui["exclude-boxes"].value = boxesText(g ? g.exclude_boxes : []);
+  const r = g && g.intensity_range;
+  ui["intensity-min"].value = r && Number.isFinite(r[0]) ? r[0] : "";
+  ui["intensity-max"].value = r && Number.isFinite(r[1]) ? r[1] : "";
+}
+
+function gateBody() {  // throws Error naming the bad input
+  const g = page.session && page.session.point_gate;
+  if (!g) return {};
+  const body = {};
+  const boxes = parseBoxes(ui["exclude-boxes"].value);
+  if (JSON.stringify(boxes) !== JSON.stringify(g.exclude_boxes)) body.exclude_boxes = boxes;
+  const num = (el) => el.value.trim() === "" ? null : Number(el.value);
+  const lo = num(ui["intensity-min"]), hi = num(ui["intensity-max"]);
+  const cur = g.intensity_range || [null, null];
+  if (lo !== cur[0] || hi !== cur[1]) {
+    const p = page.config.settings.params;  // empty: the whole range of the sensor
+    body.intensity_min = lo === null ? p.intensity_min.minimum : lo;
+    body.intensity_max = hi === null ? p.intensity_max.maximum : hi;
+  }
+  return body;
 }
 
 // ------------------------------------------------------------------------ suggest a tree
 async function suggestTree() {
-  const body = { ...datasetBody(), metric: ui["tune-metric"].value };
+  let body;
+  try { body = { ...datasetBody(), metric: ui["tune-metric"].value }; } catch (e) { toast(e.message); return; }
   const budget = Number(ui["tune-budget"].value);
   if (budget > 0) body.budget_s = budget;
   ui["tune-start"].disabled = true;
@@ -294,6 +334,7 @@ async function retrain() {
   if (page.session) {
     body.crop_size_m = Number(ui.crop.value);
     body.duration_s = Number(ui.duration.value);
+    try { Object.assign(body, gateBody()); } catch (e) { toast(e.message); return; }
   }
   ui.retrain.disabled = true;
   ui.job.hidden = false;
@@ -345,10 +386,12 @@ function detailCells(d) {
 async function cropSweep() {
   const sizes = ui["sweep-sizes"].value.split(/[ ,;]+/).filter(Boolean).map(Number);
   if (!sizes.length || sizes.some(v => !(v > 0))) { toast("sizes: crop-box sides in m, e.g. 6, 8, 10"); return; }
+  let gate;
+  try { gate = gateBody(); } catch (e) { toast(e.message); return; }
   ui["sweep-start"].disabled = true;
   ui["sweep-job"].hidden = false;
   try {
-    let job = await api("/api/crop-sweep", { method: "POST", body: JSON.stringify({ sizes_m: sizes }) });
+    let job = await api("/api/crop-sweep", { method: "POST", body: JSON.stringify({ sizes_m: sizes, ...gate }) });
     while (job.status === "queued" || job.status === "running") {
       ui["sweep-progress"].value = job.progress;
       ui["sweep-status"].textContent = `${job.stage} (${job.rows.length} of ${job.sizes_m.length} sizes done)`;
@@ -747,6 +790,8 @@ function applyRules(params) {
   bound(ui.crop, params.crop_size_m);
   bound(ui.duration, params.duration_s);
   bound(ui.cutoff, params.cutoff);
+  bound(ui["intensity-min"], params.intensity_min);
+  bound(ui["intensity-max"], params.intensity_max);
   ui.cutoff.value = params.cutoff.default;
   const depth = params.depth;
   const depths = Array.from({ length: depth.maximum - depth.minimum + 1 }, (_, i) => depth.minimum + i);
@@ -764,8 +809,10 @@ async function init() {
       ui["session-name"].textContent = `session ${page.session.name} · ${page.session.sensor}`;
       ui.crop.value = page.session.feature_defaults.crop_size_m;
       ui.duration.value = page.session.feature_defaults.duration_s;
+      showGate(page.session.point_gate);
     } else {
       ui.crop.disabled = ui.duration.disabled = true;
+      for (const id of ["exclude-boxes", "intensity-min", "intensity-max"]) ui[id].disabled = true;
     }
     if (page.session) showChecks(page.session.id).catch(e => toast(`session checks: ${e.message}`));
     const u = page.url;

@@ -390,3 +390,25 @@ def test_crop_sweep_and_the_models_table_show_what_each_model_was_trained_on(pag
     problem = state.problem(new.settings)
     assert texts[0] == "8 · z -1..4" and texts[1] == "10 / 1" and texts[3] == "none"
     assert texts[4] == f"{len(problem.y_train)} / {len(problem.y_val)}"
+
+
+def test_an_exclusion_box_set_in_the_page_trains_a_model_that_records_it(page, served) -> None:
+    state = served["state"]
+    n_models = len(state.models())
+    assert page.input_value("#exclude-boxes") == "" and page.input_value("#intensity-max") == ""  # the manifest's
+    page.fill("#exclude-boxes", "1 2 3")
+    page.click("#retrain")
+    page.wait_for_selector("#toast:has-text('exclusion box 1: give 6 numbers')", timeout=5_000)
+    assert len(state.models()) == n_models  # nothing sent
+    page.fill("#exclude-boxes", "-5 0 -1 5 5 4")
+    page.fill("#intensity-max", "200")
+    page.click("#retrain")
+    page.wait_for_function("document.querySelector('#job-status').textContent.includes('done')", timeout=60_000)
+    new = state.models()[-1]
+    assert len(state.models()) == n_models + 1
+    assert new.settings.exclude_boxes == ((-5.0, 0.0, -1.0, 5.0, 5.0, 4.0),)
+    assert (new.settings.intensity_min, new.settings.intensity_max) == (0.0, 200.0)  # empty min: the sensor's 0
+    cell = page.locator(f"#models-table tr[data-model='{new.id}'] td.detail").nth(3)
+    cell.wait_for(timeout=10_000)
+    assert cell.inner_text() == "1 excl. box, int. 0–200"
+    assert cell.get_attribute("title") == "[-5, 0, -1, 5, 5, 4]"

@@ -457,6 +457,32 @@ class PlaybackView:
                 self._switch(recording=self.recording, settings=new, index=self.index)
                 self.state.set_view_settings(new)
 
+    def adopt_model_gate(self) -> bool:
+        """Take the exclusion boxes and intensity range of the active model's dataset (e.g. a
+        training request's override) into the settings on screen, so that the boxes drawn and the
+        points shown are the ones the model's features were built with. True if the view switched."""
+        mid = self.state.active_model_id
+        if mid is None:
+            return False
+        model_settings = self.state.model(mid).settings
+        if model_settings.session_id != self.session_id:
+            return False
+        with self._lock:
+            new = replace(self.settings, exclude_boxes=model_settings.exclude_boxes,
+                          intensity_min=model_settings.intensity_min, intensity_max=model_settings.intensity_max)
+            if new == self.settings:
+                return False
+            try:
+                self._switch(recording=self.recording, settings=new, index=self.index)
+            except RainfallError:
+                return False  # _switch said why in the status line and kept what was shown
+        return True
+
+    def on_active_model_changed(self) -> None:
+        """The active model changed: adopt its gate (which reloads everything) or reload the timeline."""
+        if not self.adopt_model_gate():
+            self._reload_timeline()
+
     def _switch(self, *, recording: str, settings: DatasetSettings, index: int) -> None:
         """Load another recording or setting; if its features cannot be computed (e.g. ``label``
         noise on a cloud without labels), say why in the status line and keep what was shown."""

@@ -76,7 +76,7 @@ class InspectorViewer:
             self.shared = PlaybackView(self, self.server, recording=recording, start_playing=start_playing)
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
-        state.on_active_model_changed(lambda _mid: self._each_view(lambda v: v._reload_timeline()))
+        state.on_active_model_changed(lambda _mid: self._each_view(lambda v: v.on_active_model_changed()))
         self._follower_thread = threading.Thread(target=self._propagate_presenter, name="rainfall-presenter",
                                                  daemon=True)
         self._follower_thread.start()
