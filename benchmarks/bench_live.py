@@ -48,8 +48,13 @@ def rss_mb() -> float:
 def cpu_part(n_frames: int, model, rate_mmh: float) -> dict:
     from rainfall_core.features import MstNormalizer, frame_features
     from rainfall_core.live.stream import LIVE_STATIC_FRACTION, StreamingEstimator
-    from rainfall_core.live.velodyne import (PacketDecoder, encode_grid, format_for_sensor, frame_to_grid,
-                                             sensor_calibration)
+    from rainfall_core.live.velodyne import (
+        PacketDecoder,
+        encode_grid,
+        format_for_sensor,
+        frame_to_grid,
+        sensor_calibration,
+    )
     from rainfall_core.preprocess import CropBox, NoiseSettings, crop
     from rainfall_core.simulation import load_sensor
     from rainfall_core.simulation.frame import FrameSimulator, RawCloudOptions
@@ -115,8 +120,7 @@ def free_port(kind=socket.SOCK_STREAM) -> int:
 
 def replay_sender(port: int, position_port: int, run_s: float) -> None:
     """Child process: a full VLS-128 dual-return stream in real time (see the module docstring)."""
-    from rainfall_core.live.velodyne import (PACKET_BYTES, encode_grid, format_for_sensor, frame_to_grid,
-                                             position_packet)
+    from rainfall_core.live.velodyne import PACKET_BYTES, encode_grid, format_for_sensor, frame_to_grid, position_packet
     from rainfall_core.simulation import load_sensor
     from rainfall_core.simulation.frame import FrameSimulator, RawCloudOptions
     from rainfall_core.simulation.scene import make_scene
@@ -136,9 +140,9 @@ def replay_sender(port: int, position_port: int, run_s: float) -> None:
         pk, ts = encode_grid(grids[k % len(grids)], fmt, "dual", frame_start_s=t_frame, frame_rate_hz=10.0)
         raw = pk.tobytes()
         for i in range(len(pk)):
-            due = t_wall0 + (ts[i] - t_sensor0)
-            if due - time.monotonic() > 0.002:
-                time.sleep(due - time.monotonic())
+            wait = t_wall0 + (ts[i] - t_sensor0) - time.monotonic()
+            if wait > 0.002:  # one reading: a second one could be negative under load (ValueError)
+                time.sleep(wait)
             if ts[i] >= next_pos:
                 sock.sendto(position_packet(float(ts[i])), ("127.0.0.1", position_port))
                 next_pos = float(np.floor(ts[i])) + 1.0
@@ -174,7 +178,8 @@ def run_part(run_s: float, model_path: str, preset: str, sender: str = "replay")
                f"udp://127.0.0.1:{udp}?position_port={pos}", "--realtime", "--quiet"]
     else:
         cmd = [sys.executable, __file__, "--child-sender", str(udp), str(pos), str(run_s + 30)]
-    sim = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=os.environ.copy())
+    sender_log = open(Path(os.environ.get("TMPDIR", "/tmp")) / f"bench_live_sender_{os.getpid()}.log", "w+")
+    sim = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=sender_log, env=os.environ.copy())
     lat, rss, since = [], [], -1
     t_end = time.monotonic() + run_s
     next_rss = time.monotonic()
@@ -195,9 +200,13 @@ def run_part(run_s: float, model_path: str, preset: str, sender: str = "replay")
             if time.monotonic() >= next_rss:
                 rss.append((time.monotonic(), rss_mb()))
                 next_rss += 10.0
+            if sim.poll() is not None:  # a sender that died would make the run look idle, not slow
+                sender_log.seek(0)
+                raise SystemExit(f"bench_live: the sender exited early (code {sim.returncode}):\n{sender_log.read()[-2000:]}")
     finally:
         sim.terminate()
         sim.wait(10)
+        sender_log.close()
         status = runner.status()
         server.should_exit = True
         svc.stop()
@@ -215,8 +224,8 @@ def main() -> int:
     ap.add_argument("--sender", choices=("replay", "simulate"), default="replay")
     ap.add_argument("--child-sender", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args.frames <= 12 and not args.child_sender:
-        ap.error("--frames must be above 12: the first 12 revolutions (background learning, first window) are not timed")
+    if args.frames < 14 and not args.child_sender:
+        ap.error("--frames must be 14 or more: a revolution is complete only when the next begins, and the first 12 (background learning, first window) are not timed")
     if args.child_sender:
         replay_sender(int(args.child_sender[0]), int(args.child_sender[1]), float(args.child_sender[2]))
         return 0
@@ -235,6 +244,7 @@ def main() -> int:
         print(f"[run] sender {args.sender}, {args.run_s:.0f} s loopback, frames {st['frames']}, dropped {st['frames_dropped']}, "
               f"lost packets {st['source']['lost_packets']}, reordered {st['source']['reordered_packets']}, "
               f"fps {st['frame_rate_hz']}, service CPU {st['cpu_ms_per_frame']} ms/frame")
+        print(f"[run] status at the end: {json.dumps(st)}")
         if len(lat):
             print(f"[run] frame-to-panel latency: median {np.median(lat):.0f} ms, p95 {np.percentile(lat, 95):.0f} ms, "
                   f"max {lat.max():.0f} ms over {len(lat)} frames")
