@@ -163,13 +163,34 @@ def _stage_printer():
     return report
 
 
+def _run_uvicorn(app, sock: socket.socket, *, host: str, port: int, viser_port: int, page: tuple[str, str],
+                 exit_after_s: float | None) -> None:
+    """Serve ``app`` on the bound ``sock`` until interrupted (or ``exit_after_s``), after printing
+    the addresses (``page``: its label and path) and, off loopback, that others can reach it."""
+    import uvicorn
+
+    server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False))
+    shown = "localhost" if host in ("127.0.0.1", "0.0.0.0", "::") else host
+    print(f"{page[0]:<16} http://{shown}:{port}{page[1]}", flush=True)
+    print(f"3D view (viser): http://{shown}:{viser_port}/", flush=True)
+    print(f"API docs:        http://{shown}:{port}/docs", flush=True)
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        _log(f"listening on {host}: reachable from other machines")
+    if exit_after_s is not None:
+        def stop_later() -> None:
+            time.sleep(max(0.0, exit_after_s))
+            server.should_exit = True
+
+        threading.Thread(target=stop_later, daemon=True).start()
+    server.run(sockets=[sock])
+
+
 def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: float | None = None,
                 startup=None) -> int:
     """Run the viser viewer and uvicorn over ``state`` until interrupted (or ``exit_after_s``).
 
     ``startup``: the background preparation (:func:`app.startup.start_in_background`) the page and
     the view report on; None for a state prepared already."""
-    import uvicorn
 
     from app.server import create_app
     from app.viewer import InspectorViewer
@@ -187,20 +208,8 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
         raise
     try:
         app = create_app(state, viser_port=viewer.port, startup=startup, viewer=viewer)
-        server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False))
-        shown = "localhost" if host in ("127.0.0.1", "0.0.0.0", "::") else host
-        print(f"inspector page: http://{shown}:{port}/", flush=True)
-        print(f"3D view (viser): http://{shown}:{viewer.port}/", flush=True)
-        print(f"API docs:        http://{shown}:{port}/docs", flush=True)
-        if host not in ("127.0.0.1", "localhost", "::1"):
-            _log(f"listening on {host}: reachable from other machines")
-        if exit_after_s is not None:
-            def stop_later() -> None:
-                time.sleep(max(0.0, exit_after_s))
-                server.should_exit = True
-
-            threading.Thread(target=stop_later, daemon=True).start()
-        server.run(sockets=[sock])
+        _run_uvicorn(app, sock, host=host, port=port, viser_port=viewer.port, page=("inspector page:", "/"),
+                     exit_after_s=exit_after_s)
     finally:
         sock.close()
         viewer.stop()
@@ -253,7 +262,6 @@ def run_live(args: argparse.Namespace, *, before_serving=None) -> int:
 def serve_live(service, state, *, host: str, port: int, viser_port: int, exit_after_s: float | None = None,
                before_serving=None) -> int:
     """Run the live service with uvicorn (API + ``/live``) and the live viser view."""
-    import uvicorn
 
     from app.live.viewer import LiveViewer
     from app.server import create_app
@@ -269,18 +277,8 @@ def serve_live(service, state, *, host: str, port: int, viser_port: int, exit_af
         service.start()
         if before_serving is not None:
             before_serving(service)
-        server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False))
-        shown = "localhost" if host in ("127.0.0.1", "0.0.0.0", "::") else host
-        print(f"live page:       http://{shown}:{port}/live", flush=True)
-        print(f"3D view (viser): http://{shown}:{viewer.port}/", flush=True)
-        print(f"API docs:        http://{shown}:{port}/docs", flush=True)
-        if exit_after_s is not None:
-            def stop_later() -> None:
-                time.sleep(max(0.0, exit_after_s))
-                server.should_exit = True
-
-            threading.Thread(target=stop_later, daemon=True).start()
-        server.run(sockets=[sock])
+        _run_uvicorn(app, sock, host=host, port=port, viser_port=viewer.port, page=("live page:", "/live"),
+                     exit_after_s=exit_after_s)
     finally:
         sock.close()
         service.stop()
