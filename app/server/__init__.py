@@ -22,13 +22,17 @@ from app.server import schemas
 from app.server.deps import StateDep
 from app.server import limits
 from app.server.limits import BUILD_WAIT_S, MAX_BODY_BYTES, BodySizeLimit
-from app.server.routers import features, filter as filter_router, frames, models, points, predict, sessions, tune
+from app.server.routers import (checks, crop_sweep, features, filter as filter_router, frames, models, points,
+                                predict, sessions, tune, view)
 from app.server.static_files import plotly_js_path, static_dir
-from app.state import ForbiddenPathError, InspectorState, UnknownIdError
+from app.state import ForbiddenPathError, InspectorState, ModelNotReadyError, UnknownIdError
 from rainfall_core import __version__
 from rainfall_core.errors import RainfallError
 
 
+
+#: Seconds a client is told to wait before asking again while the model is being prepared.
+STARTUP_RETRY_AFTER_S = 2
 
 #: Most problems one 422 message lists (10,000 rows of booleans are 90,000 problems).
 MAX_LISTED_PROBLEMS = 10
@@ -56,30 +60,55 @@ def _answer_with(status_code: int):
 
 
 def create_app(state: InspectorState, *, viser_port: int | None = None,
-               max_body_bytes: int = MAX_BODY_BYTES, build_wait_s: float = BUILD_WAIT_S) -> FastAPI:
+               max_body_bytes: int = MAX_BODY_BYTES, build_wait_s: float = BUILD_WAIT_S,
+               startup=None, viewer=None) -> FastAPI:
     """The FastAPI app over ``state``; ``viser_port`` is where the page finds the 3D view; a request
-    needing a feature build waits ``build_wait_s`` for it, then is answered 202 (ask again)."""
+    needing a feature build waits ``build_wait_s`` for it, then is answered 202 (ask again).
+
+    ``startup``: the :class:`app.startup.Startup` preparing the model in the background (``rainfall
+    serve``); while it runs, requests needing the active model answer 503 with its progress.
+    ``viewer``: the :class:`app.viewer.InspectorViewer` whose time ``/api/view`` reads and moves."""
+    from app.startup import finished_startup
+
+    startup = startup if startup is not None else finished_startup()
     app = FastAPI(title="lidar-rainfall inspector", version=__version__,
                   description="Rain noise, mixture-of-experts posteriors, training and the uncertainty filter.")
     app.state.inspector = state
     app.state.viser_port = viser_port
     app.state.build_wait_s = build_wait_s
+    app.state.startup = startup
+    app.state.viewer = viewer
 
     # Starlette picks the handler of the most specific class, so the subclasses come first here
     # only for the reader: every user-facing error gets its status and its own message.
     for exc_type, status_code in ((UnknownIdError, 404), (ForbiddenPathError, 403), (RainfallError, 422)):
         app.add_exception_handler(exc_type, _answer_with(status_code))
 
+    @app.exception_handler(ModelNotReadyError)
+    async def _not_ready(request: Request, exc: ModelNotReadyError) -> JSONResponse:
+        if startup.status != "running":  # nothing is coming: the plain 404 (or why start-up failed)
+            detail = str(exc) if startup.error is None else f"{exc}: start-up failed: {startup.error}"
+            return JSONResponse(status_code=404, content={"detail": detail})
+        return JSONResponse(status_code=503, headers={"Retry-After": str(STARTUP_RETRY_AFTER_S)},
+                            content={"detail": f"the model is being prepared: {startup.describe()}",
+                                     "starting": True, "startup": startup.snapshot(),
+                                     "retry_after_s": STARTUP_RETRY_AFTER_S})
+
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         return JSONResponse(status_code=422, content={"detail": _readable(exc)})
 
-    for module in (sessions, frames, features, predict, models, tune, filter_router, points):
+    for module in (sessions, checks, crop_sweep, frames, features, predict, models, tune, filter_router, points, view):
         app.include_router(module.router)
 
     @app.get("/api/health", tags=["service"], summary="Liveness")
     def health() -> dict:
         return {"status": "ok", "version": __version__}
+
+    @app.get("/api/startup", response_model=schemas.StartupInfo, tags=["service"],
+             summary="Progress of the background start (features and the default model)")
+    def startup_info() -> schemas.StartupInfo:
+        return schemas.StartupInfo(**startup.snapshot())
 
     @app.get("/api/config", response_model=schemas.ConfigResponse, tags=["service"],
              summary="What the page needs to start: viser port, active model, sessions")
@@ -93,7 +122,8 @@ def create_app(state: InspectorState, *, viser_port: int | None = None,
             default_thresholds_mmh={str(d): [float(h) for h in t] for d, t in sorted(PRESETS["primary"].items())},
             threshold_level_order={str(d): list(level_order_positions(d))
                                    for d in range(int(S.DEPTH.minimum or 0), int(S.DEPTH.maximum or 0) + 1)},
-            limits={**limits.published(), "max_body_bytes": max_body_bytes}, settings=describe())
+            limits={**limits.published(), "max_body_bytes": max_body_bytes}, settings=describe(),
+            startup=schemas.StartupInfo(**startup.snapshot()))
 
     root = static_dir()
     plotly_js = plotly_js_path()

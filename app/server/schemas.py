@@ -25,6 +25,41 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+# ---- the point gate of a dataset (bounds and rules: rainfall_core.settings) -----------------
+
+#: One exclusion box: 6 numbers within EXCLUDE_BOX_M's bounds (each minimum below its maximum is
+#: checked by rainfall_core.settings.check_exclude_boxes in GateFields).
+ExcludeBox = Annotated[list[Annotated[float, Field(**S.EXCLUDE_BOX_M.field_bounds())]],
+                       Field(min_length=6, max_length=6)]
+
+
+class GateFields(BaseModel):
+    """Exclusion boxes and intensity range of a request's dataset (None: the manifest's)."""
+
+    exclude_boxes: list[ExcludeBox] | None = Field(
+        None, max_length=S.MAX_EXCLUDE_BOXES,
+        description=f"{S.EXCLUDE_BOX_M.help}; [] removes none; null: the session's [features] boxes")
+    intensity_min: float | None = Field(None, description=S.INTENSITY_MIN.help, **S.INTENSITY_MIN.field_bounds())
+    intensity_max: float | None = Field(None, description=S.INTENSITY_MAX.help, **S.INTENSITY_MAX.field_bounds())
+
+    @model_validator(mode="after")
+    def _gate_rules(self):
+        from rainfall_core.errors import ConfigError
+
+        try:  # the settings home's rules (min < max per axis, intensity_min <= intensity_max)
+            if self.exclude_boxes is not None:
+                S.check_exclude_boxes(self.exclude_boxes)
+            S.check_intensity_range(self.intensity_min, self.intensity_max)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
+    def gate(self) -> dict:
+        """The gate fields as DatasetSettings keywords."""
+        return {"exclude_boxes": self.exclude_boxes, "intensity_min": self.intensity_min,
+                "intensity_max": self.intensity_max}
+
+
 # ---- sessions, frames, features ------------------------------------------------------------
 
 class RecordingInfo(BaseModel):
@@ -47,6 +82,29 @@ class DatasetSettingsModel(BaseModel):
     crop_size_m: float
     duration_s: float
     noise: str
+    exclude_boxes: list[list[float]] | None = Field(None, description="exclusion boxes chosen for this dataset "
+                                                                        "(null: the session's [features] ones)")
+    intensity_min: float | None = Field(None, description="null: the session's [features] choice")
+    intensity_max: float | None = Field(None, description="null: the session's [features] choice")
+
+
+class PointGateInfo(BaseModel):
+    exclude_boxes: list[list[float]] = Field(description="[x_min, y_min, z_min, x_max, y_max, z_max] per box, m")
+    intensity_range: list[float] | None = Field(description="[min, max] kept (closed), or null: every intensity")
+
+
+class DatasetDetails(BaseModel):
+    """Everything a model's windows depend on, for comparing models."""
+
+    crop_size_m: float
+    z_min_m: float
+    z_max_m: float
+    duration_s: float
+    step_s: float
+    noise: str
+    gate: PointGateInfo
+    windows_train: int | None
+    windows_val: int | None
 
 
 class SessionInfo(BaseModel):
@@ -59,6 +117,8 @@ class SessionInfo(BaseModel):
     validation: list[SegmentInfo]
     feature_defaults: DatasetSettingsModel
     model_files: list[str] = Field(description="model files inside the session folder (relative paths)")
+    point_gate: PointGateInfo | None = Field(default=None, description="exclusion boxes and intensity range of the "
+                                                                         "session's [features]")
 
 
 class FrameList(BaseModel):
@@ -148,7 +208,7 @@ class PredictResponse(BaseModel):
 
 # ---- models and jobs -----------------------------------------------------------------------
 
-class TrainRequest(_Strict):
+class TrainRequest(GateFields, _Strict):
     depth: int = Field(S.DEPTH.default, description=S.DEPTH.help, **S.DEPTH.field_bounds())
     thresholds: list[float] | None = Field(
         None, max_length=S.MAX_THRESHOLDS,
@@ -197,6 +257,8 @@ class ModelInfo(BaseModel):
                                       "(rainfall_core.evaluation.split_metrics: n, rmse, mae, lpd, mean_error_prob, "
                                       "cutoffs); the whole schema is GET /api/models/{id}/metrics")
     warnings: list[str] = []
+    details: DatasetDetails | None = Field(default=None, description="crop box, z range, sampling, step, noise mode, "
+                                                                      "exclusions and windows of the model's dataset")
 
 
 class JobInfo(BaseModel):
@@ -215,7 +277,7 @@ class JobInfo(BaseModel):
 
 # ---- model selection (tune) and training targets ------------------------------------------
 
-class TuneRequest(_Strict):
+class TuneRequest(GateFields, _Strict):
     session_id: str | None = None
     crop_size_m: float | None = Field(None, description=S.CROP_SIZE_M.help, **S.CROP_SIZE_M.field_bounds())
     duration_s: float | None = Field(None, description=S.DURATION_S.help, **S.DURATION_S.field_bounds())
@@ -302,6 +364,16 @@ class PointsResponse(BaseModel):
     error_prob: list[float]
     split: list[Literal["train", "val"]]
     t_s: list[float] | None
+    recording: list[str] | None = Field(default=None, description="recording of each window (session datasets)")
+
+
+class StartupInfo(BaseModel):
+    status: str = Field(description="running | done | failed")
+    stage: str
+    progress: float = Field(description="0..1")
+    error: str | None = None
+    model_ready: bool = Field(description="a model is active (predictions can be served)")
+    elapsed_s: float
 
 
 class ConfigResponse(BaseModel):
@@ -317,3 +389,4 @@ class ConfigResponse(BaseModel):
                                                "and values, frame points, curve points")
     settings: dict = Field(description="every setting's default and rule (rainfall_core.settings.describe()): "
                                        "the page builds its inputs from it")
+    startup: StartupInfo | None = Field(default=None, description="the background start's progress")
