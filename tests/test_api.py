@@ -323,3 +323,23 @@ def test_models_report_training_targets_outside_their_support(state: InspectorSt
     assert infos[entry.id]["warnings"] and "outside the model's support 0-30 mm/h" in infos[entry.id]["warnings"][0]
     first = next(m for m in infos.values() if m["name"] == "first")
     assert first["warnings"] == []
+
+
+def test_model_and_split_are_one_dependency_each(client: TestClient, state: InspectorState) -> None:
+    """Every /api/models/{model_id}/... route resolves the model with deps.model_entry ('active' allowed,
+    unknown: 404) and every evaluation route reads ?split= with deps.split_query (same rule, same text)."""
+    active = state.active_model_id
+    for path in ("", "/metrics", "/filter", "/filter/curve", "/points"):
+        assert client.get(f"/api/models/active{path}").status_code == 200, path
+        assert client.get(f"/api/models/{active}{path}").status_code == 200, path
+        assert client.get(f"/api/models/nope{path}").status_code == 404, path
+    assert client.post("/api/models/active/activate").json()["id"] == active
+    for path in ("/filter", "/filter/curve"):
+        assert client.get(f"/api/models/active{path}").json()["split"] == "val"
+        assert client.get(f"/api/models/active{path}?split=train").json()["split"] == "train"
+        r = client.get(f"/api/models/active{path}?split=test")
+        assert r.status_code == 422 and r.json()["detail"].startswith("query.split: Input should be 'train', 'val' or 'all'")
+    paths = client.get("/openapi.json").json()["paths"]
+    docs = {[p for p in paths[f"/api/models/{{model_id}}{path}"]["get"]["parameters"] if p["name"] == name][0]
+            .get("description") for path in ("/filter", "/filter/curve") for name in ("split", "model_id")}
+    assert len(docs) == 2 and None not in docs  # one description per parameter, shared by both routes

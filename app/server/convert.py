@@ -37,6 +37,27 @@ def model_info(state: InspectorState, entry: ModelEntry) -> schemas.ModelInfo:
         details=dataset_details(state, entry))
 
 
+def gate_info(gate) -> schemas.PointGateInfo:
+    return schemas.PointGateInfo(exclude_boxes=[b.as_list() for b in gate.exclusions],
+                                 intensity_range=None if gate.intensity_range is None else floats(gate.intensity_range))
+
+
+def dataset_details(state: InspectorState, entry: ModelEntry) -> schemas.DatasetDetails | None:
+    """Crop box, z range, sampling, step, noise mode, exclusions and window counts of a model's
+    dataset (None for a problem given without a session)."""
+    if entry.settings.session_id is None:
+        return None
+    cfg = state.dataset_config(entry.settings)
+
+    def n(split: str) -> int | None:  # from the metrics block of the one scoring schema; None: not evaluated
+        m = (entry.metrics or {}).get(split)
+        return int(m["metrics"]["n"]) if isinstance(m, dict) and "metrics" in m else None
+
+    return schemas.DatasetDetails(crop_size_m=cfg.box.size_m, z_min_m=cfg.box.z_min_m, z_max_m=cfg.box.z_max_m,
+                                  duration_s=cfg.duration_s, step_s=cfg.step_s, noise=cfg.noise.mode,
+                                  gate=gate_info(cfg.gate), windows_train=n("train"), windows_val=n("val"))
+
+
 def job_info(job: TrainingJob) -> schemas.JobInfo:
     return schemas.JobInfo(
         id=job.id, status=job.status, progress=round(job.progress, 4), stage=job.stage, error=job.error,

@@ -1,5 +1,6 @@
-"""Dependencies injected into the routers: the shared :class:`app.state.InspectorState` and the
-dataset query every dataset endpoint shares (bounds from :mod:`rainfall_core.settings`)."""
+"""Dependencies injected into the routers: the shared :class:`app.state.InspectorState`, the
+dataset query every dataset endpoint shares (bounds from :mod:`rainfall_core.settings`), the
+model a ``/api/models/{model_id}/...`` route acts on and the ``split`` query."""
 
 from __future__ import annotations
 
@@ -7,10 +8,10 @@ from typing import Annotated
 
 from dataclasses import dataclass
 
-from fastapi import Depends, Query, Request
+from fastapi import Depends, Path, Query, Request
 
-from app.server.schemas import NoiseMode
-from app.state import InspectorState
+from app.server.schemas import NoiseMode, Split
+from app.state import InspectorState, ModelEntry
 from rainfall_core import settings as S
 from rainfall_core.errors import ConfigError, DataError
 
@@ -89,3 +90,19 @@ def frames_query(crop_size_m: float | None = Query(None, description=S.CROP_SIZE
 
 DatasetQueryDep = Annotated[DatasetQuery, Depends(dataset_query)]
 FramesQueryDep = Annotated[DatasetQuery, Depends(frames_query)]
+
+
+def model_entry(state: StateDep,
+                model_id: str = Path(description="a model id, or `active` for the active model")) -> ModelEntry:
+    """The model of a ``/api/models/{model_id}/...`` route (unknown id: 404; no model yet: 503)."""
+    return state.model(None if model_id == "active" else model_id)
+
+
+def split_query(split: Split = Query("val", description="which windows: the training or validation split, "
+                                                        "or all of them")) -> str:
+    """``?split=train|val|all`` of the evaluation endpoints (default val)."""
+    return split
+
+
+ModelDep = Annotated[ModelEntry, Depends(model_entry)]
+SplitDep = Annotated[str, Depends(split_query)]

@@ -14,9 +14,8 @@ from fastapi import APIRouter, Query, Request, Response
 from app.server import schemas
 from app.server.builds import answer_when_built
 from app.server.convert import floats, optional_floats
-from app.server.deps import StateDep
+from app.server.deps import ModelDep, SplitDep, StateDep
 from app.server.limits import MAX_CURVE_POINTS
-from app.server.routers.models import resolve_model_id
 from rainfall_core.evaluation import rmse
 from rainfall_core.settings import CUTOFF
 
@@ -27,9 +26,8 @@ BUILDING = {202: {"description": "the model's dataset is being built: ask again 
 
 @router.get("", response_model=schemas.FilterResponse, responses=BUILDING,
             summary="RMSE and retention at one cutoff")
-async def filter_at(request: Request, model_id: str, state: StateDep, cutoff: float = Query(CUTOFF.default, description=CUTOFF.help, **CUTOFF.field_bounds()),
-                    split: schemas.Split = "val") -> Response:
-    entry = state.model(resolve_model_id(state, model_id))
+async def filter_at(request: Request, entry: ModelDep, state: StateDep, split: SplitDep,
+                    cutoff: float = Query(CUTOFF.default, description=CUTOFF.help, **CUTOFF.field_bounds())) -> Response:
 
     def build() -> schemas.FilterResponse:
         r = state.filter_at(cutoff, split=split, model_id=entry.id)
@@ -47,11 +45,10 @@ async def filter_at(request: Request, model_id: str, state: StateDep, cutoff: fl
 
 @router.get("/curve", response_model=schemas.CurveResponse, responses=BUILDING,
             summary="RMSE and retention over all cutoffs")
-async def filter_curve(request: Request, model_id: str, state: StateDep, split: schemas.Split = "val",
+async def filter_curve(request: Request, entry: ModelDep, state: StateDep, split: SplitDep,
                        max_points: int = Query(MAX_CURVE_POINTS, ge=2, le=MAX_CURVE_POINTS,
                                                description=f"thin the curve evenly to this many cutoffs "
                                                            f"(at most {MAX_CURVE_POINTS})")) -> Response:
-    entry = state.model(resolve_model_id(state, model_id))
 
     def build() -> schemas.CurveResponse:
         c = state.filter_curve(split=split, model_id=entry.id)

@@ -13,17 +13,12 @@ from fastapi import APIRouter, status
 
 from app.server import schemas
 from app.server.convert import json_safe, job_info, model_info
-from app.server.deps import StateDep
+from app.server.deps import ModelDep, StateDep
 from app.state import DatasetSettings, ForbiddenPathError, InspectorState, UnknownIdError
 from rainfall_core.errors import DataError, RainfallError
 from rainfall_core.model import ModelConfig
 
 router = APIRouter(tags=["models"])
-
-
-def resolve_model_id(state: InspectorState, model_id: str) -> str | None:
-    """``active`` names the active model."""
-    return None if model_id == "active" else model_id
 
 
 def train_request(state: InspectorState, req: schemas.TrainRequest) -> tuple[ModelConfig, DatasetSettings]:
@@ -92,22 +87,21 @@ def import_model(req: schemas.ImportModelRequest, state: StateDep) -> schemas.Mo
 
 
 @router.get("/api/models/{model_id}", response_model=schemas.ModelInfo, summary="One model ('active' allowed)")
-def get_model(model_id: str, state: StateDep) -> schemas.ModelInfo:
-    return model_info(state, state.model(resolve_model_id(state, model_id)))
+def get_model(entry: ModelDep, state: StateDep) -> schemas.ModelInfo:
+    return model_info(state, entry)
 
 
 @router.get("/api/models/{model_id}/metrics",
             summary="Scores on train and val: rainfall_core.evaluation.evaluate (per split metrics, retention, "
                     "calibration)")
-def get_metrics(model_id: str, state: StateDep) -> dict:
-    return json_safe(state.model(resolve_model_id(state, model_id)).metrics)
+def get_metrics(entry: ModelDep) -> dict:
+    return json_safe(entry.metrics)
 
 
 @router.post("/api/models/{model_id}/activate", response_model=schemas.ModelInfo,
              summary="Make a model the one the viewer and predict use by default")
-def activate_model(model_id: str, state: StateDep) -> schemas.ModelInfo:
-    entry = state.activate(model_id)
-    return model_info(state, entry)
+def activate_model(entry: ModelDep, state: StateDep) -> schemas.ModelInfo:
+    return model_info(state, state.activate(entry.id))
 
 
 @router.get("/api/jobs", response_model=list[schemas.JobInfo], summary="List the training jobs")

@@ -10,8 +10,7 @@ from fastapi import APIRouter, Request, Response
 from app.server import schemas
 from app.server.builds import answer_when_built
 from app.server.convert import floats
-from app.server.deps import StateDep
-from app.server.routers.models import resolve_model_id
+from app.server.deps import ModelDep, StateDep
 
 router = APIRouter(prefix="/api/models/{model_id}/points", tags=["evaluation"])
 
@@ -19,8 +18,7 @@ router = APIRouter(prefix="/api/models/{model_id}/points", tags=["evaluation"])
 @router.get("", response_model=schemas.PointsResponse,
             responses={202: {"description": "the model's dataset is being built: ask again after Retry-After"}},
             summary="Evaluation points (the Fig. 1 scatter)")
-async def get_points(request: Request, model_id: str, state: StateDep) -> Response:
-    entry = state.model(resolve_model_id(state, model_id))
+async def get_points(request: Request, entry: ModelDep, state: StateDep) -> Response:
 
     def build() -> schemas.PointsResponse:
         p = state.evaluation_points(entry.id)
