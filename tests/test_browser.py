@@ -384,7 +384,7 @@ def test_crop_sweep_and_the_models_table_show_what_each_model_was_trained_on(pag
     assert row.count() == 1
     new = state.models()[-1]
     assert len(state.models()) == n_models + 1 and new.settings.crop_size_m == 8.0
-    assert row.locator(".rmse-val").inner_text() == f"{new.metrics['val']['rmse']:.2f}"
+    assert row.locator(".rmse-val").inner_text() == f"{new.metrics['val']['metrics']['rmse']:.2f}"
     assert page.locator("#sweep-plot .scatterlayer .trace").count() == 2
     cells = page.locator(f"#models-table tr[data-model='{new.id}'] td.detail")
     cells.first.wait_for(timeout=10_000)
