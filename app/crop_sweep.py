@@ -149,9 +149,9 @@ def _row(size_m: float, problem: Any, entry: Any) -> dict[str, Any]:
             by_rate[f"{float(np.median(problem.y_train[sel])):.1f}"] = round(float(col[sel].mean()), 2)
     m = entry.metrics or {}
 
-    def rmse(split: str) -> float | None:
-        v = m.get(split)
-        return None if not isinstance(v, dict) else float(v["rmse"])
+    def rmse(split: str) -> float | None:  # the metrics block of the one scoring schema (evaluation.score_split)
+        v = (m.get(split) or {}).get("metrics") or {}
+        return None if v.get("rmse") is None else float(v["rmse"])
 
     return {"crop_size_m": size_m, "points_per_frame": round(float(counts.mean()), 2) if counts.size else None,
             "points_per_frame_by_rate": dict(sorted(by_rate.items(), key=lambda kv: float(kv[0]))),

@@ -10,9 +10,10 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.server import create_app
-from app.state import DatasetSettings, InspectorState, level_order_thresholds
+from app.state import DatasetSettings, InspectorState
 from rainfall_core.model import ModelConfig
-from rainfall_core.errors import DataError
+from rainfall_core.model.tree import PRESETS, level_order, validate_thresholds
+from rainfall_core.errors import ConfigError, DataError
 from rainfall_core.evaluation import filter_by_error_prob
 from rainfall_core.problem import make_problem
 
@@ -61,6 +62,13 @@ def test_health_config_and_openapi(client: TestClient) -> None:
     cfg = client.get("/api/config").json()
     assert cfg["viser_port"] == 8765 and cfg["active_model_id"] == "m1" and cfg["session_ids"] == []
     assert cfg["default_thresholds_mmh"]["2"] == [20.0, 10.0, 40.0]
+    # The arrangement the page applies to its ascending thresholds is the core's level order.
+    assert set(cfg["threshold_level_order"]) == {str(d) for d in range(7)}
+    for d, positions in cfg["threshold_level_order"].items():
+        ascending = [float(10 * (i + 1)) for i in range(2 ** int(d) - 1)]
+        assert [ascending[i] for i in positions] == list(level_order(ascending))
+    for d, preset in PRESETS["primary"].items():
+        assert [sorted(preset)[i] for i in cfg["threshold_level_order"][str(d)]] == list(preset)
     paths = client.get("/openapi.json").json()["paths"]
     for p in ("/api/sessions", "/api/predict", "/api/models", "/api/jobs/{job_id}", "/api/models/{model_id}/filter",
               "/api/models/{model_id}/filter/curve", "/api/models/{model_id}/points",
@@ -103,8 +111,10 @@ def test_models_list_get_and_metrics(client: TestClient, state: InspectorState) 
     assert first["feature_names"] == NAMES and isinstance(first["train_time_s"], float)
     assert client.get("/api/models/active").json()["id"] == state.active_model_id
     metrics = client.get("/api/models/m1/metrics").json()
-    assert set(metrics) >= {"train", "val"}
-    assert metrics["val"]["rmse"] == pytest.approx(state.model("m1").metrics["val"]["rmse"])
+    assert set(metrics) == {"model", "train", "val"}  # rainfall_core.evaluation.evaluate, the one schema
+    assert set(metrics["val"]) == {"metrics", "retention", "calibration"}
+    assert metrics["val"]["metrics"]["rmse"] == pytest.approx(state.model("m1").metrics["val"]["metrics"]["rmse"])
+    assert first["metrics"]["val"] == metrics["val"]["metrics"]  # the listing carries the metrics block
 
 
 def test_unknown_model_and_job_are_404(client: TestClient) -> None:
@@ -129,12 +139,17 @@ def test_training_job_reports_progress_and_adds_a_model(client: TestClient, stat
     assert any(j["id"] == job["id"] for j in client.get("/api/jobs").json())
 
 
-def test_thresholds_in_any_order_are_arranged_into_the_tree(client: TestClient) -> None:
-    job = _wait_job(client, client.post("/api/models", json={"depth": 2, "thresholds": [45, 8, 18]}).json()["id"])
+def test_thresholds_are_taken_in_level_order_with_the_cores_rule(client: TestClient) -> None:
+    job = _wait_job(client, client.post("/api/models", json={"depth": 2, "thresholds": [18, 8, 45]}).json()["id"])
     assert client.get(f"/api/models/{job['model_id']}").json()["thresholds_mmh"] == [18.0, 8.0, 45.0]
-    assert level_order_thresholds([1, 2, 3, 4, 5, 6, 7], 3) == (4, 2, 6, 1, 3, 5, 7)
-    with pytest.raises(DataError, match="duplicate"):
-        level_order_thresholds([5, 5, 7], 2)
+    n_jobs = len(client.get("/api/jobs").json())
+    for wrong in ([45, 8, 18], [8, 18, 45]):  # any other order is refused, with the core's own message
+        r = client.post("/api/models", json={"depth": 2, "thresholds": wrong})
+        assert r.status_code == 422
+        with pytest.raises(ConfigError) as core:
+            validate_thresholds(wrong, 2)
+        assert r.json()["detail"] == f"thresholds: {core.value}"
+    assert len(client.get("/api/jobs").json()) == n_jobs  # nothing was queued
 
 
 def test_activate_switches_the_served_model(client: TestClient, state: InspectorState) -> None:
@@ -151,7 +166,7 @@ def test_activate_switches_the_served_model(client: TestClient, state: Inspector
 @pytest.mark.parametrize("body, words", [
     ({"depth": 2, "thresholds": [5, 15]}, ["depth 2 needs 3 thresholds", "got 2"]),
     ({"depth": 9}, ["depth", "less than or equal to 6"]),
-    ({"depth": 2, "thresholds": [10, 10, 30]}, ["duplicate"]),
+    ({"depth": 2, "thresholds": [10, 10, 30]}, ["thresholds: threshold 2 (level order) = 10", "left subtree"]),
     ({"depth": 1, "thresholds": [-3]}, ["positive number of mm/h"]),
     ({"depth": 1, "crop_size_m": 15}, ["need a session"]),
     ({"depth": 1, "noise": "sometimes"}, ["noise"]),
@@ -308,3 +323,23 @@ def test_models_report_training_targets_outside_their_support(state: InspectorSt
     assert infos[entry.id]["warnings"] and "outside the model's support 0-30 mm/h" in infos[entry.id]["warnings"][0]
     first = next(m for m in infos.values() if m["name"] == "first")
     assert first["warnings"] == []
+
+
+def test_model_and_split_are_one_dependency_each(client: TestClient, state: InspectorState) -> None:
+    """Every /api/models/{model_id}/... route resolves the model with deps.model_entry ('active' allowed,
+    unknown: 404) and every evaluation route reads ?split= with deps.split_query (same rule, same text)."""
+    active = state.active_model_id
+    for path in ("", "/metrics", "/filter", "/filter/curve", "/points"):
+        assert client.get(f"/api/models/active{path}").status_code == 200, path
+        assert client.get(f"/api/models/{active}{path}").status_code == 200, path
+        assert client.get(f"/api/models/nope{path}").status_code == 404, path
+    assert client.post("/api/models/active/activate").json()["id"] == active
+    for path in ("/filter", "/filter/curve"):
+        assert client.get(f"/api/models/active{path}").json()["split"] == "val"
+        assert client.get(f"/api/models/active{path}?split=train").json()["split"] == "train"
+        r = client.get(f"/api/models/active{path}?split=test")
+        assert r.status_code == 422 and r.json()["detail"].startswith("query.split: Input should be 'train', 'val' or 'all'")
+    paths = client.get("/openapi.json").json()["paths"]
+    docs = {[p for p in paths[f"/api/models/{{model_id}}{path}"]["get"]["parameters"] if p["name"] == name][0]
+            .get("description") for path in ("/filter", "/filter/curve") for name in ("split", "model_id")}
+    assert len(docs) == 2 and None not in docs  # one description per parameter, shared by both routes

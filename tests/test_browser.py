@@ -14,6 +14,8 @@ import pytest
 
 from netutil import free_port
 
+from rainfall_core.model.tree import level_order
+
 pytestmark = pytest.mark.browser
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -118,7 +120,7 @@ def test_editing_a_threshold_retrains_and_shows_the_new_metrics(page, served) ->
     page.wait_for_function("document.querySelector('#job-status').textContent.includes('done')", timeout=60_000)
     assert len(state.models()) == n_models + 1
     new = state.models()[-1]
-    assert sorted(new.thresholds) == sorted(values)
+    assert new.thresholds == level_order(values)  # the page sent its ascending values in the core's level order
     col = page.locator(f"#compare .model-col[data-model='{new.id}']")
     col.wait_for(timeout=10_000)
     expect = state.filter_at(float(page.input_value("#cutoff")), split=page.input_value("#split"), model_id=new.id)
@@ -382,7 +384,7 @@ def test_crop_sweep_and_the_models_table_show_what_each_model_was_trained_on(pag
     assert row.count() == 1
     new = state.models()[-1]
     assert len(state.models()) == n_models + 1 and new.settings.crop_size_m == 8.0
-    assert row.locator(".rmse-val").inner_text() == f"{new.metrics['val']['rmse']:.2f}"
+    assert row.locator(".rmse-val").inner_text() == f"{new.metrics['val']['metrics']['rmse']:.2f}"
     assert page.locator("#sweep-plot .scatterlayer .trace").count() == 2
     cells = page.locator(f"#models-table tr[data-model='{new.id}'] td.detail")
     cells.first.wait_for(timeout=10_000)

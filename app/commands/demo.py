@@ -88,8 +88,8 @@ def run(args: argparse.Namespace) -> int:
         return serve_state(state, host=args.host, port=args.port, viser_port=args.viser_port,
                            exit_after_s=args.exit_after, startup=startup)
     state, entry = prepare_state(session_dir)
-    val = (entry.metrics or {}).get("val", {})
-    if isinstance(val, dict) and "rmse" in val:
+    val = ((entry.metrics or {}).get("val") or {}).get("metrics", {})
+    if val.get("rmse") is not None:
         print(f"rainfall: model {entry.id}: validation RMSE {val['rmse']:.2f} mm/h", file=sys.stderr)
     print(f"demo session ready: {session_dir}")
     state.close()

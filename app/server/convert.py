@@ -31,7 +31,8 @@ def model_info(state: InspectorState, entry: ModelEntry) -> schemas.ModelInfo:
         depth=entry.depth, thresholds_mmh=floats(entry.thresholds), degree=int(getattr(entry.model, "degree", 2)),
         feature_names=[str(n) for n in (getattr(entry.model, "feature_names_", None) or [])],
         dataset=settings_model(entry.settings), created_s=entry.created_s, train_time_s=entry.train_time_s,
-        metrics=_json_safe(entry.metrics),
+        metrics=json_safe({split: block["metrics"] for split, block in entry.metrics.items()
+                            if split in ("train", "val") and block}),
         warnings=[w for w in (getattr(entry.model, "support_warning", None),) if w],
         details=dataset_details(state, entry))
 
@@ -48,11 +49,9 @@ def dataset_details(state: InspectorState, entry: ModelEntry) -> schemas.Dataset
         return None
     cfg = state.dataset_config(entry.settings)
 
-    def n(split: str) -> int | None:
-        m = entry.metrics.get(split) if isinstance(entry.metrics, dict) else None
-        if split in (entry.metrics or {}) and m is None:
-            return 0  # evaluated: the split is empty
-        return int(m["n"]) if isinstance(m, dict) and "n" in m else None
+    def n(split: str) -> int | None:  # from the metrics block of the one scoring schema; None: not evaluated
+        m = (entry.metrics or {}).get(split)
+        return int(m["metrics"]["n"]) if isinstance(m, dict) and "metrics" in m else None
 
     return schemas.DatasetDetails(crop_size_m=cfg.box.size_m, z_min_m=cfg.box.z_min_m, z_max_m=cfg.box.z_max_m,
                                   duration_s=cfg.duration_s, step_s=cfg.step_s, noise=cfg.noise.mode,
@@ -66,12 +65,12 @@ def job_info(job: TrainingJob) -> schemas.JobInfo:
         dataset=settings_model(job.settings), created_s=job.created_s, finished_s=job.finished_s)
 
 
-def _json_safe(value):
+def json_safe(value):
     """Metrics dicts may hold numpy scalars or NaN: make them plain JSON values."""
     if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
+        return {str(k): json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple, np.ndarray)):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     if isinstance(value, (np.floating, float)):
         v = float(value)
         return v if math.isfinite(v) else None
