@@ -12,6 +12,7 @@ from fastapi import APIRouter, Query
 
 from app.server.deps import StateDep
 from app.state import InspectorState
+from rainfall_core import settings as S
 
 router = APIRouter(prefix="/api/sessions/{session_id}/checks", tags=["sessions"])
 
@@ -41,6 +42,7 @@ def session_checks(state: InspectorState, session_id: str, duration_s: float | N
 
 @router.get("", summary="Session checks: segments, kept parts, windows per split, warnings")
 def get_checks(session_id: str, state: StateDep,
-               duration_s: float | None = Query(None, gt=0, le=120)) -> dict[str, Any]:
+               duration_s: float | None = Query(None, description=S.DURATION_S.help,
+                                                **S.DURATION_S.field_bounds())) -> dict[str, Any]:
     state.session(session_id)
     return session_checks(state, session_id, duration_s)
