@@ -57,27 +57,16 @@ def sensor_frames(preset, *, seed: int | None = None, start_time_s: float | None
     ``start_time_s`` moves the session clock (e.g. to now, for a live demo); ``max_frames`` stops
     early.
     """
-    from rainfall_core.simulation.disdrometer import disdrometer_log
     from rainfall_core.simulation.frame import FrameSimulator
     from rainfall_core.simulation.scene import make_scene
-    from rainfall_core.simulation.schedule import RateSchedule
-    from rainfall_core.simulation.session import _trajectory, frame_times, plan_session
+    from rainfall_core.simulation.session import _trajectory, frame_times, plan_session, session_rain
 
     if seed is not None or start_time_s is not None:
         preset = dataclasses.replace(preset, seed=preset.seed if seed is None else seed,
                                      start_time_s=preset.start_time_s if start_time_s is None else start_time_s)
     plans = plan_session(preset)
-    all_segs = [s for p in plans for s in p.segments]
     sim = FrameSimulator(preset.sensor, make_scene(preset.scene), rain=preset.rain, raw=_full_raw(preset))
-    root = np.random.SeedSequence(preset.seed)
-    seq_sched, seq_disdro, *seq_recs = root.spawn(2 + len(plans))
-    schedule = RateSchedule(all_segs, np.random.default_rng(seq_sched), transition_s=preset.transition_s,
-                            fluctuation_rel=preset.fluctuation.fluctuation_rel,
-                            fluctuation_time_s=preset.fluctuation.fluctuation_time_s,
-                            local_fluctuation_rel=preset.fluctuation.local_fluctuation_rel,
-                            local_fluctuation_time_s=preset.fluctuation.local_fluctuation_time_s)
-    log_t, log_rate = disdrometer_log(preset.disdrometer, schedule, all_segs[0].settle_start_s, all_segs[-1].end_s,
-                                      np.random.default_rng(seq_disdro))
+    schedule, (log_t, log_rate), seq_recs = session_rain(preset, plans)
     f_hz = preset.sensor.frame_rate_hz
     k = 0
     n = 0

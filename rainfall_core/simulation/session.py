@@ -143,6 +143,27 @@ def _trajectory(spec: RecordingSpec) -> FigureOfEight | Stationary:
     return Stationary()
 
 
+def session_rain(preset: SimPreset, plans: list[RecordingPlan]
+                 ) -> tuple[RateSchedule, tuple[np.ndarray, np.ndarray], list[np.random.SeedSequence]]:
+    """The rain a session of ``preset`` sees: its rate schedule, the disdrometer's log
+    ``(times (M,) s, rates (M,) mm/h)`` and one seed per recording of ``plans``.
+
+    One place for both writers of a preset (the bag session here and the packet stream of
+    :mod:`rainfall_core.live.simsensor`), so a stream and a session of one preset and seed see
+    the same rain and the same ground truth.
+    """
+    all_segs = [s for p in plans for s in p.segments]
+    seq_sched, seq_disdro, *seq_recs = np.random.SeedSequence(preset.seed).spawn(2 + len(plans))
+    fl = preset.fluctuation
+    schedule = RateSchedule(all_segs, np.random.default_rng(seq_sched), transition_s=preset.transition_s,
+                            fluctuation_rel=fl.fluctuation_rel, fluctuation_time_s=fl.fluctuation_time_s,
+                            local_fluctuation_rel=fl.local_fluctuation_rel,
+                            local_fluctuation_time_s=fl.local_fluctuation_time_s)
+    log = disdrometer_log(preset.disdrometer, schedule, all_segs[0].settle_start_s, all_segs[-1].end_s,
+                          np.random.default_rng(seq_disdro))
+    return schedule, log, seq_recs
+
+
 def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed: int | None = None,
                      fmt: str | None = None, progress: bool = True,
                      note: Callable[[str], None] | None = None) -> Session:
@@ -183,15 +204,7 @@ def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed
              f"{len(plans)} recording(s)); expected size about {est['total'] / mb:.0f} MB "
              f"(rain-noise cloud {est['noise'] / mb:.0f} MB, raw cloud {est['raw'] / mb:.0f} MB)")
 
-    root_seq = np.random.SeedSequence(preset.seed)
-    seq_sched, seq_disdro, *seq_recs = root_seq.spawn(2 + len(plans))
-    schedule = RateSchedule(all_segs, np.random.default_rng(seq_sched), transition_s=preset.transition_s,
-                            fluctuation_rel=preset.fluctuation.fluctuation_rel,
-                            fluctuation_time_s=preset.fluctuation.fluctuation_time_s,
-                            local_fluctuation_rel=preset.fluctuation.local_fluctuation_rel,
-                            local_fluctuation_time_s=preset.fluctuation.local_fluctuation_time_s)
-    log_t, log_rate = disdrometer_log(preset.disdrometer, schedule, all_segs[0].settle_start_s, all_segs[-1].end_s,
-                                      np.random.default_rng(seq_disdro))
+    schedule, (log_t, log_rate), seq_recs = session_rain(preset, plans)
     bar = None
     try:
         # Out is checked empty above; the session appears there whole or not at all, and files
