@@ -94,6 +94,16 @@ class TelegramReader:
         st.last_rate_mmh, st.last_reading_t_s = tg.rate_mmh, t
         return t, tg.rate_mmh
 
+    def _feed(self, data: bytes) -> list[tuple[float, float]]:
+        """The readings of the complete telegrams in ``data`` (with what came before); an
+        over-long line is counted as refused."""
+        st = self.stats
+        lines, dropped = self.lines.feed(data)
+        if dropped:
+            st.rejected += 1
+            st.last_error = f"{st.description}: a line over {MAX_LINE_BYTES} bytes (garbage on the line?)"
+        return [r for r in map(self._take, lines) if r is not None]
+
     def poll(self) -> list[tuple[float, float]]:
         st = self.stats
         if self.port is None and self.reopen is not None:
@@ -119,14 +129,7 @@ class TelegramReader:
                 break
             if not data:
                 break
-            lines, dropped = self.lines.feed(data)
-            if dropped:
-                st.rejected += 1
-                st.last_error = f"{st.description}: a line over {MAX_LINE_BYTES} bytes (garbage on the line?)"
-            for line in lines:
-                r = self._take(line)
-                if r is not None:
-                    out.append(r)
+            out.extend(self._feed(data))
         return out
 
     def close(self) -> None:
@@ -164,16 +167,7 @@ class TelegramLogReader(TelegramReader):
         self.stats.connected = True
 
     def poll(self) -> list[tuple[float, float]]:
-        out = []
-        lines, dropped = self.lines.feed(self.file.read_new())
-        if dropped:
-            self.stats.rejected += 1
-            self.stats.last_error = f"{self.stats.description}: a line over {MAX_LINE_BYTES} bytes"
-        for line in lines:
-            r = self._take(line)
-            if r is not None:
-                out.append(r)
-        return out
+        return self._feed(self.file.read_new())
 
     def close(self) -> None:
         pass
