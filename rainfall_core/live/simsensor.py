@@ -193,7 +193,6 @@ def write_pcap_session(preset, out_dir: str | Path, *, seed: int | None = None, 
     from rainfall_core.io.session import (
         DisdrometerSource,
         Recording,
-        Segment,
         Session,
         Topics,
         load_session,
@@ -201,7 +200,7 @@ def write_pcap_session(preset, out_dir: str | Path, *, seed: int | None = None, 
     )
     from rainfall_core.live.pcap import PCAP_TOPIC, PcapWriter
     from rainfall_core.simulation.disdrometer import RATE_COLUMN, TIME_COLUMN, write_disdrometer_csv
-    from rainfall_core.simulation.session import frame_times, plan_session
+    from rainfall_core.simulation.session import frame_times, manifest_segments, plan_session
 
     out = Path(out_dir).absolute()
     check_output_dir(out, option="", force_option=None)
@@ -250,15 +249,7 @@ def write_pcap_session(preset, out_dir: str | Path, *, seed: int | None = None, 
             t_all = np.concatenate(log_t) if log_t else np.zeros(0)
             r_all = np.concatenate(log_r) if log_r else np.zeros(0)
             write_disdrometer_csv(tmp / "disdrometer.csv", t_all, r_all)
-            segments, validation = [], []
-            for p in plans:
-                for s in p.segments:
-                    segments.append(Segment(recording=s.recording, start_s=s.start_s, end_s=s.end_s, name=s.name,
-                                            nominal_rate_mmh=s.rate_mmh))
-                    half = min(preset.validation_s, (s.end_s - s.start_s) / 2.0) / 2.0
-                    mid = 0.5 * (s.start_s + s.end_s)
-                    validation.append(Segment(recording=s.recording, start_s=mid - half, end_s=mid + half,
-                                              name=f"{s.name}-validation"))
+            segments, validation = manifest_segments(preset, [s for p in plans for s in p.segments])
             session = Session(root=tmp, name=preset.name, sensor=sensor.name, frame_rate_hz=sensor.frame_rate_hz,
                               topics=Topics(cloud=PCAP_TOPIC),
                               disdrometer=DisdrometerSource(csv=tmp / "disdrometer.csv", time_column=TIME_COLUMN,

@@ -164,6 +164,20 @@ def session_rain(preset: SimPreset, plans: list[RecordingPlan]
     return schedule, log, seq_recs
 
 
+def manifest_segments(preset: SimPreset, segs: list[TimedSegment]) -> tuple[list[Segment], list[Segment]]:
+    """The manifest's segments of a simulated session and its validation ranges: one range from
+    the middle of each constant-rate segment, ``preset.validation_s`` long (at most half of it)."""
+    segments, validation = [], []
+    for s in segs:
+        segments.append(Segment(recording=s.recording, start_s=s.start_s, end_s=s.end_s, name=s.name,
+                                nominal_rate_mmh=s.rate_mmh))
+        half = min(preset.validation_s, (s.end_s - s.start_s) / 2.0) / 2.0
+        mid = 0.5 * (s.start_s + s.end_s)
+        validation.append(Segment(recording=s.recording, start_s=mid - half, end_s=mid + half,
+                                  name=f"{s.name}-validation"))
+    return segments, validation
+
+
 def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed: int | None = None,
                      fmt: str | None = None, progress: bool = True,
                      note: Callable[[str], None] | None = None) -> Session:
@@ -223,15 +237,7 @@ def simulate_session(preset: SimPreset, out_dir: str | os.PathLike[str], *, seed
                                      noise=preset.raw.noise_topic, bar=bar)
                 recordings.append(Recording(name=plan.spec.name, bag=tmp / bag_rel, platform=plan.spec.platform))
             write_disdrometer_csv(tmp / "disdrometer.csv", log_t, log_rate)
-            segments, validation = [], []
-            for s in all_segs:
-                segments.append(Segment(recording=s.recording, start_s=s.start_s, end_s=s.end_s, name=s.name,
-                                        nominal_rate_mmh=s.rate_mmh))
-                # Validation: a range from the middle of each constant-rate segment (at most half of it).
-                half = min(preset.validation_s, (s.end_s - s.start_s) / 2.0) / 2.0
-                mid = 0.5 * (s.start_s + s.end_s)
-                validation.append(Segment(recording=s.recording, start_s=mid - half, end_s=mid + half,
-                                          name=f"{s.name}-validation"))
+            segments, validation = manifest_segments(preset, all_segs)
             has_raw = preset.raw.mode != "none"
             body = vehicle_box_in_sensor_frame(scene)
             session = Session(root=tmp, name=preset.name, sensor=sensor.name, frame_rate_hz=f_hz,
