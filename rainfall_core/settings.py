@@ -23,8 +23,8 @@ from rainfall_core.errors import ConfigError
 
 __all__ = [
     "Param", "CROP_SIZE_M", "Z_MIN_M", "Z_MAX_M", "DURATION_S", "STEP_S", "NOISE", "NOISE_MODES", "RAIN_LABELS",
-    "LABEL_FIELD", "VOXEL_M", "STATIC_FRACTION", "MAP_DISTANCE_M", "FRAME_FEATURES", "DEPTH", "DEGREE",
-    "MAX_ITER", "TOL", "MODEL_SEED", "PRIOR", "SUPPORT_MMH", "WINDOW_REL", "WINDOW_FLOOR_MMH", "CUTOFF",
+    "LABEL_FIELD", "VOXEL_M", "STATIC_FRACTION", "MAP_DISTANCE_M", "FRAME_FEATURES", "FRAME_FEATURE_NAMES", "DEPTH",
+    "DEGREE", "MAX_ITER", "TOL", "MODEL_SEED", "PRIOR", "SUPPORT_MMH", "WINDOW_REL", "WINDOW_FLOOR_MMH", "CUTOFF",
     "DEFAULT_CUTOFFS", "MAX_THRESHOLDS", "PLATFORMS",
     "DISDROMETER_STAMPS", "DEFAULT_DISDROMETER_STAMP", "DatasetSettings", "DATASET_PARAMS", "MODEL_PARAMS", "describe",
     "check_cutoffs", "INTENSITY_MIN", "INTENSITY_MAX", "EXCLUDE_BOX_M", "MAX_EXCLUDE_BOXES", "check_exclude_boxes",
@@ -150,9 +150,12 @@ MAX_EXCLUDE_BOXES = 16
 INTENSITY_MIN = Param("intensity_min", None, 0.0, 255.0, help="lowest intensity kept (closed range)")
 INTENSITY_MAX = Param("intensity_max", None, 0.0, 255.0, help="highest intensity kept (closed range)")
 
-#: Default per-frame features (window features are mean/std of each); the allowed names are the
-#: keys of :data:`rainfall_core.features.frame.FEATURES`.
+#: Default per-frame features (window features are mean/std of each).
 FRAME_FEATURES: tuple[str, ...] = ("count", "intensity", "range", "mst")
+#: Every per-frame feature a dataset may select, in the order of
+#: :data:`rainfall_core.features.frame.FEATURES` (which computes them and checks it has exactly these).
+FRAME_FEATURE_NAMES: tuple[str, ...] = ("count", "intensity", "range", "mst", "median_intensity", "std_intensity",
+                                        "height", "mst_length", "mst_mean_edge")
 
 #: Platforms a recording can be on (a session manifest's ``platform``).
 PLATFORMS: tuple[str, ...] = ("stationary", "moving")
@@ -309,9 +312,8 @@ def check_cutoffs(values: Any, where: str = "") -> tuple[float, ...]:
 
 def describe() -> dict[str, Any]:
     """Every setting's rule as JSON (``/api/config`` serves it; the page and viewer read it)."""
-    from rainfall_core.features.frame import FEATURES
-
     params = {p.key: p.as_dict() for p in (*DATASET_PARAMS, *MODEL_PARAMS, CUTOFF)}
-    return {"params": params, "frame_features": {"default": list(FRAME_FEATURES), "choices": list(FEATURES)},
+    return {"params": params,
+            "frame_features": {"default": list(FRAME_FEATURES), "choices": list(FRAME_FEATURE_NAMES)},
             "prior": list(PRIOR), "support_mmh": list(SUPPORT_MMH), "cutoffs": list(DEFAULT_CUTOFFS),
             "max_thresholds": MAX_THRESHOLDS, "max_exclude_boxes": MAX_EXCLUDE_BOXES}

@@ -19,7 +19,8 @@ import math
 import numpy as np
 import pytest
 
-from rainfall_core.simulation.rain import DetectionTable, make_dsd
+from rainfall_core.dsd import make_dsd
+from rainfall_core.simulation.rain import DetectionTable
 from rainfall_core.simulation.sensors import load_sensor
 
 R_MAX_M = 15.0    # beyond 15 m the table holds < 0.5 % of the echoes at these rates

@@ -9,8 +9,9 @@ import math
 import numpy as np
 import pytest
 
+from rainfall_core.dsd import make_dsd
 from rainfall_core.errors import ConfigError
-from rainfall_core.simulation.rain import Q_MAX, DetectionTable, make_dsd, wet_reflectivity
+from rainfall_core.simulation.rain import Q_MAX, DetectionTable, wet_reflectivity
 from rainfall_core.simulation.returns import RT_BOTH, RT_LAST, RT_SECOND, RT_STRONGEST, select_returns
 from rainfall_core.simulation.scene import Box, Cylinder, Plane, cast, distance_to, make_scene
 from rainfall_core.simulation.schedule import RateSchedule, TimedSegment
@@ -250,8 +251,8 @@ def test_echoes_closer_than_the_dual_return_separation_are_one_return() -> None:
 
 
 def test_facility_drops_carry_their_rate_and_need_their_sizes(tmp_path) -> None:
+    from rainfall_core.dsd import facility_d0_mm
     from rainfall_core.simulation import load_preset
-    from rainfall_core.simulation.rain import facility_d0_mm
 
     table = ((30.0, 0.64), (80.0, 1.4))
     assert facility_d0_mm(table, 10.0) == 0.64 and facility_d0_mm(table, 55.0) == pytest.approx(1.02)

@@ -67,6 +67,9 @@ FEATURES: dict[str, FeatureSpec] = {s.name: s for s in (
     FeatureSpec("mst_mean_edge", "EMST length / (N - 1), the published code's normalization", "m",
                 lambda c: _ctx_mst(c) / (c["n"] - 1) if c["n"] >= 2 else 0.0),
 )}
+if tuple(FEATURES) != S.FRAME_FEATURE_NAMES:  # the settings home lists the names the page and API accept
+    raise RuntimeError(f"rainfall_core.settings.FRAME_FEATURE_NAMES {S.FRAME_FEATURE_NAMES} must be the computed "
+                       f"features {tuple(FEATURES)}")
 
 
 def check_feature_names(names: Sequence[str], *, where: str = "features") -> tuple[str, ...]:

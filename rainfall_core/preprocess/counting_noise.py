@@ -4,7 +4,7 @@ A simulated session knows the true rain rate and scores every model against it. 
 not, but an OTT Parsivel2 telegram reports how many particles it counted (field 11) in the interval
 of each reading, and the rate from ``n`` drops has a relative spread of
 ``sqrt(E[D^6] / (n E[D^3]^2))`` (a compound Poisson sum of drop volumes,
-``simulation.disdrometer.DropFlux``): the reading's counting noise. Two collocated Parsivels differ
+``rainfall_core.dsd.DropFlux``): the reading's counting noise. Two collocated Parsivels differ
 by ~15 % at short steps (Jaffrain & Berne, J. Hydrometeor. 2011), close to what this predicts at
 10 s. The size moments come from a Marshall-Palmer distribution at the reading's rate (an
 assumption: the Parsivel's own spectrum, field 93, would give them exactly).
@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rainfall_core.dsd import crossing_drops, make_dsd
 from rainfall_core.errors import DataError
 
 #: Monte Carlo draws of the counting noise through the ground-truth chain.
@@ -52,19 +53,17 @@ def telegram_particle_counts(path: Path) -> np.ndarray | None:
 
 def reading_noise_sd(rate_mmh: np.ndarray, particles: np.ndarray) -> np.ndarray:
     """(M,) standard deviation (mm/h) of each reading from counting ``particles`` drops at ``rate_mmh``."""
-    from rainfall_core.simulation.disdrometer import DisdrometerModel, drop_flux
-
     rate = np.asarray(rate_mmh, dtype=np.float64)
     n = np.asarray(particles, dtype=np.float64)
     out = np.zeros(rate.shape)
-    model = DisdrometerModel()
     cache: dict[float, float] = {}
     for i, (r, k) in enumerate(zip(rate, n)):
         if not (r > 0 and k > 0):
             continue
         key = round(float(np.log(r)), 2)  # the shape factor changes slowly with the rate
         if key not in cache:
-            f = drop_flux(model, float(np.exp(key)))
+            # The size moments of the crossing drops do not depend on the sampling area or interval.
+            f = crossing_drops(make_dsd("marshall-palmer", float(np.exp(key))), area_cm2=1.0, interval_s=1.0)
             cache[key] = float(np.sqrt(f.m6_mm6) / f.m3_mm3)
         out[i] = r * cache[key] / np.sqrt(k)
     return out

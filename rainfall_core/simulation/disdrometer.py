@@ -10,7 +10,7 @@ Drop counting (``counting_noise``): the drops crossing the sampling area ``A`` (
 Parsivel) in the interval ``T`` are a Poisson number with mean ``A T int N(D) v(D) dD``
 (drop size distribution ``N`` at the mean rate, Atlas fall speed ``v``), with diameters drawn
 from ``N(D) v(D)``; the counted rate is their summed volume over ``A T``. Its relative spread
-is ``sqrt(E[D^6] / (n E[D^3]^2))`` (:attr:`DropFlux.relative_sd`): for Marshall-Palmer at 10 s,
+is ``sqrt(E[D^6] / (n E[D^3]^2))`` (:attr:`rainfall_core.dsd.DropFlux.relative_sd`): for Marshall-Palmer at 10 s,
 about 290 drops and 16 % at 15 mm/h, 385 drops and 14 % at 30, 475 drops and 12.5 % at 50 (a
 few large drops carry most of the volume). A shorter interval or a smaller area means fewer
 drops and more noise.
@@ -31,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rainfall_core.dsd import DropFlux, crossing_drops, facility_d0_mm, make_dsd
 from rainfall_core.fileio import atomic_write_text
-from rainfall_core.simulation.rain import facility_d0_mm, fall_speed_mps, make_dsd
 from rainfall_core.simulation.schedule import RateSchedule
 
 TIME_COLUMN = "time"
@@ -72,44 +72,11 @@ class DisdrometerModel:
         return np.interp(r, xs, ys)
 
 
-@dataclass(frozen=True)
-class DropFlux:
-    """The drops crossing the sampling area during one interval at one rate.
-
-    Attributes:
-        d_mm: (G,) diameter grid.
-        cdf: (G,) cumulative distribution of the diameters of crossing drops, ``N(D) v(D)``.
-        expected_count: mean number of drops crossing ``area * interval``.
-        m3_mm3, m6_mm6: mean of ``D^3`` and ``D^6`` over crossing drops.
-    """
-
-    d_mm: np.ndarray
-    cdf: np.ndarray
-    expected_count: float
-    m3_mm3: float
-    m6_mm6: float
-
-    @property
-    def relative_sd(self) -> float:
-        """Relative standard deviation of the counted rate (compound Poisson: ``sqrt(E[V^2] / (n E[V]^2))``)."""
-        if self.expected_count <= 0:
-            return 0.0
-        return float(np.sqrt(self.m6_mm6 / (self.expected_count * self.m3_mm3 ** 2)))
-
-
 def drop_flux(model: DisdrometerModel, rate_mmh: float, *, grid: int = 600) -> DropFlux:
     """Number flux and diameter distribution of the drops the instrument counts at ``rate_mmh`` (> 0)."""
     d0 = facility_d0_mm(model.facility_d0_mm, rate_mmh) if model.dsd == "facility" else None
     dsd = make_dsd(model.dsd, rate_mmh, mu=model.gamma_mu, d_max_mm=model.max_diameter_mm, d0_mm=d0)
-    d = np.linspace(0.0, model.max_diameter_mm, grid)
-    flux = dsd.density(d) * fall_speed_mps(d)  # drops m^-2 s^-1 mm^-1
-    # Cumulative trapezoid: the inverse CDF below samples the piecewise-linear density exactly enough.
-    cum = np.concatenate(([0.0], np.cumsum(0.5 * (flux[1:] + flux[:-1]) * np.diff(d))))
-    total = float(cum[-1])
-    count = total * model.sampling_area_cm2 * 1e-4 * model.interval_s
-    m3 = float(np.trapezoid(flux * d ** 3, d) / total)
-    m6 = float(np.trapezoid(flux * d ** 6, d) / total)
-    return DropFlux(d_mm=d, cdf=cum / total, expected_count=count, m3_mm3=m3, m6_mm6=m6)
+    return crossing_drops(dsd, area_cm2=model.sampling_area_cm2, interval_s=model.interval_s, grid=grid)
 
 
 def counted_rate(model: DisdrometerModel, rate_mmh: np.ndarray, rng: np.random.Generator) -> np.ndarray:

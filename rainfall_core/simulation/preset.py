@@ -70,11 +70,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rainfall_core.config import Section, load_toml
+from rainfall_core.dsd import DSD_KINDS
 from rainfall_core.errors import ConfigError
 from rainfall_core.settings import DEFAULT_DISDROMETER_STAMP, DISDROMETER_STAMPS
 from rainfall_core.simulation.disdrometer import DisdrometerModel
 from rainfall_core.simulation.frame import RAW_MODES, RainOptions, RawCloudOptions
-from rainfall_core.simulation.rain import DSD_KINDS
 from rainfall_core.simulation.scene import SCENE_NAMES
 from rainfall_core.simulation.schedule import (
     FLUCTUATION_REL,

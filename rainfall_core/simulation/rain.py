@@ -1,17 +1,11 @@
-"""Rain: drop size distributions, extinction, and the detectable-drop process of one beam.
+"""Rain: extinction and the detectable-drop process of one beam (drop size distributions: :mod:`rainfall_core.dsd`).
 
 Units: drop diameter ``D`` in mm, number densities in m^-3 mm^-1, ranges in m, rates in mm/h.
 
 Physics (rain and lidar literature; every parameter has its source or is marked an assumption):
 
-* Drop size distribution, normalized so the drops carry their label: the rate integral
-  ``R = 6 pi 1e-4 int v(D) D^3 N(D) dD`` (Atlas et al. 1973 fall speed) equals the rate asked for.
-  ``marshall-palmer``: ``N(D) = N0 exp(-Lambda D)``, ``Lambda = 4.1 R^-0.21`` (Marshall & Palmer
-  1948), ``N0`` scaled from 8000 so the drops carry R (the textbook 8000 carries 1.13-1.15 R with
-  the Atlas fall speed). ``gamma``: ``N(D) = N0 D^mu exp(-Lambda D)``, ``N0 = 6e4 exp(3.2 mu)``
-  m^-3 cm^(-1-mu) (Ulbrich 1983), ``Lambda`` solved for R. ``facility``: nozzle rain, a gamma
-  distribution of shape ``mu`` whose median volume diameter ``D0`` is given per rate (a table of
-  the facility's drop sizes; ``Lambda = (3.67 + mu) / D0``), ``N0`` solved for R. Cut at ``D_max``.
+* Drop size distributions and the Atlas fall speed: :mod:`rainfall_core.dsd` (shared with the
+  counting-noise estimate of real disdrometer logs).
 * Extinction (geometric optics, efficiency 2): ``alpha = int 2 (pi D^2 / 4) N(D) dD``;
   two-way transmission ``T(r) = exp(-2 alpha r)``.
 * A drop at range ``r`` in a Gaussian beam, at squared radial offset ``q = 2 s^2 / w^2`` from the
@@ -47,13 +41,10 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
-from scipy.optimize import brentq
 
-from rainfall_core.errors import ConfigError
+from rainfall_core.dsd import DropSizeDistribution, facility_d0_mm, make_dsd
 from rainfall_core.simulation.sensors import SensorModel
 
 WATER_INDEX = 1.33
@@ -62,112 +53,6 @@ FRESNEL_WATER = ((WATER_INDEX - 1.0) / (WATER_INDEX + 1.0)) ** 2  # ~0.020 at no
 WATER_LIDAR_RATIO_SR = 18.8
 #: Backscatter efficiency of a spherical water drop in the Lambertian units of the threshold.
 BACKSCATTER_EFFICIENCY = 2.0 * math.pi / (WATER_LIDAR_RATIO_SR * FRESNEL_WATER)
-DSD_KINDS = ("marshall-palmer", "gamma", "facility")
-
-
-def fall_speed_mps(d_mm: np.ndarray) -> np.ndarray:
-    """Terminal fall speed (m/s) of drops of diameter ``d_mm`` (Atlas et al. 1973), >= 0."""
-    return np.maximum(9.65 - 10.3 * np.exp(-0.6 * np.asarray(d_mm, dtype=float)), 0.0)
-
-
-@dataclass(frozen=True)
-class DropSizeDistribution:
-    """A truncated drop size distribution at one rain rate.
-
-    Attributes:
-        kind: ``marshall-palmer`` or ``gamma``.
-        rate_mmh: the rain rate it represents.
-        n0: intercept (m^-3 mm^-1-mu).
-        mu: shape (0 for Marshall-Palmer).
-        lam_per_mm: slope Lambda (mm^-1).
-        d_max_mm: largest drop (distribution cut there).
-    """
-
-    kind: str
-    rate_mmh: float
-    n0: float
-    mu: float
-    lam_per_mm: float
-    d_max_mm: float
-
-    def density(self, d_mm: np.ndarray) -> np.ndarray:
-        """N(D) in m^-3 mm^-1 (0 beyond ``d_max_mm``)."""
-        d = np.asarray(d_mm, dtype=float)
-        out = self.n0 * np.power(d, self.mu) * np.exp(-self.lam_per_mm * d)
-        return np.where((d >= 0) & (d <= self.d_max_mm), out, 0.0)
-
-    def _grid(self, n: int = 2000) -> np.ndarray:
-        return np.linspace(0.0, self.d_max_mm, n)
-
-    def total_per_m3(self) -> float:
-        """Drops per cubic metre."""
-        d = self._grid()
-        return float(np.trapezoid(self.density(d), d))
-
-    def extinction_per_m(self) -> float:
-        """Extinction coefficient alpha (m^-1): sum of twice the geometric cross-sections."""
-        d = self._grid()
-        return float(np.trapezoid(2.0 * np.pi * (d * 1e-3) ** 2 / 4.0 * self.density(d), d))
-
-    def implied_rate_mmh(self) -> float:
-        """The rain rate this distribution carries (mm/h), from the fall-speed integral."""
-        d = self._grid()
-        return float(6.0 * np.pi * 1e-4 * np.trapezoid(fall_speed_mps(d) * d ** 3 * self.density(d), d))
-
-    def mean_diameter_mm(self) -> float:
-        d = self._grid()
-        n = self.density(d)
-        return float(np.trapezoid(d * n, d) / np.trapezoid(n, d))
-
-
-def make_dsd(kind: str, rate_mmh: float, *, mu: float = 2.0, d_max_mm: float = 6.0,
-             d0_mm: float | None = None) -> DropSizeDistribution:
-    """The drop size distribution of ``kind`` at ``rate_mmh`` (> 0), carrying exactly that rate.
-
-    ``d0_mm``: median volume diameter of a ``facility`` distribution (required for it).
-    """
-    if not rate_mmh > 0:
-        raise ConfigError(f"rain rate must be > 0 mm/h for a drop size distribution, got {rate_mmh}")
-    if kind == "marshall-palmer":
-        return _marshall_palmer(float(rate_mmh), float(d_max_mm))
-    if kind == "gamma":
-        return _gamma_dsd(float(rate_mmh), float(mu), float(d_max_mm))
-    if kind == "facility":
-        if d0_mm is None or not d0_mm > 0:
-            raise ConfigError("a facility drop size distribution needs its median volume diameter (d0_mm > 0)")
-        return _facility_dsd(float(rate_mmh), float(mu), float(d_max_mm), float(d0_mm))
-    raise ConfigError(f"unknown drop size distribution '{kind}' (known: {', '.join(DSD_KINDS)})")
-
-
-def _normalized(dsd: DropSizeDistribution) -> DropSizeDistribution:
-    """``dsd`` with N0 scaled so that its fall-speed integral is its rate (the drops carry the label)."""
-    implied = dsd.implied_rate_mmh()
-    return DropSizeDistribution(dsd.kind, dsd.rate_mmh, dsd.n0 * dsd.rate_mmh / implied, dsd.mu, dsd.lam_per_mm,
-                                dsd.d_max_mm)
-
-
-@lru_cache(maxsize=4096)
-def _marshall_palmer(rate_mmh: float, d_max_mm: float) -> DropSizeDistribution:
-    return _normalized(DropSizeDistribution("marshall-palmer", rate_mmh, 8000.0, 0.0, 4.1 * rate_mmh ** -0.21,
-                                            d_max_mm))
-
-
-@lru_cache(maxsize=4096)
-def _facility_dsd(rate_mmh: float, mu: float, d_max_mm: float, d0_mm: float) -> DropSizeDistribution:
-    # Median volume diameter of a gamma distribution: Lambda D0 = 3.67 + mu (Ulbrich 1983).
-    return _normalized(DropSizeDistribution("facility", rate_mmh, 1.0, mu, (3.67 + mu) / d0_mm, d_max_mm))
-
-
-@lru_cache(maxsize=4096)
-def _gamma_dsd(rate_mmh: float, mu: float, d_max_mm: float) -> DropSizeDistribution:
-    # Ulbrich (1983): N0 = 6e4 exp(3.2 mu) m^-3 cm^(-1-mu); converted to mm^(-1-mu).
-    n0 = 6.0e4 * math.exp(3.2 * mu) * 10.0 ** (-1.0 - mu)
-
-    def excess(lam: float) -> float:
-        return DropSizeDistribution("gamma", rate_mmh, n0, mu, lam, d_max_mm).implied_rate_mmh() - rate_mmh
-
-    lam = brentq(excess, 0.05, 200.0, xtol=1e-9)
-    return DropSizeDistribution("gamma", rate_mmh, n0, mu, float(lam), d_max_mm)
 
 
 # The cell-sum channel: drops farther off the beam axis than exp(-Q_MAX) of the axis power add
@@ -395,16 +280,6 @@ class TableCache:
         else:
             self._tables.move_to_end(k)
         return table
-
-
-def facility_d0_mm(table: tuple[tuple[float, float], ...], rate_mmh: float) -> float:
-    """Median volume diameter (mm) at ``rate_mmh`` from a ((rate_mmh, d0_mm), ...) table, linear in
-    between and constant beyond its ends."""
-    if not table:
-        raise ConfigError("a facility drop size distribution needs [rain] facility_d0_mm = [[rate_mmh, d0_mm], ...]")
-    xs = np.array([p[0] for p in table], dtype=float)
-    ys = np.array([p[1] for p in table], dtype=float)
-    return float(np.interp(rate_mmh, xs, ys))
 
 
 def wet_reflectivity(rho: np.ndarray, cos_inc: np.ndarray, rate_mmh: float, *, wet_loss: float = 0.3,
