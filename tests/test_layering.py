@@ -21,28 +21,32 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("rainfall_core", "app")
 
-#: Lowest first. A prefix names a module and everything under it; the longest matching prefix wins.
+#: Lowest first. A prefix names a module and everything under it (the packages themselves,
+#: :data:`PACKAGES`, name only their ``__init__``); the longest matching prefix wins.
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("foundation", ("rainfall_core", "rainfall_core.errors", "rainfall_core.config", "rainfall_core.fileio",
                     "rainfall_core.arrayfile", "rainfall_core.cachefile", "rainfall_core.workers",
-                    "rainfall_core.jsonable")),
+                    "rainfall_core.jsonable", "rainfall_core.interrupts", "rainfall_core.progress")),
     ("settings", ("rainfall_core.settings",)),
     ("rain physics", ("rainfall_core.dsd",)),
     ("formats", ("rainfall_core.io", "rainfall_core.problem")),
     ("preprocess", ("rainfall_core.preprocess",)),
     ("features", ("rainfall_core.features",)),
-    ("dataset pipeline", ("rainfall_core.pipeline",)),
+    ("dataset pipeline", ("rainfall_core.pipeline", "rainfall_core.model_match")),
     ("model", ("rainfall_core.model",)),
     ("evaluation and timeline", ("rainfall_core.evaluation", "rainfall_core.timeline",
                                  "rainfall_core.session_checks")),
+    # Formats of the estimates (topics, MCAP): they carry a model's posterior over a timeline.
+    ("estimate outputs", ("rainfall_core.io.estimate_topics", "rainfall_core.io.prediction_mcap")),
     ("simulation", ("rainfall_core.simulation",)),
     ("live", ("rainfall_core.live",)),
     ("experiments", ("rainfall_core.experiments",)),
-    ("app state", ("app", "app.cache", "app.state")),
-    ("app services", ("app.crop_sweep", "app.startup")),
+    ("app state", ("app", "app.cache", "app.progress", "app.build_worker", "app.state")),
+    ("app services", ("app.crop_sweep", "app.startup", "app.estimate", "app.model_match", "app.viser_clients")),
     ("viewer", ("app.viewer",)),
     ("live app", ("app.live",)),
     ("server", ("app.server",)),
+    ("foxglove", ("app.foxglove",)),
     ("commands", ("app.commands",)),
     ("cli", ("app.cli",)),
 )
@@ -104,7 +108,8 @@ def layer_of(module: str) -> int | None:
     best, best_len = None, -1
     for i, (_, prefixes) in enumerate(LAYERS):
         for p in prefixes:
-            if (module == p or module.startswith(p + ".")) and len(p) > best_len:
+            under = module.startswith(p + ".") and p not in PACKAGES
+            if (module == p or under) and len(p) > best_len:
                 best, best_len = i, len(p)
     return best
 
@@ -170,6 +175,7 @@ def test_the_walk_sees_function_local_and_relative_imports(tmp_path) -> None:
 
 
 def test_every_module_has_a_layer() -> None:
+    assert layer_of("rainfall_core.a_new_room") is None and layer_of("app.a_new_room") is None
     missing = sorted(m for m in import_graph() if layer_of(m) is None)
     assert not missing, f"place these modules in tests/test_layering.py LAYERS: {missing}"
 
