@@ -44,6 +44,7 @@ from rainfall_core import settings as S
 from rainfall_core.errors import DataError, RainfallError
 from rainfall_core.evaluation import EvaluationPoints, evaluation_points  # re-exported here
 from rainfall_core.io.session import Session
+from rainfall_core.model import support_of  # re-exported here
 from rainfall_core.model.modelfile import MODEL_EXTENSION
 from rainfall_core.problem import RegressionProblem
 from rainfall_core.settings import DatasetSettings  # the one dataset-settings type (re-exported here)
@@ -803,12 +804,6 @@ def pdf_grid(model: Any, n_points: int = PDF_GRID_POINTS) -> np.ndarray:
     """(G,) evenly spaced rain rates over the model's support, mm/h."""
     lo, hi = support_of(model)
     return np.linspace(lo, hi, n_points)
-
-
-def support_of(model: Any) -> tuple[float, float]:
-    """(lo, hi) of the rain rates a model puts probability on, mm/h."""
-    support = getattr(model, "support", (0.0, 400.0))
-    return float(support[0]), float(support[1])
 
 
 class _FitProgress:

@@ -140,7 +140,7 @@ class CalibrationRow:
 
 def calibration_table(y: Any, pred: Any, err: Any, bins: int = CALIBRATION_BINS, *,
                       window_rel: float = S.WINDOW_REL.default, window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default,
-                      support: tuple[float, float] = S.SUPPORT_MMH) -> list[CalibrationRow]:
+                      support: tuple[float, float] = S.SUPPORT_MMH.default) -> list[CalibrationRow]:
     """Predicted error probability vs how often the target really falls outside the window.
 
     Args:
@@ -309,7 +309,7 @@ def retention_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray) -> dict[str
 
 def calibration_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, bins: int,
                      window_rel: float = S.WINDOW_REL.default, window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default,
-                     support: tuple[float, float] = S.SUPPORT_MMH) -> dict[str, Any]:
+                     support: tuple[float, float] = S.SUPPORT_MMH.default) -> dict[str, Any]:
     """Predicted error probability per bin vs the observed fraction of targets outside the window.
 
     The window is the model's own (+-max(window_rel * prediction, window_floor_mmh), shifted

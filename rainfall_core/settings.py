@@ -14,18 +14,19 @@ settings) can import it.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import numbers
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Generic, TypeVar, cast
 
 from rainfall_core.config import Section
 from rainfall_core.errors import ConfigError
 
 __all__ = [
-    "Param", "CROP_SIZE_M", "Z_MIN_M", "Z_MAX_M", "DURATION_S", "STEP_S", "NOISE", "NOISE_MODES", "RAIN_LABELS",
-    "LABEL_FIELD", "VOXEL_M", "STATIC_FRACTION", "MAP_DISTANCE_M", "FRAME_FEATURES", "FRAME_FEATURE_NAMES", "DEPTH",
-    "DEGREE", "MAX_ITER", "TOL", "MODEL_SEED", "PRIOR", "SUPPORT_MMH", "WINDOW_REL", "WINDOW_FLOOR_MMH", "CUTOFF",
-    "DEFAULT_CUTOFFS", "MAX_THRESHOLDS", "PLATFORMS",
+    "Param", "VectorParam", "Constraints", "check_params", "CROP_SIZE_M", "Z_MIN_M", "Z_MAX_M", "DURATION_S", "STEP_S",
+    "NOISE", "NOISE_MODES", "RAIN_LABELS", "LABEL_FIELD", "VOXEL_M", "STATIC_FRACTION", "MAP_DISTANCE_M",
+    "FRAME_FEATURES", "FRAME_FEATURE_NAMES", "DEPTH", "DEGREE", "MAX_ITER", "TOL", "MODEL_SEED", "PRIOR",
+    "SUPPORT_MMH", "WINDOW_REL", "WINDOW_FLOOR_MMH", "CUTOFF", "DEFAULT_CUTOFFS", "MAX_THRESHOLDS", "PLATFORMS",
     "DISDROMETER_STAMPS", "DEFAULT_DISDROMETER_STAMP", "DatasetSettings", "DATASET_PARAMS", "MODEL_PARAMS", "describe",
     "check_cutoffs", "INTENSITY_MIN", "INTENSITY_MAX", "EXCLUDE_BOX_M", "MAX_EXCLUDE_BOXES", "check_exclude_boxes",
     "check_intensity_range",
@@ -73,7 +74,7 @@ class Param:
         """Whether ``value`` obeys the rule (type included)."""
         if self.choices is not None:
             return isinstance(value, str) and value in self.choices
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):  # numpy scalars too
             return False
         if self.integer and not float(value).is_integer():
             return False
@@ -115,6 +116,78 @@ class Param:
                 "minimum_open": self.minimum_open, "maximum_open": self.maximum_open,
                 "choices": list(self.choices) if self.choices is not None else None,
                 "integer": self.integer, "unit": self.unit, "help": self.help}
+
+
+#: The tuple type of a :class:`VectorParam`'s value, e.g. ``tuple[float, float]``.
+V = TypeVar("V", bound=tuple)
+
+
+@dataclass(frozen=True)
+class VectorParam(Generic[V]):
+    """One setting made of a fixed number of numbers (the VB prior, the mixture's support).
+
+    Attributes:
+        key: its name everywhere (TOML key, model-file field).
+        default: the value when nobody says otherwise.
+        names: what each number is, e.g. ``("lo", "hi")`` (their count is the length).
+        minimum, minimum_open: the bound of every number (None: unbounded).
+        increasing: the numbers must rise strictly (``lo < hi``).
+        unit, help: for help texts and the page.
+    """
+
+    key: str
+    default: V
+    names: tuple[str, ...]
+    minimum: float | None = None
+    minimum_open: bool = False
+    increasing: bool = False
+    unit: str = ""
+    help: str = ""
+
+    def rule(self) -> str:
+        """The rule as text, e.g. ``"2 numbers [lo, hi], each >= 0, rising"``."""
+        text = f"{len(self.names)} numbers [{', '.join(self.names)}]"
+        if self.minimum is not None:
+            text += f", each {'>' if self.minimum_open else '>='} {self.minimum:g}"
+        if self.increasing:
+            text += f", {' < '.join(self.names)}"
+        return text
+
+    def ok(self, value: Any) -> bool:
+        """Whether ``value`` obeys the rule (a sequence of :attr:`names` finite numbers)."""
+        if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != len(self.names):
+            return False
+        if not all(isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) for v in value):
+            return False
+        v = [float(x) for x in value]
+        if self.minimum is not None and any(x <= self.minimum if self.minimum_open else x < self.minimum for x in v):
+            return False
+        return not self.increasing or all(a < b for a, b in zip(v, v[1:]))
+
+    def check(self, value: Any, where: str = "") -> V:
+        """``value`` as a tuple of floats if it obeys the rule, else :class:`ConfigError` naming
+        ``where``, the key and the rule."""
+        seq = list(value) if isinstance(value, Sequence) and not isinstance(value, (str, bytes)) else value
+        if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):  # a numpy array
+            seq = value.tolist()
+        if not self.ok(seq):
+            prefix = f"{where}: " if where else ""
+            raise ConfigError(f"{prefix}'{self.key}' must be {self.rule()}, got {value!r}")
+        return cast(V, tuple(float(v) for v in seq))
+
+    def read(self, section: Section) -> V:
+        """The value of :attr:`key` in a TOML table (:attr:`default` if absent)."""
+        return self.check(section.floats(self.key, self.default), section.where)
+
+
+#: The rule of each keyword of a constructor, as data (scikit-learn's ``_parameter_constraints``).
+Constraints = Mapping[str, Param | VectorParam[Any]]
+
+
+def check_params(constraints: Constraints, values: Mapping[str, Any], where: str = "") -> dict[str, Any]:
+    """Every value of ``values`` checked by its rule in ``constraints``: the checked values (ints,
+    floats, tuples of floats), or :class:`ConfigError` naming ``where`` and the first bad key."""
+    return {name: constraints[name].check(value, where) for name, value in values.items()}
 
 
 # ---- dataset settings ([features] of a manifest or dataset config) --------------------------
@@ -174,10 +247,13 @@ DEGREE = Param("degree", 2, 0, 4, integer=True, help="polynomial basis degree of
 MAX_ITER = Param("max_iter", 1000, 1, 10 ** 7, integer=True, help="most VB iterations per node")
 TOL = Param("tol", 1e-6, 0.0, minimum_open=True, help="VB convergence tolerance (relative ELBO change)")
 MODEL_SEED = Param("seed", 0, 0, 2 ** 63 - 1, integer=True, help="random seed of the fit")
-#: a0 b0 (weight precision), c0 d0 (noise precision) of the VB priors; each > 0.
-PRIOR: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
-#: Rain rates the mixture puts probability on, mm/h: [lo, hi] with 0 <= lo < hi.
-SUPPORT_MMH: tuple[float, float] = (0.0, 400.0)
+PRIOR: VectorParam[tuple[float, float, float, float]] = VectorParam(
+    "prior", (1.0, 1.0, 1.0, 1.0), ("a0", "b0", "c0", "d0"), 0.0, minimum_open=True,
+    help="Gamma shape/rate of the weight precision (a0, b0) and of the noise precision (c0, d0)")
+#: Its default is also the one fallback of a view without a model (:func:`rainfall_core.model.support_of`).
+SUPPORT_MMH: VectorParam[tuple[float, float]] = VectorParam(
+    "support_mmh", (0.0, 400.0), ("lo", "hi"), 0.0, increasing=True, unit="mm/h",
+    help="rain rates the mixture puts probability on")
 WINDOW_REL = Param("window_rel", 0.05, 0.0, help="relative half-width of the error window (+-max(rel*y, floor))")
 WINDOW_FLOOR_MMH = Param("window_floor_mmh", 5.0, 0.0, minimum_open=True, unit="mm/h",
                          help="smallest half-width of the error window")
@@ -315,5 +391,6 @@ def describe() -> dict[str, Any]:
     params = {p.key: p.as_dict() for p in (*DATASET_PARAMS, *MODEL_PARAMS, CUTOFF)}
     return {"params": params,
             "frame_features": {"default": list(FRAME_FEATURES), "choices": list(FRAME_FEATURE_NAMES)},
-            "prior": list(PRIOR), "support_mmh": list(SUPPORT_MMH), "cutoffs": list(DEFAULT_CUTOFFS),
+            "prior": list(PRIOR.default), "support_mmh": list(SUPPORT_MMH.default),
+            "cutoffs": list(DEFAULT_CUTOFFS),
             "max_thresholds": MAX_THRESHOLDS, "max_exclude_boxes": MAX_EXCLUDE_BOXES}

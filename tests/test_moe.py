@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -228,3 +230,23 @@ def test_inputs_far_outside_the_training_data_give_finite_bounded_output(rng):
     assert np.all((post.prediction >= 0) & (post.prediction <= 400))
     assert np.all(post.std <= 200.0) and np.all((post.mean >= 0) & (post.mean <= 400))
     assert len(model.posterior(np.zeros((0, 2)))) == 0
+
+
+def test_the_constructor_checks_each_keyword_by_the_settings_home_rule():
+    import inspect
+
+    from rainfall_core import settings as S
+
+    rules = MixtureOfExperts._parameter_constraints
+    keywords = set(inspect.signature(MixtureOfExperts).parameters) - {"thresholds"}
+    assert set(rules) == keywords  # every keyword has its rule, declared once
+    for name, rule in rules.items():  # the default of each keyword is its setting's default
+        assert inspect.signature(MixtureOfExperts).parameters[name].default == rule.default, name
+    assert rules["max_iter"] is S.MAX_ITER and rules["prior"] is S.PRIOR and rules["support"] is S.SUPPORT_MMH
+    with pytest.raises(ConfigError, match=re.escape(S.MAX_ITER.rule())):
+        MixtureOfExperts(max_iter=10 ** 8)  # above the bound the CLI, API and TOML already refused
+    with pytest.raises(ConfigError, match=re.escape(S.SUPPORT_MMH.rule())):
+        MixtureOfExperts(support=(-1.0, 5.0))
+    model = MixtureOfExperts(np.int64(1), degree=np.int64(1), seed=np.int64(3), prior=np.array([2.0, 1, 1, 1]))
+    assert (model.depth, model.degree, model.seed, model.prior) == (1, 1, 3, (2.0, 1.0, 1.0, 1.0))
+    assert type(model.depth) is int and type(model.prior[0]) is float

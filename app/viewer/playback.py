@@ -437,7 +437,8 @@ class PlaybackView:
             self._grid = pdf_grid(entry.model)
             self._support = support_of(entry.model)
         else:
-            self._grid, self._support = np.linspace(0.0, 400.0, 10), (0.0, 400.0)
+            self._support = support_of(None)
+            self._grid = np.linspace(*self._support, 10)
 
     def _reload_timeline(self) -> None:
         with self._lock:

@@ -26,6 +26,7 @@ import numpy as np
 
 from rainfall_core.errors import ConfigError
 from rainfall_core.features import MstNormalizer, frame_features
+from rainfall_core.model import support_of
 from rainfall_core.preprocess import BackgroundModel, CropBox, crop, extract_label
 from rainfall_core.settings import NOISE_MODES
 
@@ -140,7 +141,7 @@ class StreamingEstimator:
         self._last_t: float | None = None
         self.grid = None
         if model is not None:
-            lo, hi = getattr(model, "support", (0.0, 400.0))
+            lo, hi = support_of(model)
             self.grid = np.linspace(lo, hi, int(grid_points))
 
     @classmethod

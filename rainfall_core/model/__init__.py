@@ -11,7 +11,7 @@ Public API::
 from rainfall_core.model.basis import PolynomialBasis
 from rainfall_core.model.mixture import window_bounds
 from rainfall_core.model.modelfile import FORMAT_VERSION, MODEL_EXTENSION, load_model, read_model_metadata, save_model
-from rainfall_core.model.moe import ExpertNode, GateNode, MixtureOfExperts, ProgressCallback
+from rainfall_core.model.moe import ExpertNode, GateNode, MixtureOfExperts, ProgressCallback, support_of
 from rainfall_core.model.posterior import MixturePosterior
 from rainfall_core.model.settings import ModelConfig, load_model_config
 from rainfall_core.model.tree import PRESETS, default_thresholds, validate_thresholds
@@ -22,5 +22,6 @@ __all__ = [
     "FORMAT_VERSION", "MODEL_EXTENSION", "PRESETS", "ExpertNode", "GateNode", "MixtureOfExperts", "MixturePosterior",
     "ModelConfig",
     "PolynomialBasis", "ProgressCallback", "VBLinearRegression", "VBLogisticRegression", "default_thresholds",
-    "load_model", "load_model_config", "read_model_metadata", "save_model", "validate_thresholds", "window_bounds",
+    "load_model", "load_model_config", "read_model_metadata", "save_model", "support_of", "validate_thresholds",
+    "window_bounds",
 ]

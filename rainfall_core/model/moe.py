@@ -15,7 +15,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from scipy.special import expit
@@ -86,44 +86,32 @@ class MixtureOfExperts:
         window_rel, window_floor_mmh: the prediction window +-max(rel * y, floor).
     """
 
+    #: The rule of each constructor keyword, in the settings home; checked once, in ``__init__``.
+    _parameter_constraints: ClassVar[S.Constraints] = {
+        "depth": S.DEPTH, "degree": S.DEGREE, "max_iter": S.MAX_ITER, "tol": S.TOL, "prior": S.PRIOR,
+        "seed": S.MODEL_SEED, "support": S.SUPPORT_MMH, "window_rel": S.WINDOW_REL,
+        "window_floor_mmh": S.WINDOW_FLOOR_MMH,
+    }
+
     def __init__(self, depth: int = S.DEPTH.default, thresholds: Sequence[float] | None = None, *,
                  degree: int = S.DEGREE.default, max_iter: int = S.MAX_ITER.default, tol: float = S.TOL.default,
-                 prior: Sequence[float] = S.PRIOR, seed: int = S.MODEL_SEED.default,
-                 support: Sequence[float] = S.SUPPORT_MMH, window_rel: float = S.WINDOW_REL.default,
+                 prior: Sequence[float] = S.PRIOR.default, seed: int = S.MODEL_SEED.default,
+                 support: Sequence[float] = S.SUPPORT_MMH.default, window_rel: float = S.WINDOW_REL.default,
                  window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default) -> None:
-        if isinstance(depth, bool) or not isinstance(depth, (int, np.integer)) or not S.DEPTH.ok(int(depth)):
-            raise ConfigError(f"tree depth must be an integer {S.DEPTH.rule()}, got {depth!r}")
-        self.depth = int(depth)
-        if thresholds is None:
-            thresholds = tree.default_thresholds(self.depth)
-        self.thresholds: tuple[float, ...] = tree.validate_thresholds(thresholds, self.depth)
-        if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or not 0 <= degree <= 4:
-            raise ConfigError(f"basis degree must be an integer from 0 to 4, got {degree!r}")
-        self.degree = int(degree)
-        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
-            raise ConfigError(f"max_iter must be a positive integer, got {max_iter!r}")
-        self.max_iter = int(max_iter)
-        if isinstance(tol, bool) or not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
-            raise ConfigError(f"tol must be a positive number, got {tol!r}")
-        self.tol = float(tol)
-        prior_t = _floats(prior, "prior")
-        if len(prior_t) != 4 or not all(math.isfinite(v) and v > 0 for v in prior_t):
-            raise ConfigError(f"prior must be four positive numbers (a0, b0, c0, d0), got {list(prior)}")
-        self.prior: tuple[float, float, float, float] = prior_t
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
-        self.seed = int(seed)
-        sup = _floats(support, "support")
-        if len(sup) != 2 or not all(math.isfinite(v) for v in sup) or not 0 <= sup[0] < sup[1]:
-            raise ConfigError(f"support must be [lo, hi] with 0 <= lo < hi (mm/h), got {list(support)}")
-        self.support: tuple[float, float] = sup
-        window_rel, window_floor_mmh = _floats((window_rel, window_floor_mmh), "window_rel / window_floor_mmh")
-        if not (math.isfinite(window_rel) and window_rel >= 0):
-            raise ConfigError(f"window_rel must be >= 0, got {window_rel!r}")
-        if not (math.isfinite(window_floor_mmh) and window_floor_mmh > 0):
-            raise ConfigError(f"window_floor_mmh must be > 0, got {window_floor_mmh!r}")
-        self.window_rel = float(window_rel)
-        self.window_floor_mmh = float(window_floor_mmh)
+        checked = S.check_params(self._parameter_constraints, {
+            "depth": depth, "degree": degree, "max_iter": max_iter, "tol": tol, "prior": prior, "seed": seed,
+            "support": support, "window_rel": window_rel, "window_floor_mmh": window_floor_mmh}, "model settings")
+        self.depth: int = checked["depth"]
+        self.thresholds: tuple[float, ...] = tree.validate_thresholds(
+            tree.default_thresholds(self.depth) if thresholds is None else thresholds, self.depth)
+        self.degree: int = checked["degree"]
+        self.max_iter: int = checked["max_iter"]
+        self.tol: float = checked["tol"]
+        self.prior: tuple[float, float, float, float] = checked["prior"]
+        self.seed: int = checked["seed"]
+        self.support: tuple[float, float] = checked["support"]
+        self.window_rel: float = checked["window_rel"]
+        self.window_floor_mmh: float = checked["window_floor_mmh"]
         self.gates_: list[GateNode] = []
         self.experts_: list[ExpertNode] = []
         self.feature_names_: tuple[str, ...] = ()
@@ -390,16 +378,6 @@ class MixtureOfExperts:
         )
 
 
-def _floats(values: Any, name: str) -> tuple[float, ...]:
-    try:
-        out = tuple(float(v) for v in values)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{name} must be numbers, got {values!r}") from None
-    if any(isinstance(v, bool) for v in values):
-        raise ConfigError(f"{name} must be numbers, got {values!r}")
-    return out
-
-
 def _as_matrix(X: Any, name: str) -> np.ndarray:
     try:
         X = np.asarray(X, dtype=np.float64)
@@ -441,3 +419,10 @@ def _expert_metrics(e: ExpertNode) -> dict[str, Any]:
         out.update(n_iter=e.model.n_iter, converged=e.model.converged, lower_bound=e.model.bound,
                    noise_std_mmh=float(1.0 / math.sqrt(e.model.noise_precision)))
     return out
+
+
+def support_of(model: Any | None) -> tuple[float, float]:
+    """(lo, hi) of the rain rates ``model`` puts probability on, mm/h; without a model (a view
+    with none trained yet) the default support, :data:`rainfall_core.settings.SUPPORT_MMH`."""
+    lo, hi = S.SUPPORT_MMH.default if model is None else model.support
+    return float(lo), float(hi)

@@ -45,6 +45,7 @@ from rainfall_core.model import tree
 from rainfall_core.model.crossval import DEFAULT_FOLDS, Folds, make_folds
 from rainfall_core.model.settings import ModelConfig
 from rainfall_core.problem import RegressionProblem
+from rainfall_core.settings import DEGREE, DEPTH, PRIOR
 from rainfall_core.workers import make_pool, stop_pool
 
 #: Ranking metrics: name -> (key in a score row, True if higher is better).
@@ -89,14 +90,12 @@ class TuneSettings:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        from rainfall_core.settings import DEGREE, DEPTH
-
         if not self.depths or not all(DEPTH.ok(d) for d in self.depths):
             raise ConfigError(f"tune: every depth must be {DEPTH.rule()}, got {list(self.depths)}")
         if not self.degrees or not all(DEGREE.ok(d) for d in self.degrees):
             raise ConfigError(f"tune: every degree must be {DEGREE.rule()}, got {list(self.degrees)}")
-        if not self.priors or any(len(p) != 4 or not all(math.isfinite(v) and v > 0 for v in p) for p in self.priors):
-            raise ConfigError(f"tune: every prior must be four positive numbers (a0, b0, c0, d0), got {self.priors}")
+        if not self.priors or not all(PRIOR.ok(p) for p in self.priors):
+            raise ConfigError(f"tune: every prior must be {PRIOR.rule()}, got {self.priors}")
         if self.metric not in METRICS:
             raise ConfigError(f"tune: metric must be one of {', '.join(METRICS)}, got '{self.metric}'")
         if self.folds < 2:
@@ -115,7 +114,7 @@ def parse_tune_section(section: Section, base: TuneSettings | None = None) -> Tu
     priors = d.priors
     sub = section.sub("priors")  # [tune.priors] name = [a0, b0, c0, d0], tried in file order
     if section.has("priors"):
-        priors = tuple(sub.floats(name, positive=True) for name in list(sub.table))  # type: ignore[misc]
+        priors = tuple(PRIOR.check(sub.floats(name), f"{sub.where} {name}") for name in list(sub.table))
         sub.reject_unknown()
         if not priors:
             raise ConfigError(f"{sub.where}: give at least one prior, e.g. paper = [1.0, 1.0, 1.0, 1.0]")

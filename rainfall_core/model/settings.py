@@ -46,9 +46,9 @@ class ModelConfig:
     degree: int = S.DEGREE.default
     max_iter: int = S.MAX_ITER.default
     tol: float = S.TOL.default
-    prior: tuple[float, float, float, float] = S.PRIOR
+    prior: tuple[float, float, float, float] = S.PRIOR.default
     seed: int = S.MODEL_SEED.default
-    support_mmh: tuple[float, float] = S.SUPPORT_MMH
+    support_mmh: tuple[float, float] = S.SUPPORT_MMH.default
     window_rel: float = S.WINDOW_REL.default
     window_floor_mmh: float = S.WINDOW_FLOOR_MMH.default
     source: str = field(default="built-in primary settings", compare=False)
@@ -112,7 +112,6 @@ def parse_model_section(section: Section) -> ModelConfig:
     thresholds per depth; ``[model.thresholds] depth_N = [...]`` (level order) replaces those of
     depth N. Every list is checked (count and order) here, before any long work.
     """
-    d = ModelConfig()
     preset = section.str("threshold_preset", "primary", choices=tuple(tree.PRESETS))
     thr_sec = section.sub("thresholds")
     thresholds: dict[int, tuple[float, ...]] = dict(tree.PRESETS[preset])
@@ -130,15 +129,10 @@ def parse_model_section(section: Section) -> ModelConfig:
         except ConfigError as exc:
             raise ConfigError(f"{thr_sec.where}: '{key}': {exc}") from None
     thr_sec.reject_unknown()
-    support = parse_support(section, d.support_mmh)
-    prior = section.floats("prior", default=d.prior, positive=True)
-    if len(prior) != 4:
-        raise ConfigError(f"{section.where}: 'prior' must be [a0, b0, c0, d0], got {list(prior)}")
     cfg = ModelConfig(
         depth=S.DEPTH.read(section), thresholds=thresholds, degree=S.DEGREE.read(section),
         max_iter=S.MAX_ITER.read(section), tol=S.TOL.read(section),
-        prior=prior,  # length checked above
-        seed=S.MODEL_SEED.read(section), support_mmh=support,
+        prior=S.PRIOR.read(section), seed=S.MODEL_SEED.read(section), support_mmh=S.SUPPORT_MMH.read(section),
         window_rel=S.WINDOW_REL.read(section), window_floor_mmh=S.WINDOW_FLOOR_MMH.read(section),
         source=section.where,
     )
@@ -153,10 +147,3 @@ def load_model_config(path: str | os.PathLike[str]) -> ModelConfig:
     raw = load_toml(path)
     return parse_model_section(Section(raw.get("model", {}), f"{path} [model]"))
 
-
-def parse_support(section: Section, default: tuple[float, float]) -> tuple[float, float]:
-    """``support_mmh = [lo, hi]`` of a ``[model]`` table (0 <= lo < hi), or ``default``."""
-    support = section.floats("support_mmh", default=default)  # default: rainfall_core.settings.SUPPORT_MMH
-    if len(support) != 2 or not 0 <= support[0] < support[1]:
-        raise ConfigError(f"{section.where}: 'support_mmh' must be [lo, hi] with 0 <= lo < hi, got {list(support)}")
-    return float(support[0]), float(support[1])
