@@ -28,6 +28,7 @@ import numpy as np
 
 from rainfall_core import settings as S
 from rainfall_core.errors import DataError
+from rainfall_core.jsonable import finite, finite_list
 from rainfall_core.model.mixture import window_bounds
 
 DEFAULT_CUTOFFS: tuple[float, ...] = S.DEFAULT_CUTOFFS
@@ -281,17 +282,17 @@ def split_metrics(y: np.ndarray, pred: np.ndarray, err: np.ndarray, cutoffs: tup
     MAE, and the mean log predictive density ``lpd`` (when ``log_density`` (N,) = log p(y_n | x_n)
     is given; else None). Cutoffs are keyed by :func:`cutoff_key`."""
     n = len(y)
-    out: dict[str, Any] = {"n": int(n), "rmse": _finite(rmse(y, pred)) if n else None,
-                           "mae": _finite(mae(y, pred)) if n else None,
-                           "lpd": _finite(float(np.mean(log_density))) if n and log_density is not None else None,
-                           "mean_error_prob": _finite(float(np.mean(err))) if n else None, "cutoffs": {}}
+    out: dict[str, Any] = {"n": int(n), "rmse": finite(rmse(y, pred)) if n else None,
+                           "mae": finite(mae(y, pred)) if n else None,
+                           "lpd": finite(float(np.mean(log_density))) if n and log_density is not None else None,
+                           "mean_error_prob": finite(float(np.mean(err))) if n else None, "cutoffs": {}}
     for c in cutoffs:
         if len(y) == 0:
             out["cutoffs"][cutoff_key(c)] = {"rmse": None, "retention": None, "n_kept": 0}
             continue
         r = filter_by_error_prob(y, pred, err, c)
-        out["cutoffs"][cutoff_key(c)] = {"rmse": _finite(r.rmse) if r.n_kept else None,
-                                         "retention": _finite(r.retention), "n_kept": int(r.n_kept)}
+        out["cutoffs"][cutoff_key(c)] = {"rmse": finite(r.rmse) if r.n_kept else None,
+                                         "retention": finite(r.retention), "n_kept": int(r.n_kept)}
     return out
 
 
@@ -304,7 +305,7 @@ def retention_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray) -> dict[str
     if len(y) == 0:
         return {"cutoffs": [], "rmse": [], "retention": []}
     c = retention_curve(y, pred, err)
-    return {"cutoffs": _floats(c.cutoffs), "rmse": _floats(c.rmse), "retention": _floats(c.retention)}
+    return {"cutoffs": finite_list(c.cutoffs), "rmse": finite_list(c.rmse), "retention": finite_list(c.retention)}
 
 
 def calibration_json(y: np.ndarray, pred: np.ndarray, err: np.ndarray, *, bins: int,
@@ -426,14 +427,3 @@ def score_split(y: np.ndarray, pred: np.ndarray, err: np.ndarray, pit: np.ndarra
                             **coverage_json(pit)},
             **reference_scores(y, pred, err, cutoffs=cutoffs, truth=truth, target_noise=target_noise)}
 
-
-def _finite(v: Any) -> float | None:
-    v = float(v)
-    return v if np.isfinite(v) else None
-
-
-def _floats(a: Any, digits: int | None = None) -> list:
-    arr = np.asarray(a, dtype=float).reshape(-1)
-    if digits is not None:
-        arr = np.round(arr, digits)
-    return [float(v) if np.isfinite(v) else None for v in arr]

@@ -4,7 +4,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
 import sys
 import time
@@ -17,6 +16,7 @@ import numpy as np
 
 from rainfall_core.evaluation import cutoff_key
 from rainfall_core.experiments.config import RunSpec
+from rainfall_core.jsonable import finite_list, jsonable
 from rainfall_core.problem import RegressionProblem
 
 __all__ = ["RunOutcome", "save_run_model", "train_all", "train_model"]
@@ -175,9 +175,9 @@ def _train_and_evaluate(run: RunSpec, problem: RegressionProblem, *, cutoffs: tu
         t = problem.t_train if split == "train" else problem.t_val
         src = problem.source_train if split == "train" else problem.source_val
         truth = getattr(problem, f"truth_{split}")
-        samples[split] = {"y": _list(y, 4), "pred": _list(pred, 4), "err": _list(err, 5),
-                          "truth": _list(truth, 4) if truth is not None else None,
-                          "t": _list(t, 2) if t is not None else None,
+        samples[split] = {"y": finite_list(y, 4), "pred": finite_list(pred, 4), "err": finite_list(err, 5),
+                          "truth": finite_list(truth, 4) if truth is not None else None,
+                          "t": finite_list(t, 2) if t is not None else None,
                           "source": [str(s) for s in src] if src is not None else None}
     outcome = RunOutcome(
         spec=run, same_as=None, n_train=int(len(problem.y_train)), n_val=int(len(problem.y_val)),
@@ -197,7 +197,7 @@ def _model_summary(model) -> dict[str, Any]:
     out: dict[str, Any] = {"depth": int(getattr(model, "depth", 0))}
     for attr in ("thresholds_", "expert_ranges_", "gate_alive_", "expert_alive_", "training_metrics_"):
         if hasattr(model, attr):
-            out[attr.rstrip("_")] = _jsonable(getattr(model, attr))
+            out[attr.rstrip("_")] = jsonable(getattr(model, attr))
     out["support_warning"] = getattr(model, "support_warning", None)
     return out
 
@@ -223,40 +223,3 @@ def _summary_line(o: RunOutcome, cutoffs: tuple[float, ...]) -> str:
     line = f"{fmt('train')}; {fmt('val')}; trained in {o.timing['train_s']:.1f} s"
     warning = o.model_summary.get("support_warning")
     return f"{line}\n  warning: {warning}" if warning else line
-
-
-def _f(v: Any) -> float | None:
-    v = float(v)
-    return v if np.isfinite(v) else None
-
-
-def _list(a: Any, digits: int | None = None) -> list:
-    arr = np.asarray(a, dtype=float).reshape(-1)
-    if digits is not None:
-        arr = np.round(arr, digits)
-    return [float(v) if np.isfinite(v) else None for v in arr]
-
-
-def _jsonable(obj: Any) -> Any:
-    """Convert numpy scalars/arrays, dataclasses, named tuples and NaN to JSON-able values."""
-    if obj is None or isinstance(obj, (bool, str)):
-        return obj
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return _f(obj)
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.kind in "biuf":
-            return _jsonable(obj.tolist())
-        return [str(v) for v in obj.reshape(-1)]
-    if hasattr(obj, "_asdict"):
-        return _jsonable(obj._asdict())
-    if hasattr(obj, "__dataclass_fields__"):
-        return _jsonable({k: getattr(obj, k) for k in obj.__dataclass_fields__})
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    with contextlib.suppress(TypeError, ValueError):
-        return _f(obj)
-    return str(obj)

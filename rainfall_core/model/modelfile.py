@@ -30,6 +30,7 @@ from rainfall_core import __version__
 from rainfall_core.arrayfile import read_npz
 from rainfall_core.errors import ModelFileError
 from rainfall_core.fileio import atomic_open
+from rainfall_core.jsonable import jsonable
 from rainfall_core.model.basis import PolynomialBasis
 from rainfall_core.model.moe import ExpertNode, GateNode, MixtureOfExperts
 from rainfall_core.model.vb_linear import VBLinearRegression
@@ -42,25 +43,6 @@ MODEL_EXTENSION = ".rfm"
 _HEADER = "header"
 _BASIS_FIELDS = ("x_mean", "x_std", "terms", "phi_mean", "phi_std")
 _MODEL_FIELDS = ("mean", "cov", "cov_factor", "bounds")
-
-
-def _jsonable(value: Any) -> Any:
-    """Plain JSON types; non-finite floats become None (JSON has no NaN/inf)."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if value is None or isinstance(value, str):
-        return value
-    return str(value)
 
 
 def _checksum(header: dict[str, Any], arrays: dict[str, np.ndarray]) -> str:
@@ -125,7 +107,7 @@ def save_model(model: MixtureOfExperts, path: str | os.PathLike[str], *, extra: 
         "extra": extra or {},
         "arrays": {k: {"dtype": v.dtype.str, "shape": list(v.shape)} for k, v in sorted(arrays.items())},
     }
-    header = _jsonable(header)
+    header = jsonable(header)
     header["checksum"] = _checksum(header, arrays)
     blob = np.frombuffer(json.dumps(header, indent=1, allow_nan=False).encode("utf-8"), dtype=np.uint8)
     with atomic_open(path, "wb") as handle:

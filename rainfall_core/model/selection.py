@@ -41,6 +41,7 @@ import numpy as np
 
 from rainfall_core.config import Section
 from rainfall_core.errors import ConfigError, DataError
+from rainfall_core.jsonable import finite
 from rainfall_core.model import tree
 from rainfall_core.model.crossval import DEFAULT_FOLDS, Folds, make_folds
 from rainfall_core.model.settings import ModelConfig
@@ -310,10 +311,6 @@ class Score:
                 "elbo": self.elbo, "fit_s": self.fit_s, "n_terms": self.n_terms, "error": self.error}
 
 
-def _finite(v: float) -> float | None:
-    return float(v) if math.isfinite(v) else None
-
-
 def _score(c: Candidate, parts: list[dict[str, Any]], stage: str) -> Score:
     """Pool the out-of-fold results of one candidate into its scores."""
     parts = sorted(parts, key=lambda p: p["k"])  # fold order, not completion order: same sums
@@ -324,7 +321,7 @@ def _score(c: Candidate, parts: list[dict[str, Any]], stage: str) -> Score:
     keep = err < FILTER_CUTOFF
     d = y - pred
     return Score(
-        candidate=c, lpd=_finite(float(np.mean(logp))), rmse=float(np.sqrt(np.mean(d * d))),
+        candidate=c, lpd=finite(float(np.mean(logp))), rmse=float(np.sqrt(np.mean(d * d))),
         mae=float(np.mean(np.abs(d))),
         rmse_25=float(np.sqrt(np.mean(d[keep] ** 2))) if np.any(keep) else None,
         retention_25=float(np.mean(keep)), elbo=float(np.mean([p["elbo"] for p in parts])),

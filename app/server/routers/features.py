@@ -8,9 +8,10 @@ from fastapi import APIRouter, Request, Response
 
 from app.server import schemas
 from app.server.builds import answer_when_built
-from app.server.convert import floats, optional_floats, settings_model
+from app.server.convert import floats, settings_model
 from app.server.deps import DatasetQuery, DatasetQueryDep, StateDep
 from app.state import DatasetSettings, InspectorState
+from rainfall_core.jsonable import finite_list
 
 router = APIRouter(prefix="/api/sessions/{session_id}/recordings/{recording}/features", tags=["features"])
 
@@ -39,7 +40,7 @@ async def get_features(request: Request, session_id: str, recording: str, state:
         names = list(window_feature_names(list(state.frame_table(settings, recording).names)))
         return schemas.WindowFeatures(session_id=session_id, recording=recording, settings=settings_model(settings),
                                       feature_names=names, t_s=floats(tl.window_t_s),
-                                      X=[floats(r) for r in tl.X], target_mmh=optional_floats(tl.target_mmh))
+                                      X=[floats(r) for r in tl.X], target_mmh=finite_list(tl.target_mmh))
 
     return await answer_when_built(request, state, ("features", settings, recording), "window features", build,
                                    ready=state.timeline_ready(settings, recording))

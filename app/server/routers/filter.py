@@ -5,7 +5,6 @@ the bounded cache, or an imported model) they are built in the background (202 w
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -13,11 +12,12 @@ from fastapi import APIRouter, Query, Request, Response
 
 from app.server import schemas
 from app.server.builds import answer_when_built
-from app.server.convert import floats, optional_floats
+from app.server.convert import floats
 from app.server.deps import ModelDep, SplitDep, StateDep
 from app.server.limits import MAX_CURVE_POINTS
 from app.server.params import param_query
 from rainfall_core.evaluation import rmse
+from rainfall_core.jsonable import finite, finite_list
 from rainfall_core.settings import CUTOFF
 
 router = APIRouter(prefix="/api/models/{model_id}/filter", tags=["filter"])
@@ -36,7 +36,7 @@ async def filter_at(request: Request, entry: ModelDep, state: StateDep, split: S
         y, pred, _ = state.evaluation_points(entry.id).select(split)
         rmse_kept = float(r.rmse)
         return schemas.FilterResponse(model_id=entry.id, split=split, cutoff=cutoff,
-                                      rmse_mmh=rmse_kept if math.isfinite(rmse_kept) else None,
+                                      rmse_mmh=finite(rmse_kept),
                                       rmse_all_mmh=rmse(y, pred),
                                       retention=float(r.retention), n_kept=int(r.n_kept), n=int(r.n))
 
@@ -56,7 +56,7 @@ async def filter_curve(request: Request, entry: ModelDep, state: StateDep, split
         c = state.filter_curve(split=split, model_id=entry.id)
         keep = thin_indices(len(c.cutoffs), max_points)
         return schemas.CurveResponse(model_id=entry.id, split=split, cutoffs=floats(c.cutoffs[keep]),
-                                     rmse_mmh=optional_floats(c.rmse[keep]), retention=floats(c.retention[keep]))
+                                     rmse_mmh=finite_list(c.rmse[keep]), retention=floats(c.retention[keep]))
 
     return await answer_when_built(request, state, ("filter-curve", entry.id, split, max_points),
                                    "the model's evaluation points", build,

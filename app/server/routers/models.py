@@ -13,10 +13,11 @@ from typing import Any
 from fastapi import APIRouter, status
 
 from app.server import schemas
-from app.server.convert import job_info, json_safe, model_info
+from app.server.convert import job_info, model_info
 from app.server.deps import ModelDep, StateDep
 from app.state import DatasetSettings, ForbiddenPathError, InspectorState, UnknownIdError
 from rainfall_core.errors import DataError, RainfallError
+from rainfall_core.jsonable import jsonable
 from rainfall_core.model import ModelConfig
 
 router = APIRouter(tags=["models"])
@@ -96,7 +97,7 @@ def get_model(entry: ModelDep, state: StateDep) -> schemas.ModelInfo:
             summary="Scores on train and val: rainfall_core.evaluation.evaluate (per split metrics, retention, "
                     "calibration)")
 def get_metrics(entry: ModelDep) -> dict:
-    return json_safe(entry.metrics)
+    return jsonable(entry.metrics)
 
 
 @router.post("/api/models/{model_id}/activate", response_model=schemas.ModelInfo,
