@@ -25,10 +25,11 @@ from typing import Any
 
 import numpy as np
 
+from rainfall_core import settings as S
 from rainfall_core.errors import ConfigError, DataError, RainfallError
 
-#: Sizes a sweep may ask for (m) and at most how many.
-MIN_SIZE_M, MAX_SIZE_M, MAX_SIZES = 2.0, 60.0, 8
+#: At most this many sizes in one sweep (each size obeys the crop box's rule, settings.CROP_SIZE_M).
+MAX_SIZES = 8
 DEFAULT_SIZES_M = (6.0, 8.0, 10.0, 12.0, 15.0, 20.0)
 
 
@@ -79,9 +80,9 @@ class CropSweeps:
         sizes = tuple(sorted({float(s) for s in (sizes_m or DEFAULT_SIZES_M)}))
         if not 1 <= len(sizes) <= MAX_SIZES:
             raise DataError(f"sizes_m: give 1..{MAX_SIZES} crop-box sizes, got {len(sizes)}")
-        bad = [s for s in sizes if not MIN_SIZE_M <= s <= MAX_SIZE_M]
+        bad = [s for s in sizes if not S.CROP_SIZE_M.ok(s)]
         if bad:
-            raise DataError(f"sizes_m: crop-box sizes must be within {MIN_SIZE_M:g}..{MAX_SIZE_M:g} m, got {bad}")
+            raise DataError(f"sizes_m: crop-box sizes must be {S.CROP_SIZE_M.rule()} m, got {bad}")
         gate = {k: v for k, v in (gate or {}).items() if v is not None}
         try:  # checked now (DatasetSettings applies the settings home's rules), not in the thread
             self.state.validate_settings(replace(self.state.default_settings(sid), **gate))

@@ -334,10 +334,8 @@ class InspectorState:
         S.NOISE.check(settings.noise)
         S.CROP_SIZE_M.check(settings.crop_size_m)
         S.DURATION_S.check(settings.duration_s)
-        frames = settings.duration_s * session.frame_rate_hz
-        if abs(frames - round(frames)) > 1e-6:
-            raise DataError(f"duration_s = {settings.duration_s} s is not a whole number of frames at "
-                            f"{session.frame_rate_hz:g} Hz")
+        S.window_frames(settings.duration_s, session.frame_rate_hz)
+        S.step_frames(settings.step_s, session.frame_rate_hz)
         if settings.gate_overridden:  # merged with the manifest's gate (e.g. only intensity_max given)
             from rainfall_core.errors import ConfigError
             from rainfall_core.pipeline import DatasetConfig

@@ -110,11 +110,11 @@ class DatasetConfig:
 
     @property
     def frames_per_window(self) -> int:
-        return _whole_frames(self.duration_s, self.session.frame_rate_hz, "duration_s")
+        return S.window_frames(self.duration_s, self.session.frame_rate_hz)
 
     @property
     def step_frames(self) -> int:
-        return _whole_frames(self.step_s, self.session.frame_rate_hz, "step_s")
+        return S.step_frames(self.step_s, self.session.frame_rate_hz)
 
     @property
     def feature_names(self) -> tuple[str, ...]:
@@ -149,13 +149,6 @@ class DatasetConfig:
         return cls.from_session(load_session(path), **overrides)
 
 
-def _whole_frames(seconds: float, rate_hz: float, key: str) -> int:
-    frames = seconds * rate_hz
-    if abs(frames - round(frames)) > 1e-6 or round(frames) < 1:
-        raise ConfigError(f"{key} = {seconds} s is not a whole number (>= 1) of frames at {rate_hz} Hz")
-    return int(round(frames))
-
-
 def _parse(session: Session, table: dict[str, Any], where: str) -> DatasetConfig:
     sec = Section(table, where)
     # ``scene_extent_m`` belongs to the experiments runner (the largest crop box a scene allows);
@@ -182,7 +175,11 @@ def _parse(session: Session, table: dict[str, Any], where: str) -> DatasetConfig
                         step_s=S.STEP_S.read(sec), noise=noise, gate=gate, frame_features=frame_names,
                         workers=workers, cache=sec.bool("cache", True))
     sec.reject_unknown()
-    cfg.frames_per_window, cfg.step_frames  # noqa: B018  (validate now, not deep inside a worker)
+    # validate now, not deep inside a worker
+    S.window_frames(cfg.duration_s, session.frame_rate_hz, where)
+    S.step_frames(cfg.step_s, session.frame_rate_hz, where)
+    if noise.mode == "background":
+        S.check_voxel_grid(box.extent_m, noise.voxel_m, where)
     return cfg
 
 

@@ -29,7 +29,8 @@ __all__ = [
     "SUPPORT_MMH", "WINDOW_REL", "WINDOW_FLOOR_MMH", "CUTOFF", "DEFAULT_CUTOFFS", "MAX_THRESHOLDS", "PLATFORMS",
     "DISDROMETER_STAMPS", "DEFAULT_DISDROMETER_STAMP", "DatasetSettings", "DATASET_PARAMS", "MODEL_PARAMS", "describe",
     "check_cutoffs", "INTENSITY_MIN", "INTENSITY_MAX", "EXCLUDE_BOX_M", "MAX_EXCLUDE_BOXES", "check_exclude_boxes",
-    "check_intensity_range",
+    "check_intensity_range", "MAX_VOXELS", "MIN_WINDOW_FRAMES", "MIN_STEP_FRAMES", "window_frames", "step_frames",
+    "check_voxel_grid",
 ]
 
 
@@ -197,6 +198,9 @@ CROP_SIZE_M = Param("crop_size_m", 10.0, 0.0, 100.0, minimum_open=True, unit="m"
 #: The crop box's z range in the sensor frame (also z_min_m < z_max_m, checked by the crop box).
 Z_MIN_M = Param("z_min_m", -1.0, unit="m", help="bottom of the crop box in the sensor frame")
 Z_MAX_M = Param("z_max_m", 4.0, unit="m", help="top of the crop box in the sensor frame")
+#: A window holds at least two frames (its std features are 0 over one); windows step by at least one.
+MIN_WINDOW_FRAMES = 2
+MIN_STEP_FRAMES = 1
 DURATION_S = Param("duration_s", 10.0, 0.0, 120.0, minimum_open=True, unit="s",
                    help="sampling duration of a window (paper: 5, 10, 15); a whole number of frames")
 STEP_S = Param("step_s", 1.0, 0.0, 120.0, minimum_open=True, unit="s",
@@ -206,7 +210,10 @@ NOISE = Param("noise", "none", choices=NOISE_MODES, help="rain-noise extraction 
 #: ``noise = "label"``: classes that are rain, and the per-point field holding the class.
 RAIN_LABELS: tuple[int, ...] = (1,)
 LABEL_FIELD = "label"
-VOXEL_M = Param("voxel_m", 0.1, 0.0, minimum_open=True, unit="m", help="noise = background: voxel side")
+#: noise = background: the voxel side is at least 1 cm (finer than any lidar's range precision,
+#: ~2 cm) and the crop box holds at most MAX_VOXELS of them (an int32 count each: 200 MB).
+VOXEL_M = Param("voxel_m", 0.1, 0.01, unit="m", help="noise = background: voxel side")
+MAX_VOXELS = 50_000_000
 STATIC_FRACTION = Param("static_fraction", 0.5, 0.0, 1.0, minimum_open=True, maximum_open=True,
                         help="noise = background: a voxel occupied in more frames than this is static")
 MAP_DISTANCE_M = Param("map_distance_m", 0.2, 0.0, minimum_open=True, unit="m",
@@ -376,6 +383,39 @@ class DatasetSettings:
         enters only when set: keys of settings without it stay what they were."""
         return (round(self.duration_s, 6), round(self.crop_size_m, 6), round(self.step_s, 6), self.noise,
                 self.platforms, *self.gate_key())
+
+
+def _whole_frames(seconds: float, rate_hz: float, key: str, minimum: int, where: str) -> int:
+    frames = seconds * rate_hz
+    if abs(frames - round(frames)) > 1e-6 or round(frames) < minimum:
+        prefix = f"{where}: " if where else ""
+        raise ConfigError(f"{prefix}{key} = {seconds:g} s is not a whole number of frames at {rate_hz:g} Hz "
+                          f"(at least {minimum})")
+    return int(round(frames))
+
+
+def window_frames(duration_s: float, rate_hz: float, where: str = "") -> int:
+    """Frames J of a window of ``duration_s`` at ``rate_hz``: a whole number, at least
+    :data:`MIN_WINDOW_FRAMES` (ConfigError naming ``where`` and ``duration_s``)."""
+    return _whole_frames(duration_s, rate_hz, DURATION_S.key, MIN_WINDOW_FRAMES, where)
+
+
+def step_frames(step_s: float, rate_hz: float, where: str = "") -> int:
+    """Frames between window starts: a whole number, at least :data:`MIN_STEP_FRAMES`."""
+    return _whole_frames(step_s, rate_hz, STEP_S.key, MIN_STEP_FRAMES, where)
+
+
+def check_voxel_grid(extent_m: Sequence[float], voxel_m: float, where: str = "") -> int:
+    """Voxels of side ``voxel_m`` in a box of ``extent_m`` (x, y, z sizes, m): at most
+    :data:`MAX_VOXELS` (ConfigError naming ``where``, the voxel and the box)."""
+    count = 1
+    for e in extent_m:
+        count *= max(math.ceil(float(e) / voxel_m - 1e-9), 1)
+    if count > MAX_VOXELS:
+        prefix = f"{where}: " if where else ""
+        raise ConfigError(f"{prefix}{VOXEL_M.key} = {voxel_m:g} m cuts the {' x '.join(f'{e:g}' for e in extent_m)} m "
+                          f"crop box into {count:,} voxels (at most {MAX_VOXELS:,}): give a larger voxel_m")
+    return count
 
 
 def check_cutoffs(values: Any, where: str = "") -> tuple[float, ...]:

@@ -34,9 +34,9 @@ def test_the_gate_removes_boxed_points_and_intensities_outside_the_range() -> No
     assert PointGate().apply(pts) is pts and not PointGate().active and PointGate().key == {}
     one_sided = parse_gate([], None, 10.0, "w")
     assert one_sided.intensity_range == (-np.inf, 10.0)
-    with pytest.raises(ConfigError, match=r"d.toml \[features\] exclude_boxes\[0\].*minimum must be below"):
+    with pytest.raises(ConfigError, match=r"d.toml \[features\]: exclude_boxes\[0\] = .*x_min must be below x_max"):
         parse_gate([[1, 0, 0, 0, 1, 1]], None, None, "d.toml [features]")
-    with pytest.raises(ConfigError, match=r"exclude_boxes\[0\]: an exclusion box is .*6 finite numbers"):
+    with pytest.raises(ConfigError, match=r"d.toml \[features\]: exclude_boxes\[0\] must be 6 numbers"):
         parse_gate([[1, 2, 3]], None, None, "d.toml [features]")
     with pytest.raises(ConfigError, match="intensity_min .* must not be above"):
         parse_gate([], 30.0, 20.0, "d.toml [features]")
@@ -46,7 +46,7 @@ def test_the_gate_removes_boxed_points_and_intensities_outside_the_range() -> No
 def test_the_manifest_gate_reaches_the_features(sim_session_dir) -> None:
     session = load_session(sim_session_dir)
     plain = DatasetConfig.from_session(session)
-    gated = DatasetConfig.from_session(session, exclude_boxes=[BOX], intensity_min=0.0, intensity_max=1e9)
+    gated = DatasetConfig.from_session(session, exclude_boxes=[BOX], intensity_min=0.0, intensity_max=255.0)
     assert gated.gate.active and gated.gate.exclusions[0].as_list() == BOX
     i = 400
     rec = session.recordings[0]
@@ -67,13 +67,13 @@ def test_the_api_shows_the_gate_and_each_models_dataset(sim_session_dir) -> None
 
     session = load_session(sim_session_dir)
     gated = replace(session, feature_defaults={**session.feature_defaults, "exclude_boxes": [BOX],
-                                               "intensity_min": 0.0, "intensity_max": 1e9})
+                                               "intensity_min": 0.0, "intensity_max": 255.0})
     state = InspectorState([gated])
     try:
         state.train(ModelConfig(), state.default_settings(), activate=True)
         client = TestClient(create_app(state))
         info = client.get("/api/sessions/sim-fixture").json()
-        assert info["point_gate"] == {"exclude_boxes": [BOX], "intensity_range": [0.0, 1e9]}
+        assert info["point_gate"] == {"exclude_boxes": [BOX], "intensity_range": [0.0, 255.0]}
         (m,) = client.get("/api/models").json()
         d = m["details"]
         problem = state.problem(state.default_settings())
@@ -97,8 +97,8 @@ def test_the_api_shows_the_gate_and_each_models_dataset(sim_session_dir) -> None
         models = {m["id"]: m for m in client.get("/api/models").json()}
         assert models[small["model_id"]]["details"]["crop_size_m"] == 6.0 and not models[small["model_id"]]["active"]
         assert models[small["model_id"]]["name"] == "crop 6 m"
-        r = client.post("/api/crop-sweep", json={"sizes_m": [0.5]})
-        assert r.status_code == 422 and "2..60 m" in r.json()["detail"]
+        r = client.post("/api/crop-sweep", json={"sizes_m": [150.0]})  # the crop box's own rule
+        assert r.status_code == 422 and "> 0 and <= 100 m" in r.json()["detail"]
         assert client.get("/api/crop-sweep/c99").status_code == 404
     finally:
         state.close()

@@ -524,14 +524,8 @@ def check_runs(cfg: ExperimentConfig, limits: SessionLimits) -> None:
             if limits.scene_extent_m is not None and d.crop_size_m > limits.scene_extent_m:
                 raise ConfigError(f"{where}: crop box of {d.crop_size_m:g} m is larger than the scene "
                                   f"({limits.scene_extent_m:.1f} m across, {limits.source})")
-            frames = d.duration_s * limits.frame_rate_hz
-            if abs(frames - round(frames)) > 1e-6 or round(frames) < 2:
-                raise ConfigError(f"{where}: duration_s = {d.duration_s:g} is not a whole number (>= 2) "
-                                  f"of frames at {limits.frame_rate_hz:g} Hz")
-            steps = d.step_s * limits.frame_rate_hz
-            if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
-                raise ConfigError(f"{where}: step_s = {d.step_s:g} is not a whole number of frames "
-                                  f"at {limits.frame_rate_hz:g} Hz")
+            S.window_frames(d.duration_s, limits.frame_rate_hz, where)
+            S.step_frames(d.step_s, limits.frame_rate_hz, where)
             longest = max((u for r in recs for u in limits.usable_segment_s[r]), default=0.0)
             if d.duration_s > longest:
                 raise ConfigError(f"{where}: duration_s = {d.duration_s:g} s is longer than every usable "

@@ -18,9 +18,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from rainfall_core import settings as S
 from rainfall_core.errors import ConfigError
 
 
@@ -32,16 +34,11 @@ class ExclusionBox:
     upper: tuple[float, float, float]
 
     @classmethod
-    def from_list(cls, values: Sequence[float], where: str) -> ExclusionBox:
-        """From ``[x_min, y_min, z_min, x_max, y_max, z_max]``; ConfigError naming ``where``."""
-        v = [float(x) for x in values]
-        if len(v) != 6 or not all(np.isfinite(v)):
-            raise ConfigError(f"{where}: an exclusion box is [x_min, y_min, z_min, x_max, y_max, z_max] (6 finite "
-                              f"numbers, m), got {list(values)}")
-        lo, hi = tuple(v[:3]), tuple(v[3:])
-        if not all(a < b for a, b in zip(lo, hi)):
-            raise ConfigError(f"{where}: exclusion box {v}: each minimum must be below its maximum")
-        return cls(lower=lo, upper=hi)  # type: ignore[arg-type]
+    def from_list(cls, values: Sequence[float], where: str = "exclusion box") -> ExclusionBox:
+        """From ``[x_min, y_min, z_min, x_max, y_max, z_max]``, checked by the settings home's rule
+        (:func:`rainfall_core.settings.check_exclude_boxes`); ConfigError naming ``where``."""
+        (v,) = S.check_exclude_boxes([values], where)
+        return cls(lower=(v[0], v[1], v[2]), upper=(v[3], v[4], v[5]))
 
     def as_list(self) -> list[float]:
         return [*map(float, self.lower), *map(float, self.upper)]
@@ -101,27 +98,13 @@ class PointGate:
         return points[self.keep(points)]
 
 
-def parse_gate(exclude_boxes: Sequence[Sequence[float]], intensity_min: float | None, intensity_max: float | None,
-               where: str) -> PointGate:
-    """A :class:`PointGate` from the ``[features]`` keys (ConfigError naming ``where`` and the key)."""
-    if not isinstance(exclude_boxes, (list, tuple)):
-        raise ConfigError(f"{where}: 'exclude_boxes' must be an array of [x_min, y_min, z_min, x_max, y_max, z_max]")
-    boxes = []
-    for i, b in enumerate(exclude_boxes):
-        numbers = isinstance(b, (list, tuple)) and all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) for v in b)
-        if not numbers:
-            raise ConfigError(f"{where}: exclude_boxes[{i}] must be 6 numbers [x_min, y_min, z_min, x_max, y_max, "
-                              f"z_max], got {b!r}")
-        boxes.append(ExclusionBox.from_list(b, f"{where} exclude_boxes[{i}]"))
-    if (intensity_min is None) != (intensity_max is None):
-        lo = -np.inf if intensity_min is None else float(intensity_min)
-        hi = np.inf if intensity_max is None else float(intensity_max)
-        rng: tuple[float, float] | None = (lo, hi)
-    elif intensity_min is None:
-        rng = None
-    else:
-        rng = (float(intensity_min), float(intensity_max))  # type: ignore[arg-type]
-    if rng is not None and not rng[0] <= rng[1]:
-        raise ConfigError(f"{where}: intensity_min ({rng[0]}) must not be above intensity_max ({rng[1]})")
-    return PointGate(exclusions=tuple(boxes), intensity_range=rng)
+def parse_gate(exclude_boxes: Any, intensity_min: Any, intensity_max: Any, where: str) -> PointGate:
+    """A :class:`PointGate` from the ``[features]`` keys of a manifest, a dataset config or a
+    request, each checked by the settings home's rules (:func:`rainfall_core.settings.check_exclude_boxes`:
+    6 numbers within +-100 m, at most 16 boxes; :func:`~rainfall_core.settings.check_intensity_range`:
+    0..255); ConfigError naming ``where`` and the key. One bound alone keeps everything beyond it."""
+    boxes = S.check_exclude_boxes(exclude_boxes, where)
+    lo, hi = S.check_intensity_range(intensity_min, intensity_max, where)
+    rng = None if lo is None and hi is None else (-np.inf if lo is None else lo, np.inf if hi is None else hi)
+    return PointGate(exclusions=tuple(ExclusionBox(lower=(b[0], b[1], b[2]), upper=(b[3], b[4], b[5])) for b in boxes),
+                     intensity_range=rng)

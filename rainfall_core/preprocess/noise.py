@@ -93,6 +93,7 @@ class VoxelGrid:
     def __init__(self, box: CropBox, voxel_m: float) -> None:
         self.box = box
         self.voxel_m = float(voxel_m)
+        S.check_voxel_grid(box.extent_m, self.voxel_m, "noise = background")
         self.shape = tuple(int(np.ceil(e / voxel_m - 1e-9)) for e in box.extent_m)
         self.size = int(np.prod(self.shape))
 
