@@ -185,7 +185,7 @@ def test_sweep_values_checked_against_the_session(tmp_path):
     with pytest.raises(ConfigError, match=r"'crop'.*no stationary recordings in the session"):
         check_runs(cfg, limits(platforms={"moving": "moving"}, usable_segment_s={"moving": (100.0,)},
                                validation_s={"moving": (20.0,)}))
-    with pytest.raises(ConfigError, match=r"duration_s = 10 s is not a whole number of frames at 0.15 Hz \(at least 2\)"):
+    with pytest.raises(ConfigError, match=r"duration_s = 10 s is not a whole number of frames at 0.15 Hz \(at least 2"):
         check_runs(cfg, limits(frame_rate_hz=0.15))
 
 
