@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar, cast
 
@@ -405,15 +405,16 @@ def step_frames(step_s: float, rate_hz: float, where: str = "") -> int:
     return _whole_frames(step_s, rate_hz, STEP_S.key, MIN_STEP_FRAMES, where)
 
 
-def check_voxel_grid(extent_m: Sequence[float], voxel_m: float, where: str = "") -> int:
+def check_voxel_grid(extent_m: Iterable[float], voxel_m: float, where: str = "") -> int:
     """Voxels of side ``voxel_m`` in a box of ``extent_m`` (x, y, z sizes, m): at most
     :data:`MAX_VOXELS` (ConfigError naming ``where``, the voxel and the box)."""
+    extent = [float(e) for e in extent_m]
     count = 1
-    for e in extent_m:
+    for e in extent:
         count *= max(math.ceil(float(e) / voxel_m - 1e-9), 1)
     if count > MAX_VOXELS:
         prefix = f"{where}: " if where else ""
-        raise ConfigError(f"{prefix}{VOXEL_M.key} = {voxel_m:g} m cuts the {' x '.join(f'{e:g}' for e in extent_m)} m "
+        raise ConfigError(f"{prefix}{VOXEL_M.key} = {voxel_m:g} m cuts the {' x '.join(f'{e:g}' for e in extent)} m "
                           f"crop box into {count:,} voxels (at most {MAX_VOXELS:,}): give a larger voxel_m")
     return count
 
