@@ -119,6 +119,8 @@ class ModelEntry:
     created_s: float
     train_time_s: float | None = None
     metrics: dict[str, Any] = field(default_factory=dict)
+    #: Warnings about its dataset (the problem's ``metadata["warnings"]``, e.g. all-zero features).
+    dataset_warnings: tuple[str, ...] = ()
 
     @property
     def depth(self) -> int:
@@ -441,15 +443,18 @@ class InspectorState:
         """Register a fitted model, evaluate it on its dataset and (by default: if it is the first)
         make it active."""
         metrics: dict[str, Any] = {}
+        warnings: tuple[str, ...] = ()
         problem = self._problems.get(settings)
         if problem is not None:
             from rainfall_core.evaluation import evaluate
 
             metrics = evaluate(model, problem)
+            warnings = tuple(problem.metadata.get("warnings", ()))
         with self._lock:
             mid = self._next_model_id()
             entry = ModelEntry(id=mid, name=name or mid, model=model, settings=settings, source=source,
-                               created_s=time.time(), train_time_s=train_time_s, metrics=metrics)
+                               created_s=time.time(), train_time_s=train_time_s, metrics=metrics,
+                               dataset_warnings=warnings)
             self._models[mid] = entry
             make_active = self._active_model_id is None if activate is None else activate
         if make_active:

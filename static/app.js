@@ -35,6 +35,12 @@ async function api(path, options = {}) {
   return body;
 }
 
+// A model's warnings in a few words (the whole text is the label's title): the core's all-zero-features
+// warning starts with its name (pipeline.ALL_ZERO_FEATURES); the other is the support warning.
+function warningLabel(w) {
+  return w.startsWith("all-zero features") ? "all-zero features" : "targets outside the support";
+}
+
 function toast(message) {
   ui.toast.textContent = message;
   ui.toast.hidden = false;
@@ -462,7 +468,7 @@ async function loadModels() {
     if (m.active) tr.className = "active";
     tr.innerHTML = `<td><input type="checkbox" class="compare-box" ${page.compare.has(m.id) ? "checked" : ""}></td>
       <td>${m.id}</td><td>${escapeHtml(m.name)}${(m.warnings || []).map(w =>
-        ` <span class="warning" title="${escapeHtml(w)}">⚠ targets outside the support</span>`).join("")}</td><td>${m.depth}</td><td>${m.thresholds_mmh.join(", ")}</td><td>${m.degree}</td>
+        ` <span class="warning" title="${escapeHtml(w)}">⚠ ${warningLabel(w)}</span>`).join("")}</td><td>${m.depth}</td><td>${m.thresholds_mmh.join(", ")}</td><td>${m.degree}</td>
       ${detailCells(m.details)}
       <td>${fmt(valRmse(m))}</td><td class="rmse-truth">${fmt(valTruth(m)[0])}</td><td>${fmt(valTruth(m)[1])}</td>
       <td>${fmt(m.train_time_s, 2)}</td>

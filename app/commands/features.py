@@ -81,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {out}: {len(problem.y_train)} training and {len(problem.y_val)} validation windows, "
           f"{problem.n_features} features ({', '.join(problem.feature_names)}); crop {cfg.box.size_m:g} m, "
           f"{cfg.duration_s:g} s windows every {cfg.step_s:g} s, noise '{cfg.noise.mode}'", file=sys.stderr)
+    for warning in problem.metadata.get("warnings", []):  # e.g. all-zero features, naming the gate
+        print(f"rainfall: warning: {warning}", file=sys.stderr)
     partial = problem.metadata.get("partial")
     if partial:
         for name, rec in partial["recordings"].items():

@@ -32,7 +32,7 @@ def model_info(state: InspectorState, entry: ModelEntry) -> schemas.ModelInfo:
                          if split in ("train", "val") and block and "truth" in block}),
         reference=jsonable({split: block["reference"] for split, block in entry.metrics.items()
                              if split in ("train", "val") and block and "reference" in block}),
-        warnings=[w for w in (getattr(entry.model, "support_warning", None),) if w],
+        warnings=[w for w in (getattr(entry.model, "support_warning", None), *entry.dataset_warnings) if w],
         details=dataset_details(state, entry))
 
 

@@ -158,6 +158,9 @@ class WindowFeatures(BaseModel):
     t_s: list[float] = Field(description="window centre times, s")
     X: list[list[float]]
     target_mmh: list[float | None] = Field(description="window target; null where the ground truth is trimmed")
+    warnings: list[str] = Field(default=[], description="e.g. all-zero features: the stage (crop box, noise "
+                                                        "extraction, exclusion boxes, intensity range) that "
+                                                        "removed every point")
 
 
 # ---- prediction ----------------------------------------------------------------------------

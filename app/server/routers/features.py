@@ -35,12 +35,16 @@ async def get_features(request: Request, session_id: str, recording: str, state:
 
     def build() -> schemas.WindowFeatures:
         from rainfall_core.features import window_feature_names
+        from rainfall_core.pipeline import empty_features_warning
 
         tl = state.timeline(settings, recording, model_id=None)
-        names = list(window_feature_names(list(state.frame_table(settings, recording).names)))
+        table = state.frame_table(settings, recording)
+        names = list(window_feature_names(list(table.names)))
+        empty = empty_features_warning(state.dataset_config(settings), {recording: table.n_points})
         return schemas.WindowFeatures(session_id=session_id, recording=recording, settings=settings_model(settings),
                                       feature_names=names, t_s=floats(tl.window_t_s),
-                                      X=[floats(r) for r in tl.X], target_mmh=finite_list(tl.target_mmh))
+                                      X=[floats(r) for r in tl.X], target_mmh=finite_list(tl.target_mmh),
+                                      warnings=[empty] if empty else [])
 
     return await answer_when_built(request, state, ("features", settings, recording), "window features", build,
                                    ready=state.timeline_ready(settings, recording))
