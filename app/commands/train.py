@@ -28,7 +28,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help=f"tree depth (0 = one expert; {DEPTH.rule()}); default from the config, else {DEPTH.default}")
     p.add_argument("--thresholds", default=None,
                    help="comma-separated gate thresholds in level order, mm/h (fixes the depth: 2^D - 1 values)")
-    p.add_argument("--out", type=Path, required=True, help="model file to write (e.g. model.npz)")
+    p.add_argument("--out", type=Path, required=True, help="model file to write (e.g. model.rfm)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file (never an input)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)

@@ -11,7 +11,8 @@ from app.state import InspectorState
 from rainfall_core.model.modelfile import MODEL_EXTENSION
 
 router = APIRouter(prefix="/api/sessions", tags=["sessions"])
-MODEL_SUFFIXES = (MODEL_EXTENSION, ".json", ".npz")  # ours, and names users gave with --out
+#: Model files: ours (.rfm), and .npz names users gave with --out (the header says what a file is).
+MODEL_SUFFIXES = (MODEL_EXTENSION, ".npz")
 
 
 def session_info(state: InspectorState, sid: str) -> schemas.SessionInfo:

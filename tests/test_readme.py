@@ -1,0 +1,243 @@
+"""The README is executable: every shell command of its code blocks runs, so a README line that
+fails fails the suite.
+
+Each ``bash`` block runs in a fresh folder, line by line, with small inputs the test prepares:
+``SESSION_DIR`` / ``SESSION`` is the tiny simulated session of the suite, ``run1.bag`` its bag,
+``my_dataset.toml`` a dataset config of it, ``PRESET.toml`` a 10 s preset, ``problem.npz`` a
+problem file of the session (unless the block writes it itself), ``sample_configs/`` the
+repository's. ``rainfall`` commands run in-process (``app.cli.main``) and must exit 0. A command
+that serves or runs until stopped (``serve``, ``demo``, ``--stream``), needs a cluster
+(``--scheduler tcp://``) or runs a study for minutes (``experiment`` without ``--check``) is
+checked by its subcommand's ``--help`` instead: every option the line uses must be one the
+subcommand knows. The synopsis blocks (``rainfall train PROBLEM [--config TOML] ...``) are checked
+the same way. ``python`` blocks run (in the folder of their inputs).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+import shlex
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from app.cli import main
+from rainfall_core.pipeline import DatasetConfig, build_problem
+from rainfall_core.problem import save_problem
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+
+#: A preset of one 10 s recording (VLP-32C, 20 mm/h): what ``PRESET.toml`` stands for.
+TINY_PRESET = """
+[simulation]
+name = "readme"
+sensor = "vlp32c"
+scene = "hall"
+seed = 5
+start_time_s = 1772582400.0
+transition_s = 0.0
+gap_s = 0.0
+[disdrometer]
+interval_s = 0.2
+[output]
+raw_cloud = "none"
+noise_topic = true
+validation_s = 1.0
+[[recordings]]
+name = "stationary"
+platform = "stationary"
+rates_mmh = [20.0]
+segment_duration_s = 10.0
+"""
+
+
+#: What ``my_study.toml`` stands for: a depth sweep on the suite's session.
+STUDY = """
+name = "readme-study"
+[session]
+dir = "{session}"
+[model]
+depth = 1
+[model.thresholds]
+depth_1 = [20.0]
+[[sweeps]]
+name = "d"
+parameter = "depth"
+values = [0, 1]
+"""
+
+
+@dataclass(frozen=True)
+class Command:
+    """One command of a README code block: its text (continuation lines joined) and where."""
+
+    text: str
+    line: int
+    block: int
+    lang: str
+
+
+def readme_blocks() -> list[tuple[str, int, str]]:
+    """(language, first line number, body) of each fenced code block of the README."""
+    out: list[tuple[str, int, str]] = []
+    lang: str | None = None
+    start = 0
+    body: list[str] = []
+    for n, line in enumerate(README.read_text(encoding="utf-8").splitlines(), start=1):
+        if line.startswith("```"):
+            if lang is None:
+                lang, start, body = line[3:].strip(), n + 1, []
+            else:
+                out.append((lang, start, "\n".join(body)))
+                lang = None
+        elif lang is not None:
+            body.append(line)
+    return out
+
+
+def shell_commands() -> list[Command]:
+    """Every command of the shell blocks (``bash``, and the unlabelled synopsis blocks of
+    ``rainfall``): comments dropped, continuation lines (a trailing backslash; a synopsis's
+    indented lines) joined, ``a && b`` split."""
+    commands = []
+    for b, (lang, start, body) in enumerate(readme_blocks()):
+        if lang not in ("bash", "") or (lang == "" and not body.lstrip().startswith("rainfall ")):
+            continue
+        logical: list[list] = []  # [first line number, text]
+        for k, raw in enumerate(body.splitlines()):
+            if not raw.strip() or raw.strip().startswith("#"):
+                continue
+            code = re.sub(r"\s+#.*$", "", raw).rstrip()
+            if logical and (logical[-1][1].endswith("\\") or (lang == "" and raw[:1].isspace())):
+                logical[-1][1] = logical[-1][1].rstrip("\\").rstrip() + " " + code.strip()
+            else:
+                logical.append([start + k, code.strip()])
+        for line, text in logical:
+            commands += [Command(part.strip(), line, b, lang) for part in text.split(" && ")]
+    return commands
+
+
+def needs_help_only(argv: list[str], cmd: Command) -> bool:
+    """Whether a command is checked by ``--help`` instead of run (see the module docstring)."""
+    if cmd.lang == "":  # a synopsis, not a command
+        return True
+    sub = argv[0]
+    return (sub in ("serve", "demo") or "--stream" in argv or "--realtime" in argv
+            or any(a.startswith("tcp://") for a in argv) or (sub == "experiment" and "--check" not in argv))
+
+
+def help_text(sub: str) -> str:
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit) as stop:
+        main([sub, "--help"])
+    assert stop.value.code == 0
+    return out.getvalue()
+
+
+def check_options(argv: list[str], cmd: Command) -> None:
+    """Every ``--option`` of the line is one the subcommand's ``--help`` lists."""
+    known = set(re.findall(r"--[a-z][a-z0-9-]*", help_text(argv[0])))
+    used = {re.sub(r"=.*", "", a.strip("[]|,")) for a in argv if a.lstrip("[").startswith("--")}
+    used |= {u for a in argv for u in re.findall(r"--[a-z][a-z0-9-]*", a)}
+    unknown = sorted(used - known)
+    assert not unknown, f"README.md:{cmd.line}: {cmd.text!r}: rainfall {argv[0]} has no {', '.join(unknown)}"
+
+
+@pytest.fixture(scope="module")
+def inputs(sim_session_dir, tmp_path_factory) -> dict[str, Path]:
+    """The files the README's placeholders stand for."""
+    from rainfall_core.io.session import load_session
+
+    folder = tmp_path_factory.mktemp("readme-inputs")
+    session = load_session(sim_session_dir)
+    manifest = (sim_session_dir / "session.toml").read_text(encoding="utf-8")
+    # A dataset config in the manifest format, elsewhere: the paths it names made absolute.
+    def absolute(m: re.Match[str]) -> str:
+        return f'{m.group(1)} = "{sim_session_dir / m.group(2)}"'
+
+    manifest = re.sub(r'^(bag|csv) = "([^"]+)"', absolute, manifest, flags=re.M)
+    # 15 s windows (the README's line) fit the suite's 40 s segments only without the validation ranges.
+    manifest = re.sub(r"\[\[validation\]\]\n(?:[a-z_]+ = .*\n)+", "", manifest)
+    (folder / "my_dataset.toml").write_text(manifest, encoding="utf-8")
+    (folder / "PRESET.toml").write_text(TINY_PRESET, encoding="utf-8")
+    (folder / "my_study.toml").write_text(STUDY.format(session=sim_session_dir), encoding="utf-8")
+    save_problem(build_problem(DatasetConfig.from_session(session), progress=False), folder / "problem.npz")
+    return {"SESSION_DIR": sim_session_dir, "SESSION": sim_session_dir, "run1.bag": session.recordings[0].bag,
+            "my_dataset.toml": folder / "my_dataset.toml", "PRESET.toml": folder / "PRESET.toml",
+            "my_study.toml": folder / "my_study.toml", "problem.npz": folder / "problem.npz"}
+
+
+def _argv(cmd: Command, inputs: dict[str, Path], prepared: set[str]) -> list[str]:
+    argv = shlex.split(cmd.text)
+    assert argv[0] == "rainfall", cmd
+    out = []
+    for a in argv[1:]:
+        if a in inputs and (a not in ("problem.npz",) or a in prepared):
+            a = str(inputs[a])
+        elif a.startswith("sample_configs/"):
+            a = str(ROOT / a)
+        out.append(a)
+    return out
+
+
+def test_the_readme_has_the_commands_this_test_knows() -> None:
+    cmds = shell_commands()
+    subs = {shlex.split(c.text)[1] for c in cmds if c.text.startswith("rainfall ")}
+    # Every subcommand the README documents with a code block, and the synopsis of each.
+    assert {"train", "tune", "evaluate", "predict", "features", "inspect", "serve", "demo", "simulate",
+            "experiment"} <= subs
+    others = {c.text for c in cmds if not c.text.startswith("rainfall ")}
+    assert others == {"pip install -e '.[test]'", "python3 -m pytest -q"}, others
+
+
+def test_the_install_line_names_the_projects_extra() -> None:
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    assert "test" in extras and {"pytest", "playwright"} <= {re.split(r"[<>=]", d)[0] for d in extras["test"]}
+
+
+@pytest.mark.slow
+def test_every_readme_command_runs(inputs, tmp_path, monkeypatch, capsys) -> None:
+    by_block: dict[int, list[Command]] = {}
+    for c in shell_commands():
+        if c.text.startswith("rainfall "):
+            by_block.setdefault(c.block, []).append(c)
+    for block, cmds in by_block.items():
+        work = tmp_path / f"block{block}"
+        work.mkdir()
+        monkeypatch.chdir(work)
+        # the test's problem file, unless the block writes its own before using it
+        writes_problem = any("--out problem.npz" in c.text for c in cmds)
+        prepared = set() if writes_problem else {"problem.npz"}
+        for cmd in cmds:
+            argv = _argv(cmd, inputs, prepared)
+            if needs_help_only(argv, cmd):
+                check_options(argv, cmd)
+                continue
+            code = main(argv)
+            err = capsys.readouterr().err
+            assert code == 0, f"README.md:{cmd.line}: {cmd.text!r} exited {code}: {err.strip()[-500:]}"
+
+
+def test_the_readme_python_runs(inputs, tmp_path, monkeypatch, capsys) -> None:
+    blocks = [(start, body) for lang, start, body in readme_blocks() if lang == "python"]
+    assert blocks
+    monkeypatch.chdir(inputs["problem.npz"].parent)
+    for start, body in blocks:
+        try:
+            exec(compile(body, f"README.md:{start}", "exec"), {})  # noqa: S102 - the README's own example
+        finally:
+            Path("model.rfm").unlink(missing_ok=True)
+    assert "rmse" not in capsys.readouterr().err
+
+
+def test_a_drifted_line_fails() -> None:
+    # What the checks catch: an option the subcommand does not have, and a command that fails.
+    cmd = Command("rainfall train problem.npz --out m.rfm --depht 3", 1, 0, "bash")
+    with pytest.raises(AssertionError, match="rainfall train has no --depht"):
+        check_options(shlex.split(cmd.text)[1:], cmd)
+    assert main(["train", "missing-problem.npz", "--out", "m.rfm"]) == 2
