@@ -30,27 +30,25 @@ import threading
 import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from rainfall_core import settings as S
 from rainfall_core.cachefile import cache_root, discard, load_arrays, store_arrays
-from rainfall_core.config import Section
+from rainfall_core.dataset import FEATURE_KEYS, DatasetConfig  # noqa: F401  (re-exported: the pipeline's input)
 from rainfall_core.errors import BagError, ConfigError, DataError
-from rainfall_core.features.frame import FRAME_FEATURES, check_feature_names, frame_features
+from rainfall_core.features.frame import frame_features
 from rainfall_core.features.normalizer import SEED as MST_SEED
 from rainfall_core.features.normalizer import TABLE_VERSION as MST_VERSION
 from rainfall_core.features.normalizer import MstNormalizer
-from rainfall_core.features.windows import Windows, compute_windows, mean_over_windows, window_feature_names
+from rainfall_core.features.windows import Windows, compute_windows, mean_over_windows
 from rainfall_core.io.bags import Frame, ReadLoss, iter_clouds, read_float_topic, read_poses, topic_message_count
 from rainfall_core.io.disdrometer import read_disdrometer_csv
 from rainfall_core.io.poses import PoseTrack
-from rainfall_core.io.session import Recording, Session, load_session
-from rainfall_core.preprocess.crop import CropBox
-from rainfall_core.preprocess.exclusion import PointGate, parse_gate
+from rainfall_core.io.session import Recording, Session
+from rainfall_core.preprocess.exclusion import PointGate
 from rainfall_core.preprocess.ground_truth import centre_readings, filter_ground_truth
 from rainfall_core.preprocess.noise import BackgroundModel, MapFilter, NoiseSettings, extract_label, load_map_cloud
 from rainfall_core.problem import RegressionProblem, make_problem
@@ -66,122 +64,6 @@ MIN_FRAMES_PER_CHUNK = 250
 #: Without an explicit worker count, one more worker process per this many frames to featurize
 #: (about 1.5 s of work at ~1 ms per frame), up to the CPU count.
 MIN_FRAMES_PER_WORKER = 1500
-
-#: Keys of ``[features]`` (manifest or dataset config) and of the overrides.
-FEATURE_KEYS = ("noise", "crop_size_m", "z_min_m", "z_max_m", "duration_s", "step_s", "frame_features",
-                "rain_labels", "label_field", "voxel_m", "static_fraction", "map_distance_m", "workers", "cache",
-                "recordings", "exclude_boxes", "intensity_min", "intensity_max")
-
-
-@dataclass(frozen=True)
-class DatasetConfig:
-    """Everything that defines a regression problem built from a session.
-
-    Attributes:
-        session: the parsed manifest (bags, topics, segments, validation ranges).
-        recordings: names of the recordings to use, in order.
-        box: the crop box.
-        duration_s: sampling duration of a window (s); J = duration_s x frame rate.
-        step_s: distance between consecutive window starts (s).
-        noise: noise extraction settings.
-        gate: exclusion boxes and intensity range applied to the noise points after the crop
-            (:class:`rainfall_core.preprocess.exclusion.PointGate`).
-        frame_features: per-frame feature names (window features are mean/std of each).
-        workers: parallel processes (None: one per recording, at most the CPU count).
-        cache: use the on-disk frame-table cache.
-        cache_dir: where it lives (None: the user cache folder).
-        allow_partial: read on past cloud messages a damaged bag cannot deliver and record the
-            loss (``rainfall features --allow-partial``); by default such a bag stops the build
-            with a :class:`BagError` naming bag, topic and position. Partial tables are never cached.
-    """
-
-    session: Session
-    recordings: tuple[str, ...]
-    box: CropBox = CropBox()
-    duration_s: float = S.DURATION_S.default
-    step_s: float = S.STEP_S.default
-    noise: NoiseSettings = NoiseSettings()
-    gate: PointGate = PointGate()
-    frame_features: tuple[str, ...] = FRAME_FEATURES
-    workers: int | None = None
-    cache: bool = True
-    cache_dir: Path | None = field(default=None, compare=False)
-    allow_partial: bool = False
-
-    @property
-    def frames_per_window(self) -> int:
-        return S.window_frames(self.duration_s, self.session.frame_rate_hz)
-
-    @property
-    def step_frames(self) -> int:
-        return S.step_frames(self.step_s, self.session.frame_rate_hz)
-
-    @property
-    def feature_names(self) -> tuple[str, ...]:
-        """Window feature names: ``mean_<f>, std_<f>`` per per-frame feature."""
-        return window_feature_names(self.frame_features)
-
-    @classmethod
-    def from_session(cls, session: Session, *, recordings: Sequence[str] | None = None,
-                     **overrides: Any) -> DatasetConfig:
-        """The session's ``[features]`` defaults, with ``overrides`` (None values ignored) on top."""
-        table = dict(session.feature_defaults)
-        table.update({k: v for k, v in overrides.items() if v is not None})
-        if recordings is not None:
-            table["recordings"] = list(recordings)
-        return _parse(session, table, f"{session.manifest_path} [features]")
-
-    @classmethod
-    def from_settings(cls, session: Session, settings: S.DatasetSettings) -> DatasetConfig:
-        """The config of :class:`~rainfall_core.settings.DatasetSettings` on ``session`` (its
-        ``[features]`` for everything the settings do not choose)."""
-        recordings = None  # every platform: the recordings the session's [features] selects
-        if set(settings.platforms) != set(S.PLATFORMS):
-            recordings = [r.name for r in session.recordings if r.platform in settings.platforms]
-        # the gate keys the settings set replace the manifest's (merged key by key, then checked)
-        return cls.from_session(session, recordings=recordings, crop_size_m=settings.crop_size_m,
-                                duration_s=settings.duration_s, step_s=settings.step_s, noise=settings.noise,
-                                **settings.gate_overrides())
-
-    @classmethod
-    def load(cls, path: str | os.PathLike[str], **overrides: Any) -> DatasetConfig:
-        """From a session directory or a dataset config TOML (the manifest format), plus overrides."""
-        return cls.from_session(load_session(path), **overrides)
-
-
-def _parse(session: Session, table: dict[str, Any], where: str) -> DatasetConfig:
-    sec = Section(table, where)
-    # ``scene_extent_m`` belongs to the experiments runner (the largest crop box a scene allows);
-    # it may sit in a manifest's [features] table and is not a feature option.
-    sec._seen.update(k for k in table if k == "scene_extent_m")
-    names = [r.name for r in session.recordings]
-    recs = tuple(sec.strs("recordings", names))
-    unknown = [r for r in recs if r not in names]
-    if unknown:
-        raise ConfigError(f"{where}: unknown recording(s) {', '.join(unknown)} (known: {', '.join(names)})")
-    if not recs:
-        raise ConfigError(f"{where}: no recordings selected")
-    box = CropBox(size_m=S.CROP_SIZE_M.read(sec), z_min_m=S.Z_MIN_M.read(sec), z_max_m=S.Z_MAX_M.read(sec))
-    noise = NoiseSettings(mode=S.NOISE.read(sec),
-                          rain_labels=tuple(int(v) for v in sec.floats("rain_labels", S.RAIN_LABELS)),
-                          label_field=sec.str("label_field", S.LABEL_FIELD),
-                          voxel_m=S.VOXEL_M.read(sec), static_fraction=S.STATIC_FRACTION.read(sec),
-                          map_distance_m=S.MAP_DISTANCE_M.read(sec))
-    gate = parse_gate(sec._get("exclude_boxes", []), sec.float("intensity_min", None), sec.float("intensity_max", None),
-                      where)
-    frame_names = check_feature_names(sec.strs("frame_features", S.FRAME_FEATURES), where=f"{where} frame_features")
-    workers = sec.int("workers", None, minimum=1)
-    cfg = DatasetConfig(session=session, recordings=recs, box=box, duration_s=S.DURATION_S.read(sec),
-                        step_s=S.STEP_S.read(sec), noise=noise, gate=gate, frame_features=frame_names,
-                        workers=workers, cache=sec.bool("cache", True))
-    sec.reject_unknown()
-    # validate now, not deep inside a worker
-    S.window_frames(cfg.duration_s, session.frame_rate_hz, where)
-    S.step_frames(cfg.step_s, session.frame_rate_hz, where)
-    if noise.mode == "background":
-        S.check_voxel_grid(box.extent_m, noise.voxel_m, where)
-    return cfg
-
 
 # ---------------------------------------------------------------------------------- frame table
 

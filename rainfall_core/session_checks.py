@@ -85,7 +85,7 @@ class SessionCheck:
 
 
 def check_session(cfg: Any) -> SessionCheck:
-    """The checks of ``cfg`` (a :class:`rainfall_core.pipeline.DatasetConfig`): its session's
+    """The checks of ``cfg`` (a :class:`rainfall_core.dataset.DatasetConfig`): its session's
     recordings under its window length and step. Reads the disdrometer log and each bag's index
     (no point is decoded)."""
     from rainfall_core.features.windows import compute_windows

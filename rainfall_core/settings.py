@@ -1,6 +1,6 @@
 """The one home of every user-facing setting: its default, bounds, allowed values and TOML reading.
 
-Every entry point reads these: the TOML parsers (:class:`rainfall_core.pipeline.DatasetConfig`,
+Every entry point reads these: the TOML parsers (:class:`rainfall_core.dataset.DatasetConfig`,
 :func:`rainfall_core.model.settings.parse_model_section`, the experiment configs), the CLI
 (argparse defaults and choices), the API (pydantic bounds through :mod:`app.server.params`,
 the page through ``/api/config`` = :func:`describe`) and the viewer's sliders. A rule written
@@ -315,7 +315,7 @@ class DatasetSettings:
     """The one dataset-settings type: the user's choices of a dataset, apart from the session's files.
 
     The inspector keys its caches with it, the experiments name a run's dataset with it, and
-    :meth:`rainfall_core.pipeline.DatasetConfig.from_settings` turns it into a pipeline config.
+    :meth:`rainfall_core.dataset.DatasetConfig.from_settings` resolves it on a session.
 
     Attributes:
         session_id: the inspector's id of the session (None: the problem it was given, or, in

@@ -118,7 +118,7 @@ def recording_timeline(cfg: Any, table: Any, model: Any = None, trace: Disdromet
                        ) -> RecordingTimeline:
     """The timeline of the recording of ``table`` (a whole-recording
     :class:`~rainfall_core.pipeline.FrameTable` of ``cfg``, a
-    :class:`~rainfall_core.pipeline.DatasetConfig`), with ``model``'s posterior if given.
+    :class:`~rainfall_core.dataset.DatasetConfig`), with ``model``'s posterior if given.
 
     ``trace``: the disdrometer trace (default: read now with :func:`disdrometer_trace`).
     """

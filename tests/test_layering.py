@@ -32,7 +32,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("formats", ("rainfall_core.io", "rainfall_core.problem")),
     ("preprocess", ("rainfall_core.preprocess",)),
     ("features", ("rainfall_core.features",)),
-    ("dataset pipeline", ("rainfall_core.pipeline", "rainfall_core.model_match")),
+    ("dataset pipeline", ("rainfall_core.dataset", "rainfall_core.pipeline", "rainfall_core.model_match")),
     ("model", ("rainfall_core.model",)),
     ("evaluation and timeline", ("rainfall_core.evaluation", "rainfall_core.timeline",
                                  "rainfall_core.session_checks")),

@@ -21,7 +21,7 @@ __all__ = ["build_dataset", "dataset_config", "dataset_key", "frame_jobs", "plan
 
 def dataset_config(session: Session, params: DatasetSettings):
     """The feature pipeline's DatasetConfig for ``params`` on ``session``."""
-    from rainfall_core.pipeline import DatasetConfig
+    from rainfall_core.dataset import DatasetConfig
 
     return DatasetConfig.from_settings(session, params)
 

@@ -146,7 +146,7 @@ class StreamingEstimator:
 
     @classmethod
     def from_config(cls, cfg, frame_rate_hz: float, model=None, **kw) -> StreamingEstimator:
-        """From a ``pipeline.DatasetConfig`` (crop box, noise, features, window settings)."""
+        """From a ``dataset.DatasetConfig`` (crop box, noise, features, window settings)."""
         return cls(box=cfg.box, noise=cfg.noise, frame_features_names=cfg.frame_features,
                    frames_per_window=cfg.frames_per_window, step_frames=cfg.step_frames,
                    frame_rate_hz=frame_rate_hz, model=model, **kw)

@@ -89,7 +89,7 @@ def ground_truth_floor_mmh(preset: SimPreset, seeds: range | list[int], *, windo
     defaults) over frames at the sensor's frame rate, built by the pipeline's own
     :func:`compute_windows` inside each kept piece. ``centre=False``: the readings are left where
     the logger stamped them (the lag the pipeline removes)."""
-    from rainfall_core.pipeline import DatasetConfig
+    from rainfall_core.dataset import DatasetConfig
 
     window_s = DatasetConfig.duration_s if window_s is None else window_s
     step_s = DatasetConfig.step_s if step_s is None else step_s
@@ -115,9 +115,10 @@ def session_facts(session_dir) -> dict[float, dict[str, Any]]:
     ``floor_mmh`` (RMS of a window's target minus its true rate, the pipeline's windows over the
     truth table's frames), ``setpoint_mean_mmh`` (mean true rate over the segments) and
     ``segments`` (how many). Read from the files, as a user's session would be."""
+    from rainfall_core.dataset import DatasetConfig
     from rainfall_core.io.session import load_session
     from rainfall_core.io.truth import read_truth_csv
-    from rainfall_core.pipeline import DatasetConfig, ground_truth_for
+    from rainfall_core.pipeline import ground_truth_for
 
     session = load_session(session_dir)
     if session.truth_csv is None:

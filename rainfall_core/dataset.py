@@ -1,0 +1,220 @@
+"""A session plus a request -> one checked dataset: the one place that resolves a dataset.
+
+A dataset is what a regression problem is built from: the session's recordings, the crop box
+and z range, the window duration and step (whole frames, :func:`rainfall_core.settings.window_frames`),
+the noise extraction, the point gate (exclusion boxes, intensity range) and the per-frame
+features, every rule read from :mod:`rainfall_core.settings`.
+
+* :func:`DatasetConfig.from_session` parses a ``[features]`` table (the session manifest's, or a
+  dataset config's, with explicit overrides on top) into a :class:`DatasetConfig`;
+* :class:`DatasetResolver` parses a session's ``[features]`` once and then resolves any
+  :class:`~rainfall_core.settings.DatasetSettings` (the user's choices: crop box, duration,
+  step, noise, platforms, gate) over it without parsing again: :func:`resolver_for` keeps one
+  per session, and :meth:`DatasetConfig.from_settings` goes through it. The CLI, the inspector's
+  API and views, the experiments and the live service resolve their datasets here.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from rainfall_core import settings as S
+from rainfall_core.config import Section
+from rainfall_core.errors import ConfigError
+from rainfall_core.features.frame import FRAME_FEATURES, check_feature_names
+from rainfall_core.features.windows import window_feature_names
+from rainfall_core.io.session import Session, load_session
+from rainfall_core.preprocess.crop import CropBox
+from rainfall_core.preprocess.exclusion import PointGate, parse_gate
+from rainfall_core.preprocess.noise import NoiseSettings
+
+#: Keys of ``[features]`` (manifest or dataset config) and of the overrides.
+FEATURE_KEYS = ("noise", "crop_size_m", "z_min_m", "z_max_m", "duration_s", "step_s", "frame_features",
+                "rain_labels", "label_field", "voxel_m", "static_fraction", "map_distance_m", "workers", "cache",
+                "recordings", "exclude_boxes", "intensity_min", "intensity_max")
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """Everything that defines a regression problem built from a session.
+
+    Attributes:
+        session: the parsed manifest (bags, topics, segments, validation ranges).
+        recordings: names of the recordings to use, in order.
+        box: the crop box.
+        duration_s: sampling duration of a window (s); J = duration_s x frame rate.
+        step_s: distance between consecutive window starts (s).
+        noise: noise extraction settings.
+        gate: exclusion boxes and intensity range applied to the noise points after the crop
+            (:class:`rainfall_core.preprocess.exclusion.PointGate`).
+        frame_features: per-frame feature names (window features are mean/std of each).
+        workers: parallel processes (None: one per recording, at most the CPU count).
+        cache: use the on-disk frame-table cache.
+        cache_dir: where it lives (None: the user cache folder).
+        allow_partial: read on past cloud messages a damaged bag cannot deliver and record the
+            loss (``rainfall features --allow-partial``); by default such a bag stops the build
+            with a :class:`BagError` naming bag, topic and position. Partial tables are never cached.
+    """
+
+    session: Session
+    recordings: tuple[str, ...]
+    box: CropBox = CropBox()
+    duration_s: float = S.DURATION_S.default
+    step_s: float = S.STEP_S.default
+    noise: NoiseSettings = NoiseSettings()
+    gate: PointGate = PointGate()
+    frame_features: tuple[str, ...] = FRAME_FEATURES
+    workers: int | None = None
+    cache: bool = True
+    cache_dir: Path | None = field(default=None, compare=False)
+    allow_partial: bool = False
+
+    @property
+    def frames_per_window(self) -> int:
+        return S.window_frames(self.duration_s, self.session.frame_rate_hz)
+
+    @property
+    def step_frames(self) -> int:
+        return S.step_frames(self.step_s, self.session.frame_rate_hz)
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        """Window feature names: ``mean_<f>, std_<f>`` per per-frame feature."""
+        return window_feature_names(self.frame_features)
+
+    @classmethod
+    def from_session(cls, session: Session, *, recordings: Sequence[str] | None = None,
+                     **overrides: Any) -> DatasetConfig:
+        """The session's ``[features]`` defaults, with ``overrides`` (None values ignored) on top."""
+        table = dict(session.feature_defaults)
+        table.update({k: v for k, v in overrides.items() if v is not None})
+        if recordings is not None:
+            table["recordings"] = list(recordings)
+        return _parse(session, table, f"{session.manifest_path} [features]")
+
+    @classmethod
+    def from_settings(cls, session: Session, settings: S.DatasetSettings) -> DatasetConfig:
+        """The config of :class:`~rainfall_core.settings.DatasetSettings` on ``session`` (its
+        ``[features]`` for everything the settings do not choose)."""
+        return resolver_for(session).resolve(settings)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], **overrides: Any) -> DatasetConfig:
+        """From a session directory or a dataset config TOML (the manifest format), plus overrides."""
+        return cls.from_session(load_session(path), **overrides)
+
+
+def _parse(session: Session, table: dict[str, Any], where: str) -> DatasetConfig:
+    sec = Section(table, where)
+    # ``scene_extent_m`` belongs to the experiments runner (the largest crop box a scene allows);
+    # it may sit in a manifest's [features] table and is not a feature option.
+    sec._seen.update(k for k in table if k == "scene_extent_m")
+    names = [r.name for r in session.recordings]
+    recs = tuple(sec.strs("recordings", names))
+    unknown = [r for r in recs if r not in names]
+    if unknown:
+        raise ConfigError(f"{where}: unknown recording(s) {', '.join(unknown)} (known: {', '.join(names)})")
+    if not recs:
+        raise ConfigError(f"{where}: no recordings selected")
+    box = CropBox(size_m=S.CROP_SIZE_M.read(sec), z_min_m=S.Z_MIN_M.read(sec), z_max_m=S.Z_MAX_M.read(sec))
+    noise = NoiseSettings(mode=S.NOISE.read(sec),
+                          rain_labels=tuple(int(v) for v in sec.floats("rain_labels", S.RAIN_LABELS)),
+                          label_field=sec.str("label_field", S.LABEL_FIELD),
+                          voxel_m=S.VOXEL_M.read(sec), static_fraction=S.STATIC_FRACTION.read(sec),
+                          map_distance_m=S.MAP_DISTANCE_M.read(sec))
+    gate = parse_gate(sec._get("exclude_boxes", []), sec.float("intensity_min", None), sec.float("intensity_max", None),
+                      where)
+    frame_names = check_feature_names(sec.strs("frame_features", S.FRAME_FEATURES), where=f"{where} frame_features")
+    workers = sec.int("workers", None, minimum=1)
+    cfg = DatasetConfig(session=session, recordings=recs, box=box, duration_s=S.DURATION_S.read(sec),
+                        step_s=S.STEP_S.read(sec), noise=noise, gate=gate, frame_features=frame_names,
+                        workers=workers, cache=sec.bool("cache", True))
+    sec.reject_unknown()
+    return _checked(cfg, where)
+
+
+def _checked(cfg: DatasetConfig, where: str) -> DatasetConfig:
+    """``cfg`` once the rules between its settings hold (now, not deep inside a worker): whole
+    frames of the window and the step, the voxel grid of a ``background`` extraction."""
+    S.window_frames(cfg.duration_s, cfg.session.frame_rate_hz, where)
+    S.step_frames(cfg.step_s, cfg.session.frame_rate_hz, where)
+    if cfg.noise.mode == "background":
+        S.check_voxel_grid(cfg.box.extent_m, cfg.noise.voxel_m, where)
+    return cfg
+
+
+class DatasetResolver:
+    """A session's ``[features]``, parsed once, and the datasets of any settings over it.
+
+    Attributes:
+        session: the session.
+        defaults: its ``[features]`` as a :class:`DatasetConfig` (ConfigError on construction
+            naming the manifest and key when the table breaks a rule).
+    """
+
+    def __init__(self, session: Session) -> None:
+        self.session = session
+        self.where = f"{session.manifest_path} [features]"
+        self.defaults = DatasetConfig.from_session(session)
+        rng = self.defaults.gate.intensity_range
+        # the manifest's own bounds (None: not given; a one-sided range keeps +-inf beyond it)
+        self._intensity = ((None, None) if rng is None else
+                           tuple(None if math.isinf(v) else float(v) for v in rng))
+
+    def default_settings(self, session_id: str | None = None) -> S.DatasetSettings:
+        """The settings the manifest chooses (crop box, duration, step, noise; its gate is implied)."""
+        d = self.defaults
+        return S.DatasetSettings(session_id, crop_size_m=d.box.size_m, duration_s=d.duration_s,
+                                 noise=d.noise.mode, step_s=d.step_s)
+
+    def resolve(self, settings: S.DatasetSettings) -> DatasetConfig:
+        """The checked dataset of ``settings`` on the session: the settings' crop size, duration,
+        step, noise (None: the manifest's), platforms (every platform: the manifest's
+        recordings) and gate keys (each one given replaces the manifest's, then the merged gate
+        is checked) over the manifest's ``[features]``. ConfigError naming the manifest, the key
+        and the rule."""
+        d, where = self.defaults, self.where
+        recordings = d.recordings
+        if set(settings.platforms) != set(S.PLATFORMS):
+            recordings = tuple(r.name for r in self.session.recordings if r.platform in settings.platforms)
+            if not recordings:
+                raise ConfigError(f"{where}: no recordings selected")
+        box = CropBox(size_m=S.CROP_SIZE_M.check(settings.crop_size_m, where), z_min_m=d.box.z_min_m,
+                      z_max_m=d.box.z_max_m)
+        noise = d.noise if settings.noise is None else replace(d.noise, mode=S.NOISE.check(settings.noise, where))
+        gate = d.gate
+        if settings.gate_overridden:
+            lo = self._intensity[0] if settings.intensity_min is None else settings.intensity_min
+            hi = self._intensity[1] if settings.intensity_max is None else settings.intensity_max
+            boxes = ([b.as_list() for b in d.gate.exclusions] if settings.exclude_boxes is None
+                     else settings.exclude_boxes)
+            gate = parse_gate(boxes, lo, hi, where)
+        cfg = replace(d, recordings=recordings, box=box, duration_s=S.DURATION_S.check(settings.duration_s, where),
+                      step_s=S.STEP_S.check(settings.step_s, where), noise=noise, gate=gate)
+        return _checked(cfg, where)
+
+
+_RESOLVER_ATTR = "_dataset_resolver"
+_RESOLVERS_LOCK = threading.Lock()
+
+
+def resolver_for(session: Session) -> DatasetResolver:
+    """The one :class:`DatasetResolver` of ``session``: its ``[features]`` parsed once per session
+    object (kept on the object, so it lives and dies with it; ``dataclasses.replace`` of a
+    session, another manifest, gets its own)."""
+    found = session.__dict__.get(_RESOLVER_ATTR)
+    if found is not None:
+        return found
+    resolver = DatasetResolver(session)  # may raise: the manifest breaks a rule
+    with _RESOLVERS_LOCK:
+        found = session.__dict__.get(_RESOLVER_ATTR)
+        if found is None:
+            object.__setattr__(session, _RESOLVER_ATTR, resolver)  # a frozen dataclass: a cache, not a field
+            found = resolver
+    return found

@@ -1,0 +1,72 @@
+"""rainfall_core.dataset: a session plus the user's settings resolve to one checked dataset, the
+session's [features] parsed once."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from rainfall_core import dataset
+from rainfall_core import settings as S
+from rainfall_core.dataset import DatasetConfig, resolver_for
+from rainfall_core.errors import ConfigError
+from rainfall_core.io.session import load_session
+
+BOX = [-5.0, 0.0, -1.0, 5.0, 5.0, 4.0]
+
+
+@pytest.fixture()
+def session(sim_session_dir):
+    s = load_session(sim_session_dir)  # a fresh object per test: its own resolver
+    return replace(s, feature_defaults={**s.feature_defaults, "intensity_min": 0.0, "exclude_boxes": [BOX]})
+
+
+def _reparsed(session, settings: S.DatasetSettings) -> DatasetConfig:
+    """The former rule: the manifest's table with the settings merged in, parsed again."""
+    recordings = None
+    if set(settings.platforms) != set(S.PLATFORMS):
+        recordings = [r.name for r in session.recordings if r.platform in settings.platforms]
+    return DatasetConfig.from_session(session, recordings=recordings, crop_size_m=settings.crop_size_m,
+                                      duration_s=settings.duration_s, step_s=settings.step_s, noise=settings.noise,
+                                      **settings.gate_overrides())
+
+
+@pytest.mark.parametrize("settings", [
+    S.DatasetSettings("s"), S.DatasetSettings("s", crop_size_m=7.0, duration_s=5.0, step_s=2.0),
+    S.DatasetSettings("s", noise="background"), S.DatasetSettings("s", noise=None),
+    S.DatasetSettings("s", platforms=("stationary",)), S.DatasetSettings("s", exclude_boxes=[]),
+    S.DatasetSettings("s", intensity_max=20.0), S.DatasetSettings("s", exclude_boxes=[[0, 0, 0, 1, 1, 1]]),
+])
+def test_the_resolver_gives_what_parsing_the_merged_table_gave(session, settings) -> None:
+    assert resolver_for(session).resolve(settings) == _reparsed(session, settings)
+    assert DatasetConfig.from_settings(session, settings) == _reparsed(session, settings)
+
+
+def test_the_manifest_is_parsed_once_per_session(session, monkeypatch) -> None:
+    calls: list[tuple] = []
+    original = dataset._parse
+
+    def counted(*args):
+        calls.append(args)
+        return original(*args)
+
+    monkeypatch.setattr(dataset, "_parse", counted)
+    for crop in (6.0, 8.0, 10.0, 12.0):
+        DatasetConfig.from_settings(session, S.DatasetSettings("s", crop_size_m=crop, intensity_max=30.0))
+    assert resolver_for(session).default_settings("s").crop_size_m == S.CROP_SIZE_M.default
+    assert len(calls) == 1
+    other = replace(session, feature_defaults={**session.feature_defaults, "crop_size_m": 12.0})
+    assert resolver_for(other).default_settings("s").crop_size_m == 12.0 and len(calls) == 2
+
+
+@pytest.mark.parametrize("settings, message", [
+    (S.DatasetSettings("s", crop_size_m=0.0), r"'crop_size_m' must be > 0 and <= 100"),
+    (S.DatasetSettings("s", duration_s=0.1), r"duration_s = 0.1 s is not a whole number of frames .*at least 2"),
+    (S.DatasetSettings("s", noise="laser"), r"'noise' must be one of none, label, background, map"),
+    (S.DatasetSettings("s", platforms=("moving",)), "no recordings selected"),
+])
+def test_bad_settings_name_the_manifest_key_and_rule(session, settings, message) -> None:
+    with pytest.raises(ConfigError, match=message) as exc:
+        DatasetConfig.from_settings(session, settings)
+    assert str(session.manifest_path) in str(exc.value)
