@@ -41,6 +41,7 @@ import numpy as np
 
 from app.cache import BoundedCache
 from rainfall_core import settings as S
+from rainfall_core.dataset import resolver_for
 from rainfall_core.errors import DataError, RainfallError
 from rainfall_core.evaluation import EvaluationPoints, evaluation_points  # re-exported here
 from rainfall_core.io.session import Session
@@ -316,11 +317,7 @@ class InspectorState:
         with self._lock:
             if session_id in self._settings_overrides:
                 return self._settings_overrides[session_id]
-        from rainfall_core.pipeline import DatasetConfig
-
-        cfg = DatasetConfig.from_session(self.session(session_id))  # the session's [features], parsed once
-        return DatasetSettings(session_id, crop_size_m=cfg.box.size_m, duration_s=cfg.duration_s, noise=cfg.noise.mode,
-                               step_s=cfg.step_s)
+        return resolver_for(self.session(session_id)).default_settings(session_id)
 
     def validate_settings(self, settings: DatasetSettings) -> DatasetSettings:
         """Check a dataset setting; raise :class:`DataError` / :class:`UnknownIdError` naming the field."""
@@ -331,30 +328,15 @@ class InspectorState:
                 raise DataError("crop_size_m, duration_s, noise, exclude_boxes and the intensity range can only change "
                                 "for a session dataset")
             return settings
-        session = self.session(settings.session_id)
-        # The rules of rainfall_core.settings (the API's pydantic bounds are the same ones).
-        S.NOISE.check(settings.noise)
-        S.CROP_SIZE_M.check(settings.crop_size_m)
-        S.DURATION_S.check(settings.duration_s)
-        S.window_frames(settings.duration_s, session.frame_rate_hz)
-        S.step_frames(settings.step_s, session.frame_rate_hz)
-        if settings.gate_overridden:  # merged with the manifest's gate (e.g. only intensity_max given)
-            from rainfall_core.errors import ConfigError
-            from rainfall_core.pipeline import DatasetConfig
-
-            try:
-                DatasetConfig.from_settings(session, settings)
-            except ConfigError as exc:
-                raise DataError(f"exclude_boxes / intensity range with the session's [features]: {exc}") from None
+        S.NOISE.check(settings.noise, "dataset settings")  # a request names its mode (None: the resolver's default)
+        resolver_for(self.session(settings.session_id)).resolve(settings)  # every rule, in the core's resolver
         return settings
 
     # ---- datasets (window features) ---------------------------------------------------------
 
     def dataset_config(self, settings: DatasetSettings):
-        """The pipeline's ``DatasetConfig`` of a session dataset setting."""
-        from rainfall_core.pipeline import DatasetConfig
-
-        return DatasetConfig.from_settings(self.session(settings.session_id), settings)  # type: ignore[arg-type]
+        """The checked dataset (``rainfall_core.dataset.DatasetConfig``) of a session dataset setting."""
+        return resolver_for(self.session(settings.session_id)).resolve(settings)  # type: ignore[arg-type]
 
     def problem(self, settings: DatasetSettings) -> RegressionProblem:
         """The regression problem of ``settings`` (built from the session's bags once, then cached;

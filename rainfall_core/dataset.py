@@ -177,14 +177,14 @@ class DatasetResolver:
         """The checked dataset of ``settings`` on the session: the settings' crop size, duration,
         step, noise (None: the manifest's), platforms (every platform: the manifest's
         recordings) and gate keys (each one given replaces the manifest's, then the merged gate
-        is checked) over the manifest's ``[features]``. ConfigError naming the manifest, the key
-        and the rule."""
-        d, where = self.defaults, self.where
+        is checked) over the manifest's ``[features]``. ConfigError naming the key and the rule
+        (and the manifest, for a gate merged with its own)."""
+        d, where = self.defaults, "dataset settings"
         recordings = d.recordings
         if set(settings.platforms) != set(S.PLATFORMS):
             recordings = tuple(r.name for r in self.session.recordings if r.platform in settings.platforms)
             if not recordings:
-                raise ConfigError(f"{where}: no recordings selected")
+                raise ConfigError(f"{where}: no {' or '.join(settings.platforms)} recordings in {self.where}")
         box = CropBox(size_m=S.CROP_SIZE_M.check(settings.crop_size_m, where), z_min_m=d.box.z_min_m,
                       z_max_m=d.box.z_max_m)
         noise = d.noise if settings.noise is None else replace(d.noise, mode=S.NOISE.check(settings.noise, where))
@@ -194,7 +194,7 @@ class DatasetResolver:
             hi = self._intensity[1] if settings.intensity_max is None else settings.intensity_max
             boxes = ([b.as_list() for b in d.gate.exclusions] if settings.exclude_boxes is None
                      else settings.exclude_boxes)
-            gate = parse_gate(boxes, lo, hi, where)
+            gate = parse_gate(boxes, lo, hi, f"{where}' gate with {self.where}")
         cfg = replace(d, recordings=recordings, box=box, duration_s=S.DURATION_S.check(settings.duration_s, where),
                       step_s=S.STEP_S.check(settings.step_s, where), noise=noise, gate=gate)
         return _checked(cfg, where)

@@ -64,9 +64,16 @@ def test_the_manifest_is_parsed_once_per_session(session, monkeypatch) -> None:
     (S.DatasetSettings("s", crop_size_m=0.0), r"'crop_size_m' must be > 0 and <= 100"),
     (S.DatasetSettings("s", duration_s=0.1), r"duration_s = 0.1 s is not a whole number of frames .*at least 2"),
     (S.DatasetSettings("s", noise="laser"), r"'noise' must be one of none, label, background, map"),
-    (S.DatasetSettings("s", platforms=("moving",)), "no recordings selected"),
+    (S.DatasetSettings("s", platforms=("moving",)), r"no moving recordings in .*session.toml \[features\]"),
 ])
-def test_bad_settings_name_the_manifest_key_and_rule(session, settings, message) -> None:
-    with pytest.raises(ConfigError, match=message) as exc:
+def test_bad_settings_name_the_key_and_rule(session, settings, message) -> None:
+    with pytest.raises(ConfigError, match=f"^dataset settings.*{message}"):
         DatasetConfig.from_settings(session, settings)
-    assert str(session.manifest_path) in str(exc.value)
+
+
+def test_a_gate_merged_with_the_manifests_names_both(session) -> None:
+    # the manifest keeps intensities from 0; a maximum below that cannot hold
+    manifest = replace(session, feature_defaults={**session.feature_defaults, "intensity_min": 50.0})
+    with pytest.raises(ConfigError, match=r"dataset settings' gate with .*session.toml \[features\]: "
+                                          r"intensity_min \(50\) must not be above intensity_max \(20\)"):
+        DatasetConfig.from_settings(manifest, S.DatasetSettings("s", intensity_max=20.0))
