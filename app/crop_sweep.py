@@ -20,7 +20,7 @@ from __future__ import annotations
 import itertools
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -83,9 +83,9 @@ class CropSweeps:
         bad = [s for s in sizes if not S.CROP_SIZE_M.ok(s)]
         if bad:
             raise DataError(f"sizes_m: crop-box sizes must be {S.CROP_SIZE_M.rule()} m, got {bad}")
-        gate = {k: v for k, v in (gate or {}).items() if v is not None}
+        gate = {k: v for k, v in (gate or {}).items() if v is not None}  # what the sweep reports
         try:  # checked now (DatasetSettings applies the settings home's rules), not in the thread
-            self.state.validate_settings(replace(self.state.default_settings(sid), **gate))
+            self.state.validate_settings(self.state.default_settings(sid).with_overrides(**gate))
         except ConfigError as exc:
             raise DataError(str(exc)) from None
         with self._lock:
@@ -120,7 +120,7 @@ class CropSweeps:
                     config = ModelConfig(degree=int(getattr(active.model, "degree", config.degree)),
                                          source="crop sweep").with_tree(active.depth, list(active.thresholds))
                 for k, size in enumerate(job.sizes_m):
-                    settings = self.state.validate_settings(replace(base, crop_size_m=size, **job.gate))
+                    settings = self.state.validate_settings(base.with_overrides(crop_size_m=size, **job.gate))
                     job.stage = f"{size:g} m: building features"
                     problem = self.state.problem(settings)
                     job.stage = f"{size:g} m: training"

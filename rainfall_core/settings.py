@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Generic, TypeVar, cast
 
 from rainfall_core.config import Section
@@ -349,6 +349,12 @@ class DatasetSettings:
         lo, hi = check_intensity_range(self.intensity_min, self.intensity_max, "dataset settings")
         object.__setattr__(self, "intensity_min", lo)
         object.__setattr__(self, "intensity_max", hi)
+
+    def with_overrides(self, **changes: Any) -> DatasetSettings:
+        """These settings with each field given a value (not None) replaced: the one rule by which
+        a request's or a view's fields go over the settings in force (None: keep it). The new
+        settings are checked on construction."""
+        return replace(self, **{k: v for k, v in changes.items() if v is not None})
 
     @property
     def gate_overridden(self) -> bool:

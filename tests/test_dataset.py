@@ -77,3 +77,11 @@ def test_a_gate_merged_with_the_manifests_names_both(session) -> None:
     with pytest.raises(ConfigError, match=r"dataset settings' gate with .*session.toml \[features\]: "
                                           r"intensity_min \(50\) must not be above intensity_max \(20\)"):
         DatasetConfig.from_settings(manifest, S.DatasetSettings("s", intensity_max=20.0))
+
+
+def test_a_requests_fields_go_over_the_settings_in_force_by_one_rule() -> None:
+    base = S.DatasetSettings("s", crop_size_m=7.0, exclude_boxes=[BOX], intensity_min=1.0)
+    new = base.with_overrides(crop_size_m=None, duration_s=5.0, noise=None, exclude_boxes=[], intensity_max=None)
+    assert new == replace(base, duration_s=5.0, exclude_boxes=()) and new.intensity_min == 1.0
+    with pytest.raises(ConfigError, match="intensity_min"):
+        base.with_overrides(intensity_min=300.0)  # checked as any settings are

@@ -10,7 +10,7 @@ from typing import Annotated
 from fastapi import Depends, Path, Query, Request
 
 from app.server.params import param_query
-from app.server.schemas import NoiseMode, Split
+from app.server.schemas import NoiseMode, Split, gate_fields
 from app.state import InspectorState, ModelEntry
 from rainfall_core import settings as S
 from rainfall_core.errors import ConfigError, DataError
@@ -36,9 +36,12 @@ class DatasetQuery:
     intensity_max: float | None = None
 
     def gate(self) -> dict:
-        """The gate overrides given, as DatasetSettings keywords."""
-        return {k: v for k, v in (("exclude_boxes", self.exclude_boxes), ("intensity_min", self.intensity_min),
-                                  ("intensity_max", self.intensity_max)) if v is not None}
+        """The gate fields, as DatasetSettings keywords (None: not given)."""
+        return gate_fields(self)
+
+    def fields(self) -> dict:
+        """Every field, as keywords of :meth:`rainfall_core.settings.DatasetSettings.with_overrides`."""
+        return {"crop_size_m": self.crop_size_m, "duration_s": self.duration_s, "noise": self.noise, **self.gate()}
 
 
 def _gate_query(exclude_boxes: str | None, intensity_min: float | None, intensity_max: float | None) -> dict:

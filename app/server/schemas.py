@@ -7,7 +7,7 @@ quantity, one entry per sample) so that 1000 predictions stay one compact respon
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, ValidationInfo, field_validator, model_validator
@@ -38,6 +38,15 @@ ExcludeBox = Annotated[list[Annotated[float, param_field(S.EXCLUDE_BOX_M, descri
                        Field(min_length=6, max_length=6)]
 
 
+#: The gate keys of a dataset request (DatasetSettings fields; None: not given).
+GATE_KEYS = ("exclude_boxes", "intensity_min", "intensity_max")
+
+
+def gate_fields(request: Any) -> dict[str, Any]:
+    """The gate fields of a request (a body model or the dataset query) as DatasetSettings keywords."""
+    return {k: getattr(request, k) for k in GATE_KEYS}
+
+
 class GateFields(BaseModel):
     """Exclusion boxes and intensity range of a request's dataset (None: the manifest's)."""
 
@@ -61,8 +70,7 @@ class GateFields(BaseModel):
 
     def gate(self) -> dict:
         """The gate fields as DatasetSettings keywords."""
-        return {"exclude_boxes": self.exclude_boxes, "intensity_min": self.intensity_min,
-                "intensity_max": self.intensity_max}
+        return gate_fields(self)
 
 
 # ---- sessions, frames, features ------------------------------------------------------------

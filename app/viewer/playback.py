@@ -462,9 +462,7 @@ class PlaybackView:
     def set_settings(self, *, crop_size_m: float | None = None, noise: str | None = None) -> None:
         """Change the crop box size and/or the noise extraction; re-runs the features on screen."""
         with self._lock:
-            new = replace(self.settings,
-                          crop_size_m=self.settings.crop_size_m if crop_size_m is None else float(crop_size_m),
-                          noise=self.settings.noise if noise is None else noise)
+            new = self.settings.with_overrides(crop_size_m=crop_size_m, noise=noise)
             if new != self.settings:
                 self.state.validate_settings(new)
                 self._switch(recording=self.recording, settings=new, index=self.index)

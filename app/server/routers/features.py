@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 from fastapi import APIRouter, Request, Response
 
 from app.server import schemas
@@ -18,11 +16,7 @@ router = APIRouter(prefix="/api/sessions/{session_id}/recordings/{recording}/fea
 
 def settings_query(state: InspectorState, session_id: str, query: DatasetQuery) -> DatasetSettings:
     """The session's current dataset settings with the query's overrides, validated."""
-    base = state.default_settings(session_id)
-    s = replace(base, crop_size_m=base.crop_size_m if query.crop_size_m is None else float(query.crop_size_m),
-                duration_s=base.duration_s if query.duration_s is None else float(query.duration_s),
-                noise=base.noise if query.noise is None else query.noise, **query.gate())
-    return state.validate_settings(s)
+    return state.validate_settings(state.default_settings(session_id).with_overrides(**query.fields()))
 
 
 @router.get("", response_model=schemas.WindowFeatures,

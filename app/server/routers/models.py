@@ -7,7 +7,6 @@ active model keeps serving.
 
 from __future__ import annotations
 
-from dataclasses import replace
 from typing import Any
 
 from fastapi import APIRouter, status
@@ -45,19 +44,16 @@ def dataset_settings(state: InspectorState, session_id: str | None, crop_size_m:
     sid = session_id
     if sid is None and state.session_ids:
         sid = state.session_ids[0]
-    gate: dict[str, Any] = {k: v for k, v in (("exclude_boxes", exclude_boxes), ("intensity_min", intensity_min),
-                              ("intensity_max", intensity_max)) if v is not None}
+    fields: dict[str, Any] = {"crop_size_m": crop_size_m, "duration_s": duration_s, "noise": noise,
+                              "exclude_boxes": exclude_boxes, "intensity_min": intensity_min,
+                              "intensity_max": intensity_max}
     if sid is None:
-        if any(v is not None for v in (crop_size_m, duration_s, noise)) or gate:
+        if any(v is not None for v in fields.values()):
             raise DataError("crop_size_m, duration_s, noise, exclude_boxes and the intensity range need a session: "
                             "this service has none")
         settings = DatasetSettings(None)
     else:
-        base = state.default_settings(sid)
-        settings = replace(base,
-                           crop_size_m=base.crop_size_m if crop_size_m is None else crop_size_m,
-                           duration_s=base.duration_s if duration_s is None else duration_s,
-                           noise=base.noise if noise is None else noise, **gate)
+        settings = state.default_settings(sid).with_overrides(**fields)
     return state.validate_settings(settings)
 
 
