@@ -163,7 +163,7 @@ class Timeline:
         prediction_mmh, error_prob, mean_mmh, std_mmh, band_lo_mmh, band_hi_mmh: (N,); the band is
             the 5 %..95 % quantile range of the mixture; window_lo_mmh, window_hi_mmh (N,) the
             +-max(5 %, 5 mm/h) window of the prediction the error probability is measured on.
-        gate_probs: (N, K); expert_weights, expert_means, expert_stds: (N, M).
+        gate_probs: (N, K); expert_weights, expert_means_mmh, expert_stds_mmh: (N, M).
         disdro_t_s, disdro_raw_mmh: the raw disdrometer trace; disdro_filtered_mmh: filtered
             (NaN where trimmed).
     """
@@ -187,8 +187,8 @@ class Timeline:
     band_hi_mmh: np.ndarray
     gate_probs: np.ndarray
     expert_weights: np.ndarray
-    expert_means: np.ndarray
-    expert_stds: np.ndarray
+    expert_means_mmh: np.ndarray
+    expert_stds_mmh: np.ndarray
     disdro_t_s: np.ndarray
     disdro_raw_mmh: np.ndarray
     disdro_filtered_mmh: np.ndarray

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from rainfall_core.io.session import Recording, Session
+from rainfall_core.model.posterior import RECORD_KEYS, RECORD_MATRICES
 
 __all__ = ["DisdrometerTrace", "RecordingTimeline", "disdrometer_trace", "mixture_quantiles", "posterior_summary",
            "recording_timeline", "BAND_QUANTILES", "TRACE_MARGIN_S"]
@@ -25,9 +26,9 @@ BAND_QUANTILES = (0.05, 0.95)
 #: Disdrometer readings kept before the first and after the last frame, s.
 TRACE_MARGIN_S = 60.0
 
-#: Posterior arrays of a timeline: (N,) each, except gate_probs (N, K) and expert_* (N, M).
-POSTERIOR_KEYS = ("prediction_mmh", "error_prob", "window_lo_mmh", "window_hi_mmh", "mean_mmh", "std_mmh",
-                  "band_lo_mmh", "band_hi_mmh", "gate_probs", "expert_weights", "expert_means", "expert_stds")
+#: Posterior arrays of a timeline: the posterior's record (``model.posterior.RECORD_KEYS``) and
+#: the band; (N,) each, except gate_probs (N, K) and expert_* (N, M).
+POSTERIOR_KEYS = (*RECORD_KEYS, "band_lo_mmh", "band_hi_mmh")
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,15 +104,10 @@ def posterior_summary(model: Any, X: np.ndarray) -> dict[str, np.ndarray]:
     if model is None or n == 0:
         nan = np.full(n, np.nan)
         empty = np.zeros((n, 0))
-        return {k: (empty if k in ("gate_probs", "expert_weights", "expert_means", "expert_stds") else nan)
-                for k in POSTERIOR_KEYS}
+        return {k: (empty if k in RECORD_MATRICES else nan) for k in POSTERIOR_KEYS}
     post = model.posterior(X)
     lo, hi = mixture_quantiles(post, BAND_QUANTILES, support_mmh=post.support)
-    arrays = {"prediction_mmh": post.prediction, "error_prob": post.error_prob, "window_lo_mmh": post.window_lo,
-              "window_hi_mmh": post.window_hi, "mean_mmh": post.mean, "std_mmh": post.std, "band_lo_mmh": lo,
-              "band_hi_mmh": hi, "gate_probs": post.gate_probs, "expert_weights": post.expert_weights,
-              "expert_means": post.expert_means, "expert_stds": post.expert_stds}
-    return {k: np.asarray(v, dtype=float) for k, v in arrays.items()}
+    return {**post.record(), "band_lo_mmh": np.asarray(lo, dtype=float), "band_hi_mmh": np.asarray(hi, dtype=float)}
 
 
 def recording_timeline(cfg: Any, table: Any, model: Any = None, trace: DisdrometerTrace | None = None

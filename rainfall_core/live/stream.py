@@ -199,11 +199,7 @@ class StreamingEstimator:
 def posterior_dict(model, X: np.ndarray, grid: np.ndarray | None) -> dict:
     """JSON-able posterior of one window: prediction, error probability, gates, experts, pdf."""
     post = model.posterior(X)
-    out = {"prediction_mmh": float(post.prediction[0]), "error_prob": float(post.error_prob[0]),
-           "mean_mmh": float(post.mean[0]), "std_mmh": float(post.std[0]),
-           "window_lo_mmh": float(post.window_lo[0]), "window_hi_mmh": float(post.window_hi[0]),
-           "gate_probs": post.gate_probs[0].tolist(), "expert_weights": post.expert_weights[0].tolist(),
-           "expert_means_mmh": post.expert_means[0].tolist(), "expert_stds_mmh": post.expert_stds[0].tolist()}
+    out: dict = {k: v[0].tolist() if v.ndim > 1 else float(v[0]) for k, v in post.record().items()}
     if grid is not None:
         out["grid_mmh"] = grid.tolist()
         out["pdf"] = post.pdf(grid)[0].tolist()

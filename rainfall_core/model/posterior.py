@@ -8,6 +8,13 @@ import numpy as np
 
 from rainfall_core.model import mixture
 
+#: The named arrays of a posterior, one spelling everywhere (API, live stream, timeline, page),
+#: units in the names: (N,) each, except gate_probs (N, K) and expert_* (N, M).
+RECORD_KEYS = ("prediction_mmh", "error_prob", "window_lo_mmh", "window_hi_mmh", "mean_mmh", "std_mmh",
+               "gate_probs", "expert_weights", "expert_means_mmh", "expert_stds_mmh")
+#: The record's (N, K) and (N, M) arrays.
+RECORD_MATRICES = ("gate_probs", "expert_weights", "expert_means_mmh", "expert_stds_mmh")
+
 
 @dataclass(frozen=True)
 class MixturePosterior:
@@ -45,6 +52,13 @@ class MixturePosterior:
 
     def __len__(self) -> int:
         return int(self.prediction.shape[0])
+
+    def record(self) -> dict[str, np.ndarray]:
+        """The :data:`RECORD_KEYS` arrays (float64): the posterior as the API, the live stream and
+        the timeline publish it."""
+        arrays = (self.prediction, self.error_prob, self.window_lo, self.window_hi, self.mean, self.std,
+                  self.gate_probs, self.expert_weights, self.expert_means, self.expert_stds)
+        return {k: np.asarray(v, dtype=np.float64) for k, v in zip(RECORD_KEYS, arrays)}
 
     def component_pdfs(self, grid: np.ndarray) -> np.ndarray:
         """Weighted, support-renormalized expert densities on ``grid`` (G,): (N, M, G), 1/(mm/h)."""

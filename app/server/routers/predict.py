@@ -31,11 +31,5 @@ def predict(req: schemas.PredictRequest, state: StateDep) -> Response:
     # Built from arrays this code made (no need to validate them again), written by pydantic-core.
     body = schemas.PredictResponse.model_construct(
         model_id=entry.id, feature_names=names, thresholds_mmh=floats(entry.thresholds),
-        prediction_mmh=floats(post.prediction), error_prob=floats(post.error_prob),
-        window_lo_mmh=floats(post.window_lo), window_hi_mmh=floats(post.window_hi),
-        mean_mmh=floats(post.mean), std_mmh=floats(post.std),
-        gate_probs=np.asarray(post.gate_probs, float).tolist(),
-        expert_weights=np.asarray(post.expert_weights, float).tolist(),
-        expert_means_mmh=np.asarray(post.expert_means, float).tolist(),
-        expert_stds_mmh=np.asarray(post.expert_stds, float).tolist(), grid_mmh=grid, pdf=pdf)
+        **{k: v.tolist() for k, v in post.record().items()}, grid_mmh=grid, pdf=pdf)
     return Response(content=body.model_dump_json(), media_type="application/json")
