@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from test_live_sources import PRESET as TINY_PRESET
 
 from app.cli import main
 from rainfall_core.pipeline import DatasetConfig, build_problem
@@ -31,30 +32,6 @@ from rainfall_core.problem import save_problem
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
-
-#: A preset of one 10 s recording (VLP-32C, 20 mm/h): what ``PRESET.toml`` stands for.
-TINY_PRESET = """
-[simulation]
-name = "readme"
-sensor = "vlp32c"
-scene = "hall"
-seed = 5
-start_time_s = 1772582400.0
-transition_s = 0.0
-gap_s = 0.0
-[disdrometer]
-interval_s = 0.2
-[output]
-raw_cloud = "none"
-noise_topic = true
-validation_s = 1.0
-[[recordings]]
-name = "stationary"
-platform = "stationary"
-rates_mmh = [20.0]
-segment_duration_s = 10.0
-"""
-
 
 #: What ``my_study.toml`` stands for: a depth sweep on the suite's session.
 STUDY = """
@@ -164,7 +141,7 @@ def inputs(sim_session_dir, tmp_path_factory) -> dict[str, Path]:
     # 15 s windows (the README's line) fit the suite's 40 s segments only without the validation ranges.
     manifest = re.sub(r"\[\[validation\]\]\n(?:[a-z_]+ = .*\n)+", "", manifest)
     (folder / "my_dataset.toml").write_text(manifest, encoding="utf-8")
-    (folder / "PRESET.toml").write_text(TINY_PRESET, encoding="utf-8")
+    (folder / "PRESET.toml").write_text(TINY_PRESET, encoding="utf-8")  # one 10 s recording, VLP-32C
     (folder / "my_study.toml").write_text(STUDY.format(session=sim_session_dir), encoding="utf-8")
     save_problem(build_problem(DatasetConfig.from_session(session), progress=False), folder / "problem.npz")
     return {"SESSION_DIR": sim_session_dir, "SESSION": sim_session_dir, "run1.bag": session.recordings[0].bag,
