@@ -71,3 +71,14 @@ def test_online_background_learns_then_follows_the_scene():
     for _ in range(60):
         bg.push(frame(with_box_at=0.0))
     assert len(bg.push(frame(with_box_at=0.0))) <= 40  # ... and becomes background as it stays
+
+
+def test_a_model_whose_window_is_no_whole_number_of_frames_at_the_stream_rate_is_refused() -> None:
+    from app.live.service import LiveService
+    from rainfall_core.errors import ConfigError
+    from rainfall_core.model import MixtureOfExperts
+
+    extra = {"dataset": {"crop_size_m": 10.0, "duration_s": 2.6, "step_s": 1.0, "noise": "none"}}
+    with pytest.raises(ConfigError, match=r"model 'm' at 4 Hz: duration_s = 2.6 s is not a whole number of frames"):
+        LiveService("velodyne://127.0.0.1:0?model=VLS-128", MixtureOfExperts(1), extra, model_name="m",
+                    frame_rate_hz=4.0)

@@ -13,6 +13,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from rainfall_core import settings as S
 from rainfall_core.errors import ConfigError
 
 PACKET_SOURCES = ("velodyne", "pcap")
@@ -37,7 +38,6 @@ class LiveSettings:
 
 
 def settings_for_model(model, extra: dict | None, *, noise: str | None, packet_source: bool) -> LiveSettings:
-    from rainfall_core import settings as S
     ds = (extra or {}).get("dataset", {}) if isinstance(extra, dict) else {}
     names = tuple(getattr(model, "feature_names_", None) or ())
     frame_names = tuple(n[len("mean_"):] for n in names[0::2] if n.startswith("mean_")) or tuple(S.FRAME_FEATURES)
@@ -82,9 +82,11 @@ class LiveService:
             grown = record_box(self.box)
             reach = (2 * (grown.size_m / 2) ** 2 + max(abs(grown.z_min_m), abs(grown.z_max_m)) ** 2) ** 0.5
             self.source.limit_range(reach + 0.5)
-        j = max(int(round(self.settings.duration_s * frame_rate_hz)), 1)
-        s = max(int(round(self.settings.step_s * frame_rate_hz)), 1)
         try:
+            # whole frames at the stream's rate, by the rule of every dataset (a window of at least two)
+            where = f"model '{model_name}' at {frame_rate_hz:g} Hz"
+            j = S.window_frames(self.settings.duration_s, frame_rate_hz, where)
+            s = S.step_frames(self.settings.step_s, frame_rate_hz, where)
             self.estimator = StreamingEstimator(
                 box=self.box, noise=NoiseSettings(mode=self.settings.noise, static_fraction=LIVE_STATIC_FRACTION),
                 frame_features_names=self.settings.frame_features,
