@@ -24,16 +24,17 @@ def _log(message: str) -> None:
 
 def ensure_live_model(session_dir: Path) -> Path:
     """The demo session's live model, trained now (default depth-2 tree) if missing."""
+    from rainfall_core.dataset import resolver_for
     from rainfall_core.io.session import load_session
     from rainfall_core.model import default_thresholds, save_model
     from rainfall_core.model.moe import MixtureOfExperts
-    from rainfall_core.pipeline import DatasetConfig, build_problem
+    from rainfall_core.pipeline import build_problem
 
     path = session_dir / LIVE_MODEL_NAME
     if path.is_file():
         return path
     session = load_session(session_dir)
-    cfg = DatasetConfig.from_session(session)  # the default four per-frame features
+    cfg = resolver_for(session).defaults  # the manifest's [features]: the default four per-frame features
     _log(f"training the live demo model (features {', '.join(cfg.feature_names)})")
     problem = build_problem(cfg, progress=True)
     model = MixtureOfExperts(depth=2, thresholds=tuple(default_thresholds(2))).fit(

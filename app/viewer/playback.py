@@ -75,12 +75,13 @@ CROP_SLIDER_STEP_M = 1.0
 def available_fields_of(session: Any) -> tuple[str, ...]:
     """The colour fields of the session's clouds (from the first frame of its first recording;
     intensity first, the paper's default)."""
+    from rainfall_core.dataset import resolver_for
     from rainfall_core.io.bags import read_cloud_at
-    from rainfall_core.pipeline import DatasetConfig, frame_times_ns
+    from rainfall_core.pipeline import frame_times_ns
 
     try:
         rec = session.recordings[0]
-        cfg = DatasetConfig.from_session(session)
+        cfg = resolver_for(session).defaults  # the session's [features], parsed once for the state and views
         times = frame_times_ns(session, rec, cfg)
         topic = session.topics.noise or session.topics.cloud
         fields = available_fields(read_cloud_at(rec.bag, topic, int(times[0])).points) if len(times) else ()
