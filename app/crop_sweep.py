@@ -17,38 +17,30 @@ progress (``/api/crop-sweep/{id}``).
 
 from __future__ import annotations
 
-import itertools
 import threading
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from app.jobs import Job, JobRegistry
 from rainfall_core import settings as S
-from rainfall_core.errors import ConfigError, DataError, RainfallError
+from rainfall_core.errors import ConfigError, DataError
 
 #: At most this many sizes in one sweep (each size obeys the crop box's rule, settings.CROP_SIZE_M).
 MAX_SIZES = 8
 DEFAULT_SIZES_M = (6.0, 8.0, 10.0, 12.0, 15.0, 20.0)
 
 
-@dataclass
-class CropSweepJob:
-    """A crop sweep. ``status``: queued | running | done | failed; ``rows`` one dict per finished size."""
+@dataclass(kw_only=True)
+class CropSweepJob(Job):
+    """A crop sweep; ``rows`` one dict per finished size."""
 
-    id: str
     session_id: str
     sizes_m: tuple[float, ...]
     #: gate overrides of the sweep (DatasetSettings keywords; empty: the session's gate)
     gate: dict[str, Any] = field(default_factory=dict)
-    status: str = "queued"
-    progress: float = 0.0
-    stage: str = "queued"
-    error: str | None = None
     rows: list[dict[str, Any]] = field(default_factory=list)
-    created_s: float = field(default_factory=time.time)
-    finished_s: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {"id": self.id, "session_id": self.session_id, "sizes_m": list(self.sizes_m),
@@ -63,10 +55,10 @@ class CropSweeps:
 
     def __init__(self, state: Any) -> None:
         self.state = state
-        self._jobs: dict[str, CropSweepJob] = {}
-        self._lock = threading.Lock()
+        from app.state import UnknownIdError
+
+        self._jobs: JobRegistry[CropSweepJob] = JobRegistry("c", "crop sweep", UnknownIdError)
         self._one_at_a_time = threading.Lock()
-        self._ids = (f"c{i}" for i in itertools.count(1))
 
     def submit(self, session_id: str | None, sizes_m: list[float] | None = None, *,
                gate: dict[str, Any] | None = None) -> CropSweepJob:
@@ -88,52 +80,37 @@ class CropSweeps:
             self.state.validate_settings(self.state.default_settings(sid).with_overrides(**gate))
         except ConfigError as exc:
             raise DataError(str(exc)) from None
-        with self._lock:
-            job = CropSweepJob(id=next(self._ids), session_id=sid, sizes_m=sizes, gate=gate)
-            self._jobs[job.id] = job
+        job = self._jobs.add(lambda jid: CropSweepJob(id=jid, session_id=sid, sizes_m=sizes, gate=gate))
         threading.Thread(target=self._run, args=(job,), name=f"rainfall-crop-sweep-{job.id}", daemon=True).start()
         return job
 
     def job(self, job_id: str) -> CropSweepJob:
-        from app.state import UnknownIdError
-
-        with self._lock:
-            try:
-                return self._jobs[job_id]
-            except KeyError:
-                raise UnknownIdError(f"unknown crop sweep '{job_id}'") from None
+        return self._jobs.get(job_id)
 
     def jobs(self) -> list[CropSweepJob]:
-        with self._lock:
-            return list(self._jobs.values())
+        return self._jobs.all()
 
     def _run(self, job: CropSweepJob) -> None:
         from rainfall_core.model import ModelConfig
 
+        def work() -> None:
+            base = self.state.default_settings(job.session_id)
+            active = self.state.model() if self.state.active_model_id else None
+            config = ModelConfig(source="crop sweep")  # the paper's primary tree, or the active one's
+            if active is not None:
+                config = ModelConfig(degree=int(getattr(active.model, "degree", config.degree)),
+                                     source="crop sweep").with_tree(active.depth, list(active.thresholds))
+            for k, size in enumerate(job.sizes_m):
+                settings = self.state.validate_settings(base.with_overrides(crop_size_m=size, **job.gate))
+                job.stage = f"{size:g} m: building features"
+                problem = self.state.problem(settings)
+                job.stage = f"{size:g} m: training"
+                entry = self.state.train(config, settings, name=f"crop {size:g} m", activate=False)
+                job.rows.append(_row(size, problem, entry))
+                job.progress = (k + 1) / len(job.sizes_m)
+
         with self._one_at_a_time:
-            job.status = "running"
-            try:
-                base = self.state.default_settings(job.session_id)
-                active = self.state.model() if self.state.active_model_id else None
-                config = ModelConfig(source="crop sweep")  # the paper's primary tree, or the active one's
-                if active is not None:
-                    config = ModelConfig(degree=int(getattr(active.model, "degree", config.degree)),
-                                         source="crop sweep").with_tree(active.depth, list(active.thresholds))
-                for k, size in enumerate(job.sizes_m):
-                    settings = self.state.validate_settings(base.with_overrides(crop_size_m=size, **job.gate))
-                    job.stage = f"{size:g} m: building features"
-                    problem = self.state.problem(settings)
-                    job.stage = f"{size:g} m: training"
-                    entry = self.state.train(config, settings, name=f"crop {size:g} m", activate=False)
-                    job.rows.append(_row(size, problem, entry))
-                    job.progress = (k + 1) / len(job.sizes_m)
-            except Exception as exc:  # noqa: BLE001 - reported in the job; the service keeps running
-                job.error = str(exc) if isinstance(exc, RainfallError) else f"{type(exc).__name__}: {exc}"
-                job.status, job.stage = "failed", "failed"
-            else:
-                job.status, job.stage, job.progress = "done", "done", 1.0
-            finally:
-                job.finished_s = time.time()
+            job.run(work)
 
 
 def _row(size_m: float, problem: Any, entry: Any) -> dict[str, Any]:

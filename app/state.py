@@ -35,11 +35,12 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from app.cache import BoundedCache
+from app.jobs import Job, JobRegistry
 from rainfall_core import settings as S
 from rainfall_core.dataset import resolver_for
 from rainfall_core.errors import DataError, RainfallError
@@ -84,27 +85,18 @@ class ForbiddenPathError(RainfallError):
 
 
 #: The lifecycle of a background job (training, tuning).
-JobStatus = Literal["queued", "running", "done", "failed"]
 
 
-@dataclass
-class TuneJob:
+@dataclass(kw_only=True)
+class TuneJob(Job):
     """A background model selection (:func:`rainfall_core.model.selection.tune`) on a dataset.
 
-    ``status``: queued | running | done | failed; ``result``: the leaderboard and fold summary
-    (``TuneResult.to_dict()``) once done.
+    ``result``: the leaderboard and fold summary (``TuneResult.to_dict()``) once done.
     """
 
-    id: str
     settings: DatasetSettings
     tune_settings: Any  # rainfall_core.model.selection.TuneSettings
-    status: JobStatus = "queued"
-    progress: float = 0.0
-    stage: str = "queued"
-    error: str | None = None
     result: dict[str, Any] | None = None
-    created_s: float = field(default_factory=time.time)
-    finished_s: float | None = None
     future: Future | None = field(default=None, repr=False)
 
 
@@ -132,21 +124,14 @@ class ModelEntry:
         return tuple(float(h) for h in self.model.thresholds_)
 
 
-@dataclass
-class TrainingJob:
-    """A background training run. ``status``: queued | running | done | failed."""
+@dataclass(kw_only=True)
+class TrainingJob(Job):
+    """A background training run; ``model_id`` the model it registered once done."""
 
-    id: str
     model_config: Any  # rainfall_core.model.ModelConfig: the one model-settings type
     settings: DatasetSettings
     name: str = ""
-    status: JobStatus = "queued"
-    progress: float = 0.0
-    stage: str = "queued"
-    error: str | None = None
     model_id: str | None = None
-    created_s: float = field(default_factory=time.time)
-    finished_s: float | None = None
     future: Future | None = field(default=None, repr=False)
 
 
@@ -249,8 +234,8 @@ class InspectorState:
             self._problems.put(DatasetSettings(None), problem, pinned=True)
         self._models: dict[str, ModelEntry] = {}
         self._active_model_id: str | None = None
-        self._jobs: dict[str, TrainingJob] = {}
-        self._tune_jobs: dict[str, TuneJob] = {}
+        self._jobs: JobRegistry[TrainingJob] = JobRegistry("j", "job", UnknownIdError)
+        self._tune_jobs: JobRegistry[TuneJob] = JobRegistry("t", "tuning job", UnknownIdError)
         #: Processes of a tuning job's fold fits (None: both cores; tests use 1).
         self.tune_workers: int | None = None
         self._eval_cache: BoundedCache = cache("evaluation")
@@ -267,8 +252,6 @@ class InspectorState:
         self._build_process: ProcessPoolExecutor | None = None
         self._isolated = False
         self._next_model_id = _new_ids("m")
-        self._next_job_id = _new_ids("j")
-        self._next_tune_id = _new_ids("t")
         # One training at a time: the machine is small and training is CPU bound.
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rainfall-train")
         self._active_listeners: list[Callable[[str | None], None]] = []
@@ -528,29 +511,16 @@ class InspectorState:
         """Queue training ``model_config`` on ``settings`` on the training thread; return its job at once."""
         self.validate_settings(settings)
         model_config.build()  # a bad tree fails the request, not the job
-        with self._lock:
-            job = TrainingJob(id=self._next_job_id(), model_config=model_config, settings=settings, name=name)
-            self._jobs[job.id] = job
+        job = self._jobs.add(lambda jid: TrainingJob(id=jid, model_config=model_config, settings=settings, name=name))
         job.future = self._executor.submit(self._run_job, job, activate)
         return job
 
     def _run_job(self, job: TrainingJob, activate: bool) -> None:
-        def report(fraction: float, stage: str) -> None:
-            job.progress = max(job.progress, min(1.0, float(fraction)))
-            job.stage = stage
-
-        job.status = "running"
-        try:
-            entry = self.train(job.model_config, job.settings, name=job.name, progress=report, activate=activate)
-        except Exception as exc:  # noqa: BLE001 - any failure is reported; the service keeps running
-            job.error = str(exc) if isinstance(exc, RainfallError) else f"{type(exc).__name__}: {exc}"
-            job.stage = "failed"
-            job.status = "failed"
-        else:
+        def work() -> None:
+            entry = self.train(job.model_config, job.settings, name=job.name, progress=job.report, activate=activate)
             job.model_id = entry.id
-            job.status = "done"
-        finally:
-            job.finished_s = time.time()
+
+        job.run(work)
 
     # ---- tuning (model selection) -----------------------------------------------------------
 
@@ -562,47 +532,28 @@ class InspectorState:
         tune_settings = tune_settings or TuneSettings()
         if tune_settings.workers is None and self.tune_workers is not None:
             tune_settings = replace(tune_settings, workers=self.tune_workers)
-        with self._lock:
-            job = TuneJob(id=self._next_tune_id(), settings=settings, tune_settings=tune_settings)
-            self._tune_jobs[job.id] = job
+        job = self._tune_jobs.add(lambda jid: TuneJob(id=jid, settings=settings, tune_settings=tune_settings))
         job.future = self._executor.submit(self._run_tune_job, job)
         return job
 
     def _run_tune_job(self, job: TuneJob) -> None:
         from rainfall_core.model.selection import tune
 
-        job.status = "running"
-        try:
+        def work() -> None:
             job.stage = "building features"
             problem = self.problem(job.settings)
             job.stage = "cross-validating"
+            job.result = tune(problem, settings=job.tune_settings,
+                              progress=lambda done, total, message: job.report(done / max(1, total), message)
+                              ).to_dict()
 
-            def progress(done: int, total: int, message: str) -> None:
-                job.progress = max(job.progress, min(1.0, done / max(1, total)))
-                job.stage = message
-
-            job.result = tune(problem, settings=job.tune_settings, progress=progress).to_dict()
-        except Exception as exc:  # noqa: BLE001 - any failure is reported; the service keeps running
-            job.error = str(exc) if isinstance(exc, RainfallError) else f"{type(exc).__name__}: {exc}"
-            job.stage = "failed"
-            job.status = "failed"
-        else:
-            job.progress = 1.0
-            job.stage = "done"
-            job.status = "done"
-        finally:
-            job.finished_s = time.time()
+        job.run(work)
 
     def tune_job(self, job_id: str) -> TuneJob:
-        with self._lock:
-            try:
-                return self._tune_jobs[job_id]
-            except KeyError:
-                raise UnknownIdError(f"unknown tuning job '{job_id}'") from None
+        return self._tune_jobs.get(job_id)
 
     def tune_jobs(self) -> list[TuneJob]:
-        with self._lock:
-            return list(self._tune_jobs.values())
+        return self._tune_jobs.all()
 
     def train_tune_row(self, job_id: str, rank: int, *, name: str = "", activate: bool = False) -> TrainingJob:
         """Queue training of row ``rank`` (1 = best) of a finished tuning job's leaderboard on its dataset."""
@@ -630,15 +581,10 @@ class InspectorState:
         return training_targets(self.problem(settings))
 
     def job(self, job_id: str) -> TrainingJob:
-        with self._lock:
-            try:
-                return self._jobs[job_id]
-            except KeyError:
-                raise UnknownIdError(f"unknown job '{job_id}'") from None
+        return self._jobs.get(job_id)
 
     def jobs(self) -> list[TrainingJob]:
-        with self._lock:
-            return list(self._jobs.values())
+        return self._jobs.all()
 
     # ---- evaluation -------------------------------------------------------------------------
 

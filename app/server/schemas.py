@@ -12,9 +12,9 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, ValidationInfo, field_validator, model_validator
 
+from app.jobs import JobStatus
 from app.server.limits import MAX_PDF_GRID_POINTS, MAX_PDF_VALUES, MAX_PREDICT_ROWS
 from app.server.params import param_field
-from app.state import JobStatus
 from rainfall_core import settings as S
 from rainfall_core.errors import ConfigError
 from rainfall_core.model.tree import validate_thresholds
