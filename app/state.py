@@ -84,9 +84,6 @@ class ForbiddenPathError(RainfallError):
 # --------------------------------------------------------------------------------------------
 
 
-#: The lifecycle of a background job (training, tuning).
-
-
 @dataclass(kw_only=True)
 class TuneJob(Job):
     """A background model selection (:func:`rainfall_core.model.selection.tune`) on a dataset.
