@@ -11,7 +11,8 @@ features, every rule read from :mod:`rainfall_core.settings`.
   :class:`~rainfall_core.settings.DatasetSettings` (the user's choices: crop box, duration,
   step, noise, platforms, gate) over it without parsing again: :func:`resolver_for` keeps one
   per session, and :meth:`DatasetConfig.from_settings` goes through it. The CLI, the inspector's
-  API and views, the experiments and the live service resolve their datasets here.
+  API and views and the experiments resolve their datasets here (the live service, which has no
+  session, checks its model's window by the same :mod:`rainfall_core.settings` rules).
 """
 
 from __future__ import annotations
