@@ -115,7 +115,7 @@ def _prepare(state: Any, startup: Startup, model_path: str | Path | None, log: b
         startup.report(0.01, "checking the session")
         from rainfall_core.session_checks import check_session
 
-        for warning in check_session(state.dataset_config(state.default_settings(sid))).warnings:
+        for warning in check_session(state.dataset_config(state.default_settings(sid))).build_warnings:
             startup.warnings.append(warning)
             say(f"warning: {warning}")
         if path is not None:

@@ -45,7 +45,15 @@ from rainfall_core.features.normalizer import SEED as MST_SEED
 from rainfall_core.features.normalizer import TABLE_VERSION as MST_VERSION
 from rainfall_core.features.normalizer import MstNormalizer
 from rainfall_core.features.windows import Windows, compute_windows, window_feature_names
-from rainfall_core.io.bags import Frame, ReadLoss, iter_clouds, read_float_topic, read_poses, topic_message_count
+from rainfall_core.io.bags import (
+    Frame,
+    ReadLoss,
+    iter_clouds,
+    read_float_topic,
+    read_poses,
+    topic_message_count,
+    verify_bag,
+)
 from rainfall_core.io.disdrometer import read_disdrometer_csv
 from rainfall_core.io.poses import PoseTrack
 from rainfall_core.io.session import Recording, Session, load_session
@@ -783,6 +791,9 @@ def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers:
             paths[name] = _cache_path(session, rec, cfg, keep=keep)
     if not todo:
         return out
+    if not cfg.allow_partial:  # a damaged bag stops the build now, naming the chunk (tolerant reads count it)
+        for name in todo:
+            verify_bag(session.recording(name).bag, topics={_source_topic(session, cfg.noise), session.topics.cloud})
     n_workers = workers or cfg.workers or _default_workers(cfg, todo)
     if scheduler is None and n_workers <= 1:
         for name, keep in todo.items():

@@ -62,6 +62,14 @@ class SessionCheck:
     step_s: float
     recordings: tuple[RecordingCheck, ...]
     warnings: tuple[str, ...] = field(default=())
+    #: The warnings about damaged bags (also in ``warnings``): a feature build reports the damage
+    #: itself (its error, or the loss of ``--allow-partial``), so it leaves these out.
+    damage: tuple[str, ...] = field(default=())
+
+    @property
+    def build_warnings(self) -> tuple[str, ...]:
+        """The warnings worth printing before a feature build (``warnings`` without ``damage``)."""
+        return tuple(w for w in self.warnings if w not in self.damage)
 
     @property
     def windows(self) -> dict[str, int]:
@@ -95,7 +103,7 @@ def check_session(cfg: Any) -> SessionCheck:
     session = cfg.session
     manifest = session.manifest_path
     J, S = cfg.frames_per_window, cfg.step_frames
-    checks, warnings = [], []
+    checks, warnings, damage = [], [], []
     for name in cfg.recordings:
         rec = session.recording(name)
         gt_t, gt_r, source = ground_truth_for(session, rec)
@@ -112,6 +120,7 @@ def check_session(cfg: Any) -> SessionCheck:
             # A damaged bag: count on the nominal frame times of the segments (the feature build
             # reports the damage itself, and --allow-partial may still read past it).
             rec_warnings.append(f"{exc}; windows counted at {session.frame_rate_hz:g} Hz over the segments instead")
+            damage.append(rec_warnings[-1])
             dt = 1.0 / session.frame_rate_hz
             t = np.concatenate([np.arange(s.start_s, s.end_s, dt) for s in segments]) if segments else np.zeros(0)
         rate, valid = gt.at(t)
@@ -152,7 +161,7 @@ def check_session(cfg: Any) -> SessionCheck:
             why = " (the manifest declares no [[validation]] range)" if none_declared else ""
             warnings.append(f"{manifest}: the {what} split is empty: 0 {what} windows of {cfg.duration_s:g} s{why}")
     return SessionCheck(manifest=manifest, duration_s=cfg.duration_s, step_s=cfg.step_s,
-                        recordings=tuple(checks), warnings=tuple(warnings))
+                        recordings=tuple(checks), warnings=tuple(warnings), damage=tuple(damage))
 
 
 def format_check(check: SessionCheck) -> str:

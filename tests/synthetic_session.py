@@ -140,3 +140,76 @@ def write_session(root: Path, spec: Spec | list[Spec] = Spec(), seed: int = 7, *
                       feature_defaults={"noise": "none", "duration_s": 2.0, "step_s": 1.0}, map_file=root / "map.npy")
     write_session_manifest(session)
     return load_session(root)
+
+
+#: Offset of the CRC in an MCAP chunk record: opcode, record length, message start and end time,
+#: uncompressed size (the MCAP specification; the tests read the file without the project's code).
+MCAP_CHUNK_CRC_AT = 1 + 8 + 8 + 8 + 8
+
+
+def strip_mcap_crcs(bag: Path) -> Path:
+    """Zero every CRC of the MCAP file(s) of ``bag`` in place (each chunk's, the data section's,
+    the summary's): the bag as rosbags and other writers without checksums leave it."""
+    import struct
+
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    for mcap in sorted(bag.glob("*.mcap")) if bag.is_dir() else [bag]:
+        reader = McapReader(mcap)
+        reader.open()
+        chunks = list(reader.chunks)
+        reader.close()
+        data = bytearray(mcap.read_bytes())
+        for c in chunks:  # the chunk record: opcode, length, start and end time, uncompressed size, CRC
+            data[c.chunk_start_offset + MCAP_CHUNK_CRC_AT:c.chunk_start_offset + MCAP_CHUNK_CRC_AT + 4] = bytes(4)
+        footer = len(data) - 8 - 29  # opcode, length, summary start, summary offset start, CRC; magic
+        summary_start = struct.unpack_from("<Q", data, footer + 9)[0]
+        data_end = summary_start - 13  # the Data End record: opcode, length, CRC
+        assert data[data_end] == 0x0F
+        data[data_end + 9:data_end + 13] = bytes(4)
+        data[footer + 25:footer + 29] = bytes(4)
+        mcap.write_bytes(bytes(data))
+    return bag
+
+
+def flip_point_data(bag: Path, topic: str, *, messages: int = 3, n_bytes: int = 1024, mask: int = 0x40) -> list[int]:
+    """XOR ``mask`` into (up to) ``n_bytes`` at the end of the point data of ``messages`` messages
+    of ``topic`` spread over the MCAP bag ``bag`` (uncompressed chunks), in place: damage a
+    reader without checksums decodes into wrong points. Returns the log times (ns) of the damaged
+    messages."""
+    import struct
+
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    from rainfall_core.io.rostypes import ros2_typestore
+
+    mcap = next(bag.glob("*.mcap")) if bag.is_dir() else bag
+    reader = McapReader(mcap)
+    reader.open()
+    try:
+        cid = next(c for c, ch in reader.channels.items() if ch.topic == topic)
+        entries = []  # (log time, file offset of the message record)
+        for chunk in reader.chunks:
+            if cid not in chunk.message_index_offsets:
+                continue
+            assert chunk.compression == "", "flip_point_data needs uncompressed chunks"
+            # the chunk's records follow its CRC, the compression name (length, text) and the compressed size
+            records = chunk.chunk_start_offset + MCAP_CHUNK_CRC_AT + 4 + 4 + len(chunk.compression) + 8
+            reader.bio.seek(chunk.message_index_offsets[cid] + 15)  # opcode, length, channel id, array length
+            body = reader.bio.read(16 * chunk.channel_count[cid])
+            entries += [(t, records + off) for t, off in struct.iter_unpack("<QQ", body)]
+    finally:
+        reader.close()
+    entries.sort()
+    picked = [entries[int(k)] for k in np.linspace(len(entries) // 4, 3 * len(entries) // 4, messages)]
+    data = bytearray(mcap.read_bytes())
+    store = ros2_typestore()
+    for _, at in picked:
+        (length,) = struct.unpack_from("<Q", data, at + 1)
+        end = at + 9 + length  # a message record: opcode, length, channel, sequence, log and publish time, CDR
+        msg = store.deserialize_cdr(bytes(data[at + 9 + 22:end]), "sensor_msgs/msg/PointCloud2")
+        n = min(n_bytes, len(msg.data))
+        for b in range(end - 1 - n, end - 1):  # the point data, just before the last field (is_dense, 1 byte)
+            data[b] ^= mask
+    mcap.write_bytes(bytes(data))
+    return [t for t, _ in picked]

@@ -1,5 +1,6 @@
 """A bag that cannot be read to its end stops the read (bag, topic, position), or, with
-``--allow-partial``, is read past the damage with the loss counted and recorded."""
+``--allow-partial``, is read past the damage with the loss counted and recorded. Each damage is
+tried on a bag with the CRCs BagWriter writes and on one without (as rosbags writes them)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from rosbags.rosbag2.storage_mcap import McapReader
-from synthetic_session import Spec, write_session
+from synthetic_session import Spec, strip_mcap_crcs, write_session
 
 from app.cli import main
 from rainfall_core.errors import BagError
@@ -54,9 +55,10 @@ def _middle_chunk_messages(bag: Path) -> tuple[int, int, int]:
     return c.chunk_start_offset + 9 + 40 + len(c.compression), before, sum(c.channel_count.values())
 
 
-@pytest.fixture(scope="module")
-def clean_bag(tmp_path_factory) -> Path:
-    return _multi_chunk_bag(tmp_path_factory.mktemp("bags") / "clean")
+@pytest.fixture(scope="module", params=["crc", "no-crc"])
+def clean_bag(tmp_path_factory, request) -> Path:
+    bag = _multi_chunk_bag(tmp_path_factory.mktemp("bags") / "clean")
+    return bag if request.param == "crc" else strip_mcap_crcs(bag)
 
 
 def _damaged(clean: Path, tmp_path: Path, how: str) -> tuple[Path, int, int]:
@@ -119,8 +121,10 @@ def test_cloud_times_of_a_damaged_bag_is_an_error(clean_bag, tmp_path):
     assert len(cloud_times(clean_bag, "/points")) == N_MESSAGES
     bag, first, count = _damaged(clean_bag, tmp_path, "record-header")
     t_first = (T0_NS + first * DT_NS) / 1e9
-    with pytest.raises(BagError, match=rf"topic /points: {count} of {N_MESSAGES} messages .* \(first at bag time "
-                                       rf"{t_first:.3f} s"):
+    k = len(_chunks(bag)) // 2
+    with pytest.raises(BagError, match=rf"topic /points: (chunk {k + 1} of .* fails its CRC-32 check: messages "
+                                       rf"#{first}\.\.#{first + count - 1} \(bag time {t_first:.3f}\.\."
+                                       rf"|{count} of {N_MESSAGES} messages .* \(first at bag time {t_first:.3f} s)"):
         cloud_times(bag, "/points")
 
 

@@ -35,7 +35,7 @@ def test_every_accepted_connection_of_the_server_has_nagle_off(monkeypatch) -> N
     @app.get("/ping")
     def ping() -> dict:
         for protocol in list(servers[0].server_state.connections):
-            sock = protocol.transport.get_extra_info("socket")  # type: ignore[attr-defined]
+            sock = protocol.transport.get_extra_info("socket")
             seen.append(sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY))
         return {"ok": True}
 

@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
                                                      session.disdrometer.csv, *(r.bag for r in session.recordings)))
     from rainfall_core.session_checks import check_session
 
-    for warning in check_session(cfg).warnings:  # before the long build: an empty split is known now
+    for warning in check_session(cfg).build_warnings:  # before the long build: an empty split is known now
         print(f"rainfall: warning: {warning}", file=sys.stderr)
     problem = build_problem(cfg, progress=not args.quiet, scheduler=args.scheduler, workers=args.workers)
     save_problem(problem, out)

@@ -39,7 +39,7 @@ def _describe(path: Path) -> dict:
 
     info = inspect_bag(path)
     return {"path": str(info.path), "storage": info.storage, "start_s": info.start_s, "end_s": info.end_s,
-            "duration_s": info.duration_s, "message_count": info.message_count,
+            "duration_s": info.duration_s, "message_count": info.message_count, "checksums": info.checksums,
             "topics": [{"name": t.name, "type": t.msgtype, "count": t.count, "cloud_layout": t.cloud_layout}
                        for t in info.topics]}
 
@@ -51,6 +51,7 @@ def _print(d: dict) -> None:
               f"{d['message_count']} messages)")
     else:
         print("  no messages")
+    print(f"  checksums {d['checksums']}")
     width = max([len(t["name"]) for t in d["topics"]] + [5])
     twidth = max([len(t["type"]) for t in d["topics"]] + [4])
     print(f"  {'topic':<{width}}  {'type':<{twidth}}  {'count':>8}")

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import struct
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +27,7 @@ import numpy as np
 from rainfall_core.errors import BagError, DataError, RainfallError
 from rainfall_core.io import pcap
 from rainfall_core.io.frame import Frame, ReadLoss
+from rainfall_core.io.mcapcrc import check_summary_crc
 from rainfall_core.io.pointcloud2 import Bounds, decode_pointcloud2, field_layout, stamp_to_ns
 from rainfall_core.io.poses import PoseTrack
 from rainfall_core.io.rostypes import ros1_typestore, ros2_typestore
@@ -54,6 +55,8 @@ class BagInfo:
     end_s: float
     message_count: int
     topics: tuple[TopicInfo, ...] = field(default_factory=tuple)
+    #: The bag's CRCs and their check (:func:`verify_bag`), e.g. "CRC-32 verified: 12 of 12 chunks, ...".
+    checksums: str = "none (not an MCAP bag)"
 
     @property
     def duration_s(self) -> float:
@@ -104,6 +107,13 @@ def open_bag(path: str | Path) -> Iterator[Any]:
     except Exception as exc:  # rosbags raises its own types, struct/yaml/sqlite errors on corrupt files
         raise BagError(f"{p}: cannot read bag: {_reason(exc)}") from None
     try:
+        for st in _mcap_storages(reader):  # the index the chunks are found by: checked when it has a CRC
+            check_summary_crc(st.path, st.bio)
+    except BaseException:
+        with contextlib.suppress(Exception):
+            reader.close()
+        raise
+    try:
         yield reader
     finally:
         with contextlib.suppress(Exception):
@@ -111,8 +121,31 @@ def open_bag(path: str | Path) -> Iterator[Any]:
 
 
 def _reason(exc: BaseException) -> str:
-    text = str(exc) or type(exc).__name__
+    """One line saying why ``exc`` happened (a YAML parser's multi-line report as its problem and place)."""
+    cause: BaseException | None = exc
+    for _ in range(5):  # rosbags wraps the parser's error (AnyReaderError <- ReaderError <- ParserError)
+        if cause is None or getattr(cause, "problem_mark", None) is not None:
+            break
+        cause = cause.__cause__ or cause.__context__
+    mark, problem = getattr(cause, "problem_mark", None), getattr(cause, "problem", None)
+    if mark is not None and problem:
+        text = f"{str(exc).splitlines()[0].split(': ')[0]}: {problem} at line {mark.line + 1}, column {mark.column + 1}"
+    else:
+        text = " ".join(str(exc).split()) or type(exc).__name__
     return text if len(text) < 300 else text[:300] + "..."
+
+
+def _mcap_storages(reader: Any) -> list[Any]:
+    """The open rosbags MCAP storages of an AnyReader (none for ROS 1 and sqlite3 bags)."""
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    out = []
+    for r in getattr(reader, "readers", []):
+        storage = getattr(r, "storage", None)
+        for st in (getattr(storage, "storages", None) or [storage]) if storage is not None else []:
+            if isinstance(st, McapReader) and st.bio is not None:
+                out.append(st)
+    return out
 
 
 def _connections(reader: Any, path: Path, topic: str, expected: tuple[str, ...]) -> list[Any]:
@@ -130,69 +163,127 @@ def _connections(reader: Any, path: Path, topic: str, expected: tuple[str, ...])
 _MCAP_MESSAGE_INDEX = 0x07
 
 
+@dataclass(frozen=True)
+class _TopicIndex:
+    """What an MCAP bag's message indexes list for one topic: ``times`` (n,) int64 log times (ns),
+    sorted, and ``chunk`` (n,) the number (0-based, in the bag's chunk order) of the chunk holding
+    each message; ``chunks`` the rosbags ChunkInfo of every chunk of the bag."""
+
+    times: np.ndarray
+    chunk: np.ndarray
+    chunks: tuple[Any, ...]
+    storages: tuple[Any, ...]  # the rosbags McapReader holding each chunk
+
+    def range(self, start_ns: int | None, stop_ns: int | None) -> _TopicIndex:
+        lo = 0 if start_ns is None else int(np.searchsorted(self.times, start_ns, "left"))
+        hi = len(self.times) if stop_ns is None else int(np.searchsorted(self.times, stop_ns, "left"))
+        return _TopicIndex(self.times[lo:hi], self.chunk[lo:hi], self.chunks, self.storages)
+
+    def failing_chunk(self, j: int) -> int:
+        """The damaged chunk a read failed on, the first message not read being message ``j``: the
+        first chunk from ``j``'s on that does not read (its CRC, its records). Chunks holding
+        messages of the same bag time can be opened before the last of them was delivered, so
+        ``j``'s own chunk is not always the one."""
+        from rosbags.rosbag2.storage_mcap import msgsrc
+
+        candidates = list(dict.fromkeys(int(k) for k in self.chunk[j:j + 64]))[:4]
+        for k in candidates:
+            try:
+                for _ in msgsrc(self.chunks[k], {}, 0, 2**63 - 1, self.storages[k].bio):
+                    pass
+            except Exception:  # noqa: BLE001 - any failure to read the chunk is what we look for
+                return k
+        return candidates[0]
+
+
 def _index_times(reader: Any, path: Path, topic: str, start_ns: int | None = None,
-                 stop_ns: int | None = None) -> np.ndarray | None:
-    """Sorted (n,) int64 log times (ns) of the messages of ``topic`` according to the bag's
-    index, read apart from the message data, or None when the storage has no such index. Only
-    the chunks overlapping ``[start_ns, stop_ns)`` are looked at (a random access reads one).
+                 stop_ns: int | None = None) -> _TopicIndex | None:
+    """The messages of ``topic`` according to the bag's index, read apart from the message data,
+    or None when the storage has no such index. Only the chunks overlapping ``[start_ns,
+    stop_ns)`` are looked at (a random access reads one).
 
-    Only MCAP needs it: its chunks carry no checksum when written by rosbags, and a corrupted
-    record length inside a chunk makes the reader skip the rest of the chunk without an error.
-    The message index records after each chunk still list every message, so a comparison of
-    what was read with them finds the loss. (ROS 1 and sqlite3 readers are driven by their
-    index: a damaged message raises instead of vanishing.)
+    Only MCAP needs it: a bag whose chunks carry no checksum (rosbags writes none; BagWriter does)
+    can have a corrupted record length inside a chunk make the reader skip the rest of the chunk
+    without an error. The message index records after each chunk still list every message, so a
+    comparison of what was read with them finds the loss, and they tell which chunk a message is
+    in. (ROS 1 and sqlite3 readers are driven by their index: a damaged message raises instead
+    of vanishing.)
     """
-    from rosbags.rosbag2.storage_mcap import McapReader
-
+    storages = [r for r in getattr(reader, "readers", []) if getattr(r, "storage", None) is not None]
+    if len(storages) != len(getattr(reader, "readers", [])):
+        return None  # a ROS 1 reader
     times: list[np.ndarray] = []
-    for r in getattr(reader, "readers", []):
-        storage = getattr(r, "storage", None)  # a ROS 2 reader: one storage or a folder of them
-        if storage is None:
-            return None
-        for st in getattr(storage, "storages", None) or [storage]:
-            if not isinstance(st, McapReader) or not st.chunks or st.bio is None:
-                return None
-            ids = {cid for cid, ch in st.channels.items() if ch.topic == topic}
-            for chunk in st.chunks:
-                if (start_ns is not None and chunk.message_end_time < start_ns) or \
-                        (stop_ns is not None and chunk.message_start_time >= stop_ns):
-                    continue
-                for cid in ids & set(chunk.message_index_offsets):
-                    st.bio.seek(chunk.message_index_offsets[cid])
-                    head = st.bio.read(9 + 6)
-                    if len(head) != 15 or head[0] != _MCAP_MESSAGE_INDEX:
-                        raise BagError(f"{path}: topic {topic}: the message index of the chunk at byte "
-                                       f"{chunk.chunk_start_offset} is corrupt")
-                    (n_bytes,) = struct.unpack_from("<I", head, 11)
-                    if n_bytes % 16 or n_bytes > 16 * (chunk.uncompressed_size // 31 + 1):
-                        raise BagError(f"{path}: topic {topic}: the message index of the chunk at byte "
-                                       f"{chunk.chunk_start_offset} is corrupt")
-                    body = st.bio.read(n_bytes)
-                    if len(body) != n_bytes:
-                        raise BagError(f"{path}: topic {topic}: the message index of the chunk at byte "
-                                       f"{chunk.chunk_start_offset} is truncated")
-                    times.append(np.frombuffer(body, dtype="<u8").reshape(-1, 2)[:, 0].astype(np.int64))
+    chunk_no: list[np.ndarray] = []
+    chunks: list[Any] = []
+    owners: list[Any] = []
+    mcap = _mcap_storages(reader)
+    if not mcap or any(not st.chunks for st in mcap):
+        return None
+    n_storages = sum(len(getattr(r.storage, "storages", None) or [r.storage]) for r in storages)
+    if len(mcap) != n_storages:
+        return None  # sqlite3 storages
+    for st in mcap:
+        ids = {cid for cid, ch in st.channels.items() if ch.topic == topic}
+        for chunk in st.chunks:
+            k = len(chunks)
+            chunks.append(chunk)
+            owners.append(st)
+            if (start_ns is not None and chunk.message_end_time < start_ns) or \
+                    (stop_ns is not None and chunk.message_start_time >= stop_ns):
+                continue
+            for cid in ids & set(chunk.message_index_offsets):
+                st.bio.seek(chunk.message_index_offsets[cid])
+                head = st.bio.read(9 + 6)
+                if len(head) != 15 or head[0] != _MCAP_MESSAGE_INDEX:
+                    raise BagError(f"{path}: topic {topic}: the message index of chunk {k + 1} (byte "
+                                   f"{chunk.chunk_start_offset}) is corrupt")
+                (n_bytes,) = struct.unpack_from("<I", head, 11)
+                if n_bytes % 16 or n_bytes > 16 * (chunk.uncompressed_size // 31 + 1):
+                    raise BagError(f"{path}: topic {topic}: the message index of chunk {k + 1} (byte "
+                                   f"{chunk.chunk_start_offset}) is corrupt")
+                body = st.bio.read(n_bytes)
+                if len(body) != n_bytes:
+                    raise BagError(f"{path}: topic {topic}: the message index of chunk {k + 1} (byte "
+                                   f"{chunk.chunk_start_offset}) is truncated")
+                t = np.frombuffer(body, dtype="<u8").reshape(-1, 2)[:, 0].astype(np.int64)
+                times.append(t)
+                chunk_no.append(np.full(len(t), k, np.int64))
     if not times:
-        return None if not getattr(reader, "readers", None) else np.zeros(0, np.int64)
-    return np.sort(np.concatenate(times), kind="stable")
+        return _TopicIndex(np.zeros(0, np.int64), np.zeros(0, np.int64), tuple(chunks), tuple(owners))
+    all_t = np.concatenate(times)
+    order = np.argsort(all_t, kind="stable")
+    return _TopicIndex(all_t[order], np.concatenate(chunk_no)[order], tuple(chunks), tuple(owners))
+
+
+def _chunk_note(index: _TopicIndex, k: int) -> str:
+    """``chunk 5 of 12 (byte 4,194,345)``: where chunk ``k`` of the index is."""
+    return f"chunk {k + 1} of {len(index.chunks)} (byte {index.chunks[k].chunk_start_offset})"
+
+
+def _drop_chunk(reader: Any, chunk: Any) -> None:
+    """Leave ``chunk`` out of the rest of a read: the reader does not open it again."""
+    for st in _mcap_storages(reader):
+        if chunk in st.chunks:
+            st.chunks.remove(chunk)
 
 
 def _messages(reader: Any, path: Path, topic: str, conns: list[Any], start_ns: int | None = None,
               stop_ns: int | None = None, *, loss: ReadLoss | None = None) -> Iterator[tuple[int, int, Any]]:
     """(index, bag time ns, decoded message) of ``topic``; failures name the message.
 
-    Messages the bag's index lists but that cannot be read (a corrupt chunk) raise a
-    :class:`BagError` naming the bag, topic and the first lost message; with ``loss`` given the
-    read goes on past them instead (resuming at the next message the index lists) and counts
-    them there.
+    Messages the bag's index lists but that cannot be read (a corrupt chunk, one that fails its
+    CRC) raise a :class:`BagError` naming the bag, topic, chunk and the messages lost; with
+    ``loss`` given the read goes on past them instead (leaving the damaged chunk out, resuming at
+    the next message the index lists) and counts them there.
     """
-    expected = _index_times(reader, path, topic, start_ns, stop_ns)
-    if expected is not None:
-        lo = 0 if start_ns is None else int(np.searchsorted(expected, start_ns, "left"))
-        hi = len(expected) if stop_ns is None else int(np.searchsorted(expected, stop_ns, "left"))
-        expected = expected[lo:hi]
+    index = _index_times(reader, path, topic, start_ns, stop_ns)
+    if index is not None:
+        index = index.range(start_ns, stop_ns)
+    expected = index.times if index is not None else None
     full = start_ns is None and stop_ns is None
     total = len(expected) if expected is not None else (sum(int(c.msgcount) for c in conns) if full else None)
+    # Messages of a damaged chunk left out of the read (counted as lost already).
+    gone = np.zeros(len(expected), bool) if expected is not None else None
     j = 0  # next expected message (index into ``expected``)
     i = -1  # index of the last message yielded
     seen = 0  # records the reader delivered (decodable or not)
@@ -224,12 +315,15 @@ def _messages(reader: Any, path: Path, topic: str, conns: list[Any], start_ns: i
             for conn, t_ns, raw in reader.messages(connections=conns, start=resume, stop=stop_ns):
                 t_ns = int(t_ns)
                 seen += 1
-                if expected is not None:
+                if expected is not None and gone is not None:
                     k = j
                     while k < len(expected) and expected[k] < t_ns:
                         k += 1
-                    if k > j:
-                        lose(k - j, int(expected[j]), "listed in the index, missing from the data")
+                    missing = np.flatnonzero(~gone[j:k])
+                    if len(missing):
+                        lose(len(missing), int(expected[j + missing[0]]), "listed in the index, missing from the data")
+                    while k < len(expected) and expected[k] == t_ns and gone[k]:
+                        k += 1
                     j = k + 1 if k < len(expected) and expected[k] == t_ns else k
                 try:
                     msg = reader.deserialize(raw, conn.msgtype)
@@ -247,7 +341,13 @@ def _messages(reader: Any, path: Path, topic: str, conns: list[Any], start_ns: i
         except RainfallError:
             raise
         except (Exception, struct.error) as exc:
-            if loss is None or expected is None or j >= len(expected):
+            members = np.zeros(0, np.int64)
+            if index is not None and expected is not None and gone is not None and j < len(expected):
+                # A damaged chunk fails as a whole: its messages of this topic not read yet are
+                # lost, and the read goes on without that chunk (from the first message not read).
+                k = index.failing_chunk(j)
+                members = j + np.flatnonzero((index.chunk[j:] == k) & ~gone[j:])
+            if not len(members):
                 if loss is None:
                     at = f" (bag time {int(expected[j]) / 1e9:.3f} s)" if expected is not None and j < len(expected) \
                         else ""
@@ -258,17 +358,27 @@ def _messages(reader: Any, path: Path, topic: str, conns: list[Any], start_ns: i
                 lose(max(total - seen, 0) if total is not None else 0, 0, _reason(exc))
                 flush()
                 return
-            # Skip the first unread message and try again from the next one the index lists: a
-            # damaged chunk fails as a whole, so this steps over it.
-            first = int(expected[j])
-            n = int(np.searchsorted(expected, first, "right")) - j
-            lose(n, first, _reason(exc))
-            j += n
+            assert index is not None and expected is not None and gone is not None  # members found above
+            checksum = "checksum" in str(exc).lower()
+            where = f"{_chunk_note(index, k)} " + ("fails its CRC-32 check" if checksum else
+                                                   f"is corrupt ({_reason(exc)})")
+            first, last = int(members[0]), int(members[-1])
+            if loss is None:
+                numbers = f"message #{first}" if first == last else f"{len(members)} messages, #{first}..#{last}"
+                raise BagError(f"{path}: topic {topic}: {where}: {numbers}{since} (bag time "
+                               f"{expected[first] / 1e9:.3f}..{expected[last] / 1e9:.3f} s) cannot be read; "
+                               "rainfall features --allow-partial reads on past it") from None
+            gone[members] = True
+            lose(len(members), int(expected[first]), where)
+            _drop_chunk(reader, index.chunks[k])
+            while j < len(expected) and gone[j]:
+                j += 1
             if j >= len(expected):
                 break
             resume = int(expected[j])
-    if expected is not None and j < len(expected):
-        lose(len(expected) - j, int(expected[j]), "listed in the index, missing from the data")
+    if expected is not None and gone is not None and j < len(expected) and (~gone[j:]).any():
+        rest = j + np.flatnonzero(~gone[j:])
+        lose(len(rest), int(expected[rest[0]]), "listed in the index, missing from the data")
     elif expected is None and total is not None and seen < total:
         lose(total - seen, 0, f"the bag's index lists {total} messages, {seen} were read")
     flush()
@@ -298,7 +408,38 @@ def inspect_bag(path: str | Path) -> BagInfo:
         count = int(reader.message_count)
         start = reader.start_time / 1e9 if count else 0.0
         end = reader.end_time / 1e9 if count else 0.0
-    return BagInfo(path=p, storage=storage, start_s=start, end_s=end, message_count=count, topics=tuple(topics))
+    return BagInfo(path=p, storage=storage, start_s=start, end_s=end, message_count=count, topics=tuple(topics),
+                   checksums=verify_bag(p) or BagInfo.checksums)
+
+
+#: Bags whose CRCs passed in this process: file identity -> what :func:`verify_bag` found.
+_VERIFIED: dict[tuple, str] = {}
+
+
+def verify_bag(path: str | Path, *, topics: Collection[str] | None = None) -> str | None:
+    """Check every CRC of the MCAP file(s) of the bag ``path`` (:func:`rainfall_core.io.mcapcrc.verify_mcap`:
+    one pass over the file) and describe them; None for a bag of another storage.
+
+    A bag passes once per process and file version (path, size, modification time); a damaged one
+    raises :class:`BagError` naming the chunk and the messages of each of ``topics`` (default:
+    every topic) in it, every time.
+    """
+    from rainfall_core.io.mcapcrc import verify_mcap
+
+    if _pcap(path):
+        return None
+    p, storage = _resolve(path)
+    if storage != "mcap":
+        return None
+    files = sorted(p.glob("*.mcap"))
+    found = []
+    for f in files:
+        st = f.stat()
+        key = (str(f.resolve()), st.st_size, st.st_mtime_ns, st.st_ino)
+        if key not in _VERIFIED:
+            _VERIFIED[key] = verify_mcap(f, topics=topics).describe()
+        found.append(_VERIFIED[key] if len(files) == 1 else f"{f.name}: {_VERIFIED[key]}")
+    return "; ".join(found) or None
 
 
 def _pcap(path: str | Path) -> bool:
@@ -383,11 +524,22 @@ def cloud_times(path: str | Path, topic: str) -> np.ndarray:
     p, _ = _resolve(path)
     with open_bag(p) as reader:
         conns = _connections(reader, p, topic, (POINTCLOUD2,))
+        index = _index_times(reader, p, topic)
+        read: list[int] = []
         try:
-            times = np.fromiter((t for _, t, _ in reader.messages(connections=conns)), dtype=np.int64)
+            read.extend(int(t) for _, t, _ in reader.messages(connections=conns))
         except Exception as exc:
+            if index is not None and len(read) < len(index.times):
+                k = index.failing_chunk(len(read))
+                lost = len(read) + np.flatnonzero(index.chunk[len(read):] == k)
+                why = "fails its CRC-32 check" if "checksum" in str(exc).lower() else f"is corrupt ({_reason(exc)})"
+                a, b = (int(lost[0]), int(lost[-1])) if len(lost) else (len(read), len(read))
+                raise BagError(f"{p}: topic {topic}: {_chunk_note(index, k)} {why}: messages #{a}..#{b} (bag "
+                               f"time {index.times[a] / 1e9:.3f}..{index.times[b] / 1e9:.3f} s) cannot be read"
+                               ) from None
             raise BagError(f"{p}: topic {topic}: bag is truncated or corrupt: {_reason(exc)}") from None
-        expected = _index_times(reader, p, topic)
+        times = np.asarray(read, dtype=np.int64)
+        expected = index.times if index is not None else None
     if expected is not None and not np.array_equal(np.sort(times), expected):
         missing = np.setdiff1d(expected, times)
         at = f" (first at bag time {missing[0] / 1e9:.3f} s)" if len(missing) else ""

@@ -10,6 +10,10 @@ its own name, so the folder that holds it is the temporary one). A failure leave
 the temporary folder carries the writer's process id (:func:`rainfall_core.fileio.partial_directory`),
 so what a killed writer leaves is removed by the next write to the same ``path``.
 
+An MCAP bag carries the CRC-32s the format provides for (each chunk's, the data section's, the
+summary's; :mod:`rainfall_core.io.mcapcrc`), so that a reader notices damaged bytes instead of
+decoding them into wrong points.
+
 Example::
 
     with BagWriter(out / "run1", fmt="mcap") as bag:
@@ -21,6 +25,7 @@ Example::
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import shutil
 from collections.abc import Mapping, Sequence
@@ -85,10 +90,9 @@ class BagWriter:
             self._writer = Writer1(target)
         else:
             from rosbags.rosbag2 import StoragePlugin
-            from rosbags.rosbag2 import Writer as Writer2
 
             plugin = StoragePlugin.MCAP if self.fmt == "mcap" else StoragePlugin.SQLITE3
-            self._writer = Writer2(target, version=9, storage_plugin=plugin)
+            self._writer = _checksummed_writer2()(target, version=9, storage_plugin=plugin)
         self._writer.open()
         return self
 
@@ -197,6 +201,20 @@ class BagWriter:
     def write_float(self, topic: str, stamp_ns: int, value: float) -> None:
         """Write a ``std_msgs/Float64`` (e.g. a disdrometer rain rate in mm/h)."""
         self.write_message(topic, MSG_FLOAT64, self.typestore.types[MSG_FLOAT64](data=float(value)), stamp_ns)
+
+
+@functools.cache
+def _checksummed_writer2() -> type:
+    """rosbags' ROS 2 bag writer whose MCAP storage fills in the CRCs (:mod:`rainfall_core.io.mcapcrc`)."""
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
+
+    from rainfall_core.io.mcapcrc import ChecksummedMcapWriter
+
+    class ChecksummedWriter2(Writer2):
+        STORAGE_PLUGINS = {**Writer2.STORAGE_PLUGINS, StoragePlugin.MCAP: ChecksummedMcapWriter}
+
+    return ChecksummedWriter2
 
 
 def _vec(t: Mapping[str, Any], v: Sequence[float] | np.ndarray) -> Any:
