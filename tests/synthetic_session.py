@@ -188,6 +188,8 @@ def flip_point_data(bag: Path, topic: str, *, messages: int = 3, n_bytes: int = 
     reader.open()
     try:
         cid = next(c for c, ch in reader.channels.items() if ch.topic == topic)
+        bio = reader.bio
+        assert bio is not None  # open
         entries = []  # (log time, file offset of the message record)
         for chunk in reader.chunks:
             if cid not in chunk.message_index_offsets:
@@ -195,8 +197,8 @@ def flip_point_data(bag: Path, topic: str, *, messages: int = 3, n_bytes: int = 
             assert chunk.compression == "", "flip_point_data needs uncompressed chunks"
             # the chunk's records follow its CRC, the compression name (length, text) and the compressed size
             records = chunk.chunk_start_offset + MCAP_CHUNK_CRC_AT + 4 + 4 + len(chunk.compression) + 8
-            reader.bio.seek(chunk.message_index_offsets[cid] + 15)  # opcode, length, channel id, array length
-            body = reader.bio.read(16 * chunk.channel_count[cid])
+            bio.seek(chunk.message_index_offsets[cid] + 15)  # opcode, length, channel id, array length
+            body = bio.read(16 * chunk.channel_count[cid])
             entries += [(t, records + off) for t, off in struct.iter_unpack("<QQ", body)]
     finally:
         reader.close()
