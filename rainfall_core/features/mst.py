@@ -28,6 +28,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from rainfall_core import interrupts
+
 #: Clouds up to this many points are solved by dense Prim: its SIMD sweeps beat the kd-tree
 #: Boruvka up to about 3,500-4,500 points on real rain frames, clustered and uniform ones alike
 #: (measured on the project's 2-core x86 machine with benchmarks/bench_features.py, whose
@@ -396,7 +398,8 @@ def emst_edges(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if pts.shape[1] < 3:  # the kernels are 3-D; zero extra axes change no distance
         pts = np.hstack([pts, np.zeros((len(pts), 3 - pts.shape[1]))])
     pts = np.ascontiguousarray(pts)
-    i, j, w2 = _prim(pts) if len(pts) <= DENSE_MAX else _boruvka(pts, _LEAF_SIZE, _K_NEAR)
+    with interrupts.deferred():  # a Ctrl-C inside numba's dispatch would be lost or a SystemError
+        i, j, w2 = _prim(pts) if len(pts) <= DENSE_MAX else _boruvka(pts, _LEAF_SIZE, _K_NEAR)
     return np.stack([i, j], axis=1), np.sqrt(w2)
 
 
