@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import atexit
-import errno
 import importlib
 import os
 import signal
@@ -18,11 +17,10 @@ from typing import NoReturn
 from app.commands import COMMANDS
 from rainfall_core import __version__, interrupts
 from rainfall_core.errors import RainfallError
+from rainfall_core.fileio import WRITE_ERRNOS
 
 #: Exit codes (README "What is guaranteed").
 EXIT_USER_ERROR, EXIT_INTERRUPTED, EXIT_BROKEN_PIPE = 2, 130, 141
-#: OSError numbers that are the machine's state, not a bug: one line, exit 2.
-_DISK_ERRNOS = frozenset(e for e in (getattr(errno, "ENOSPC", None), getattr(errno, "EDQUOT", None)) if e)
 
 _command: str | None = None  # the command being run, for the "interrupted" line of a late signal
 _exit_code = 0  # what entry() exits with once the interpreter's own shutdown steps have run
@@ -77,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         os.dup2(devnull, sys.stdout.fileno())
         return EXIT_BROKEN_PIPE
     except OSError as exc:
-        if exc.errno not in _DISK_ERRNOS:
+        if exc.errno not in WRITE_ERRNOS:  # the machine's state (a full disk anywhere), not a bug
             raise
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"rainfall {command}: error: {where}{exc.strerror or exc}; nothing was written", file=sys.stderr)

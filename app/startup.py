@@ -43,6 +43,8 @@ class Startup:
     warnings: list[str] = field(default_factory=list)
     started_s: float = field(default_factory=time.monotonic)
     finished_s: float | None = None
+    #: The service is shutting down: a preparation cut short by it is not reported as failed.
+    stopping: bool = False
     done: threading.Event = field(default_factory=threading.Event, repr=False)
     thread: threading.Thread | None = field(default=None, repr=False)
 
@@ -84,33 +86,46 @@ def start_in_background(session_dir: str | Path, *, model_path: str | Path | Non
                         log: bool = True) -> tuple[Any, Startup]:
     """The state of ``session_dir`` at once and its preparation on a background thread.
 
-    A missing ``model_path`` is refused here (one-line error before any server starts); everything
-    slower (loading the model, features, training) runs on the thread. Returns ``(state, startup)``.
+    The model to serve (``model_path``, else the session's stored one) is read here: a missing,
+    damaged or unsupported model file is refused with a one-line error before any server starts
+    (a few milliseconds; serving without it would leave the page without a model). Everything
+    slower (features, training) runs on the thread. Returns ``(state, startup)``.
     """
-    from app.state import InspectorState
+    from app.state import SESSION_MODEL_NAME, InspectorState
     from rainfall_core.io.session import load_session
+    from rainfall_core.model import load_model, read_model_metadata
 
     session = load_session(session_dir)
     if model_path is not None and not Path(model_path).is_file():
         raise ConfigError(f"{model_path}: model file not found")
+    stored = session.root / SESSION_MODEL_NAME
+    path = Path(model_path) if model_path is not None else (stored if stored.is_file() else None)
+    model = None
+    if path is not None:
+        try:
+            model = (load_model(path), read_model_metadata(path).get("extra", {}))
+        except RainfallError as exc:
+            hint = "" if model_path is not None else f" (remove {path} to train the default model again)"
+            raise ConfigError(f"{exc}{hint}") from None
     state = InspectorState([session], progress=False)
     state.isolate_builds()  # the features build in the low-priority worker, not in the service
     startup = Startup()
-    startup.thread = threading.Thread(target=_prepare, args=(state, startup, model_path, log),
+    startup.thread = threading.Thread(target=_prepare, args=(state, startup, path, model, log),
                                       name="rainfall-startup", daemon=True)
     startup.thread.start()
     return state, startup
 
 
-def _prepare(state: Any, startup: Startup, model_path: str | Path | None, log: bool) -> None:
+def _prepare(state: Any, startup: Startup, path: Path | None, loaded: tuple[Any, dict] | None, log: bool) -> None:
+    """The background start: ``path`` the model file read already (``loaded``: the model and its
+    metadata's ``extra``), or None to train and store the default model."""
     from app.state import SESSION_MODEL_NAME
     from rainfall_core.evaluation import evaluate
-    from rainfall_core.model import ModelConfig, load_model, read_model_metadata, save_model
+    from rainfall_core.model import ModelConfig, save_model
 
     say = _log if log else (lambda message: None)
     sid = state.session_ids[0]
     stored = state.session(sid).root / SESSION_MODEL_NAME
-    path = Path(model_path) if model_path is not None else (stored if stored.is_file() else None)
     try:
         startup.report(0.01, "checking the session")
         from rainfall_core.session_checks import check_session
@@ -118,10 +133,10 @@ def _prepare(state: Any, startup: Startup, model_path: str | Path | None, log: b
         for warning in check_session(state.dataset_config(state.default_settings(sid))).build_warnings:
             startup.warnings.append(warning)
             say(f"warning: {warning}")
-        if path is not None:
+        if path is not None and loaded is not None:
             startup.report(0.05, "loading the model")
-            model = load_model(path)
-            settings = state.settings_from_model_extra(sid, read_model_metadata(path).get("extra", {}))
+            model, extra = loaded
+            settings = state.settings_from_model_extra(sid, extra)
             entry = state.add_model(model, settings=settings, name=path.name, source="file", activate=True)
             startup.model_ready = True
             say(f"model {path} (depth {model.depth}, thresholds {list(model.thresholds_)}); "
@@ -144,7 +159,8 @@ def _prepare(state: Any, startup: Startup, model_path: str | Path | None, log: b
     except Exception as exc:  # noqa: BLE001 - reported on the page, the view and stderr; the servers keep running
         startup.error = str(exc) if isinstance(exc, RainfallError) else f"{type(exc).__name__}: {exc}"
         startup.status, startup.stage = "failed", "failed"
-        say(f"start-up failed: {startup.error}")
+        if not startup.stopping:
+            say(f"start-up failed: {startup.error}")
     else:
         startup.status, startup.stage, startup.progress = "done", "done", 1.0
         say(f"ready after {startup.elapsed_s:.1f} s")

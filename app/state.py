@@ -774,8 +774,20 @@ class InspectorState:
         with self._lock:
             self._settings_overrides[settings.session_id] = settings  # type: ignore[index]
 
-    def close(self) -> None:
-        """Stop the training and build threads (waits for running work) and the build process."""
+    def close(self, *, abandon_builds: bool = False) -> None:
+        """Stop the training and build threads (waits for running work) and the build process.
+
+        ``abandon_builds``: the service is going away (stopped, interrupted): the build process
+        is ended at once instead of finishing a build no one will ask for (minutes on a long
+        session); the build threads waiting for it return with an error."""
+        with self._lock:
+            pool = self._build_process
+            if abandon_builds:
+                self._build_process = None
+        if abandon_builds and pool is not None:
+            from rainfall_core.workers import stop_pool
+
+            stop_pool(pool)
         self._executor.shutdown(wait=True, cancel_futures=True)
         self._build_executor.shutdown(wait=True, cancel_futures=True)
         with self._lock:

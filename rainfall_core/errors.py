@@ -30,3 +30,7 @@ class ModelFileError(RainfallError):
 
 class OutputExistsError(RainfallError):
     """An output location exists and must not be overwritten."""
+
+
+class OutputError(RainfallError):
+    """An output cannot be written: the disk is full, over quota, or failing (message names the file)."""

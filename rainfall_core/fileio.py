@@ -15,6 +15,7 @@ The rules every command that writes follows (README "What is guaranteed"):
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import tempfile
@@ -22,10 +23,18 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO
 
-from rainfall_core.errors import ConfigError, OutputExistsError
+from rainfall_core.errors import ConfigError, OutputError, OutputExistsError
 
 #: Suffixes of the temporaries of :func:`atomic_open` and :func:`atomic_directory`.
 TMP_SUFFIX, PARTIAL_SUFFIX = ".tmp", ".partial"
+#: OSError numbers of a write that the machine refused (full, over quota, too large, failing
+#: device): an :class:`OutputError` naming the output, not a traceback.
+WRITE_ERRNOS = frozenset(getattr(errno, name) for name in ("ENOSPC", "EDQUOT", "EFBIG", "EIO") if hasattr(errno, name))
+
+
+def output_error(target: Path, exc: OSError) -> OutputError:
+    """The one-line error of a failed write of ``target`` (the temporary is removed by the caller)."""
+    return OutputError(f"{target}: cannot be written: {exc.strerror or exc}; nothing was written")
 
 
 @contextlib.contextmanager
@@ -56,9 +65,11 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "wb", **kwargs) -> Ite
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp_name, target)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp_name)
+        if isinstance(exc, OSError) and exc.errno in WRITE_ERRNOS:
+            raise output_error(target, exc) from None
         raise
 
 
@@ -104,8 +115,10 @@ def atomic_directory(path: str | os.PathLike[str], *, replace: bool = False) -> 
             raise ConfigError(f"{target}: cannot create the folder ({exc.strerror})") from None
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OSError) and exc.errno in WRITE_ERRNOS:
+            raise output_error(target, exc) from None
         raise
 
 

@@ -62,6 +62,7 @@ from rainfall_core.preprocess.exclusion import PointGate, parse_gate
 from rainfall_core.preprocess.ground_truth import filter_ground_truth
 from rainfall_core.preprocess.noise import BackgroundModel, MapFilter, NoiseSettings, extract_label, load_map_cloud
 from rainfall_core.problem import RegressionProblem, make_problem
+from rainfall_core.workers import cap_workers
 
 CACHE_VERSION = 1
 SPLIT_TRAIN, SPLIT_VAL = 0, 1
@@ -795,6 +796,8 @@ def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers:
         for name in todo:
             verify_bag(session.recording(name).bag, topics={_source_topic(session, cfg.noise), session.topics.cloud})
     n_workers = workers or cfg.workers or _default_workers(cfg, todo)
+    if scheduler is None:
+        n_workers = cap_workers(n_workers)  # local processes: one per CPU at most
     if scheduler is None and n_workers <= 1:
         for name, keep in todo.items():
             out[name] = compute_frame_features(session, name, cfg, progress=progress, keep=keep)

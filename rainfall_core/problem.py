@@ -25,6 +25,7 @@ import io
 import json
 import math
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -232,14 +233,27 @@ def _metadata(path: Path, blob: np.ndarray | None) -> dict[str, Any]:
     return value
 
 
+def _csv_records(reader: Any, path: Path) -> Iterator[tuple[int, list[str]]]:
+    """(line number, fields) of each record; a malformed one (a field over the csv module's 128 KiB,
+    a NUL byte) is a DataError naming the line."""
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as exc:
+            raise DataError(f"{path}:{reader.line_num}: malformed CSV ({exc})") from None
+        yield reader.line_num, row
+
+
 def _load_csv(path: Path) -> RegressionProblem:
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError:
         raise DataError(f"{path}: not a UTF-8 text file") from None
-    reader = csv.reader(io.StringIO(text))
+    records = _csv_records(csv.reader(io.StringIO(text)), path)
     try:
-        header = [h.strip() for h in next(reader)]
+        header = [h.strip() for h in next(records)[1]]
     except StopIteration:
         raise DataError(f"{path}: empty CSV file") from None
     if "rain_rate" not in header:
@@ -250,7 +264,7 @@ def _load_csv(path: Path) -> RegressionProblem:
         raise DataError(f"{path}: no feature columns besides {', '.join(sorted(special & set(header)))}")
     idx = {h: i for i, h in enumerate(header)}
     rows: dict[str, dict[str, list]] = {s: {"X": [], "y": [], "t": [], "source": [], "group": []} for s in _SPLITS}
-    for line_no, row in enumerate(reader, start=2):
+    for line_no, row in records:
         if not row or all(not c.strip() for c in row):
             continue
         if len(row) != len(header):

@@ -45,6 +45,28 @@ _PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
 BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def cap_workers(requested: int) -> int:
+    """At most one worker process per usable CPU: more only add start-up time and memory (each
+    imports the whole pipeline, ~180 MB) while they take turns on the same cores."""
+    return max(1, min(int(requested), usable_cpus()))
+
+
+def workers_note(requested: int | None, option: str = "--workers") -> str | None:
+    """The one-line note a command prints when ``requested`` workers are capped, else None."""
+    cpus = usable_cpus()
+    if requested is None or requested <= cpus:
+        return None
+    return f"note: {option} {requested} is more than the {cpus} CPUs this process can use; using {cpus}"
+
+
 def _die_with_parent(parent_pid: int) -> None:
     """In a worker: arrange to end when ``parent_pid`` ends (see the module docstring)."""
     if sys.platform.startswith("linux"):
@@ -117,9 +139,10 @@ def make_pool(max_workers: int, *, initializer: Callable[..., Any] | None = None
     """A spawned process pool of ``max_workers`` workers that die with this process.
 
     ``initializer(*initargs)`` runs in each worker after its set-up. The caller shuts it down:
-    ``pool.shutdown()`` when done, :func:`stop_pool` on an error or interrupt.
+    ``pool.shutdown()`` when done, :func:`stop_pool` on an error or interrupt. At most one worker
+    per usable CPU (:func:`cap_workers`).
     """
-    return _Pool(max_workers=max_workers, mp_context=mp.get_context("spawn"), initializer=_worker_start,
+    return _Pool(max_workers=cap_workers(max_workers), mp_context=mp.get_context("spawn"), initializer=_worker_start,
                  initargs=(os.getpid(), initializer, tuple(initargs)))
 
 

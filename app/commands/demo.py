@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     if not preset.is_file():
         raise ConfigError(f"{preset}: preset file not found")
     if not args.no_serve:
-        check_ports(host=args.host, port=args.port, viser_port=args.viser_port)
+        check_ports(host=args.host, port=args.port, viser_port=args.viser_port, exit_after_s=args.exit_after)
     session_dir = ensure_demo_session(cache_dir, preset, fresh=args.fresh)
     if args.live:
         return _run_live(args, session_dir, preset)

@@ -62,6 +62,11 @@ def run(args: argparse.Namespace) -> int:
                           "record what was lost)")
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    from rainfall_core.workers import cap_workers, workers_note
+
+    if (note := workers_note(args.workers)) is not None and args.scheduler is None:
+        print(f"rainfall features: {note}", file=sys.stderr)
+        args.workers = cap_workers(args.workers)
     recordings = [r.strip() for r in args.recordings.split(",") if r.strip()] if args.recordings else None
     cfg = DatasetConfig.load(args.dataset, crop_size_m=args.crop_size, duration_s=args.duration, step_s=args.step,
                              noise=args.noise, recordings=recordings,

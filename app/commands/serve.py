@@ -16,6 +16,7 @@ stream instead: the page at ``/live`` and the 3D view show the estimate as it co
 from __future__ import annotations
 
 import argparse
+import math
 import socket
 import sys
 import threading
@@ -66,8 +67,11 @@ def add_server_options(p: argparse.ArgumentParser) -> None:
                    help="stop the servers after this many seconds (for scripted checks)")
 
 
-def check_ports(*, host: str, port: int, viser_port: int) -> None:
-    """Refuse at once (before any long preparation) ports that are taken or out of range."""
+def check_ports(*, host: str, port: int, viser_port: int, exit_after_s: float | None = None) -> None:
+    """Refuse at once (before any long preparation) ports that are taken or out of range, and an
+    ``--exit-after`` that is not a finite number of seconds >= 0."""
+    if exit_after_s is not None and not (math.isfinite(exit_after_s) and exit_after_s >= 0):
+        raise ConfigError(f"--exit-after must be a finite number of seconds >= 0, got {exit_after_s:g}")
     if port == viser_port:
         raise ConfigError(f"--port and --viser-port must differ (both {port})")
     _check_port(host, port, "--port")
@@ -198,7 +202,9 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
 
     from app.server import create_app
     from app.viewer import InspectorViewer
+    from app.viser_clients import quiet_malformed_messages
 
+    quiet_malformed_messages()
     check_ports(host=host, port=port, viser_port=viser_port)
     # The API socket is bound here and handed to uvicorn: a port taken since the check above
     # is the usual one-line error (exit 2), not a uvicorn log line, exit 3 and URLs that do not work.
@@ -217,7 +223,9 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
     finally:
         sock.close()
         viewer.stop()
-        state.close()
+        if startup is not None:
+            startup.stopping = True
+        state.close(abandon_builds=True)  # a build still running would only delay the exit
     return 0
 
 
@@ -232,7 +240,7 @@ def run(args: argparse.Namespace) -> int:
 
     from app.startup import start_in_background
 
-    check_ports(host=args.host, port=args.port, viser_port=args.viser_port)
+    check_ports(host=args.host, port=args.port, viser_port=args.viser_port, exit_after_s=args.exit_after)
     state, startup = start_in_background(args.session, model_path=args.model)
     return serve_state(state, host=args.host, port=args.port, viser_port=args.viser_port,
                        exit_after_s=args.exit_after, startup=startup)
@@ -245,7 +253,7 @@ def run_live(args: argparse.Namespace, *, before_serving=None) -> int:
     from app.live.service import LiveService, load_live_model
     from app.state import InspectorState
 
-    check_ports(host=args.host, port=args.port, viser_port=args.viser_port)
+    check_ports(host=args.host, port=args.port, viser_port=args.viser_port, exit_after_s=args.exit_after)
     if not 0 < args.ring_minutes <= 60:
         raise ConfigError(f"--ring-minutes must be within 0..60, got {args.ring_minutes:g}")
     vehicle = getattr(args, "vehicle", None)  # demo --live: the simulated car
@@ -273,7 +281,9 @@ def serve_live(service, state, *, host: str, port: int, viser_port: int, exit_af
     from app.live.viewer import LiveViewer
     from app.server import create_app
     from app.server.routers import live as live_router
+    from app.viser_clients import quiet_malformed_messages
 
+    quiet_malformed_messages()
     sock = _listen(host, port, "--port")
     viewer = None
     try:
@@ -291,5 +301,5 @@ def serve_live(service, state, *, host: str, port: int, viser_port: int, exit_af
         service.stop()
         if viewer is not None:
             viewer.stop()
-        state.close()
+        state.close(abandon_builds=True)
     return 0

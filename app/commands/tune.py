@@ -93,6 +93,13 @@ def run(args: argparse.Namespace) -> int:
     from rainfall_core.problem import load_problem
 
     base, settings = settings_from_args(args)  # settings checked before loading data
+    from dataclasses import replace
+
+    from rainfall_core.workers import cap_workers, workers_note
+
+    if (note := workers_note(settings.workers, "--workers" if args.workers is not None else "[tune] workers")):
+        print(f"rainfall tune: {note}", file=sys.stderr)
+        settings = replace(settings, workers=cap_workers(settings.workers or 1))
     check_output_file(args.out, force=args.force, inputs=(args.problem, args.config))
     problem = load_problem(args.problem)
     progress, close = tqdm_progress("tune", enabled=not args.quiet, unit="fit")

@@ -38,8 +38,13 @@ async def answer_when_built(request: Request, state: InspectorState, key: tuple,
         return Response(content=body, media_type="application/json")
     wait_s = float(getattr(request.app.state, "build_wait_s", 5.0))
     fut: Future = state.start_build(key, lambda: build().model_dump_json().encode())
+    waited = asyncio.wrap_future(fut)
+    # Once this request has been answered 202, no one awaits ``waited``: a build that then fails
+    # (a frame index out of range is a 404 for the request that asks again) would be logged as
+    # "Future exception was never retrieved" with its traceback, once per 202 answered.
+    waited.add_done_callback(_retrieve)
     try:
-        body = await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(fut)), timeout=wait_s)
+        body = await asyncio.wait_for(asyncio.shield(waited), timeout=wait_s)
     except TimeoutError:
         elapsed = state.build_elapsed_s(key)
         return JSONResponse(status_code=202, headers={"Retry-After": str(RETRY_AFTER_S)},
@@ -47,3 +52,9 @@ async def answer_when_built(request: Request, state: InspectorState, key: tuple,
                                      "detail": f"{what} are being built ({elapsed:.0f} s so far); ask again",
                                      "elapsed_s": round(elapsed, 1), "retry_after_s": RETRY_AFTER_S})
     return Response(content=body, media_type="application/json")
+
+
+def _retrieve(fut: asyncio.Future) -> None:
+    """Mark the outcome of ``fut`` as seen (the request asking again gets it from the state)."""
+    if not fut.cancelled():
+        fut.exception()

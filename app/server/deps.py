@@ -51,9 +51,10 @@ def _gate_query(exclude_boxes: str | None, intensity_min: float | None, intensit
         if exclude_boxes is not None:
             try:
                 parsed = json.loads(exclude_boxes)
-            except ValueError:
-                raise ConfigError(f"query parameter exclude_boxes: not JSON: {exclude_boxes[:80]!r} (give "
-                                  "[[x_min, y_min, z_min, x_max, y_max, z_max], ...])") from None
+            except (ValueError, RecursionError):  # deep nesting ([[[[...]]]]) exhausts the parser's recursion
+                raise ConfigError(f"query parameter exclude_boxes: not JSON, or nested too deeply: "
+                                  f"{exclude_boxes[:80]!r} (give [[x_min, y_min, z_min, x_max, y_max, z_max], "
+                                  "...])") from None
             boxes = S.check_exclude_boxes(parsed, "query parameter exclude_boxes")
         S.check_intensity_range(intensity_min, intensity_max, "query parameters intensity_min/intensity_max")
     except ConfigError as exc:

@@ -38,9 +38,11 @@ def param_field(param: Param, default: Any = PydanticUndefined, *, describe: boo
 
     ``default``: the field's default (unset: required, or an ``Annotated`` element constraint);
     ``describe=False`` leaves the description out (constraints on the items of a list field,
-    whose description belongs to the list)."""
+    whose description belongs to the list). Strict, as :meth:`Param.ok` is: a number field takes
+    JSON numbers only (``true`` is not 1.0, ``"5"`` not 5), an integer field whole numbers."""
     b = bounds(param)
-    return Field(default, description=param.help if describe else None, gt=b.gt, ge=b.ge, lt=b.lt, le=b.le)
+    return Field(default, description=param.help if describe else None, gt=b.gt, ge=b.ge, lt=b.lt, le=b.le,
+                 strict=True)
 
 
 def param_query(param: Param, default: Any = None) -> Any:

@@ -45,7 +45,7 @@ from rainfall_core.model import tree
 from rainfall_core.model.crossval import DEFAULT_FOLDS, Folds, make_folds
 from rainfall_core.model.settings import ModelConfig
 from rainfall_core.problem import RegressionProblem
-from rainfall_core.workers import make_pool, stop_pool
+from rainfall_core.workers import cap_workers, make_pool, stop_pool
 
 #: Ranking metrics: name -> (key in a score row, True if higher is better).
 METRICS: dict[str, tuple[str, bool]] = {
@@ -89,7 +89,7 @@ class TuneSettings:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        from rainfall_core.settings import DEGREE, DEPTH
+        from rainfall_core.settings import DEGREE, DEPTH, MODEL_SEED
 
         if not self.depths or not all(DEPTH.ok(d) for d in self.depths):
             raise ConfigError(f"tune: every depth must be {DEPTH.rule()}, got {list(self.depths)}")
@@ -107,6 +107,8 @@ class TuneSettings:
             raise ConfigError(f"tune: max_candidates must be >= 1, got {self.max_candidates}")
         if self.workers is not None and self.workers < 1:
             raise ConfigError(f"tune: workers must be >= 1, got {self.workers}")
+        if not MODEL_SEED.ok(self.seed):  # numpy's SeedSequence takes no negative seed
+            raise ConfigError(f"tune: seed must be {MODEL_SEED.rule()}, got {self.seed}")
 
 
 def parse_tune_section(section: Section, base: TuneSettings | None = None) -> TuneSettings:
@@ -559,7 +561,7 @@ def tune(problem: RegressionProblem, base: ModelConfig | None = None, settings: 
     stage1.sort(key=lambda c: 0 if c.origin == "single expert" or c.origin.startswith("paper") else 1)
     stage1 = stage1[:settings.max_candidates]
     estimate = min(settings.max_candidates, len(stage1) + 3 * (len(settings.priors) - 1) + 8 * settings.refine_top)
-    workers = settings.workers or default_workers()
+    workers = cap_workers(settings.workers or default_workers())
     runner = _Runner(problem, folds, base, workers, deadline, progress, estimate)
     seen: set[tuple] = set()
     rows: list[Score] = []
