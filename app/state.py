@@ -298,7 +298,11 @@ class InspectorState:
         rel = Path(relative)
         if rel.is_absolute() or not relative or "\x00" in relative:
             raise ForbiddenPathError(f"path '{relative}' must be relative to the session folder")
-        target = (root / rel).resolve()
+        try:
+            target = (root / rel).resolve()
+        except (RuntimeError, OSError):  # a symbolic link loop: it leads nowhere inside the folder either
+            raise ForbiddenPathError(f"path '{relative}' lies outside the session folder (a symbolic link "
+                                     "loop)") from None
         if not target.is_relative_to(root):
             raise ForbiddenPathError(f"path '{relative}' lies outside the session folder")
         return target

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from fastapi import APIRouter
 
 from app.server import schemas
 from app.server.convert import gate_info, settings_model
 from app.server.deps import StateDep
-from app.state import InspectorState
+from app.state import ForbiddenPathError, InspectorState
 from rainfall_core.model.modelfile import MODEL_EXTENSION
 
 router = APIRouter(prefix="/api/sessions", tags=["sessions"])
@@ -31,7 +33,8 @@ def session_info(state: InspectorState, sid: str) -> schemas.SessionInfo:
     # Model files live beside session.toml (``model.rfm``) or in ``models/``; bags are never listed.
     found = [p for p in root.glob("model*") if p.suffix in MODEL_SUFFIXES]
     found += [p for p in (root / "models").glob("*") if p.suffix in MODEL_SUFFIXES]
-    model_files = sorted(p.relative_to(root).as_posix() for p in found if p.is_file())
+    model_files = sorted(p.relative_to(root).as_posix() for p in found
+                         if p.is_file() and _inside(state, sid, p, root))
     return schemas.SessionInfo(
         id=sid, name=s.name, sensor=s.sensor, frame_rate_hz=s.frame_rate_hz, recordings=recordings,
         segments=[seg(x) for x in s.segments], validation=[seg(x) for x in s.validation],
@@ -47,3 +50,13 @@ def list_sessions(state: StateDep) -> list[schemas.SessionInfo]:
 @router.get("/{session_id}", response_model=schemas.SessionInfo, summary="One session: recordings, segments")
 def get_session(session_id: str, state: StateDep) -> schemas.SessionInfo:
     return session_info(state, session_id)
+
+
+def _inside(state: InspectorState, sid: str, path: Path, root: Path) -> bool:
+    """Whether ``path`` (a model file found in the session folder) stays inside it once its
+    symbolic links are followed: the list offers only files an import accepts."""
+    try:
+        state.resolve_in_session(sid, path.relative_to(root).as_posix())
+    except ForbiddenPathError:
+        return False
+    return True
