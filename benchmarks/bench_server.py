@@ -7,14 +7,21 @@ Run by hand (not a test)::
     python3 benchmarks/bench_server.py --session DIR        # also retrain on DIR's cached features
                                                             # and open the viser view in the 8 browsers
     python3 benchmarks/bench_server.py --load DIR           # only the mixed load (issue 15), below
+    python3 benchmarks/bench_server.py --load DIR --busy-cores 1 --baseline-code /tmp/old   # issue 22
 
 Mixed load (issue 15), loopback only, bounded in count and time: the inspector of session DIR
-runs in its own process as ``rainfall serve`` runs it (playing, builds isolated); this process
-sends ~50 req/s for ``--load-seconds`` (frames, filter, predict, config, models; open loop, at most
-``rate x seconds`` requests) while 8 viewers connect, watch a few seconds and disconnect again and
-again, and a feature build for a new crop box (``--new-crop``) is requested at 5 s. Reported:
-errors, API p50/p95 (and the same requests before the load, as the baseline), the build's time,
-the server's RSS before, at the peak, after the viewers left; the load average.
+runs in its own process as ``rainfall serve`` runs it (``serve_state``: its own API socket, views
+playing, builds isolated), from this checkout or from ``--baseline-code`` (another checkout, run
+first: before and after in the same run); this process sends ~50 req/s for ``--load-seconds``
+(frames, filter, predict, config, models; open loop, at most ``rate x seconds`` requests) while 8
+viewers connect, watch a few seconds and disconnect again and again, a feature build for a new
+crop box (``--new-crop``) is requested at 5 s, and ``--busy-cores`` other processes each hold a
+core (a busy host). Reported: 20 sequential keep-alive requests to /api/health on the quiet
+server (the regression check of issue 22: a median of 20 ms or more means the accepted
+connections have Nagle's algorithm on again and wait ~40 ms for delayed ACKs), errors, API
+p50/p95 (and the same requests one by one before the load, as the baseline), the build's time,
+the server's RSS before, at the peak, after the viewers left; the load average. Exit 1 on errors
+or a failed keep-alive check.
 
 Targets (issue 5): frames of 50k points pushed to the viser view at >= 10 frames/s; predict p95
 <= 20 ms for one vector and <= 100 ms for 1000; retraining a depth-2 model from cached features
@@ -207,23 +214,19 @@ def bench_browsers(url: str, viser_url: str | None, n: int = 8) -> tuple[int, in
     return ready, n, elapsed, errors
 
 
-# ---- 5. mixed load (issue 15) ----------------------------------------------------------------
+# ---- 5. mixed load (issue 15, busy host: issue 22) -------------------------------------------
 
-def _serve_for_load(session_dir: str, port: int, viser_port: int, ready) -> None:
-    """The server process of the load benchmark: ``rainfall serve``'s state, viewer and app."""
-    import uvicorn
-
-    from app.commands.serve import prepare_state
-    from app.server import create_app
-    from app.viewer import InspectorViewer
-
-    state, _ = prepare_state(session_dir, progress=False)
-    state.isolate_builds()
-    viewer = InspectorViewer(state, host="127.0.0.1", port=viser_port, start_playing=True)
-    app = create_app(state, viser_port=viewer.port)
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False))
-    ready.set()
-    server.run()
+#: The server process of the load benchmark, run from the checkout under test (PYTHONPATH): the
+#: state, viewer and app served by ``serve_state`` as ``rainfall serve`` does (its own API socket,
+#: builds isolated), the views playing so that the viewers get frames.
+SERVE_SNIPPET = """
+import functools, sys
+import app.viewer as viewer
+from app.commands.serve import prepare_state, serve_state
+state, _ = prepare_state(sys.argv[1], progress=False)
+viewer.InspectorViewer = functools.partial(viewer.InspectorViewer, start_playing=True)
+sys.exit(serve_state(state, host="127.0.0.1", port=int(sys.argv[2]), viser_port=int(sys.argv[3])))
+"""
 
 
 def _rss_mib(pid: int) -> float:
@@ -243,8 +246,38 @@ def _children(pid: int) -> list[int]:
         return []
 
 
-def bench_load(session_dir: str, *, seconds: float, rate: float, n_viewers: int, new_crop: float) -> int:
+def _spin(stop) -> None:
+    """Another program holding one core (a busy host)."""
+    while not stop.is_set():
+        for _ in range(100_000):
+            pass
+
+
+def keepalive_ms(base_url: str, n: int = 20) -> list[float]:
+    """Milliseconds of ``n`` sequential requests to /api/health on one keep-alive connection."""
+    import httpx
+
+    out = []
+    with httpx.Client(base_url=base_url, timeout=30) as c:
+        c.get("/api/health")  # the connection is open from here on
+        for _ in range(n):
+            t0 = time.perf_counter()
+            assert c.get("/api/health").status_code == 200
+            out.append(1e3 * (time.perf_counter() - t0))
+    return out
+
+
+#: A keep-alive request slower than this (median) means Nagle's algorithm is back on the accepted
+#: connections: each response then waits for the client's delayed ACK, ~40 ms on Linux.
+KEEPALIVE_REGRESSION_MS = 20.0
+
+
+def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, n_viewers: int, new_crop: float,
+               busy_cores: int) -> dict:
+    """One mixed-load run against a server from ``code_dir``; returns its figures (printed too)."""
     import multiprocessing as mp
+    import subprocess
+    import tempfile
     from concurrent.futures import ThreadPoolExecutor
 
     import httpx
@@ -252,22 +285,28 @@ def bench_load(session_dir: str, *, seconds: float, rate: float, n_viewers: int,
     from viser_probe import ViserTestClient  # tests/viser_probe.py
 
     port, vport = free_port(), free_port()
-    ctx = mp.get_context("spawn")
-    ready = ctx.Event()
-    proc = ctx.Process(target=_serve_for_load, args=(session_dir, port, vport, ready), daemon=False)
+    cache = tempfile.mkdtemp(prefix="bench-load-cache-")  # every run builds its new crop box cold
+    log = tempfile.NamedTemporaryFile(prefix="bench-load-server-", suffix=".log", delete=False)
+    env = dict(os.environ, PYTHONPATH=code_dir, LIDAR_RAINFALL_CACHE=cache)
     t_start = time.perf_counter()
-    proc.start()
+    proc = subprocess.Popen([sys.executable, "-c", SERVE_SNIPPET, session_dir, str(port), str(vport)], cwd=code_dir,
+                            env=env, stdout=subprocess.DEVNULL, stderr=log)
     base_url = f"http://127.0.0.1:{port}"
+    ctx = mp.get_context("spawn")
+    stop_busy = ctx.Event()
+    busy = [ctx.Process(target=_spin, args=(stop_busy,), daemon=True) for _ in range(busy_cores)]
+    figures: dict = {"code": code_dir, "errors": None}
     try:
-        if not ready.wait(300):
-            print("  server did not start")
-            return 1
         with httpx.Client(base_url=base_url, timeout=30) as c:
+            deadline = time.perf_counter() + 600
             while True:
                 try:
                     if c.get("/api/health").status_code == 200:
                         break
                 except httpx.HTTPError:
+                    if proc.poll() is not None or time.perf_counter() > deadline:
+                        print(f"  server did not start (see {log.name})")
+                        return figures
                     time.sleep(0.2)
             sid = c.get("/api/config").json()["session_ids"][0]
             rec = c.get(f"/api/sessions/{sid}").json()["recordings"][0]["name"]
@@ -280,8 +319,13 @@ def bench_load(session_dir: str, *, seconds: float, rate: float, n_viewers: int,
             while not X:
                 time.sleep(1)
                 X = c.get(f"/api/sessions/{sid}/recordings/{rec}/features").json().get("X", [])
-        print(f"  server up in {time.perf_counter() - t_start:.1f} s: session {sid}, recording {rec}, "
+        print(f"  server ({code_dir}) up in {time.perf_counter() - t_start:.1f} s: session {sid}, recording {rec}, "
               f"{n_frames} frames, {len(X)} windows of {n_feat} features")
+        ka = keepalive_ms(base_url)
+        figures["keepalive_median_ms"], figures["keepalive_max_ms"] = statistics.median(ka), max(ka)
+        verdict = "ok" if figures["keepalive_median_ms"] < KEEPALIVE_REGRESSION_MS else "REGRESSION (Nagle on?)"
+        print(f"  20 sequential keep-alive /api/health (quiet): median {statistics.median(ka):.1f} ms, max "
+              f"{max(ka):.1f} ms   regression check (median < {KEEPALIVE_REGRESSION_MS:g} ms): {verdict}")
         rng = np.random.default_rng(0)
 
         def request_spec(i: int):
@@ -316,9 +360,12 @@ def bench_load(session_dir: str, *, seconds: float, rate: float, n_viewers: int,
             baseline = list(pool.map(send, [request_spec(i) for i in range(200)]))
         base_ms = [1e3 * d for _, d, st in baseline if st == 200]
         rss_before = _rss_mib(proc.pid)
-        print(f"  baseline (sequential, quiet): p50 {np.percentile(base_ms, 50):.1f} ms, p95 {np.percentile(base_ms, 95):.1f} ms; "
-              f"server RSS {rss_before:.0f} MiB")
+        figures["baseline_p50_ms"], figures["baseline_p95_ms"] = np.percentile(base_ms, 50), np.percentile(base_ms, 95)
+        print(f"  baseline (sequential, quiet): p50 {figures['baseline_p50_ms']:.1f} ms, p95 "
+              f"{figures['baseline_p95_ms']:.1f} ms; server RSS {rss_before:.0f} MiB")
 
+        for b in busy:
+            b.start()
         stop = threading.Event()
         connections = [0]
         viewer_errors: list[str] = []
@@ -366,7 +413,6 @@ def bench_load(session_dir: str, *, seconds: float, rate: float, n_viewers: int,
         for t in (*viewers, builder, watcher):
             t.start()
         n_total = int(rate * seconds)
-        results = []
         futures = []
         load_avg_during = []
         t0 = time.perf_counter()
@@ -387,13 +433,19 @@ def bench_load(session_dir: str, *, seconds: float, rate: float, n_viewers: int,
         time.sleep(5.0)  # viewers gone: let the server release
         rss_after = _rss_mib(proc.pid)
         builder.join(timeout=seconds + 130)
+        stop_busy.set()
         ok = [1e3 * d for _, d, st in results if st == 200]
         errors = [(k, st) for k, _, st in results if st != 200]
-        print(f"  {len(results)} requests in {elapsed:.1f} s ({len(results) / elapsed:.1f} req/s), "
-              f"{n_viewers} viewers: {n_conn} connections, {len(viewer_errors)} viewer errors")
-        print(f"  API: {len(errors)} errors; p50 {np.percentile(ok, 50):.1f} ms, p95 {np.percentile(ok, 95):.1f} ms, "
-              f"p99 {np.percentile(ok, 99):.1f} ms, max {max(ok):.0f} ms   (target p95 <= 100 ms; baseline p95 "
-              f"{np.percentile(base_ms, 95):.1f} ms, ratio {np.percentile(ok, 95) / np.percentile(base_ms, 95):.1f})")
+        figures.update(errors=len(errors), requests=len(results), rate=len(results) / elapsed,
+                       p50_ms=np.percentile(ok, 50), p95_ms=np.percentile(ok, 95), p99_ms=np.percentile(ok, 99),
+                       max_ms=max(ok), viewer_errors=len(viewer_errors), build_s=build["seconds"],
+                       load=load_avg_during)
+        print(f"  {len(results)} requests in {elapsed:.1f} s ({len(results) / elapsed:.1f} req/s sent), "
+              f"{n_viewers} viewers: {n_conn} connections, {len(viewer_errors)} viewer errors; "
+              f"{busy_cores} other process(es) spinning on a core each")
+        print(f"  API: {len(errors)} errors; p50 {figures['p50_ms']:.1f} ms, p95 {figures['p95_ms']:.1f} ms, "
+              f"p99 {figures['p99_ms']:.1f} ms, max {max(ok):.0f} ms   (target p95 <= 100 ms; baseline p95 "
+              f"{figures['baseline_p95_ms']:.1f} ms, ratio {figures['p95_ms'] / figures['baseline_p95_ms']:.1f})")
         for kind in ("frame", "filter", "predict1", "predict100", "config", "models"):
             d = [1e3 * x for k, x, st in results if k == kind and st == 200]
             if d:
@@ -409,12 +461,22 @@ def bench_load(session_dir: str, *, seconds: float, rate: float, n_viewers: int,
         print(f"  server RSS: before {rss_before:.0f} MiB, peak {rss_peak[0]:.0f} MiB, after the viewers left "
               f"{rss_after:.0f} MiB ({100 * (rss_after - rss_before) / rss_before:+.1f} %); child processes: {workers} MiB")
         print(f"  load average during the load: {', '.join(f'{x:.1f}' for x in load_avg_during)}")
-        return 0 if not errors else 1
+        return figures
     finally:
+        stop_busy.set()
+        for b in busy:
+            if b.is_alive():
+                b.join(5)
+            if b.is_alive():
+                b.kill()
         proc.terminate()
-        proc.join(10)
-        if proc.is_alive():
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
             proc.kill()
+            proc.wait(10)
+        log.close()
+        shutil.rmtree(cache, ignore_errors=True)
 
 
 def main() -> int:
@@ -426,17 +488,32 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=50.0, help="API requests per second of the load")
     ap.add_argument("--viewers", type=int, default=8)
     ap.add_argument("--new-crop", type=float, default=14.5, help="crop box (m) whose features are built during the load")
+    ap.add_argument("--busy-cores", type=int, default=0,
+                    help="processes spinning on a core each during the load (a busy host; 1 on this 2-core machine)")
+    ap.add_argument("--baseline-code", metavar="DIR", default=None,
+                    help="also run the load against a server from this checkout first (e.g. an older commit in a "
+                         "git worktree): before and after in the same run")
     args = ap.parse_args()
     if args.load:
-        import os
-
         print(f"load average at start: {os.getloadavg()[0]:.1f} ({os.cpu_count()} CPUs)")
         print(f"== mixed load: {args.rate:g} req/s for {args.load_seconds:g} s, {args.viewers} viewers, "
-              f"a feature build for a {args.new_crop:g} m crop box")
-        code = bench_load(args.load, seconds=min(args.load_seconds, 300.0), rate=min(args.rate, 200.0),
-                          n_viewers=min(args.viewers, 16), new_crop=args.new_crop)
+              f"a feature build for a {args.new_crop:g} m crop box, {args.busy_cores} busy core(s)")
+        here = str(Path(__file__).resolve().parents[1])
+        runs = {}
+        for label, code_dir in ((("before", args.baseline_code),) if args.baseline_code else ()) + (("now", here),):
+            print(f"-- {label}: server from {code_dir}")
+            runs[label] = bench_load(args.load, code_dir=code_dir, seconds=min(args.load_seconds, 300.0),
+                                     rate=min(args.rate, 200.0), n_viewers=min(args.viewers, 16),
+                                     new_crop=args.new_crop, busy_cores=min(args.busy_cores, 4))
+        if len(runs) == 2 and all(r.get("errors") is not None for r in runs.values()):
+            b, n = runs["before"], runs["now"]
+            print("-- before -> now: keep-alive median {:.1f} -> {:.1f} ms; load p50 {:.1f} -> {:.1f} ms, p95 {:.1f} -> "
+                  "{:.1f} ms, errors {} -> {}".format(b["keepalive_median_ms"], n["keepalive_median_ms"], b["p50_ms"],
+                                                      n["p50_ms"], b["p95_ms"], n["p95_ms"], b["errors"], n["errors"]))
         print(f"load average at the end: {os.getloadavg()[0]:.1f}")
-        return code
+        now = runs["now"]
+        ok = now.get("errors") == 0 and now.get("keepalive_median_ms", 1e9) < KEEPALIVE_REGRESSION_MS
+        return 0 if ok else 1
 
     import uvicorn
 
