@@ -114,21 +114,24 @@ def small_session(tmp_path_factory) -> Path:
     return write_session(tmp_path_factory.mktemp("serve") / "s", Spec(rates_mmh=(10.0, 40.0), segment_s=30.0)).root
 
 
-@pytest.fixture(scope="module")
-def model_file(small_session, tmp_path_factory) -> Path:
+def _model_for(session: Path, path: Path) -> Path:
     """A model with the session's feature columns (fitted on made-up windows: serving it is what counts)."""
     import numpy as np
 
     from rainfall_core.model import ModelConfig, save_model
     from rainfall_core.pipeline import DatasetConfig
 
-    names = DatasetConfig.load(small_session).feature_names
+    names = DatasetConfig.load(session).feature_names
     rng = np.random.default_rng(0)
     y = rng.uniform(1.0, 60.0, 200)
     X = np.column_stack([y * (k + 1) + rng.normal(0, 1, 200) for k in range(len(names))])
-    path = tmp_path_factory.mktemp("models") / "given.rfm"
     save_model(ModelConfig().build().fit(X, y, feature_names=list(names)), path)
     return path
+
+
+@pytest.fixture(scope="module")
+def model_file(small_session, tmp_path_factory) -> Path:
+    return _model_for(small_session, tmp_path_factory.mktemp("models") / "given.rfm")
 
 
 def _serve_argv(session: Path, model: Path | None, *extra: str) -> list[str]:
@@ -222,18 +225,7 @@ def test_sigterm_while_features_build_ends_serve_at_once(sim_session_dir, tmp_pa
     import subprocess
     import sys
 
-    import numpy as np
-
-    from rainfall_core.model import ModelConfig, save_model
-    from rainfall_core.pipeline import DatasetConfig
-
-    names = DatasetConfig.load(sim_session_dir).feature_names
-    rng = np.random.default_rng(0)
-    y = rng.uniform(1.0, 60.0, 200)
-    model = tmp_path / "m.rfm"
-    save_model(ModelConfig().build().fit(np.column_stack([y * (k + 1) + rng.normal(0, 1, 200)
-                                                          for k in range(len(names))]), y,
-                                         feature_names=list(names)), model)
+    model = _model_for(sim_session_dir, tmp_path / "m.rfm")
     cache = tmp_path / "cache"
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", *_serve_argv(sim_session_dir, model)], cwd=root,
