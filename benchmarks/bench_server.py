@@ -315,10 +315,9 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
                 time.sleep(1)
             n_frames = r.json()["count"]
             n_feat = len(c.get("/api/models/active").json()["feature_names"])
-            X = c.get(f"/api/sessions/{sid}/recordings/{rec}/features").json()["X"]
-            while not X:
-                time.sleep(1)
-                X = c.get(f"/api/sessions/{sid}/recordings/{rec}/features").json().get("X", [])
+            while (r := c.get(f"/api/sessions/{sid}/recordings/{rec}/features")).status_code == 202:
+                time.sleep(1)  # built in the server's worker (this run's cache is empty)
+            X = r.json()["X"]
         print(f"  server ({code_dir}) up in {time.perf_counter() - t_start:.1f} s: session {sid}, recording {rec}, "
               f"{n_frames} frames, {len(X)} windows of {n_feat} features")
         ka = keepalive_ms(base_url)
@@ -375,8 +374,8 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
             while not stop.is_set():
                 try:
                     v = ViserTestClient(vport)
+                    v.send_camera()  # as a browser does: viser registers the client, the viewer sends its clouds
                     v.wait_for(lambda m: m.get("type") == "PointCloudMessage", timeout_s=30)
-                    v.send_camera()
                     connections[0] += 1
                     stop.wait(float(vr.uniform(2.0, 6.0)))  # watching the playback
                     v.close()
