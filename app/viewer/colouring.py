@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import colorsys
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, lru_cache
 
 import numpy as np
 
@@ -124,18 +124,30 @@ def colour_points(points: np.ndarray, colouring: Colouring) -> tuple[np.ndarray,
     return colour_values(values, lo, hi, colouring.colour_map), (lo, hi)
 
 
+#: Colour bars kept built (a plotly figure costs ~30 ms of CPU to build; every view re-sends its bar
+#: as the per-scan range moves, and the ranges repeat: reflectivity is integer).
+COLOUR_BAR_CACHE = 512
+
+
 def colour_bar_figure(colouring: Colouring, lo: float, hi: float):
-    """A slim plotly figure: the colour map from ``lo`` to ``hi`` with the field and its unit."""
+    """A slim plotly figure: the colour map from ``lo`` to ``hi`` with the field and its unit.
+
+    Built once per (field, map, range mode, lo, hi) and shared by the views: do not change it."""
+    return _colour_bar(colouring.field, colouring.colour_map, colouring.range_mode, float(lo), float(hi))
+
+
+@lru_cache(maxsize=COLOUR_BAR_CACHE)
+def _colour_bar(field: str, colour_map: str, range_mode: str, lo: float, hi: float):
     import plotly.graph_objects as go
 
-    table = lut(colouring.colour_map)
+    table = lut(colour_map)
     n = 64
     pick = table[np.linspace(0, LUT_SIZE - 1, n).astype(int)]
     scale = [[i / (n - 1), f"rgb({r},{g},{b})"] for i, (r, g, b) in enumerate(pick.tolist())]
     xs = np.linspace(lo, hi if hi > lo else lo + 1.0, n)
-    unit = FIELD_UNITS.get(colouring.field, "")
-    mode = "per scan" if colouring.range_mode == "scan" else "fixed"
-    title = f"{colouring.field}{f' ({unit})' if unit else ''} · {mode}"
+    unit = FIELD_UNITS.get(field, "")
+    mode = "per scan" if range_mode == "scan" else "fixed"
+    title = f"{field}{f' ({unit})' if unit else ''} · {mode}"
     fig = go.Figure(go.Heatmap(z=[xs], x=xs, y=[0], colorscale=scale, showscale=False, hoverinfo="x"))
     fig.update_layout(margin=dict(l=8, r=8, t=18, b=18), height=70, plot_bgcolor="white",
                       title=dict(text=title, font=dict(size=10), x=0.02, y=0.97))

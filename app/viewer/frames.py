@@ -20,6 +20,9 @@ from rainfall_core.io.bags import Frame
 #: Decoded frames kept per recording (a VLS-128 noise-only frame is a few kB to ~1 MB); more than
 #: the longest accumulation (colouring.MAX_ACCUMULATE) plus one read-ahead block.
 MAX_CACHED_FRAMES = 96
+#: Decoded frames kept of a recording the views share (InspectorViewer.frames_of): room for the
+#: blocks of several views watching different minutes, fewer than their own caches held.
+SHARED_CACHED_FRAMES = 4 * MAX_CACHED_FRAMES
 #: Frames decoded together on a miss (one bag opening for all: it costs ~0.2 s on a large bag).
 READ_AHEAD_FRAMES = 16
 

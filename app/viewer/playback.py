@@ -338,8 +338,7 @@ class PlaybackView:
             self.status_md.content = f"reading **{self.recording}** (crop {self.settings.crop_size_m:g} m, " \
                                      f"noise {self.settings.noise})…"
             try:
-                self.frames = LazyFrames.open(self.state.session(self.session_id), self.recording,
-                                              self.state.dataset_config(self.settings))
+                self.frames = self.viewer.frames_of(self.recording, self.settings)
                 self._frame_t = self.frames.t_s
                 self._t0 = float(self._frame_t[0]) if len(self._frame_t) else 0.0
                 self._set_slider_span()
@@ -678,7 +677,20 @@ class PlaybackView:
             self._panel_pending = False
             self._last_panel_s = time.perf_counter()
             return
-        self.prediction_md.content = panels.prediction_markdown(tl, w, t)
+        # Views at the same window and time (eight playing the same minutes, a browser that
+        # connects) share the figures: building the three plotly figures costs tens of ms of CPU.
+        key = (id(tl), tl.model_id, self.state.active_model_id, w, t, tuple(self._thresholds), tuple(self._support))
+        markdown, gates, mixture, trace = self.viewer.shared_panels(tl, key, lambda: self._build_panels(tl, w, t))
+        self.prediction_md.content = markdown
+        self.gates_plot.figure = gates
+        self.mixture_plot.figure = mixture
+        self.trace_plot.figure = trace
+        self._panel_pending = False
+        self._last_panel_s = time.perf_counter()
+        self.panel_updates += 1
+
+    def _build_panels(self, tl: Timeline, w: int | None, t: float) -> tuple:
+        """(prediction markdown, gates, mixture and trace figures) of window ``w`` at time ``t``."""
         pdfs, grid = None, self._grid
         if w is not None and self.state.active_model_id is not None and tl.model_id is not None:
             post = self.state.model(tl.model_id).model.posterior(tl.X[w:w + 1])
@@ -688,13 +700,9 @@ class PlaybackView:
                                  marks=(tl.prediction_mmh[w], tl.window_lo_mmh[w], tl.window_hi_mmh[w],
                                         tl.target_mmh[w]))
             pdfs = np.asarray(post.component_pdfs(grid), float)[0]
-        self.gates_plot.figure = panels.gates_figure(tl, w, self._thresholds)
-        self.mixture_plot.figure = panels.mixture_figure(tl, w, grid_mmh=grid, support_mmh=self._support,
-                                                         pdfs=pdfs)
-        self.trace_plot.figure = panels.trace_figure(tl, w, t)
-        self._panel_pending = False
-        self._last_panel_s = time.perf_counter()
-        self.panel_updates += 1
+        return (panels.prediction_markdown(tl, w, t), panels.gates_figure(tl, w, self._thresholds),
+                panels.mixture_figure(tl, w, grid_mmh=grid, support_mmh=self._support, pdfs=pdfs),
+                panels.trace_figure(tl, w, t))
 
     # ---- colouring and compare --------------------------------------------------------------
 
@@ -738,7 +746,7 @@ class PlaybackView:
                 and now - getattr(self, "_bar_s", 0.0) < PANEL_MIN_INTERVAL_S):
             return
         self._bar_key, self._bar_s = key, now
-        self.colour_bar.figure = colour_bar_figure(self.colouring, lo, hi)
+        self.colour_bar.figure = colour_bar_figure(self.colouring, key[3], key[4])  # the rounded range: bars shared
 
     def set_compare(self, slots: list[str]) -> None:
         """Show the chosen slots (segment names or ``current time``; ``none`` skipped) side by side;
@@ -816,8 +824,7 @@ class PlaybackView:
         key = (recording, self.settings)
         if key not in cache:
             cache.clear()  # one other recording at a time: bounded
-            cache[key] = LazyFrames.open(self.state.session(self.session_id), recording,
-                                         self.state.dataset_config(self.settings))
+            cache[key] = self.viewer.frames_of(recording, self.settings)
         return cache[key]
 
     def _draw_compare(self) -> None:

@@ -23,13 +23,21 @@ import ctypes
 import gc
 import threading
 import time
+from collections import OrderedDict
+from collections.abc import Callable
 from typing import Any
 
 import viser
 
 from app.state import InspectorState
+from app.viewer.frames import SHARED_CACHED_FRAMES, LazyFrames
 from app.viewer.playback import PlaybackView, available_fields_of
 from app.viewer.scene import SENSOR_HEIGHT_M
+
+#: Recordings (under one setting each) whose decoded frames the views share at a time.
+MAX_SHARED_RECORDINGS = 4
+#: Panel sets (prediction, gates, mixture, trace of one window at one time) the views share.
+MAX_SHARED_PANELS = 64
 
 
 class InspectorViewer:
@@ -56,6 +64,12 @@ class InspectorViewer:
         self._recording = recording
         self._start_playing = start_playing
         self._static_cache: dict[tuple[str, int], tuple[Any, Any]] = {}
+        #: The frames the views show, by (recording, settings): one decoded-frame cache for all.
+        self._frames: dict[tuple[str, Any], LazyFrames] = {}
+        self._frames_lock = threading.Lock()
+        #: Plotly panels of the views by window and time (PlaybackView._update_panels), the newest last.
+        self._panels: OrderedDict[tuple, tuple[Any, tuple]] = OrderedDict()
+        self._panels_lock = threading.Lock()
         #: Connected viewers: client id -> connect time (monotonic s); released on disconnect.
         self.clients: dict[int, float] = {}
         self.released = 0
@@ -233,6 +247,37 @@ class InspectorViewer:
                 except Exception as exc:  # noqa: BLE001 - one follower's failure must not stop the others
                     v.status_md.content = f"could not follow the presenter: {exc}"
 
+    def frames_of(self, recording: str, settings: Any) -> LazyFrames:
+        """The frames of ``recording`` under ``settings`` (DatasetSettings), shared by the views:
+        a browser that connects, or eight watching the same minutes, find them decoded instead of
+        opening the bag again (~50 ms and more a time on a large bag). The newest few kept."""
+        key = (recording, settings)
+        with self._frames_lock:  # held while opening: two views asking at once open it once
+            frames = self._frames.pop(key, None)
+            if frames is None:
+                frames = LazyFrames.open(self.state.session(self.session_id), recording,
+                                         self.state.dataset_config(settings), max_cached=SHARED_CACHED_FRAMES)
+            self._frames[key] = frames  # the newest last
+            while len(self._frames) > MAX_SHARED_RECORDINGS:
+                self._frames.pop(next(iter(self._frames)))
+            return frames
+
+    def shared_panels(self, timeline: Any, key: tuple, build: Callable[[], tuple]) -> tuple:
+        """The panels ``build()`` makes for ``timeline`` at ``key`` (its window, time, model),
+        made once for all the views that show the same (they only read the figures)."""
+        with self._panels_lock:
+            hit = self._panels.get(key)
+            if hit is not None and hit[0] is timeline:
+                self._panels.move_to_end(key)
+                return hit[1]
+        value = build()  # outside the lock: other views' panels need not wait
+        with self._panels_lock:
+            self._panels[key] = (timeline, value)
+            self._panels.move_to_end(key)
+            while len(self._panels) > MAX_SHARED_PANELS:
+                self._panels.popitem(last=False)
+        return value
+
     # ---- viewers ----------------------------------------------------------------------------
 
     # Async callbacks run on viser's event loop in arrival order, so a quick reconnect can never
@@ -289,6 +334,10 @@ class InspectorViewer:
             if self.clients:
                 return
         self._static_cache.clear()
+        with self._frames_lock:
+            self._frames.clear()
+        with self._panels_lock:
+            self._panels.clear()
         gc.collect()
         _return_freed_memory()
 
