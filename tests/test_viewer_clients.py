@@ -12,7 +12,7 @@ from viser_probe import ViserTestClient
 
 from app.state import InspectorState
 from app.viewer import InspectorViewer
-from app.viewer.colouring import colour_values, field_values
+from app.viewer.colouring import colour_bar_figure, colour_values, field_values
 from app.viewer.scene import xyz
 
 
@@ -67,6 +67,22 @@ def test_each_client_has_its_own_playback(two) -> None:
     time.sleep(0.5)
     with b._lock:  # the other browser got none of it
         assert not any(_noise_points(m) for m in b.messages[start_b:])
+
+
+def test_the_views_share_what_they_draw_alike(two) -> None:
+    """Two browsers on one recording: one decoded-frame cache (the second opened no bag), the same
+    panel figures at the same moment (built once), one colour bar per range."""
+    _, _, (va, vb) = two
+    assert va.frames is vb.frames
+    for v in (va, vb):
+        v.set_playing(False)
+    t = float(va.frames.t_s[len(va.frames) // 2])
+    va.seek(t)
+    vb.seek(t)
+    assert va.index == vb.index and va.window_index is not None
+    assert va.trace_plot.figure is vb.trace_plot.figure and va.mixture_plot.figure is vb.mixture_plot.figure
+    assert va.gates_plot.figure is vb.gates_plot.figure
+    assert colour_bar_figure(va.colouring, 0.0, 12.0) is colour_bar_figure(vb.colouring, 0.0, 12.0)
 
 
 def test_the_others_follow_a_presenter_until_released(two) -> None:
