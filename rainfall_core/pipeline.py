@@ -44,7 +44,7 @@ from rainfall_core.features.frame import FRAME_FEATURES, check_feature_names, fr
 from rainfall_core.features.normalizer import SEED as MST_SEED
 from rainfall_core.features.normalizer import TABLE_VERSION as MST_VERSION
 from rainfall_core.features.normalizer import MstNormalizer
-from rainfall_core.features.windows import Windows, compute_windows, window_feature_names
+from rainfall_core.features.windows import Windows, compute_windows, mean_over_windows, window_feature_names
 from rainfall_core.io.bags import (
     Frame,
     ReadLoss,
@@ -59,7 +59,7 @@ from rainfall_core.io.poses import PoseTrack
 from rainfall_core.io.session import Recording, Session, load_session
 from rainfall_core.preprocess.crop import CropBox
 from rainfall_core.preprocess.exclusion import PointGate, parse_gate
-from rainfall_core.preprocess.ground_truth import filter_ground_truth
+from rainfall_core.preprocess.ground_truth import centre_readings, filter_ground_truth
 from rainfall_core.preprocess.noise import BackgroundModel, MapFilter, NoiseSettings, extract_label, load_map_cloud
 from rainfall_core.problem import RegressionProblem, make_problem
 from rainfall_core.workers import cap_workers
@@ -211,6 +211,8 @@ class FrameTable:
         segment: (F,) index of the kept segment piece, -1 outside.
         split: (F,) 0 training, 1 validation.
         n_points: (F,) noise points per frame after cropping and extraction.
+        truth_mmh: (F,) true rain rate in the lidar's volume at each frame (the session's truth
+            table, ``[truth]``), or None.
     """
 
     recording: str
@@ -222,6 +224,7 @@ class FrameTable:
     segment: np.ndarray
     split: np.ndarray
     n_points: np.ndarray
+    truth_mmh: np.ndarray | None = None
 
 
 def _source_topic(session: Session, noise: NoiseSettings) -> str:
@@ -318,13 +321,16 @@ def _mode_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *, pro
     return lambda f: filt.remove(f.points, f.t_s)
 
 
-def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, progress: bool) -> BackgroundModel:
+def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, progress: bool,
+                      workers: int = 1) -> BackgroundModel:
     """Occupancy pass over the recording (cached on disk like frame tables).
 
     A damaged bag stops the pass (bag, topic, position) unless ``cfg.allow_partial``: then the
     messages that cannot be read are skipped and counted in the model's ``lost``/``loss_notes``.
     Such a model is cached with its loss (so that parallel chunks share one pass and report it)
     but serves only tolerant runs: a strict run reads the bag again and stops at the damage.
+    ``workers`` > 1: the pass runs in time chunks on that many processes (occupancy counts add
+    up), as the features do.
     """
     noise, box = cfg.noise, cfg.box
     path = _cache_path(session, rec, cfg, kind="background")
@@ -340,21 +346,63 @@ def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, p
             pass
         discard(path)  # intact but not this model's shape: rebuilt below
     model = BackgroundModel(box, noise.voxel_m, noise.static_fraction)
-    loss = ReadLoss() if cfg.allow_partial else None
-    total = topic_message_count(rec.bag, session.topics.cloud) if progress else None
-    for f in _progress(iter_clouds(rec.bag, session.topics.cloud, bounds=box.bounds, label_field=noise.label_field,
-                                   loss=loss),
-                       progress, f"{rec.name}: background", total):
-        model.add(f.points)
+    if workers > 1:
+        parts = _occupancy_in_chunks(session, rec, cfg, workers, progress=progress)
+    else:
+        parts = [occupancy_chunk(session, rec.name, cfg, progress=progress)]
+    for part in parts:
+        model.counts += part["counts"]
+        model.frames += part["frames"]
+        model.lost += part["lost"]
     if model.frames == 0:
         raise BagError(f"{rec.bag}: topic {session.topics.cloud} has no messages")
     model.finish()
-    if loss is not None:
-        model.lost, model.loss_notes = loss.lost, tuple(loss.notes)
+    model.loss_notes = tuple(n for part in parts for n in part["notes"])
     if cfg.cache and model.static is not None:  # finish() sets it
         store_arrays(path, {"static": model.static, "frames": np.int64(model.frames),
                             "lost": np.int64(model.lost), "loss_notes": np.asarray(model.loss_notes, dtype=str)})
     return model
+
+
+def occupancy_chunk(session: Session, recording: str, cfg: DatasetConfig, start_s: float | None = None,
+                    stop_s: float | None = None, *, progress: bool = False) -> dict[str, Any]:
+    """Voxel occupancy counts of the cloud messages with bag time in ``[start_s, stop_s)``:
+    ``{"counts" (V,) int32, "frames", "lost", "notes"}`` (a process task of the occupancy pass)."""
+    rec = session.recording(recording)
+    noise, box = cfg.noise, cfg.box
+    part = BackgroundModel(box, noise.voxel_m, noise.static_fraction)
+    loss = ReadLoss() if cfg.allow_partial else None
+    total = topic_message_count(rec.bag, session.topics.cloud) if progress and start_s is None else None
+    for f in _progress(iter_clouds(rec.bag, session.topics.cloud, start_s, stop_s, bounds=box.bounds,
+                                   label_field=noise.label_field, loss=loss),
+                       progress, f"{rec.name}: background", total):
+        part.add(f.points)
+    return {"counts": part.counts, "frames": part.frames, "lost": loss.lost if loss else 0,
+            "notes": list(loss.notes) if loss else []}
+
+
+def _occupancy_in_chunks(session: Session, rec: Recording, cfg: DatasetConfig, workers: int, *,
+                         progress: bool) -> list[dict[str, Any]]:
+    from rainfall_core.io.bags import bag_time_span_s
+    from rainfall_core.workers import process_pool
+
+    n = max(1, min(CHUNKS_PER_WORKER * workers, int(topic_message_count(rec.bag, session.topics.cloud)
+                                                     // MIN_FRAMES_PER_CHUNK)))
+    edges = [None, *chunk_bounds([bag_time_span_s(rec.bag)], n), None]
+    bar = _bar(len(edges) - 1, progress, f"{rec.name}: background")
+    try:
+        with process_pool(min(workers, len(edges) - 1)) as pool:
+            futures = [pool.submit(occupancy_chunk, session, rec.name, cfg, edges[i], edges[i + 1])
+                       for i in range(len(edges) - 1)]
+            out = []
+            for fut in futures:
+                out.append(fut.result())
+                if bar is not None:
+                    bar.update(1)
+            return out
+    finally:
+        if bar is not None:
+            bar.close()
 
 
 def _progress(it: Iterator[Frame], enabled: bool, desc: str, total: int | None = None) -> Iterator[Frame]:
@@ -626,7 +674,15 @@ def _store(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 def ground_truth_for(session: Session, rec: Recording) -> tuple[np.ndarray, np.ndarray, str]:
-    """(t_s, rate_mmh, source name) of the disdrometer for ``rec``: the CSV if given, else the topic."""
+    """(t_s, rate_mmh, source name) of the disdrometer for ``rec``: the CSV if given, else the topic;
+    each reading's time centred on the interval it integrates (the manifest's ``[disdrometer]
+    stamp`` and ``interval_s``, :func:`~rainfall_core.preprocess.ground_truth.centre_readings`)."""
+    t, r, source = _raw_ground_truth(session, rec)
+    d = session.disdrometer
+    return centre_readings(t, d.stamp, d.interval_s), r, source
+
+
+def _raw_ground_truth(session: Session, rec: Recording) -> tuple[np.ndarray, np.ndarray, str]:
     d = session.disdrometer
     if d.csv is not None:
         t, r = read_disdrometer_csv(d.csv, d.time_column, d.rate_column)
@@ -657,9 +713,14 @@ def _table(session: Session, rec: Recording, cfg: DatasetConfig, arrays: dict[st
     split = np.zeros(len(t), np.int64)
     for v in session.validation_of(rec.name):
         split[(t >= v.start_s) & (t <= v.end_s)] = SPLIT_VAL
+    truth = None
+    if session.truth_csv is not None:
+        from rainfall_core.io.truth import truth_at
+
+        truth = truth_at(session.truth_csv, t, recording=rec.name)
     return FrameTable(recording=rec.name, t_s=t, values=arrays["values"], names=cfg.frame_features,
                       rate_mmh=rate, valid=valid, segment=gt.segment_index(t), split=split,
-                      n_points=arrays["n_points"])
+                      n_points=arrays["n_points"], truth_mmh=truth)
 
 
 def frame_table(session: Session, recording: Recording | str, cfg: DatasetConfig, *,
@@ -806,8 +867,9 @@ def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers:
         return out
     MstNormalizer.for_box(cfg.box)  # a new box's table: computed and cached once, not in every worker
     if cfg.noise.mode == "background" and cfg.cache:
-        for name in todo:  # built (and cached) once, before the workers need it
-            _background_model(session, session.recording(name), cfg, progress=progress)
+        for name in todo:  # built (and cached) once, before the workers need it: in chunks, on them
+            _background_model(session, session.recording(name), cfg, progress=progress,
+                              workers=n_workers if scheduler is None else 1)
     tasks = _plan_chunks(cfg, todo, n_workers if scheduler is None else max(n_workers, 2))
     if scheduler is not None:
         chunks = _run_dask(cfg, tasks, scheduler, progress=progress)
@@ -905,19 +967,35 @@ def build_problem(cfg: DatasetConfig, *, progress: bool = True, scheduler: Any =
     only from inside them; no window spans both. Window rows are in manifest recording order,
     then time order.
     """
-    arrays = _compute_all(cfg, progress=progress, scheduler=scheduler, workers=workers, kept_only=True)
     session = cfg.session
+    if session.truth_csv is not None:  # before any long work: the truth must cover the frames used
+        from rainfall_core.io.truth import truth_at
+
+        for name in cfg.recordings:
+            ends = np.asarray(kept_ranges(session, session.recording(name)), dtype=np.float64).ravel()
+            truth_at(session.truth_csv, ends, recording=name)
+    arrays = _compute_all(cfg, progress=progress, scheduler=scheduler, workers=workers, kept_only=True)
     metadata = _loss_metadata(cfg, arrays)
-    parts: dict[int, dict[str, list]] = {s: {"X": [], "y": [], "t": [], "src": [], "grp": []}
-                                         for s in (SPLIT_TRAIN, SPLIT_VAL)}
+    parts: dict[int, dict[str, list]] = {s: {"X": [], "y": [], "t": [], "src": [], "grp": [], "truth": [],
+                                             "noise": []} for s in (SPLIT_TRAIN, SPLIT_VAL)}
+    has_truth = session.truth_csv is not None
+    particles = None if has_truth else _particle_counts(session)
     for name in cfg.recordings:
         table = _table(session, session.recording(name), cfg, arrays[name])
         w = table_windows(table, cfg)
         split = w.group % 2
+        if table.truth_mmh is not None:  # the same windows as y: the mean over each window's frames
+            truth = mean_over_windows(table.truth_mmh, w.start, cfg.frames_per_window)
+        if particles is not None:
+            noise = _target_noise(session, session.recording(name), cfg, table, w, particles)
         for s in (SPLIT_TRAIN, SPLIT_VAL):
             m = split == s
             parts[s]["X"].append(w.X[m])
             parts[s]["y"].append(w.y[m])
+            if table.truth_mmh is not None:
+                parts[s]["truth"].append(truth[m])
+            if particles is not None:
+                parts[s]["noise"].append(noise[m])
             parts[s]["t"].append(w.t_s[m])
             parts[s]["src"].append(np.full(int(m.sum()), name))
             # Group id "<recording>:<k>": the k-th kept constant-rate segment (model selection
@@ -939,7 +1017,40 @@ def build_problem(cfg: DatasetConfig, *, progress: bool = True, scheduler: Any =
                         t_train=cat(SPLIT_TRAIN, "t"), t_val=cat(SPLIT_VAL, "t"),
                         source_train=cat(SPLIT_TRAIN, "src").astype(str),
                         source_val=cat(SPLIT_VAL, "src").astype(str), group_train=cat(SPLIT_TRAIN, "grp").astype(str),
-                        group_val=cat(SPLIT_VAL, "grp").astype(str), origin=str(session.root), metadata=metadata)
+                        group_val=cat(SPLIT_VAL, "grp").astype(str),
+                        truth_train=cat(SPLIT_TRAIN, "truth") if has_truth else None,
+                        truth_val=cat(SPLIT_VAL, "truth") if has_truth else None,
+                        target_noise_train=cat(SPLIT_TRAIN, "noise") if particles is not None else None,
+                        target_noise_val=cat(SPLIT_VAL, "noise") if particles is not None else None,
+                        origin=str(session.root), metadata=metadata)
+
+
+def _particle_counts(session: Session) -> np.ndarray | None:
+    """The disdrometer log's particle counts (Parsivel field 11), when it is a telegram log that
+    has them for every reading; else None."""
+    from rainfall_core.preprocess.counting_noise import telegram_particle_counts
+
+    d = session.disdrometer
+    return telegram_particle_counts(d.csv) if d.csv is not None else None
+
+
+def _target_noise(session: Session, rec: Recording, cfg: DatasetConfig, table: FrameTable, w: Windows,
+                  particles: np.ndarray) -> np.ndarray:
+    """(N,) standard deviation of each window's target (mm/h) from the disdrometer's counting noise,
+    carried through the same chain as the targets (:mod:`rainfall_core.preprocess.counting_noise`)."""
+    from rainfall_core.preprocess.counting_noise import reading_noise_sd, window_target_noise
+
+    t, r, source = ground_truth_for(session, rec)
+    if len(particles) != len(t):
+        raise DataError(f"{source}: {len(particles)} particle counts for {len(t)} readings")
+    segments = session.segments_of(rec.name)
+
+    def targets(readings: np.ndarray) -> np.ndarray:
+        rate, _ = filter_ground_truth(t, readings, segments, where=source).at(table.t_s)
+        return mean_over_windows(rate, w.start, cfg.frames_per_window)
+
+    seed = int(hashlib.sha256(rec.name.encode()).hexdigest()[:8], 16)
+    return window_target_noise(t, r, reading_noise_sd(r, particles), targets, seed=seed)
 
 
 def _loss_metadata(cfg: DatasetConfig, arrays: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:

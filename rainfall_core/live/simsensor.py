@@ -27,6 +27,7 @@ from rainfall_core.io.velodyne import (
     DATA_PORT,
     PACKET_BYTES,
     POSITION_PORT,
+    beams_to_grid,
     encode_grid,
     format_for_sensor,
     frame_to_grid,
@@ -44,6 +45,9 @@ class SensorFrame:
     points: np.ndarray
     readings: tuple[np.ndarray, np.ndarray]
     recording: str
+    #: (P,) each point's beam and reported range (the simulator knows them; None for other clouds)
+    beam: np.ndarray | None = None
+    range_m: np.ndarray | None = None
 
 
 def _full_raw(preset):
@@ -81,7 +85,8 @@ def sensor_frames(preset, *, seed: int | None = None, start_time_s: float | None
                     k += 1
                 frame = sim.frame(rng, float(rate), traj.pose(t - plan.drive_start_s))
                 assert frame.raw is not None  # the raw mode is "full"
-                yield SensorFrame(float(t), float(rate), frame.raw, (log_t[k0:k], log_rate[k0:k]), plan.spec.name)
+                yield SensorFrame(float(t), float(rate), frame.raw, (log_t[k0:k], log_rate[k0:k]), plan.spec.name,
+                                  beam=frame.raw_beam, range_m=frame.raw_range_m)
                 n += 1
                 if max_frames is not None and n >= max_frames:
                     return
@@ -90,7 +95,11 @@ def sensor_frames(preset, *, seed: int | None = None, start_time_s: float | None
 def frame_packets(frame: SensorFrame, sensor) -> tuple[np.ndarray, np.ndarray]:
     """Data packets (PACKET_DTYPE) of one frame and their send times (unix s)."""
     fmt = format_for_sensor(sensor)
-    grid = frame_to_grid(frame.points, sensor, fmt, sensor.return_mode)
+    if frame.beam is not None and frame.range_m is not None:  # the simulator's frame: no coordinate inversion
+        grid = beams_to_grid(frame.beam, frame.range_m, frame.points["intensity"], frame.points["return_type"],
+                             sensor, fmt, sensor.return_mode)
+    else:
+        grid = frame_to_grid(frame.points, sensor, fmt, sensor.return_mode)
     return encode_grid(grid, fmt, sensor.return_mode, frame_start_s=frame.t_s, frame_rate_hz=sensor.frame_rate_hz)
 
 
@@ -192,15 +201,22 @@ def write_pcap_session(preset, out_dir: str | Path, *, seed: int | None = None, 
     from rainfall_core.fileio import atomic_directory, check_output_dir
     from rainfall_core.io.pcap import PCAP_TOPIC, PcapWriter
     from rainfall_core.io.session import (
-        DisdrometerSource,
         Recording,
         Session,
         Topics,
         load_session,
         write_session_manifest,
     )
-    from rainfall_core.simulation.disdrometer import RATE_COLUMN, TIME_COLUMN, write_disdrometer_csv
-    from rainfall_core.simulation.session import frame_times, manifest_segments, plan_session
+    from rainfall_core.simulation.disdrometer import write_disdrometer_csv
+    from rainfall_core.simulation.session import (
+        TRUTH_NAME,
+        disdrometer_source,
+        frame_times,
+        manifest_segments,
+        plan_session,
+        session_rain,
+        write_truth,
+    )
 
     out = Path(out_dir).absolute()
     check_output_dir(out, option="", force_option=None)
@@ -249,11 +265,12 @@ def write_pcap_session(preset, out_dir: str | Path, *, seed: int | None = None, 
             t_all = np.concatenate(log_t) if log_t else np.zeros(0)
             r_all = np.concatenate(log_r) if log_r else np.zeros(0)
             write_disdrometer_csv(tmp / "disdrometer.csv", t_all, r_all)
+            run = dataclasses.replace(preset, seed=preset.seed if seed is None else seed)
+            truth = write_truth(run, plans, session_rain(run, plans)[0], tmp / TRUTH_NAME)
             segments, validation = manifest_segments(preset, [s for p in plans for s in p.segments])
             session = Session(root=tmp, name=preset.name, sensor=sensor.name, frame_rate_hz=sensor.frame_rate_hz,
                               topics=Topics(cloud=PCAP_TOPIC),
-                              disdrometer=DisdrometerSource(csv=tmp / "disdrometer.csv", time_column=TIME_COLUMN,
-                                                            rate_column=RATE_COLUMN),
+                              disdrometer=disdrometer_source(preset, tmp / "disdrometer.csv"), truth_csv=truth,
                               recordings=tuple(Recording(name=p.spec.name, bag=tmp / f"{p.spec.name}.pcap",
                                                          platform=p.spec.platform) for p in plans),
                               segments=tuple(segments), validation=tuple(validation),
