@@ -59,6 +59,8 @@ class _CrcFile:
         self.position = position
         self._patches: list[tuple[int, bytes]] = []
         self._marks: dict[int, int] | None = None
+        #: Set once someone seeks in the file: the running CRC no longer covers ``[0, position)``.
+        self.moved = False
 
     def write(self, data: Any) -> int:
         view = memoryview(data).cast("B")
@@ -81,6 +83,13 @@ class _CrcFile:
     def tell(self) -> int:
         return self.position
 
+    def seek(self, offset: int, whence: int = 0) -> int:
+        """Move in the file (a wrapper around this file writes a chunk CRC in place): positions
+        stay right, the data section's CRC is then read off the file (:meth:`crc_at` says None)."""
+        self.position = self.raw.seek(offset, whence)
+        self.moved = True
+        return self.position
+
     def patch(self, offset: int, data: bytes) -> None:
         self._patches.append((offset, bytes(data)))
 
@@ -89,7 +98,7 @@ class _CrcFile:
 
     def crc_at(self, offset: int) -> int | None:
         """The CRC of bytes ``[0, offset)``, if a write started at ``offset`` after :meth:`mark`."""
-        return None if self._marks is None else self._marks.get(offset)
+        return None if self._marks is None or self.moved else self._marks.get(offset)
 
     def __getattr__(self, name: str) -> Any:  # flush, close, fileno, seek, ...: the file's own
         return getattr(self.raw, name)
