@@ -52,11 +52,27 @@ def _wait(predicate, timeout_s: float = 10.0) -> bool:
     return False
 
 
+def _quiet(client: ViserTestClient, settle_s: float = 0.5, timeout_s: float = 20.0) -> bool:
+    """Wait until ``client`` has received nothing for ``settle_s``."""
+    deadline = time.monotonic() + timeout_s
+    seen, since = client.count(), time.monotonic()
+    while time.monotonic() < deadline:
+        time.sleep(0.05)
+        now = client.count()
+        if now != seen:
+            seen, since = now, time.monotonic()
+        elif time.monotonic() - since >= settle_s:
+            return True
+    return False
+
+
 def test_each_client_has_its_own_playback(two) -> None:
     viewer, (a, b), (va, vb) = two
     assert va.client_id != vb.client_id and viewer.presenter_id is None
     va.set_playing(False)
     vb.set_playing(False)
+    for c in (a, b):  # what the views drew before (their first frame) may still be on its way
+        assert _quiet(c)
     before_b = vb.index
     start_a, start_b = a.count(), b.count()
     va.step(15)
