@@ -282,7 +282,11 @@ class InspectorState:
         rel = Path(relative)
         if rel.is_absolute() or not relative or "\x00" in relative:
             raise ForbiddenPathError(f"path '{relative}' must be relative to the session folder")
-        target = (root / rel).resolve()
+        try:
+            target = (root / rel).resolve()
+        except (RuntimeError, OSError):  # a symbolic link loop: it leads nowhere inside the folder either
+            raise ForbiddenPathError(f"path '{relative}' lies outside the session folder (a symbolic link "
+                                     "loop)") from None
         if not target.is_relative_to(root):
             raise ForbiddenPathError(f"path '{relative}' lies outside the session folder")
         return target
@@ -703,8 +707,20 @@ class InspectorState:
         with self._lock:
             self._settings_overrides[settings.session_id] = settings  # type: ignore[index]
 
-    def close(self) -> None:
-        """Stop the training and build threads (waits for running work) and the build process."""
+    def close(self, *, abandon_builds: bool = False) -> None:
+        """Stop the training and build threads (waits for running work) and the build process.
+
+        ``abandon_builds``: the service is going away (stopped, interrupted): the build process
+        is ended at once instead of finishing a build no one will ask for (minutes on a long
+        session); the build threads waiting for it return with an error."""
+        with self._lock:
+            pool = self._build_process
+            if abandon_builds:
+                self._build_process = None
+        if abandon_builds and pool is not None:
+            from rainfall_core.workers import stop_pool
+
+            stop_pool(pool)
         self._executor.shutdown(wait=True, cancel_futures=True)
         self._build_executor.shutdown(wait=True, cancel_futures=True)
         with self._lock:

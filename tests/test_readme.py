@@ -10,15 +10,19 @@ that serves or runs until stopped (``serve``, ``demo``, ``--stream``), needs a c
 (``--scheduler tcp://``) or runs a study for minutes (``experiment`` without ``--check``) is
 checked by its subcommand's ``--help`` instead: every option the line uses must be one the
 subcommand knows. The synopsis blocks (``rainfall train PROBLEM [--config TOML] ...``) are checked
-the same way. ``python`` blocks run (in the folder of their inputs).
+the same way, and a benchmark line (``python3 benchmarks/...``, run by hand for minutes) by the
+benchmark's ``--help``. ``python`` blocks run (in the folder of their inputs).
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import os
 import re
 import shlex
+import subprocess
+import sys
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -168,8 +172,20 @@ def test_the_readme_has_the_commands_this_test_knows() -> None:
     # Every subcommand the README documents with a code block, and the synopsis of each.
     assert {"train", "tune", "evaluate", "predict", "features", "inspect", "serve", "demo", "simulate",
             "experiment"} <= subs
-    others = {c.text for c in cmds if not c.text.startswith("rainfall ")}
+    others = {c.text for c in cmds if not c.text.startswith(("rainfall ", "python3 benchmarks/"))}
     assert others == {"pip install -e '.[test]'", "python3 -m pytest -q"}, others
+
+
+def test_every_readme_benchmark_line_uses_options_the_benchmark_has() -> None:
+    # benchmarks run for minutes by hand: their --help must know every option the README gives
+    for cmd in (c for c in shell_commands() if c.text.startswith("python3 benchmarks/")):
+        argv = shlex.split(cmd.text)
+        out = subprocess.run([sys.executable, str(ROOT / argv[1]), "--help"], capture_output=True, text=True,
+                             timeout=120, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        assert out.returncode == 0, f"README.md:{cmd.line}: {argv[1]} --help: {out.stderr[-300:]}"
+        known = set(re.findall(r"--[a-z][a-z0-9-]*", out.stdout))
+        unknown = sorted({a for a in argv[2:] if a.startswith("--")} - known)
+        assert not unknown, f"README.md:{cmd.line}: {cmd.text!r}: {argv[1]} has no {', '.join(unknown)}"
 
 
 def test_the_install_line_names_the_projects_extra() -> None:
@@ -181,7 +197,7 @@ def test_the_install_line_names_the_projects_extra() -> None:
 def test_every_readme_command_runs(inputs, tmp_path, monkeypatch, capsys) -> None:
     by_block: dict[int, list[Command]] = {}
     for c in shell_commands():
-        if c.text.startswith("rainfall "):
+        if c.text.startswith("rainfall "):  # pip, pytest and the benchmarks: the tests above
             by_block.setdefault(c.block, []).append(c)
     for block, cmds in by_block.items():
         work = tmp_path / f"block{block}"

@@ -43,7 +43,7 @@ def _describe(path: Path, *, allow_partial: bool = False) -> dict:
     loss = ReadLoss() if allow_partial else None
     info = inspect_bag(path, loss=loss)
     out = {"path": str(info.path), "storage": info.storage, "start_s": info.start_s, "end_s": info.end_s,
-           "duration_s": info.duration_s, "message_count": info.message_count,
+           "duration_s": info.duration_s, "message_count": info.message_count, "checksums": info.checksums,
            "topics": [{"name": t.name, "type": t.msgtype, "count": t.count, "cloud_layout": t.cloud_layout}
                       for t in info.topics]}
     if loss is not None and loss.notes:
@@ -58,6 +58,7 @@ def _print(d: dict) -> None:
               f"{d['message_count']} messages)")
     else:
         print("  no messages")
+    print(f"  checksums {d['checksums']}")
     for note in d.get("damage", []):
         print(f"  damaged: {note}")
     width = max([len(t["name"]) for t in d["topics"]] + [5])
