@@ -3,6 +3,7 @@ that the feature pipeline reads as is."""
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -99,6 +100,23 @@ def test_live_api_and_record(pcap_session, model_file, tmp_path):
     cfg = pipeline.DatasetConfig.load(record, duration_s=2.0, step_s=1.0, cache=False)
     problem = pipeline.build_problem(cfg, progress=False, workers=1)
     assert problem.X_train.shape[0] >= 3 and np.all(np.isfinite(problem.X_train))
+    # Beside the clouds, the estimate topics: read back with the mcap library, not the project's reader.
+    from test_predict_mcap import read_mcap
+
+    from rainfall_core.io import estimate_topics as T
+    topics, schemas, _ = read_mcap(next((record / "bags" / "live").glob("*.mcap")))
+    assert set(topics) == {"/lidar/points", T.NOISE_TOPIC, T.BOXES_TOPIC, T.DISDROMETER_TOPIC, *T.WINDOW_TOPICS}
+    # every frame's noise points once the background is learnt
+    assert len(topics[T.NOISE_TOPIC]) == sum(not st["learning"] for st in tr["steps"]) >= 80
+    assert len(topics[T.DISDROMETER_TOPIC]) == 55 and len(topics[T.BOXES_TOPIC]) == 1
+    est = topics[T.ESTIMATE_TOPIC]
+    assert len(est) == len(windows) and all(len(topics[t]) == len(est) for t in T.WINDOW_TOPICS)
+    last = est[-1][1]
+    assert last.rate_mmh == p["prediction_mmh"] and last.band_lo_mmh <= last.rate_mmh <= last.band_hi_mmh
+    assert math.isnan(last.target_mmh) and last.window_duration_s == 2.0
+    assert topics[T.ERROR_TOPIC][-1][1].error_prob == p["error_prob"]
+    # stamped with the sensor time of the frame that completed the window
+    assert est[-1][0] == round(windows[-1]["t_s"] * 1e9)
 
 
 def test_live_router_without_stream():

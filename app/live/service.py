@@ -95,7 +95,8 @@ class LiveService:
             sensor = getattr(self.source, "fmt", None)
             self.recorder = (SessionRecorder(record_dir, box=self.box, sensor=sensor.sensor if sensor else "unknown",
                                              frame_rate_hz=frame_rate_hz,
-                                             noise="background" if packet else self.settings.noise)
+                                             noise="background" if packet else self.settings.noise,
+                                             model=model, window_s=self.settings.duration_s)
                              if record_dir else None)
         except BaseException:
             self.source.close()

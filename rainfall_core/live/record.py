@@ -5,7 +5,12 @@ Layout (``rainfall features DIR`` and ``rainfall serve DIR`` read it as is)::
     DIR/
       session.toml        one recording, one segment over the whole run, [features] defaults
       disdrometer.csv     time,rain_rate_mmh of the readings received (header only without one)
-      bags/live/          ROS 2 MCAP bag, topic /lidar/points (x y z intensity ring return_type)
+      bags/live/          ROS 2 MCAP bag: /lidar/points (x y z intensity ring return_type) and, with a
+                          model, the estimate topics of ``io.estimate_topics`` (/rainfall/noise: the
+                          noise points the features were made of, /rainfall/estimate,
+                          /rainfall/error_probability, /rainfall/gate_probabilities,
+                          /rainfall/expert_weights, /rainfall/disdrometer, /rainfall/boxes), so the
+                          run opens in Foxglove with the shipped layout
 
 The cloud is written cropped to the record box (default: the estimator's crop box grown by
 ``margin_m`` on every side), never the full cloud: a full VLS-128 frame is ~4-5 MB, ~25 GB per
@@ -79,10 +84,12 @@ class SessionRecorder:
 
     def __init__(self, out_dir: str | Path, *, box: CropBox, sensor: str, frame_rate_hz: float,
                  noise: str = "background", margin_m: float = RECORD_MARGIN_M, name: str = "live-recording",
-                 reserve_bytes: int = RESERVE_BYTES) -> None:
+                 reserve_bytes: int = RESERVE_BYTES, model=None, window_s: float = 0.0) -> None:
         from rainfall_core.fileio import check_output_dir
         from rainfall_core.io.bagwriter import BagWriter
         self.root = Path(out_dir).absolute()
+        #: The model whose estimates are recorded beside the clouds (None: clouds and readings only).
+        self.model, self.window_s, self.crop = model, float(window_s), box
         check_output_dir(self.root, option="--record", force_option=None)
         self.root.mkdir(parents=True, exist_ok=True)
         self.box = record_box(box, margin_m)
@@ -100,6 +107,7 @@ class SessionRecorder:
         self.last_s: float | None = None
         self.readings: list[tuple[float, float]] = []
         self.closed = False
+        self._boxes_written = False
         #: Why the recording stopped before the end (a write error), in words; None while recording.
         self.stopped: str | None = None
         self.result: Path | None = None
@@ -146,6 +154,50 @@ class SessionRecorder:
             self.first_s = t_s if self.first_s is None else self.first_s
             self.last_s = t_s
 
+    def estimate(self, t_s: float, noise_points: np.ndarray | None, posterior: dict | None,
+                 window_t_s: float | None) -> None:
+        """Record one processed frame's estimate topics: the noise points, and the window's
+        estimate when the frame completed one (``io.estimate_topics``)."""
+        if self.model is None:
+            return
+        from rainfall_core import settings as S
+        from rainfall_core.io import estimate_topics as T
+        from rainfall_core.io.bagwriter import BagWriteError
+        stamp = int(round(t_s * 1e9))
+        support = tuple(float(v) for v in self.model.support)
+        msgs = []
+        if noise_points is not None:
+            names = noise_points.dtype.names or ()
+            cols = [k for k in ("x", "y", "z", "intensity") if k in names]
+            msgs.append(("cloud", T.NOISE_TOPIC, {k: np.asarray(noise_points[k], np.float32) for k in cols}))
+        if posterior is not None:
+            fields = T.window_fields(T.live_row(posterior, support), thresholds_mmh=self.model.thresholds_,
+                                     expert_ranges_mmh=self.model.expert_ranges_, support_mmh=support,
+                                     window_center_s=float(window_t_s if window_t_s is not None else t_s),
+                                     window_duration_s=self.window_s, cutoff=S.CUTOFF.default)
+            msgs += [("estimate", topic, fields[topic]) for topic in T.WINDOW_TOPICS]
+        with self._lock:
+            if self.closed:
+                return
+            try:
+                if not self._boxes_written:
+                    self._boxes_written = True
+                    ts = T.register_types(self._bag.typestore)
+                    self._bag.write_message(T.BOXES_TOPIC, T.MSG_MARKER_ARRAY,
+                                            T.marker_array(ts, T.scene_boxes(self.crop), stamp), stamp)
+                for kind, topic, value in msgs:
+                    if kind == "cloud":
+                        self._bag.write_cloud(topic, value, stamp_ns=stamp, frame_id=T.FRAME_ID)
+                    else:
+                        self._write_estimate(topic, value, stamp)
+            except BagWriteError as exc:
+                self._stop_on_error(exc)
+
+    def _write_estimate(self, topic: str, fields: dict, stamp_ns: int) -> None:
+        from rainfall_core.io import estimate_topics as T
+        ts = T.register_types(self._bag.typestore)
+        self._bag.write_message(topic, T.msgtype(topic), T.ros_message(ts, topic, fields, stamp_ns), stamp_ns)
+
     def _stop_on_error(self, exc: BaseException) -> None:
         """A write failed: finish the session with what is on disk (lock held)."""
         cause = exc.__cause__ if isinstance(exc.__cause__, OSError) else exc
@@ -171,11 +223,18 @@ class SessionRecorder:
         self.closed = True
 
     def reading(self, t_s: float, rate_mmh: float) -> None:
+        from rainfall_core.io import estimate_topics as T
+        from rainfall_core.io.bagwriter import BagWriteError
         with self._lock:
             if self.closed:
                 return
             if not self.readings or t_s > self.readings[-1][0]:
                 self.readings.append((float(t_s), float(rate_mmh)))
+                if self.model is not None:
+                    try:
+                        self._write_estimate(T.DISDROMETER_TOPIC, {"rate_mmh": float(rate_mmh)}, int(round(t_s * 1e9)))
+                    except BagWriteError as exc:
+                        self._stop_on_error(exc)
 
     def stats(self) -> dict:
         """Frames and point bytes written so far, the rate (MB per minute of stream), and why the

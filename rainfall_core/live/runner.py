@@ -204,6 +204,11 @@ class LiveRunner:
                 self.faults.note("frame", exc)
                 self.estimator.reset_run()
                 continue
+            if self.recorder is not None and hasattr(self.recorder, "estimate"):
+                try:
+                    self.recorder.estimate(frame.t_s, res.noise_points, res.posterior, res.window_t_s)
+                except Exception as exc:  # noqa: BLE001 - the recorder reports its own write errors
+                    self.faults.note("recording", exc)
             now = time.monotonic()
             step = Step(seq=self.seq, t_s=frame.t_s, n_points=res.n_points, n_noise=res.n_noise,
                         learning=res.learning, latency_s=now - frame.received_s, window_t_s=res.window_t_s,
