@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     if not preset.is_file():
         raise ConfigError(f"{preset}: preset file not found")
     if not args.no_serve:
-        check_ports(host=args.host, port=args.port, viser_port=args.viser_port)
+        check_ports(host=args.host, port=args.port, viser_port=args.viser_port, foxglove=args.foxglove)
     session_dir = ensure_demo_session(cache_dir, preset, fresh=args.fresh)
     if args.live:
         return _run_live(args, session_dir, preset)
@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
 
         state, startup = start_in_background(session_dir)
         return serve_state(state, host=args.host, port=args.port, viser_port=args.viser_port,
-                           exit_after_s=args.exit_after, startup=startup)
+                           exit_after_s=args.exit_after, startup=startup, foxglove=args.foxglove)
     state, entry = prepare_state(session_dir)
     val = ((entry.metrics or {}).get("val") or {}).get("metrics", {})
     if val.get("rmse") is not None:
@@ -117,7 +117,7 @@ def _run_live(args: argparse.Namespace, session_dir: Path, preset: Path) -> int:
     parsivel = SimulatedParsivel()
     live_args = argparse.Namespace(session=None, model=str(model), live=source, disdrometer=parsivel, record=None,
                                    noise=None, ring_minutes=5.0, host=args.host, port=args.port,
-                                   viser_port=args.viser_port, exit_after=args.exit_after,
+                                   viser_port=args.viser_port, exit_after=args.exit_after, foxglove=args.foxglove,
                                    vehicle=load_session(session_dir).vehicle)
     try:
         return run_live(live_args, before_serving=lambda _svc: start_simulator(preset, "127.0.0.1", udp, pos, stop,

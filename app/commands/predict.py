@@ -28,7 +28,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=None, help="CSV file to write for a PROBLEM (atomically)")
     p.add_argument("--mcap", type=Path, default=None, metavar="OUT.mcap",
                    help="MCAP file to write for a SESSION: /rainfall/estimate, /rainfall/error_probability, "
-                        "/rainfall/gate_probabilities, /rainfall/expert_weights, /rainfall/disdrometer, /rainfall/boxes")
+                        "/rainfall/gate_probabilities, /rainfall/expert_weights, /rainfall/disdrometer, "
+                        "/rainfall/boxes")
     p.add_argument("--workers", type=int, default=None, help="feature processes for a SESSION (default: as pays off)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file (never an input)")
     p.set_defaults(func=run)

@@ -64,14 +64,29 @@ def add_server_options(p: argparse.ArgumentParser) -> None:
                    help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 exposes it)")
     p.add_argument("--exit-after", type=float, default=None, metavar="SECONDS",
                    help="stop the servers after this many seconds (for scripted checks)")
+    p.add_argument("--foxglove", nargs="?", const="8765", default=None, metavar="[HOST:]PORT",
+                   help="also publish the noise cloud, boxes and estimates on a Foxglove WebSocket (default "
+                        "127.0.0.1:8765; HOST 0.0.0.0 exposes it); with a SESSION the inspector's time cursor "
+                        "drives it")
 
 
-def check_ports(*, host: str, port: int, viser_port: int) -> None:
-    """Refuse at once (before any long preparation) ports that are taken or out of range."""
+def check_ports(*, host: str, port: int, viser_port: int, foxglove: str | None = None) -> tuple[str, int] | None:
+    """Refuse at once (before any long preparation) ports that are taken or out of range.
+
+    Returns the ``--foxglove`` address (host, port) when one is given."""
     if port == viser_port:
         raise ConfigError(f"--port and --viser-port must differ (both {port})")
     _check_port(host, port, "--port")
     _check_port(host, viser_port, "--viser-port")
+    if foxglove is None:
+        return None
+    from app.foxglove.publisher import parse_address
+
+    fox = parse_address(foxglove)
+    if fox[1] in (port, viser_port):
+        raise ConfigError(f"--foxglove port {fox[1]} is also --port or --viser-port; choose another")
+    _check_port(fox[0], fox[1], "--foxglove")
+    return fox
 
 
 def _check_port(host: str, port: int, option: str) -> None:
@@ -185,16 +200,17 @@ def _run_uvicorn(app, sock: socket.socket, *, host: str, port: int, viser_port: 
 
 
 def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: float | None = None,
-                startup=None) -> int:
+                startup=None, foxglove: str | None = None) -> int:
     """Run the viser viewer and uvicorn over ``state`` until interrupted (or ``exit_after_s``).
 
     ``startup``: the background preparation (:func:`app.startup.start_in_background`) the page and
-    the view report on; None for a state prepared already."""
+    the view report on; None for a state prepared already. ``foxglove``: ``[HOST:]PORT`` of a
+    Foxglove WebSocket that the inspector's time cursor drives (:mod:`app.foxglove.playback`)."""
 
     from app.server import create_app
     from app.viewer import InspectorViewer
 
-    check_ports(host=host, port=port, viser_port=viser_port)
+    fox = check_ports(host=host, port=port, viser_port=viser_port, foxglove=foxglove)
     # The API socket is bound here and handed to uvicorn: a port taken since the check above
     # is the usual one-line error (exit 2), not a uvicorn log line, exit 3 and URLs that do not work.
     sock = _listen(host, port, "--port")
@@ -205,12 +221,22 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
     except BaseException:
         sock.close()
         raise
+    playback = None
     try:
         app = create_app(state, viser_port=viewer.port, startup=startup, viewer=viewer)
+        if fox is not None:
+            from app.foxglove.playback import SessionFoxglove
+            from app.foxglove.publisher import FoxglovePublisher
+
+            playback = SessionFoxglove(state, FoxglovePublisher(*fox, playback=True), viewer=viewer).start()
+            app.state.foxglove = playback
+            print(f"Foxglove:        {playback.publisher.url} (Open connection -> Foxglove WebSocket)", flush=True)
         _run_uvicorn(app, sock, host=host, port=port, viser_port=viewer.port, page=("inspector page:", "/"),
                      exit_after_s=exit_after_s)
     finally:
         sock.close()
+        if playback is not None:
+            playback.stop()
         viewer.stop()
         state.close()
     return 0
@@ -227,10 +253,10 @@ def run(args: argparse.Namespace) -> int:
 
     from app.startup import start_in_background
 
-    check_ports(host=args.host, port=args.port, viser_port=args.viser_port)
+    check_ports(host=args.host, port=args.port, viser_port=args.viser_port, foxglove=args.foxglove)
     state, startup = start_in_background(args.session, model_path=args.model)
     return serve_state(state, host=args.host, port=args.port, viser_port=args.viser_port,
-                       exit_after_s=args.exit_after, startup=startup)
+                       exit_after_s=args.exit_after, startup=startup, foxglove=args.foxglove)
 
 
 def run_live(args: argparse.Namespace, *, before_serving=None) -> int:
@@ -240,7 +266,8 @@ def run_live(args: argparse.Namespace, *, before_serving=None) -> int:
     from app.live.service import LiveService, load_live_model
     from app.state import InspectorState
 
-    check_ports(host=args.host, port=args.port, viser_port=args.viser_port)
+    fox = check_ports(host=args.host, port=args.port, viser_port=args.viser_port,
+                      foxglove=getattr(args, "foxglove", None))
     if not 0 < args.ring_minutes <= 60:
         raise ConfigError(f"--ring-minutes must be within 0..60, got {args.ring_minutes:g}")
     vehicle = getattr(args, "vehicle", None)  # demo --live: the simulated car
@@ -258,30 +285,42 @@ def run_live(args: argparse.Namespace, *, before_serving=None) -> int:
         state.close()
         raise
     return serve_live(service, state, host=args.host, port=args.port, viser_port=args.viser_port,
-                      exit_after_s=args.exit_after, before_serving=before_serving)
+                      exit_after_s=args.exit_after, before_serving=before_serving, foxglove=fox)
 
 
 def serve_live(service, state, *, host: str, port: int, viser_port: int, exit_after_s: float | None = None,
-               before_serving=None) -> int:
-    """Run the live service with uvicorn (API + ``/live``) and the live viser view."""
+               before_serving=None, foxglove: tuple[str, int] | None = None) -> int:
+    """Run the live service with uvicorn (API + ``/live``) and the live viser view (and, with
+    ``foxglove`` (host, port), the stream on a Foxglove WebSocket: :mod:`app.foxglove.live`)."""
 
     from app.live.viewer import LiveViewer
     from app.server import create_app
     from app.server.routers import live as live_router
 
     sock = _listen(host, port, "--port")
-    viewer = None
+    viewer = fox = None
     try:
         viewer = LiveViewer(service, host=host, port=viser_port)
         app = create_app(state, viser_port=viewer.port)
         live_router.attach(app, service)
+        if foxglove is not None:
+            from app.foxglove.live import LiveFoxglove
+            from app.foxglove.publisher import FoxglovePublisher
+
+            fox = LiveFoxglove(service, FoxglovePublisher(*foxglove))
+            print(f"Foxglove:        {fox.publisher.url} (Open connection -> Foxglove WebSocket)", flush=True)
         service.start()
+        if fox is not None:
+            fox.start()
         if before_serving is not None:
             before_serving(service)
         _run_uvicorn(app, sock, host=host, port=port, viser_port=viewer.port, page=("live page:", "/live"),
                      exit_after_s=exit_after_s)
     finally:
         sock.close()
+        if fox is not None:
+            fox.stop()
+            fox.publisher.stop()
         service.stop()
         if viewer is not None:
             viewer.stop()

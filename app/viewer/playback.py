@@ -617,8 +617,7 @@ class PlaybackView:
         self._show_status()
         if not self.compare_slots:
             self._update_colour_bar()
-        if self.client_id is not None:
-            self.viewer._view_moved(self)
+        self.viewer._view_moved(self)
         w = self.timeline.window_at(t) if self.timeline is not None else None
         if w != self.window_index or force_panels:
             self.window_index = w

@@ -23,6 +23,7 @@ import ctypes
 import gc
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import viser
@@ -64,6 +65,8 @@ class InspectorViewer:
         self.views: dict[int, PlaybackView] = {}
         self.presenter_id: int | None = None
         self._presenter_moved = threading.Event()
+        #: Called with a view each time it shows a frame, under the view's lock (take a note only).
+        self.on_view_moved: list[Callable[[PlaybackView], None]] = []
         self._stopping = threading.Event()
         self.colour_fields = available_fields_of(state.session(self.session_id))
 
@@ -211,9 +214,12 @@ class InspectorViewer:
             self._presenter_moved.set()
 
     def _view_moved(self, view: PlaybackView) -> None:
-        """A view showed a frame (called under its lock): followers catch up off this thread."""
+        """A view showed a frame (called under its lock): followers catch up off this thread, and
+        ``on_view_moved`` callbacks (the Foxglove playback) take note."""
         if view.client_id is not None and view.client_id == self.presenter_id:
             self._presenter_moved.set()
+        for callback in list(self.on_view_moved):
+            callback(view)
 
     def _propagate_presenter(self) -> None:
         while not self._stopping.is_set():

@@ -110,7 +110,7 @@ def register_types(typestore: Any) -> Any:
 
 def json_schema(topic: str) -> dict[str, Any]:
     """The JSON schema of an estimate topic's live messages (``timestamp`` {sec, nsec} first)."""
-    kinds = {"float64": {"type": ["number", "null"]}, "bool": {"type": "boolean"},
+    kinds: dict[str, dict[str, Any]] = {"float64": {"type": ["number", "null"]}, "bool": {"type": "boolean"},
              "float64[]": {"type": "array", "items": {"type": ["number", "null"]}}}
     name, fields = FIELDS[topic]
     props: dict[str, Any] = {"timestamp": {"type": "object", "description": "sensor time of the message",
@@ -130,7 +130,7 @@ def _finite_or_nan(v: Any) -> float:
 
 
 def window_fields(row: Mapping[str, Any], *, thresholds_mmh: Sequence[float], expert_ranges_mmh: np.ndarray,
-                  support_mmh: tuple[float, float], window_center_s: float, window_duration_s: float,
+                  support_mmh: Sequence[float], window_center_s: float, window_duration_s: float,
                   cutoff: float, target_mmh: float = math.nan) -> dict[str, dict[str, Any]]:
     """The fields of the :data:`WINDOW_TOPICS` for one window's posterior.
 
@@ -157,7 +157,7 @@ def window_fields(row: Mapping[str, Any], *, thresholds_mmh: Sequence[float], ex
     }
 
 
-def live_row(posterior: Mapping[str, Any], support_mmh: tuple[float, float]) -> dict[str, Any]:
+def live_row(posterior: Mapping[str, Any], support_mmh: Sequence[float]) -> dict[str, Any]:
     """A live step's posterior (``rainfall_core.live.stream.posterior_dict``) as a timeline row,
     with the 5-95 % band from the mixture's exact CDF."""
     from rainfall_core.model.pdf_grid import mixture_quantiles
@@ -166,7 +166,7 @@ def live_row(posterior: Mapping[str, Any], support_mmh: tuple[float, float]) -> 
     w = np.asarray(posterior["expert_weights"], float)[None, :]
     m = np.asarray(posterior["expert_means_mmh"], float)[None, :]
     s = np.asarray(posterior["expert_stds_mmh"], float)[None, :]
-    lo, hi = mixture_quantiles(w, m, s, support_mmh, BAND_QUANTILES)
+    lo, hi = mixture_quantiles(w, m, s, (float(support_mmh[0]), float(support_mmh[1])), BAND_QUANTILES)
     return {"prediction_mmh": posterior["prediction_mmh"], "error_prob": posterior["error_prob"],
             "mean_mmh": posterior["mean_mmh"], "std_mmh": posterior["std_mmh"],
             "window_lo_mmh": posterior["window_lo_mmh"], "window_hi_mmh": posterior["window_hi_mmh"],

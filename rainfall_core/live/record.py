@@ -33,6 +33,7 @@ import signal
 import threading
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -165,7 +166,7 @@ class SessionRecorder:
         from rainfall_core.io.bagwriter import BagWriteError
         stamp = int(round(t_s * 1e9))
         support = tuple(float(v) for v in self.model.support)
-        msgs = []
+        msgs: list[tuple[str, str, Any]] = []
         if noise_points is not None:
             names = noise_points.dtype.names or ()
             cols = [k for k in ("x", "y", "z", "intensity") if k in names]

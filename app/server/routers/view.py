@@ -82,11 +82,16 @@ def seek_view(req: SeekRequest, request: Request, state: StateDep) -> dict[str, 
             from rainfall_core.errors import DataError
 
             raise DataError(f"colouring: {exc}") from None
-    for view in viewer.page_targets():
+    targets = viewer.page_targets()
+    for view in targets:
         if req.recording is not None:
             view.set_recording(req.recording)
         if req.t_s is not None:
             view.seek(float(req.t_s))
         if colouring:
             view.set_colouring(**colouring)
+    # serve --foxglove: the primary view's frames drive it; with no 3D view open, the cursor itself
+    foxglove = getattr(request.app.state, "foxglove", None)
+    if foxglove is not None and req.t_s is not None and not targets:
+        foxglove.seek(req.recording, float(req.t_s))
     return _state_of(viewer)
