@@ -42,8 +42,9 @@ def add_live_options(p: argparse.ArgumentParser) -> None:
     """The live options of ``serve`` (``demo --live`` sets them itself)."""
     g = p.add_argument_group("live facility mode")
     g.add_argument("--live", metavar="SOURCE", default=None,
-                   help='follow a stream: "velodyne://HOST:PORT?model=VLS-128|VLP-32C", "pcap:FILE[?rate=fast]", '
-                        '"bag:PATH"')
+                   help='follow a stream: "velodyne://HOST:PORT?model=VLS-128|VLP-32C", '
+                        '"ouster://HOST?lidar_port=7502&metadata=FILE.json", "pcap:FILE[?rate=fast]" (Velodyne, or '
+                        'Ouster with FILE.json beside it), "bag:PATH"')
     g.add_argument("--disdrometer", metavar="SRC", default=None,
                    help="live ground truth: serial:PORT[?baud=19200], tcp://HOST:PORT (Parsivel2 telegrams), "
                         "telegrams:FILE, csv:FILE")

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from rainfall_core.errors import ConfigError
 
-PACKET_SOURCES = ("velodyne", "pcap")
+PACKET_SOURCES = ("velodyne", "ouster", "pcap")
 
 
 def _log(message: str) -> None:
@@ -71,7 +71,7 @@ class LiveService:
         kind = source_spec.split(":", 1)[0]
         packet = kind in PACKET_SOURCES
         if packet and noise == "label":
-            raise ConfigError("--noise label: Velodyne packets carry no labels; use background (default) or none")
+            raise ConfigError("--noise label: sensor packets carry no labels; use background (default) or none")
         self.source = parse_source(source_spec)
         if noise is None and getattr(self.source, "rain_only", False):
             noise = "none"  # a session's rain-only topic

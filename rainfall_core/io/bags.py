@@ -9,8 +9,9 @@ message where it happened: a missing, truncated or corrupt bag, an unknown topic
 lists the topics the bag has), a topic of the wrong type, a message that does not decode.
 
 A Velodyne pcap file (``.pcap``) reads as a bag with one cloud topic (any name): the cloud
-functions below hand it to ``rainfall_core.io.pcap_index``. ``Frame`` and ``ReadLoss`` (``io.frame``) are
-re-exported here.
+functions below hand it to ``rainfall_core.io.pcap_index``, or to ``rainfall_core.io.ouster_pcap``
+when the capture's Ouster metadata JSON is beside it (``NAME.json``). ``Frame`` and ``ReadLoss``
+(``io.frame``) are re-exported here.
 """
 
 from __future__ import annotations
@@ -280,7 +281,7 @@ def inspect_bag(path: str | Path, *, loss: ReadLoss | None = None) -> BagInfo:
     A damaged pcap capture raises :class:`BagError` unless ``loss`` is given (it then receives
     what is damaged)."""
     if _pcap(path):
-        index = pcap_index.checked_index(path, loss=loss)
+        index = _capture(path).checked_index(path, loss=loss)
         times, fmt = index.times_ns, index.fmt
         start, end = (times[0] / 1e9, times[-1] / 1e9) if len(times) else (0.0, 0.0)
         return BagInfo(path=Path(path), storage=f"pcap ({fmt.model})", start_s=start, end_s=end,
@@ -306,6 +307,14 @@ def inspect_bag(path: str | Path, *, loss: ReadLoss | None = None) -> BagInfo:
 
 def _pcap(path: str | Path) -> bool:
     return pcap.is_pcap(path)
+
+
+def _capture(path: str | Path):
+    """The reader of a capture: ``io.ouster_pcap`` when its Ouster metadata JSON is beside it,
+    else the Velodyne one (``io.pcap_index``)."""
+    from rainfall_core.io import ouster_pcap
+
+    return ouster_pcap if ouster_pcap.is_ouster_capture(path) else pcap_index
 
 
 def _ns(t_s: float | None) -> int | None:
@@ -335,7 +344,7 @@ def iter_clouds(path: str | Path, topic: str, start_s: float | None = None, stop
         the decoded points (non-finite points dropped).
     """
     if _pcap(path):
-        yield from pcap_index.iter_pcap_frames(path, start_s, stop_s, bounds=bounds, select=select, loss=loss)
+        yield from _capture(path).iter_pcap_frames(path, start_s, stop_s, bounds=bounds, select=select, loss=loss)
         return
     p, _ = _resolve(path)
     with open_bag(p) as reader:
@@ -361,7 +370,7 @@ def iter_clouds(path: str | Path, topic: str, start_s: float | None = None, stop
 def bag_time_span_s(path: str | Path) -> tuple[float, float]:
     """(first, last) bag time of any message (unix s), from the bag's index; (0, 0) if empty."""
     if _pcap(path):
-        t = pcap_index.pcap_frame_times_ns(path)
+        t = _capture(path).pcap_frame_times_ns(path)
         return (t[0] / 1e9, t[-1] / 1e9) if len(t) else (0.0, 0.0)
     p, _ = _resolve(path)
     with open_bag(p) as reader:
@@ -373,7 +382,7 @@ def bag_time_span_s(path: str | Path) -> tuple[float, float]:
 def topic_message_count(path: str | Path, topic: str) -> int:
     """Number of messages of ``topic`` (0 if the bag does not have it), from the bag's index."""
     if _pcap(path):
-        return len(pcap_index.pcap_frame_times_ns(path))
+        return len(_capture(path).pcap_frame_times_ns(path))
     with open_bag(path) as reader:
         info = reader.topics.get(topic)
         return int(info.msgcount) if info is not None else 0
@@ -382,7 +391,7 @@ def topic_message_count(path: str | Path, topic: str) -> int:
 def cloud_times(path: str | Path, topic: str) -> np.ndarray:
     """(F,) int64 bag times (ns) of the messages of a PointCloud2 topic, in order (no decoding)."""
     if _pcap(path):
-        return pcap_index.pcap_frame_times_ns(path)
+        return _capture(path).pcap_frame_times_ns(path)
     p, _ = _resolve(path)
     with open_bag(p) as reader:
         conns = _connections(reader, p, topic, (POINTCLOUD2,))
@@ -403,7 +412,7 @@ def read_cloud_at(path: str | Path, topic: str, bag_time_ns: int, *, bounds: Bou
                   label_field: str = "label") -> Frame:
     """The cloud of ``topic`` logged at ``bag_time_ns`` (random access through the bag index)."""
     if _pcap(path):
-        return pcap_index.read_pcap_frame_at(path, bag_time_ns, bounds=bounds)
+        return _capture(path).read_pcap_frame_at(path, bag_time_ns, bounds=bounds)
     for frame in _clouds_between(path, topic, bag_time_ns, bounds, label_field):
         return frame
     raise BagError(f"{path}: topic {topic} has no message at bag time {bag_time_ns / 1e9:.6f} s")

@@ -51,6 +51,8 @@ class OusterStream:
         self.done: int | None = None       # the id of the last frame closed
         self.last_mid = -1
         self.pending: list[bytes] = []
+        self.tags: list = []                # what the caller gave with each pending packet
+        self.closed_tags: list = []         # ... with the packets of the frame closed last
         self.pending_ts: int | None = None  # first valid column timestamp of the open frame (ns)
         self.frame_ts: int | None = None    # ... of the frame closed last
         self.lost = self.reordered = self.refused = self.gaps = self.resyncs = 0
@@ -73,7 +75,7 @@ class OusterStream:
         """Packets whose first columns lie strictly between two packets' first columns."""
         return max(0, (mid_to - mid_from) // self.meta.columns_per_packet - 1)
 
-    def add(self, data: bytes) -> tuple[str | None, list[bytes] | None]:
+    def add(self, data: bytes, tag=None) -> tuple[str | None, list[bytes] | None]:
         fid, mid, ts = self._parse(data)
         cpp = self.meta.columns_per_packet
         closed = None
@@ -108,6 +110,7 @@ class OusterStream:
             return f"frame {fid} already holds {len(self.pending)} packets", None
         self.frame, self.last_mid = fid, mid
         self.pending.append(data)
+        self.tags.append(tag)
         if self.pending_ts is None and ts is not None:
             self.pending_ts = ts
         if mid >= self._last_mid and closed is None:  # the window's last column: the frame is complete
@@ -116,6 +119,7 @@ class OusterStream:
 
     def _close(self) -> list[bytes] | None:
         out, self.pending = self.pending, []
+        self.closed_tags, self.tags = self.tags, []
         self.frame_ts, self.pending_ts = self.pending_ts, None
         self.done, self.frame = self.frame, None
         return out or None
@@ -123,6 +127,23 @@ class OusterStream:
     def finish(self) -> list[bytes] | None:
         """The open frame's packets (a capture that ends mid-frame)."""
         return self._close() if self.frame is not None else None
+
+
+class FrameClock:
+    """A frame's time from its first valid column's timestamp (module docstring): unix time as is,
+    a sensor-start count anchored on the host time of the stream's first frame."""
+
+    def __init__(self) -> None:
+        self.anchor: tuple[float, int] | None = None  # (host s, sensor ns)
+
+    def time(self, ts_ns: int | None, host_time_s: float) -> float:
+        if ts_ns is None:
+            return host_time_s
+        if ts_ns >= UNIX_TIME_MIN_NS:
+            return ts_ns * 1e-9
+        if self.anchor is None or ts_ns < self.anchor[1]:  # the first frame, or the sensor restarted
+            self.anchor = (host_time_s, ts_ns)
+        return self.anchor[0] + (ts_ns - self.anchor[1]) * 1e-9
 
 
 class OusterDecoder:
@@ -141,8 +162,7 @@ class OusterDecoder:
         self.accepted = 0
         self.last_error: str | None = None
         self.mismatch: str | None = None
-        self._clock: tuple[float, int] | None = None  # (host s, sensor ns) of the stream's first packet
-        self._frame_host: float | None = None
+        self.clock = FrameClock()
 
     def set_position(self, packet: bytes) -> bool:  # Velodyne's position packets: none here
         return False
@@ -159,9 +179,7 @@ class OusterDecoder:
             if reason is not None:
                 self._refuse(reason)
                 return None
-            if self.stream.pending_ts is None and not self.stream.pending:
-                self._frame_host = host_time_s
-            reason, closed = self.stream.add(data)
+            reason, closed = self.stream.add(data, tag=host_time_s)
             if reason is not None:
                 if not reason.startswith("reordered"):
                     self._refuse(reason)
@@ -169,31 +187,20 @@ class OusterDecoder:
             self.accepted += 1
             if closed is None:
                 return None
-            frame_host, self._frame_host = self._frame_host, None
-            return self._decode(closed, self.stream.frame_ts, frame_host if frame_host is not None else host_time_s)
+            return self._decode(closed, self.stream.frame_ts, self.stream.closed_tags[0])
         except Exception as exc:  # noqa: BLE001 - one packet's failure refuses that packet, never the stream
             self._refuse(f"packet handling failed: {type(exc).__name__}: {exc}")
             return None
 
-    def frame_time(self, ts_ns: int | None, host_time_s: float) -> float:
-        """A frame's time from its first column's timestamp (module docstring)."""
-        if ts_ns is None:
-            return host_time_s
-        if ts_ns >= UNIX_TIME_MIN_NS:
-            return ts_ns * 1e-9
-        if self._clock is None or ts_ns < self._clock[1]:
-            self._clock = (host_time_s, ts_ns)
-        return self._clock[0] + (ts_ns - self._clock[1]) * 1e-9
-
     def _decode(self, packets: list[bytes], ts_ns: int | None, host_time_s: float):
         pk = np.frombuffer(b"".join(packets), dtype=packet_dtype(self.fmt))
-        return self.frame_time(ts_ns, host_time_s), decode_packets(pk, self.fmt, self.lut, max_range_m=self.max_range_m)
+        return self.clock.time(ts_ns, host_time_s), decode_packets(pk, self.fmt, self.lut, max_range_m=self.max_range_m)
 
     def finish(self):
         closed = self.stream.finish()
         if closed is None:
             return None
-        return self._decode(closed, self.stream.frame_ts, self._frame_host or 0.0)
+        return self._decode(closed, self.stream.frame_ts, self.stream.closed_tags[0])
 
 
 def decode_stream(packets, meta: OusterMetadata, times_s=None, *, max_range_m: float = 250.0

@@ -66,9 +66,13 @@ class PcapWriter:
     writing a VLS-128's 18,000 packets per second costs a struct.pack each.
     """
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], *, mtu: int | None = None) -> None:
+        """``mtu``: split datagrams larger than this (IP packet bytes) into IPv4 fragments, as a
+        capture on a 1500-byte Ethernet link holds an Ouster sensor's lidar packets."""
         import dpkt
         self._dpkt = dpkt
+        self.mtu = mtu
+        self._ip_id = 0
         self.path = Path(path)
         self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
         self._f = open(self._tmp, "wb")
@@ -95,17 +99,40 @@ class PcapWriter:
         return self._headers[key]
 
     def write(self, t_s: float, payload: bytes, port: int = DATA_PORT) -> None:
-        head = self._header(len(payload), port)
         sec = int(t_s)
         usec = int(round((t_s - sec) * 1e6))
         if usec >= 1_000_000:
             sec, usec = sec + 1, usec - 1_000_000
+        if self.mtu is not None and 28 + len(payload) > self.mtu:
+            for frame in self._fragments(payload, port):
+                self._record(sec, usec, frame)
+            return
+        self._record(sec, usec, self._header(len(payload), port), payload)
+
+    def _record(self, sec: int, usec: int, head: bytes, payload: bytes = b"") -> None:
         n = len(head) + len(payload)
         self._f.write(struct.pack("<IIII", sec, usec, n, n))
         self._f.write(head)
         self._f.write(payload)
         self.count += 1
         self.bytes += 16 + n
+
+    def _fragments(self, payload: bytes, port: int) -> list[bytes]:
+        """Ethernet frames of the IPv4 fragments of one UDP datagram (8-byte aligned pieces)."""
+        assert self.mtu is not None
+        udp = struct.pack(">HHHH", port, port, 8 + len(payload), 0) + payload
+        step = (self.mtu - 20) // 8 * 8
+        self._ip_id = (self._ip_id + 1) & 0xFFFF
+        eth = b"\xff" * 6 + b"\x60\x76\x88\x00\x00\x01" + b"\x08\x00"
+        src, dst = socket.inet_aton(SENSOR_IP), socket.inet_aton(HOST_IP)
+        out = []
+        for off in range(0, len(udp), step):
+            piece = udp[off:off + step]
+            flags = (0x2000 if off + step < len(udp) else 0) | (off // 8)
+            head = struct.pack(">BBHHHBBH4s4s", 0x45, 0, 20 + len(piece), self._ip_id, flags, 64, 17, 0, src, dst)
+            head = head[:10] + struct.pack(">H", _ip_checksum(head)) + head[12:]
+            out.append(eth + head + piece)
+        return out
 
     def close(self) -> None:
         self._f.close()
@@ -123,6 +150,13 @@ class PcapWriter:
             self.close()
         else:
             self.abort()
+
+
+def _ip_checksum(header: bytes) -> int:
+    total = sum(struct.unpack(f">{len(header) // 2}H", header))
+    while total >> 16:
+        total = (total & 0xFFFF) + (total >> 16)
+    return ~total & 0xFFFF
 
 
 @dataclass
@@ -454,6 +488,7 @@ def detect_format(path: str | os.PathLike[str], *, max_packets: int = 2000) -> P
         if seen >= max_packets:
             break
     raise BagError(f"{path}: no VLS-128 or VLP-32C data packets (1206 bytes, product id 0xA1/0x28) "
-                   f"in the first {seen} packets")
+                   f"in the first {seen} packets; an Ouster capture needs its metadata JSON "
+                   f"({Path(path).with_suffix('.json').name} beside it, or pcap:FILE?metadata=M.json)")
 
 

@@ -437,7 +437,8 @@ def build_index(path: str | os.PathLike[str], *, progress: bool = False) -> Pcap
         if bar is not None:
             bar.close()
     if product is None:
-        raise BagError(f"{p}: no VLS-128 or VLP-32C data packets (1206 bytes, product id 0xA1/0x28)")
+        raise BagError(f"{p}: no VLS-128 or VLP-32C data packets (1206 bytes, product id 0xA1/0x28); an Ouster "
+                       f"capture needs its metadata JSON beside it ({p.with_suffix('.json').name})")
     ref = builder.refused
     refused_off = np.concatenate([r[0] for r in ref]) if ref else np.zeros(0, np.int64)
     bt = np.array(builder.block_t) if builder.block_t else np.zeros((0, 2))

@@ -349,7 +349,8 @@ def check_packet(data: bytes, fmt: PacketFormat) -> str | None:
     unpack (18,000 packets a second).
     """
     if len(data) != PACKET_BYTES:
-        return f"{len(data)} bytes, expected {PACKET_BYTES}"
+        hint = " (an Ouster lidar packet? use ouster://HOST?metadata=FILE)" if len(data) > 2 * PACKET_BYTES else ""
+        return f"{len(data)} bytes, expected {PACKET_BYTES}{hint}"
     pid = data[-1]
     if pid != fmt.product_id:
         other = PRODUCT_IDS.get(pid)

@@ -6,8 +6,17 @@
                                                  with the simulator's beam table,
                                                  ``&calibration=FILE.yml`` with a factory file;
                                                  ``&position_port=8308`` (0: none) for the hour
-``pcap:FILE[?rate=realtime|fast]``               a Velodyne pcap recording, replayed at the
-                                                 capture's pace (default) or as fast as it decodes
+``ouster://HOST?lidar_port=7502&metadata=FILE``  UDP lidar packets of an Ouster OS sensor (any
+                                                 profile of ``io.ouster``), received on this
+                                                 machine's address HOST (0.0.0.0: all); FILE is the
+                                                 sensor's metadata JSON (Ouster Studio saves it, the
+                                                 sensor serves it at /api/v1/sensor/metadata)
+``pcap:FILE[?rate=realtime|fast]``               a Velodyne or Ouster pcap recording, replayed at the
+                                                 capture's pace (default) or as fast as it decodes;
+                                                 an Ouster capture with its metadata beside it
+                                                 (FILE.json) or ``&metadata=M.json``; ``&model=``
+                                                 (VLS-128, OS-1-64, ...) refuses a capture of
+                                                 another sensor
 ``bag:PATH[?topic=/lidar/points&rate=...]``      a bag's PointCloud2 topic, or a session
                                                  directory's cloud topic (``&recording=NAME``)
 ==============================================  ==================================================
@@ -128,19 +137,61 @@ def parse_source(spec: str):
         if not pos.isdigit() or int(pos) > 65535:
             raise ConfigError(f"source '{spec}': position_port must be a port number (0: none)")
         return UdpSource(host, port, fmt, calibration=params.get("calibration"), position_port=int(pos) or None)
+    if spec.startswith("ouster://"):
+        u = urlsplit(spec)
+        _, params = _query(spec)
+        _reject_unknown(params, ("lidar_port", "metadata"), spec)
+        if "metadata" not in params:
+            raise ConfigError(f"source '{spec}': give the sensor's metadata JSON (&metadata=FILE: Ouster Studio saves "
+                              "it beside its recordings, the sensor serves it at http://SENSOR/api/v1/sensor/metadata)")
+        try:
+            if u.port is not None:
+                raise ConfigError(f"source '{spec}': give the port as ?lidar_port=PORT")
+        except ValueError:
+            raise ConfigError(f"source '{spec}': give the port as ?lidar_port=PORT") from None
+        from rainfall_core.io.ouster import load_metadata
+        meta = load_metadata(params["metadata"])
+        lidar_port = params.get("lidar_port", str(meta.udp_port_lidar))
+        if not lidar_port.isdigit() or not 1 <= int(lidar_port) <= 65535:
+            raise ConfigError(f"source '{spec}': lidar_port must be a port number in 1..65535")
+        return OusterUdpSource(u.hostname or "127.0.0.1", int(lidar_port), meta)
     if spec.startswith("pcap:"):
         head, params = _query(spec[len("pcap:"):])
-        _reject_unknown(params, ("rate", "calibration"), spec)
+        _reject_unknown(params, ("rate", "calibration", "metadata", "model"), spec)
         path = Path(head)
         if not path.is_file():
             raise ConfigError(f"source '{spec}': pcap file '{path}' not found")
-        return PcapSource(path, rate=_rate(params, spec), calibration=params.get("calibration"))
+        from rainfall_core.io.ouster_pcap import sidecar_metadata
+        if "metadata" in params or sidecar_metadata(path) is not None:
+            if "calibration" in params:
+                raise ConfigError(f"source '{spec}': calibration= is for Velodyne captures; an Ouster capture's "
+                                  "beams come from its metadata")
+            src: PcapSource | OusterPcapSource = OusterPcapSource(path, rate=_rate(params, spec),
+                                                                  metadata=params.get("metadata"))
+        else:
+            src = PcapSource(path, rate=_rate(params, spec), calibration=params.get("calibration"))
+        if "model" in params:
+            _check_model(src, params["model"], spec)
+        return src
     if spec.startswith("bag:"):
         head, params = _query(spec[len("bag:"):])
         _reject_unknown(params, ("topic", "rate", "recording"), spec)
         return BagSource(Path(head), topic=params.get("topic"), recording=params.get("recording"),
                          rate=_rate(params, spec))
-    raise ConfigError(f"source '{spec}' is none of velodyne://HOST:PORT?model=..., pcap:FILE, bag:PATH")
+    raise ConfigError(f"source '{spec}' is none of velodyne://HOST:PORT?model=..., "
+                      "ouster://HOST?lidar_port=7502&metadata=FILE, pcap:FILE, bag:PATH")
+
+
+def _model_key(name: str) -> str:
+    return "".join(c for c in name.lower() if c.isalnum())
+
+
+def _check_model(src, name: str, spec: str) -> None:
+    """Refuse a capture of another sensor than ``?model=`` names (one line naming both)."""
+    fmt = src.fmt
+    named = {_model_key(name)}
+    if _model_key(fmt.model) not in named and _model_key(fmt.sensor) not in named:
+        raise ConfigError(f"source '{spec}': {src.path} holds {fmt.model} packets, not {name} (model=)")
 
 
 def _calibration(value: str | None, fmt: PacketFormat):
@@ -235,9 +286,12 @@ class UdpSource:
             self.stats.position_packets += 1
             self.decoder.set_position(data)
 
+    #: Largest datagram read (Velodyne packets are 1206 bytes, Ouster ones up to ~25 kB).
+    max_datagram = 2048
+
     def frames(self, stop: threading.Event) -> Iterator[LiveFrame]:
         st = self.stats
-        buf = bytearray(2048)
+        buf = bytearray(self.max_datagram)
         view = memoryview(buf)
         last_pos_check = 0.0
         while not stop.is_set():
@@ -276,11 +330,30 @@ class UdpSource:
                           f"this address and port?")
 
 
-def _count(st: SourceStats, dec: PacketDecoder) -> None:
+class OusterUdpSource(UdpSource):
+    """Ouster lidar packets from the network (see the module docstring); frames by frame id."""
+
+    max_datagram = 65536
+
+    def __init__(self, host: str, port: int, meta) -> None:
+        from rainfall_core.io.ouster_decoder import OusterDecoder
+        self.fmt = meta
+        self.host, self.port = host, port
+        self.decoder = OusterDecoder(meta)  # type: ignore[assignment]  # PacketDecoder's interface
+        self.stats = SourceStats(kind="ouster", description=f"{meta.model} ({meta.profile.name}) packets on "
+                                                            f"udp://{host}:{port}")
+        self.sock = _bind_udp(host, port, f"{meta.model} lidar packets")
+        self.pos_sock = None
+        self._note = ""
+
+
+def _count(st: SourceStats, dec) -> None:
     """The decoder's counters into the source's stats."""
     st.rejected_packets, st.last_error = dec.rejected, dec.last_error
     st.lost_packets, st.reordered_packets, st.gaps = dec.stream.lost, dec.stream.reordered, dec.stream.gaps
-    if dec.rejected and dec.last_error and "wrong model=" in dec.last_error and not dec.accepted:
+    if dec.rejected and getattr(dec, "mismatch", None) and not dec.accepted:
+        st.problem = f"every packet is refused: {dec.mismatch}"
+    elif dec.rejected and dec.last_error and "wrong model=" in dec.last_error and not dec.accepted:
         st.problem = (f"every packet is refused: {dec.last_error.split(':')[0]}; the sensor sending is not a "
                       f"{dec.fmt.model} (change ?model= in the source)")
     elif dec.rejected > max(100, dec.accepted // 10):
@@ -356,6 +429,97 @@ class PcapSource:
                 if out is not None:
                     st.frames += 1
                     yield LiveFrame(out[0], out[1], time.monotonic())
+            out = dec.finish()
+            if out is not None:
+                st.frames += 1
+                yield LiveFrame(out[0], out[1], time.monotonic())
+        except RainfallError as exc:
+            st.last_error = str(exc)
+        st.ended = True
+        st.message = "recording ended"
+
+
+class OusterPcapSource:
+    """An Ouster capture replayed (see the module docstring): its lidar packets (fragments
+    reassembled) through the same decoder as the network source."""
+
+    def __init__(self, path: Path, *, rate: str = "realtime", metadata: str | None = None) -> None:
+        from rainfall_core.io.ouster_pcap import capture_metadata
+        self.path = path
+        try:
+            self.fmt = capture_metadata(path, metadata)
+        except RainfallError as exc:
+            raise ConfigError(str(exc)) from None
+        self._check_capture()
+        self.rate = rate
+        self.lossless = rate == "fast"
+        self.stats = SourceStats(kind="pcap", description=f"{self.fmt.model} pcap {path} ({rate})")
+        self.max_range_m = 250.0
+
+    def _check_capture(self) -> None:
+        """The capture's first lidar-sized datagrams must pass the packet checks: a capture of
+        another sensor, or the metadata of another one, is refused at once (naming both files)."""
+        from rainfall_core.io.ouster import check_packet
+        from rainfall_core.io.ouster_pcap import iter_datagrams
+        seen: dict[int, int] = {}
+        try:
+            for k, d in enumerate(iter_datagrams(self.path)):
+                if len(d.payload) == self.fmt.packet_bytes:
+                    why = check_packet(d.payload, self.fmt)
+                    if why is None:
+                        return
+                    raise ConfigError(f"{self.path}: its lidar packets do not match {self.fmt.where()}: {why}")
+                seen[len(d.payload)] = seen.get(len(d.payload), 0) + 1
+                if k >= 2000:
+                    break
+        except RainfallError as exc:
+            if isinstance(exc, ConfigError):
+                raise
+            raise ConfigError(str(exc)) from None
+        sizes = ", ".join(f"{n} of {s} bytes" for s, n in sorted(seen.items(), key=lambda kv: -kv[1])[:3]) or "none"
+        velodyne = " (Velodyne data packets: not an Ouster capture)" if 1206 in seen else ""
+        raise ConfigError(f"{self.path}: no lidar packets of {self.fmt.packet_bytes} bytes ({self.fmt.describe()}, "
+                          f"{self.fmt.where()}) in its first datagrams: {sizes}{velodyne}")
+
+    def limit_range(self, max_range_m: float) -> None:
+        self.max_range_m = float(max_range_m)
+
+    def close(self) -> None:
+        pass
+
+    def frames(self, stop: threading.Event) -> Iterator[LiveFrame]:
+        from rainfall_core.io.ouster_decoder import OusterDecoder
+        from rainfall_core.io.ouster_pcap import iter_datagrams
+        from rainfall_core.io.pcap import CaptureBlocks
+        st = self.stats
+        dec = OusterDecoder(self.fmt, max_range_m=self.max_range_m)
+        t0: list = []
+        try:
+            blocks = CaptureBlocks(self.path)
+            try:
+                for d in iter_datagrams(self.path, blocks=blocks):
+                    if blocks.damage and st.damaged != len(blocks.damage):
+                        n, off, what, _ = blocks.damage[-1]
+                        st.damaged = len(blocks.damage)
+                        st.last_error = (f"{self.path}: record #{n} at byte {off} is damaged ({what}); skipped to "
+                                         "the next plausible record")
+                    if not _pace(self.rate, d.t_s, t0, stop):
+                        return
+                    st.packets += 1
+                    st.bytes += len(d.payload)
+                    st._last_packet_mono = time.monotonic()
+                    if len(d.payload) != self.fmt.packet_bytes:
+                        continue  # IMU packets and other traffic
+                    out = dec.feed(d.t_s, d.payload)
+                    _count(st, dec)
+                    if st.damaged:
+                        st.problem = (f"the capture is damaged in {st.damaged} place(s), the replay skipped them; "
+                                      f"last: {st.last_error}")
+                    if out is not None:
+                        st.frames += 1
+                        yield LiveFrame(out[0], out[1], time.monotonic())
+            finally:
+                blocks.close()
             out = dec.finish()
             if out is not None:
                 st.frames += 1
