@@ -327,6 +327,9 @@ def metadata_dict(meta: OusterMetadata) -> dict[str, Any]:
                               "pixel_shift_by_row": _pixel_shift(meta),
                               "udp_profile_lidar": meta.profile.name, "udp_profile_imu": "LEGACY"},
         "lidar_intrinsics": {"lidar_to_sensor_transform": [float(v) for v in meta.lidar_to_sensor.ravel()]},
+        # not used here; present so that Ouster's own tools accept the file
+        "imu_intrinsics": {"imu_to_sensor_transform": [float(v) for v in np.eye(4).ravel()]},
+        "calibration_status": {"reflectivity": {"timestamp": "", "valid": False}},
         "sensor_info": {"prod_line": meta.prod_line, "prod_sn": meta.prod_sn, "build_rev": meta.fw,
                         "initialization_id": meta.init_id, "status": "RUNNING"},
     }

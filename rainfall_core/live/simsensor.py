@@ -1,4 +1,4 @@
-"""The rain-facility simulator as a Velodyne sensor: its frames as UDP packets or a pcap file.
+"""The rain-facility simulator as a sensor (Velodyne or Ouster): its frames as UDP packets or pcap files.
 
 ``sensor_frames(preset)`` walks the preset's recordings on the session clock like
 ``simulation.simulate_session`` does (same schedule, same seeds, same disdrometer log) and yields
@@ -7,6 +7,12 @@ readings that fall before it. ``stream_udp`` sends them as data packets (and a p
 second) to ``HOST:PORT``, paced in real time or as fast as the machine goes; ``write_pcap_session``
 writes them as a session directory with one pcap recording per preset recording, a
 ``disdrometer.csv`` and a ``session.toml`` that ``rainfall features`` reads.
+
+A simulated Ouster sensor (``os1-64``, ``os1-128``) sends lidar packets in the
+``RNG19_RFL8_SIG16_NIR16`` profile (``_DUAL`` for dual return) on port 7502, frames counted by
+frame id, no position packets; its metadata JSON (``sensor_metadata``) goes beside each pcap
+recording (``<recording>.json``) and is what ``ouster://...&metadata=`` needs. Its captures are
+written with IPv4 fragments at a 1500-byte MTU, as a capture on the sensor's Ethernet holds them.
 """
 
 from __future__ import annotations
@@ -87,11 +93,37 @@ def sensor_frames(preset, *, seed: int | None = None, start_time_s: float | None
                     return
 
 
-def frame_packets(frame: SensorFrame, sensor) -> tuple[np.ndarray, np.ndarray]:
-    """Data packets (PACKET_DTYPE) of one frame and their send times (unix s)."""
+def is_ouster(sensor) -> bool:
+    """Whether the simulator's ``sensor`` is an Ouster model (its packets are Ouster's)."""
+    return str(sensor.name).lower().startswith("os")
+
+
+def sensor_metadata(sensor):
+    """The metadata JSON (``io.ouster.OusterMetadata``) of a simulated Ouster sensor."""
+    from rainfall_core.io.ouster import simulated_metadata
+
+    profile = "RNG19_RFL8_SIG16_NIR16_DUAL" if sensor.return_mode == "dual" else "RNG19_RFL8_SIG16_NIR16"
+    return simulated_metadata(sensor, profile=profile, frame_rate_hz=sensor.frame_rate_hz)
+
+
+def sensor_model_name(sensor) -> str:
+    """The packet format's model name (``VLS-128``, ``OS-1-64``)."""
+    return sensor_metadata(sensor).model if is_ouster(sensor) else format_for_sensor(sensor).model
+
+
+def frame_packets(frame: SensorFrame, sensor, frame_id: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The data packets of one frame, ``(P, packet bytes)`` uint8, and their send times (unix s).
+    ``frame_id``: the frame's count (Ouster packets carry it)."""
+    if is_ouster(sensor):
+        from rainfall_core.io import ouster
+        meta = sensor_metadata(sensor)
+        return ouster.encode_frame(ouster.frame_to_grid(frame.points, sensor, meta), meta, frame_id=frame_id,
+                                   frame_start_s=frame.t_s)
     fmt = format_for_sensor(sensor)
-    grid = frame_to_grid(frame.points, sensor, fmt, sensor.return_mode)
-    return encode_grid(grid, fmt, sensor.return_mode, frame_start_s=frame.t_s, frame_rate_hz=sensor.frame_rate_hz)
+    packets, times = encode_grid(frame_to_grid(frame.points, sensor, fmt, sensor.return_mode), fmt,
+                                 sensor.return_mode, frame_start_s=frame.t_s,
+                                 frame_rate_hz=sensor.frame_rate_hz)
+    return np.frombuffer(packets.tobytes(), np.uint8).reshape(len(packets), PACKET_BYTES), times
 
 
 def parse_udp_target(text: str) -> tuple[str, int, int | None]:
@@ -125,8 +157,8 @@ class StreamStats:
 def stream_udp(frames: Iterator[SensorFrame], sensor, host: str, port: int = DATA_PORT, *, realtime: bool = True,
                position_port: int | None = POSITION_PORT, on_frame: Callable[[SensorFrame], None] | None = None,
                stop: Callable[[], bool] | None = None) -> StreamStats:
-    """Send every frame's packets to ``host:port`` (a position packet each second to
-    ``position_port``). ``realtime``: each packet leaves at its firing time relative to the
+    """Send every frame's packets to ``host:port`` (a Velodyne sensor: a position packet each
+    second to ``position_port``). ``realtime``: each packet leaves at its firing time relative to the
     first (the stream's clock starts now); else as fast as possible. ``on_frame`` sees each frame
     before it is sent (e.g. to pass the disdrometer readings on)."""
     stats = StreamStats()
@@ -136,7 +168,7 @@ def stream_udp(frames: Iterator[SensorFrame], sensor, host: str, port: int = DAT
         raise ConfigError(f"--stream: cannot resolve '{host}': {exc}") from None
     family, _, _, _, addr = infos[0]
     sock = socket.socket(family, socket.SOCK_DGRAM)
-    pos_addr = (addr[0], position_port) if position_port else None
+    pos_addr = (addr[0], position_port) if position_port and not is_ouster(sensor) else None
     wall0 = t0 = next_position = 0.0
     started = False
     try:
@@ -145,8 +177,7 @@ def stream_udp(frames: Iterator[SensorFrame], sensor, host: str, port: int = DAT
                 break
             if on_frame is not None:
                 on_frame(frame)
-            packets, times = frame_packets(frame, sensor)
-            raw = packets.tobytes()
+            packets, times = frame_packets(frame, sensor, frame_id=stats.frames)
             if not started:
                 wall0, t0 = time.monotonic(), float(times[0])
                 next_position = float(math.floor(t0))
@@ -164,12 +195,12 @@ def stream_udp(frames: Iterator[SensorFrame], sensor, host: str, port: int = DAT
                     sock.sendto(position_packet(float(times[i])), pos_addr)
                     next_position += 1.0
                 try:
-                    sock.sendto(raw[i * PACKET_BYTES:(i + 1) * PACKET_BYTES], addr)
+                    sock.sendto(packets[i], addr)
                 except OSError as exc:  # nobody listening (ICMP port unreachable on loopback): keep going
                     if exc.errno not in (111, 113):
                         raise
                 stats.packets += 1
-                stats.bytes += PACKET_BYTES
+                stats.bytes += packets.shape[1]
             stats.frames += 1
     finally:
         sock.close()
@@ -178,14 +209,20 @@ def stream_udp(frames: Iterator[SensorFrame], sensor, host: str, port: int = DAT
 
 def pcap_bytes_per_frame(sensor) -> int:
     """Bytes one revolution takes in a pcap file (data packets with their frame headers)."""
+    if is_ouster(sensor):
+        from rainfall_core.io.ouster_pcap import CAPTURE_MTU
+        meta = sensor_metadata(sensor)
+        fragments = math.ceil((meta.packet_bytes + 8) / ((CAPTURE_MTU - 20) // 8 * 8))
+        return meta.packets_per_frame * (meta.packet_bytes + 8 + fragments * (14 + 20 + 16))
     fmt = format_for_sensor(sensor)
     n = sensor.azimuth_steps // fmt.columns_per_packet(sensor.return_mode)
     return n * (PACKET_BYTES + 42 + 16)
 
 
 def write_pcap_session(preset, out_dir: str | Path, *, seed: int | None = None, progress: bool = True):
-    """Write ``preset`` as a session of pcap recordings (``DIR/<recording>.pcap``), the
-    disdrometer CSV and ``session.toml``; returns the loaded session.
+    """Write ``preset`` as a session of pcap recordings (``DIR/<recording>.pcap``, with
+    ``<recording>.json`` beside each for an Ouster sensor), the disdrometer CSV and
+    ``session.toml``; returns the loaded session.
 
     The packets carry no labels: the manifest's ``[features] noise`` is ``background``.
     """
@@ -210,7 +247,7 @@ def write_pcap_session(preset, out_dir: str | Path, *, seed: int | None = None, 
     expected = n_frames * pcap_bytes_per_frame(sensor)
     check_output_dir(out, option="", force_option=None, expected_bytes=expected)
     if progress:
-        print(f"rainfall simulate: {n_frames} frames as {format_for_sensor(sensor).model} packets "
+        print(f"rainfall simulate: {n_frames} frames as {sensor_model_name(sensor)} packets "
               f"({sensor.return_mode} return); expected size about {expected / 2**20:.0f} MB", file=sys.stderr,
               flush=True)
     bar = None
@@ -222,22 +259,32 @@ def write_pcap_session(preset, out_dir: str | Path, *, seed: int | None = None, 
     try:
         with atomic_directory(out) as tmp:
             writers: dict[str, PcapWriter] = {}
+            ouster = is_ouster(sensor)
+            if ouster:
+                from rainfall_core.io.ouster import LIDAR_PORT
+                from rainfall_core.io.ouster_pcap import CAPTURE_MTU, write_metadata_file
+                meta = sensor_metadata(sensor)
             try:
                 next_position: dict[str, float] = {}
-                for frame in sensor_frames(preset, seed=seed):
+                for k, frame in enumerate(sensor_frames(preset, seed=seed)):
                     w = writers.get(frame.recording)
                     if w is None:
-                        w = writers[frame.recording] = PcapWriter(tmp / f"{frame.recording}.pcap")
+                        w = writers[frame.recording] = PcapWriter(tmp / f"{frame.recording}.pcap",
+                                                                  mtu=CAPTURE_MTU if ouster else None)
                         next_position[frame.recording] = math.floor(frame.t_s)
+                        if ouster:
+                            write_metadata_file(tmp / f"{frame.recording}.json", meta)
                     log_t.append(frame.readings[0])
                     log_r.append(frame.readings[1])
-                    packets, times = frame_packets(frame, sensor)
-                    raw = packets.tobytes()
+                    packets, times = frame_packets(frame, sensor, frame_id=k)
                     for i, t in enumerate(times):
+                        if ouster:
+                            w.write(float(t), packets[i].tobytes(), LIDAR_PORT)
+                            continue
                         if t >= next_position[frame.recording]:
                             w.write(float(t), position_packet(float(t)), POSITION_PORT)
                             next_position[frame.recording] += 1.0
-                        w.write(float(t), raw[i * PACKET_BYTES:(i + 1) * PACKET_BYTES])
+                        w.write(float(t), packets[i].tobytes())
                     if bar is not None:
                         bar.update(1)
             except BaseException:
