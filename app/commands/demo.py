@@ -108,11 +108,18 @@ def _run_live(args: argparse.Namespace, session_dir: Path, preset: Path) -> int:
         print(f"demo session and live model ready: {model}")
         return 0
     from rainfall_core.io.velodyne import format_for_sensor
+    from rainfall_core.live.simsensor import is_ouster, sensor_metadata
     from rainfall_core.simulation import load_preset
 
     udp, pos = args.udp_port, args.udp_port + 1
-    model_name = format_for_sensor(load_preset(preset).sensor).model  # the preset's sensor (the demo's: VLS-128)
-    source = f"velodyne://127.0.0.1:{udp}?model={model_name}&calibration=simulator&position_port={pos}"
+    sensor = load_preset(preset).sensor  # the preset's sensor (the demo's: VLS-128)
+    if is_ouster(sensor):  # its metadata JSON, as the sensor would serve it
+        from rainfall_core.io.ouster_pcap import write_metadata_file
+        meta_file = write_metadata_file(session_dir / f"{sensor.name}-metadata.json", sensor_metadata(sensor))
+        source = f"ouster://127.0.0.1?lidar_port={udp}&metadata={meta_file}"
+    else:
+        model_name = format_for_sensor(sensor).model
+        source = f"velodyne://127.0.0.1:{udp}?model={model_name}&calibration=simulator&position_port={pos}"
     stop = threading.Event()
     parsivel = SimulatedParsivel()
     live_args = argparse.Namespace(session=None, model=str(model), live=source, disdrometer=parsivel, record=None,

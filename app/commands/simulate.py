@@ -34,7 +34,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("preset", metavar="PRESET.toml", help="simulator preset (see sample_configs/sim_*.toml)")
     p.add_argument("--out", metavar="DIR", help="session folder to create (must not exist or be empty)")
     p.add_argument("--stream", metavar="udp://HOST:PORT", default=None,
-                   help="send the frames as Velodyne data packets instead of writing a session")
+                   help="send the frames as the sensor's data packets (Velodyne, or Ouster: add ?metadata=FILE.json, "
+                        "the sensor's metadata the receiver needs) instead of writing a session")
     p.add_argument("--realtime", action="store_true", help="with --stream: pace the packets at the sensor's rate")
     p.add_argument("--segment-duration", metavar="S", type=str, default=None,
                    help="seconds of every constant-rate segment (overrides the preset)")
@@ -100,14 +101,30 @@ def run(args: argparse.Namespace) -> int:
 def _stream(preset, args: argparse.Namespace) -> int:
     import time
 
-    from rainfall_core.io.velodyne import format_for_sensor
-    from rainfall_core.live.simsensor import parse_udp_target, sensor_frames, stream_udp
+    from rainfall_core.live.simsensor import (
+        is_ouster,
+        parse_udp_target,
+        sensor_frames,
+        sensor_metadata,
+        sensor_model_name,
+        stream_udp,
+    )
 
-    host, port, position_port = parse_udp_target(args.stream)
-    fmt = format_for_sensor(preset.sensor)
+    host, port, position_port, metadata = parse_udp_target(args.stream)
+    if is_ouster(preset.sensor):
+        from rainfall_core.fileio import check_output_file
+        from rainfall_core.io.ouster_pcap import write_metadata_file
+        if metadata is None:
+            raise ConfigError(f"--stream: an Ouster sensor's receiver needs its metadata: add ?metadata=FILE.json "
+                              f"(written now; then ouster://HOST?lidar_port={port}&metadata=FILE.json)")
+        write_metadata_file(check_output_file(metadata, force=True, option="--stream metadata="),
+                            sensor_metadata(preset.sensor))
+    elif metadata is not None:
+        raise ConfigError("--stream: metadata= is for a simulated Ouster sensor")
     if not args.quiet:
-        print(f"rainfall simulate: streaming {fmt.model} packets ({preset.sensor.return_mode} return) to "
-              f"{host}:{port}{' in real time' if args.realtime else ''}; Ctrl-C stops", file=sys.stderr, flush=True)
+        print(f"rainfall simulate: streaming {sensor_model_name(preset.sensor)} packets ({preset.sensor.return_mode} "
+              f"return) to {host}:{port}{' in real time' if args.realtime else ''}; Ctrl-C stops", file=sys.stderr,
+              flush=True)
     # The session clock starts now, so the packets' timestamps are the wall clock's.
     frames = sensor_frames(preset, start_time_s=time.time())
     try:

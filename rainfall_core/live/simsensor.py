@@ -126,11 +126,16 @@ def frame_packets(frame: SensorFrame, sensor, frame_id: int = 0) -> tuple[np.nda
     return np.frombuffer(packets.tobytes(), np.uint8).reshape(len(packets), PACKET_BYTES), times
 
 
-def parse_udp_target(text: str) -> tuple[str, int, int | None]:
-    """``udp://HOST:PORT[?position_port=P]`` -> (host, port, position port or None for 0).
+def parse_udp_target(text: str) -> tuple[str, int, int | None, str | None]:
+    """``udp://HOST:PORT[?position_port=P][&metadata=FILE]`` -> (host, port, position port or None
+    for 0, metadata file or None).
 
-    The position packets go to ``POSITION_PORT`` (8308) unless ``position_port`` says otherwise.
+    The position packets (Velodyne) go to ``POSITION_PORT`` (8308) unless ``position_port`` says
+    otherwise; ``metadata``: where a simulated Ouster sensor writes its metadata JSON (what the
+    receiving ``ouster://...&metadata=`` reads).
     """
+    from urllib.parse import parse_qs
+
     if not text.startswith("udp://"):
         raise ConfigError(f"--stream: '{text}' is not udp://HOST:PORT")
     rest, _, query = text[len("udp://"):].partition("?")
@@ -138,12 +143,17 @@ def parse_udp_target(text: str) -> tuple[str, int, int | None]:
     if not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise ConfigError(f"--stream: '{text}' is not udp://HOST:PORT with a port in 1..65535")
     pos: int | None = POSITION_PORT
-    if query:
-        key, _, value = query.partition("=")
-        if key != "position_port" or not value.isdigit() or int(value) > 65535:
-            raise ConfigError(f"--stream: '{text}': the only option is position_port=PORT (0: none)")
+    params = {k: v[-1] for k, v in parse_qs(query, keep_blank_values=True).items()}
+    extra = sorted(set(params) - {"position_port", "metadata"})
+    if extra:
+        raise ConfigError(f"--stream: '{text}': unknown option(s) {', '.join(extra)} (known: position_port=PORT, "
+                          "metadata=FILE)")
+    if "position_port" in params:
+        value = params["position_port"]
+        if not value.isdigit() or int(value) > 65535:
+            raise ConfigError(f"--stream: '{text}': position_port must be a port number (0: none)")
         pos = int(value) or None
-    return host.strip("[]"), int(port), pos
+    return host.strip("[]"), int(port), pos, params.get("metadata") or None
 
 
 @dataclass
