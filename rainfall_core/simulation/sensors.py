@@ -32,7 +32,7 @@ import numpy as np
 from rainfall_core.config import Section
 from rainfall_core.errors import ConfigError
 
-SENSOR_NAMES = ("vls128", "vlp32c")
+SENSOR_NAMES = ("vls128", "vlp32c", "os1-64", "os1-128")
 RETURN_MODES = ("strongest", "last", "dual")
 
 
@@ -163,6 +163,17 @@ _FLOAT_KEYS = ("frame_rate_hz", "min_range_m", "max_range_m", "aperture_m", "div
                "distance_resolution_m", "window_saturation_mmh")
 
 
+#: Ouster OS1 datasheet values (OS1 datasheet: range 0.8-120 m at 80 %, 0.8-40 m at 10 % reflectivity,
+#: 10 mm exit beam, divergence 0.13 deg FWHM for 64 beams and 0.18 deg for 128, one (strongest)
+#: return; 1024 columns at 10 Hz is the default lidar mode; the range field counts millimetres; the
+#: calibrated reflectivity byte is 0-100 for diffuse targets).
+OUSTER_OS1 = {
+    name: {"azimuth_steps": 1024, "min_range_m": 0.8, "max_range_m": 120.0, "range_10pct_m": 40.0,
+           "aperture_m": 0.010, "divergence_h_rad": math.radians(div), "divergence_v_rad": math.radians(div),
+           "return_mode": "strongest", "intensity_scale": 100.0, "distance_resolution_m": 0.001}
+    for name, div in (("os1-64", 0.13), ("os1-128", 0.18))}
+
+
 def _table(name: str) -> dict:
     text = resources.files("rainfall_core.simulation").joinpath("sensors").joinpath(f"{name}.json").read_text("utf-8")
     return json.loads(text)
@@ -182,6 +193,8 @@ def load_sensor(name: str, section: Section | None = None) -> SensorModel:
     defaults: dict = {"distance_resolution_m": float(tab.get("distance_resolution_m", 0.004))}
     if name == "vlp32c":
         defaults.update(max_range_m=200.0)
+    if name.startswith("os1"):
+        defaults.update(OUSTER_OS1[name])
     model = SensorModel(name=name, elevation_rad=el, azimuth_offset_rad=az, **defaults)
     if section is None:
         return model
