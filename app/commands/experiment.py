@@ -44,6 +44,9 @@ def run(args: argparse.Namespace) -> int:
         # remove a home or a project folder).
         raise OutputExistsError(f"--out {out}: holds no results.json, so it is not an earlier experiment's "
                                 "output; not replacing it even with --force (choose a new folder)")
+    from rainfall_core.experiments.sensor_study import is_sensor_study
+    if is_sensor_study(args.config):
+        return _run_sensor_study(args)
     cfg = load_experiment_config(args.config, cache_dir=args.cache_dir)
     # Again with the session's files: --force may not remove the data or the session cache.
     spec = cfg.session
@@ -63,3 +66,23 @@ def run(args: argparse.Namespace) -> int:
           f"in {out / 'figures'} ({results['timing']['total_s'] / 60:.1f} min)")
     return 0
 
+
+
+def _run_sensor_study(args: argparse.Namespace) -> int:
+    """A config with ``kind = "sensors"``: train on one sensor, evaluate on the others
+    (``rainfall_core.experiments.sensor_study``)."""
+    from rainfall_core.experiments.sensor_study import load_sensor_study, run_sensor_study
+    from rainfall_core.fileio import check_output_dir
+
+    cfg = load_sensor_study(args.config, cache_dir=args.cache_dir)
+    specs = [s.spec for s in cfg.sessions]
+    check_output_dir(args.out, force=args.force, inputs=(args.config, *[s.dir for s in specs],
+                                                         *[s.preset for s in specs],
+                                                         *[s.cache_dir for s in specs if s.simulated]))
+    n = len(cfg.runs) * len(cfg.feature_sets)
+    print(f"{cfg.path}: sensor study, {len(cfg.sessions)} session(s), {n} models to train", file=sys.stderr)
+    if args.check:
+        return 0
+    results = run_sensor_study(cfg, args.out, progress=not args.quiet, force=args.force)
+    print(f"wrote {args.out / 'results.json'} and {args.out / 'table.md'} ({results['elapsed_s'] / 60:.1f} min)")
+    return 0
