@@ -37,6 +37,14 @@ from rainfall_core.errors import BagError
 from rainfall_core.io.frame import Frame, ReadLoss
 from rainfall_core.io.ouster import REASONS, OusterMetadata, decode_packets, load_metadata, packet_checks, packet_dtype
 from rainfall_core.io.pcap import CaptureBlocks, PcapDamageError, PcapHeader, read_header, scan_records
+from rainfall_core.io.pcap_index import (
+    _max_range,
+    check_damage,
+    damage_problems,
+    in_span,
+    indexed_frame_at,
+    indexed_frames,
+)
 
 #: Bumped when the index layout or its rules change.
 INDEX_VERSION = 1
@@ -244,22 +252,8 @@ class OusterIndex:
 
     def problems(self, path, start_s: float | None = None, stop_s: float | None = None) -> list[tuple[int, str]]:
         """``(frames lost, note)`` of the damaged places and refused packets in ``[start_s, stop_s)``."""
-        def inside(t):
-            m = np.ones(len(t), bool)
-            if start_s is not None:
-                m &= t >= start_s
-            if stop_s is not None:
-                m &= t < stop_s
-            return m
-
-        frame_bytes = float(np.median(self.end - self.start)) if len(self.start) else 1.0
-        out = []
-        for i in np.flatnonzero(inside(self.damage_t_s)):
-            skipped = int(self.damage_skipped[i])
-            out.append((max(1, int(np.ceil(skipped / frame_bytes))),
-                        f"{path}: record #{int(self.damage_record[i])} at byte {int(self.damage_offset[i])} is "
-                        f"damaged ({self.damage_what[i]}); {skipped:,} bytes skipped to the next plausible record"))
-        m = inside(self.refused_t_s)
+        out = damage_problems(path, self, start_s, stop_s)
+        m = in_span(self.refused_t_s, start_s, stop_s)
         if m.any():
             first = int(np.flatnonzero(m)[0])
             n = int(m.sum())
@@ -270,10 +264,7 @@ class OusterIndex:
 
     def check(self, path) -> None:
         """Raise :class:`PcapDamageError` for the first damaged place or refused packet."""
-        if len(self.damage_offset):
-            raise PcapDamageError(f"{path}: record #{int(self.damage_record[0])} at byte {int(self.damage_offset[0])} "
-                                  f"is damaged ({self.damage_what[0]}); rainfall features --allow-partial reads on "
-                                  "past it")
+        check_damage(path, self)
         if len(self.refused):
             raise PcapDamageError(f"{path}: the lidar packet at byte {int(self.refused[0])} is refused "
                                   f"({_reason(int(self.refused_code[0]))})"
@@ -431,14 +422,6 @@ def _frame_packets(f, index: OusterIndex, i: int, h: PcapHeader) -> np.ndarray:
     return np.frombuffer(b"".join(keep), dtype=dtype)
 
 
-def _max_range(bounds) -> float:
-    if bounds is None:
-        return 250.0
-    (x0, y0, z0), (x1, y1, z1) = bounds
-    far = [max(abs(a), abs(b)) for a, b in ((x0, x1), (y0, y1), (z0, z1))]
-    return float(np.sqrt(sum(v * v for v in far))) + 0.05
-
-
 class _FrameReader:
     def __init__(self, path: Path, index: OusterIndex, bounds=None) -> None:
         from rainfall_core.io.ouster import xyz_lut
@@ -469,31 +452,14 @@ def checked_index(path, *, loss: ReadLoss | None = None, start_s: float | None =
     return index
 
 
-def _frame(t_s: float, points: np.ndarray, index: int, bounds) -> Frame:
-    n = len(points)
-    if bounds is not None:
-        (x0, y0, z0), (x1, y1, z1) = bounds
-        m = ((points["x"] >= x0) & (points["x"] <= x1) & (points["y"] >= y0) & (points["y"] <= y1)
-             & (points["z"] >= z0) & (points["z"] <= z1))
-        points = points[m]
-    return Frame(t_s=t_s, points=points, index=index, bag_time_ns=int(round(t_s * 1e9)), message_points=n)
-
-
 def iter_pcap_frames(path, start_s: float | None = None, stop_s: float | None = None, *, bounds=None,
                      select: Callable[[float], bool] | None = None, loss: ReadLoss | None = None):
     """``io.bags.Frame`` of every frame with ``start_s <= t < stop_s`` (like ``io.bags.iter_clouds``)."""
     p = Path(path)
     index = checked_index(p, loss=loss, start_s=start_s, stop_s=stop_s)
-    lo = 0 if start_s is None else int(np.searchsorted(index.t_s, start_s, "left"))
-    hi = len(index.t_s) if stop_s is None else int(np.searchsorted(index.t_s, stop_s, "left"))
     reader = _FrameReader(p, index, bounds)
     try:
-        for i in range(lo, hi):
-            t = float(index.t_s[i])
-            if select is not None and not select(t):
-                yield Frame(t_s=t, points=None, index=i, bag_time_ns=int(round(t * 1e9)))  # type: ignore[arg-type]
-                continue
-            yield _frame(t, reader(i), i, bounds)
+        yield from indexed_frames(index, reader, start_s, stop_s, bounds=bounds, select=select)
     finally:
         reader.close()
 
@@ -505,12 +471,8 @@ def pcap_frame_times_ns(path) -> np.ndarray:
 def read_pcap_frame_at(path, t_ns: int, *, bounds=None) -> Frame:
     p = Path(path)
     index = checked_index(p)
-    times = index.times_ns
-    i = int(np.searchsorted(times, t_ns))
-    if i >= len(times) or times[i] != t_ns:
-        raise BagError(f"{path}: no frame at {t_ns} ns")
     reader = _FrameReader(p, index, bounds)
     try:
-        return _frame(float(index.t_s[i]), reader(i), i, bounds)
+        return indexed_frame_at(p, index, reader, t_ns, bounds)
     finally:
         reader.close()

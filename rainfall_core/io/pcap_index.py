@@ -170,23 +170,9 @@ class PcapIndex:
         """``(revolutions lost, note)`` of the damaged places and refused packets with time in
         ``[start_s, stop_s)``: a damaged place loses the revolutions its skipped bytes held, the
         refused packets as many revolutions as they would fill (at least one)."""
-        def inside(t):
-            m = np.ones(len(t), bool)
-            if start_s is not None:
-                m &= t >= start_s
-            if stop_s is not None:
-                m &= t < stop_s
-            return m
-
-        rev_bytes = float(np.median(self.end - self.start)) if len(self.start) else 1.0
+        out = damage_problems(path, self, start_s, stop_s)
         rev_packets = float(np.median(self.packets)) if len(self.packets) else 1.0
-        out = []
-        for i in np.flatnonzero(inside(self.damage_t_s)):
-            skipped = int(self.damage_skipped[i])
-            out.append((max(1, int(np.ceil(skipped / rev_bytes))),
-                        f"{path}: record #{int(self.damage_record[i])} at byte {int(self.damage_offset[i])} is "
-                        f"damaged ({self.damage_what[i]}); {skipped:,} bytes skipped to the next plausible record"))
-        m = inside(self.refused_t_s)
+        m = in_span(self.refused_t_s, start_s, stop_s)
         if m.any():
             first = int(np.flatnonzero(m)[0])
             codes = np.bincount(self.refused_code[m].astype(np.int64), minlength=len(_REASONS) + 1)
@@ -198,15 +184,44 @@ class PcapIndex:
 
     def check(self, path) -> None:
         """Raise :class:`PcapDamageError` for the first damaged place or refused packet."""
-        if len(self.damage_offset):
-            raise PcapDamageError(f"{path}: record #{int(self.damage_record[0])} at byte {int(self.damage_offset[0])} "
-                                  f"is damaged ({self.damage_what[0]}); rainfall features --allow-partial reads on "
-                                  "past it")
+        check_damage(path, self)
         if len(self.refused):
             c = int(self.refused_code[0])
             raise PcapDamageError(f"{path}: the data packet at byte {int(self.refused[0])} is refused ({_REASONS[c]})"
                                   f"{f', and {len(self.refused) - 1} more' if len(self.refused) > 1 else ''}; "
                                   "rainfall features --allow-partial reads on past it")
+
+
+def in_span(t: np.ndarray, start_s: float | None, stop_s: float | None) -> np.ndarray:
+    """(n,) bool: the times within ``[start_s, stop_s)`` (None: open)."""
+    m = np.ones(len(t), bool)
+    if start_s is not None:
+        m &= t >= start_s
+    if stop_s is not None:
+        m &= t < stop_s
+    return m
+
+
+def damage_problems(path, index, start_s: float | None = None, stop_s: float | None = None) -> list[tuple[int, str]]:
+    """``(frames lost, note)`` of an index's damaged places (``damage_*`` arrays, frame spans
+    ``start``/``end``) with time in ``[start_s, stop_s)``: a place loses the frames its skipped
+    bytes held (at least one). Shared by the Velodyne and the Ouster index."""
+    frame_bytes = float(np.median(index.end - index.start)) if len(index.start) else 1.0
+    out = []
+    for i in np.flatnonzero(in_span(index.damage_t_s, start_s, stop_s)):
+        skipped = int(index.damage_skipped[i])
+        out.append((max(1, int(np.ceil(skipped / frame_bytes))),
+                    f"{path}: record #{int(index.damage_record[i])} at byte {int(index.damage_offset[i])} is "
+                    f"damaged ({index.damage_what[i]}); {skipped:,} bytes skipped to the next plausible record"))
+    return out
+
+
+def check_damage(path, index) -> None:
+    """Raise :class:`PcapDamageError` for an index's first damaged place (if any)."""
+    if len(index.damage_offset):
+        raise PcapDamageError(f"{path}: record #{int(index.damage_record[0])} at byte {int(index.damage_offset[0])} "
+                              f"is damaged ({index.damage_what[0]}); rainfall features --allow-partial reads on "
+                              "past it")
 
 
 def _identity(path: Path) -> tuple[str, int, int]:
@@ -587,21 +602,37 @@ def checked_index(path, *, loss: ReadLoss | None = None, start_s: float | None =
     return index
 
 
+def indexed_frames(index, read, start_s: float | None = None, stop_s: float | None = None, *, bounds=None,
+                   select: Callable[[float], bool] | None = None) -> Iterator[Frame]:
+    """The ``Frame`` of every frame of an index (``t_s``) in ``[start_s, stop_s)``, read by ``read(i)``
+    (not read when ``select(t)`` says no). Shared by the Velodyne and the Ouster captures."""
+    lo = 0 if start_s is None else int(np.searchsorted(index.t_s, start_s, "left"))
+    hi = len(index.t_s) if stop_s is None else int(np.searchsorted(index.t_s, stop_s, "left"))
+    for i in range(lo, hi):
+        t = float(index.t_s[i])
+        if select is not None and not select(t):
+            yield Frame(t_s=t, points=None, index=i, bag_time_ns=int(round(t * 1e9)))  # type: ignore[arg-type]
+            continue
+        yield _frame(t, read(i), i, bounds)
+
+
+def indexed_frame_at(path, index, read, t_ns: int, bounds=None) -> Frame:
+    """The frame of an index at ``t_ns`` (BagError naming the file if there is none)."""
+    times = index.times_ns
+    i = int(np.searchsorted(times, t_ns))
+    if i >= len(times) or times[i] != t_ns:
+        raise BagError(f"{path}: no frame at {t_ns} ns")
+    return _frame(float(index.t_s[i]), read(i), i, bounds)
+
+
 def iter_pcap_frames(path, start_s: float | None = None, stop_s: float | None = None, *, bounds=None,
                      select: Callable[[float], bool] | None = None, loss: ReadLoss | None = None):
     """``io.bags.Frame`` of every revolution with ``start_s <= t < stop_s`` (like ``iter_clouds``)."""
     p = Path(path)
     index = checked_index(p, loss=loss, start_s=start_s, stop_s=stop_s)
-    lo = 0 if start_s is None else int(np.searchsorted(index.t_s, start_s, "left"))
-    hi = len(index.t_s) if stop_s is None else int(np.searchsorted(index.t_s, stop_s, "left"))
     dec = _FrameDecoder(p, index, bounds=bounds)
     try:
-        for i in range(lo, hi):
-            t = float(index.t_s[i])
-            if select is not None and not select(t):
-                yield Frame(t_s=t, points=None, index=i, bag_time_ns=int(round(t * 1e9)))  # type: ignore[arg-type]
-                continue
-            yield _frame(t, dec(i), i, bounds)
+        yield from indexed_frames(index, dec, start_s, stop_s, bounds=bounds, select=select)
     finally:
         dec.close()
 
@@ -615,12 +646,8 @@ def pcap_frame_times_ns(path) -> np.ndarray:
 def read_pcap_frame_at(path, t_ns: int, *, bounds=None):
     p = Path(path)
     index = checked_index(p)
-    times = index.times_ns
-    i = int(np.searchsorted(times, t_ns))
-    if i >= len(times) or times[i] != t_ns:
-        raise BagError(f"{path}: no revolution at {t_ns} ns")
     dec = _FrameDecoder(p, index, bounds=bounds)
     try:
-        return _frame(float(index.t_s[i]), dec(i), i, bounds)
+        return indexed_frame_at(p, index, dec, t_ns, bounds)
     finally:
         dec.close()

@@ -37,6 +37,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
@@ -380,6 +381,9 @@ def _pace(rate: str, t_s: float, t0: list, stop: threading.Event) -> bool:
 class PcapSource:
     """A pcap recording replayed (see the module docstring)."""
 
+    #: The packet format: ``io.velodyne.PacketFormat`` (or ``io.ouster.OusterMetadata``, the subclass's).
+    fmt: Any
+
     def __init__(self, path: Path, *, rate: str = "realtime", calibration: str | None = None) -> None:
         from rainfall_core.io.pcap import detect_format
         self.path = path
@@ -401,31 +405,45 @@ class PcapSource:
     def close(self) -> None:
         pass
 
-    def frames(self, stop: threading.Event) -> Iterator[LiveFrame]:
+    def _decoder(self):
+        return PacketDecoder(self.fmt, calibration=self.calibration, max_range_m=self.max_range_m)
+
+    def _packets(self, damage: list[str]) -> Iterator[tuple[float, bytes]]:
+        """(capture time, UDP payload) of the capture; damaged places noted in ``damage``."""
         from rainfall_core.io.pcap import PcapStats, iter_udp
+        for t, _port, data in iter_udp(self.path, PcapStats(damage=damage)):
+            yield t, data
+
+    def _aside(self, dec, data: bytes) -> bool:
+        """Handle a packet that is no data packet (True): Velodyne's position packets."""
+        if len(data) != POSITION_PACKET_BYTES:
+            return False
+        self.stats.position_packets += 1
+        dec.set_position(data)
+        return True
+
+    def frames(self, stop: threading.Event) -> Iterator[LiveFrame]:
         st = self.stats
-        dec = PacketDecoder(self.fmt, calibration=self.calibration, max_range_m=self.max_range_m)
+        dec = self._decoder()
         t0: list = []
-        pst = PcapStats()
+        damage: list[str] = []
         try:
-            for t, _port, data in iter_udp(self.path, pst):
-                if pst.damage and st.problem != pst.damage[-1]:
-                    st.damaged = len(pst.damage)
-                    st.last_error = pst.damage[-1]
+            for t, data in self._packets(damage):
+                if damage and st.damaged != len(damage):
+                    st.damaged = len(damage)
+                    st.last_error = damage[-1]
                 if not _pace(self.rate, t, t0, stop):
                     return
                 st.packets += 1
                 st.bytes += len(data)
                 st._last_packet_mono = time.monotonic()
-                if len(data) == POSITION_PACKET_BYTES:
-                    st.position_packets += 1
-                    dec.set_position(data)
+                if self._aside(dec, data):
                     continue
                 out = dec.feed(t, data)
                 _count(st, dec)
-                if pst.damage:  # the capture's damage outlasts a packet's refusal in the status
-                    st.problem = (f"the capture is damaged in {len(pst.damage)} place(s), the replay skipped them; "
-                                  f"last: {pst.damage[-1]}")
+                if damage:  # the capture's damage outlasts a packet's refusal in the status
+                    st.problem = (f"the capture is damaged in {len(damage)} place(s), the replay skipped them; "
+                                  f"last: {damage[-1]}")
                 if out is not None:
                     st.frames += 1
                     yield LiveFrame(out[0], out[1], time.monotonic())
@@ -439,7 +457,7 @@ class PcapSource:
         st.message = "recording ended"
 
 
-class OusterPcapSource:
+class OusterPcapSource(PcapSource):
     """An Ouster capture replayed (see the module docstring): its lidar packets (fragments
     reassembled) through the same decoder as the network source."""
 
@@ -481,53 +499,26 @@ class OusterPcapSource:
         raise ConfigError(f"{self.path}: no lidar packets of {self.fmt.packet_bytes} bytes ({self.fmt.describe()}, "
                           f"{self.fmt.where()}) in its first datagrams: {sizes}{velodyne}")
 
-    def limit_range(self, max_range_m: float) -> None:
-        self.max_range_m = float(max_range_m)
-
-    def close(self) -> None:
-        pass
-
-    def frames(self, stop: threading.Event) -> Iterator[LiveFrame]:
+    def _decoder(self):
         from rainfall_core.io.ouster_decoder import OusterDecoder
+        return OusterDecoder(self.fmt, max_range_m=self.max_range_m)
+
+    def _packets(self, damage: list[str]) -> Iterator[tuple[float, bytes]]:
         from rainfall_core.io.ouster_pcap import iter_datagrams
         from rainfall_core.io.pcap import CaptureBlocks
-        st = self.stats
-        dec = OusterDecoder(self.fmt, max_range_m=self.max_range_m)
-        t0: list = []
+        blocks = CaptureBlocks(self.path)
         try:
-            blocks = CaptureBlocks(self.path)
-            try:
-                for d in iter_datagrams(self.path, blocks=blocks):
-                    if blocks.damage and st.damaged != len(blocks.damage):
-                        n, off, what, _ = blocks.damage[-1]
-                        st.damaged = len(blocks.damage)
-                        st.last_error = (f"{self.path}: record #{n} at byte {off} is damaged ({what}); skipped to "
-                                         "the next plausible record")
-                    if not _pace(self.rate, d.t_s, t0, stop):
-                        return
-                    st.packets += 1
-                    st.bytes += len(d.payload)
-                    st._last_packet_mono = time.monotonic()
-                    if len(d.payload) != self.fmt.packet_bytes:
-                        continue  # IMU packets and other traffic
-                    out = dec.feed(d.t_s, d.payload)
-                    _count(st, dec)
-                    if st.damaged:
-                        st.problem = (f"the capture is damaged in {st.damaged} place(s), the replay skipped them; "
-                                      f"last: {st.last_error}")
-                    if out is not None:
-                        st.frames += 1
-                        yield LiveFrame(out[0], out[1], time.monotonic())
-            finally:
-                blocks.close()
-            out = dec.finish()
-            if out is not None:
-                st.frames += 1
-                yield LiveFrame(out[0], out[1], time.monotonic())
-        except RainfallError as exc:
-            st.last_error = str(exc)
-        st.ended = True
-        st.message = "recording ended"
+            for d in iter_datagrams(self.path, blocks=blocks):
+                while len(damage) < len(blocks.damage):
+                    n, off, what, _ = blocks.damage[len(damage)]
+                    damage.append(f"{self.path}: record #{n} at byte {off} is damaged ({what}); skipped to the next "
+                                  "plausible record")
+                yield d.t_s, d.payload
+        finally:
+            blocks.close()
+
+    def _aside(self, dec, data: bytes) -> bool:
+        return len(data) != self.fmt.packet_bytes  # IMU packets and other traffic
 
 
 class BagSource:
