@@ -44,14 +44,14 @@ from rainfall_core.features.frame import FRAME_FEATURES, check_feature_names, fr
 from rainfall_core.features.normalizer import SEED as MST_SEED
 from rainfall_core.features.normalizer import TABLE_VERSION as MST_VERSION
 from rainfall_core.features.normalizer import MstNormalizer
-from rainfall_core.features.windows import Windows, compute_windows, window_feature_names
+from rainfall_core.features.windows import Windows, compute_windows, mean_over_windows, window_feature_names
 from rainfall_core.io.bags import Frame, ReadLoss, iter_clouds, read_float_topic, read_poses, topic_message_count
 from rainfall_core.io.disdrometer import read_disdrometer_csv
 from rainfall_core.io.poses import PoseTrack
 from rainfall_core.io.session import Recording, Session, load_session
 from rainfall_core.preprocess.crop import CropBox
 from rainfall_core.preprocess.exclusion import PointGate, parse_gate
-from rainfall_core.preprocess.ground_truth import filter_ground_truth
+from rainfall_core.preprocess.ground_truth import centre_readings, filter_ground_truth
 from rainfall_core.preprocess.noise import BackgroundModel, MapFilter, NoiseSettings, extract_label, load_map_cloud
 from rainfall_core.problem import RegressionProblem, make_problem
 
@@ -202,6 +202,8 @@ class FrameTable:
         segment: (F,) index of the kept segment piece, -1 outside.
         split: (F,) 0 training, 1 validation.
         n_points: (F,) noise points per frame after cropping and extraction.
+        truth_mmh: (F,) true rain rate in the lidar's volume at each frame (the session's truth
+            table, ``[truth]``), or None.
     """
 
     recording: str
@@ -213,6 +215,7 @@ class FrameTable:
     segment: np.ndarray
     split: np.ndarray
     n_points: np.ndarray
+    truth_mmh: np.ndarray | None = None
 
 
 def _source_topic(session: Session, noise: NoiseSettings) -> str:
@@ -662,7 +665,15 @@ def _store(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 def ground_truth_for(session: Session, rec: Recording) -> tuple[np.ndarray, np.ndarray, str]:
-    """(t_s, rate_mmh, source name) of the disdrometer for ``rec``: the CSV if given, else the topic."""
+    """(t_s, rate_mmh, source name) of the disdrometer for ``rec``: the CSV if given, else the topic;
+    each reading's time centred on the interval it integrates (the manifest's ``[disdrometer]
+    stamp`` and ``interval_s``, :func:`~rainfall_core.preprocess.ground_truth.centre_readings`)."""
+    t, r, source = _raw_ground_truth(session, rec)
+    d = session.disdrometer
+    return centre_readings(t, d.stamp, d.interval_s), r, source
+
+
+def _raw_ground_truth(session: Session, rec: Recording) -> tuple[np.ndarray, np.ndarray, str]:
     d = session.disdrometer
     if d.csv is not None:
         t, r = read_disdrometer_csv(d.csv, d.time_column, d.rate_column)
@@ -693,9 +704,14 @@ def _table(session: Session, rec: Recording, cfg: DatasetConfig, arrays: dict[st
     split = np.zeros(len(t), np.int64)
     for v in session.validation_of(rec.name):
         split[(t >= v.start_s) & (t <= v.end_s)] = SPLIT_VAL
+    truth = None
+    if session.truth_csv is not None:
+        from rainfall_core.io.truth import truth_at
+
+        truth = truth_at(session.truth_csv, t, recording=rec.name)
     return FrameTable(recording=rec.name, t_s=t, values=arrays["values"], names=cfg.frame_features,
                       rate_mmh=rate, valid=valid, segment=gt.segment_index(t), split=split,
-                      n_points=arrays["n_points"])
+                      n_points=arrays["n_points"], truth_mmh=truth)
 
 
 def frame_table(session: Session, recording: Recording | str, cfg: DatasetConfig, *,
@@ -937,19 +953,35 @@ def build_problem(cfg: DatasetConfig, *, progress: bool = True, scheduler: Any =
     only from inside them; no window spans both. Window rows are in manifest recording order,
     then time order.
     """
-    arrays = _compute_all(cfg, progress=progress, scheduler=scheduler, workers=workers, kept_only=True)
     session = cfg.session
+    if session.truth_csv is not None:  # before any long work: the truth must cover the frames used
+        from rainfall_core.io.truth import truth_at
+
+        for name in cfg.recordings:
+            ends = np.asarray(kept_ranges(session, session.recording(name)), dtype=np.float64).ravel()
+            truth_at(session.truth_csv, ends, recording=name)
+    arrays = _compute_all(cfg, progress=progress, scheduler=scheduler, workers=workers, kept_only=True)
     metadata = _loss_metadata(cfg, arrays)
-    parts: dict[int, dict[str, list]] = {s: {"X": [], "y": [], "t": [], "src": [], "grp": []}
-                                         for s in (SPLIT_TRAIN, SPLIT_VAL)}
+    parts: dict[int, dict[str, list]] = {s: {"X": [], "y": [], "t": [], "src": [], "grp": [], "truth": [],
+                                             "noise": []} for s in (SPLIT_TRAIN, SPLIT_VAL)}
+    has_truth = session.truth_csv is not None
+    particles = None if has_truth else _particle_counts(session)
     for name in cfg.recordings:
         table = _table(session, session.recording(name), cfg, arrays[name])
         w = table_windows(table, cfg)
         split = w.group % 2
+        if table.truth_mmh is not None:  # the same windows as y: the mean over each window's frames
+            truth = mean_over_windows(table.truth_mmh, w.start, cfg.frames_per_window)
+        if particles is not None:
+            noise = _target_noise(session, session.recording(name), cfg, table, w, particles)
         for s in (SPLIT_TRAIN, SPLIT_VAL):
             m = split == s
             parts[s]["X"].append(w.X[m])
             parts[s]["y"].append(w.y[m])
+            if table.truth_mmh is not None:
+                parts[s]["truth"].append(truth[m])
+            if particles is not None:
+                parts[s]["noise"].append(noise[m])
             parts[s]["t"].append(w.t_s[m])
             parts[s]["src"].append(np.full(int(m.sum()), name))
             # Group id "<recording>:<k>": the k-th kept constant-rate segment (model selection
@@ -971,7 +1003,40 @@ def build_problem(cfg: DatasetConfig, *, progress: bool = True, scheduler: Any =
                         t_train=cat(SPLIT_TRAIN, "t"), t_val=cat(SPLIT_VAL, "t"),
                         source_train=cat(SPLIT_TRAIN, "src").astype(str),
                         source_val=cat(SPLIT_VAL, "src").astype(str), group_train=cat(SPLIT_TRAIN, "grp").astype(str),
-                        group_val=cat(SPLIT_VAL, "grp").astype(str), origin=str(session.root), metadata=metadata)
+                        group_val=cat(SPLIT_VAL, "grp").astype(str),
+                        truth_train=cat(SPLIT_TRAIN, "truth") if has_truth else None,
+                        truth_val=cat(SPLIT_VAL, "truth") if has_truth else None,
+                        target_noise_train=cat(SPLIT_TRAIN, "noise") if particles is not None else None,
+                        target_noise_val=cat(SPLIT_VAL, "noise") if particles is not None else None,
+                        origin=str(session.root), metadata=metadata)
+
+
+def _particle_counts(session: Session) -> np.ndarray | None:
+    """The disdrometer log's particle counts (Parsivel field 11), when it is a telegram log that
+    has them for every reading; else None."""
+    from rainfall_core.preprocess.counting_noise import telegram_particle_counts
+
+    d = session.disdrometer
+    return telegram_particle_counts(d.csv) if d.csv is not None else None
+
+
+def _target_noise(session: Session, rec: Recording, cfg: DatasetConfig, table: FrameTable, w: Windows,
+                  particles: np.ndarray) -> np.ndarray:
+    """(N,) standard deviation of each window's target (mm/h) from the disdrometer's counting noise,
+    carried through the same chain as the targets (:mod:`rainfall_core.preprocess.counting_noise`)."""
+    from rainfall_core.preprocess.counting_noise import reading_noise_sd, window_target_noise
+
+    t, r, source = ground_truth_for(session, rec)
+    if len(particles) != len(t):
+        raise DataError(f"{source}: {len(particles)} particle counts for {len(t)} readings")
+    segments = session.segments_of(rec.name)
+
+    def targets(readings: np.ndarray) -> np.ndarray:
+        rate, _ = filter_ground_truth(t, readings, segments, where=source).at(table.t_s)
+        return mean_over_windows(rate, w.start, cfg.frames_per_window)
+
+    seed = int(hashlib.sha256(rec.name.encode()).hexdigest()[:8], 16)
+    return window_target_noise(t, r, reading_noise_sd(r, particles), targets, seed=seed)
 
 
 def _loss_metadata(cfg: DatasetConfig, arrays: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:

@@ -543,24 +543,42 @@ def frame_to_grid(points: np.ndarray, sensor: Any, meta: OusterMetadata) -> Oust
     encoder turns clockwise). Of the echoes of one pixel the strongest is return 0 and the next
     one return 1 (dual profile); weaker ones have no slot.
     """
-    w, h, n_ret = meta.columns_per_frame, meta.pixels_per_column, meta.profile.returns
-    rng = np.zeros((w, h, n_ret), np.uint32)
-    refl = np.zeros((w, h, n_ret), np.uint16)
+    h, w = meta.pixels_per_column, meta.columns_per_frame
     if len(points) == 0:
-        return OusterGrid(rng, refl, 0)
+        return _place(meta, *(np.zeros(0, np.int64),) * 2, np.zeros(0), np.zeros(0))
     laser_of_ring = np.argsort(np.asarray(sensor.elevation_rad), kind="stable")
     ring = points["ring"].astype(np.int64)
-    ok = ring < h
     laser = laser_of_ring[np.minimum(ring, h - 1)]
     x, y, z = (points[k].astype(np.float64) for k in ("x", "y", "z"))
     angle = np.arctan2(y, x) - np.asarray(sensor.azimuth_offset_rad)[laser]
     k = np.rint(angle * w / (2 * np.pi)).astype(np.int64) % w
-    col = (-k) % w
+    laser = np.where(ring < h, laser, -1)
+    return _place(meta, (-k) % w, laser, np.sqrt(x * x + y * y + z * z), points["intensity"])
+
+
+def beams_to_grid(beam: np.ndarray, range_m: np.ndarray, intensity: np.ndarray, sensor: Any,
+                  meta: OusterMetadata) -> OusterGrid:
+    """Place echoes given by the simulator's beam (firing-major ``column * L + laser``), range (m)
+    and reflectivity on the grid (no coordinate inversion); the rules of :func:`frame_to_grid`."""
+    beam = np.asarray(beam, dtype=np.int64)
+    n_l, w = meta.pixels_per_column, meta.columns_per_frame
+    laser = np.where((beam >= 0) & (beam < w * n_l), beam % n_l, -1)
+    return _place(meta, (-(beam // n_l)) % w, laser, np.asarray(range_m, np.float64), intensity)
+
+
+def _place(meta: OusterMetadata, col: np.ndarray, laser: np.ndarray, range_m: np.ndarray,
+           intensity: Any) -> OusterGrid:
+    """Echoes (measurement id, row, range m, reflectivity) on the grid, strongest first per pixel."""
+    w, h, n_ret = meta.columns_per_frame, meta.pixels_per_column, meta.profile.returns
+    rng = np.zeros((w, h, n_ret), np.uint32)
+    refl = np.zeros((w, h, n_ret), np.uint16)
+    if len(col) == 0:
+        return OusterGrid(rng, refl, 0)
     unit = meta.profile.ranges[0][2]
-    mm = np.rint(np.sqrt(x * x + y * y + z * z) * 1e3 / unit).astype(np.int64) * unit
-    ok &= (mm > 0) & (mm <= meta.profile.max_range_mm)
+    mm = np.rint(np.asarray(range_m, np.float64) * 1e3 / unit).astype(np.int64) * unit
+    ok = (laser >= 0) & (mm > 0) & (mm <= meta.profile.max_range_mm)
     top = 65535 if meta.profile.reflectivity[0][1] == "<u2" else 255
-    inten = np.clip(np.rint(points["intensity"].astype(np.float64)), 0, top).astype(np.int64)
+    inten = np.clip(np.rint(np.asarray(intensity, np.float64)), 0, top).astype(np.int64)
     col, laser, mm, inten = col[ok], laser[ok], mm[ok], inten[ok]
     cell = col * h + laser
     order = np.lexsort((-inten, cell))  # per pixel, strongest first
