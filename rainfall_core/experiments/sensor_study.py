@@ -171,12 +171,21 @@ def _problem(session, cfg: SensorStudyConfig, frame_features: tuple[str, ...], p
     return build_problem(dcfg, progress=progress)
 
 
-def _scores(model, X, y, cutoffs) -> dict[str, Any]:
+def _scores(model, X, y, cutoffs, truth=None) -> dict[str, Any]:
+    """The one scoring schema (``evaluation.score_model``: ``metrics`` against the target and,
+    where the simulator knows it, ``truth`` against the true rate and ``reference`` with the
+    target's own error), with the bias (mean prediction - target) added."""
     from rainfall_core.evaluation import score_model
 
-    split, pred, _err = score_model(model, X, y, cutoffs=cutoffs)
+    split, pred, _err = score_model(model, X, y, cutoffs=cutoffs, truth=truth)
     split["metrics"]["bias"] = float(np.mean(pred - y)) if len(y) else None
+    if truth is not None and "truth" in split:
+        split["truth"]["bias"] = float(np.mean(pred - truth)) if len(y) else None
     return split
+
+
+def _joined(a, b):
+    return None if a is None or b is None else np.concatenate([a, b])
 
 
 def run_sensor_study(cfg: SensorStudyConfig, out_dir: str | os.PathLike[str], *, progress: bool = True,
@@ -226,11 +235,13 @@ def run_sensor_study(cfg: SensorStudyConfig, out_dir: str | os.PathLike[str], *,
             for ev in run.evaluate:
                 p = problems[(fs_name, ev)]
                 own = ev in run.train
-                entry = {"seen_in_training": own, "val": _scores(model, p.X_val, p.y_val, cfg.cutoffs),
-                         "train": _scores(model, p.X_train, p.y_train, cfg.cutoffs)}
+                entry = {"seen_in_training": own,
+                         "val": _scores(model, p.X_val, p.y_val, cfg.cutoffs, p.truth_val),
+                         "train": _scores(model, p.X_train, p.y_train, cfg.cutoffs, p.truth_train)}
                 if not own:  # none of its windows were seen: every window is held out
                     entry["all"] = _scores(model, np.concatenate([p.X_train, p.X_val]),
-                                           np.concatenate([p.y_train, p.y_val]), cfg.cutoffs)
+                                           np.concatenate([p.y_train, p.y_val]), cfg.cutoffs,
+                                           _joined(p.truth_train, p.truth_val))
                 row["evaluations"][ev] = entry
             results["runs"].append(row)
     results["elapsed_s"] = time.perf_counter() - t0
@@ -262,16 +273,26 @@ def _cell(m: dict | None, key: str = "rmse") -> str:
 def render_table(results: dict[str, Any]) -> str:
     """The Markdown table of a study's results (RMSE, MAE and bias in mm/h; the share kept below
     the first cutoff)."""
-    lines = [f"# {results['title']}", "", "| trained on | features | evaluated on | split | n | RMSE | MAE | bias | "
-             "RMSE < 25 % (kept) |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = [f"# {results['title']}", "",
+             "RMSE, MAE and bias (mean prediction - target) in mm/h against the disdrometer target; in brackets "
+             "against the true rate in the lidar's volume (the simulator's truth channel); floor: the target's own "
+             "RMS error against the truth.", "",
+             "| trained on | features | evaluated on | split | n | RMSE (truth) | MAE (truth) | bias (truth) | "
+             "floor | RMSE < 25 % (kept) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for row in results["runs"]:
         for ev, e in row["evaluations"].items():
             for split in (("val",) if e["seen_in_training"] else ("all", "val")):
-                m = e[split]["metrics"]
+                m, tr = e[split]["metrics"], e[split].get("truth")
                 c = next(iter(m.get("cutoffs", {}).values()), None) or {}
                 kept = "–" if c.get("rmse") is None else f"{c['rmse']:.2f} ({100 * c['retention']:.1f} %)"
+                floor = (e[split].get("reference") or {}).get("floor_rmse")
+
+                def both(key: str, m=m, tr=tr) -> str:
+                    return _cell(m, key) + (f" ({_cell(tr, key)})" if tr else "")
+
                 lines.append(f"| {' + '.join(row['train'])} | {row['feature_set']} | {ev} | {split} | {m['n']} | "
-                             f"{_cell(m)} | {_cell(m, 'mae')} | {_cell(m, 'bias')} | {kept} |")
+                             f"{both('rmse')} | {both('mae')} | {both('bias')} | "
+                             f"{'–' if floor is None else f'{floor:.2f}'} | {kept} |")
     lines += ["", "Sessions: " + "; ".join(
         f"{k}: sensor {v['sensor']}, " + ", ".join(f"{fs} {w['train']}/{w['val']} train/val windows"
                                                     for fs, w in v.get("windows", {}).items())
