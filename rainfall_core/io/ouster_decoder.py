@@ -31,6 +31,7 @@ from rainfall_core.io.ouster import (
     packet_dtype,
     xyz_lut,
 )
+from rainfall_core.io.packet_decoder import feed_all
 
 RESYNC_PACKETS = 8
 
@@ -206,13 +207,4 @@ class OusterDecoder:
 def decode_stream(packets, meta: OusterMetadata, times_s=None, *, max_range_m: float = 250.0
                   ) -> list[tuple[float, np.ndarray]]:
     """Decode a sequence of packets (bytes or (P, bytes) uint8 rows) into frames."""
-    dec = OusterDecoder(meta, max_range_m=max_range_m)
-    out = []
-    for i, p in enumerate(packets):
-        r = dec.feed(float(times_s[i]) if times_s is not None else 0.0, bytes(p))
-        if r is not None:
-            out.append(r)
-    r = dec.finish()
-    if r is not None:
-        out.append(r)
-    return out
+    return feed_all(OusterDecoder(meta, max_range_m=max_range_m), packets, times_s)

@@ -195,12 +195,17 @@ def _host_stamp(stamp) -> float:
 def decode_packets(packets, fmt: PacketFormat, times_s=None, *, calibration=None,
                    bulk: bool = True) -> list[tuple[float, np.ndarray]]:
     """Decode a sequence of packets (bytes or PACKET_DTYPE records) into revolutions."""
-    dec = PacketDecoder(fmt, calibration=calibration, bulk=bulk)
+    return feed_all(PacketDecoder(fmt, calibration=calibration, bulk=bulk), packets, times_s)
+
+
+def feed_all(dec, packets, times_s=None) -> list[tuple[float, np.ndarray]]:
+    """Feed every packet (bytes, uint8 rows or numpy records) to a decoder with ``feed(t_s, data)``
+    and ``finish()`` (``PacketDecoder``, ``io.ouster_decoder.OusterDecoder``); the frames it closed,
+    the last one included. ``times_s`` (P,) host arrival times, default 0."""
     out = []
     for i, p in enumerate(packets):
         data = p.tobytes() if isinstance(p, np.void) else bytes(p)
-        t = float(times_s[i]) if times_s is not None else 0.0
-        r = dec.feed(t, data)
+        r = dec.feed(float(times_s[i]) if times_s is not None else 0.0, data)
         if r is not None:
             out.append(r)
     r = dec.finish()
