@@ -229,6 +229,8 @@ def test_corrupt_and_missing_bags(tmp_path, rng):
         inspect_bag(path)
     with pytest.raises(BagError, match="bag not found"):
         inspect_bag(tmp_path / "nothing")
+    with pytest.raises(BagError, match="nothing.pcap: capture not found"):
+        inspect_bag(tmp_path / "nothing.pcap")
     (tmp_path / "notes.txt").write_text("hello")
     with pytest.raises(BagError, match="not a bag"):
         inspect_bag(tmp_path / "notes.txt")

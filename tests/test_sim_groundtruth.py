@@ -182,3 +182,11 @@ def test_a_seed_reproduces_the_ground_truth_log() -> None:
     np.testing.assert_array_equal(t1, t2)
     np.testing.assert_array_equal(r1, r2)
     assert not np.array_equal(r1, r3)
+
+
+def test_a_session_shorter_than_one_reading_has_an_empty_log() -> None:
+    """3 s of rain and a 10 s disdrometer: no reading (``rainfall simulate --segment-duration 3``
+    writes an empty log, and ``features`` names it), not a crash."""
+    sched = RateSchedule([TimedSegment("r", "a", 20.0, 0.0, 0.0, 3.0)], np.random.default_rng(1))
+    t, r = disdrometer_log(DisdrometerModel(interval_s=10.0), sched, 0.0, 3.0, np.random.default_rng(2))
+    assert t.shape == r.shape == (0,)

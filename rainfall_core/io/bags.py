@@ -314,6 +314,8 @@ def _capture(path: str | Path):
     else the Velodyne one (``io.pcap_index``)."""
     from rainfall_core.io import ouster_pcap
 
+    if not Path(path).is_file():
+        raise BagError(f"{path}: capture not found")
     return ouster_pcap if ouster_pcap.is_ouster_capture(path) else pcap_index
 
 

@@ -154,6 +154,8 @@ class RateSchedule:
         volume or (``local``) at the disdrometer's post."""
         t_start = np.asarray(t_start_s, dtype=float)
         t_end = np.asarray(t_end_s, dtype=float)
+        if t_start.size == 0:  # e.g. no disdrometer reading in a session shorter than its interval
+            return np.zeros(t_start.shape)
         k = max(int(round(float(np.max(t_end - t_start)) / step_s)), 1)
         frac = (np.arange(k) + 0.5) / k
         ts = t_start[..., None] + (t_end - t_start)[..., None] * frac
