@@ -166,7 +166,7 @@ def test_simulated_stream_keeps_the_per_frame_features_of_the_bag_path():
     direct = frame_to_grid(out.raw, sensor, fmt, sensor.return_mode)
     packets, times = frame_packets(frame, sensor)
     ref, _ = encode_grid(direct, fmt, sensor.return_mode, frame_start_s=T0, frame_rate_hz=sensor.frame_rate_hz)
-    np.testing.assert_array_equal(packets, ref)
+    np.testing.assert_array_equal(packets, np.frombuffer(ref.tobytes(), np.uint8).reshape(len(ref), -1))
     assert np.all(out.raw["intensity"] == np.round(out.raw["intensity"]))
     dec = np.concatenate([c for _, c in decode_packets(packets, fmt, times, calibration=sensor_calibration(sensor))])
     assert len(dec) == len(out.raw)

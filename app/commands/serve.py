@@ -16,6 +16,7 @@ stream instead: the page at ``/live`` and the 3D view show the estimate as it co
 from __future__ import annotations
 
 import argparse
+import math
 import socket
 import sys
 import threading
@@ -71,10 +72,14 @@ def add_server_options(p: argparse.ArgumentParser) -> None:
                         "drives it")
 
 
-def check_ports(*, host: str, port: int, viser_port: int, foxglove: str | None = None) -> tuple[str, int] | None:
-    """Refuse at once (before any long preparation) ports that are taken or out of range.
+def check_ports(*, host: str, port: int, viser_port: int, foxglove: str | None = None,
+                exit_after_s: float | None = None) -> tuple[str, int] | None:
+    """Refuse at once (before any long preparation) ports that are taken or out of range, and an
+    ``--exit-after`` that is not a finite number of seconds >= 0.
 
     Returns the ``--foxglove`` address (host, port) when one is given."""
+    if exit_after_s is not None and not (math.isfinite(exit_after_s) and exit_after_s >= 0):
+        raise ConfigError(f"--exit-after must be a finite number of seconds >= 0, got {exit_after_s:g}")
     if port == viser_port:
         raise ConfigError(f"--port and --viser-port must differ (both {port})")
     _check_port(host, port, "--port")
@@ -95,12 +100,17 @@ def _check_port(host: str, port: int, option: str) -> None:
 
 
 def _listen(host: str, port: int, option: str) -> socket.socket:
-    """A socket bound to ``host:port`` and listening (ConfigError naming ``option`` if it cannot be)."""
+    """A socket bound to ``host:port`` and listening (ConfigError naming ``option`` if it cannot be).
+
+    Made with ``proto=IPPROTO_TCP``: accepted connections inherit the listener's proto, and asyncio
+    turns Nagle's algorithm off (TCP_NODELAY) only on sockets whose proto says TCP. With proto 0 every
+    keep-alive response waited for the client's delayed ACK (~40 ms per request on Linux)."""
     if not 1 <= port <= 65535:
         raise ConfigError(f"{option} must be within 1..65535, got {port}")
-    s = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
+    s = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     try:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn does: TIME_WAIT is no conflict
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # Linux hands it on to accepted sockets too
         s.bind((host, port))
         s.listen(2048)
     except OSError as exc:
@@ -210,7 +220,9 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
 
     from app.server import create_app
     from app.viewer import InspectorViewer
+    from app.viser_clients import quiet_malformed_messages
 
+    quiet_malformed_messages()
     fox = check_ports(host=host, port=port, viser_port=viser_port, foxglove=foxglove)
     # The API socket is bound here and handed to uvicorn: a port taken since the check above
     # is the usual one-line error (exit 2), not a uvicorn log line, exit 3 and URLs that do not work.
@@ -239,7 +251,9 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
         if playback is not None:
             playback.stop()
         viewer.stop()
-        state.close()
+        if startup is not None:
+            startup.stopping = True
+        state.close(abandon_builds=True)  # a build still running would only delay the exit
     return 0
 
 
@@ -254,7 +268,8 @@ def run(args: argparse.Namespace) -> int:
 
     from app.startup import start_in_background
 
-    check_ports(host=args.host, port=args.port, viser_port=args.viser_port, foxglove=args.foxglove)
+    check_ports(host=args.host, port=args.port, viser_port=args.viser_port, foxglove=args.foxglove,
+                exit_after_s=args.exit_after)
     state, startup = start_in_background(args.session, model_path=args.model)
     return serve_state(state, host=args.host, port=args.port, viser_port=args.viser_port,
                        exit_after_s=args.exit_after, startup=startup, foxglove=args.foxglove)
@@ -268,7 +283,7 @@ def run_live(args: argparse.Namespace, *, before_serving=None) -> int:
     from app.state import InspectorState
 
     fox = check_ports(host=args.host, port=args.port, viser_port=args.viser_port,
-                      foxglove=getattr(args, "foxglove", None))
+                      foxglove=getattr(args, "foxglove", None), exit_after_s=args.exit_after)
     if not 0 < args.ring_minutes <= 60:
         raise ConfigError(f"--ring-minutes must be within 0..60, got {args.ring_minutes:g}")
     vehicle = getattr(args, "vehicle", None)  # demo --live: the simulated car
@@ -297,7 +312,9 @@ def serve_live(service, state, *, host: str, port: int, viser_port: int, exit_af
     from app.live.viewer import LiveViewer
     from app.server import create_app
     from app.server.routers import live as live_router
+    from app.viser_clients import quiet_malformed_messages
 
+    quiet_malformed_messages()
     sock = _listen(host, port, "--port")
     viewer = fox = None
     try:
@@ -325,5 +342,5 @@ def serve_live(service, state, *, host: str, port: int, viser_port: int, exit_af
         service.stop()
         if viewer is not None:
             viewer.stop()
-        state.close()
+        state.close(abandon_builds=True)
     return 0
