@@ -86,6 +86,10 @@ class SessionFoxglove:
             try:
                 if item[0] == "view":
                     _, recording, settings, frames, index, timeline = item
+                    if timeline is None or timeline.model_id is None:
+                        # the view shows its frames before its model's timeline is ready (or without
+                        # a model): the estimate is the session's, as for a cursor with no view
+                        timeline = self.state.timeline(settings, recording)
                     self._publish(recording, settings, frames, index, timeline)
                 else:
                     self._seek(item[1], item[2])
