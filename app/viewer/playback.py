@@ -543,6 +543,7 @@ class PlaybackView:
         with self._lock:
             if not self.frames:
                 return
+            self._first_load = False  # a moment chosen before the timeline is ready is kept when it comes
             self._show_frame(int(np.clip(self.index + n, 0, len(self.frames) - 1)), force_panels=True)
 
     def seek(self, t_s: float) -> None:
@@ -553,6 +554,7 @@ class PlaybackView:
             i = int(np.clip(np.searchsorted(self._frame_t, t_s), 0, len(self.frames) - 1))
             if i > 0 and abs(self._frame_t[i - 1] - t_s) < abs(self._frame_t[i] - t_s):
                 i -= 1
+            self._first_load = False  # the timeline arriving later must not move the view off this moment
             self._show_frame(i, force_panels=True)
 
     def _playback_loop(self) -> None:
