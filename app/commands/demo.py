@@ -77,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
     if not preset.is_file():
         raise ConfigError(f"{preset}: preset file not found")
     if not args.no_serve:
-        check_ports(host=args.host, port=args.port, viser_port=args.viser_port, exit_after_s=args.exit_after)
+        check_ports(host=args.host, port=args.port, viser_port=args.viser_port, foxglove=args.foxglove,
+                    exit_after_s=args.exit_after)
     session_dir = ensure_demo_session(cache_dir, preset, fresh=args.fresh)
     if args.live:
         return _run_live(args, session_dir, preset)
@@ -86,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
 
         state, startup = start_in_background(session_dir)
         return serve_state(state, host=args.host, port=args.port, viser_port=args.viser_port,
-                           exit_after_s=args.exit_after, startup=startup)
+                           exit_after_s=args.exit_after, startup=startup, foxglove=args.foxglove)
     state, entry = prepare_state(session_dir)
     val = ((entry.metrics or {}).get("val") or {}).get("metrics", {})
     if val.get("rmse") is not None:
@@ -108,16 +109,23 @@ def _run_live(args: argparse.Namespace, session_dir: Path, preset: Path) -> int:
         print(f"demo session and live model ready: {model}")
         return 0
     from rainfall_core.io.velodyne import format_for_sensor
+    from rainfall_core.live.simsensor import is_ouster, sensor_metadata
     from rainfall_core.simulation import load_preset
 
     udp, pos = args.udp_port, args.udp_port + 1
-    model_name = format_for_sensor(load_preset(preset).sensor).model  # the preset's sensor (the demo's: VLS-128)
-    source = f"velodyne://127.0.0.1:{udp}?model={model_name}&calibration=simulator&position_port={pos}"
+    sensor = load_preset(preset).sensor  # the preset's sensor (the demo's: VLS-128)
+    if is_ouster(sensor):  # its metadata JSON, as the sensor would serve it
+        from rainfall_core.io.ouster_pcap import write_metadata_file
+        meta_file = write_metadata_file(session_dir / f"{sensor.name}-metadata.json", sensor_metadata(sensor))
+        source = f"ouster://127.0.0.1?lidar_port={udp}&metadata={meta_file}"
+    else:
+        model_name = format_for_sensor(sensor).model
+        source = f"velodyne://127.0.0.1:{udp}?model={model_name}&calibration=simulator&position_port={pos}"
     stop = threading.Event()
     parsivel = SimulatedParsivel()
     live_args = argparse.Namespace(session=None, model=str(model), live=source, disdrometer=parsivel, record=None,
                                    noise=None, ring_minutes=5.0, host=args.host, port=args.port,
-                                   viser_port=args.viser_port, exit_after=args.exit_after,
+                                   viser_port=args.viser_port, exit_after=args.exit_after, foxglove=args.foxglove,
                                    vehicle=load_session(session_dir).vehicle)
     try:
         return run_live(live_args, before_serving=lambda _svc: start_simulator(preset, "127.0.0.1", udp, pos, stop,

@@ -16,7 +16,7 @@ from pathlib import Path
 from rainfall_core import settings as S
 from rainfall_core.errors import ConfigError
 
-PACKET_SOURCES = ("velodyne", "pcap")
+PACKET_SOURCES = ("velodyne", "ouster", "pcap")
 
 
 def _log(message: str) -> None:
@@ -71,7 +71,7 @@ class LiveService:
         kind = source_spec.split(":", 1)[0]
         packet = kind in PACKET_SOURCES
         if packet and noise == "label":
-            raise ConfigError("--noise label: Velodyne packets carry no labels; use background (default) or none")
+            raise ConfigError("--noise label: sensor packets carry no labels; use background (default) or none")
         self.source = parse_source(source_spec)
         if noise is None and getattr(self.source, "rain_only", False):
             noise = "none"  # a session's rain-only topic
@@ -97,7 +97,8 @@ class LiveService:
             sensor = getattr(self.source, "fmt", None)
             self.recorder = (SessionRecorder(record_dir, box=self.box, sensor=sensor.sensor if sensor else "unknown",
                                              frame_rate_hz=frame_rate_hz,
-                                             noise="background" if packet else self.settings.noise)
+                                             noise="background" if packet else self.settings.noise,
+                                             model=model, window_s=self.settings.duration_s)
                              if record_dir else None)
         except BaseException:
             self.source.close()
