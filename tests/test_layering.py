@@ -41,7 +41,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("simulation", ("rainfall_core.simulation",)),
     ("live", ("rainfall_core.live",)),
     ("experiments", ("rainfall_core.experiments",)),
-    ("app state", ("app", "app.cache", "app.jobs", "app.progress", "app.build_worker", "app.state")),
+    ("app state", ("app", "app.cache", "app.jobs", "app.ports", "app.progress", "app.build_worker", "app.state")),
     ("app services", ("app.crop_sweep", "app.startup", "app.estimate", "app.model_match", "app.viser_clients")),
     ("viewer", ("app.viewer",)),
     ("live app", ("app.live",)),

@@ -31,6 +31,8 @@ import pytest
 from test_live_sources import PRESET as TINY_PRESET
 
 from app.cli import main
+from rainfall_core.dataset import resolver_for
+from rainfall_core.model import MixtureOfExperts, save_model
 from rainfall_core.pipeline import DatasetConfig, build_problem
 from rainfall_core.problem import save_problem
 
@@ -147,18 +149,24 @@ def inputs(sim_session_dir, tmp_path_factory) -> dict[str, Path]:
     (folder / "my_dataset.toml").write_text(manifest, encoding="utf-8")
     (folder / "PRESET.toml").write_text(TINY_PRESET, encoding="utf-8")  # one 10 s recording, VLP-32C
     (folder / "my_study.toml").write_text(STUDY.format(session=sim_session_dir), encoding="utf-8")
-    save_problem(build_problem(DatasetConfig.from_session(session), progress=False), folder / "problem.npz")
+    problem = build_problem(DatasetConfig.from_session(session), progress=False)
+    save_problem(problem, folder / "problem.npz")
+    model = MixtureOfExperts(1, (20.0,)).fit(problem.X_train, problem.y_train, feature_names=problem.feature_names)
+    save_model(model, folder / "model.rfm", extra={"dataset": resolver_for(session).default_settings().as_dict()})
     return {"SESSION_DIR": sim_session_dir, "SESSION": sim_session_dir, "run1.bag": session.recordings[0].bag,
             "my_dataset.toml": folder / "my_dataset.toml", "PRESET.toml": folder / "PRESET.toml",
-            "my_study.toml": folder / "my_study.toml", "problem.npz": folder / "problem.npz"}
+            "my_study.toml": folder / "my_study.toml", "problem.npz": folder / "problem.npz",
+            "model.rfm": folder / "model.rfm"}
 
 
-def _argv(cmd: Command, inputs: dict[str, Path], prepared: set[str]) -> list[str]:
+def _argv(cmd: Command, inputs: dict[str, Path], written: set[str]) -> list[str]:
+    """The line's arguments, placeholders replaced by the test's inputs (not the files the block
+    writes itself)."""
     argv = shlex.split(cmd.text)
     assert argv[0] == "rainfall", cmd
     out = []
     for a in argv[1:]:
-        if a in inputs and (a not in ("problem.npz",) or a in prepared):
+        if a in inputs and a not in written:
             a = str(inputs[a])
         elif a.startswith("sample_configs/"):
             a = str(ROOT / a)
@@ -203,11 +211,13 @@ def test_every_readme_command_runs(inputs, tmp_path, monkeypatch, capsys) -> Non
         work = tmp_path / f"block{block}"
         work.mkdir()
         monkeypatch.chdir(work)
-        # the test's problem file, unless the block writes its own before using it
-        writes_problem = any("--out problem.npz" in c.text for c in cmds)
-        prepared = set() if writes_problem else {"problem.npz"}
+        # the test's problem and model files, unless the block writes its own
+        written: set[str] = set()
+        for c in cmds:
+            args = shlex.split(c.text)
+            written |= {b for a, b in zip(args, args[1:]) if a == "--out"}
         for cmd in cmds:
-            argv = _argv(cmd, inputs, prepared)
+            argv = _argv(cmd, inputs, written)
             if needs_help_only(argv, cmd):
                 check_options(argv, cmd)
                 continue
@@ -219,12 +229,12 @@ def test_every_readme_command_runs(inputs, tmp_path, monkeypatch, capsys) -> Non
 def test_the_readme_python_runs(inputs, tmp_path, monkeypatch, capsys) -> None:
     blocks = [(start, body) for lang, start, body in readme_blocks() if lang == "python"]
     assert blocks
-    monkeypatch.chdir(inputs["problem.npz"].parent)
+    import shutil
+
+    shutil.copy(inputs["problem.npz"], tmp_path / "problem.npz")
+    monkeypatch.chdir(tmp_path)
     for start, body in blocks:
-        try:
-            exec(compile(body, f"README.md:{start}", "exec"), {})  # noqa: S102 - the README's own example
-        finally:
-            Path("model.rfm").unlink(missing_ok=True)
+        exec(compile(body, f"README.md:{start}", "exec"), {})  # noqa: S102 - the README's own example
     assert "rmse" not in capsys.readouterr().err
 
 

@@ -19,6 +19,7 @@ from fastapi.testclient import TestClient
 from netutil import free_port
 
 from app.cli import main
+from app.ports import listen
 from app.server import create_app
 from app.server.builds import answer_when_built
 from app.state import InspectorState, UnknownIdError
@@ -51,7 +52,7 @@ def test_every_accepted_connection_of_the_server_has_nagle_off(monkeypatch) -> N
         return {"ok": True}
 
     port = free_port()
-    sock = serve._listen("127.0.0.1", port, "--port")
+    sock = listen("127.0.0.1", port, "--port")
     thread = threading.Thread(target=serve._run_uvicorn, args=(app, sock), daemon=True,
                               kwargs={"host": "127.0.0.1", "port": port, "viser_port": free_port(),
                                       "page": ("page:", "/"), "exit_after_s": 30.0})

@@ -23,6 +23,7 @@ import threading
 import time
 from pathlib import Path
 
+from app.ports import listen
 from rainfall_core.errors import ConfigError
 
 DEFAULT_HOST = "127.0.0.1"
@@ -96,27 +97,7 @@ def check_ports(*, host: str, port: int, viser_port: int, foxglove: str | None =
 
 
 def _check_port(host: str, port: int, option: str) -> None:
-    _listen(host, port, option).close()
-
-
-def _listen(host: str, port: int, option: str) -> socket.socket:
-    """A socket bound to ``host:port`` and listening (ConfigError naming ``option`` if it cannot be).
-
-    Made with ``proto=IPPROTO_TCP``: accepted connections inherit the listener's proto, and asyncio
-    turns Nagle's algorithm off (TCP_NODELAY) only on sockets whose proto says TCP. With proto 0 every
-    keep-alive response waited for the client's delayed ACK (~40 ms per request on Linux)."""
-    if not 1 <= port <= 65535:
-        raise ConfigError(f"{option} must be within 1..65535, got {port}")
-    s = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
-    try:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn does: TIME_WAIT is no conflict
-        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # Linux hands it on to accepted sockets too
-        s.bind((host, port))
-        s.listen(2048)
-    except OSError as exc:
-        s.close()
-        raise ConfigError(f"cannot listen on {host}:{port} ({exc.strerror}); choose another {option}") from None
-    return s
+    listen(host, port, option).close()
 
 
 def prepare_state(session_dir: str | Path, *, model_path: str | Path | None = None, progress: bool = True):
@@ -226,7 +207,7 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
     fox = check_ports(host=host, port=port, viser_port=viser_port, foxglove=foxglove)
     # The API socket is bound here and handed to uvicorn: a port taken since the check above
     # is the usual one-line error (exit 2), not a uvicorn log line, exit 3 and URLs that do not work.
-    sock = _listen(host, port, "--port")
+    sock = listen(host, port, "--port")
     try:
         # From here on, feature builds for a new crop box run in a low-priority worker process.
         state.isolate_builds()
@@ -315,7 +296,7 @@ def serve_live(service, state, *, host: str, port: int, viser_port: int, exit_af
     from app.viser_clients import quiet_malformed_messages
 
     quiet_malformed_messages()
-    sock = _listen(host, port, "--port")
+    sock = listen(host, port, "--port")
     viewer = fox = None
     try:
         viewer = LiveViewer(service, host=host, port=viser_port)

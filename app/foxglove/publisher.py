@@ -54,9 +54,9 @@ def parse_address(text: str) -> tuple[str, int]:
 
 def check_address(host: str, port: int) -> None:
     """Refuse at once a Foxglove port that is taken or a host that is not this machine's."""
-    from app.commands.serve import _listen
+    from app.ports import listen
 
-    _listen(host, port, "--foxglove").close()
+    listen(host, port, "--foxglove").close()
 
 
 class FoxglovePublisher:

@@ -135,7 +135,7 @@ def window_fields(row: Mapping[str, Any], *, thresholds_mmh: Sequence[float], ex
     """The fields of the :data:`WINDOW_TOPICS` for one window's posterior.
 
     ``row``: one window of :data:`rainfall_core.timeline.POSTERIOR_KEYS` (scalars; ``gate_probs``
-    (K,), ``expert_weights`` / ``expert_means`` / ``expert_stds`` (M,)). ``expert_ranges_mmh``:
+    (K,), ``expert_weights`` / ``expert_means_mmh`` / ``expert_stds_mmh`` (M,)). ``expert_ranges_mmh``:
     (M, 2) the model's ``expert_ranges_`` (an open upper end is written as the support's end).
     """
     ranges = np.asarray(expert_ranges_mmh, float).reshape(-1, 2)
@@ -152,8 +152,8 @@ def window_fields(row: Mapping[str, Any], *, thresholds_mmh: Sequence[float], ex
                       "probabilities": [float(p) for p in np.asarray(row["gate_probs"], float)]},
         EXPERTS_TOPIC: {"weights": [float(w) for w in np.asarray(row["expert_weights"], float)],
                         "lo_mmh": [float(v) for v in ranges[:, 0]], "hi_mmh": [float(v) for v in hi],
-                        "means_mmh": [float(v) for v in np.asarray(row["expert_means"], float)],
-                        "stds_mmh": [float(v) for v in np.asarray(row["expert_stds"], float)]},
+                        "means_mmh": [float(v) for v in np.asarray(row["expert_means_mmh"], float)],
+                        "stds_mmh": [float(v) for v in np.asarray(row["expert_stds_mmh"], float)]},
     }
 
 
@@ -171,7 +171,7 @@ def live_row(posterior: Mapping[str, Any], support_mmh: Sequence[float]) -> dict
             "mean_mmh": posterior["mean_mmh"], "std_mmh": posterior["std_mmh"],
             "window_lo_mmh": posterior["window_lo_mmh"], "window_hi_mmh": posterior["window_hi_mmh"],
             "band_lo_mmh": float(lo[0]), "band_hi_mmh": float(hi[0]), "gate_probs": posterior["gate_probs"],
-            "expert_weights": w[0], "expert_means": m[0], "expert_stds": s[0]}
+            "expert_weights": w[0], "expert_means_mmh": m[0], "expert_stds_mmh": s[0]}
 
 
 def json_message(fields: Mapping[str, Any], stamp_ns: int) -> dict[str, Any]:
