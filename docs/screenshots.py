@@ -88,9 +88,11 @@ def main(argv: list[str] | None = None) -> int:
             page.click("#sweep-start")
             page.wait_for_function("document.querySelector('#sweep-status').textContent.startsWith('done')",
                                    timeout=900_000)
+        page.wait_for_timeout(3000)  # the models table is redrawn with the sweep's models
         boxes = page.locator("#models-table .compare-box")
         if boxes.count() > 1:  # the active model and the last one beside it
             boxes.last.check()
+            page.wait_for_function("document.querySelectorAll('#compare .model-col').length >= 2", timeout=60_000)
         page.wait_for_timeout(5000)  # the compare charts and the embedded 3D view draw
         for f in page.frames:
             _dismiss_notifications(f)
@@ -120,14 +122,19 @@ def main(argv: list[str] | None = None) -> int:
         view.wait_for_timeout(3000)
         view.screenshot(path=str(args.out / "viewer-uncertain.png"))
         _collapse(view, "Playback", "View", "Colour", "Compare")  # unfold them again, open Compare
-        slot = _input_after(view, "Slot 2")  # the last segment beside the first (slot 1)
-        slot.click()
-        options = view.get_by_role("option")
-        names = [options.nth(i).inner_text() for i in range(options.count())]
-        last = [n for n in names if n not in ("none", "current time")][-1]
-        view.get_by_role("option", name=last, exact=True).click()
         box = _input_after(view, "Side by side")
-        box.check()
+        box.check()  # first: a slot changed while the box is unticked resets the layout
+        view.wait_for_timeout(1000)
+        for label, pick in (("Slot 1", 0), ("Slot 2", -1)):  # the first and the last segment side by side
+            slot = view.get_by_text(label, exact=True).locator(
+                "xpath=ancestor::div[1]/following-sibling::*").locator("input:not([type='hidden'])").first
+            slot.click()
+            options = view.get_by_role("option")
+            names = [options.nth(i).inner_text() for i in range(options.count())]
+            segment = [n for n in names if n not in ("none", "current time")][pick]
+            view.get_by_role("option", name=segment, exact=True).click()
+            view.wait_for_timeout(1500)
+        view.mouse.move(10, 10)  # no tooltip in the shot
         view.wait_for_timeout(6000)
         _dismiss_notifications(view)
         view.screenshot(path=str(args.out / "viewer-compare.png"))
