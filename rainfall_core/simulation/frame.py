@@ -11,19 +11,20 @@ Per frame (``FrameSimulator.frame``):
    detection threshold and SNR-dependent range noise;
 4. the return logic (``returns.select_returns``) picks the reported echoes per beam.
 
-Points are in the sensor frame. Fields: x y z (float32, m), intensity (float32, range-compensated
-reflectivity times ``intensity_scale``, not quantized so weak drop echoes keep their value), ring
+Points are in the sensor frame. Fields: x y z (float32, m), intensity (float32 holding the integer
+reflectivity byte 0-255 the sensor reports, :func:`reported_reflectivity`), ring
 (uint16), return_type (uint8, see ``returns``), label (uint8: 0 static, 1 rain, 2 ego vehicle).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from rainfall_core.simulation.rain import TableCache, wet_reflectivity
-from rainfall_core.simulation.returns import select_returns, single_echo_type
+from rainfall_core.simulation.rain import BACKSCATTER_EFFICIENCY, TableCache, wet_reflectivity
+from rainfall_core.simulation.returns import merge_close_echoes, select_returns, single_echo_type
 from rainfall_core.simulation.scene import LABEL_RAIN, Hit, Scene, cast, distance_to
 from rainfall_core.simulation.sensors import SensorModel
 from rainfall_core.simulation.trajectory import Pose
@@ -35,12 +36,14 @@ RAW_MODES = ("none", "cropped", "decimated", "full")
 
 @dataclass(frozen=True)
 class RainOptions:
-    """Rain physics settings (see ``rain.py``)."""
+    """Rain physics settings (see ``rain.py``). ``facility_d0_mm``: ((rate_mmh, median volume
+    diameter mm), ...) of a ``facility`` drop size distribution (shape ``gamma_mu``)."""
 
     dsd: str = "marshall-palmer"
     gamma_mu: float = 2.0
     max_diameter_mm: float = 6.0
-    backscatter_efficiency: float = 1.5
+    backscatter_efficiency: float = BACKSCATTER_EFFICIENCY
+    facility_d0_mm: tuple[tuple[float, float], ...] = ()
     wet_loss: float = 0.3
     wet_gloss: float = 1.0
     wet_saturation_mmh: float = 10.0
@@ -63,13 +66,34 @@ class RawCloudOptions:
     decimation: int = 1
     noise_topic: bool = True
 
+def reported_reflectivity(sensor: SensorModel, power: np.ndarray, range_m: np.ndarray) -> np.ndarray:
+    """The reflectivity byte the sensor reports for echoes of ``power`` at ``range_m`` (N,), as
+    float32 holding integers 0..255.
+
+    The sensor calibrates range and its own form factor away, not the rain's attenuation, and
+    reports an integer: calibrated reflectivity times ``intensity_scale`` (110 = 100 % on the
+    VLS-128), rounded. Quantized here, at the source, so bags, pcap files and UDP packets carry
+    the same integers.
+    """
+    r = np.where(np.isfinite(range_m), range_m, 0.0)  # beams without a hit report nothing
+    comp = power * r ** 2 / np.maximum(sensor.form_factor(r), 1e-12)
+    return np.clip(np.rint(sensor.intensity_scale * comp), 0.0, 255.0).astype(np.float32)
+
+
 @dataclass
 class FrameOutput:
-    """One simulated frame: ``noise`` (rain points only) and ``raw`` (None without a raw cloud)."""
+    """One simulated frame: ``noise`` (rain points only) and ``raw`` (None without a raw cloud).
+
+    ``raw_beam`` / ``raw_range_m``: (P,) the beam (``sensors``' firing-major index) and the reported
+    range of each raw point, so a packet encoder can place the points on the firing grid without
+    inverting their coordinates.
+    """
 
     rate_mmh: float
     noise: np.ndarray
     raw: np.ndarray | None
+    raw_beam: np.ndarray | None = None
+    raw_range_m: np.ndarray | None = None
 
 
 class FrameSimulator:
@@ -92,7 +116,7 @@ class FrameSimulator:
         self.dirs = sensor.beam_directions()
         self.rings = sensor.beam_rings()
         self.tables = TableCache(sensor, dsd_kind=rain.dsd, mu=rain.gamma_mu, d_max_mm=rain.max_diameter_mm,
-                                 backscatter_efficiency=rain.backscatter_efficiency)
+                                 backscatter_efficiency=rain.backscatter_efficiency, d0_table=rain.facility_d0_mm)
         self.prims = scene.primitives
         self._refl = np.array([p.reflectivity for p in self.prims])
         self._label = np.array([p.label for p in self.prims], dtype=np.uint8)
@@ -109,6 +133,7 @@ class FrameSimulator:
             self._raw_beams = (steps[:, None] * sensor.n_lasers + np.arange(sensor.n_lasers)[None, :]).reshape(-1)
         self._raw_cache: tuple[tuple[float, float, float], tuple[np.ndarray, Hit]] | None = None
         self._all_cache: tuple[tuple[float, float, float], Hit] | None = None
+        self._solid_cache: tuple[tuple, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None = None
 
     def raw_solid_points(self, pose: Pose, rate_mmh: float) -> int:
         """Solid points of the raw cloud at ``pose`` and ``rate_mmh`` (for size estimates)."""
@@ -177,6 +202,27 @@ class FrameSimulator:
             self._raw_cache = (key, (beams, hit))  # a moving platform never repeats a pose
         return beams, hit
 
+    def _raw_solids(self, pose: Pose, hit: Hit, alpha: float, rate_mmh: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Power, detection, range-noise sigma and reported intensity of the raw beam set's solid
+        echoes (each (B_raw,)). A parked vehicle sees the same surfaces every frame: these are kept
+        per rain-table rate (1 % steps, as the drop tables), so a frame recomputes only its noise."""
+        s = self.sensor
+        parked = not (pose.velocity_mps.any() or pose.yaw_rate_rps)
+        key = (float(pose.position_m[0]), float(pose.position_m[1]), float(pose.yaw_rad),
+               self.tables.key(rate_mmh) if rate_mmh > 1e-3 else None)
+        if parked and self._solid_cache is not None and self._solid_cache[0] == key:
+            return self._solid_cache[1]
+        rate = math.exp(key[3] * math.log1p(self.tables.step_rel)) if parked and key[3] is not None else rate_mmh
+        p = self._solid_power(hit, alpha, rate if rate_mmh > 1e-3 else rate_mmh)
+        det = (p > s.threshold) & (hit.range_m >= s.min_range_m) & (hit.range_m <= s.max_range_m)
+        snr = p / s.threshold
+        sigma = s.range_noise_m * np.sqrt(1.0 + 10.0 / np.maximum(snr, 1e-9))
+        out = (p, det, sigma, self._intensity(p, hit.range_m))
+        if parked:
+            self._solid_cache = (key, out)
+        return out
+
     # -- physics ---------------------------------------------------------------------------------
     def _solid_power(self, hit: Hit, alpha: float, rate_mmh: float) -> np.ndarray:
         r = hit.range_m
@@ -187,7 +233,7 @@ class FrameSimulator:
         dry = rho * np.clip(hit.cos_inc, 0.0, 1.0)
         eff = np.where(self._wet[idx], wet, dry)
         with np.errstate(divide="ignore", invalid="ignore"):
-            p = (eff * np.exp(-2.0 * alpha * r) * self.sensor.overlap(r) * self.sensor.window_transmission(rate_mmh)
+            p = (eff * np.exp(-2.0 * alpha * r) * self.sensor.form_factor(r) * self.sensor.window_transmission(rate_mmh)
                  / r ** 2)
         return np.where((hit.index >= 0) & np.isfinite(r), p, 0.0)
 
@@ -211,9 +257,7 @@ class FrameSimulator:
         return out
 
     def _intensity(self, power: np.ndarray, r: np.ndarray) -> np.ndarray:
-        # The sensor compensates range and its own overlap, not the rain's attenuation.
-        comp = power * r ** 2 / np.maximum(self.sensor.overlap(r), 1e-6)
-        return np.clip(self.sensor.intensity_scale * comp, 0.0, 255.0).astype(np.float32)
+        return reported_reflectivity(self.sensor, power, r)
 
     def frame(self, rng: np.random.Generator, rate_mmh: float, pose: Pose) -> FrameOutput:
         """Simulate one frame at experienced rate ``rate_mmh`` and vehicle ``pose``."""
@@ -240,7 +284,9 @@ class FrameSimulator:
         e_beam = np.concatenate([d_beam, ub[sol]])
         e_r = np.concatenate([d_r, hit.range_m[sol]])
         e_p = np.concatenate([d_p, s_p[sol]])
-        keep, rtype = select_returns(e_beam, e_r, e_p, mode)
+        apart = np.flatnonzero(merge_close_echoes(e_beam, e_r, e_p, s.dual_separation_m))
+        keep, rtype = select_returns(e_beam[apart], e_r[apart], e_p[apart], mode)
+        keep = apart[keep]
         kd = keep < n_d
         drop_idx, drop_rt = keep[kd], rtype[kd]
         r_noisy = self._noisy_range(rng, d_r[drop_idx], d_p[drop_idx])
@@ -249,17 +295,20 @@ class FrameSimulator:
         drop_idx, drop_rt, r_noisy = drop_idx[inside], drop_rt[inside], r_noisy[inside]
         noise = self._points(d_beam[drop_idx], r_noisy, self._intensity(d_p[drop_idx], d_r[drop_idx]), drop_rt,
                              np.full(len(drop_idx), LABEL_RAIN, dtype=np.uint8))
-        raw = None
-        if self._raw_beams is not None:
-            raw = self._raw_cloud(rng, pose, alpha, rate_mmh, ub, sol, keep[~kd] - n_d, rtype[~kd], noise)
-        return FrameOutput(rate_mmh=float(rate_mmh), noise=noise, raw=raw)
+        if self._raw_beams is None:
+            return FrameOutput(rate_mmh=float(rate_mmh), noise=noise, raw=None)
+        raw, raw_beam, raw_range = self._raw_cloud(rng, pose, alpha, rate_mmh, ub, sol, keep[~kd] - n_d, rtype[~kd],
+                                                   noise, d_beam[drop_idx], r_noisy)
+        return FrameOutput(rate_mmh=float(rate_mmh), noise=noise, raw=raw, raw_beam=raw_beam, raw_range_m=raw_range)
 
     def _raw_cloud(self, rng: np.random.Generator, pose: Pose, alpha: float, rate_mmh: float, ub: np.ndarray,
-                   sol: np.ndarray, kept_sol: np.ndarray, kept_sol_rt: np.ndarray, noise: np.ndarray) -> np.ndarray:
+                   sol: np.ndarray, kept_sol: np.ndarray, kept_sol_rt: np.ndarray, noise: np.ndarray,
+                   noise_beam: np.ndarray, noise_range: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The raw cloud (solids, then the rain points), with each point's beam and range."""
         s = self.sensor
         beams, hit = self._raw_hits(pose)
-        p = self._solid_power(hit, alpha, rate_mmh)
-        det = (p > s.threshold) & (hit.range_m >= s.min_range_m) & (hit.range_m <= s.max_range_m)
+        p, det, sigma, inten = self._raw_solids(pose, hit, alpha, rate_mmh)
+        det = det.copy()
         rtype = np.full(len(beams), single_echo_type(s.return_mode), dtype=np.uint8)
         # Beams that also hold drops: their solid echo follows the return logic of the frame.
         pos = np.searchsorted(beams, ub)
@@ -272,14 +321,16 @@ class FrameSimulator:
             det[rpos[ok]] = True
             rtype[rpos[ok]] = kept_sol_rt[ok]
         sel = np.flatnonzero(det)
-        r = self._noisy_range(rng, hit.range_m[sel], p[sel])
+        q = s.distance_resolution_m
+        r = np.round((hit.range_m[sel] + sigma[sel] * rng.standard_normal(len(sel))) / q) * q  # _noisy_range
         idx = hit.index[sel]
-        solids = self._points(beams[sel], r, self._intensity(p[sel], hit.range_m[sel]), rtype[sel],
-                              self._label[idx])
+        solids = self._points(beams[sel], r, inten[sel], rtype[sel], self._label[idx])
+        solid_beam = beams[sel]
         if self.raw.mode == "cropped":
             half = self.raw.crop_size_m / 2.0
             inside = ((np.abs(solids["x"]) <= half) & (np.abs(solids["y"]) <= half)
                       & (solids["z"] >= self.raw.z_min_m) & (solids["z"] <= self.raw.z_max_m))
-            solids = solids[inside]
-        return np.concatenate([solids, noise])
+            solids, solid_beam, r = solids[inside], solid_beam[inside], r[inside]
+        return (np.concatenate([solids, noise]), np.concatenate([solid_beam, noise_beam]).astype(np.int64),
+                np.concatenate([r, noise_range]))
 
