@@ -16,9 +16,9 @@ settings), trained on the session's training windows at the default dataset sett
 Every window of every recording is scored, the windows of the problem file (training,
 validation) and the ones outside it: windows in a segment's trimmed ground truth and windows that
 span a set-point change (where the issue saw the prediction at 0 mm/h). The truth of a window is
-the mean rain rate in the lidar's volume over its frames (``RateSchedule.rate`` of the
-simulator's schedule, the disdrometer's systematic bias applied as in
-``groundtruth_stats.ground_truth_floor_mmh``: the targets carry it, so a model learns it).
+the mean rain rate in the lidar's volume over its frames, from the session's truth table
+(``truth.csv``, ``FrameTable.truth_mmh``): the same truth as the problem file's ``truth_*``
+columns and ``rainfall evaluate``'s scores against the truth.
 
 Rules compared, each from the same posterior (expert weights, means, stds on the support):
 
@@ -75,11 +75,13 @@ def rule_predictions(post, *, window_rel: float, window_floor: float) -> dict[st
     return out
 
 
-def window_truth(schedule, table, start: np.ndarray, frames_per_window: int, bias) -> np.ndarray:
-    """(N,) mean rate in the lidar's volume over each window's frames, the disdrometer's bias applied."""
-    t = np.asarray(table.t_s, float)[start[:, None] + np.arange(frames_per_window)[None, :]]
-    lidar = schedule.rate(t)
-    return (lidar * (1.0 + bias(lidar))).mean(axis=1)
+def window_truth(table, start: np.ndarray, frames_per_window: int) -> np.ndarray:
+    """(N,) mean true rate in the lidar's volume over each window's frames (the session's truth table)."""
+    from rainfall_core.features.windows import mean_over_windows
+
+    if table.truth_mmh is None:
+        raise SystemExit("the session has no truth table ([truth] in session.toml): nothing to score against")
+    return np.asarray(mean_over_windows(table.truth_mmh, start, frames_per_window), float)
 
 
 def calibration_error(truth: np.ndarray, pred: np.ndarray, err: np.ndarray, *, window_rel: float,
@@ -117,7 +119,8 @@ def score(rows: dict[str, list[np.ndarray]], cutoff: float, *, window_rel: float
             out[s][r] = {"n": int(sel.sum()),
                          "rmse_target": float(np.sqrt(np.nanmean((pred - tgt) ** 2))) if np.isfinite(tgt).any()
                          else float("nan"),
-                         "rmse_truth": float(np.sqrt(np.mean(d_truth ** 2))), "mae_truth": float(np.mean(np.abs(d_truth))),
+                         "rmse_truth": float(np.sqrt(np.mean(d_truth ** 2))),
+                         "mae_truth": float(np.mean(np.abs(d_truth))),
                          "at_edge": float(edge.mean()), "kept": float(keep.mean()),
                          "calibration_truth": calibration_error(truth[sel], pred, err, window_rel=window_rel,
                                                                 window_floor=window_floor, support=support),
@@ -141,10 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     from rainfall_core.pipeline import DatasetConfig, build_problem, frame_table, table_windows
     from rainfall_core.simulation import load_preset
     from rainfall_core.simulation.cache import simulated_session
-    from rainfall_core.simulation.groundtruth_stats import simulated_ground_truth
 
-    preset = load_preset(args.preset)
-    seed = preset.seed if args.seed is None else args.seed
+    load_preset(args.preset)  # a bad preset fails here, before any simulation
     folder, _ = simulated_session(args.preset, args.seed, progress=True)
     session = load_session(folder)
     cfg = DatasetConfig.from_session(session)
@@ -158,7 +159,6 @@ def main(argv: list[str] | None = None) -> int:
         config = replace(config, depth=args.depth)
     problem = build_problem(cfg, progress=True)
     model = config.build().fit(problem.X_train, problem.y_train, feature_names=list(problem.feature_names))
-    schedule, *_ = simulated_ground_truth(preset, seed)
     rows: dict[str, list[np.ndarray]] = {k: [] for k in ("set", "truth", "target", "support_hi")}
     for r in RULES:
         rows[f"{r}_pred"], rows[f"{r}_err"] = [], []
@@ -174,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
         kind = window_kinds(t[w.start], t[w.start + J - 1], w.group, session.segments_of(rec))
         split = np.where(w.group % 2 == 1, "val", "train")
         rows["set"].append(np.where(kind == "kept", split, kind))
-        rows["truth"].append(window_truth(schedule, table, np.asarray(w.start), J, preset.disdrometer.bias))
+        rows["truth"].append(window_truth(table, np.asarray(w.start), J))
         rows["target"].append(np.asarray(w.y, float))
         rows["support_hi"].append(np.array([model.support[1]]))
         post = model.posterior(np.asarray(w.X, float))

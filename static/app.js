@@ -579,7 +579,7 @@ async function renderCompare() {
       <dt>RMSE (${split})</dt><dd class="rmse-all">${fmt(f.rmse_all_mmh)} mm/h</dd>
       <dt>RMSE below ${cutoff.toFixed(2)}</dt><dd class="rmse-cut">${fmt(f.rmse_mmh)} mm/h</dd>
       <dt>retention</dt><dd class="retention">${fmt(100 * f.retention, 1)} %</dd>
-      <dt>train time</dt><dd>${fmt(m.train_time_s, 2)} s</dd></dl>`;
+      <dt>train time</dt><dd>${m.train_time_s == null ? "– (loaded from a file)" : `${fmt(m.train_time_s, 2)} s`}</dd></dl>`;
     return div;
   });
   ui.compare.replaceChildren(...cols);

@@ -35,7 +35,7 @@ folder as it is.
 
 Presets (in sample_configs/):
   sim_demo.toml       the demo: eight set points of 95 s, about half a minute, ~400 MB
-  sim_primary.toml    the paper's primary sessions (VLS-128, 45 min of data), about 4 minutes
+  sim_primary.toml    the paper's primary sessions (VLS-128, 45 min of data), about 11 minutes
   sim_secondary.toml  the secondary sessions (VLP-32C, 15 to 300 mm/h)
   sim_pcap.toml       a short VLP-32C session, for Velodyne packet captures (--format pcap)
 
