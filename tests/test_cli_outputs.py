@@ -117,7 +117,9 @@ def test_simulate_keeps_files_that_appear_in_its_output_folder(tmp_path, capsys,
         return original(session)
 
     monkeypatch.setattr(sim, "write_session_manifest", intruder)
-    line = one_line_error(capsys, ["simulate", "sample_configs/sim_demo.toml", "--out", str(out), *SIM_ARGS])
+    # The 3 s segments keep no ground truth: simulate warns of that first (its plan check).
+    line = one_line_error(capsys, ["simulate", "sample_configs/sim_demo.toml", "--out", str(out), *SIM_ARGS],
+                          warnings_before=True)
     assert "appeared" in line
     assert _snapshot(out) == {"notes.txt": b"the user's notes"}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["session"]

@@ -77,10 +77,19 @@ def _follow(proc, port: int, viser_port: int, browser, timeout_s: float) -> dict
     page.on("pageerror", lambda e: errors.append(str(e)))
     try:
         page.goto(f"http://127.0.0.1:{port}/live")
-        page.wait_for_function("/^[0-9]+\\.[0-9]$/.test(document.getElementById('prediction').textContent)",
+        # A number where the model stands behind the window, else "uncertain" with the 5-95 % range
+        # (a model trained on this tiny session is often unsure at the stream's rates).
+        page.wait_for_function("/^([0-9]+\\.[0-9]|uncertain)$/.test(document.getElementById('prediction').textContent)",
                                timeout=max(1000 * (deadline - time.monotonic()), 1000))
-        shown = float(page.text_content("#prediction"))
-        assert 0.0 <= shown <= 400.0
+        shown = page.evaluate("""() => ['prediction', 'error-prob', 'window-range']
+                                   .map(id => document.getElementById(id).textContent)""")
+        cutoff = _get_json(f"http://127.0.0.1:{port}/api/cutoff")["cutoff"]
+        if shown[0] == "uncertain":
+            assert float(shown[1]) >= cutoff - 0.005, shown
+            assert re.fullmatch(r"5–95 %: [\d.]+ – [\d.]+ mm/h", shown[2]), shown
+        else:
+            assert 0.0 <= float(shown[0]) <= 400.0 and float(shown[1]) <= cutoff + 0.005, shown
+            assert re.fullmatch(r"[\d.]+ – [\d.]+ mm/h", shown[2]), shown
         assert re.search(r"\d+\.\d fps", page.text_content("#status-line"))
         assert not errors, errors
     finally:

@@ -97,8 +97,13 @@ def test_panels_update_when_playback_moves(viewer: InspectorViewer, client: Vise
     labels = [a["text"] for a in fig["layout"]["annotations"]]
     for h in state.model().thresholds:
         assert f"h={h:g}" in labels
+    def cursor_x(fig: dict) -> float | None:
+        """The trace's time cursor: its one vertical line (the other shapes shade whole windows)."""
+        lines = [s for s in fig["layout"]["shapes"] if s.get("type") == "line" and s["x0"] == s["x1"]]
+        return lines[-1]["x0"] if lines else None
+
     trace = client.wait_for(lambda m: (f := plot(m, trace_uuid)) is not None
-                            and f["layout"]["shapes"][0]["x0"] == pytest.approx(t_rel), start=start)
+                            and cursor_x(f) == pytest.approx(t_rel), start=start)
     assert trace is not None
     pred = viewer.timeline.prediction_mmh[w]
     assert f"{pred:.1f} mm/h" in viewer.prediction_md.content
