@@ -5,6 +5,7 @@ targets and against the truth the simulator knows.
 Usage::
 
     python3 docs/prediction_rule.py                                    # the demo session, its default model
+    python3 docs/prediction_rule.py --depth 0 --degree 1 --prior firm  # the demo, tune's pick there
     python3 docs/prediction_rule.py --preset sample_configs/sim_primary.toml --seed 1
     python3 docs/prediction_rule.py --preset sample_configs/sim_secondary.toml --seed 1 \\
         --config sample_configs/secondary.toml
@@ -136,6 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--depth", type=int, default=None, help="tree depth (default: the config's)")
     ap.add_argument("--thresholds", default=None, help="level-order thresholds, mm/h (e.g. 18.6)")
     ap.add_argument("--degree", type=int, default=None, help="basis degree (default: the config's)")
+    ap.add_argument("--prior", choices=("paper", "firm"), default=None,
+                    help="weight prior (rainfall_core.model.selection.PRIOR_PRESETS; default: the config's)")
     ap.add_argument("--cutoff", type=float, default=0.25)
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
@@ -157,6 +160,10 @@ def main(argv: list[str] | None = None) -> int:
         config = config.with_tree(len(values).bit_length(), values)
     elif args.depth is not None:
         config = replace(config, depth=args.depth)
+    if args.prior is not None:
+        from rainfall_core.model.selection import PRIOR_PRESETS
+
+        config = replace(config, prior=PRIOR_PRESETS[args.prior])
     problem = build_problem(cfg, progress=True)
     model = config.build().fit(problem.X_train, problem.y_train, feature_names=list(problem.feature_names))
     rows: dict[str, list[np.ndarray]] = {k: [] for k in ("set", "truth", "target", "support_hi")}
