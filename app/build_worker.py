@@ -88,6 +88,17 @@ class BuildWorker:
             else:
                 self.board.update(key, *msg[1:])
 
+    def abandon(self) -> None:
+        """End the worker process now (the service is going away): a running build is not
+        finished, and the threads waiting for it get a :class:`DataError`; the next build would
+        start a fresh worker."""
+        with self._lock:
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            from rainfall_core.workers import stop_pool
+
+            stop_pool(pool)
+
     def close(self) -> None:
         """Stop the worker (waits for a running build) and the progress thread."""
         with self._lock:

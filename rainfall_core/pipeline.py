@@ -45,7 +45,15 @@ from rainfall_core.features.normalizer import SEED as MST_SEED
 from rainfall_core.features.normalizer import TABLE_VERSION as MST_VERSION
 from rainfall_core.features.normalizer import MstNormalizer
 from rainfall_core.features.windows import Windows, compute_windows, mean_over_windows, window_feature_names
-from rainfall_core.io.bags import Frame, ReadLoss, iter_clouds, read_float_topic, read_poses, topic_message_count
+from rainfall_core.io.bags import (
+    Frame,
+    ReadLoss,
+    iter_clouds,
+    read_float_topic,
+    read_poses,
+    topic_message_count,
+    verify_bag,
+)
 from rainfall_core.io.disdrometer import read_disdrometer_csv
 from rainfall_core.io.poses import PoseTrack
 from rainfall_core.io.session import Recording, Session, load_session
@@ -55,6 +63,7 @@ from rainfall_core.preprocess.ground_truth import centre_readings, filter_ground
 from rainfall_core.preprocess.noise import BackgroundModel, MapFilter, NoiseSettings, extract_label, load_map_cloud
 from rainfall_core.problem import RegressionProblem, make_problem
 from rainfall_core.progress import FrameCounter, ProgressArg, counter_of
+from rainfall_core.workers import cap_workers
 
 CACHE_VERSION = 1
 SPLIT_TRAIN, SPLIT_VAL = 0, 1
@@ -883,8 +892,13 @@ def _compute_all(cfg: DatasetConfig, *, progress: ProgressArg, scheduler: Any, w
             paths[name] = _cache_path(session, rec, cfg, keep=keep)
     if not todo:
         return out
+    if not cfg.allow_partial:  # a damaged bag stops the build now, naming the chunk (tolerant reads count it)
+        for name in todo:
+            verify_bag(session.recording(name).bag, topics={_source_topic(session, cfg.noise), session.topics.cloud})
     progress = _counted(progress, cfg, todo)
     n_workers = workers or cfg.workers or _default_workers(cfg, todo)
+    if scheduler is None:
+        n_workers = cap_workers(n_workers)  # local processes: one per CPU at most
     if scheduler is None and n_workers <= 1:
         for name, keep in todo.items():
             out[name] = compute_frame_features(session, name, cfg, progress=progress, keep=keep)
