@@ -579,6 +579,7 @@ class PlaybackView:
         with self._lock:
             if not self.frames:
                 return
+            self._first_load = False  # a moment chosen before the timeline is ready is kept when it comes
             self._show_frame(int(np.clip(self.index + n, 0, len(self.frames) - 1)), force_panels=True)
 
     def seek(self, t_s: float) -> None:
@@ -589,6 +590,7 @@ class PlaybackView:
             i = int(np.clip(np.searchsorted(self._frame_t, t_s), 0, len(self.frames) - 1))
             if i > 0 and abs(self._frame_t[i - 1] - t_s) < abs(self._frame_t[i] - t_s):
                 i -= 1
+            self._first_load = False  # the timeline arriving later must not move the view off this moment
             self._show_frame(i, force_panels=True)
 
     def _playback_loop(self) -> None:
@@ -652,8 +654,7 @@ class PlaybackView:
         self._show_status()
         if not self.compare_slots:
             self._update_colour_bar()
-        if self.client_id is not None:
-            self.viewer._view_moved(self)
+        self.viewer._view_moved(self)
         w = self.timeline.window_at(t) if self.timeline is not None else None
         if w != self.window_index or force_panels:
             self.window_index = w

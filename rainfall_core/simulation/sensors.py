@@ -47,6 +47,18 @@ Sources (VLS-128 User Manual 63-9483 Rev A; VLP-32C User Manual 63-9325; VLP-16 
 * ``pulse_length_m`` 0.75 m (5 ns): assumption, plausible 0.5-1.5 m;
 * ``window_loss``, ``window_spread``: wet exit window, assumptions (0 and 0: no source; plausible
   0-0.3 and 0-0.5).
+
+Ouster OS1-64 / OS1-128 (``os1-64``, ``os1-128``; OS1 datasheet; Ouster firmware user manual):
+beam altitudes and azimuths from the factory intrinsics of two units published with the Ouster
+SDK's test metadata (the JSON tables); all beams of a column fire at once; 1024 columns at 10 Hz
+(the default lidar mode ``1024x10``); ``min_range_m`` 0.8 and ``max_range_m`` 120 (datasheet: "0.8 m
+- 120 m @ 80 % reflective lambertian target"); ``range_10pct_m`` 40 ("0.8 m - 40 m @ 10 %", in
+100 klx sunlight: indoors it reaches farther, which changes only far targets); ``aperture_m``
+10 mm ("beam diameter exiting sensor"); divergence 0.13 deg (64 beams) and 0.18 deg (128) FWHM on
+both axes; one (strongest) return; ``range_noise_m`` 1.5 cm ("range repeatability SNR > 250:
++-1.5 cm"); the range field counts millimetres; the calibrated reflectivity byte is 0-100 for
+diffuse targets, so ``intensity_scale`` 100 and ``near_floor`` one step, 1/100 (the same rule as the
+Velodyne sensors'); ``pulse_length_m`` and ``dual_separation_m`` as above (assumptions).
 """
 
 from __future__ import annotations
@@ -63,7 +75,7 @@ import numpy as np
 from rainfall_core.config import Section
 from rainfall_core.errors import ConfigError
 
-SENSOR_NAMES = ("vls128", "vlp32c")
+SENSOR_NAMES = ("vls128", "vlp32c", "os1-64", "os1-128")
 RETURN_MODES = ("strongest", "last", "dual")
 
 
@@ -202,6 +214,15 @@ _FLOAT_KEYS = ("frame_rate_hz", "min_range_m", "max_range_m", "aperture_m", "div
 _RETIRED_KEYS = {"overlap_range_m": "near_floor", "overlap_exponent": "near_floor", "overlap_floor": "near_floor"}
 
 
+#: The Ouster OS1-64 / OS1-128 (sources in the module docstring).
+OUSTER_OS1 = {
+    name: {"azimuth_steps": 1024, "min_range_m": 0.8, "max_range_m": 120.0, "range_10pct_m": 40.0,
+           "aperture_m": 0.010, "divergence_h_rad": math.radians(div), "divergence_v_rad": math.radians(div),
+           "return_mode": "strongest", "intensity_scale": 100.0, "near_floor": 1.0 / 100.0,
+           "range_noise_m": 0.015, "distance_resolution_m": 0.001}
+    for name, div in (("os1-64", 0.13), ("os1-128", 0.18))}
+
+
 def _table(name: str) -> dict:
     text = resources.files("rainfall_core.simulation").joinpath("sensors").joinpath(f"{name}.json").read_text("utf-8")
     return json.loads(text)
@@ -221,6 +242,8 @@ def load_sensor(name: str, section: Section | None = None) -> SensorModel:
     defaults: dict = {"distance_resolution_m": float(tab.get("distance_resolution_m", 0.004))}
     if name == "vlp32c":
         defaults.update(max_range_m=200.0, intensity_scale=100.0, near_floor=1.0 / 100.0, range_10pct_m=80.0)
+    if name in OUSTER_OS1:
+        defaults.update(OUSTER_OS1[name])
     model = SensorModel(name=name, elevation_rad=el, azimuth_offset_rad=az, **defaults)
     if section is None:
         return model
