@@ -847,10 +847,12 @@ async function pollView() {
 function showViewStatus(v) {
   const e = v && v.estimate, m = v && v.match, b = v && v.building;
   const est = ui["view-estimate"];
-  est.textContent = e ? (e.mismatch ? "no estimate" : e.headline) : "";
-  est.classList.toggle("uncertain", Boolean(e && e.uncertain));
-  ui["view-kind"].textContent = e && e.kind_note ? `· ${e.kind_note}` : "";
+  // A model that does not match the view's settings gives no number: "no estimate" as soon as
+  // the settings differ, while the view's timeline still builds too (then the estimate is null).
   const mismatch = Boolean(m && !m.ok);
+  est.textContent = mismatch || (e && e.mismatch) ? "no estimate" : e ? e.headline : "";
+  est.classList.toggle("uncertain", Boolean(!mismatch && e && e.uncertain));
+  ui["view-kind"].textContent = e && e.kind_note ? `· ${e.kind_note}` : "";
   ui["view-mismatch"].hidden = !mismatch;
   if (mismatch) {
     ui["view-mismatch-note"].textContent = `${m.note[0].toUpperCase()}${m.note.slice(1)}.`;

@@ -97,8 +97,22 @@ def test_the_embedded_view_draws_points_without_scrolling(page, served) -> None:
     assert vivid.sum() > 500, f"only {vivid.sum()} coloured pixels: no points drawn"
 
 
+@pytest.fixture
+def restored_view(served):
+    """Afterwards the 10 m model is active and the view back at 10 m, also after a failure (the
+    next test starts from there)."""
+    state = served["state"]
+    first = state.active_model_id
+    yield
+    if state.active_model_id != first:
+        state.activate(first)
+    view = served["viewer"].primary
+    view.set_settings(crop_size_m=10.0, wait=False)
+    assert view.wait_ready(120)
+
+
 def test_a_crop_change_gives_the_mismatch_note_with_its_progress_then_a_matching_model_a_number(
-        page, served, monkeypatch) -> None:
+        page, served, restored_view, monkeypatch) -> None:
     import rainfall_core.pipeline as pipeline
 
     state, view = served["state"], _view_of_page(served)
@@ -131,8 +145,11 @@ def test_a_crop_change_gives_the_mismatch_note_with_its_progress_then_a_matching
     monkeypatch.setattr(pipeline, "frame_features", real)
     view.seek(t)
     # The mismatch note, no number: on the page and in the view's panel; the API says 409.
+    # The page's poll after the build: the note shown and nothing building any more (the note
+    # alone is there from the crop change on, while the timeline still builds).
+    page.wait_for_function("""() => !document.querySelector('#view-mismatch').hidden
+                                    && document.querySelector('#view-building').hidden""", timeout=20_000)
     note = page.locator("#view-mismatch-note")
-    note.wait_for(state="visible", timeout=20_000)
     assert "was trained with a 10 m box; the view shows 12 m" in note.inner_text()
     assert page.inner_text("#view-estimate") == "no estimate"
     assert "No estimate" in view.prediction_md.content and "mm/h**" not in view.prediction_md.content
@@ -163,8 +180,6 @@ def test_a_crop_change_gives_the_mismatch_note_with_its_progress_then_a_matching
     page.wait_for_function("document.querySelector('#view-estimate').textContent.includes('mm/h')", timeout=30_000)
     assert state.active_model_id == trained.id
     assert "Prediction" in view.prediction_md.content or "uncertain" in view.prediction_md.content
-    state.activate(first)
-    view.set_settings(crop_size_m=10.0)
 
 
 def test_at_a_set_point_change_the_headline_says_uncertain_and_the_trace_has_no_dip(page, served) -> None:
