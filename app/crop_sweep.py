@@ -18,12 +18,14 @@ progress (``/api/crop-sweep/{id}``).
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from app.jobs import Job, JobRegistry
+from app.progress import time_left_text
 from rainfall_core import settings as S
 from rainfall_core.errors import ConfigError, DataError
 
@@ -96,18 +98,25 @@ class CropSweeps:
         def work() -> None:
             base = self.state.default_settings(job.session_id)
             active = self.state.model() if self.state.active_model_id else None
-            config = ModelConfig(source="crop sweep")  # the paper's primary tree, or the active one's
-            if active is not None:
-                config = ModelConfig(degree=int(getattr(active.model, "degree", config.degree)),
-                                     source="crop sweep").with_tree(active.depth, list(active.thresholds))
+            # the paper's primary tree, or the active one's
+            config = (ModelConfig.like(active.model, source="crop sweep") if active is not None
+                      else ModelConfig(source="crop sweep"))
+            t0, n = time.monotonic(), len(job.sizes_m)
             for k, size in enumerate(job.sizes_m):
                 settings = self.state.validate_settings(base.with_overrides(crop_size_m=size, **job.gate))
-                job.stage = f"{size:g} m: building features"
-                problem = self.state.problem(settings)
-                job.stage = f"{size:g} m: training"
-                entry = self.state.train(config, settings, name=f"crop {size:g} m", activate=False)
-                job.rows.append(_row(size, problem, entry))
-                job.progress = (k + 1) / len(job.sizes_m)
+                where = f"{size:g} m ({k + 1} of {n})"
+
+                def report(fraction: float, stage: str, k: int = k, where: str = where) -> None:
+                    # the sizes' share of the sweep, each size's features and fit inside it
+                    done = max(job.progress, (k + min(1.0, fraction)) / n)
+                    left = time_left_text(t0, done)
+                    job.report(done, f"{where}: {stage}" + (f"; sweep{left}" if left else ""))
+
+                report(0.0, "building features")
+                entry = self.state.train(config, settings, name=f"crop {size:g} m", activate=False,
+                                         progress=report)
+                job.rows.append(_row(size, self.state.problem(settings), entry))
+                job.report((k + 1) / n, job.stage)
 
         with self._one_at_a_time:
             job.run(work)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import itertools
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Generic, Literal, TypeVar
 
@@ -51,6 +51,13 @@ class Job:
             self.status, self.stage, self.progress = "done", "done", 1.0
         finally:
             self.finished_s = time.time()
+
+
+def queue_note(jobs: Iterable[Job]) -> str:
+    """The stage of a job submitted now behind ``jobs`` that share its thread: "queued behind j1,
+    t2" naming the unfinished ones (plain "queued" when none is)."""
+    ahead = [j.id for j in jobs if j.status in ("queued", "running")]
+    return f"queued behind {', '.join(ahead)}" if ahead else "queued"
 
 
 J = TypeVar("J", bound=Job)

@@ -137,12 +137,17 @@ def _prepare(state: Any, startup: Startup, path: Path | None, loaded: tuple[Any,
             startup.report(0.05, "loading the model")
             model, extra = loaded
             settings = state.settings_from_model_extra(sid, extra)
-            entry = state.add_model(model, settings=settings, name=path.name, source="file", activate=True)
+            entry = state.add_model(model, settings=settings, name=path.name, source="file", activate=True,
+                                    record=state.record_from_model_extra(sid, extra, model))
             startup.model_ready = True
             say(f"model {path} (depth {model.depth}, thresholds {list(model.thresholds_)}); "
                 f"building its features in the background")
             startup.report(0.1, "building features")
-            problem = state.problem(settings)
+            from app.progress import following
+
+            with following(lambda: state.build_progress(settings),
+                           lambda p: startup.report(0.1 + 0.85 * p.fraction, f"building {p.text()}")):
+                problem = state.problem(settings)
             entry.metrics = evaluate(model, problem)
         else:
             settings = state.default_settings(sid)
@@ -152,7 +157,8 @@ def _prepare(state: Any, startup: Startup, path: Path | None, loaded: tuple[Any,
             entry = state.train(config, settings, name="default", progress=startup.report, activate=True)
             startup.model_ready = True
             try:
-                save_model(entry.model, stored, extra={"dataset": settings.as_dict(), "source": "rainfall serve"})
+                save_model(entry.model, stored,
+                           extra={"dataset": state.dataset_extra(entry), "source": "rainfall serve"})
                 say(f"stored the model as {stored}")
             except OSError as exc:
                 say(f"could not store the model in the session folder ({exc.strerror}); it is used for this run only")

@@ -29,7 +29,7 @@ import sys
 import threading
 import warnings
 from collections import OrderedDict
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -60,6 +60,7 @@ from rainfall_core.preprocess.exclusion import PointGate
 from rainfall_core.preprocess.ground_truth import centre_readings, filter_ground_truth
 from rainfall_core.preprocess.noise import BackgroundModel, MapFilter, NoiseSettings, extract_label, load_map_cloud
 from rainfall_core.problem import RegressionProblem, make_problem
+from rainfall_core.progress import FrameCounter, ProgressArg, counter_of
 from rainfall_core.workers import cap_workers
 
 CACHE_VERSION = 1
@@ -151,7 +152,7 @@ def _cache_path(session: Session, rec: Recording, cfg: DatasetConfig, kind: str 
     return root / kind / f"{safe}-{_cache_key(session, rec, cfg, keep)}.npz"
 
 
-def _noise_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *, progress: bool,
+def _noise_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *, progress: ProgressArg,
                      background_loss: ReadLoss | None = None) -> Callable[[Frame], np.ndarray]:
     """A function frame -> its rain-noise points (the frame is already cropped), then the point
     gate (exclusion boxes, intensity range) applied."""
@@ -162,7 +163,7 @@ def _noise_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *, pr
     return lambda f: gate.apply(extract(f))
 
 
-def _mode_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *, progress: bool,
+def _mode_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *, progress: ProgressArg,
                     background_loss: ReadLoss | None = None) -> Callable[[Frame], np.ndarray]:
     """A function frame -> its rain-noise points by the noise mode (the frame is already cropped).
 
@@ -200,7 +201,7 @@ def _mode_extractor(session: Session, rec: Recording, cfg: DatasetConfig, *, pro
     return lambda f: filt.remove(f.points, f.t_s)
 
 
-def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, progress: bool,
+def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, progress: ProgressArg,
                       workers: int = 1) -> BackgroundModel:
     """Occupancy pass over the recording (cached on disk like frame tables).
 
@@ -244,7 +245,7 @@ def _background_model(session: Session, rec: Recording, cfg: DatasetConfig, *, p
 
 
 def occupancy_chunk(session: Session, recording: str, cfg: DatasetConfig, start_s: float | None = None,
-                    stop_s: float | None = None, *, progress: bool = False) -> dict[str, Any]:
+                    stop_s: float | None = None, *, progress: ProgressArg = False) -> dict[str, Any]:
     """Voxel occupancy counts of the cloud messages with bag time in ``[start_s, stop_s)``:
     ``{"counts" (V,) int32, "frames", "lost", "notes"}`` (a process task of the occupancy pass)."""
     rec = session.recording(recording)
@@ -261,7 +262,7 @@ def occupancy_chunk(session: Session, recording: str, cfg: DatasetConfig, start_
 
 
 def _occupancy_in_chunks(session: Session, rec: Recording, cfg: DatasetConfig, workers: int, *,
-                         progress: bool) -> list[dict[str, Any]]:
+                         progress: ProgressArg) -> list[dict[str, Any]]:
     from rainfall_core.io.bags import bag_time_span_s
     from rainfall_core.workers import process_pool
 
@@ -278,13 +279,24 @@ def _occupancy_in_chunks(session: Session, rec: Recording, cfg: DatasetConfig, w
                 out.append(fut.result())
                 if bar is not None:
                     bar.update(1)
+                if isinstance(progress, FrameCounter):  # a chunk's frames of the occupancy pass
+                    progress.tick(int(out[-1]["frames"]), f"{rec.name}: background", force=True)
             return out
     finally:
         if bar is not None:
             bar.close()
 
 
-def _progress(it: Iterator[Frame], enabled: bool, desc: str, total: int | None = None) -> Iterator[Frame]:
+def _progress(it: Iterator[Frame], enabled: ProgressArg, desc: str, total: int | None = None) -> Iterator[Frame]:
+    """``it`` with progress: a tqdm bar (``enabled`` True), reports to a callback or a
+    :class:`~rainfall_core.progress.FrameCounter` (``desc`` the stage), or nothing. A bare
+    callback gets ``total`` as its total; a counter passed down knows its total already."""
+    counter = counter_of(enabled)
+    if counter is not None:
+        if counter is not enabled and total:
+            counter.add_total(total)
+        yield from counter.wrap(it, desc)
+        return
     if not enabled:
         yield from it
         return
@@ -295,10 +307,11 @@ def _progress(it: Iterator[Frame], enabled: bool, desc: str, total: int | None =
 
 
 def iter_noise_frames(session: Session, recording: Recording | str, cfg: DatasetConfig, *,
-                      progress: bool = False) -> Iterator[Frame]:
+                      progress: ProgressArg = False) -> Iterator[Frame]:
     """Cropped rain-noise points of each frame of ``recording``, streamed (bounded memory)."""
     rec = session.recording(recording) if isinstance(recording, str) else recording
     topic = _source_topic(session, cfg.noise)
+    progress = _counted(progress, cfg, {rec.name: None})
     extract = _noise_extractor(session, rec, cfg, progress=progress)
     any_points = False
     count = 0
@@ -314,12 +327,32 @@ def iter_noise_frames(session: Session, recording: Recording | str, cfg: Dataset
         raise BagError(f"{rec.bag}: topic {topic}: all {count} clouds are empty (0 points)")
 
 
-def noise_frames(session: Session, recording: Recording | str, cfg: DatasetConfig) -> list[Frame]:
+def _counted(progress: ProgressArg, cfg: DatasetConfig,
+             recordings: Mapping[str, Sequence[tuple[float, float]] | None]) -> ProgressArg:
+    """A callback ``progress`` as a :class:`~rainfall_core.progress.FrameCounter` whose total is
+    every frame the passes over ``recordings`` (name -> the kept ranges to featurize, None: every
+    frame) work on: the frames featurized, and every frame of the background pass unless it is
+    cached. One bar and one time left for the whole build; anything else is returned as it is."""
+    counter = counter_of(progress)
+    if counter is None or counter is progress:
+        return progress
+    session = cfg.session
+    for name, keep in recordings.items():
+        rec = session.recording(name)
+        counter.add_total(int(round(_frames_to_featurize(cfg, name, keep))))
+        if cfg.noise.mode == "background" and not (
+                cfg.cache and _cache_path(session, rec, cfg, kind="background").is_file()):
+            counter.add_total(topic_message_count(rec.bag, _source_topic(session, cfg.noise)))
+    return counter
+
+
+def noise_frames(session: Session, recording: Recording | str, cfg: DatasetConfig, *,
+                 progress: ProgressArg = False) -> list[Frame]:
     """All frames of ``recording`` as ``Frame(t_s, points)``: the cropped noise points (for the viewer).
 
     Loads the whole recording: meant for short recordings. For one frame use :func:`noise_frame`.
     """
-    return list(iter_noise_frames(session, recording, cfg))
+    return list(iter_noise_frames(session, recording, cfg, progress=progress))
 
 
 #: Cloud times per (bag, topic, bag version), most recently used last; at most TIMES_CACHE_BAGS.
@@ -412,7 +445,7 @@ def _selector(keep: Sequence[tuple[float, float]]) -> Callable[[float], bool]:
 
 def featurize_chunk(session: Session, recording: str, cfg: DatasetConfig, start_s: float | None = None,
                     stop_s: float | None = None, keep: Sequence[tuple[float, float]] | None = None, *,
-                    progress: bool = False) -> dict[str, Any]:
+                    progress: ProgressArg = False) -> dict[str, Any]:
     """Per-frame features of the messages of one recording with bag time in ``[start_s, stop_s)``.
 
     Frames whose time lies outside every range of ``keep`` (if given) are read but neither
@@ -438,7 +471,11 @@ def featurize_chunk(session: Session, recording: str, cfg: DatasetConfig, start_
     total = topic_message_count(rec.bag, topic) if progress and start_s is None and stop_s is None else None
     frames = iter_clouds(rec.bag, topic, start_s, stop_s, bounds=cfg.box.bounds, label_field=cfg.noise.label_field,
                          select=select, loss=loss)
-    for f in _progress(frames, progress, f"{rec.name}: features", total):
+    # A build's counter (``_counted``) counts the frames featurized: those outside ``keep`` come
+    # undecoded at almost no cost, and counting them would make the time left far too short.
+    counter = progress if isinstance(progress, FrameCounter) else None
+    stage = f"{rec.name}: features"
+    for f in (frames if counter is not None else _progress(frames, progress, stage, total)):
         messages += 1
         nonempty |= f.message_points > 0
         if f.points is None:
@@ -447,6 +484,8 @@ def featurize_chunk(session: Session, recording: str, cfg: DatasetConfig, start_
         ts.append(f.t_s)
         rows.append(frame_features(points, cfg.box, normalizer, cfg.frame_features))
         counts.append(len(points))
+        if counter is not None:
+            counter.tick(1, stage)
     return {"t_s": np.asarray(ts, dtype=np.float64),
             "values": np.asarray(rows, dtype=np.float64).reshape(len(ts), len(cfg.frame_features)),
             "n_points": np.asarray(counts, dtype=np.int64), "messages": messages, "nonempty": nonempty,
@@ -483,7 +522,7 @@ def _assemble(session: Session, recording: str, cfg: DatasetConfig, chunks: Sequ
 
 
 def compute_frame_features(session: Session, recording: str, cfg: DatasetConfig, *,
-                           progress: bool = False, keep: Sequence[tuple[float, float]] | None = None
+                           progress: ProgressArg = False, keep: Sequence[tuple[float, float]] | None = None
                            ) -> dict[str, np.ndarray]:
     """Per-frame features of one recording in one pass, uncached: ``{"t_s", "values", "n_points"}``.
 
@@ -531,7 +570,7 @@ def _load_cached(path: Path, n_features: int) -> dict[str, np.ndarray] | None:
     return out
 
 
-def problem_frame_features(cfg: DatasetConfig, recording: str, *, progress: bool = False
+def problem_frame_features(cfg: DatasetConfig, recording: str, *, progress: ProgressArg = False
                            ) -> tuple[dict[str, np.ndarray], bool]:
     """Per-frame features of the frames of one recording a problem file uses (those in the kept
     ranges: :func:`build_problem` featurizes no other), through the disk cache, in this process.
@@ -603,7 +642,7 @@ def _table(session: Session, rec: Recording, cfg: DatasetConfig, arrays: dict[st
 
 
 def frame_table(session: Session, recording: Recording | str, cfg: DatasetConfig, *,
-                progress: bool = False, workers: int | None = None) -> FrameTable:
+                progress: ProgressArg = False, workers: int | None = None) -> FrameTable:
     """The frame table of every frame of one recording (from the disk cache when possible,
     else computed in time chunks on ``workers`` processes, by default as many as pay off)."""
     rec = session.recording(recording) if isinstance(recording, str) else recording
@@ -700,7 +739,7 @@ def _default_workers(cfg: DatasetConfig, todo: dict[str, list[tuple[float, float
     return int(max(1, min(os.cpu_count() or 1, frames // MIN_FRAMES_PER_WORKER)))
 
 
-def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers: int | None,
+def _compute_all(cfg: DatasetConfig, *, progress: ProgressArg, scheduler: Any, workers: int | None,
                  kept_only: bool = False, names: Sequence[str] | None = None, hits: set[str] | None = None
                  ) -> dict[str, dict[str, np.ndarray]]:
     """Frame features of every selected recording (or of ``names``): cache hits first, the rest in parallel.
@@ -735,6 +774,7 @@ def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers:
     if not cfg.allow_partial:  # a damaged bag stops the build now, naming the chunk (tolerant reads count it)
         for name in todo:
             verify_bag(session.recording(name).bag, topics={_source_topic(session, cfg.noise), session.topics.cloud})
+    progress = _counted(progress, cfg, todo)
     n_workers = workers or cfg.workers or _default_workers(cfg, todo)
     if scheduler is None:
         n_workers = cap_workers(n_workers)  # local processes: one per CPU at most
@@ -761,15 +801,15 @@ def _compute_all(cfg: DatasetConfig, *, progress: bool, scheduler: Any, workers:
     return out
 
 
-def _bar(total: int, progress: bool, desc: str) -> Any:
-    if not progress:
+def _bar(total: int, progress: ProgressArg, desc: str) -> Any:
+    if not progress or counter_of(progress) is not None:
         return None
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="chunk", file=sys.stderr, dynamic_ncols=True)
 
 
-def _run_processes(cfg: DatasetConfig, tasks: list[_Task], n_workers: int, *, progress: bool
+def _run_processes(cfg: DatasetConfig, tasks: list[_Task], n_workers: int, *, progress: ProgressArg
                    ) -> list[dict[str, Any]]:
     """Results of ``tasks`` (in task order) from a pool of ``n_workers`` processes."""
     from concurrent.futures import as_completed
@@ -788,6 +828,8 @@ def _run_processes(cfg: DatasetConfig, tasks: list[_Task], n_workers: int, *, pr
                 results[futures[fut]] = fut.result()
                 if bar is not None:
                     bar.update(1)
+                if isinstance(progress, FrameCounter):  # a chunk's featurized frames, as the serial pass counts them
+                    progress.tick(len(results[futures[fut]]["t_s"]), "features", force=True)
     except BrokenProcessPool:
         # Worker processes could not start (e.g. a __main__ that spawn cannot re-import, as in an
         # interactive session): the same computation, in this process.
@@ -802,7 +844,7 @@ def _run_processes(cfg: DatasetConfig, tasks: list[_Task], n_workers: int, *, pr
     return [results[i] for i in range(len(tasks))]
 
 
-def _run_dask(cfg: DatasetConfig, tasks: list[_Task], scheduler: Any, *, progress: bool) -> list[dict[str, Any]]:
+def _run_dask(cfg: DatasetConfig, tasks: list[_Task], scheduler: Any, *, progress: ProgressArg) -> list[dict[str, Any]]:
     """Run on a Dask cluster. ``scheduler``: an address (``tcp://host:port``) or a ``distributed.Client``.
 
     The workers must see the bags at the same paths (a shared file system).
@@ -838,7 +880,7 @@ def _run_dask(cfg: DatasetConfig, tasks: list[_Task], scheduler: Any, *, progres
             client.close()
 
 
-def build_problem(cfg: DatasetConfig, *, progress: bool = True, scheduler: Any = None,
+def build_problem(cfg: DatasetConfig, *, progress: ProgressArg = True, scheduler: Any = None,
                   workers: int | None = None) -> RegressionProblem:
     """The regression problem of ``cfg``.
 

@@ -184,3 +184,47 @@ def test_faults_are_counted_and_a_dead_thread_is_unhealthy(pcap_session, model_f
         assert r.status_code == 503 and r.json()["status"] == "failed"
     finally:
         svc.stop()
+
+
+def test_a_model_trained_on_other_features_gives_no_live_estimate(pcap_session, tmp_path):
+    """The one rule of rainfall_core.model_match on the live stream: a model whose file says it
+    was trained with the session's rain-only topic (noise none) is not applied to the stream's
+    background-subtracted features; /api/live says why, no window has a posterior."""
+    from app.live.service import LiveService, load_live_model
+    from app.server import create_app
+    from app.server.routers import live as live_router
+    from app.state import InspectorState
+
+    rng = np.random.default_rng(1)
+    names = ["mean_count", "std_count", "mean_range", "std_range", "mean_mst", "std_mst"]
+    m = MixtureOfExperts(depth=0, max_iter=50).fit(rng.uniform(0, 9, (60, 6)), rng.uniform(0, 30, 60),
+                                                   feature_names=names)
+    path = tmp_path / "other.rfm"
+    save_model(m, path, extra={"dataset": {"crop_size_m": 10.0, "duration_s": 2.0, "step_s": 1.0, "noise": "none"}})
+    model, extra, name = load_live_model(str(path), None)
+    svc = LiveService(f"pcap:{pcap_session.recordings[0].bag}?rate=fast", model, extra, model_name=name,
+                      learn_s=1.0)
+    app = create_app(InspectorState(()))
+    live_router.attach(app, svc)
+    client = TestClient(app)
+    svc.start()
+    try:
+        assert _wait(lambda: svc.source.stats.ended and svc.runner.frames_done >= 95)
+        match = client.get("/api/live").json()["match"]
+        assert not match["ok"] and [d["key"] for d in match["differences"]] == ["noise"]
+        assert match["note"] == ("model other.rfm was trained with noise extraction 'none'; the stream makes "
+                                 "'background'")
+        steps = client.get("/api/live/trace", params={"since": -1}).json()["steps"]
+        assert steps and not any("posterior" in s for s in steps)
+    finally:
+        svc.stop()
+
+
+def test_the_live_views_estimate_is_a_number_only_below_the_cutoff():
+    from app.live.viewer import estimate_text
+
+    p = {"prediction_mmh": 12.34, "error_prob": 0.1, "band_lo_mmh": 2.0, "band_hi_mmh": 66.4}
+    assert estimate_text(p, 0.25) == "**12.3 mm/h** (error probability 10%)"
+    p["error_prob"] = 0.74
+    assert estimate_text(p, 0.25) == "**uncertain** (error probability 74%) · 5–95 %: 2.0–66.4 mm/h"
+    assert estimate_text(p, 0.8).startswith("**12.3 mm/h**")  # the cutoff is the shared one, not a constant

@@ -22,7 +22,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Run MODEL on every sample of PROBLEM and write CSV columns split, index, [t, source,] "
                     "target_mmh, prediction_mmh, error_prob, mean_mmh, std_mmh, weight_1..weight_M; or on every "
                     "window of SESSION's recordings and write the estimate topics as an MCAP file (--mcap).")
-    p.add_argument("model", type=Path, help="model file written by `rainfall train`")
+    p.add_argument("model", type=Path, help="model file written by rainfall train or tune")
     p.add_argument("data", type=Path, metavar="PROBLEM|SESSION",
                    help="regression problem file (.npz or .csv) with the model's features, or a session directory")
     p.add_argument("--out", type=Path, default=None, help="CSV file to write for a PROBLEM (atomically)")

@@ -29,9 +29,31 @@ from rainfall_core.errors import ConfigError
 DEFAULT_HOST = "127.0.0.1"
 
 
+#: ``rainfall serve --help`` (plain words).
+DESCRIPTION = """\
+Serve the inspector of a session: the web page with its API and the 3D view, in one process, on
+this machine only unless --host says otherwise.
+
+Without --model the model stored with the session (SESSION/model.rfm) is used; if there is none,
+the default model (depth 2, the paper's thresholds 20, 10, 40 mm/h) is trained from the
+session's features and stored there for the next start. The page and the 3D view answer at
+once; the features and the model are prepared behind them, with their progress on the page, in
+the view and here.
+
+With --live SOURCE the inspector follows a sensor stream instead (the /live page and the 3D
+view show each estimate as it comes).
+
+Examples:
+  rainfall serve SESSION_DIR                         then open http://localhost:8000/
+  rainfall serve SESSION_DIR --model tuned.rfm --host 0.0.0.0
+  rainfall serve --live "velodyne://127.0.0.1:2368?model=VLS-128" --model model.rfm
+  rainfall serve SESSION_DIR --live "pcap:run.pcap?rate=fast" --disdrometer serial:/dev/ttyUSB0 --record /data/demo-1
+"""
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("serve", help="serve the inspector (web page, API, 3D view) for a session",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("session", metavar="SESSION", nargs="?", default=None,
                    help="session directory (holds session.toml); optional with --live and --model")
     add_server_options(p)
@@ -109,7 +131,7 @@ def prepare_state(session_dir: str | Path, *, model_path: str | Path | None = No
     """
     from app.state import SESSION_MODEL_NAME, InspectorState
     from rainfall_core.io.session import load_session
-    from rainfall_core.model import ModelConfig, load_model, read_model_metadata, save_model
+    from rainfall_core.model import ModelConfig, read_model_metadata, save_model
 
     session = load_session(session_dir)
     state = InspectorState([session], progress=progress)
@@ -119,12 +141,11 @@ def prepare_state(session_dir: str | Path, *, model_path: str | Path | None = No
     if path is not None:
         if not path.is_file():
             raise ConfigError(f"{path}: model file not found")
-        model = load_model(path)
         settings = state.settings_from_model_extra(sid, read_model_metadata(path).get("extra", {}))
-        _log(f"model {path} (depth {model.depth}, thresholds {list(model.thresholds_)})")
         _log(f"building features ({_describe(settings)})")
-        state.problem(settings)
-        entry = state.add_model(model, settings=settings, name=path.name, source="file", activate=True)
+        state.problem(settings)  # before registering: the entry is evaluated on it
+        entry = state.add_model_file(path, session_id=sid, name=path.name, activate=True)
+        _log(f"model {path} (depth {entry.model.depth}, thresholds {list(entry.model.thresholds_)})")
         return state, entry
     settings = state.default_settings(sid)
     config = ModelConfig()  # the paper's primary settings
@@ -132,7 +153,7 @@ def prepare_state(session_dir: str | Path, *, model_path: str | Path | None = No
          f"{list(config.tree_thresholds)}) on {_describe(settings)}")
     entry = state.train(config, settings, name="default", progress=_stage_printer(), activate=True)
     try:
-        save_model(entry.model, stored, extra={"dataset": settings.as_dict(), "source": "rainfall serve"})
+        save_model(entry.model, stored, extra={"dataset": state.dataset_extra(entry), "source": "rainfall serve"})
         _log(f"stored the model as {stored}")
     except OSError as exc:
         _log(f"could not store the model in the session folder ({exc.strerror}); it is used for this run only")
@@ -270,7 +291,7 @@ def run_live(args: argparse.Namespace, *, before_serving=None) -> int:
     vehicle = getattr(args, "vehicle", None)  # demo --live: the simulated car
     if args.session is not None:
         state, _ = prepare_state(args.session, model_path=args.model)  # trains and stores a model if none
-        vehicle = state.session(state.session_ids()[0]).vehicle if vehicle is None else vehicle
+        vehicle = state.session(state.session_ids[0]).vehicle if vehicle is None else vehicle
     else:
         state = InspectorState(())
     try:
@@ -299,7 +320,7 @@ def serve_live(service, state, *, host: str, port: int, viser_port: int, exit_af
     sock = listen(host, port, "--port")
     viewer = fox = None
     try:
-        viewer = LiveViewer(service, host=host, port=viser_port)
+        viewer = LiveViewer(service, host=host, port=viser_port, cutoff=lambda: state.cutoff)
         app = create_app(state, viser_port=viewer.port)
         live_router.attach(app, service)
         if foxglove is not None:

@@ -197,9 +197,14 @@ class StreamingEstimator:
 
 
 def posterior_dict(model, X: np.ndarray, grid: np.ndarray | None) -> dict:
-    """JSON-able posterior of one window: prediction, error probability, gates, experts, pdf."""
+    """JSON-able posterior of one window: prediction, error probability, the mixture's 5-95 %
+    range (``band_lo_mmh``, ``band_hi_mmh``), gates, experts, pdf."""
+    from rainfall_core.timeline import BAND_QUANTILES, mixture_quantiles
+
     post = model.posterior(X)
     out: dict = {k: v[0].tolist() if v.ndim > 1 else float(v[0]) for k, v in post.record().items()}
+    band_lo, band_hi = mixture_quantiles(post, BAND_QUANTILES, support_mmh=post.support)
+    out["band_lo_mmh"], out["band_hi_mmh"] = float(band_lo[0]), float(band_hi[0])
     if grid is not None:
         out["grid_mmh"] = grid.tolist()
         out["pdf"] = post.pdf(grid)[0].tolist()

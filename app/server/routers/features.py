@@ -41,4 +41,5 @@ async def get_features(request: Request, session_id: str, recording: str, state:
                                       warnings=[empty] if empty else [])
 
     return await answer_when_built(request, state, ("features", settings, recording), "window features", build,
-                                   ready=state.timeline_ready(settings, recording))
+                                   ready=state.timeline_ready(settings, recording), settings=settings,
+                                   recording=recording)
