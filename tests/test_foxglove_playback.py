@@ -74,9 +74,10 @@ def test_the_time_cursor_drives_foxglove(sim_session_dir, model_file):  # noqa: 
                            timeout_s=60)
             t3 = float(tl.window_end_s[w + 40]) + 0.02
             _post(f"http://127.0.0.1:{port}/api/view", {"t_s": t3})
-            client.wait_for(lambda c: c.of(T.ESTIMATE_TOPIC)[-1][0] == round(float(tl.window_end_s[w + 40]) * 1e9),
-                            30)
-            assert client.of(T.NOISE_TOPIC)[-1][0] == round(float(tl.window_end_s[w + 40]) * 1e9)
+            # the view's frame is what Foxglove gets. (Its estimate is not asserted here: since issue 23's
+            # match rule a view whose settings differ from the model's shows none, and Foxglove follows it;
+            # the estimate of the cursor's moment is asserted above, with no view open.)
+            client.wait_for(lambda c: c.of(T.NOISE_TOPIC)[-1][0] == round(float(tl.window_end_s[w + 40]) * 1e9), 30)
         finally:
             viser.close()
     finally:
