@@ -61,6 +61,8 @@ class SimulatedParsivel:
     def send(self, t_s, rates) -> None:
         from rainfall_core.io.parsivel import format_telegram
         with self._lock:
+            if not self._port.is_open:  # closed at shutdown while the sensor thread still streams
+                return
             for t, r in zip(t_s, rates):
                 self._port.write(format_telegram(float(t), float(r)).encode("ascii"))
 
@@ -69,7 +71,8 @@ class SimulatedParsivel:
             return self.reader.poll()
 
     def close(self) -> None:
-        self._port.close()
+        with self._lock:  # not while the sensor thread writes a telegram
+            self._port.close()
 
 
 def start_simulator(preset_path: Path, host: str, port: int, position_port: int, stop: threading.Event,
