@@ -109,11 +109,12 @@ def ensure_sessions(args) -> dict[str, Path]:
 def real_frames(session_dir: Path, target: int) -> tuple[list[np.ndarray], int]:
     """(P, 3) rain points in the 10 m box of every k-th frame of each recording (about
     ``target`` frames in all) and k."""
+    from rainfall_core.dataset import DatasetConfig
     from rainfall_core.io.bags import iter_clouds, topic_message_count
-    from rainfall_core.pipeline import DatasetConfig, _source_topic
+    from rainfall_core.pipeline.sources import source_topic
 
     cfg = DatasetConfig.load(session_dir, crop_size_m=BOX.size_m)
-    topic = _source_topic(cfg.session, cfg.noise)
+    topic = source_topic(cfg.session, cfg.noise)
     total = sum(topic_message_count(rec.bag, topic) for rec in cfg.session.recordings)
     every = max(1, total // target)
     out = []
@@ -248,7 +249,8 @@ def bench_crossover(rng: np.random.Generator, real: list[np.ndarray], quick: boo
 
 def bench_all_in(primary: Path, baseline, quick: bool) -> None:
     from rainfall_core.features import frame as frame_module
-    from rainfall_core.pipeline import DatasetConfig, featurize_chunk
+    from rainfall_core.dataset import DatasetConfig
+    from rainfall_core.pipeline import featurize_chunk
 
     cfg = DatasetConfig.load(primary, cache=False)
     rate = cfg.session.frame_rate_hz
@@ -318,7 +320,8 @@ def available_parallelism(n: int = 20_000_000) -> float:
 
 
 def bench_workers(session_dir: Path, recording: str | None) -> None:
-    from rainfall_core.pipeline import DatasetConfig, _compute_all
+    from rainfall_core.dataset import DatasetConfig
+    from rainfall_core.pipeline.feature_build import featurize_recordings
 
     cfg = DatasetConfig.load(session_dir, cache=False)
     name = recording or cfg.session.recordings[0].name
@@ -333,7 +336,7 @@ def bench_workers(session_dir: Path, recording: str | None) -> None:
     for w in (1, 2):
         before = load_avg()
         t0, c0 = time.perf_counter(), cpu_s()
-        runs[w] = _compute_all(cfg, progress=False, scheduler=None, workers=w, names=(name,))[name]
+        runs[w] = featurize_recordings(cfg, progress=False, scheduler=None, workers=w, names=(name,))[name]
         runs[w]["_s"] = time.perf_counter() - t0
         print(f"  {w} worker(s): {runs[w]['_s']:.1f} s wall, {cpu_s() - c0:.1f} s CPU for {len(runs[w]['t_s'])} "
               f"frames (load average 1/5/15 min before: {before}; after: {load_avg()})")
@@ -343,15 +346,17 @@ def bench_workers(session_dir: Path, recording: str | None) -> None:
 
 
 def bench_skipped(sessions: dict[str, Path]) -> None:
-    from rainfall_core.pipeline import DatasetConfig, kept_ranges, topic_message_count, _source_topic
-    from rainfall_core.io.bags import cloud_times
+    from rainfall_core.dataset import DatasetConfig
+    from rainfall_core.io.bags import cloud_times, topic_message_count
+    from rainfall_core.pipeline import kept_ranges
+    from rainfall_core.pipeline.sources import source_topic
 
     print("== frames a problem file skips (outside the ground truth's kept ranges)")
     for label, path in sessions.items():
         cfg = DatasetConfig.load(path)
         total = kept = 0
         for rec in cfg.session.recordings:
-            topic = _source_topic(cfg.session, cfg.noise)
+            topic = source_topic(cfg.session, cfg.noise)
             t = cloud_times(rec.bag, topic) / 1e9
             ranges = kept_ranges(cfg.session, rec)
             total += topic_message_count(rec.bag, topic)

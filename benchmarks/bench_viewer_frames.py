@@ -29,7 +29,8 @@ def main() -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from app.viewer.frames import LazyFrames
     from rainfall_core.io.session import load_session
-    from rainfall_core.pipeline import DatasetConfig, frame_times_ns, noise_frames
+    from rainfall_core.dataset import DatasetConfig
+    from rainfall_core.pipeline import frame_times_ns, noise_frames
 
     session = load_session(args.session)
     rec = session.recordings[0]

@@ -245,11 +245,12 @@ def main() -> int:
               f"{np.polyfit(half[:, 0], half[:, 1], 1)[0]:+.2f} MB/min")
     # The recording: a valid session of every frame written before the disk filled.
     from rainfall_core import pipeline
+    from rainfall_core.dataset import DatasetConfig
     from rainfall_core.io.bags import iter_clouds
     from rainfall_core.io.session import load_session
     session = load_session(disk / "rec")
     n = sum(1 for _ in iter_clouds(session.recordings[0].bag, session.topics.cloud))
-    cfg = pipeline.DatasetConfig.load(disk / "rec", cache=False)
+    cfg = DatasetConfig.load(disk / "rec", cache=False)
     table = pipeline.frame_table(session, session.recordings[0].name, cfg, workers=1)
     print(f"[end] recording read back: {n} frames (status said {final['recording']['frames']}), "
           f"{len(session.recordings)} recording, disdrometer rows "

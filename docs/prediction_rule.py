@@ -142,9 +142,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cutoff", type=float, default=0.25)
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
+    from rainfall_core.dataset import DatasetConfig
     from rainfall_core.io.session import load_session
     from rainfall_core.model import ModelConfig, load_model_config
-    from rainfall_core.pipeline import DatasetConfig, build_problem, frame_table, table_windows
+    from rainfall_core.pipeline import build_problem, frame_table, table_windows
     from rainfall_core.simulation import load_preset
     from rainfall_core.simulation.cache import simulated_session
 

@@ -6,15 +6,18 @@ Functions that take ``progress`` accept ``True`` (a tqdm bar on stderr), ``False
 far, ``stage`` what runs (``features``, ``background``). :class:`FrameCounter` turns per-frame
 ticks into such calls, at most every :data:`REPORT_INTERVAL_S` (and once at the end), and sums
 several passes (recordings, the background pass and the feature pass) into one total.
+:func:`iter_progress` and :func:`chunk_bar` give a loop either kind of report.
 """
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any, TypeVar
 
-__all__ = ["ProgressArg", "ProgressFn", "FrameCounter", "REPORT_INTERVAL_S", "counter_of"]
+__all__ = ["ProgressArg", "ProgressFn", "FrameCounter", "REPORT_INTERVAL_S", "counter_of", "iter_progress",
+           "chunk_bar"]
 
 ProgressFn = Callable[[int, int, str], None]
 #: Most often a counter calls its callback (s).
@@ -72,3 +75,32 @@ def counter_of(progress: Any) -> FrameCounter | None:
     if callable(progress) and not isinstance(progress, bool):
         return FrameCounter(progress)
     return None
+
+
+def iter_progress(it: Iterator[T], enabled: ProgressArg, desc: str, total: int | None = None) -> Iterator[T]:
+    """``it`` (frames) with progress: a tqdm bar (``enabled`` True), reports to a callback or a
+    :class:`FrameCounter` (``desc`` the stage), or nothing. A bare callback gets ``total`` as its
+    total; a counter passed down knows its total already."""
+    counter = counter_of(enabled)
+    if counter is not None:
+        if counter is not enabled and total:
+            counter.add_total(total)
+        yield from counter.wrap(it, desc)
+        return
+    if not enabled:
+        yield from it
+        return
+    from tqdm import tqdm
+
+    with tqdm(it, desc=desc, unit="frame", total=total, file=sys.stderr, dynamic_ncols=True, leave=False) as bar:
+        yield from bar
+
+
+def chunk_bar(total: int, progress: ProgressArg, desc: str) -> Any:
+    """A tqdm bar of ``total`` chunks on stderr when ``progress`` is True, else None (a callback
+    or a counter is told by whoever finishes the chunks)."""
+    if not progress or counter_of(progress) is not None:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="chunk", file=sys.stderr, dynamic_ncols=True)

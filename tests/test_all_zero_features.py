@@ -10,7 +10,8 @@ from fastapi.testclient import TestClient
 from synthetic_session import Spec, write_session
 
 from app.cli import main
-from rainfall_core.pipeline import DatasetConfig, build_problem
+from rainfall_core.dataset import DatasetConfig
+from rainfall_core.pipeline import build_problem
 from rainfall_core.problem import load_problem
 
 WHOLE = [-60.0, -60.0, -60.0, 60.0, 60.0, 60.0]  # an exclusion box around every crop box

@@ -113,7 +113,7 @@ def restored_view(served):
 
 def test_a_crop_change_gives_the_mismatch_note_with_its_progress_then_a_matching_model_a_number(
         page, served, restored_view, monkeypatch) -> None:
-    import rainfall_core.pipeline as pipeline
+    from rainfall_core.pipeline import featurize
 
     state, view = served["state"], _view_of_page(served)
     first = state.active_model_id
@@ -121,13 +121,13 @@ def test_a_crop_change_gives_the_mismatch_note_with_its_progress_then_a_matching
     view.seek(t)
     page.wait_for_function("document.querySelector('#view-estimate').textContent.includes('mm/h')", timeout=20_000)
     # A slower feature build (2 ms more a frame), so that its progress can be watched.
-    real = pipeline.frame_features
+    real = featurize.frame_features
 
     def slower(*args, **kwargs):
         time.sleep(0.002)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(pipeline, "frame_features", slower)
+    monkeypatch.setattr(featurize, "frame_features", slower)
     # The crop box typed into the 3D view's panel, as a user does.
     frame = next(f for f in page.frames if f.url.startswith(served["viser_url"]))
     crop = frame.get_by_text("Crop box (m)", exact=True).locator("xpath=ancestor::div[1]/following-sibling::*//input")
@@ -142,7 +142,7 @@ def test_a_crop_change_gives_the_mismatch_note_with_its_progress_then_a_matching
     assert not view.ready.is_set() or view.timeline is None or view.timeline.settings.crop_size_m != 12.0
     assert _wait(lambda: view.ready.is_set() and view.timeline is not None
                  and view.timeline.settings.crop_size_m == 12.0, 120)
-    monkeypatch.setattr(pipeline, "frame_features", real)
+    monkeypatch.setattr(featurize, "frame_features", real)
     view.seek(t)
     # The mismatch note, no number: on the page and in the view's panel; the API says 409.
     # The page's poll after the build: the note shown and nothing building any more (the note

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from rainfall_core.dataset import DatasetConfig
 from rainfall_core.errors import ConfigError
 from rainfall_core.io.session import load_session
-from rainfall_core.pipeline import DatasetConfig, build_problem, noise_frame
+from rainfall_core.pipeline import build_problem, noise_frame
 from rainfall_core.preprocess.exclusion import ExclusionBox, PointGate, parse_gate
 
 BOX = [-5.0, 0.0, -1.0, 5.0, 5.0, 4.0]  # the left half of the default 10 m crop box

@@ -27,8 +27,9 @@ def _post(url: str, body: dict) -> dict:
 
 
 def test_the_time_cursor_drives_foxglove(sim_session_dir, model_file):  # noqa: F811
+    from rainfall_core.dataset import DatasetConfig
     from rainfall_core.model import load_model
-    from rainfall_core.pipeline import DatasetConfig, frame_table
+    from rainfall_core.pipeline import frame_table
     from rainfall_core.timeline import recording_timeline
 
     cfg = DatasetConfig.load(sim_session_dir, crop_size_m=10.0, duration_s=5.0)

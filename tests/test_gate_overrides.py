@@ -12,9 +12,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from rainfall_core import settings as S
+from rainfall_core.dataset import DatasetConfig
 from rainfall_core.errors import ConfigError
 from rainfall_core.io.session import load_session
-from rainfall_core.pipeline import DatasetConfig
 from rainfall_core.settings import DatasetSettings
 
 BOX = [-5.0, 0.0, -1.0, 5.0, 5.0, 4.0]  # the left half of the default 10 m crop box

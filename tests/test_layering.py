@@ -32,7 +32,15 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("formats", ("rainfall_core.io", "rainfall_core.problem")),
     ("preprocess", ("rainfall_core.preprocess",)),
     ("features", ("rainfall_core.features",)),
-    ("dataset pipeline", ("rainfall_core.dataset", "rainfall_core.pipeline", "rainfall_core.model_match")),
+    ("dataset", ("rainfall_core.dataset", "rainfall_core.model_match")),
+    # The pipeline's stages (rainfall_core/pipeline/), in the order a dataset runs through them.
+    ("pipeline: sources, cache, plan", ("rainfall_core.pipeline.sources", "rainfall_core.pipeline.table_cache",
+                                        "rainfall_core.pipeline.chunks", "rainfall_core.pipeline.ground_truth")),
+    ("pipeline: frames", ("rainfall_core.pipeline.noise_extraction", "rainfall_core.pipeline.frame_reader")),
+    ("pipeline: features", ("rainfall_core.pipeline.featurize", "rainfall_core.pipeline.feature_build")),
+    ("pipeline: tables and windows", ("rainfall_core.pipeline.frame_tables", "rainfall_core.pipeline.windows")),
+    ("pipeline: problem file", ("rainfall_core.pipeline.empty_features", "rainfall_core.pipeline.problem_file")),
+    ("pipeline", ("rainfall_core.pipeline",)),
     ("model", ("rainfall_core.model",)),
     ("evaluation and timeline", ("rainfall_core.evaluation", "rainfall_core.timeline",
                                  "rainfall_core.session_checks")),
@@ -164,8 +172,8 @@ def test_the_walk_sees_function_local_and_relative_imports(tmp_path) -> None:
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     assert cycles({"a": {"b"}, "b": set()}) == []
     graph = import_graph()
-    # pipeline imports the counting-noise estimate inside a function.
-    assert "rainfall_core.preprocess.counting_noise" in graph["rainfall_core.pipeline"]
+    # the problem file's stage imports the counting-noise estimate inside a function.
+    assert "rainfall_core.preprocess.counting_noise" in graph["rainfall_core.pipeline.problem_file"]
     # from rainfall_core import settings as S: the module, not the package.
     assert "rainfall_core.settings" in graph["rainfall_core.features.frame"]
     # a submodule of a package depends on that package's __init__ (it runs first) ...

@@ -54,6 +54,7 @@ def test_live_api_and_record(pcap_session, model_file, tmp_path):
     from app.server.routers import live as live_router
     from app.state import InspectorState
     from rainfall_core import pipeline
+    from rainfall_core.dataset import DatasetConfig
 
     pcap = pcap_session.recordings[0].bag
     csv = tmp_path / "disdro.csv"
@@ -97,7 +98,7 @@ def test_live_api_and_record(pcap_session, model_file, tmp_path):
     # The recording is a session the batch pipeline reads as is.
     rec = load_session(record)
     assert rec.topics.cloud == "/lidar/points" and rec.feature_defaults["noise"] == "background"
-    cfg = pipeline.DatasetConfig.load(record, duration_s=2.0, step_s=1.0, cache=False)
+    cfg = DatasetConfig.load(record, duration_s=2.0, step_s=1.0, cache=False)
     problem = pipeline.build_problem(cfg, progress=False, workers=1)
     assert problem.X_train.shape[0] >= 3 and np.all(np.isfinite(problem.X_train))
     # Beside the clouds, the estimate topics: read back with the mcap library, not the project's reader.

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from rainfall_core import pipeline
+from rainfall_core.dataset import DatasetConfig
 from rainfall_core.features import compute_windows
 from rainfall_core.io.bags import iter_clouds
 from rainfall_core.io.session import load_session
@@ -18,7 +19,7 @@ from rainfall_core.preprocess import CropBox
 @pytest.mark.parametrize("noise", ["label", "none"])
 def test_stream_equals_batch(sim_session_dir, noise, tmp_path):
     session = load_session(sim_session_dir)
-    cfg = pipeline.DatasetConfig.load(sim_session_dir, noise=noise, duration_s=2.0, step_s=1.0)
+    cfg = DatasetConfig.load(sim_session_dir, noise=noise, duration_s=2.0, step_s=1.0)
     cfg = dataclasses.replace(cfg, cache_dir=tmp_path)
     rec = session.recordings[0]
     table = pipeline.frame_table(session, rec, cfg)

@@ -8,9 +8,9 @@ from dataclasses import replace
 import pytest
 
 from rainfall_core import settings as S
+from rainfall_core.dataset import DatasetConfig
 from rainfall_core.errors import ConfigError
 from rainfall_core.io.session import load_session
-from rainfall_core.pipeline import DatasetConfig
 
 BOX = [-1.0, -1.0, -1.0, 1.0, 1.0, 1.0]
 

@@ -54,7 +54,7 @@ def test_only_the_keys_both_records_state_are_compared() -> None:
 
 
 def test_dataset_record_of_a_config_is_complete(sim_session_dir) -> None:
-    from rainfall_core.pipeline import DatasetConfig
+    from rainfall_core.dataset import DatasetConfig
 
     cfg = DatasetConfig.load(sim_session_dir, crop_size_m=12.0, exclude_boxes=[[0, 0, 0, 1, 1, 1]],
                              intensity_min=1.0, intensity_max=100.0)

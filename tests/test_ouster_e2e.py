@@ -82,6 +82,7 @@ def test_live_api_and_record_on_an_ouster_capture(ouster_session, model_file, tm
 
     from app.live.service import LiveService, load_live_model
     from rainfall_core import pipeline
+    from rainfall_core.dataset import DatasetConfig
     from rainfall_core.io.session import load_session
 
     model, extra, name = load_live_model(str(model_file), None)
@@ -101,7 +102,7 @@ def test_live_api_and_record_on_an_ouster_capture(ouster_session, model_file, tm
         svc.stop()
     rec = load_session(record)
     assert rec.sensor == "os1-64" and rec.feature_defaults["noise"] == "background"
-    cfg = pipeline.DatasetConfig.load(record, duration_s=2.0, step_s=1.0, cache=False)
+    cfg = DatasetConfig.load(record, duration_s=2.0, step_s=1.0, cache=False)
     problem = pipeline.build_problem(cfg, progress=False, workers=1)
     assert problem.X_train.shape[0] >= 3 and np.all(np.isfinite(problem.X_train))
     topics, _, _ = read_mcap(next((record / "bags" / "live").glob("*.mcap")))

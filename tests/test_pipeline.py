@@ -10,8 +10,18 @@ import pytest
 from synthetic_session import Spec, write_session
 
 import rainfall_core.pipeline as pipeline
+from rainfall_core.dataset import DatasetConfig
 from rainfall_core.errors import ConfigError, DataError
-from rainfall_core.pipeline import DatasetConfig, build_problem, frame_table, noise_frame, noise_frames
+from rainfall_core.pipeline import (
+    build_problem,
+    chunks,
+    feature_build,
+    featurize,
+    frame_table,
+    noise_extraction,
+    noise_frame,
+    noise_frames,
+)
 
 
 @pytest.fixture(scope="module")
@@ -77,12 +87,12 @@ def test_frame_features_are_cached_and_shared_across_durations(session, tmp_path
     cfg = cfg_of(session, tmp_path, duration_s=2.0)
     first = build_problem(cfg, progress=False)
     assert len(list((tmp_path / "frames").glob("*.npz"))) == 1
-    real = pipeline.compute_frame_features
+    real = feature_build.compute_frame_features
 
     def fail(*a, **k):
         raise AssertionError("frame features recomputed")
 
-    monkeypatch.setattr(pipeline, "compute_frame_features", fail)
+    monkeypatch.setattr(feature_build, "compute_frame_features", fail)
     again = build_problem(cfg, progress=False)
     assert_same_problem(first, again)
     longer = build_problem(dataclasses.replace(cfg, duration_s=4.0), progress=False)  # windows only
@@ -91,18 +101,18 @@ def test_frame_features_are_cached_and_shared_across_durations(session, tmp_path
         frame_table(session, "run", cfg)
     with pytest.raises(AssertionError, match="recomputed"):  # another crop box is another table
         build_problem(cfg_of(session, tmp_path, crop_size_m=8.0), progress=False)
-    monkeypatch.setattr(pipeline, "compute_frame_features", real)
+    monkeypatch.setattr(feature_build, "compute_frame_features", real)
     table = frame_table(session, "run", cfg)
     assert table.values.shape == (len(table.t_s), 4) and table.valid.sum() > 0
-    monkeypatch.setattr(pipeline, "compute_frame_features", fail)
+    monkeypatch.setattr(feature_build, "compute_frame_features", fail)
     assert_same_problem(first, build_problem(dataclasses.replace(cfg, cache_dir=tmp_path), progress=False))
 
 
 def test_problem_featurizes_only_the_frames_with_ground_truth(session, tmp_path, monkeypatch):
     """A problem file needs the kept frames only; it equals the problem built from every frame."""
     seen: list[int] = []
-    real = pipeline.frame_features
-    monkeypatch.setattr(pipeline, "frame_features",
+    real = featurize.frame_features
+    monkeypatch.setattr(featurize, "frame_features",
                         lambda points, *a, **k: seen.append(len(points)) or real(points, *a, **k))
     kept_only = build_problem(cfg_of(session, tmp_path / "a", duration_s=2.0), progress=False)
     n_kept = len(seen)
@@ -126,7 +136,7 @@ def test_time_chunks_cover_every_frame_once(session):
     edges = [None, *cuts, None]
     chunks = [pipeline.featurize_chunk(session, "run", cfg, edges[i], edges[i + 1]) for i in range(5)]
     assert sum(c["messages"] for c in chunks) == len(whole["t_s"]) and min(c["messages"] for c in chunks) > 0
-    joined = pipeline._assemble(session, "run", cfg, chunks)
+    joined = featurize.assemble(session, "run", cfg, chunks)
     for k in ("t_s", "values", "n_points"):
         np.testing.assert_array_equal(joined[k], whole[k])
     assert pipeline.chunk_bounds([(0, 10), (20, 30)], 4) == [5.0, 10.0, 25.0]
@@ -250,10 +260,10 @@ def test_background_occupancy_in_time_chunks_equals_one_pass(two, monkeypatch):
     gives the model of one serial pass: the same static voxels and frame count."""
     cfg = cfg_of(two, noise="background", cache=False)
     rec = two.recording("run")
-    serial = pipeline._background_model(two, rec, cfg, progress=False)
-    monkeypatch.setattr(pipeline, "MIN_FRAMES_PER_CHUNK", 5)  # several chunks of this short recording
-    parts = pipeline._occupancy_in_chunks(two, rec, cfg, 2, progress=False)
+    serial = noise_extraction.background_model(two, rec, cfg, progress=False)
+    monkeypatch.setattr(chunks, "MIN_FRAMES_PER_CHUNK", 5)  # several chunks of this short recording
+    parts = noise_extraction._occupancy_in_chunks(two, rec, cfg, 2, progress=False)
     assert len(parts) >= 4
-    chunked = pipeline._background_model(two, rec, cfg, progress=False, workers=2)
+    chunked = noise_extraction.background_model(two, rec, cfg, progress=False, workers=2)
     assert chunked.frames == serial.frames == sum(p["frames"] for p in parts)
     np.testing.assert_array_equal(chunked.static, serial.static)

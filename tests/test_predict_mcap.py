@@ -19,8 +19,9 @@ from rainfall_core.io.rostypes import ros2_typestore
 @pytest.fixture(scope="module")
 def model_file(sim_session_dir, tmp_path_factory):
     """The default model of the fixture session, saved with the dataset it was trained on."""
+    from rainfall_core.dataset import DatasetConfig
     from rainfall_core.model import ModelConfig, save_model
-    from rainfall_core.pipeline import DatasetConfig, build_problem
+    from rainfall_core.pipeline import build_problem
 
     cfg = DatasetConfig.load(sim_session_dir, crop_size_m=10.0, duration_s=5.0)
     problem = build_problem(cfg, progress=False, workers=1)
@@ -56,8 +57,9 @@ def _decode(ts, schema, data):
 
 
 def test_predict_session_writes_every_window_as_mcap(sim_session_dir, model_file, tmp_path, capsys):
+    from rainfall_core.dataset import DatasetConfig
     from rainfall_core.model import load_model
-    from rainfall_core.pipeline import DatasetConfig, frame_table
+    from rainfall_core.pipeline import frame_table
     from rainfall_core.timeline import recording_timeline
 
     out = tmp_path / "pred.mcap"

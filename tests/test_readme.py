@@ -31,9 +31,9 @@ import pytest
 from test_live_sources import PRESET as TINY_PRESET
 
 from app.cli import main
-from rainfall_core.dataset import resolver_for
+from rainfall_core.dataset import DatasetConfig, resolver_for
 from rainfall_core.model import MixtureOfExperts, save_model
-from rainfall_core.pipeline import DatasetConfig, build_problem
+from rainfall_core.pipeline import build_problem
 from rainfall_core.problem import save_problem
 
 ROOT = Path(__file__).resolve().parents[1]

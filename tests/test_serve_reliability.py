@@ -119,8 +119,8 @@ def _model_for(session: Path, path: Path) -> Path:
     """A model with the session's feature columns (fitted on made-up windows: serving it is what counts)."""
     import numpy as np
 
+    from rainfall_core.dataset import DatasetConfig
     from rainfall_core.model import ModelConfig, save_model
-    from rainfall_core.pipeline import DatasetConfig
 
     names = DatasetConfig.load(session).feature_names
     rng = np.random.default_rng(0)

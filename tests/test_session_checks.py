@@ -12,9 +12,10 @@ from pathlib import Path
 import pytest
 
 from app.cli import main
+from rainfall_core.dataset import DatasetConfig
 from rainfall_core.errors import ConfigError
 from rainfall_core.io.session import load_session
-from rainfall_core.pipeline import DatasetConfig, build_problem
+from rainfall_core.pipeline import build_problem
 from rainfall_core.session_checks import check_session
 
 REPO = Path(__file__).resolve().parents[1]

@@ -125,7 +125,8 @@ def test_bags_hold_every_frame_on_every_topic(session_dir: Path) -> None:
 
 
 def test_features_pipeline_reads_the_session_and_counts_rise_with_the_rate(session_dir: Path) -> None:
-    from rainfall_core.pipeline import DatasetConfig, compute_frame_features
+    from rainfall_core.dataset import DatasetConfig
+    from rainfall_core.pipeline import compute_frame_features
 
     s = load_session(session_dir)
     means = {}
@@ -141,7 +142,8 @@ def test_features_pipeline_reads_the_session_and_counts_rise_with_the_rate(sessi
 
 def test_the_shared_fixture_session_builds_a_regression_problem(sim_session_dir: Path) -> None:
     # What `rainfall features DIR` does, on the tiny session other parts' tests use.
-    from rainfall_core.pipeline import DatasetConfig, build_problem
+    from rainfall_core.dataset import DatasetConfig
+    from rainfall_core.pipeline import build_problem
 
     s = load_session(sim_session_dir)
     problem = build_problem(DatasetConfig.from_session(s, cache=False), progress=False)

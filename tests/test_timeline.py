@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from rainfall_core.dataset import DatasetConfig
 from rainfall_core.io.session import load_session
-from rainfall_core.pipeline import DatasetConfig, build_problem, frame_table
+from rainfall_core.pipeline import build_problem, frame_table
 from rainfall_core.timeline import disdrometer_trace, recording_timeline
 
 

@@ -13,10 +13,11 @@ import pytest
 from synthetic_session import Spec, write_session
 
 from app.cli import main
+from rainfall_core.dataset import DatasetConfig
 from rainfall_core.errors import ConfigError, DataError
 from rainfall_core.io.session import load_session
 from rainfall_core.io.truth import read_truth_csv
-from rainfall_core.pipeline import DatasetConfig, build_problem
+from rainfall_core.pipeline import build_problem
 from rainfall_core.problem import load_problem, make_problem, save_problem
 
 

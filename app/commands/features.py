@@ -48,9 +48,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rainfall_core.dataset import DatasetConfig
     from rainfall_core.errors import ConfigError
     from rainfall_core.fileio import check_output_file
-    from rainfall_core.pipeline import DatasetConfig, build_problem
+    from rainfall_core.pipeline import build_problem
     from rainfall_core.problem import save_problem
 
     out: Path = args.out

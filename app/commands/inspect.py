@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             _print(d)
         return 0
-    from rainfall_core.pipeline import DatasetConfig
+    from rainfall_core.dataset import DatasetConfig
     from rainfall_core.session_checks import check_session, format_check
 
     session = load_session(path)

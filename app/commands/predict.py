@@ -54,11 +54,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_session(args: argparse.Namespace) -> int:
+    from rainfall_core.dataset import DatasetConfig
     from rainfall_core.fileio import check_output_file
     from rainfall_core.io.prediction_mcap import file_sha256, model_dataset_overrides, write_prediction_mcap
     from rainfall_core.io.session import MANIFEST_NAME, load_session
     from rainfall_core.model import load_model, read_model_metadata
-    from rainfall_core.pipeline import DatasetConfig, frame_table
+    from rainfall_core.pipeline import frame_table
     from rainfall_core.timeline import disdrometer_trace, recording_timeline
 
     session = load_session(args.data)

@@ -159,7 +159,8 @@ def load_sensor_study(path: str | os.PathLike[str], *, cache_dir: str | os.PathL
 
 
 def _problem(session, cfg: SensorStudyConfig, frame_features: tuple[str, ...], progress: bool):
-    from rainfall_core.pipeline import DatasetConfig, build_problem
+    from rainfall_core.dataset import DatasetConfig
+    from rainfall_core.pipeline import build_problem
 
     f = cfg.features
     overrides = {"crop_size_m": f["crop_size_m"], "duration_s": f["duration_s"], "step_s": f["step_s"],

@@ -25,8 +25,8 @@ __all__ = ["planned_check"]
 def planned_check(preset: SimPreset, *, duration_s: float | None = None, step_s: float | None = None) -> SessionCheck:
     """The session checks of the session ``preset`` would write, at the dataset defaults (or the
     given window length and step). Reads and writes no bag; takes a fraction of a second."""
+    from rainfall_core.dataset import DatasetConfig
     from rainfall_core.io.session import DisdrometerSource, Recording, Session, Topics
-    from rainfall_core.pipeline import DatasetConfig
     from rainfall_core.session_checks import check_session
     from rainfall_core.simulation.disdrometer import RATE_COLUMN, TIME_COLUMN, write_disdrometer_csv
     from rainfall_core.simulation.session import frame_times, manifest_segments, plan_session, session_rain
