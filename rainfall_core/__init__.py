@@ -7,7 +7,8 @@ The library has no web or GUI imports. Subpackages:
 - ``rainfall_core.features``: per-frame features (count, intensity, range, normalized MST), windows.
 - ``rainfall_core.model``: polynomial basis, VB linear/logistic regression, mixture-of-experts tree.
 - ``rainfall_core.settings``: the one home of every user-facing setting (default, bounds, TOML).
-- ``rainfall_core.pipeline``: session -> frame tables -> regression problem (``build_problem``).
+- ``rainfall_core.pipeline``: session -> frame tables -> regression problem (``build_problem``),
+  one module per stage.
 - ``rainfall_core.timeline``: a recording's windows and posterior, as the inspector shows them.
 - ``rainfall_core.evaluation``: RMSE, uncertainty filter curves, calibration, PIT coverage; the
   experiments' JSON schema.

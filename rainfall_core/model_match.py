@@ -56,7 +56,7 @@ class Difference:
 
 
 def dataset_record(cfg: Any, feature_names: Sequence[str] | None = None) -> dict[str, Any]:
-    """The complete record of the features a :class:`rainfall_core.pipeline.DatasetConfig` makes.
+    """The complete record of the features a :class:`rainfall_core.dataset.DatasetConfig` makes.
 
     ``feature_names``: the window feature names (default ``cfg.feature_names``)."""
     gate = cfg.gate
