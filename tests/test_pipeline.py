@@ -14,7 +14,6 @@ from rainfall_core.dataset import DatasetConfig
 from rainfall_core.errors import ConfigError, DataError
 from rainfall_core.pipeline import (
     build_problem,
-    chunks,
     feature_build,
     featurize,
     frame_table,
@@ -22,6 +21,7 @@ from rainfall_core.pipeline import (
     noise_frame,
     noise_frames,
 )
+from rainfall_core.pipeline import chunks as work_plan  # the stage module (a test below names its time chunks "chunks")
 
 
 @pytest.fixture(scope="module")
@@ -261,7 +261,7 @@ def test_background_occupancy_in_time_chunks_equals_one_pass(two, monkeypatch):
     cfg = cfg_of(two, noise="background", cache=False)
     rec = two.recording("run")
     serial = noise_extraction.background_model(two, rec, cfg, progress=False)
-    monkeypatch.setattr(chunks, "MIN_FRAMES_PER_CHUNK", 5)  # several chunks of this short recording
+    monkeypatch.setattr(work_plan, "MIN_FRAMES_PER_CHUNK", 5)  # several chunks of this short recording
     parts = noise_extraction._occupancy_in_chunks(two, rec, cfg, 2, progress=False)
     assert len(parts) >= 4
     chunked = noise_extraction.background_model(two, rec, cfg, progress=False, workers=2)
