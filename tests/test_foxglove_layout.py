@@ -20,7 +20,9 @@ def test_layout_names_only_published_topics_and_fields():
     topics, paths = layout_topics(layout)
     assert {T.NOISE_TOPIC, T.BOXES_TOPIC} <= topics
     plotted = {p.split(".")[0] for p in paths}
-    assert plotted == {T.ESTIMATE_TOPIC, T.ERROR_TOPIC, T.GATES_TOPIC, T.EXPERTS_TOPIC, T.DISDROMETER_TOPIC}
+    assert plotted == {T.ESTIMATE_TOPIC, T.ERROR_TOPIC, T.GATES_TOPIC, T.EXPERTS_TOPIC, T.DISDROMETER_TOPIC,
+                       T.STATUS_TOPIC}
+    assert T.STATUS_TOPIC in paths  # why a moment has no estimate is shown, not left out
     for p in paths:
         topic, _, field = p.partition(".")
         if field:

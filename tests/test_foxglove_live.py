@@ -62,7 +62,7 @@ def test_live_pcap_replay_reaches_a_foxglove_client(pcap_session, model_file):  
         ads = {c["topic"]: c for c in client.channels.values()}
         assert ads[T.NOISE_TOPIC]["schemaName"] == "foxglove.PointCloud"
         assert ads[T.BOXES_TOPIC]["schemaName"] == "foxglove.SceneUpdate"
-        for topic in T.WINDOW_TOPICS:
+        for topic in (*T.WINDOW_TOPICS, T.STATUS_TOPIC):
             assert ads[topic]["encoding"] == "json" and ads[topic]["schemaName"] == T.json_schema(topic)["title"]
             assert json.loads(ads[topic]["schema"]) == T.json_schema(topic)
         # the cloud: float32 x y z intensity in the lidar frame, stamped with the revolution's time
@@ -88,6 +88,9 @@ def test_live_pcap_replay_reaches_a_foxglove_client(pcap_session, model_file):  
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/live/trace?since=-1", timeout=10) as r:
             steps = {round(s["t_s"] * 1e9): s for s in json.load(r)["steps"] if "posterior" in s}
         assert steps[t_est]["posterior"]["prediction_mmh"] == est["rate_mmh"]
+        # and the status of that step says it has an estimate (the model matches the stream)
+        status = client.wait_for(lambda c: [m for t, m in c.of(T.STATUS_TOPIC) if t == t_est], 10)[-1]
+        assert status["has_estimate"] is True and status["reason"] == "" and status["differing"] == []
     finally:
         if client is not None:
             client.close()

@@ -13,7 +13,9 @@ and fields in each):
   and the window's target;
 * the error probability with the uncertainty filter's cutoff;
 * the gate probabilities and the expert weights (one line per gate / expert);
-* the latest estimate as a message (every field, with the window it belongs to).
+* the latest estimate as a message (every field, with the window it belongs to) and, beside it,
+  the estimate status (live only): whether the moment shown has an estimate and, if not, why
+  (a model trained with other settings than the view's or the stream's).
 
 Regenerate the shipped file with ``python3 -m app.foxglove.layout > sample_configs/foxglove-layout.json``.
 """
@@ -78,10 +80,14 @@ def build_layout():
         show_legend=True, legend_display="top", x_axis_val="timestamp", min_y_value=0.0, max_y_value=1.0))
     latest = fl.RawMessagesPanel(title="Latest estimate", config=fl.RawMessagesConfig(
         topic_path=T.ESTIMATE_TOPIC, expansion="all"))
+    status = fl.RawMessagesPanel(title="Estimate status (why there is no estimate)", config=fl.RawMessagesConfig(
+        topic_path=T.STATUS_TOPIC, expansion="all"))
+    messages = fl.SplitContainer(direction="row", items=[
+        fl.SplitItem(proportion=1, content=latest), fl.SplitItem(proportion=1, content=status)])
     right = fl.SplitContainer(direction="column", items=[
         fl.SplitItem(proportion=3, content=rate), fl.SplitItem(proportion=2, content=error),
         fl.SplitItem(proportion=2, content=gates), fl.SplitItem(proportion=2, content=experts),
-        fl.SplitItem(proportion=2, content=latest)])
+        fl.SplitItem(proportion=2, content=messages)])
     return fl.Layout(content=fl.SplitContainer(direction="row", items=[
         fl.SplitItem(proportion=3, content=three_d), fl.SplitItem(proportion=2, content=right)]))
 

@@ -1,7 +1,8 @@
 """The live stream of ``rainfall serve --live SOURCE --foxglove PORT`` published to Foxglove.
 
 :class:`LiveFoxglove` follows the live runner on its own thread (``runner.trace`` long polls, so
-it never holds up a frame): every window step's estimate topics, the newest noise cloud with each
+it never holds up a frame): every window step's estimate topics (or, for a step without one, the
+status topic saying why: a model trained with other settings than the stream's), the newest noise cloud with each
 new frame (a client that cannot keep up gets the newest cloud, never a backlog), the disdrometer
 readings as they come, the crop box, and the operator's problems as Foxglove status messages.
 """
@@ -68,12 +69,20 @@ class LiveFoxglove:
     def _window(self, step: dict) -> None:
         from rainfall_core import settings as S
         from rainfall_core.io import estimate_topics as T
+        from rainfall_core.model_match import mismatch_note
 
         post = step.get("posterior")
+        stamp = int(round(step["t_s"] * 1e9))
+        name, mismatch = self.service.model_name, self.service.mismatch
         if post is None or "expert_means_mmh" not in post:
+            reason = (mismatch_note(name, mismatch, shown="the stream makes") if mismatch
+                      else "no estimate for this step")
+            self.publisher.status(T.status_fields(has_estimate=False, model_id=name, reason=reason,
+                                                  differing=[d.what for d in mismatch]), stamp)
             return
         fields = T.window_fields(T.live_row(post, self.support), thresholds_mmh=self.model.thresholds_,
                                  expert_ranges_mmh=self.model.expert_ranges_, support_mmh=self.support,
                                  window_center_s=float(step.get("window_t_s") or step["t_s"]),
                                  window_duration_s=self.service.settings.duration_s, cutoff=S.CUTOFF.default)
-        self.publisher.window(fields, int(round(step["t_s"] * 1e9)))
+        self.publisher.window(fields, stamp)
+        self.publisher.status(T.status_fields(has_estimate=True, model_id=name), stamp)

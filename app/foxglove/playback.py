@@ -4,7 +4,9 @@ The inspector's time cursor drives it: when the 3D view's primary view shows a f
 stepping, or moved by a click on the page through ``POST /api/view``) and when ``POST /api/view``
 moves the cursor with no 3D view open, :class:`SessionFoxglove` publishes that moment: the
 frame's noise cloud, the crop and exclusion boxes of the view's settings, the estimate topics of
-the newest window complete at that time (the timeline of the active model), the disdrometer
+the newest window complete at that time (the timeline of the active model) where the page shows a
+number for it, the status topic saying whether it does and why not (a view whose settings differ
+from the model's training settings gets no estimate but the page's note), the disdrometer
 readings since the last moment shown (only the latest after a jump), and the Foxglove app's clock
 (``broadcast_time``). Messages carry the recording's own times. The work is done on its own
 thread from a one-slot mailbox, so a view never waits for Foxglove and a fast playback publishes
@@ -127,7 +129,6 @@ class SessionFoxglove:
         return settings if settings is not None else self.state.default_settings(self.session_id)
 
     def _publish(self, recording: str, settings, frames, index: int, timeline) -> None:
-        from rainfall_core import settings as S
         from rainfall_core.io import estimate_topics as T
 
         self._recording, self._settings = recording, settings
@@ -142,21 +143,40 @@ class SessionFoxglove:
             self._boxes_key = (recording, settings)
         pub.boxes_due(stamp)
         pub.cloud(frame.points, stamp)
-        if timeline is not None and timeline.model_id is not None:
-            w = timeline.window_at(t)
-            if w is not None and np.isfinite(timeline.prediction_mmh[w]):
-                model = self.state.model(timeline.model_id).model
-                from rainfall_core.timeline import POSTERIOR_KEYS
-                row = {k: np.asarray(getattr(timeline, k))[w] for k in POSTERIOR_KEYS}
-                fields = T.window_fields(row, thresholds_mmh=model.thresholds_,
-                                         expert_ranges_mmh=model.expert_ranges_, support_mmh=tuple(model.support),
-                                         window_center_s=float(timeline.window_t_s[w]),
-                                         window_duration_s=settings.duration_s, cutoff=S.CUTOFF.default,
-                                         target_mmh=float(timeline.target_mmh[w]))
-                pub.window(fields, int(round(float(timeline.window_end_s[w]) * 1e9)))
+        if timeline is None or timeline.model_id is None:
+            pub.status(T.status_fields(has_estimate=False, reason="no model loaded"), stamp)
+        else:
+            self._estimate(timeline, settings, t, stamp)
             self._readings(timeline, t)
         self._last_t = t
         self.published += 1
+
+    def _estimate(self, timeline, settings, t: float, stamp: int) -> None:
+        """The estimate topics of the newest window complete at ``t`` when the page shows a number
+        for it, and the status topic saying whether it does and, if not, why (the page's note:
+        :func:`app.estimate.window_estimate`)."""
+        from app.estimate import window_estimate
+        from rainfall_core.io import estimate_topics as T
+        from rainfall_core.timeline import POSTERIOR_KEYS
+
+        pub, model_id = self.publisher, timeline.model_id
+        cutoff = float(self.state.cutoff)
+        w = timeline.window_at(t)
+        est = window_estimate(timeline, w, cutoff) if w is not None else None
+        if est is None or not est.has_number:
+            reason = ("no window is complete at this moment" if est is None
+                      else est.mismatch or "the model gives no number for this window")
+            pub.status(T.status_fields(has_estimate=False, model_id=model_id, reason=reason,
+                                       differing=[d.what for d in timeline.mismatch]), stamp)
+            return
+        model = self.state.model(model_id).model
+        row = {k: np.asarray(getattr(timeline, k))[w] for k in POSTERIOR_KEYS}
+        fields = T.window_fields(row, thresholds_mmh=model.thresholds_, expert_ranges_mmh=model.expert_ranges_,
+                                 support_mmh=tuple(model.support), window_center_s=est.window_t_s,
+                                 window_duration_s=settings.duration_s, cutoff=cutoff,
+                                 target_mmh=float(timeline.target_mmh[w]))
+        pub.window(fields, int(round(est.window_end_s * 1e9)))
+        pub.status(T.status_fields(has_estimate=True, model_id=model_id), stamp)
 
     def _readings(self, timeline, t: float) -> None:
         ts, raw = np.asarray(timeline.disdro_t_s, float), np.asarray(timeline.disdro_raw_mmh, float)

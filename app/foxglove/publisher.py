@@ -10,7 +10,9 @@ protocol the Foxglove app connects to ("Open connection" -> Foxglove WebSocket -
   cubes), sent again every few seconds so that a client connecting later sees them;
 * ``/rainfall/estimate``, ``/rainfall/error_probability``, ``/rainfall/gate_probabilities``,
   ``/rainfall/expert_weights``, ``/rainfall/disdrometer``: JSON with the JSON schemas of
-  ``estimate_topics.json_schema`` (schema names ``rainfall_msgs/RainEstimate`` ...).
+  ``estimate_topics.json_schema`` (schema names ``rainfall_msgs/RainEstimate`` ...);
+* ``/rainfall/estimate_status``: JSON, at every moment shown: whether an estimate of it is
+  published and, if not, why (a model trained with other settings than the view's: the page's note).
 
 Every message is logged at the sensor's time (``log_time``) and carries it (``timestamp``).
 Operator problems (a silent sensor, refused packets) go out as Foxglove status messages.
@@ -85,7 +87,7 @@ class FoxglovePublisher:
         self.noise = PointCloudChannel(T.NOISE_TOPIC, context=self.context)
         self.boxes = SceneUpdateChannel(T.BOXES_TOPIC, context=self.context)
         self.json: dict[str, Any] = {}
-        for topic in (*T.WINDOW_TOPICS, T.DISDROMETER_TOPIC):
+        for topic in (*T.WINDOW_TOPICS, T.STATUS_TOPIC, T.DISDROMETER_TOPIC):
             schema = T.json_schema(topic)
             self.json[topic] = foxglove.Channel(
                 topic, schema=foxglove.Schema(name=schema["title"], encoding="jsonschema",
@@ -161,6 +163,12 @@ class FoxglovePublisher:
             for topic in T.WINDOW_TOPICS:
                 self.json[topic].log(T.json_message(fields[topic], stamp_ns), log_time=int(stamp_ns))
                 self._count(topic)
+
+    def status(self, fields: Mapping[str, Any], stamp_ns: int) -> None:
+        """Publish whether the moment ``stamp_ns`` has an estimate (``estimate_topics.status_fields``)."""
+        with self._lock:
+            self.json[T.STATUS_TOPIC].log(T.json_message(fields, stamp_ns), log_time=int(stamp_ns))
+            self._count(T.STATUS_TOPIC)
 
     def reading(self, t_s: float, rate_mmh: float) -> None:
         """Publish a disdrometer reading at its own time."""

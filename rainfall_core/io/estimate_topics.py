@@ -12,6 +12,14 @@ serve --foxglove``), into a ``--record`` session's bag and into ``rainfall predi
     /rainfall/gate_probabilities   rainfall_msgs/msg/GateProbabilities   JSON
     /rainfall/expert_weights       rainfall_msgs/msg/ExpertWeights       JSON
     /rainfall/disdrometer          rainfall_msgs/msg/RainRate            JSON
+    /rainfall/estimate_status      (live only)                           JSON (schema rainfall_msgs/EstimateStatus)
+
+``/rainfall/estimate_status`` says, at every moment the live WebSocket shows, whether an estimate
+of it is published and, when not, why: the inspector's rule (:mod:`rainfall_core.model_match`)
+shows no number from a model trained on features made another way, and Foxglove says so as the
+page does (``has_estimate`` false, ``reason`` the page's note, ``differing`` the settings that
+differ) instead of going silent. Bags and MCAP files hold only estimates a model stood behind, so
+they have no status topic.
 
 Every message is stamped with the sensor's time: an estimate with the time of the frame that
 completed its window (``window_end_s``; the window's centre is a field), a disdrometer reading with
@@ -37,12 +45,14 @@ ERROR_TOPIC = "/rainfall/error_probability"
 GATES_TOPIC = "/rainfall/gate_probabilities"
 EXPERTS_TOPIC = "/rainfall/expert_weights"
 DISDROMETER_TOPIC = "/rainfall/disdrometer"
+STATUS_TOPIC = "/rainfall/estimate_status"
 #: The frame every cloud and box is in (the sensor frame: x forward, y left, z up).
 FRAME_ID = "lidar"
 
 PACKAGE = "rainfall_msgs"
 
-#: Per topic: (message name, [(field, ROS 2 type, what it is)]). Types: float64, float64[], bool.
+#: Per topic: (message name, [(field, ROS 2 type, what it is)]). Types: float64, float64[], bool,
+#: string, string[].
 FIELDS: dict[str, tuple[str, list[tuple[str, str, str]]]] = {
     ESTIMATE_TOPIC: ("RainEstimate", [
         ("rate_mmh", "float64", "the prediction: the mixture's mode with the largest windowed mass, mm/h"),
@@ -74,6 +84,13 @@ FIELDS: dict[str, tuple[str, list[tuple[str, str, str]]]] = {
     ]),
     DISDROMETER_TOPIC: ("RainRate", [
         ("rate_mmh", "float64", "the disdrometer's rain rate, mm/h"),
+    ]),
+    STATUS_TOPIC: ("EstimateStatus", [
+        ("has_estimate", "bool", "an estimate of this moment is published on /rainfall/estimate"),
+        ("model_id", "string", "the model the estimate comes (or would come) from; empty without a model"),
+        ("reason", "string", "why there is no estimate (as the inspector page says it); empty when there is one"),
+        ("differing", "string[]", "the settings in which the model's training features and the features shown "
+                                  "differ (crop box, window duration, ...); empty when they match"),
     ]),
 }
 
@@ -111,7 +128,8 @@ def register_types(typestore: Any) -> Any:
 def json_schema(topic: str) -> dict[str, Any]:
     """The JSON schema of an estimate topic's live messages (``timestamp`` {sec, nsec} first)."""
     kinds: dict[str, dict[str, Any]] = {"float64": {"type": ["number", "null"]}, "bool": {"type": "boolean"},
-             "float64[]": {"type": "array", "items": {"type": ["number", "null"]}}}
+             "float64[]": {"type": "array", "items": {"type": ["number", "null"]}}, "string": {"type": "string"},
+             "string[]": {"type": "array", "items": {"type": "string"}}}
     name, fields = FIELDS[topic]
     props: dict[str, Any] = {"timestamp": {"type": "object", "description": "sensor time of the message",
                                            "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}}
@@ -157,6 +175,13 @@ def window_fields(row: Mapping[str, Any], *, thresholds_mmh: Sequence[float], ex
     }
 
 
+def status_fields(*, has_estimate: bool, model_id: str | None = None, reason: str = "",
+                  differing: Sequence[str] = ()) -> dict[str, Any]:
+    """The fields of :data:`STATUS_TOPIC` (``reason``: empty when there is an estimate)."""
+    return {"has_estimate": bool(has_estimate), "model_id": model_id or "", "reason": "" if has_estimate else reason,
+            "differing": [str(d) for d in differing]}
+
+
 def live_row(posterior: Mapping[str, Any], support_mmh: Sequence[float]) -> dict[str, Any]:
     """A live step's posterior (``rainfall_core.live.stream.posterior_dict``) as a timeline row,
     with the 5-95 % band from the mixture's exact CDF."""
@@ -197,6 +222,7 @@ def ros_message(typestore: Any, topic: str, fields: Mapping[str, Any], stamp_ns:
     for field, kind, _ in spec:
         v = fields[field]
         values[field] = (np.asarray(v, dtype=np.float64) if kind == "float64[]" else bool(v) if kind == "bool"
+                         else str(v) if kind == "string" else [str(x) for x in v] if kind == "string[]"
                          else float(v))
     return typestore.types[msgtype(topic)](header=make_header(typestore, stamp_ns, frame_id), **values)
 
