@@ -60,6 +60,10 @@ def test_the_simulated_sensor_streams_the_rain_reflectivity(tmp_path) -> None:
     thread = start_simulator(preset, "127.0.0.1", port, 0, stop)
     decoder = PacketDecoder(packet_format("VLS-128"), calibration=sensor_calibration(sensor))
     clouds: list[np.ndarray] = []
+    # The receive time only stands in for the packet's time until a position packet gives the hour;
+    # the points are what is asserted, so any increasing time does: the preset's start, 0.1 ms a
+    # packet (closer than the sensor sends them, so no revolution looks too long).
+    t0, received = load_preset(preset).start_time_s, 0
     deadline = time.monotonic() + 60.0
     try:
         while len(clouds) < 3 and time.monotonic() < deadline:
@@ -67,7 +71,8 @@ def test_the_simulated_sensor_streams_the_rain_reflectivity(tmp_path) -> None:
                 data = rx.recv(2048)
             except TimeoutError:
                 continue
-            rev = decoder.feed(time.time(), data)
+            rev = decoder.feed(t0 + 1e-4 * received, data)
+            received += 1
             if rev is not None:
                 clouds.append(rev[1])
     finally:
