@@ -58,7 +58,8 @@ def main() -> int:
             label = f"{d['duration_s']:g} s / {d['crop_size_m']:g} m / {'+'.join(d['platforms'])}"
             print(f"windows {label:<30} {b['seconds']:8.2f} s  ({b['n_train']} + {b['n_val']} windows)")
         trains = {rid: r["timing"]["train_s"] for rid, r in res["runs"].items() if r["same_as"] is None}
-        print(f"training {len(trains)} models             {sum(trains.values()):8.1f} s (sum; max {max(trains.values()):.1f} s)")
+        print(f"training {len(trains)} models             {sum(trains.values()):8.1f} s "
+              f"(sum; max {max(trains.values()):.1f} s)")
         for ff in t["frame_features"]:
             print(f"frame features at {ff['points']:5d} points  {1000 * ff['seconds_median']:8.2f} ms")
         inf = t["inference"]

@@ -44,8 +44,10 @@ from scipy.spatial.distance import cdist
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from rainfall_core.features import mst  # noqa: E402
-from rainfall_core.features import FRAME_FEATURES, MstNormalizer, emst_length, frame_features  # noqa: E402
+from rainfall_core.features import (  # noqa: E402
+    emst_length,
+    mst,  # noqa: E402
+)
 from rainfall_core.io.pointcloud2 import decode_pointcloud2, encode_pointcloud2  # noqa: E402
 from rainfall_core.io.rostypes import ros2_typestore  # noqa: E402
 from rainfall_core.preprocess import CropBox, crop  # noqa: E402
@@ -203,9 +205,9 @@ def bench_dense(rng: np.random.Generator, baseline, quick: bool) -> None:
         pts = clustered(rng, n)
         assert abs(emst_length(pts) - csgraph_dense(pts)) <= 1e-9 * max(csgraph_dense(pts), 1e-12)
         number = max(1, int((2e4 if quick else 1e5) / (n * n) * 50)) if n > 100 else (200 if quick else 1000)
-        t_new = best_of(lambda: emst_length(pts), repeats=5, number=number)
-        t_dense = best_of(lambda: csgraph_dense(pts), repeats=3, number=max(1, number // 4))
-        t_old = best_of(lambda: baseline.emst_length(pts), repeats=3, number=max(1, number // 4))
+        t_new = best_of(lambda pts=pts: emst_length(pts), repeats=5, number=number)
+        t_dense = best_of(lambda pts=pts: csgraph_dense(pts), repeats=3, number=max(1, number // 4))
+        t_old = best_of(lambda pts=pts: baseline.emst_length(pts), repeats=3, number=max(1, number // 4))
         worst = min(worst, t_dense / t_new)
         print(f"  n={n:5d}: new {t_new * 1e3:8.3f} ms | dense {t_dense * 1e3:8.3f} ms (x{t_dense / t_new:6.1f}) | "
               f"today {t_old * 1e3:8.3f} ms (today vs dense x{t_dense / t_old:5.2f})")
@@ -343,8 +345,8 @@ def bench_workers(session_dir: Path, recording: str | None) -> None:
 
 
 def bench_skipped(sessions: dict[str, Path]) -> None:
-    from rainfall_core.pipeline import DatasetConfig, kept_ranges, topic_message_count, _source_topic
     from rainfall_core.io.bags import cloud_times
+    from rainfall_core.pipeline import DatasetConfig, _source_topic, kept_ranges, topic_message_count
 
     print("== frames a problem file skips (outside the ground truth's kept ranges)")
     for label, path in sessions.items():

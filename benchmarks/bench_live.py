@@ -101,12 +101,15 @@ def cpu_part(n_frames: int, model, rate_mmh: float) -> dict:
                 t_base.append(time.process_time() - b0)
         skip = 12  # the background's learning second and the first window
         d, e = np.array(t_dec[skip:]) * 1e3, np.array(t_est[skip:]) * 1e3
-        out[mode] = {"frames": len(d), "points_per_frame": int(np.mean(n_pts[skip:])), "packets_per_frame": len(frames[0][0]),
-                     "decode_ms_mean": round(float(d.mean()), 1), "decode_ms_p95": round(float(np.percentile(d, 95)), 1),
+        out[mode] = {"frames": len(d), "points_per_frame": int(np.mean(n_pts[skip:])),
+                     "packets_per_frame": len(frames[0][0]),
+                     "decode_ms_mean": round(float(d.mean()), 1),
+                     "decode_ms_p95": round(float(np.percentile(d, 95)), 1),
                      "crop_noise_features_posterior_ms_mean": round(float(e.mean()), 1),
                      "total_ms_mean": round(float((d + e).mean()), 1),
                      "total_ms_p95": round(float(np.percentile(d + e, 95)), 1),
-                     "baseline_batch_frame_features_ms_mean": round(1e3 * float(np.mean(t_base[skip:])), 2) if t_base else None}
+                     "baseline_batch_frame_features_ms_mean":
+                         round(1e3 * float(np.mean(t_base[skip:])), 2) if t_base else None}
     return out
 
 
@@ -163,8 +166,8 @@ def run_part(run_s: float, model_path: str, preset: str, sender: str = "replay")
 
     udp, pos, http = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM), free_port()
     model, extra, name = load_live_model(model_path, None)
-    svc = LiveService(f"velodyne://127.0.0.1:{udp}?model=VLS-128&calibration=simulator&position_port={pos}", model, extra,
-                      model_name=name)
+    svc = LiveService(f"velodyne://127.0.0.1:{udp}?model=VLS-128&calibration=simulator&position_port={pos}", model,
+                      extra, model_name=name)
     app = create_app(InspectorState(()))
     app.state.live = svc
     app.include_router(live_router.router)
@@ -186,7 +189,8 @@ def run_part(run_s: float, model_path: str, preset: str, sender: str = "replay")
     runner = svc.runner
     try:
         while time.monotonic() < t_end:
-            with urllib.request.urlopen(f"http://127.0.0.1:{http}/api/live/trace?since={since}&wait_s=2", timeout=10) as r:
+            url = f"http://127.0.0.1:{http}/api/live/trace?since={since}&wait_s=2"
+            with urllib.request.urlopen(url, timeout=10) as r:
                 body = json.loads(r.read())
             got = time.monotonic()
             for s in body["steps"]:
@@ -202,7 +206,8 @@ def run_part(run_s: float, model_path: str, preset: str, sender: str = "replay")
                 next_rss += 10.0
             if sim.poll() is not None:  # a sender that died would make the run look idle, not slow
                 sender_log.seek(0)
-                raise SystemExit(f"bench_live: the sender exited early (code {sim.returncode}):\n{sender_log.read()[-2000:]}")
+                raise SystemExit(f"bench_live: the sender exited early (code {sim.returncode}):\n"
+                                 f"{sender_log.read()[-2000:]}")
     finally:
         sim.terminate()
         sim.wait(10)
@@ -225,7 +230,8 @@ def main() -> int:
     ap.add_argument("--child-sender", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.frames < 14 and not args.child_sender:
-        ap.error("--frames must be 14 or more: a revolution is complete only when the next begins, and the first 12 (background learning, first window) are not timed")
+        ap.error("--frames must be 14 or more: a revolution is complete only when the next begins, "
+                 "and the first 12 (background learning, first window) are not timed")
     if args.child_sender:
         replay_sender(int(args.child_sender[0]), int(args.child_sender[1]), float(args.child_sender[2]))
         return 0
@@ -241,7 +247,8 @@ def main() -> int:
         run = run_part(args.run_s, args.model, args.preset, args.sender)
         lat = np.array(run["lat"]) * 1e3
         st = run["status"]
-        print(f"[run] sender {args.sender}, {args.run_s:.0f} s loopback, frames {st['frames']}, dropped {st['frames_dropped']}, "
+        print(f"[run] sender {args.sender}, {args.run_s:.0f} s loopback, frames {st['frames']}, "
+              f"dropped {st['frames_dropped']}, "
               f"lost packets {st['source']['lost_packets']}, reordered {st['source']['reordered_packets']}, "
               f"fps {st['frame_rate_hz']}, service CPU {st['cpu_ms_per_frame']} ms/frame")
         print(f"[run] status at the end: {json.dumps(st)}")

@@ -18,8 +18,7 @@ import time
 
 import numpy as np
 
-from rainfall_core.model import MixtureOfExperts
-from rainfall_core.model import vb_logistic
+from rainfall_core.model import MixtureOfExperts, vb_logistic
 from rainfall_core.model._threads import single_blas_thread
 from rainfall_core.model.vb_logistic import VBLogisticRegression, jj_lambda
 

@@ -85,8 +85,8 @@ def bench_viser_push(n_points: int, n_frames: int = 40) -> float:
     """Frames/s of ``n_points``-point clouds (positions + intensity colours, the viewer's path),
     counted when a connected client has received them."""
     import viser
-
     from viser_probe import ViserTestClient  # tests/viser_probe.py
+
     from app.viewer.scene import intensity_colors
 
     rng = np.random.default_rng(0)
@@ -281,7 +281,6 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
     from concurrent.futures import ThreadPoolExecutor
 
     import httpx
-
     from viser_probe import ViserTestClient  # tests/viser_probe.py
 
     port, vport = free_port(), free_port()
@@ -448,7 +447,8 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
         for kind in ("frame", "filter", "predict1", "predict100", "config", "models"):
             d = [1e3 * x for k, x, st in results if k == kind and st == 200]
             if d:
-                print(f"    {kind:10s} n={len(d):4d}  p50 {np.percentile(d, 50):7.1f} ms  p95 {np.percentile(d, 95):7.1f} ms")
+                print(f"    {kind:10s} n={len(d):4d}  p50 {np.percentile(d, 50):7.1f} ms  "
+                      f"p95 {np.percentile(d, 95):7.1f} ms")
         for e in sorted(set(errors))[:8]:
             print("    error:", e)
         for e in viewer_errors[:5]:
@@ -458,7 +458,8 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
               "202 until done)")
         workers = ", ".join(f"{_rss_mib(p):.0f}" for p in _children(proc.pid)) or "none"
         print(f"  server RSS: before {rss_before:.0f} MiB, peak {rss_peak[0]:.0f} MiB, after the viewers left "
-              f"{rss_after:.0f} MiB ({100 * (rss_after - rss_before) / rss_before:+.1f} %); child processes: {workers} MiB")
+              f"{rss_after:.0f} MiB ({100 * (rss_after - rss_before) / rss_before:+.1f} %); "
+              f"child processes: {workers} MiB")
         print(f"  load average during the load: {', '.join(f'{x:.1f}' for x in load_avg_during)}")
         return figures
     finally:
@@ -486,7 +487,8 @@ def main() -> int:
     ap.add_argument("--load-seconds", type=float, default=60.0)
     ap.add_argument("--rate", type=float, default=50.0, help="API requests per second of the load")
     ap.add_argument("--viewers", type=int, default=8)
-    ap.add_argument("--new-crop", type=float, default=14.5, help="crop box (m) whose features are built during the load")
+    ap.add_argument("--new-crop", type=float, default=14.5,
+                    help="crop box (m) whose features are built during the load")
     ap.add_argument("--busy-cores", type=int, default=0,
                     help="processes spinning on a core each during the load (a busy host; 1 on this 2-core machine)")
     ap.add_argument("--baseline-code", metavar="DIR", default=None,
@@ -506,9 +508,10 @@ def main() -> int:
                                      new_crop=args.new_crop, busy_cores=min(args.busy_cores, 4))
         if len(runs) == 2 and all(r.get("errors") is not None for r in runs.values()):
             b, n = runs["before"], runs["now"]
-            print("-- before -> now: keep-alive median {:.1f} -> {:.1f} ms; load p50 {:.1f} -> {:.1f} ms, p95 {:.1f} -> "
-                  "{:.1f} ms, errors {} -> {}".format(b["keepalive_median_ms"], n["keepalive_median_ms"], b["p50_ms"],
-                                                      n["p50_ms"], b["p95_ms"], n["p95_ms"], b["errors"], n["errors"]))
+            print("-- before -> now: keep-alive median {:.1f} -> {:.1f} ms; load p50 {:.1f} -> {:.1f} ms, "
+                  "p95 {:.1f} -> {:.1f} ms, errors {} -> {}".format(
+                      b["keepalive_median_ms"], n["keepalive_median_ms"], b["p50_ms"], n["p50_ms"], b["p95_ms"],
+                      n["p95_ms"], b["errors"], n["errors"]))
         print(f"load average at the end: {os.getloadavg()[0]:.1f}")
         now = runs["now"]
         ok = now.get("errors") == 0 and now.get("keepalive_median_ms", 1e9) < KEEPALIVE_REGRESSION_MS
@@ -558,14 +561,16 @@ def main() -> int:
 
         print("== retrain depth 2 from cached features (fit + evaluation + registration), median of 3")
         full, bare, n = bench_retrain(state, synth)
-        print(f"  synthetic, {n} windows: {full:5.2f} s (target <= 2)   bare fit {bare:5.2f} s   ratio {full / bare:.2f}")
+        print(f"  synthetic, {n} windows: {full:5.2f} s (target <= 2)   bare fit {bare:5.2f} s   "
+              f"ratio {full / bare:.2f}")
         if sessions:
             settings = state.default_settings(state.session_ids[0])
             t0 = time.perf_counter()
             state.problem(settings)
             print(f"  session features built once in {time.perf_counter() - t0:.1f} s (then cached)")
             full, bare, n = bench_retrain(state, settings)
-            print(f"  session, {n} windows: {full:5.2f} s (target <= 2)   bare fit {bare:5.2f} s   ratio {full / bare:.2f}")
+            print(f"  session, {n} windows: {full:5.2f} s (target <= 2)   bare fit {bare:5.2f} s   "
+                  f"ratio {full / bare:.2f}")
 
         if not args.skip_browsers:
             print("== 8 browser clients at once (page" + (" + embedded viser view" if viewer else "") + ")")

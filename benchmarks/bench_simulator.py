@@ -28,9 +28,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from rainfall_core.dsd import make_dsd  # noqa: E402
 from rainfall_core.simulation import load_preset, simulate_session  # noqa: E402
 from rainfall_core.simulation.frame import FrameSimulator, RawCloudOptions  # noqa: E402
-from rainfall_core.dsd import make_dsd  # noqa: E402
 from rainfall_core.simulation.rain import DetectionTable  # noqa: E402
 from rainfall_core.simulation.scene import make_scene  # noqa: E402
 from rainfall_core.simulation.sensors import load_sensor  # noqa: E402

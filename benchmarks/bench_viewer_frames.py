@@ -24,7 +24,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("session", type=Path)
     ap.add_argument("--frames", type=int, default=200, help="frames played after the first (default 200)")
-    ap.add_argument("--realtime", type=int, default=100, help="frames played at the frame rate afterwards (default 100)")
+    ap.add_argument("--realtime", type=int, default=100,
+                    help="frames played at the frame rate afterwards (default 100)")
     args = ap.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from app.viewer.frames import LazyFrames
