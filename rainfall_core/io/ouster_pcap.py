@@ -30,6 +30,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -38,8 +39,10 @@ from rainfall_core.io.frame import Frame, ReadLoss
 from rainfall_core.io.ouster import REASONS, OusterMetadata, decode_packets, load_metadata, packet_checks, packet_dtype
 from rainfall_core.io.pcap import CaptureBlocks, PcapDamageError, PcapHeader, read_header, scan_records
 from rainfall_core.io.pcap_index import (
+    CaptureIndex,
     _max_range,
     check_damage,
+    damage_fields,
     damage_problems,
     in_span,
     indexed_frame_at,
@@ -205,50 +208,24 @@ def iter_datagrams(path: str | os.PathLike[str], *, blocks: CaptureBlocks | None
 # The index
 
 
-@dataclass
-class OusterIndex:
-    """What one pass over an Ouster capture tells. Per frame (F,): ``t_s``, byte span
-    ``start``/``end``, ``packets``, ``frame_id``; refused packets (R,): ``refused`` record offsets,
-    ``refused_code`` (``io.ouster.REASONS``, 20 + the stream's reasons), ``refused_t_s``; damaged
-    places (D,) as the Velodyne index has them."""
+@dataclass(kw_only=True)
+class OusterIndex(CaptureIndex):
+    """What one pass over an Ouster capture tells (:class:`rainfall_core.io.pcap_index.CaptureIndex`),
+    with the sensor's metadata and each frame's ``frame_id`` (F,); ``refused_code`` is one of
+    ``io.ouster.REASONS`` or 20 + the stream's reasons."""
 
     meta: OusterMetadata
-    t_s: np.ndarray
-    start: np.ndarray
-    end: np.ndarray
-    packets: np.ndarray
     frame_id: np.ndarray
-    refused: np.ndarray
-    refused_code: np.ndarray
-    refused_t_s: np.ndarray
-    damage_record: np.ndarray
-    damage_offset: np.ndarray
-    damage_t_s: np.ndarray
-    damage_what: np.ndarray
-    damage_skipped: np.ndarray
-    counts: dict = field(default_factory=dict)
+
+    ARRAYS: ClassVar[tuple[str, ...]] = (*CaptureIndex.ARRAYS, "frame_id")
 
     @property
     def fmt(self) -> OusterMetadata:
         return self.meta
 
-    @property
-    def times_ns(self) -> np.ndarray:
-        return np.round(self.t_s * 1e9).astype(np.int64)
-
-    _ARRAYS = ("t_s", "start", "end", "packets", "frame_id", "refused", "refused_code", "refused_t_s",
-               "damage_record", "damage_offset", "damage_t_s", "damage_skipped")
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        out = {k: getattr(self, k) for k in self._ARRAYS}
-        out["damage_what"] = np.asarray(self.damage_what, dtype=str)
-        out["counts"] = np.array(json.dumps(self.counts))
-        return out
-
     @classmethod
     def from_arrays(cls, meta: OusterMetadata, a: dict[str, np.ndarray]) -> OusterIndex:
-        return cls(meta=meta, counts=json.loads(str(a["counts"])), damage_what=a["damage_what"],
-                   **{k: a[k] for k in cls._ARRAYS})
+        return cls(meta=meta, **cls.fields_of(a))
 
     def problems(self, path, start_s: float | None = None, stop_s: float | None = None) -> list[tuple[int, str]]:
         """``(frames lost, note)`` of the damaged places and refused packets in ``[start_s, stop_s)``."""
@@ -306,8 +283,7 @@ def ouster_index(path: str | os.PathLike[str], meta: OusterMetadata | None = Non
     key = hashlib.sha256(json.dumps([INDEX_VERSION, *ident]).encode()).hexdigest()[:20]
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in p.name)
     cache = cache_root() / "pcap-index" / f"ouster-{safe}-{key}.npz"
-    names = (*OusterIndex._ARRAYS, "damage_what", "counts")
-    arrays = load_arrays(cache, names)
+    arrays = load_arrays(cache, OusterIndex.saved_names())
     index = OusterIndex.from_arrays(meta, arrays) if arrays is not None else None
     if index is None:
         index = build_index(p, meta)
@@ -378,11 +354,7 @@ def build_index(path: str | os.PathLike[str], meta: OusterMetadata) -> OusterInd
         meta=meta, t_s=f[:, 0].copy(), start=f[:, 1].astype(np.int64), end=f[:, 2].astype(np.int64),
         packets=f[:, 3].astype(np.int64), frame_id=f[:, 4].astype(np.int64),
         refused=rf[:, 0].astype(np.int64), refused_code=rf[:, 1].astype(np.int8), refused_t_s=rf[:, 2].copy(),
-        damage_record=np.array([d[0] for d in b.damage], np.int64),
-        damage_offset=np.array([d[1] for d in b.damage], np.int64),
-        damage_t_s=np.array([_time_before(f, d[1]) for d in b.damage], np.float64),
-        damage_what=np.array([d[2] for d in b.damage], dtype=str),
-        damage_skipped=np.array([d[3] for d in b.damage], np.int64),
+        **damage_fields(b.damage, lambda offset: _time_before(f, offset)),
         counts={"records": b.records, "lidar_packets": n_lidar, "other_datagrams": int(sum(sizes.values())),
                 "other_records": r.other, "fragments_dropped": r.dropped, "refused": len(refused),
                 "truncated_end": b.truncated_end, "lost": stream.lost, "reordered": stream.reordered,

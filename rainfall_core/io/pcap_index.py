@@ -24,9 +24,10 @@ import json
 import os
 import threading
 from collections import OrderedDict
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -118,16 +119,16 @@ def _stream_checks(us: np.ndarray, az0: np.ndarray, az1: np.ndarray) -> np.ndarr
     return code
 
 
-@dataclass
-class PcapIndex:
-    """What one pass over a capture tells (see the module docstring). Arrays per revolution:
-    ``t_s`` (F,) time of its first packet, ``start``/``end`` (F,) its byte span, ``packets`` (F,).
-    ``refused`` (R,) byte offsets of the records of refused data packets, ``refused_code`` (R,)
-    why (``_REASONS``), ``refused_t_s`` (R,) when. ``damage_*`` (D,): record number, byte offset,
-    time before it and what is wrong with each damaged place; the scan went on after each at the
-    next plausible record."""
+@dataclass(kw_only=True)
+class CaptureIndex:
+    """The record one pass over a capture leaves, whatever the sensor (the base of
+    :class:`PcapIndex` and :class:`rainfall_core.io.ouster_pcap.OusterIndex`). Arrays per frame
+    (revolution): ``t_s`` (F,) time of its first packet, ``start``/``end`` (F,) its byte span,
+    ``packets`` (F,). ``refused`` (R,) byte offsets of the records of refused data packets,
+    ``refused_code`` (R,) why (the reader's reason codes), ``refused_t_s`` (R,) when. ``damage_*``
+    (D,): record number, byte offset, time before it and what is wrong with each damaged place;
+    the scan went on after each at the next plausible record. ``counts``: what the pass counted."""
 
-    product_id: int
     t_s: np.ndarray
     start: np.ndarray
     end: np.ndarray
@@ -142,29 +143,67 @@ class PcapIndex:
     damage_skipped: np.ndarray
     counts: dict = field(default_factory=dict)
 
-    @property
-    def fmt(self) -> PacketFormat:
-        return PRODUCT_IDS[self.product_id]
+    #: The numeric arrays saved with the index (``damage_what`` and ``counts`` are saved as text);
+    #: a reader's own per-frame arrays are added by its subclass.
+    ARRAYS: ClassVar[tuple[str, ...]] = ("t_s", "start", "end", "packets", "refused", "refused_code", "refused_t_s",
+                                         "damage_record", "damage_offset", "damage_t_s", "damage_skipped")
+
+    #: Scalars a reader saves beside the arrays (its subclass's fields).
+    SCALARS: ClassVar[tuple[str, ...]] = ()
+
+    @classmethod
+    def saved_names(cls) -> tuple[str, ...]:
+        """The names :meth:`arrays` writes (what a cache file must hold to be read back)."""
+        return (*cls.ARRAYS, "damage_what", "counts", *cls.SCALARS)
 
     @property
     def times_ns(self) -> np.ndarray:
         return np.round(self.t_s * 1e9).astype(np.int64)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        out = {k: getattr(self, k) for k in ("t_s", "start", "end", "packets", "refused", "refused_code",
-                                             "refused_t_s", "damage_record", "damage_offset", "damage_t_s",
-                                             "damage_skipped")}
+        """The index as named arrays (what the index cache file stores)."""
+        out = {k: getattr(self, k) for k in self.ARRAYS}
         out["damage_what"] = np.asarray(self.damage_what, dtype=str)
-        out["product_id"] = np.int64(self.product_id)
         out["counts"] = np.array(json.dumps(self.counts))
         return out
 
     @classmethod
+    def fields_of(cls, a: Mapping[str, np.ndarray]) -> dict[str, Any]:
+        """The constructor's keyword arguments of the common fields, from :meth:`arrays`' output."""
+        return {"counts": json.loads(str(a["counts"])), "damage_what": a["damage_what"],
+                **{k: a[k] for k in cls.ARRAYS}}
+
+
+def damage_fields(damage: Sequence[Sequence[Any]], time_at: Callable[[int], float]) -> dict[str, Any]:
+    """The ``damage_*`` fields of a :class:`CaptureIndex` from a scan's damaged places
+    ((record, byte offset, what, bytes skipped) each) and the time before a byte offset."""
+    return {"damage_record": np.array([d[0] for d in damage], np.int64),
+            "damage_offset": np.array([d[1] for d in damage], np.int64),
+            "damage_t_s": np.array([time_at(d[1]) for d in damage], np.float64),
+            "damage_what": np.array([d[2] for d in damage], dtype=str),
+            "damage_skipped": np.array([d[3] for d in damage], np.int64)}
+
+
+@dataclass(kw_only=True)
+class PcapIndex(CaptureIndex):
+    """What one pass over a Velodyne capture tells (see the module docstring and
+    :class:`CaptureIndex`); ``product_id`` names the sensor's packet format, ``refused_code``
+    is one of ``_REASONS``."""
+
+    product_id: int
+
+    SCALARS: ClassVar[tuple[str, ...]] = ("product_id",)
+
+    @property
+    def fmt(self) -> PacketFormat:
+        return PRODUCT_IDS[self.product_id]
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {**super().arrays(), "product_id": np.array(self.product_id, np.int64)}
+
+    @classmethod
     def from_arrays(cls, a: dict[str, np.ndarray]) -> PcapIndex:
-        return cls(product_id=int(a["product_id"]), counts=json.loads(str(a["counts"])),
-                   **{k: a[k] for k in ("t_s", "start", "end", "packets", "refused", "refused_code", "refused_t_s",
-                                        "damage_record", "damage_offset", "damage_t_s", "damage_what",
-                                        "damage_skipped")})
+        return cls(product_id=int(a["product_id"]), **cls.fields_of(a))
 
     def problems(self, path, start_s: float | None = None, stop_s: float | None = None) -> list[tuple[int, str]]:
         """``(revolutions lost, note)`` of the damaged places and refused packets with time in
@@ -236,8 +275,6 @@ def _index_path(path: Path) -> Path:
     return cache_root() / "pcap-index" / f"{safe}-{key}.npz"
 
 
-_INDEX_KEYS = ("t_s", "start", "end", "packets", "refused", "refused_code", "refused_t_s", "damage_record",
-               "damage_offset", "damage_t_s", "damage_what", "damage_skipped", "product_id", "counts")
 _INDEXES: OrderedDict[tuple, PcapIndex] = OrderedDict()
 _INDEX_LOCK = threading.Lock()
 
@@ -253,7 +290,7 @@ def pcap_index(path: str | os.PathLike[str], *, progress: bool = False) -> PcapI
             _INDEXES.move_to_end(ident)
             return hit
     cache = _index_path(p)
-    arrays = load_arrays(cache, _INDEX_KEYS)
+    arrays = load_arrays(cache, PcapIndex.saved_names())
     index = PcapIndex.from_arrays(arrays) if arrays is not None else None
     if index is None:
         index = build_index(p, progress=progress)
@@ -469,11 +506,7 @@ def build_index(path: str | os.PathLike[str], *, progress: bool = False) -> Pcap
         end=np.array(builder.ends, np.int64), packets=np.array(builder.counts, np.int64),
         refused=refused_off, refused_code=np.concatenate([r[1] for r in ref]) if ref else np.zeros(0, np.int8),
         refused_t_s=np.concatenate([r[2] for r in ref]) if ref else np.zeros(0),
-        damage_record=np.array([d[0] for d in b.damage], np.int64),
-        damage_offset=np.array([d[1] for d in b.damage], np.int64),
-        damage_t_s=np.array([time_at(d[1]) for d in b.damage], np.float64),
-        damage_what=np.array([d[2] for d in b.damage], dtype=str),
-        damage_skipped=np.array([d[3] for d in b.damage], np.int64),
+        **damage_fields(b.damage, time_at),
         counts={"records": b.records, "data_packets": builder.n_data, "position_packets": n_pos,
                 "other_packets": other, "refused": int(len(refused_off)), "truncated_end": b.truncated_end,
                 "lost": builder.lost, "gaps": builder.gaps})
