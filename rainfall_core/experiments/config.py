@@ -19,11 +19,8 @@ seed), static model and dataset parameters, and one or more sweeps, each varying
     [model.thresholds]             # ... unless given explicitly per depth (level order)
     depth_3 = [112.7, 47.0, 197.0, 21.2, 77.5, 152.5, 246.2]
 
-    [features]                     # static dataset parameters
-    duration_s = 10.0
-    crop_size_m = 10.0
-    step_s = 1.0
-    platforms = ["stationary", "moving"]
+    [features]                     # static dataset parameters: duration_s, crop_size_m, step_s,
+    platforms = ["stationary", "moving"]   # noise (unset: the defaults of rainfall_core.settings)
 
     [evaluation]
     cutoffs = [0.25, 0.10]

@@ -17,10 +17,8 @@ others (none of which it saw)::
     [model]                       # as in every experiment config
     depth = 2
 
-    [features]                    # the dataset of every session
-    duration_s = 10.0
-    crop_size_m = 10.0
-    step_s = 1.0
+    [features]                    # the dataset of every session: duration_s, crop_size_m, step_s
+    noise = "none"                # (unset: the defaults of rainfall_core.settings)
 
     [feature_sets]                # per-frame features: every run is done with each set
     all = ["count", "intensity", "range", "mst"]

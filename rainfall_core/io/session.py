@@ -34,9 +34,8 @@ Example::
 
     [features]                   # defaults for `rainfall features SESSION`; flags override
     noise = "none"               # none | label | background | map
-    crop_size_m = 10.0
-    duration_s = 10.0
-    step_s = 1.0
+    crop_size_m = 15.0           # also duration_s, step_s, ...: any dataset setting of
+                                 # rainfall_core.settings (unset: its default)
 
     [[recordings]]
     name = "stationary"

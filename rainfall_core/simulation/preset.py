@@ -33,7 +33,7 @@ Layout (every table but ``[simulation]`` and ``[[recordings]]`` is optional)::
 
     [output]
     raw_cloud = "none"           # none | cropped | decimated | full
-    raw_crop_size_m = 20.0
+    raw_crop_size_m = 25.0       # side (m) of the raw cloud's box (default: RawCloudOptions)
     raw_decimation = 1
     noise_topic = true           # the rain-only cloud (needed when raw_cloud = "none")
     validation_s = 20.0          # validation range cut from the middle of each segment
@@ -47,7 +47,7 @@ Layout (every table but ``[simulation]`` and ``[[recordings]]`` is optional)::
     # or explicit segments instead of rates_mmh / segment_duration_s:
     # [[recordings.segments]]
     # rate_mmh = 15.0
-    # duration_s = 600.0
+    # duration_s = 420.0
     # start_offset_s = 0.0       # optional: seconds after the recording's start
 
     [[recordings]]
@@ -367,11 +367,12 @@ def load_preset(path: str | os.PathLike[str]) -> SimPreset:
     d.reject_unknown()
 
     o = raw.sub("output")
-    rawopt = RawCloudOptions(mode=o.str("raw_cloud", "none", choices=RAW_MODES),
-                             crop_size_m=o.float("raw_crop_size_m", 20.0, positive=True),
-                             z_min_m=o.float("raw_z_min_m", -2.5), z_max_m=o.float("raw_z_max_m", 4.0),
-                             decimation=o.int("raw_decimation", 1, minimum=1, maximum=360),
-                             noise_topic=o.bool("noise_topic", True))
+    base = RawCloudOptions()  # its field defaults are the preset's
+    rawopt = RawCloudOptions(mode=o.str("raw_cloud", base.mode, choices=RAW_MODES),
+                             crop_size_m=o.float("raw_crop_size_m", base.crop_size_m, positive=True),
+                             z_min_m=o.float("raw_z_min_m", base.z_min_m), z_max_m=o.float("raw_z_max_m", base.z_max_m),
+                             decimation=o.int("raw_decimation", base.decimation, minimum=1, maximum=360),
+                             noise_topic=o.bool("noise_topic", base.noise_topic))
     if rawopt.mode == "none" and not rawopt.noise_topic:
         raise ConfigError(f"{o.where}: with raw_cloud = \"none\" the rain-noise topic is the only cloud; "
                           "noise_topic cannot be false")
