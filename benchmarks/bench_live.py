@@ -36,6 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from helpers import free_port  # noqa: E402  (the tests' loopback helpers)
+
 
 def rss_mb() -> float:
     with open("/proc/self/status") as f:
@@ -113,12 +116,24 @@ def cpu_part(n_frames: int, model, rate_mmh: float) -> dict:
     return out
 
 
-def free_port(kind=socket.SOCK_STREAM) -> int:
-    s = socket.socket(socket.AF_INET, kind)
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
+def serve_live(svc, http: int):
+    """Serve ``svc``'s live API (``/api/live/...``) on 127.0.0.1:``http`` from this process
+    (uvicorn on a thread), then start the service; returns the uvicorn server (``should_exit``)."""
+    import uvicorn
+
+    from app.server import create_app
+    from app.server.routers import live as live_router
+    from app.state import InspectorState
+
+    app = create_app(InspectorState(()))
+    app.state.live = svc
+    app.include_router(live_router.router)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=http, log_level="warning"))
+    threading.Thread(target=server.run, daemon=True).start()
+    while not server.started:
+        time.sleep(0.05)
+    svc.start()
+    return server
 
 
 def replay_sender(port: int, position_port: int, run_s: float) -> None:
@@ -157,25 +172,13 @@ def replay_sender(port: int, position_port: int, run_s: float) -> None:
 
 
 def run_part(run_s: float, model_path: str, preset: str, sender: str = "replay") -> dict:
-    import uvicorn
-
     from app.live.service import LiveService, load_live_model
-    from app.server import create_app
-    from app.server.routers import live as live_router
-    from app.state import InspectorState
 
     udp, pos, http = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM), free_port()
     model, extra, name = load_live_model(model_path, None)
     svc = LiveService(f"velodyne://127.0.0.1:{udp}?model=VLS-128&calibration=simulator&position_port={pos}", model,
                       extra, model_name=name)
-    app = create_app(InspectorState(()))
-    app.state.live = svc
-    app.include_router(live_router.router)
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=http, log_level="warning"))
-    threading.Thread(target=server.run, daemon=True).start()
-    while not server.started:
-        time.sleep(0.05)
-    svc.start()
+    server = serve_live(svc, http)
     if sender == "simulate":
         cmd = [sys.executable, "-m", "app.cli", "simulate", preset, "--stream",
                f"udp://127.0.0.1:{udp}?position_port={pos}", "--realtime", "--quiet"]
@@ -215,7 +218,7 @@ def run_part(run_s: float, model_path: str, preset: str, sender: str = "replay")
         status = runner.status()
         server.should_exit = True
         svc.stop()
-        app.state.live = None
+        server.config.app.state.live = None
     return {"status": status, "rss": rss, "lat": lat}
 
 

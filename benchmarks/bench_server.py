@@ -34,24 +34,18 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-# The headless viser client lives with the tests (tests/viser_probe.py).
+# The headless viser client and the loopback helpers live with the tests (tests/viser_probe.py, helpers.py).
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 import argparse
 import os
 import shutil
-import socket
 import statistics
 import threading
 import time
 
 import numpy as np
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from helpers import free_port  # the tests' loopback helpers
 
 
 def p95(values: list[float]) -> float:

@@ -38,7 +38,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
-from bench_live import free_port, rss_mb  # noqa: E402
+from bench_live import free_port, rss_mb, serve_live  # noqa: E402  (free_port: tests/helpers.py)
 
 
 def _load() -> str:
@@ -142,12 +142,7 @@ def main() -> int:
     ap.add_argument("--time-scale", type=float, default=1.0,
                     help="multiply the faults' minutes (a short trial of the script: 0.05)")
     args = ap.parse_args()
-    import uvicorn
-
     from app.live.service import LiveService, load_live_model
-    from app.server import create_app
-    from app.server.routers import live as live_router
-    from app.state import InspectorState
 
     disk = Path(args.disk)
     disk.mkdir(parents=True, exist_ok=True)
@@ -159,14 +154,7 @@ def main() -> int:
     svc = LiveService(f"velodyne://127.0.0.1:{udp}?model=VLS-128&calibration=simulator&position_port={pos}", model,
                       extra, model_name=name, disdrometer=f"tcp://127.0.0.1:{parsivel.port}",
                       record_dir=str(disk / "rec"))
-    app = create_app(InspectorState(()))
-    app.state.live = svc
-    app.include_router(live_router.router)
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=http, log_level="warning"))
-    threading.Thread(target=server.run, daemon=True).start()
-    while not server.started:
-        time.sleep(0.05)
-    svc.start()
+    server = serve_live(svc, http)
     sender = subprocess.Popen([sys.executable, str(HERE / "bench_live.py"), "--child-sender", str(udp), str(pos),
                                str(run_s + 60)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     drop_s = 30.0 * min(1.0, 10 * args.time_scale)

@@ -3,12 +3,12 @@ predict, uncertainty filter, evaluation points, limits and error paths."""
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from helpers import wait_job
 
 from app.server import create_app
 from app.state import DatasetSettings, InspectorState
@@ -47,13 +47,7 @@ def client(state: InspectorState) -> Iterator[TestClient]:
 
 
 def _wait_job(client: TestClient, job_id: str, timeout_s: float = 60.0) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        job = client.get(f"/api/jobs/{job_id}").json()
-        if job["status"] in ("done", "failed"):
-            return job
-        time.sleep(0.05)
-    raise AssertionError(f"job {job_id} did not finish")
+    return wait_job(client, f"/api/jobs/{job_id}", timeout_s)
 
 
 # ---- service ------------------------------------------------------------------------------

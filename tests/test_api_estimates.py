@@ -10,6 +10,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from helpers import wait_job
 
 from app.server import create_app
 from app.state import InspectorState
@@ -23,13 +24,7 @@ def client(trained_state: InspectorState) -> Iterator[TestClient]:
 
 
 def _wait_job(client: TestClient, job_id: str, timeout_s: float = 300.0) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        job = client.get(f"/api/jobs/{job_id}").json()
-        if job["status"] in ("done", "failed"):
-            return job
-        time.sleep(0.05)
-    raise AssertionError(f"job {job_id} did not finish")
+    return wait_job(client, f"/api/jobs/{job_id}", timeout_s)
 
 
 def _get(client: TestClient, url: str, **params):

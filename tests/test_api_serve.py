@@ -9,7 +9,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from netutil import free_port
+from helpers import free_port
 
 from app.cli import main
 from app.server import create_app

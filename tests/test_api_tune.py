@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from helpers import wait_job
 from selection_data import overfit_problem
 
 from app.server import create_app
@@ -28,20 +28,12 @@ def client(state: InspectorState) -> Iterator[TestClient]:
         yield c
 
 
-def _wait(client: TestClient, path: str, timeout_s: float = 60.0) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        job = client.get(path).json()
-        if job["status"] in ("done", "failed"):
-            return job
-        time.sleep(0.05)
-    raise AssertionError(f"{path} did not finish")
 
 
 def test_tune_job_gives_a_leaderboard_and_a_row_trains_into_a_model(client: TestClient, state: InspectorState) -> None:
     r = client.post("/api/tune", json={"depths": [0, 1, 2], "degrees": [1, 2], "budget_s": 60})
     assert r.status_code == 202, r.text
-    job = _wait(client, f"/api/tune/{r.json()['id']}")
+    job = wait_job(client, f"/api/tune/{r.json()['id']}")
     assert job["status"] == "done", job
     lb = job["leaderboard"]
     assert job["folds"]["kind"] == "segments" and len(lb) >= 6 and job["progress"] == 1.0
@@ -53,7 +45,7 @@ def test_tune_job_gives_a_leaderboard_and_a_row_trains_into_a_model(client: Test
     # train the best row and make it active: the model has that row's depth, degree and prior
     t = client.post(f"/api/tune/{job['id']}/rows/1/train", json={"activate": True})
     assert t.status_code == 202, t.text
-    done = _wait(client, f"/api/jobs/{t.json()['id']}")
+    done = wait_job(client, f"/api/jobs/{t.json()['id']}")
     assert done["status"] == "done", done
     model = state.model(done["model_id"])
     assert state.active_model_id == model.id

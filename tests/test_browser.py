@@ -13,7 +13,7 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from netutil import free_port
+from helpers import free_port
 
 from rainfall_core.model.tree import level_order
 from rainfall_core.settings import CUTOFF

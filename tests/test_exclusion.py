@@ -105,7 +105,7 @@ def test_the_api_shows_the_gate_and_each_models_dataset(sim_session_dir) -> None
 
 
 def test_the_view_draws_the_exclusion_boxes(sim_session_dir) -> None:
-    from netutil import free_port
+    from helpers import free_port
 
     from app.state import InspectorState
     from app.viewer import InspectorViewer

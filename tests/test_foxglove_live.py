@@ -9,13 +9,11 @@ import json
 import socket
 import subprocess
 import sys
-import time
-import urllib.request
 
 import numpy as np
 import pytest
 from foxglove_probe import FoxgloveTestClient, cloud_points
-from netutil import free_port
+from helpers import free_port, get_json, start_cli, stop_cli, wait_port
 from test_live_serve import model_file, pcap_session  # noqa: F401  (fixtures)
 
 from rainfall_core.io import estimate_topics as T
@@ -23,38 +21,14 @@ from rainfall_core.io import estimate_topics as T
 pytestmark = pytest.mark.slow
 
 
-def _start(argv: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "app.cli", *argv], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-
-
-def _wait_port(proc: subprocess.Popen, port: int, timeout_s: float = 90.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, proc.communicate()[1][-3000:]
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.2)
-    raise AssertionError(f"port {port} never opened")
-
-
-def _stop(proc: subprocess.Popen) -> str:
-    if proc.poll() is None:
-        proc.terminate()
-    _, err = proc.communicate(timeout=60)
-    assert "Traceback" not in err, err[-3000:]
-    return err
-
-
 def test_live_pcap_replay_reaches_a_foxglove_client(pcap_session, model_file):  # noqa: F811
     port, viser_port, fox = free_port(), free_port(), free_port()
     pcap = pcap_session.recordings[0].bag
-    proc = _start(["serve", "--live", f"pcap:{pcap}?rate=realtime", "--model", str(model_file), "--port", str(port),
+    proc = start_cli(["serve", "--live", f"pcap:{pcap}?rate=realtime", "--model", str(model_file), "--port", str(port),
                    "--viser-port", str(viser_port), "--foxglove", str(fox)])
     client = None
     try:
-        _wait_port(proc, fox)
+        wait_port(proc, fox)
         client = FoxgloveTestClient(fox)
         client.wait_for(lambda c: c.of(T.ESTIMATE_TOPIC) and c.of(T.NOISE_TOPIC) and c.of(T.BOXES_TOPIC), 60)
         info = client.server_info
@@ -85,8 +59,8 @@ def test_live_pcap_replay_reaches_a_foxglove_client(pcap_session, model_file):  
         box = client.of(T.BOXES_TOPIC)[-1][1].entities[0].cubes[0]
         assert box.size.x == 10.0 and box.size.z == 5.0
         # the same estimate the live API has for that step
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/live/trace?since=-1", timeout=10) as r:
-            steps = {round(s["t_s"] * 1e9): s for s in json.load(r)["steps"] if "posterior" in s}
+        trace = get_json(f"http://127.0.0.1:{port}/api/live/trace?since=-1")
+        steps = {round(s["t_s"] * 1e9): s for s in trace["steps"] if "posterior" in s}
         assert steps[t_est]["posterior"]["prediction_mmh"] == est["rate_mmh"]
         # and the status of that step says it has an estimate (the model matches the stream)
         status = client.wait_for(lambda c: [m for t, m in c.of(T.STATUS_TOPIC) if t == t_est], 10)[-1]
@@ -94,7 +68,7 @@ def test_live_pcap_replay_reaches_a_foxglove_client(pcap_session, model_file):  
     finally:
         if client is not None:
             client.close()
-        _stop(proc)
+        stop_cli(proc)
 
 
 def test_foxglove_port_in_use_is_one_line(pcap_session, model_file, tmp_path):  # noqa: F811

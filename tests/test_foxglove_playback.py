@@ -6,39 +6,16 @@ page says), and the view's estimate once a model trained with its settings is ac
 
 from __future__ import annotations
 
-import json
-import time
-import urllib.request
-
 import numpy as np
 import pytest
 from foxglove_probe import FoxgloveTestClient, cloud_points
-from netutil import free_port
-from test_foxglove_live import _start, _stop, _wait_port
+from helpers import free_port, get_json, post_json, start_cli, stop_cli, wait_port, wait_until
 from test_predict_mcap import model_file  # noqa: F401  (fixture)
 from viser_probe import ViserTestClient
 
 from rainfall_core.io import estimate_topics as T
 
 pytestmark = pytest.mark.slow
-
-
-def _post(url: str, body: dict) -> dict:
-    req = urllib.request.Request(url, data=json.dumps(body).encode(), headers={"Content-Type": "application/json"})
-    with urllib.request.urlopen(req, timeout=30) as r:
-        return json.load(r)
-
-
-def _get(url: str) -> dict:
-    with urllib.request.urlopen(url, timeout=30) as r:
-        return json.load(r)
-
-
-def _until(pred, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.3)
 
 
 def _status_at(client: FoxgloveTestClient, stamp_ns: int) -> dict:
@@ -57,15 +34,15 @@ def test_the_time_cursor_drives_foxglove(sim_session_dir, model_file):  # noqa: 
     t = float(tl.window_end_s[w]) + 0.02  # just after that window's last frame (the nearest frame)
     port, viser_port, fox = free_port(), free_port(), free_port()
     base = f"http://127.0.0.1:{port}"
-    proc = _start(["serve", str(sim_session_dir), "--model", str(model_file), "--port", str(port),
+    proc = start_cli(["serve", str(sim_session_dir), "--model", str(model_file), "--port", str(port),
                    "--viser-port", str(viser_port), "--foxglove", str(fox)])
     client = None
     try:
-        _wait_port(proc, fox)
-        _wait_port(proc, port)
+        wait_port(proc, fox)
+        wait_port(proc, port)
         client = FoxgloveTestClient(fox)
         client.wait_for(lambda c: len(c.channels) >= 7, 30)
-        _post(f"{base}/api/view", {"t_s": t, "recording": "stationary"})
+        post_json(f"{base}/api/view", {"t_s": t, "recording": "stationary"})
         est = client.wait_for(lambda c: c.of(T.ESTIMATE_TOPIC), 90)[-1]
         assert est[0] == round(float(tl.window_end_s[w]) * 1e9)
         assert est[1]["rate_mmh"] == pytest.approx(float(tl.posterior["prediction_mmh"][w]), rel=1e-12)
@@ -85,7 +62,7 @@ def test_the_time_cursor_drives_foxglove(sim_session_dir, model_file):  # noqa: 
         assert reading[0] <= t * 1e9 and reading[1]["rate_mmh"] >= 0
         # moving the cursor again publishes the new moment
         t2 = float(tl.window_end_s[w + 20]) + 0.05
-        _post(f"{base}/api/view", {"t_s": t2})
+        post_json(f"{base}/api/view", {"t_s": t2})
         client.wait_for(lambda c: c.of(T.ESTIMATE_TOPIC)[-1][0] == round(float(tl.window_end_s[w + 20]) * 1e9), 30)
         # with a 3D view open, the cursor moves the view and Foxglove says what the view (and the page)
         # says. The view opens with the session's settings (10 s windows), the model was trained on 5 s
@@ -93,37 +70,37 @@ def test_the_time_cursor_drives_foxglove(sim_session_dir, model_file):  # noqa: 
         viser = ViserTestClient(viser_port)
         try:
             viser.send_camera()
-            viser.wait_for(lambda m: m.get("type") == "SceneNodeUpdateMessage" and m.get("name") == "/noise",
-                           timeout_s=60)
+            viser.wait_for_points(timeout_s=60, min_points=0)
             t3 = float(tl.window_end_s[w + 40]) + 0.02
             stamp3 = round(float(tl.window_end_s[w + 40]) * 1e9)  # the frame nearest t3
             n_estimates = len(client.of(T.ESTIMATE_TOPIC))
-            _post(f"{base}/api/view", {"t_s": t3})
+            post_json(f"{base}/api/view", {"t_s": t3})
             status = _status_at(client, stamp3)
             assert client.of(T.NOISE_TOPIC)[-1][0] == stamp3  # the view's frame
-            page = _get(f"{base}/api/view")["primary"]
+            page = get_json(f"{base}/api/view")["primary"]
             assert page["match"]["ok"] is False and page["estimate"]["prediction_mmh"] is None
             assert status["has_estimate"] is False and "window duration" in status["differing"]
             assert status["reason"] == page["estimate"]["mismatch"] and "5 s windows" in status["reason"]
             assert client.of(T.ESTIMATE_TOPIC)[n_estimates:] == []  # no estimate at that stamp, nor any other
             # a model trained with the view's settings becomes active: the view matches it, and Foxglove
             # gets the estimate of the view's moment, the page's number
-            job = _post(f"{base}/api/models/active/retrain", {"name": "10 s windows"})
-            _until(lambda: _get(f"{base}/api/jobs/{job['id']}")["status"] == "done", 240)
-            _until(lambda: _get(f"{base}/api/view")["primary"]["match"]["ok"], 120)
+            job = post_json(f"{base}/api/models/active/retrain", {"name": "10 s windows"})
+            wait_until(lambda: get_json(f"{base}/api/jobs/{job['id']}")["status"] == "done", 240, "the retraining")
+            wait_until(lambda: get_json(f"{base}/api/view")["primary"]["match"]["ok"], 120, "the view's match")
             t4 = float(tl.window_end_s[w - 10]) + 0.02
             stamp4 = round(float(tl.window_end_s[w - 10]) * 1e9)
-            _post(f"{base}/api/view", {"t_s": t4})
+            post_json(f"{base}/api/view", {"t_s": t4})
             status = _status_at(client, stamp4)
             assert status["has_estimate"] is True and status["reason"] == "" and status["differing"] == []
-            page = _get(f"{base}/api/view")["primary"]["estimate"]
+            view = get_json(f"{base}/api/view")["primary"]
+            page = view["estimate"]
             est = client.of(T.ESTIMATE_TOPIC)[-1]
             assert est[0] == round(page["window_end_s"] * 1e9) and page["window_end_s"] <= t4
             assert est[1]["rate_mmh"] == pytest.approx(page["prediction_mmh"], rel=1e-12)
-            assert est[1]["window_duration_s"] == _get(f"{base}/api/view")["primary"]["settings"]["duration_s"] != 5.0
+            assert est[1]["window_duration_s"] == view["settings"]["duration_s"] != 5.0
         finally:
             viser.close()
     finally:
         if client is not None:
             client.close()
-        _stop(proc)
+        stop_cli(proc)

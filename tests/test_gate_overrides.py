@@ -68,7 +68,7 @@ def test_from_settings_applies_the_override_over_the_manifest(sim_session_dir) -
 
 @pytest.fixture(scope="module")
 def service(trained_state):
-    from netutil import free_port
+    from helpers import free_port
 
     from app.server import create_app
     from app.viewer import InspectorViewer

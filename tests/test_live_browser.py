@@ -8,7 +8,7 @@ import threading
 import time
 
 import pytest
-from netutil import free_port
+from helpers import free_port
 from test_browser import browser  # noqa: F401  (the module-scoped chromium fixture)
 from test_live_serve import _wait, model_file, pcap_session  # noqa: F401  (fixtures)
 

@@ -4,15 +4,12 @@ headless chromium shows a prediction, and the viser view sends the stream's poin
 
 from __future__ import annotations
 
-import json
 import re
-import subprocess
-import sys
 import time
-import urllib.request
+from pathlib import Path
 
 import pytest
-from netutil import free_port
+from helpers import free_port, get_json, start_cli, stop_cli, wait_json
 from test_browser import browser  # noqa: F401  (the module-scoped chromium fixture)
 from test_live_serve import model_file, pcap_session  # noqa: F401  (fixtures)
 from viser_probe import ViserTestClient
@@ -46,29 +43,14 @@ segment_duration_s = 40.0
 """
 
 
-def _get_json(url: str):
-    with urllib.request.urlopen(url, timeout=5) as r:
-        return json.load(r)
-
-
 def _follow(proc, port: int, viser_port: int, browser, timeout_s: float) -> dict:  # noqa: F811
     """Wait for the service, then check the 3D view's points and the page's prediction."""
     deadline = time.monotonic() + timeout_s
-    status = None
-    while time.monotonic() < deadline and proc.poll() is None:
-        try:
-            status = _get_json(f"http://127.0.0.1:{port}/api/live/status")
-            break
-        except OSError:
-            time.sleep(0.3)
-    assert proc.poll() is None, proc.communicate()[1][-3000:]
-    assert status is not None, "the live API never answered"
+    wait_json(proc, f"http://127.0.0.1:{port}/api/live/status", timeout_s)
     client = ViserTestClient(viser_port)
     try:
         client.send_camera()
-        cloud = client.wait_for(lambda m: m.get("type") == "SceneNodeUpdateMessage" and m.get("name") == "/noise"
-                                and len(m.get("updates", {}).get("points", b"")) > 3 * 4,
-                                timeout_s=max(deadline - time.monotonic(), 1.0))
+        cloud = client.wait_for_points(timeout_s=max(deadline - time.monotonic(), 1.0), min_points=2)
         assert cloud["updates"]["points"].size > 3
     finally:
         client.close()
@@ -83,7 +65,7 @@ def _follow(proc, port: int, viser_port: int, browser, timeout_s: float) -> dict
                                timeout=max(1000 * (deadline - time.monotonic()), 1000))
         shown = page.evaluate("""() => ['prediction', 'error-prob', 'window-range']
                                    .map(id => document.getElementById(id).textContent)""")
-        cutoff = _get_json(f"http://127.0.0.1:{port}/api/cutoff")["cutoff"]
+        cutoff = get_json(f"http://127.0.0.1:{port}/api/cutoff")["cutoff"]
         if shown[0] == "uncertain":
             assert float(shown[1]) >= cutoff - 0.005, shown
             assert re.fullmatch(r"5–95 %: [\d.]+ – [\d.]+ mm/h", shown[2]), shown
@@ -94,34 +76,35 @@ def _follow(proc, port: int, viser_port: int, browser, timeout_s: float) -> dict
         assert not errors, errors
     finally:
         page.close()
-    return _get_json(f"http://127.0.0.1:{port}/api/live/status")
+    return get_json(f"http://127.0.0.1:{port}/api/live/status")
 
 
 def _stop(proc) -> str:
-    proc.terminate()
-    _, err = proc.communicate(timeout=60)
-    assert "Traceback" not in err, err[-3000:]
-    assert proc.returncode == 130, err[-3000:]  # SIGTERM is an interrupt: one line, exit 130
-    return err
+    return stop_cli(proc, exit_code=130)  # SIGTERM is an interrupt: one line, exit 130
+
+
+def demo_live(browser, tmp_path: Path, preset_text: str, timeout_s: float) -> dict:  # noqa: F811
+    """``rainfall demo --live --preset`` (free ports, its own cache) followed in the page and the
+    3D view (:func:`_follow`); returns the last live status."""
+    preset = tmp_path / "demo.toml"
+    preset.write_text(preset_text)
+    port, viser_port, udp = free_port(), free_port(), free_port()
+    proc = start_cli(["demo", "--live", "--preset", str(preset), "--cache-dir", str(tmp_path / "c"),
+                      "--port", str(port), "--viser-port", str(viser_port), "--udp-port", str(udp)])
+    try:
+        st = _follow(proc, port, viser_port, browser, timeout_s=timeout_s)
+        assert st["healthy"] and st["frames"] > 0 and st["source"]["rejected_packets"] == 0, st
+        assert st["disdrometer"]["readings"] > 0, st  # the simulated Parsivel's telegrams
+        return st
+    finally:
+        if proc.poll() is None:
+            _stop(proc)
 
 
 def test_demo_live_as_the_readme_runs_it(browser, tmp_path):  # noqa: F811
     """``rainfall demo --live``: the simulated sensor streams packets over loopback and the page and
     the 3D view follow it (a small preset and free ports; the rest as the README has it)."""
-    preset = tmp_path / "demo.toml"
-    preset.write_text(DEMO_PRESET)
-    port, viser_port, udp = free_port(), free_port(), free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "demo", "--live", "--preset", str(preset), "--cache-dir", str(tmp_path / "c"),
-         "--port", str(port), "--viser-port", str(viser_port), "--udp-port", str(udp)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        st = _follow(proc, port, viser_port, browser, timeout_s=240)
-        assert st["healthy"] and st["frames"] > 0 and st["source"]["rejected_packets"] == 0, st
-        assert st["disdrometer"]["readings"] > 0, st  # the simulated Parsivel's telegrams
-    finally:
-        if proc.poll() is None:
-            _stop(proc)
+    demo_live(browser, tmp_path, DEMO_PRESET, timeout_s=240)
 
 
 def test_serve_live_pcap_as_the_readme_runs_it(browser, pcap_session, model_file):  # noqa: F811
@@ -129,10 +112,8 @@ def test_serve_live_pcap_as_the_readme_runs_it(browser, pcap_session, model_file
     the last window's prediction and the 3D view the points."""
     port, viser_port = free_port(), free_port()
     pcap = pcap_session.recordings[0].bag
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "serve", "--live", f"pcap:{pcap}", "--model", str(model_file),
-         "--port", str(port), "--viser-port", str(viser_port)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start_cli(["serve", "--live", f"pcap:{pcap}", "--model", str(model_file), "--port", str(port),
+                      "--viser-port", str(viser_port)])
     try:
         st = _follow(proc, port, viser_port, browser, timeout_s=90)
         assert st["healthy"] and st["frames"] > 0 and st["error"] is None, st

@@ -13,7 +13,7 @@ import uuid
 
 import numpy as np
 import pytest
-from netutil import free_port
+from helpers import free_port
 from test_live_serve import _wait, model_file, pcap_session  # noqa: F401  (fixtures)
 
 from rainfall_core.io.bags import iter_clouds

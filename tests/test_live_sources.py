@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+from helpers import free_udp_port
 
 from rainfall_core.errors import ConfigError
 from rainfall_core.io.packet_decoder import PacketDecoder, decode_packets
@@ -57,14 +58,6 @@ def preset(tmp_path_factory):
     return load_preset(p)
 
 
-def _free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
 def _receive(src, n_frames, timeout_s=20.0):
     stop = threading.Event()
     got = []
@@ -81,7 +74,7 @@ def _receive(src, n_frames, timeout_s=20.0):
 
 
 def test_simulator_stream_over_loopback(preset):
-    port, pos = _free_udp_port(), _free_udp_port()
+    port, pos = free_udp_port(), free_udp_port()
     src = parse_source(f"velodyne://127.0.0.1:{port}?model=VLP-32C&calibration=simulator&position_port={pos}")
     try:
         t, stop, got = _receive(src, 5)
@@ -128,7 +121,7 @@ def test_port_in_use_and_wrong_options():
 
 
 def test_malformed_packets_wrong_model_and_silence(preset):
-    port = _free_udp_port()
+    port = free_udp_port()
     src = parse_source(f"velodyne://127.0.0.1:{port}?model=VLS-128&position_port=0")  # the sender is a VLP-32C
     try:
         t, stop, got = _receive(src, 1)

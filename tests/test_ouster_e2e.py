@@ -12,11 +12,10 @@ import sys
 import numpy as np
 import pytest
 from foxglove_probe import FoxgloveTestClient
-from netutil import free_port
+from helpers import free_port, start_cli, wait_port
 from scipy.spatial import cKDTree
 from test_browser import browser  # noqa: F401  (the module-scoped chromium fixture)
-from test_foxglove_live import _wait_port
-from test_live_e2e import _follow, _stop
+from test_live_e2e import _follow, _stop, demo_live
 from test_live_serve import _wait, model_file  # noqa: F401  (fixture)
 from test_live_sources import PRESET
 
@@ -116,13 +115,11 @@ def test_serve_live_ouster_pcap_as_the_readme_runs_it(browser, ouster_session, m
     cloud and the estimate."""
     port, viser_port, fox = free_port(), free_port(), free_port()
     pcap = ouster_session.recordings[0].bag
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "serve", "--live", f"pcap:{pcap}?rate=realtime", "--model", str(model_file),
-         "--port", str(port), "--viser-port", str(viser_port), "--foxglove", str(fox)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start_cli(["serve", "--live", f"pcap:{pcap}?rate=realtime", "--model", str(model_file), "--port", str(port),
+                      "--viser-port", str(viser_port), "--foxglove", str(fox)])
     client = None
     try:
-        _wait_port(proc, fox)
+        wait_port(proc, fox)
         client = FoxgloveTestClient(fox)  # before the replay ends
         st = _follow(proc, port, viser_port, browser, timeout_s=90)
         assert st["healthy"] and st["frames"] > 0 and st["error"] is None, st
@@ -160,18 +157,7 @@ def test_demo_live_with_an_ouster_sensor(browser, tmp_path):  # noqa: F811
     the page and the 3D view follow it."""
     from test_live_e2e import DEMO_PRESET
 
-    preset = tmp_path / "demo.toml"
-    preset.write_text(DEMO_PRESET.replace('sensor = "vlp32c"', 'sensor = "os1-64"')
-                      .replace('return_mode = "dual"', 'return_mode = "strongest"'))
-    port, viser_port, udp = free_port(), free_port(), free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "demo", "--live", "--preset", str(preset), "--cache-dir", str(tmp_path / "c"),
-         "--port", str(port), "--viser-port", str(viser_port), "--udp-port", str(udp)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        st = _follow(proc, port, viser_port, browser, timeout_s=300)
-        assert st["healthy"] and st["frames"] > 0 and st["source"]["rejected_packets"] == 0, st
-        assert st["source"]["kind"] == "ouster" and st["disdrometer"]["readings"] > 0, st
-    finally:
-        if proc.poll() is None:
-            _stop(proc)
+    text = (DEMO_PRESET.replace('sensor = "vlp32c"', 'sensor = "os1-64"')
+            .replace('return_mode = "dual"', 'return_mode = "strongest"'))
+    st = demo_live(browser, tmp_path, text, timeout_s=300)
+    assert st["source"]["kind"] == "ouster", st

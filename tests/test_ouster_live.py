@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 import pytest
-from netutil import free_udp_port
+from helpers import free_udp_port
 from test_ouster_packets import real_like_metadata
 from test_ouster_pcap import N_FRAMES, _frames, write_capture
 

@@ -16,7 +16,7 @@ import pytest
 from cliutil import one_line_error
 from fastapi import FastAPI, Request
 from fastapi.testclient import TestClient
-from netutil import free_port
+from helpers import free_port
 
 from app.cli import main
 from app.ports import listen

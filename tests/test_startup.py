@@ -7,7 +7,7 @@ import threading
 
 import pytest
 from fastapi.testclient import TestClient
-from netutil import free_port
+from helpers import free_port
 
 from app.state import SESSION_MODEL_NAME, InspectorState
 

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from netutil import free_port
+from helpers import free_port
 from viser_probe import ViserTestClient
 
 from app.state import InspectorState

@@ -78,6 +78,12 @@ class ViserTestClient:
             time.sleep(0.02)
         raise AssertionError("expected viser message not received")
 
+    def wait_for_points(self, name: str = "/noise", *, timeout_s: float = 10.0, min_points: int = 1) -> dict[str, Any]:
+        """The first update of point cloud ``name`` with at least ``min_points`` points (x y z float32)."""
+        return self.wait_for(lambda m: m.get("type") == "SceneNodeUpdateMessage" and m.get("name") == name
+                             and len(m.get("updates", {}).get("points", b"")) >= 3 * 4 * min_points,
+                             timeout_s=timeout_s)
+
     def send_camera(self) -> None:
         """Send a camera pose as the browser does once its view is up: viser counts a client as
         connected (``on_client_connect``, ``get_clients``) only from its first camera message."""
