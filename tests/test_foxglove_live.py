@@ -25,7 +25,7 @@ def test_live_pcap_replay_reaches_a_foxglove_client(pcap_session, model_file):  
     port, viser_port, fox = free_port(), free_port(), free_port()
     pcap = pcap_session.recordings[0].bag
     proc = start_cli(["serve", "--live", f"pcap:{pcap}?rate=realtime", "--model", str(model_file), "--port", str(port),
-                   "--viser-port", str(viser_port), "--foxglove", str(fox)])
+                      "--viser-port", str(viser_port), "--foxglove", str(fox)])
     client = None
     try:
         wait_port(proc, fox)
