@@ -44,7 +44,7 @@ def post_json(url: str, body: Any, timeout_s: float = 30.0) -> Any:
         return json.load(r)
 
 
-def wait_until(predicate: Callable[[], T], timeout_s: float, what: str = "the condition",
+def wait_until(predicate: Callable[[], T | None], timeout_s: float, what: str = "the condition",
                every_s: float = 0.2) -> T:
     """Ask ``predicate`` until it returns something true (returned); AssertionError after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
