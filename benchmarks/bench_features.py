@@ -44,8 +44,10 @@ from scipy.spatial.distance import cdist
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from rainfall_core.features import mst  # noqa: E402
-from rainfall_core.features import FRAME_FEATURES, MstNormalizer, emst_length, frame_features  # noqa: E402
+from rainfall_core.features import (  # noqa: E402
+    emst_length,
+    mst,  # noqa: E402
+)
 from rainfall_core.io.pointcloud2 import decode_pointcloud2, encode_pointcloud2  # noqa: E402
 from rainfall_core.io.rostypes import ros2_typestore  # noqa: E402
 from rainfall_core.preprocess import CropBox, crop  # noqa: E402
@@ -204,9 +206,9 @@ def bench_dense(rng: np.random.Generator, baseline, quick: bool) -> None:
         pts = clustered(rng, n)
         assert abs(emst_length(pts) - csgraph_dense(pts)) <= 1e-9 * max(csgraph_dense(pts), 1e-12)
         number = max(1, int((2e4 if quick else 1e5) / (n * n) * 50)) if n > 100 else (200 if quick else 1000)
-        t_new = best_of(lambda: emst_length(pts), repeats=5, number=number)
-        t_dense = best_of(lambda: csgraph_dense(pts), repeats=3, number=max(1, number // 4))
-        t_old = best_of(lambda: baseline.emst_length(pts), repeats=3, number=max(1, number // 4))
+        t_new = best_of(lambda pts=pts: emst_length(pts), repeats=5, number=number)
+        t_dense = best_of(lambda pts=pts: csgraph_dense(pts), repeats=3, number=max(1, number // 4))
+        t_old = best_of(lambda pts=pts: baseline.emst_length(pts), repeats=3, number=max(1, number // 4))
         worst = min(worst, t_dense / t_new)
         print(f"  n={n:5d}: new {t_new * 1e3:8.3f} ms | dense {t_dense * 1e3:8.3f} ms (x{t_dense / t_new:6.1f}) | "
               f"today {t_old * 1e3:8.3f} ms (today vs dense x{t_dense / t_old:5.2f})")
@@ -248,8 +250,8 @@ def bench_crossover(rng: np.random.Generator, real: list[np.ndarray], quick: boo
 # ---------------------------------------------------------------------------------- pipeline
 
 def bench_all_in(primary: Path, baseline, quick: bool) -> None:
-    from rainfall_core.features import frame as frame_module
     from rainfall_core.dataset import DatasetConfig
+    from rainfall_core.features import frame as frame_module
     from rainfall_core.pipeline import featurize_chunk
 
     cfg = DatasetConfig.load(primary, cache=False)

@@ -36,6 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from helpers import free_port  # noqa: E402  (the tests' loopback helpers)
+
 
 def rss_mb() -> float:
     with open("/proc/self/status") as f:
@@ -101,21 +104,36 @@ def cpu_part(n_frames: int, model, rate_mmh: float) -> dict:
                 t_base.append(time.process_time() - b0)
         skip = 12  # the background's learning second and the first window
         d, e = np.array(t_dec[skip:]) * 1e3, np.array(t_est[skip:]) * 1e3
-        out[mode] = {"frames": len(d), "points_per_frame": int(np.mean(n_pts[skip:])), "packets_per_frame": len(frames[0][0]),
-                     "decode_ms_mean": round(float(d.mean()), 1), "decode_ms_p95": round(float(np.percentile(d, 95)), 1),
+        out[mode] = {"frames": len(d), "points_per_frame": int(np.mean(n_pts[skip:])),
+                     "packets_per_frame": len(frames[0][0]),
+                     "decode_ms_mean": round(float(d.mean()), 1),
+                     "decode_ms_p95": round(float(np.percentile(d, 95)), 1),
                      "crop_noise_features_posterior_ms_mean": round(float(e.mean()), 1),
                      "total_ms_mean": round(float((d + e).mean()), 1),
                      "total_ms_p95": round(float(np.percentile(d + e, 95)), 1),
-                     "baseline_batch_frame_features_ms_mean": round(1e3 * float(np.mean(t_base[skip:])), 2) if t_base else None}
+                     "baseline_batch_frame_features_ms_mean":
+                         round(1e3 * float(np.mean(t_base[skip:])), 2) if t_base else None}
     return out
 
 
-def free_port(kind=socket.SOCK_STREAM) -> int:
-    s = socket.socket(socket.AF_INET, kind)
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
+def serve_live(svc, http: int):
+    """Serve ``svc``'s live API (``/api/live/...``) on 127.0.0.1:``http`` from this process
+    (uvicorn on a thread), then start the service; returns the uvicorn server (``should_exit``)."""
+    import uvicorn
+
+    from app.server import create_app
+    from app.server.routers import live as live_router
+    from app.state import InspectorState
+
+    app = create_app(InspectorState(()))
+    app.state.live = svc
+    app.include_router(live_router.router)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=http, log_level="warning"))
+    threading.Thread(target=server.run, daemon=True).start()
+    while not server.started:
+        time.sleep(0.05)
+    svc.start()
+    return server
 
 
 def replay_sender(port: int, position_port: int, run_s: float) -> None:
@@ -154,25 +172,13 @@ def replay_sender(port: int, position_port: int, run_s: float) -> None:
 
 
 def run_part(run_s: float, model_path: str, preset: str, sender: str = "replay") -> dict:
-    import uvicorn
-
     from app.live.service import LiveService, load_live_model
-    from app.server import create_app
-    from app.server.routers import live as live_router
-    from app.state import InspectorState
 
     udp, pos, http = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM), free_port()
     model, extra, name = load_live_model(model_path, None)
-    svc = LiveService(f"velodyne://127.0.0.1:{udp}?model=VLS-128&calibration=simulator&position_port={pos}", model, extra,
-                      model_name=name)
-    app = create_app(InspectorState(()))
-    app.state.live = svc
-    app.include_router(live_router.router)
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=http, log_level="warning"))
-    threading.Thread(target=server.run, daemon=True).start()
-    while not server.started:
-        time.sleep(0.05)
-    svc.start()
+    svc = LiveService(f"velodyne://127.0.0.1:{udp}?model=VLS-128&calibration=simulator&position_port={pos}", model,
+                      extra, model_name=name)
+    server = serve_live(svc, http)
     if sender == "simulate":
         cmd = [sys.executable, "-m", "app.cli", "simulate", preset, "--stream",
                f"udp://127.0.0.1:{udp}?position_port={pos}", "--realtime", "--quiet"]
@@ -186,7 +192,8 @@ def run_part(run_s: float, model_path: str, preset: str, sender: str = "replay")
     runner = svc.runner
     try:
         while time.monotonic() < t_end:
-            with urllib.request.urlopen(f"http://127.0.0.1:{http}/api/live/trace?since={since}&wait_s=2", timeout=10) as r:
+            url = f"http://127.0.0.1:{http}/api/live/trace?since={since}&wait_s=2"
+            with urllib.request.urlopen(url, timeout=10) as r:
                 body = json.loads(r.read())
             got = time.monotonic()
             for s in body["steps"]:
@@ -202,7 +209,8 @@ def run_part(run_s: float, model_path: str, preset: str, sender: str = "replay")
                 next_rss += 10.0
             if sim.poll() is not None:  # a sender that died would make the run look idle, not slow
                 sender_log.seek(0)
-                raise SystemExit(f"bench_live: the sender exited early (code {sim.returncode}):\n{sender_log.read()[-2000:]}")
+                raise SystemExit(f"bench_live: the sender exited early (code {sim.returncode}):\n"
+                                 f"{sender_log.read()[-2000:]}")
     finally:
         sim.terminate()
         sim.wait(10)
@@ -210,7 +218,7 @@ def run_part(run_s: float, model_path: str, preset: str, sender: str = "replay")
         status = runner.status()
         server.should_exit = True
         svc.stop()
-        app.state.live = None
+        server.config.app.state.live = None
     return {"status": status, "rss": rss, "lat": lat}
 
 
@@ -225,7 +233,8 @@ def main() -> int:
     ap.add_argument("--child-sender", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.frames < 14 and not args.child_sender:
-        ap.error("--frames must be 14 or more: a revolution is complete only when the next begins, and the first 12 (background learning, first window) are not timed")
+        ap.error("--frames must be 14 or more: a revolution is complete only when the next begins, "
+                 "and the first 12 (background learning, first window) are not timed")
     if args.child_sender:
         replay_sender(int(args.child_sender[0]), int(args.child_sender[1]), float(args.child_sender[2]))
         return 0
@@ -241,7 +250,8 @@ def main() -> int:
         run = run_part(args.run_s, args.model, args.preset, args.sender)
         lat = np.array(run["lat"]) * 1e3
         st = run["status"]
-        print(f"[run] sender {args.sender}, {args.run_s:.0f} s loopback, frames {st['frames']}, dropped {st['frames_dropped']}, "
+        print(f"[run] sender {args.sender}, {args.run_s:.0f} s loopback, frames {st['frames']}, "
+              f"dropped {st['frames_dropped']}, "
               f"lost packets {st['source']['lost_packets']}, reordered {st['source']['reordered_packets']}, "
               f"fps {st['frame_rate_hz']}, service CPU {st['cpu_ms_per_frame']} ms/frame")
         print(f"[run] status at the end: {json.dumps(st)}")
