@@ -78,8 +78,8 @@ class CropSweeps:
         if bad:
             raise DataError(f"sizes_m: crop-box sizes must be {S.CROP_SIZE_M.rule()} m, got {bad}")
         gate = {k: v for k, v in (gate or {}).items() if v is not None}  # what the sweep reports
-        try:  # checked now (DatasetSettings applies the settings home's rules), not in the thread
-            self.state.validate_settings(self.state.default_settings(sid).with_overrides(**gate))
+        try:  # checked now (the session's resolver applies the settings home's rules), not in the thread
+            self.state.request_settings(sid, **gate)
         except ConfigError as exc:
             raise DataError(str(exc)) from None
         job = self._jobs.add(lambda jid: CropSweepJob(id=jid, session_id=sid, sizes_m=sizes, gate=gate))
@@ -103,7 +103,8 @@ class CropSweeps:
                       else ModelConfig(source="crop sweep"))
             t0, n = time.monotonic(), len(job.sizes_m)
             for k, size in enumerate(job.sizes_m):
-                settings = self.state.validate_settings(base.with_overrides(crop_size_m=size, **job.gate))
+                # each size's sizes and gate were checked on submit; its build checks the rest
+                settings = base.with_overrides(crop_size_m=size, **job.gate)
                 where = f"{size:g} m ({k + 1} of {n})"
 
                 def report(fraction: float, stage: str, k: int = k, where: str = where) -> None:

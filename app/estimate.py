@@ -1,10 +1,10 @@
 """What the inspector says about one window of a timeline: a number only where the model stands
 behind it.
 
-:func:`window_estimate` reads one window of an :class:`app.state.Timeline` and returns an
+:func:`window_estimate` reads one window of an :class:`rainfall_core.timeline.RecordingTimeline` and returns an
 :class:`Estimate`; :meth:`Estimate.headline` is the line the 3D view's panel and the API show:
 
-- the model was trained on other features (``Timeline.mismatch``): no number, the difference;
+- the model was trained on other features (``RecordingTimeline.mismatch``): no number, the difference;
 - the error probability is at or above the shared cutoff (``state.cutoff``, the rule of
   :func:`rainfall_core.evaluation.kept_by_cutoff`): ``uncertain (error probability 74 %)`` with
   the mixture's 5-95 % range, not the prediction;
@@ -24,6 +24,7 @@ import numpy as np
 
 from rainfall_core.evaluation import kept_by_cutoff
 from rainfall_core.model_match import mismatch_note
+from rainfall_core.timeline import RecordingTimeline
 
 #: What each non-kept window kind is called on screen.
 KIND_NOTES = {"transition": "the window spans a set-point change",
@@ -82,18 +83,17 @@ class Estimate:
                 "kind_note": KIND_NOTES.get(self.kind, "")}
 
 
-def window_estimate(tl: Any, index: int, cutoff: float) -> Estimate:
+def window_estimate(tl: RecordingTimeline, index: int, cutoff: float) -> Estimate:
     """The :class:`Estimate` of window ``index`` of timeline ``tl`` at ``cutoff``."""
     kind = str(tl.kind[index]) if len(tl.kind) > index else "kept"
     note = mismatch_note(tl.model_id or "?", tl.mismatch) if tl.mismatch else ""
+    numbers = {k: _num(tl.posterior[k][index]) for k in ("prediction_mmh", "error_prob", "window_lo_mmh",
+                                                         "window_hi_mmh", "band_lo_mmh", "band_hi_mmh")}
     return Estimate(index=int(index), window_t_s=float(tl.window_t_s[index]),
                     window_end_s=float(tl.window_end_s[index]), kind=kind, cutoff=float(cutoff),
-                    model_id=tl.model_id, mismatch=note, prediction_mmh=_num(tl.prediction_mmh[index]),
-                    error_prob=_num(tl.error_prob[index]), window_lo_mmh=_num(tl.window_lo_mmh[index]),
-                    window_hi_mmh=_num(tl.window_hi_mmh[index]), band_lo_mmh=_num(tl.band_lo_mmh[index]),
-                    band_hi_mmh=_num(tl.band_hi_mmh[index]), target_mmh=_num(tl.target_mmh[index]))
+                    model_id=tl.model_id, mismatch=note, target_mmh=_num(tl.target_mmh[index]), **numbers)
 
 
-def certain_mask(tl: Any, cutoff: float) -> np.ndarray:
+def certain_mask(tl: RecordingTimeline, cutoff: float) -> np.ndarray:
     """(N,) bool: the windows of ``tl`` with a prediction the model stands behind at ``cutoff``."""
-    return np.isfinite(tl.prediction_mmh) & kept_by_cutoff(tl.error_prob, cutoff)
+    return np.isfinite(tl.posterior["prediction_mmh"]) & kept_by_cutoff(tl.posterior["error_prob"], cutoff)

@@ -41,17 +41,26 @@ FEATURE_KEYS = ("noise", "crop_size_m", "z_min_m", "z_max_m", "duration_s", "ste
                 "recordings", "exclude_boxes", "intensity_min", "intensity_max")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class DatasetConfig:
     """Everything that defines a regression problem built from a session.
+
+    The resolved form of :class:`~rainfall_core.settings.DatasetSettings` (the user's choices,
+    ``settings``): it holds those choices once and adds what the session resolves them into (the
+    recordings of the chosen platforms, the crop box with the manifest's z range, the noise
+    extraction with the manifest's parameters, the merged point gate) and what only a manifest or
+    dataset config says (frame features, workers, cache). ``duration_s`` and ``step_s`` are the
+    settings' own (properties), not copies.
 
     Attributes:
         session: the parsed manifest (bags, topics, segments, validation ranges).
         recordings: names of the recordings to use, in order.
-        box: the crop box.
-        duration_s: sampling duration of a window (s); J = duration_s x frame rate.
-        step_s: distance between consecutive window starts (s).
-        noise: noise extraction settings.
+        settings: the dataset settings this config resolves (duration and step of the windows,
+            s: J = duration_s x frame rate; crop size, noise mode and gate as chosen, None: the
+            manifest's, resolved in ``box``, ``noise`` and ``gate``). Two configs are equal when
+            they make the same dataset (the settings' labels do not enter).
+        box: the crop box (its size the settings' crop size, its z range the manifest's).
+        noise: noise extraction settings (mode: the settings' or the manifest's).
         gate: exclusion boxes and intensity range applied to the noise points after the crop
             (:class:`rainfall_core.preprocess.exclusion.PointGate`).
         frame_features: per-frame feature names (window features are mean/std of each).
@@ -65,9 +74,8 @@ class DatasetConfig:
 
     session: Session
     recordings: tuple[str, ...]
+    settings: S.DatasetSettings = S.DatasetSettings()
     box: CropBox = CropBox()
-    duration_s: float = S.DURATION_S.default
-    step_s: float = S.STEP_S.default
     noise: NoiseSettings = NoiseSettings()
     gate: PointGate = PointGate()
     frame_features: tuple[str, ...] = FRAME_FEATURES
@@ -75,6 +83,29 @@ class DatasetConfig:
     cache: bool = True
     cache_dir: Path | None = field(default=None, compare=False)
     allow_partial: bool = False
+
+    def _dataset(self) -> tuple:
+        """What makes the dataset: equal configs make the same windows (the settings' labels, a
+        session id or "the manifest's", do not enter; the values they resolve to do)."""
+        return (self.session, self.recordings, self.box, self.duration_s, self.step_s, self.noise, self.gate,
+                self.frame_features, self.workers, self.cache, self.allow_partial)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, DatasetConfig):
+            return NotImplemented
+        return self._dataset() == other._dataset()
+
+    __hash__ = None  # type: ignore[assignment]  # a session is not hashable
+
+    @property
+    def duration_s(self) -> float:
+        """Sampling duration of a window, s (the settings')."""
+        return self.settings.duration_s
+
+    @property
+    def step_s(self) -> float:
+        """Distance between consecutive window starts, s (the settings')."""
+        return self.settings.step_s
 
     @property
     def frames_per_window(self) -> int:
@@ -93,11 +124,12 @@ class DatasetConfig:
     def from_session(cls, session: Session, *, recordings: Sequence[str] | None = None,
                      **overrides: Any) -> DatasetConfig:
         """The session's ``[features]`` defaults, with ``overrides`` (None values ignored) on top."""
-        table = dict(session.feature_defaults)
-        table.update({k: v for k, v in overrides.items() if v is not None})
+        given = {k: v for k, v in overrides.items() if v is not None}
+        table = {**session.feature_defaults, **given}
         if recordings is not None:
             table["recordings"] = list(recordings)
-        return _parse(session, table, f"{session.manifest_path} [features]")
+        return _parse(session, table, f"{session.manifest_path} [features]",
+                      {k: given[k] for k in S.GATE_KEYS if k in given})
 
     @classmethod
     def from_settings(cls, session: Session, settings: S.DatasetSettings) -> DatasetConfig:
@@ -111,7 +143,9 @@ class DatasetConfig:
         return cls.from_session(load_session(path), **overrides)
 
 
-def _parse(session: Session, table: dict[str, Any], where: str) -> DatasetConfig:
+def _parse(session: Session, table: dict[str, Any], where: str, gate_chosen: dict[str, Any]) -> DatasetConfig:
+    """The config of a ``[features]`` table; ``gate_chosen``: the gate keys given over the
+    manifest's (they are the settings' choice; the rest of the gate is the manifest's)."""
     sec = Section(table, where)
     # ``scene_extent_m`` belongs to the experiments runner (the largest crop box a scene allows);
     # it may sit in a manifest's [features] table and is not a feature option.
@@ -133,9 +167,10 @@ def _parse(session: Session, table: dict[str, Any], where: str) -> DatasetConfig
                       where)
     frame_names = check_feature_names(sec.strs("frame_features", S.FRAME_FEATURES), where=f"{where} frame_features")
     workers = sec.int("workers", None, minimum=1)
-    cfg = DatasetConfig(session=session, recordings=recs, box=box, duration_s=S.DURATION_S.read(sec),
-                        step_s=S.STEP_S.read(sec), noise=noise, gate=gate, frame_features=frame_names,
-                        workers=workers, cache=sec.bool("cache", True))
+    settings = S.DatasetSettings(None, crop_size_m=box.size_m, duration_s=S.DURATION_S.read(sec), noise=noise.mode,
+                                 step_s=S.STEP_S.read(sec), **gate_chosen)
+    cfg = DatasetConfig(session=session, recordings=recs, settings=settings, box=box, noise=noise, gate=gate,
+                        frame_features=frame_names, workers=workers, cache=sec.bool("cache", True))
     sec.reject_unknown()
     return _checked(cfg, where)
 
@@ -167,25 +202,50 @@ class DatasetResolver:
         # the manifest's own bounds (None: not given; a one-sided range keeps +-inf beyond it)
         self._intensity = ((None, None) if rng is None else
                            tuple(None if math.isinf(v) else float(v) for v in rng))
+        self._lock = threading.Lock()
+        self._resolved: dict[tuple, DatasetConfig] = {}
 
     def default_settings(self, session_id: str | None = None) -> S.DatasetSettings:
         """The settings the manifest chooses (crop box, duration, step, noise; its gate is implied)."""
-        d = self.defaults
-        return S.DatasetSettings(session_id, crop_size_m=d.box.size_m, duration_s=d.duration_s,
-                                 noise=d.noise.mode, step_s=d.step_s)
+        return replace(self.defaults.settings, session_id=session_id)
 
-    def resolve(self, settings: S.DatasetSettings) -> DatasetConfig:
+    def resolve(self, settings: S.DatasetSettings, *, recordings: Sequence[str] | None = None,
+                frame_features: Sequence[str] | None = None) -> DatasetConfig:
         """The checked dataset of ``settings`` on the session: the settings' crop size, duration,
         step, noise (None: the manifest's), platforms (every platform: the manifest's
         recordings) and gate keys (each one given replaces the manifest's, then the merged gate
-        is checked) over the manifest's ``[features]``. ConfigError naming the key and the rule
-        (and the manifest, for a gate merged with its own)."""
+        is checked) over the manifest's ``[features]``. ``recordings`` (by name) and
+        ``frame_features`` replace the manifest's (a command line's or a model's choice).
+        ConfigError naming the key and the rule (and the manifest, for a gate merged with its
+        own). Each distinct request is resolved and checked once (kept for the session's life)."""
+        key = (settings, None if recordings is None else tuple(recordings),
+               None if frame_features is None else tuple(frame_features))
+        with self._lock:
+            found = self._resolved.get(key)
+        if found is None:
+            found = self._resolve(settings, *key[1:])
+            with self._lock:
+                if len(self._resolved) >= _MAX_RESOLVED:  # a long-running service sees many requests
+                    self._resolved.pop(next(iter(self._resolved)))
+                self._resolved[key] = found
+        return found
+
+    def _resolve(self, settings: S.DatasetSettings, recordings: tuple[str, ...] | None,
+                 frame_features: tuple[str, ...] | None) -> DatasetConfig:
         d, where = self.defaults, "dataset settings"
-        recordings = d.recordings
-        if set(settings.platforms) != set(S.PLATFORMS):
-            recordings = tuple(r.name for r in self.session.recordings if r.platform in settings.platforms)
-            if not recordings:
-                raise ConfigError(f"{where}: no {' or '.join(settings.platforms)} recordings in {self.where}")
+        chosen = d.recordings
+        if recordings is not None:
+            names = [r.name for r in self.session.recordings]
+            unknown = [r for r in recordings if r not in names]
+            if unknown:
+                raise ConfigError(f"{where}: unknown recording(s) {', '.join(unknown)} in {self.where} "
+                                  f"(known: {', '.join(names)})")
+            chosen = recordings
+        if set(settings.platforms) != set(S.PLATFORMS):  # of the chosen ones, or of every recording
+            chosen = tuple(r.name for r in self.session.recordings if r.platform in settings.platforms
+                           and (recordings is None or r.name in recordings))
+        if not chosen:
+            raise ConfigError(f"{where}: no {' or '.join(settings.platforms)} recordings in {self.where}")
         box = CropBox(size_m=S.CROP_SIZE_M.check(settings.crop_size_m, where), z_min_m=d.box.z_min_m,
                       z_max_m=d.box.z_max_m)
         noise = d.noise if settings.noise is None else replace(d.noise, mode=S.NOISE.check(settings.noise, where))
@@ -196,9 +256,57 @@ class DatasetResolver:
             boxes = ([b.as_list() for b in d.gate.exclusions] if settings.exclude_boxes is None
                      else settings.exclude_boxes)
             gate = parse_gate(boxes, lo, hi, f"{where}' gate with {self.where}")
-        cfg = replace(d, recordings=recordings, box=box, duration_s=S.DURATION_S.check(settings.duration_s, where),
-                      step_s=S.STEP_S.check(settings.step_s, where), noise=noise, gate=gate)
+        S.DURATION_S.check(settings.duration_s, where)
+        S.STEP_S.check(settings.step_s, where)
+        features = d.frame_features if frame_features is None else check_feature_names(
+            frame_features, where=f"{where} frame_features")
+        cfg = replace(d, recordings=chosen, settings=settings, box=box, noise=noise, gate=gate,
+                      frame_features=features)
         return _checked(cfg, where)
+
+
+#: Distinct requests a resolver keeps resolved (the oldest is dropped beyond).
+_MAX_RESOLVED = 256
+
+
+def frame_features_of(window_features: Sequence[str]) -> tuple[str, ...] | None:
+    """The per-frame features behind window feature names (``mean_<f>, std_<f>`` each, the
+    inverse of :func:`~rainfall_core.features.windows.window_feature_names`); None when the
+    names are not such pairs (e.g. a model fitted on a problem's own columns)."""
+    names = list(window_features)
+    frame = tuple(n[len("mean_"):] for n in names[0::2] if n.startswith("mean_"))
+    if not frame or window_feature_names(frame) != tuple(names):
+        return None
+    return frame
+
+
+def settings_of_model_extra(extra: Any, base: S.DatasetSettings, *,
+                            base_gate: dict[str, Any] | None = None) -> S.DatasetSettings:
+    """The dataset settings a model file says it was trained on (its ``extra["dataset"]``: crop
+    size, duration, step, noise and the gate keys it states), ``base`` for what it does not say
+    or states unreadably (a file is not a request: a bad value falls back, it does not fail).
+
+    ``base_gate``: the gate keys of ``base``'s dataset (its record): a file stating exactly that
+    gate keeps ``base``'s (the cache keys of a session's own gate stay its default settings')."""
+    ds = extra.get("dataset", {}) if isinstance(extra, dict) else {}
+    if not isinstance(ds, dict):
+        return base
+    try:
+        settings = replace(base, crop_size_m=float(ds.get("crop_size_m", base.crop_size_m)),
+                           duration_s=float(ds.get("duration_s", base.duration_s)),
+                           step_s=float(ds.get("step_s", base.step_s)),
+                           noise=str(ds["noise"]) if ds.get("noise") is not None else base.noise)
+    except (TypeError, ValueError):
+        return base
+    gate = {k: ds[k] for k in S.GATE_KEYS if ds.get(k) is not None}
+    if base_gate is not None and all(gate[k] == base_gate.get(k) for k in gate):
+        return settings
+    if gate:
+        try:
+            settings = replace(settings, **gate)
+        except (ConfigError, TypeError, ValueError):
+            return settings
+    return settings
 
 
 _RESOLVER_ATTR = "_dataset_resolver"

@@ -30,7 +30,7 @@ __all__ = [
     "DISDROMETER_STAMPS", "DEFAULT_DISDROMETER_STAMP", "DatasetSettings", "DATASET_PARAMS", "MODEL_PARAMS", "describe",
     "check_cutoffs", "INTENSITY_MIN", "INTENSITY_MAX", "EXCLUDE_BOX_M", "MAX_EXCLUDE_BOXES", "check_exclude_boxes",
     "check_intensity_range", "MAX_VOXELS", "MIN_WINDOW_FRAMES", "MIN_STEP_FRAMES", "window_frames", "step_frames",
-    "check_voxel_grid",
+    "check_voxel_grid", "GATE_KEYS",
 ]
 
 
@@ -227,6 +227,8 @@ EXCLUDE_BOX_M = Param("exclude_boxes", None, -100.0, 100.0, unit="m",
                       help="boxes whose points are removed: [x_min, y_min, z_min, x_max, y_max, z_max] each, sensor "
                            "frame")
 MAX_EXCLUDE_BOXES = 16
+#: The gate keys of a dataset (DatasetSettings fields, [features] keys, request fields).
+GATE_KEYS: tuple[str, ...] = ("exclude_boxes", "intensity_min", "intensity_max")
 INTENSITY_MIN = Param("intensity_min", None, 0.0, 255.0, help="lowest intensity kept (closed range)")
 INTENSITY_MAX = Param("intensity_max", None, 0.0, 255.0, help="highest intensity kept (closed range)")
 

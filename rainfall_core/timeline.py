@@ -17,6 +17,7 @@ import numpy as np
 
 from rainfall_core.io.session import Recording, Session
 from rainfall_core.model.posterior import RECORD_KEYS, RECORD_MATRICES
+from rainfall_core.settings import DatasetSettings
 
 __all__ = ["DisdrometerTrace", "RecordingTimeline", "disdrometer_trace", "mixture_quantiles", "posterior_summary",
            "recording_timeline", "window_kinds", "BAND_QUANTILES", "TRACE_MARGIN_S", "WINDOW_KINDS"]
@@ -66,6 +67,8 @@ class RecordingTimeline:
         trace: the disdrometer around the recording.
         mismatch: how the model's dataset differs from these features
             (:func:`rainfall_core.model_match.differences`); non-empty means no posterior.
+        settings: the dataset settings its windows were made with (the config's).
+        model_id: the caller's name of the model whose posterior it carries (None: no model).
     """
 
     recording: str
@@ -79,6 +82,13 @@ class RecordingTimeline:
     posterior: dict[str, np.ndarray]
     trace: DisdrometerTrace
     mismatch: tuple[Any, ...] = ()
+    settings: DatasetSettings = DatasetSettings()
+    model_id: str | None = None
+
+    def window_at(self, t_s: float) -> int | None:
+        """Index of the newest window complete at time ``t_s`` (None before the first one)."""
+        i = int(np.searchsorted(self.window_end_s, t_s, side="right")) - 1
+        return i if i >= 0 else None
 
 
 def disdrometer_trace(session: Session, rec: Recording) -> DisdrometerTrace:
@@ -136,7 +146,7 @@ def window_kinds(start_s: np.ndarray, end_s: np.ndarray, group: np.ndarray, segm
 
 
 def recording_timeline(cfg: Any, table: Any, model: Any = None, trace: DisdrometerTrace | None = None, *,
-                       model_record: dict[str, Any] | None = None) -> RecordingTimeline:
+                       model_record: dict[str, Any] | None = None, model_id: str | None = None) -> RecordingTimeline:
     """The timeline of the recording of ``table`` (a whole-recording
     :class:`~rainfall_core.pipeline.FrameTable` of ``cfg``, a
     :class:`~rainfall_core.dataset.DatasetConfig`), with ``model``'s posterior if given.
@@ -144,7 +154,8 @@ def recording_timeline(cfg: Any, table: Any, model: Any = None, trace: Disdromet
     ``trace``: the disdrometer trace (default: read now with :func:`disdrometer_trace`).
     ``model_record``: the dataset record of ``model`` (:mod:`rainfall_core.model_match`); when it
     differs from the features of ``cfg`` the timeline carries the differences and no posterior:
-    the model would be applied to features it was not trained on.
+    the model would be applied to features it was not trained on. ``model_id``: the caller's name
+    of ``model`` (kept on the timeline).
     """
     from rainfall_core.model_match import dataset_record, differences
     from rainfall_core.pipeline import table_windows
@@ -167,4 +178,4 @@ def recording_timeline(cfg: Any, table: Any, model: Any = None, trace: Disdromet
                              window_end_s=np.asarray(window_end, float), group=np.asarray(w.group), X=X,
                              target_mmh=np.asarray(w.y, float), kind=kind,
                              posterior=posterior_summary(None if mismatch else model, X), trace=trace,
-                             mismatch=mismatch)
+                             mismatch=mismatch, settings=cfg.settings, model_id=None if model is None else model_id)

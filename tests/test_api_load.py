@@ -239,11 +239,10 @@ def counted_build_problem(monkeypatch):
 def _model_of_an_uncached_dataset(state: InspectorState, crop_size_m: float):
     """A fitted model registered for a dataset (crop box) the state has not built (like an imported
     model, or one whose dataset was evicted)."""
-    from dataclasses import replace
 
     from rainfall_core.model import MixtureOfExperts
 
-    settings = state.validate_settings(replace(state.default_settings(), crop_size_m=crop_size_m))
+    settings = state.request_settings(None, crop_size_m=crop_size_m)
     names = list(state.dataset_config(settings).feature_names)
     rng = np.random.default_rng(3)
     y = rng.uniform(0.5, 60.0, 300)

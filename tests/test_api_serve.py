@@ -114,7 +114,8 @@ def test_window_features_match_the_model_inputs(client: TestClient, state: Inspe
     assert np.isfinite(targets).sum() == len(problem.y_train) + len(problem.y_val)
     # The posterior the viewer shows for a window is what /api/predict gives for its features.
     pred = client.post("/api/predict", json={"features": X[:3].tolist()}).json()["prediction_mmh"]
-    np.testing.assert_allclose(pred, state.timeline(state.default_settings(), "stationary").prediction_mmh[:3])
+    tl = state.timeline(state.default_settings(), "stationary")
+    np.testing.assert_allclose(pred, tl.posterior["prediction_mmh"][:3])
 
 
 def test_training_with_another_crop_box(client: TestClient, state: InspectorState) -> None:

@@ -73,7 +73,7 @@ def _view_of_page(served):
 def _kept_window_time(view) -> float:
     """A time at which the newest complete window is a confident training window."""
     tl = view.timeline
-    ok = np.flatnonzero((tl.kind == "kept") & (tl.error_prob < 0.1))
+    ok = np.flatnonzero((tl.kind == "kept") & (tl.posterior["error_prob"] < 0.1))
     return float(tl.window_end_s[ok[len(ok) // 2]]) + 0.05
 
 
@@ -188,7 +188,7 @@ def test_at_a_set_point_change_the_headline_says_uncertain_and_the_trace_has_no_
     tl = view.timeline
     across = np.flatnonzero(tl.kind == "transition")
     assert len(across), "no window spans the set-point change"
-    assert np.all(tl.error_prob[across] >= state.cutoff)  # the broad mixtures of these windows
+    assert np.all(tl.posterior["error_prob"][across] >= state.cutoff)  # the broad mixtures of these windows
     w = int(across[len(across) // 2])
     view.seek(float(tl.window_end_s[w]) + 0.05)
     assert view.window_index == w

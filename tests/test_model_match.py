@@ -69,10 +69,10 @@ def test_a_timeline_of_other_features_has_no_posterior_only_the_difference(train
     state = trained_state
     base = state.default_settings()
     same = state.timeline(base, "stationary")
-    assert same.mismatch == () and np.isfinite(same.prediction_mmh).any()
+    assert same.mismatch == () and np.isfinite(same.posterior["prediction_mmh"]).any()
     other = state.timeline(replace(base, crop_size_m=8.0), "stationary")
     assert [d.key for d in other.mismatch] == ["crop_size_m"]
-    assert np.isnan(other.prediction_mmh).all() and np.isnan(other.error_prob).all()
+    assert np.isnan(other.posterior["prediction_mmh"]).all() and np.isnan(other.posterior["error_prob"]).all()
     assert other.model_id == state.active_model_id  # the model it would have been, named in the note
     assert set(np.unique(same.kind)) <= {"kept", "trimmed", "transition"}
 

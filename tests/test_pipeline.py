@@ -85,7 +85,8 @@ def test_frame_features_are_cached_and_shared_across_durations(session, tmp_path
     monkeypatch.setattr(pipeline, "compute_frame_features", fail)
     again = build_problem(cfg, progress=False)
     assert_same_problem(first, again)
-    longer = build_problem(dataclasses.replace(cfg, duration_s=4.0), progress=False)  # windows only
+    longer = build_problem(dataclasses.replace(cfg, settings=cfg.settings.with_overrides(duration_s=4.0)),
+                           progress=False)  # windows only
     assert longer.X_train.shape[0] < first.X_train.shape[0]
     with pytest.raises(AssertionError, match="recomputed"):  # the problem's table holds only the kept frames
         frame_table(session, "run", cfg)

@@ -79,7 +79,7 @@ def test_panels_update_when_playback_moves(viewer: InspectorViewer, client: Vise
     viewer.step(target - viewer.index)
     assert viewer.panel_updates > updates_before
     w = viewer.window_index
-    expect = viewer.timeline.gate_probs[w]
+    expect = viewer.timeline.posterior["gate_probs"][w]
     t_rel = float(viewer.frames[target].t_s) - float(viewer.frames[0].t_s)
 
     def plot(m: dict, uuid: str) -> dict | None:
@@ -105,7 +105,7 @@ def test_panels_update_when_playback_moves(viewer: InspectorViewer, client: Vise
     trace = client.wait_for(lambda m: (f := plot(m, trace_uuid)) is not None
                             and cursor_x(f) == pytest.approx(t_rel), start=start)
     assert trace is not None
-    pred = viewer.timeline.prediction_mmh[w]
+    pred = viewer.timeline.posterior["prediction_mmh"][w]
     assert f"{pred:.1f} mm/h" in viewer.prediction_md.content
 
 
@@ -159,7 +159,7 @@ def test_activating_another_model_refreshes_the_timeline(viewer: InspectorViewer
     other = state.train(ModelConfig(depth=1), state.default_settings(), activate=True)
     try:
         assert viewer.timeline.model_id == other.id
-        assert viewer.timeline.gate_probs.shape[1] == 1
+        assert viewer.timeline.posterior["gate_probs"].shape[1] == 1
     finally:
         state.activate(first)
     assert viewer.timeline.model_id == first
@@ -254,6 +254,6 @@ def test_the_mixture_panel_draws_the_models_own_pdf(viewer: InspectorViewer, sta
     x, y = np.asarray(mixture.x, float), np.asarray(mixture.y, float)
     post = state.model(tl.model_id).model.posterior(tl.X[w:w + 1])
     np.testing.assert_allclose(y, np.asarray(post.pdf(x), float)[0], rtol=1e-9, atol=1e-12)
-    assert tl.prediction_mmh[w] in x  # the prediction line meets the curve at a computed point
+    assert tl.posterior["prediction_mmh"][w] in x  # the prediction line meets the curve at a computed point
     for m in np.flatnonzero(post.expert_weights[0] > 1e-4):
         assert np.abs(x - post.expert_means[0, m]).min() <= 0.25 * post.expert_stds[0, m] + 1e-9

@@ -48,9 +48,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rainfall_core.dataset import resolver_for
     from rainfall_core.errors import ConfigError
     from rainfall_core.fileio import check_output_file
-    from rainfall_core.pipeline import DatasetConfig, build_problem
+    from rainfall_core.io.session import load_session
+    from rainfall_core.pipeline import build_problem
     from rainfall_core.problem import save_problem
 
     out: Path = args.out
@@ -68,11 +70,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"rainfall features: {note}", file=sys.stderr)
         args.workers = cap_workers(args.workers)
     recordings = [r.strip() for r in args.recordings.split(",") if r.strip()] if args.recordings else None
-    cfg = DatasetConfig.load(args.dataset, crop_size_m=args.crop_size, duration_s=args.duration, step_s=args.step,
-                             noise=args.noise, recordings=recordings,
-                             cache=False if args.no_cache else None)
-    if args.allow_partial:
-        cfg = dataclasses.replace(cfg, allow_partial=True)
+    resolver = resolver_for(load_session(args.dataset))
+    settings = resolver.default_settings().with_overrides(crop_size_m=args.crop_size, duration_s=args.duration,
+                                                          step_s=args.step, noise=args.noise)
+    cfg = resolver.resolve(settings, recordings=recordings)
+    cfg = dataclasses.replace(cfg, cache=cfg.cache and not args.no_cache, allow_partial=args.allow_partial)
     # Again with every file the session names: the problem file may not replace a bag or a log.
     session = cfg.session
     check_output_file(out, force=args.force, inputs=(args.dataset, session.manifest_path, session.map_file,

@@ -89,12 +89,14 @@ def run(args: argparse.Namespace) -> int:
         else:
             _print(d)
         return 0
-    from rainfall_core.pipeline import DatasetConfig
+    from rainfall_core.dataset import resolver_for
     from rainfall_core.session_checks import check_session, format_check
 
     session = load_session(path)
     bags = [_describe(r.bag, allow_partial=args.allow_partial) | {"recording": r.name} for r in session.recordings]
-    check = check_session(DatasetConfig.from_session(session, duration_s=args.duration, step_s=args.step))
+    resolver = resolver_for(session)
+    check = check_session(resolver.resolve(resolver.default_settings().with_overrides(duration_s=args.duration,
+                                                                                      step_s=args.step)))
     if args.json:
         print(json.dumps({"manifest": str(session.manifest_path), "bags": bags, "checks": check.to_dict()}, indent=2))
         return 0

@@ -54,11 +54,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_session(args: argparse.Namespace) -> int:
+    from rainfall_core.dataset import frame_features_of, resolver_for, settings_of_model_extra
     from rainfall_core.fileio import check_output_file
-    from rainfall_core.io.prediction_mcap import file_sha256, model_dataset_overrides, write_prediction_mcap
+    from rainfall_core.io.prediction_mcap import file_sha256, write_prediction_mcap
     from rainfall_core.io.session import MANIFEST_NAME, load_session
     from rainfall_core.model import load_model, read_model_metadata
-    from rainfall_core.pipeline import DatasetConfig, frame_table
+    from rainfall_core.pipeline import frame_table
     from rainfall_core.timeline import disdrometer_trace, recording_timeline
 
     session = load_session(args.data)
@@ -66,7 +67,10 @@ def run_session(args: argparse.Namespace) -> int:
     out = check_output_file(args.mcap, force=args.force, inputs=inputs, option="--mcap")
     model = load_model(args.model)
     extra = read_model_metadata(args.model).get("extra", {})
-    cfg = DatasetConfig.from_session(session, **model_dataset_overrides(model, extra))
+    # the dataset the model's file states (the manifest's [features] for the rest), its frame features
+    resolver = resolver_for(session)
+    cfg = resolver.resolve(settings_of_model_extra(extra, resolver.default_settings()),
+                           frame_features=frame_features_of(getattr(model, "feature_names_", None) or ()))
     if list(getattr(model, "feature_names_", None) or ()) != list(cfg.feature_names):
         raise ConfigError(f"{args.model}: its features ({', '.join(model.feature_names_)}) are not the session's "
                           f"windows' ({', '.join(cfg.feature_names)})")

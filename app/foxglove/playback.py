@@ -144,7 +144,7 @@ class SessionFoxglove:
         pub.cloud(frame.points, stamp)
         if timeline is not None and timeline.model_id is not None:
             w = timeline.window_at(t)
-            if w is not None and np.isfinite(timeline.prediction_mmh[w]):
+            if w is not None and np.isfinite(timeline.posterior["prediction_mmh"][w]):
                 model = self.state.model(timeline.model_id).model
                 from rainfall_core.timeline import POSTERIOR_KEYS
                 row = {k: np.asarray(getattr(timeline, k))[w] for k in POSTERIOR_KEYS}
@@ -159,7 +159,7 @@ class SessionFoxglove:
         self.published += 1
 
     def _readings(self, timeline, t: float) -> None:
-        ts, raw = np.asarray(timeline.disdro_t_s, float), np.asarray(timeline.disdro_raw_mmh, float)
+        ts, raw = np.asarray(timeline.trace.t_s, float), np.asarray(timeline.trace.raw_mmh, float)
         hi = int(np.searchsorted(ts, t, side="right"))
         if hi == 0:
             return

@@ -9,7 +9,6 @@ can be overridden (a packet stream carries no labels: ``label`` only works on ba
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -24,35 +23,24 @@ def _log(message: str) -> None:
     print(f"rainfall: {message}", file=sys.stderr, flush=True)
 
 
-@dataclasses.dataclass(frozen=True)
-class LiveSettings:
-    """The stream's feature settings (see the module docstring)."""
+def settings_for_model(model, extra: dict | None, *, noise: str | None,
+                       packet_source: bool) -> tuple[S.DatasetSettings, tuple[str, ...]]:
+    """The stream's dataset settings (what the model's file states,
+    :func:`rainfall_core.dataset.settings_of_model_extra`, the defaults of
+    :mod:`rainfall_core.settings` for the rest; the stream's noise extraction, see the module
+    docstring) and its per-frame features (those of the model's window features)."""
+    from rainfall_core.dataset import frame_features_of, settings_of_model_extra
 
-    crop_size_m: float
-    duration_s: float
-    step_s: float
-    noise: str
-    frame_features: tuple[str, ...]
-
-    def as_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-
-def settings_for_model(model, extra: dict | None, *, noise: str | None, packet_source: bool) -> LiveSettings:
-    ds = (extra or {}).get("dataset", {}) if isinstance(extra, dict) else {}
-    names = tuple(getattr(model, "feature_names_", None) or ())
-    frame_names = tuple(n[len("mean_"):] for n in names[0::2] if n.startswith("mean_")) or tuple(S.FRAME_FEATURES)
-    trained_noise = str(ds.get("noise", S.NOISE.default))
+    settings = settings_of_model_extra(extra, S.DatasetSettings())
+    frame_names = frame_features_of(getattr(model, "feature_names_", None) or ()) or S.FRAME_FEATURES
     if noise is None:
-        noise = ("background" if packet_source
-                 else "label" if trained_noise in ("label", "background", "map") else trained_noise)
-    return LiveSettings(crop_size_m=float(ds.get("crop_size_m", S.CROP_SIZE_M.default)),
-                        duration_s=float(ds.get("duration_s", S.DURATION_S.default)),
-                        step_s=float(ds.get("step_s", S.STEP_S.default)), noise=noise,
-                        frame_features=frame_names)
+        trained = settings.noise or S.NOISE.default
+        noise = "background" if packet_source else "label" if trained in ("label", "background", "map") else trained
+    return settings.with_overrides(noise=S.NOISE.check(noise, "--noise")), frame_names
 
 
-def live_mismatch(model, extra: dict | None, settings: LiveSettings, box) -> tuple:
+def live_mismatch(model, extra: dict | None, settings: S.DatasetSettings, frame_features: tuple[str, ...],
+                  box) -> tuple:
     """How the model's dataset record (its file's ``extra["dataset"]``, the defaults of
     ``rainfall_core.settings`` for what it does not state) differs from the stream's features."""
     from rainfall_core.features.windows import window_feature_names
@@ -60,7 +48,7 @@ def live_mismatch(model, extra: dict | None, settings: LiveSettings, box) -> tup
 
     stream = {**default_record(), "crop_size_m": box.size_m, "z_min_m": box.z_min_m, "z_max_m": box.z_max_m,
               "duration_s": settings.duration_s, "step_s": settings.step_s, "noise": settings.noise,
-              "features": list(window_feature_names(settings.frame_features))}
+              "features": list(window_feature_names(frame_features))}
     return differences(record_of_model_extra(extra, default_record(), getattr(model, "feature_names_", None)), stream)
 
 
@@ -88,11 +76,13 @@ class LiveService:
         self.source = parse_source(source_spec)
         if noise is None and getattr(self.source, "rain_only", False):
             noise = "none"  # a session's rain-only topic
-        self.settings = settings_for_model(model, model_extra, noise=noise, packet_source=packet)
+        #: The stream's dataset settings (the one dataset-settings type; no session: session_id None).
+        self.settings, self.frame_features = settings_for_model(model, model_extra, noise=noise,
+                                                                packet_source=packet)
         self.box = CropBox(size_m=self.settings.crop_size_m)
         # The one rule (rainfall_core.model_match): a model trained on features made otherwise
         # (e.g. another noise extraction than the stream's) gives no estimate, only the difference.
-        self.mismatch = live_mismatch(model, model_extra, self.settings, self.box)
+        self.mismatch = live_mismatch(model, model_extra, self.settings, self.frame_features, self.box)
         if self.mismatch:
             _log(f"live: no estimates: {mismatch_note(model_name, self.mismatch, shown='the stream makes')}")
         if hasattr(self.source, "limit_range"):  # points beyond the record box are never used
@@ -106,8 +96,8 @@ class LiveService:
             j = S.window_frames(self.settings.duration_s, frame_rate_hz, where)
             s = S.step_frames(self.settings.step_s, frame_rate_hz, where)
             self.estimator = StreamingEstimator(
-                box=self.box, noise=NoiseSettings(mode=self.settings.noise, static_fraction=LIVE_STATIC_FRACTION),
-                frame_features_names=self.settings.frame_features,
+                box=self.box, noise=NoiseSettings(mode=str(self.settings.noise), static_fraction=LIVE_STATIC_FRACTION),
+                frame_features_names=self.frame_features,
                 frames_per_window=j, step_frames=s, frame_rate_hz=frame_rate_hz,
                 model=None if self.mismatch else model,
                 learn_s=DEFAULT_LEARN_S if learn_s is None else learn_s)
@@ -116,7 +106,7 @@ class LiveService:
             sensor = getattr(self.source, "fmt", None)
             self.recorder = (SessionRecorder(record_dir, box=self.box, sensor=sensor.sensor if sensor else "unknown",
                                              frame_rate_hz=frame_rate_hz,
-                                             noise="background" if packet else self.settings.noise,
+                                             noise="background" if packet else str(self.settings.noise),
                                              model=model, window_s=self.settings.duration_s)
                              if record_dir else None)
         except BaseException:
@@ -142,11 +132,17 @@ class LiveService:
             if out is not None:
                 _log(f"recorded {self.recorder.frames} frames as the session {out} (rainfall features {out})")
 
+    def describe_settings(self) -> dict:
+        """The stream's crop size, window duration and step, noise mode and per-frame features."""
+        s = self.settings
+        return {"crop_size_m": s.crop_size_m, "duration_s": s.duration_s, "step_s": s.step_s, "noise": s.noise,
+                "frame_features": list(self.frame_features)}
+
     def describe(self) -> dict:
         m = self.model
         match = {"ok": not self.mismatch, "differences": [d.as_dict() for d in self.mismatch],
                  "note": mismatch_note(self.model_name, self.mismatch, shown="the stream makes")}
-        return {"source": self.source_spec, "model": self.model_name, "settings": self.settings.as_dict(),
+        return {"source": self.source_spec, "model": self.model_name, "settings": self.describe_settings(),
                 "match": match,
                 "thresholds_mmh": [float(h) for h in getattr(m, "thresholds_", ())], "depth": int(m.depth),
                 "record_dir": str(self.recorder.root) if self.recorder else None,

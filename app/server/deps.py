@@ -1,17 +1,17 @@
 """Dependencies injected into the routers: the shared :class:`app.state.InspectorState`, the
-dataset query every dataset endpoint shares (bounds from :mod:`rainfall_core.settings`), the
+dataset every dataset endpoint reads from its query (:data:`DatasetDep`: the fields of
+:class:`app.server.schemas.DatasetFields`, bounds from :mod:`rainfall_core.settings`), the
 model a ``/api/models/{model_id}/...`` route acts on and the ``split`` query."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import Depends, Path, Query, Request
 
 from app.server.params import param_query
-from app.server.schemas import NoiseMode, Split, gate_fields
-from app.state import InspectorState, ModelEntry
+from app.server.schemas import DatasetFields, NoiseMode, Split
+from app.state import DatasetSettings, InspectorState, ModelEntry
 from rainfall_core import settings as S
 from rainfall_core.errors import ConfigError, DataError
 
@@ -22,26 +22,6 @@ def get_state(request: Request) -> InspectorState:
 
 
 StateDep = Annotated[InspectorState, Depends(get_state)]
-
-
-@dataclass(frozen=True)
-class DatasetQuery:
-    """The dataset overrides of a request (None: the session's current setting)."""
-
-    crop_size_m: float | None = None
-    duration_s: float | None = None
-    noise: str | None = None
-    exclude_boxes: tuple[tuple[float, ...], ...] | None = None
-    intensity_min: float | None = None
-    intensity_max: float | None = None
-
-    def gate(self) -> dict:
-        """The gate fields, as DatasetSettings keywords (None: not given)."""
-        return gate_fields(self)
-
-    def fields(self) -> dict:
-        """Every field, as keywords of :meth:`rainfall_core.settings.DatasetSettings.with_overrides`."""
-        return {"crop_size_m": self.crop_size_m, "duration_s": self.duration_s, "noise": self.noise, **self.gate()}
 
 
 def _gate_query(exclude_boxes: str | None, intensity_min: float | None, intensity_max: float | None) -> dict:
@@ -58,41 +38,41 @@ def _gate_query(exclude_boxes: str | None, intensity_min: float | None, intensit
                 raise ConfigError(f"query parameter exclude_boxes: not JSON, or nested too deeply: "
                                   f"{exclude_boxes[:80]!r} (give [[x_min, y_min, z_min, x_max, y_max, z_max], "
                                   "...])") from None
-            boxes = S.check_exclude_boxes(parsed, "query parameter exclude_boxes")
+            boxes = [list(b) for b in S.check_exclude_boxes(parsed, "query parameter exclude_boxes")]
         S.check_intensity_range(intensity_min, intensity_max, "query parameters intensity_min/intensity_max")
     except ConfigError as exc:
         raise DataError(str(exc)) from None
     return {"exclude_boxes": boxes, "intensity_min": intensity_min, "intensity_max": intensity_max}
 
 
+_NOISE_QUERY = Query(None, description=S.NOISE.help)
 _BOXES_QUERY = Query(None, max_length=4000, description="JSON list of exclusion boxes [[x_min, y_min, z_min, "
                                                         "x_max, y_max, z_max], ...] (m, sensor frame; [] for none)")
-_IMIN_QUERY = param_query(S.INTENSITY_MIN)
-_IMAX_QUERY = param_query(S.INTENSITY_MAX)
-_NOISE_QUERY = Query(None, description=S.NOISE.help)
 
 
 def dataset_query(crop_size_m: float | None = param_query(S.CROP_SIZE_M),
                   duration_s: float | None = param_query(S.DURATION_S),
                   noise: NoiseMode | None = _NOISE_QUERY,
-                  exclude_boxes: str | None = _BOXES_QUERY, intensity_min: float | None = _IMIN_QUERY,
-                  intensity_max: float | None = _IMAX_QUERY) -> DatasetQuery:
-    """``?crop_size_m=&duration_s=&noise=&exclude_boxes=&intensity_min=&intensity_max=`` of the
-    window endpoints (features, targets)."""
-    return DatasetQuery(crop_size_m, duration_s, noise, **_gate_query(exclude_boxes, intensity_min, intensity_max))
+                  exclude_boxes: str | None = _BOXES_QUERY, intensity_min: float | None = param_query(S.INTENSITY_MIN),
+                  intensity_max: float | None = param_query(S.INTENSITY_MAX)) -> DatasetFields:
+    """``?crop_size_m=&duration_s=&noise=&exclude_boxes=&intensity_min=&intensity_max=``: the
+    :class:`app.server.schemas.DatasetFields` of a query (the boxes as one JSON parameter)."""
+    return DatasetFields(crop_size_m=crop_size_m, duration_s=duration_s, noise=noise,
+                         **_gate_query(exclude_boxes, intensity_min, intensity_max))
 
 
-def frames_query(crop_size_m: float | None = param_query(S.CROP_SIZE_M),
-                 noise: NoiseMode | None = _NOISE_QUERY,
-                 exclude_boxes: str | None = _BOXES_QUERY, intensity_min: float | None = _IMIN_QUERY,
-                 intensity_max: float | None = _IMAX_QUERY) -> DatasetQuery:
-    """``?crop_size_m=&noise=&exclude_boxes=&intensity_min=&intensity_max=`` of the frame
-    endpoints (frames do not depend on the duration)."""
-    return DatasetQuery(crop_size_m, None, noise, **_gate_query(exclude_boxes, intensity_min, intensity_max))
+DatasetQueryDep = Annotated[DatasetFields, Depends(dataset_query)]
 
 
-DatasetQueryDep = Annotated[DatasetQuery, Depends(dataset_query)]
-FramesQueryDep = Annotated[DatasetQuery, Depends(frames_query)]
+def requested_dataset(state: StateDep, fields: DatasetQueryDep, session_id: str | None = None) -> DatasetSettings:
+    """The one dependency of every route that takes a dataset query (window features, targets,
+    estimates, frames): the query's fields over the settings in force for ``session_id`` (the
+    route's path parameter, or a query parameter; the first session when not given), checked
+    once by the session's resolver (:meth:`app.datasets.Datasets.request_settings`)."""
+    return state.request_settings(session_id, **fields.overrides())
+
+
+DatasetDep = Annotated[DatasetSettings, Depends(requested_dataset)]
 
 
 def model_entry(state: StateDep,

@@ -38,15 +38,6 @@ ExcludeBox = Annotated[list[Annotated[float, param_field(S.EXCLUDE_BOX_M, descri
                        Field(min_length=6, max_length=6)]
 
 
-#: The gate keys of a dataset request (DatasetSettings fields; None: not given).
-GATE_KEYS = ("exclude_boxes", "intensity_min", "intensity_max")
-
-
-def gate_fields(request: Any) -> dict[str, Any]:
-    """The gate fields of a request (a body model or the dataset query) as DatasetSettings keywords."""
-    return {k: getattr(request, k) for k in GATE_KEYS}
-
-
 class GateFields(BaseModel):
     """Exclusion boxes and intensity range of a request's dataset (None: the manifest's)."""
 
@@ -58,8 +49,6 @@ class GateFields(BaseModel):
 
     @model_validator(mode="after")
     def _gate_rules(self):
-        from rainfall_core.errors import ConfigError
-
         try:  # the settings home's rules (min < max per axis, intensity_min <= intensity_max)
             if self.exclude_boxes is not None:
                 S.check_exclude_boxes(self.exclude_boxes)
@@ -68,9 +57,23 @@ class GateFields(BaseModel):
             raise ValueError(str(exc)) from None
         return self
 
-    def gate(self) -> dict:
-        """The gate fields as DatasetSettings keywords."""
-        return gate_fields(self)
+    def gate(self) -> dict[str, Any]:
+        """The gate fields as DatasetSettings keywords (None: not given)."""
+        return {k: getattr(self, k) for k in S.GATE_KEYS}
+
+
+class DatasetFields(GateFields):
+    """The dataset fields of a request (None: the setting in force, :meth:`app.datasets.Datasets.request_settings`):
+    the one declaration read by the dataset query of every window and frame route
+    (:func:`app.server.deps.requested_dataset`) and by the training, retraining and tuning bodies."""
+
+    crop_size_m: float | None = param_field(S.CROP_SIZE_M, None)
+    duration_s: float | None = param_field(S.DURATION_S, None)
+    noise: NoiseMode | None = Field(None, description=S.NOISE.help)
+
+    def overrides(self) -> dict[str, Any]:
+        """Every field, as keywords of :meth:`rainfall_core.settings.DatasetSettings.with_overrides`."""
+        return {"crop_size_m": self.crop_size_m, "duration_s": self.duration_s, "noise": self.noise, **self.gate()}
 
 
 # ---- sessions, frames, features ------------------------------------------------------------
@@ -282,7 +285,7 @@ class CutoffResponse(BaseModel):
 
 # ---- models and jobs -----------------------------------------------------------------------
 
-class TrainRequest(GateFields, _Strict):
+class TrainRequest(DatasetFields, _Strict):
     depth: int = param_field(S.DEPTH, S.DEPTH.default)
     thresholds: list[float] | None = Field(
         None, max_length=S.MAX_THRESHOLDS,
@@ -290,9 +293,6 @@ class TrainRequest(GateFields, _Strict):
                     "subtree below its ancestors, each right subtree above; /api/config's "
                     "threshold_level_order arranges sorted values); default: primary preset")
     session_id: str | None = None
-    crop_size_m: float | None = param_field(S.CROP_SIZE_M, None)
-    duration_s: float | None = param_field(S.DURATION_S, None)
-    noise: NoiseMode | None = None
     name: str = Field("", max_length=80)
     activate: bool = Field(False, description="make the trained model active when done")
 
@@ -309,13 +309,10 @@ class TrainRequest(GateFields, _Strict):
             raise ValueError(str(exc)) from None
 
 
-class RetrainRequest(GateFields, _Strict):
+class RetrainRequest(DatasetFields, _Strict):
     """Train a model's tree (depth, thresholds, degree, prior) on other features."""
 
     session_id: str | None = None
-    crop_size_m: float | None = param_field(S.CROP_SIZE_M, None)
-    duration_s: float | None = param_field(S.DURATION_S, None)
-    noise: NoiseMode | None = None
     name: str = Field("", max_length=80)
     activate: bool = Field(True, description="make the trained model active when done")
 
@@ -367,11 +364,8 @@ class JobInfo(BaseModel):
 
 # ---- model selection (tune) and training targets ------------------------------------------
 
-class TuneRequest(GateFields, _Strict):
+class TuneRequest(DatasetFields, _Strict):
     session_id: str | None = None
-    crop_size_m: float | None = param_field(S.CROP_SIZE_M, None)
-    duration_s: float | None = param_field(S.DURATION_S, None)
-    noise: NoiseMode | None = None
     depths: list[Annotated[int, param_field(S.DEPTH, describe=False)]] | None = Field(
         None, min_length=1, max_length=int(S.DEPTH.maximum or 0) + 1,
         description="tree depths to try (default 0, 1, 2, 3)")

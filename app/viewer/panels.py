@@ -1,4 +1,4 @@
-"""Plotly figures of the viewer's live panels, built from a :class:`app.state.Timeline`.
+"""Plotly figures of the viewer's live panels, built from a :class:`rainfall_core.timeline.RecordingTimeline`.
 
 Each builder takes the timeline and the index of the current window (None before the first
 complete window) and returns a ``plotly.graph_objects.Figure``; the viewer assigns it to a
@@ -13,8 +13,8 @@ import numpy as np
 import plotly.graph_objects as go
 
 from app.estimate import KIND_NOTES, certain_mask, window_estimate
-from app.state import Timeline
 from rainfall_core.settings import CUTOFF
+from rainfall_core.timeline import RecordingTimeline
 
 _LAYOUT = dict(margin=dict(l=38, r=8, t=28, b=32), font=dict(size=10), showlegend=False,
                paper_bgcolor="rgba(0,0,0,0)", plot_bgcolor="rgba(0,0,0,0)")
@@ -58,18 +58,19 @@ def tree_layout(depth: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
     return gates, experts, gate_parent, expert_parent
 
 
-def gates_figure(tl: Timeline, index: int | None, thresholds_mmh: Sequence[float]) -> go.Figure:
+def gates_figure(tl: RecordingTimeline, index: int | None, thresholds_mmh: Sequence[float]) -> go.Figure:
     """The gate probabilities p(y >= h_k) of the current window drawn as the tree, each gate
     labelled with its threshold; leaves show each expert's weight and range."""
     if index is not None and tl.mismatch:
         return _empty("Gate probabilities", "no estimate: the model was trained on other features")
-    if index is None or tl.gate_probs.shape[1] == 0 and tl.expert_weights.shape[1] == 0:
+    post = tl.posterior
+    if index is None or post["gate_probs"].shape[1] == 0 and post["expert_weights"].shape[1] == 0:
         return _empty("Gate probabilities", "waiting for the first complete window")
-    k = tl.gate_probs.shape[1]
+    k = post["gate_probs"].shape[1]
     depth = int(round(np.log2(k + 1)))
     gates, experts, gate_parent, expert_parent = tree_layout(depth)
-    p = tl.gate_probs[index]
-    w = tl.expert_weights[index]
+    p = post["gate_probs"][index]
+    w = post["expert_weights"][index]
     fig = _fig("Gate probabilities p(y ≥ h)")
     ex, ey = [], []
     for g in range(k):
@@ -108,7 +109,7 @@ def gates_figure(tl: Timeline, index: int | None, thresholds_mmh: Sequence[float
     return fig
 
 
-def mixture_figure(tl: Timeline, index: int | None, *, grid_mmh: np.ndarray, support_mmh: tuple[float, float],
+def mixture_figure(tl: RecordingTimeline, index: int | None, *, grid_mmh: np.ndarray, support_mmh: tuple[float, float],
                    pdfs: np.ndarray | None, cutoff: float = CUTOFF.default) -> go.Figure:
     """The mixture pdf of the current window with each expert's weighted Gaussian (dashed), the
     prediction, its +- window (shaded) and the target; an uncertain window (error probability at
@@ -120,19 +121,20 @@ def mixture_figure(tl: Timeline, index: int | None, *, grid_mmh: np.ndarray, sup
         return _empty("Mixture pdf", "no estimate: the model was trained on other features")
     if index is None or pdfs is None:
         return _empty("Mixture pdf", "waiting for the first complete window")
-    pred, err = tl.prediction_mmh[index], tl.error_prob[index]
+    post = tl.posterior
+    pred, err = post["prediction_mmh"][index], post["error_prob"][index]
     est = window_estimate(tl, index, cutoff)
     total = pdfs.sum(axis=0)
     x_lo, x_hi = mixture_view(tl, index, support_mmh)
     fig = _fig("Mixture pdf and experts")
     if est.uncertain:  # the range the mixture spreads over, not a number
-        fig.add_vrect(x0=tl.band_lo_mmh[index], x1=tl.band_hi_mmh[index], fillcolor="#9e9e9e", opacity=0.2,
-                      line_width=0)
+        fig.add_vrect(x0=post["band_lo_mmh"][index], x1=post["band_hi_mmh"][index], fillcolor="#9e9e9e",
+                      opacity=0.2, line_width=0)
     else:
         lo, hi = _window(tl, index, pred)
         fig.add_vrect(x0=lo, x1=hi, fillcolor="#ffd54f", opacity=0.35, line_width=0)
     for m in range(pdfs.shape[0]):
-        if tl.expert_weights[index, m] > 1e-4:
+        if post["expert_weights"][index, m] > 1e-4:
             fig.add_trace(go.Scatter(x=grid_mmh, y=pdfs[m], mode="lines",
                                      line=dict(color=_EXPERT_COLORS[m % len(_EXPERT_COLORS)], width=1, dash="dash"),
                                      name=f"e{m + 1}"))
@@ -142,8 +144,8 @@ def mixture_figure(tl: Timeline, index: int | None, *, grid_mmh: np.ndarray, sup
         fig.add_vline(x=target, line=dict(color="#2e7d32", width=1, dash="dot"))
     if est.uncertain:
         fig.add_annotation(x=0.02, y=1.0, xref="paper", yref="paper", showarrow=False, xanchor="left",
-                           text=f"uncertain, P(err)={err:.0%}: 5–95 % {tl.band_lo_mmh[index]:.1f}–"
-                                f"{tl.band_hi_mmh[index]:.1f} mm/h", font=dict(size=9, color="#616161"))
+                           text=f"uncertain, P(err)={err:.0%}: 5–95 % {post['band_lo_mmh'][index]:.1f}–"
+                                f"{post['band_hi_mmh'][index]:.1f} mm/h", font=dict(size=9, color="#616161"))
     else:
         fig.add_vline(x=pred, line=dict(color="#c62828", width=2))
         fig.add_annotation(x=pred, y=1.0, yref="paper", text=f"{pred:.1f} mm/h, P(err)={err:.0%}", showarrow=False,
@@ -153,17 +155,18 @@ def mixture_figure(tl: Timeline, index: int | None, *, grid_mmh: np.ndarray, sup
     return fig
 
 
-def mixture_view(tl: Timeline, index: int, support_mmh: tuple[float, float]) -> tuple[float, float]:
+def mixture_view(tl: RecordingTimeline, index: int, support_mmh: tuple[float, float]) -> tuple[float, float]:
     """The rain-rate range the mixture panel shows: where most of the mixture lies (up to 1.2 x its
     95 % quantile, at least 1.5 x the prediction and 20 mm/h), not all of the support (broad tails
     would squash the peak)."""
-    pred = float(tl.prediction_mmh[index])
-    q95 = float(tl.band_hi_mmh[index]) if np.isfinite(tl.band_hi_mmh[index]) else support_mmh[1]
+    pred = float(tl.posterior["prediction_mmh"][index])
+    hi = float(tl.posterior["band_hi_mmh"][index])
+    q95 = hi if np.isfinite(hi) else support_mmh[1]
     return float(support_mmh[0]), float(min(support_mmh[1], max(1.2 * q95, 1.5 * pred, 20.0)))
 
 
-def _window(tl: Timeline, index: int, pred: float) -> tuple[float, float]:
-    return float(tl.window_lo_mmh[index]), float(tl.window_hi_mmh[index])
+def _window(tl: RecordingTimeline, index: int, pred: float) -> tuple[float, float]:
+    return float(tl.posterior["window_lo_mmh"][index]), float(tl.posterior["window_hi_mmh"][index])
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -189,7 +192,8 @@ KIND_SHADES = {"transition": ("rgba(255,152,0,0.28)", "set-point change"),
                "trimmed": ("rgba(120,120,120,0.14)", "ground truth trimmed")}
 
 
-def trace_figure(tl: Timeline, index: int | None, t_now_s: float, *, cutoff: float = CUTOFF.default) -> go.Figure:
+def trace_figure(tl: RecordingTimeline, index: int | None, t_now_s: float, *,
+                 cutoff: float = CUTOFF.default) -> go.Figure:
     """Disdrometer raw (dots) and filtered (line), the predicted rain with its 5-95 % band over
     time, and a cursor at the current time. Times relative to the recording start, s.
 
@@ -208,30 +212,31 @@ def trace_figure(tl: Timeline, index: int | None, t_now_s: float, *, cutoff: flo
             fig.add_trace(go.Scatter(x=[None], y=[None], mode="markers", name=name,
                                      marker=dict(size=9, symbol="square", color=colour)))
     # The disdrometer behind (light dots, the filtered line), the model's estimates on top.
-    fig.add_trace(go.Scatter(x=tl.disdro_t_s - t0, y=tl.disdro_raw_mmh, mode="markers",
+    fig.add_trace(go.Scatter(x=tl.trace.t_s - t0, y=tl.trace.raw_mmh, mode="markers",
                              marker=dict(size=3, color="rgba(31,119,180,0.45)"), name="disdrometer raw"))
-    fig.add_trace(go.Scatter(x=tl.disdro_t_s - t0, y=tl.disdro_filtered_mmh, mode="lines",
+    fig.add_trace(go.Scatter(x=tl.trace.t_s - t0, y=tl.trace.filtered_mmh, mode="lines",
                              line=dict(color="#ff7f0e", width=1.5), name="filtered", connectgaps=False))
     certain = certain_mask(tl, cutoff) if len(tw) else np.zeros(0, bool)
-    if len(tw) and np.any(np.isfinite(tl.prediction_mmh)):
-        uncertain = np.isfinite(tl.prediction_mmh) & ~certain
+    pred = tl.posterior["prediction_mmh"]
+    if len(tw) and np.any(np.isfinite(pred)):
+        uncertain = np.isfinite(pred) & ~certain
         for mask, fill, name in ((certain, "rgba(198,40,40,0.18)", "5-95 %"),
                                  (uncertain, "rgba(97,97,97,0.35)", f"uncertain (P(err) ≥ {cutoff:g})")):
-            xs, ys = _band_polygons(tw, tl.band_lo_mmh, tl.band_hi_mmh, mask)
+            xs, ys = _band_polygons(tw, tl.posterior["band_lo_mmh"], tl.posterior["band_hi_mmh"], mask)
             if xs:
                 fig.add_trace(go.Scatter(x=xs, y=ys, fill="toself", fillcolor=fill, line=dict(width=0),
                                          hoverinfo="skip", name=name))
-        fig.add_trace(go.Scatter(x=tw[certain], y=tl.prediction_mmh[certain], mode="lines",
+        fig.add_trace(go.Scatter(x=tw[certain], y=pred[certain], mode="lines",
                                  line=dict(color="#c62828", width=2), name="predicted"))
     fig.add_vline(x=t_now_s - t0, line=dict(color="black", width=1.5))
     if index is not None and len(certain) > index and certain[index]:
-        fig.add_trace(go.Scatter(x=[tw[index]], y=[tl.prediction_mmh[index]], mode="markers", showlegend=False,
+        fig.add_trace(go.Scatter(x=[tw[index]], y=[pred[index]], mode="markers", showlegend=False,
                                  marker=dict(size=8, color="#c62828", line=dict(color="black", width=1)),
                                  name="current window"))
     span = max(float(tl.frame_t_s[-1] - t0) if len(tl.frame_t_s) else 1.0, 1.0)
     # Scale to the measured rain, not to the tails of very uncertain mixtures (the band may reach
     # the top of the support where the model knows nothing).
-    measured = np.concatenate([tl.disdro_raw_mmh, tl.target_mmh[np.isfinite(tl.target_mmh)]])
+    measured = np.concatenate([tl.trace.raw_mmh, tl.target_mmh[np.isfinite(tl.target_mmh)]])
     y_top = max(20.0, 1.5 * float(np.nanmax(measured)) if measured.size else 20.0)
     fig.update_xaxes(range=[-0.02 * span, 1.02 * span], title=dict(text="time in recording (s)", font=dict(size=9)))
     fig.update_yaxes(title=dict(text="mm/h", font=dict(size=9)), range=[0, y_top])
@@ -242,7 +247,8 @@ def trace_figure(tl: Timeline, index: int | None, t_now_s: float, *, cutoff: flo
     return fig
 
 
-def prediction_markdown(tl: Timeline, index: int | None, t_now_s: float, *, cutoff: float = CUTOFF.default) -> str:
+def prediction_markdown(tl: RecordingTimeline, index: int | None, t_now_s: float, *,
+                        cutoff: float = CUTOFF.default) -> str:
     """The estimate of the current window as markdown (:meth:`app.estimate.Estimate.headline`):
     the prediction with its +- window and error probability, or *uncertain* with the mixture's
     5-95 % range at or above ``cutoff``, or why there is no estimate; and the window's target."""

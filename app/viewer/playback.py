@@ -44,7 +44,7 @@ import numpy as np
 import viser
 
 from app.progress import WorkProgress, following
-from app.state import DatasetSettings, InspectorState, Timeline, pdf_grid, support_of
+from app.state import DatasetSettings, InspectorState, pdf_grid, support_of
 from app.viewer import panels
 from app.viewer.colouring import (
     COLOUR_MAPS,
@@ -64,6 +64,7 @@ from app.viewer.scene import box_edges, box_edges_between, xyz
 from rainfall_core.errors import RainfallError
 from rainfall_core.model.pdf_grid import adaptive_grid
 from rainfall_core.settings import CROP_SIZE_M, NOISE_MODES
+from rainfall_core.timeline import RecordingTimeline
 
 SPEEDS = ("0.25", "0.5", "1", "2", "4", "8")
 #: Most often the plotly panels are re-sent during fast playback (their JSON is ~10-50 kB each).
@@ -143,7 +144,7 @@ class PlaybackView:
         self.frames: LazyFrames | list = []
         self._frame_t = np.zeros(0)
         self._t0 = 0.0
-        self.timeline: Timeline | None = None
+        self.timeline: RecordingTimeline | None = None
         #: Set once the timeline of the recording on screen is loaded (or failed to).
         self.ready = threading.Event()
         self._load_generation = 0
@@ -377,7 +378,7 @@ class PlaybackView:
         finally:
             self._setting_slider = False
 
-    def _install_timeline(self, timeline: Timeline) -> None:
+    def _install_timeline(self, timeline: RecordingTimeline) -> None:
         """Show ``timeline`` (caller holds the lock): frame times, model, panels."""
         self.timeline = timeline
         if self.stopped:  # its browser is gone: nothing to draw on
@@ -492,9 +493,8 @@ class PlaybackView:
                                                noise=noise)
             if new == self.settings:
                 return
-            self.state.validate_settings(new)
+            self.state.set_view_settings(new)  # checked there (the session's resolver), before the view switches
             self._switch(recording=self.recording, settings=new, index=self.index)
-            self.state.set_view_settings(new)
         if wait:
             self.ready.wait()
 
@@ -732,7 +732,7 @@ class PlaybackView:
         self._last_panel_s = time.perf_counter()
         self.panel_updates += 1
 
-    def _build_panels(self, tl: Timeline, w: int | None, t: float, cutoff: float) -> tuple:
+    def _build_panels(self, tl: RecordingTimeline, w: int | None, t: float, cutoff: float) -> tuple:
         """(prediction markdown, gates, mixture and trace figures) of window ``w`` at time ``t``,
         windows at or above ``cutoff`` shown as uncertain."""
         pdfs, grid = None, self._grid
@@ -741,8 +741,8 @@ class PlaybackView:
             # Dense around each expert, so the drawn pdf peaks where the model's numbers say.
             grid = adaptive_grid(post.expert_weights[0], post.expert_means[0], post.expert_stds[0], self._support,
                                  view=panels.mixture_view(tl, w, self._support),
-                                 marks=(tl.prediction_mmh[w], tl.window_lo_mmh[w], tl.window_hi_mmh[w],
-                                        tl.target_mmh[w]))
+                                 marks=(*(tl.posterior[k][w] for k in ("prediction_mmh", "window_lo_mmh",
+                                                                       "window_hi_mmh")), tl.target_mmh[w]))
             pdfs = np.asarray(post.component_pdfs(grid), float)[0]
         return (panels.prediction_markdown(tl, w, t, cutoff=cutoff), panels.gates_figure(tl, w, self._thresholds),
                 panels.mixture_figure(tl, w, grid_mmh=grid, support_mmh=self._support, pdfs=pdfs, cutoff=cutoff),

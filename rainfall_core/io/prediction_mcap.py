@@ -34,26 +34,6 @@ from rainfall_core.io import estimate_topics as T
 METADATA_NAME = "rainfall"
 
 
-def model_dataset_overrides(model: Any, extra: dict | None) -> dict[str, Any]:
-    """The ``DatasetConfig.from_session`` overrides a model file says it was trained with: the
-    dataset settings in ``extra["dataset"]`` and the frame features its window features imply."""
-    ds = (extra or {}).get("dataset", {}) if isinstance(extra, dict) else {}
-    out: dict[str, Any] = {}
-    for key in ("crop_size_m", "duration_s", "step_s"):
-        if ds.get(key) is not None:
-            out[key] = float(ds[key])
-    if ds.get("noise") is not None:
-        out["noise"] = str(ds["noise"])
-    for key in ("exclude_boxes", "intensity_min", "intensity_max"):
-        if ds.get(key) is not None:
-            out[key] = ds[key]
-    names = list(getattr(model, "feature_names_", None) or ())
-    frame = [n[len("mean_"):] for n in names[0::2] if n.startswith("mean_")]
-    if frame and len(frame) * 2 == len(names):
-        out["frame_features"] = frame
-    return out
-
-
 def file_sha256(path: str | os.PathLike[str]) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

@@ -89,10 +89,10 @@ def ground_truth_floor_mmh(preset: SimPreset, seeds: range | list[int], *, windo
     defaults) over frames at the sensor's frame rate, built by the pipeline's own
     :func:`compute_windows` inside each kept piece. ``centre=False``: the readings are left where
     the logger stamped them (the lag the pipeline removes)."""
-    from rainfall_core.dataset import DatasetConfig
+    from rainfall_core import settings as dataset_settings
 
-    window_s = DatasetConfig.duration_s if window_s is None else window_s
-    step_s = DatasetConfig.step_s if step_s is None else step_s
+    window_s = dataset_settings.DURATION_S.default if window_s is None else window_s
+    step_s = dataset_settings.STEP_S.default if step_s is None else step_s
     rate_hz = float(preset.sensor.frame_rate_hz)
     J = max(int(round(window_s * rate_hz)), 1)
     S = max(int(round(step_s * rate_hz)), 1)

@@ -32,8 +32,7 @@ def session_checks(state: InspectorState, session_id: str, duration_s: float | N
     with _lock:
         hit = _memo.get(key)
     if hit is None:
-        settings = state.validate_settings(settings.with_overrides(duration_s=duration))
-        hit = check_session(state.dataset_config(settings)).to_dict()
+        hit = check_session(state.dataset_config(settings.with_overrides(duration_s=duration))).to_dict()
         with _lock:
             _memo[key] = hit
     return hit

@@ -18,8 +18,7 @@ from app.model_match import require_match
 from app.server import schemas
 from app.server.builds import answer_when_built
 from app.server.convert import settings_model
-from app.server.deps import DatasetQueryDep, StateDep
-from app.server.routers.features import settings_query
+from app.server.deps import DatasetDep, StateDep
 from app.state import UnknownIdError
 
 router = APIRouter(prefix="/api/sessions/{session_id}/recordings/{recording}/estimate", tags=["features"])
@@ -30,11 +29,10 @@ router = APIRouter(prefix="/api/sessions/{session_id}/recordings/{recording}/est
                        409: {"description": "the model was trained on features made otherwise: the note and both "
                                             "settings, no number"}},
             summary="The estimate at a time (409 when the model was trained on other features)")
-async def get_estimate(request: Request, session_id: str, recording: str, state: StateDep, query: DatasetQueryDep,
+async def get_estimate(request: Request, session_id: str, recording: str, state: StateDep, settings: DatasetDep,
                        t_s: float = Query(..., description="time (unix s); the newest window complete then"),
                        model_id: str | None = Query(None, description="a model id (default: the active model)")
                        ) -> Response:
-    settings = settings_query(state, session_id, query)
     state.recording(session_id, recording)
     entry = state.model(model_id)
     require_match(state, settings, entry.id, shown="the request asks for")

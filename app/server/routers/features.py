@@ -7,24 +7,17 @@ from fastapi import APIRouter, Request, Response
 from app.server import schemas
 from app.server.builds import answer_when_built
 from app.server.convert import floats, settings_model
-from app.server.deps import DatasetQuery, DatasetQueryDep, StateDep
-from app.state import DatasetSettings, InspectorState
+from app.server.deps import DatasetDep, StateDep
 from rainfall_core.jsonable import finite_list
 
 router = APIRouter(prefix="/api/sessions/{session_id}/recordings/{recording}/features", tags=["features"])
-
-
-def settings_query(state: InspectorState, session_id: str, query: DatasetQuery) -> DatasetSettings:
-    """The session's current dataset settings with the query's overrides, validated."""
-    return state.validate_settings(state.default_settings(session_id).with_overrides(**query.fields()))
 
 
 @router.get("", response_model=schemas.WindowFeatures,
             responses={202: {"description": "the features are being built: ask again after Retry-After"}},
             summary="Window features of one recording (a new crop box is built in the background)")
 async def get_features(request: Request, session_id: str, recording: str, state: StateDep,
-                       query: DatasetQueryDep) -> Response:
-    settings = settings_query(state, session_id, query)
+                       settings: DatasetDep) -> Response:
     state.recording(session_id, recording)
 
     def build() -> schemas.WindowFeatures:

@@ -8,9 +8,8 @@ from fastapi import APIRouter, Query, Request, Response
 from app.server import schemas
 from app.server.builds import answer_when_built
 from app.server.convert import floats, settings_model
-from app.server.deps import FramesQueryDep, StateDep
+from app.server.deps import DatasetDep, StateDep
 from app.server.limits import MAX_FRAME_LIST, MAX_FRAME_POINTS
-from app.server.routers.features import settings_query
 from app.state import UnknownIdError
 from rainfall_core.errors import DataError
 
@@ -20,12 +19,11 @@ router = APIRouter(prefix="/api/sessions/{session_id}/recordings/{recording}/fra
 @router.get("", response_model=schemas.FrameList,
             responses={202: {"description": "the frames are being extracted: ask again after Retry-After"}},
             summary=f"Frame times and noise point counts (at most {MAX_FRAME_LIST} frames per request)")
-async def list_frames(request: Request, session_id: str, recording: str, state: StateDep, query: FramesQueryDep,
+async def list_frames(request: Request, session_id: str, recording: str, state: StateDep, settings: DatasetDep,
                       start: int = Query(0, ge=0, description="index of the first frame to list"),
                       stop: int | None = Query(None, ge=0, description="one past the last frame to list "
                                                                        "(default: the end of the recording)"),
                       ) -> Response:
-    settings = settings_query(state, session_id, query)
     state.recording(session_id, recording)
     if stop is not None and stop < start:
         raise DataError(f"stop = {stop} is before start = {start}")
@@ -54,13 +52,12 @@ async def list_frames(request: Request, session_id: str, recording: str, state: 
             responses={202: {"description": "the frames are being extracted: ask again after Retry-After"}},
             summary="Points of one frame")
 async def get_frame(request: Request, session_id: str, recording: str, index: int, state: StateDep,
-                    query: FramesQueryDep,
+                    settings: DatasetDep,
                     kind: schemas.FrameKind = "noise",
                     decimate: int = Query(1, ge=1, le=1000, description="keep every n-th point"),
                     max_points: int = Query(min(200_000, MAX_FRAME_POINTS), ge=1, le=MAX_FRAME_POINTS,
                                             description=f"cap after decimation (at most {MAX_FRAME_POINTS})"),
                     ) -> Response:
-    settings = settings_query(state, session_id, query)
     state.recording(session_id, recording)
     return await answer_when_built(
         request, state, ("frame", settings, recording, index, kind, decimate, max_points), "noise frames",

@@ -7,8 +7,6 @@ active model keeps serving.
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter, status
 
 from app.server import schemas
@@ -30,31 +28,8 @@ def train_request(state: InspectorState, req: schemas.TrainRequest) -> tuple[Mod
         thresholds = tuple(float(h) for h in default_thresholds(req.depth))
     else:  # level order, checked by the schema with the core's rule
         thresholds = tuple(float(h) for h in req.thresholds)
-    settings = dataset_settings(state, req.session_id, req.crop_size_m, req.duration_s, req.noise, **req.gate())
+    settings = state.request_settings(req.session_id, **req.overrides())
     return ModelConfig(source="the training request").with_tree(req.depth, thresholds), settings
-
-
-def dataset_settings(state: InspectorState, session_id: str | None, crop_size_m: float | None,
-                     duration_s: float | None, noise: str | None, *,
-                     exclude_boxes: list[list[float]] | None = None, intensity_min: float | None = None,
-                     intensity_max: float | None = None) -> DatasetSettings:
-    """The validated dataset of a request: the given fields over the session's defaults (the first
-    session when none is named; the service's problem when it has no session). Gate fields left
-    out keep the defaults' gate (the manifest's, or what the viewer switched to)."""
-    sid = session_id
-    if sid is None and state.session_ids:
-        sid = state.session_ids[0]
-    fields: dict[str, Any] = {"crop_size_m": crop_size_m, "duration_s": duration_s, "noise": noise,
-                              "exclude_boxes": exclude_boxes, "intensity_min": intensity_min,
-                              "intensity_max": intensity_max}
-    if sid is None:
-        if any(v is not None for v in fields.values()):
-            raise DataError("crop_size_m, duration_s, noise, exclude_boxes and the intensity range need a session: "
-                            "this service has none")
-        settings = DatasetSettings(None)
-    else:
-        settings = state.default_settings(sid).with_overrides(**fields)
-    return state.validate_settings(settings)
 
 
 @router.get("/api/models", response_model=list[schemas.ModelInfo], summary="List the models")
@@ -109,7 +84,7 @@ def retrain_model(entry: ModelDep, req: schemas.RetrainRequest, state: StateDep)
     features it is to be applied to."""
     from app.model_match import train_matching
 
-    settings = dataset_settings(state, req.session_id, req.crop_size_m, req.duration_s, req.noise, **req.gate())
+    settings = state.request_settings(req.session_id, **req.overrides())
     return job_info(train_matching(state, settings, entry.id, activate=req.activate, name=req.name))
 
 

@@ -36,11 +36,12 @@ def session_info(state: InspectorState, sid: str) -> schemas.SessionInfo:
     found += [p for p in (root / "models").glob("*") if p.suffix in MODEL_SUFFIXES]
     model_files = sorted(p.relative_to(root).as_posix() for p in found
                          if p.is_file() and _inside(state, sid, p, root))
+    defaults = state.default_settings(sid)
     return schemas.SessionInfo(
         id=sid, name=s.name, sensor=s.sensor, frame_rate_hz=s.frame_rate_hz, recordings=recordings,
         segments=[seg(x) for x in s.segments], validation=[seg(x) for x in s.validation],
-        feature_defaults=settings_model(state.default_settings(sid)), model_files=model_files,
-        point_gate=gate_info(state.dataset_config(state.default_settings(sid)).gate))
+        feature_defaults=settings_model(defaults), model_files=model_files,
+        point_gate=gate_info(state.dataset_config(defaults).gate))
 
 
 @router.get("", response_model=list[schemas.SessionInfo], summary="List the configured sessions")

@@ -17,8 +17,7 @@ from fastapi import APIRouter, Request, Response, status
 from app.server import schemas
 from app.server.builds import answer_when_built
 from app.server.convert import floats, job_info, settings_model
-from app.server.deps import DatasetQueryDep, StateDep
-from app.server.routers.models import dataset_settings
+from app.server.deps import DatasetDep, StateDep
 from app.state import TuneJob
 
 router = APIRouter(tags=["tune"])
@@ -43,7 +42,7 @@ def tune_job_info(job: TuneJob) -> schemas.TuneJobInfo:
 def start_tune(req: schemas.TuneRequest, state: StateDep) -> schemas.TuneJobInfo:
     from rainfall_core.model.selection import TuneSettings
 
-    settings = dataset_settings(state, req.session_id, req.crop_size_m, req.duration_s, req.noise, **req.gate())
+    settings = state.request_settings(req.session_id, **req.overrides())
     changes: dict[str, Any] = {k: v for k, v in (("depths", req.depths), ("degrees", req.degrees),
                                                  ("metric", req.metric), ("budget_s", req.budget_s)) if v is not None}
     if "depths" in changes:
@@ -73,9 +72,7 @@ def train_row(job_id: str, rank: int, req: schemas.TrainRowRequest, state: State
 @router.get("/api/targets", response_model=schemas.TargetsResponse,
             responses={202: {"description": "the dataset is being built: ask again after Retry-After"}},
             summary="Training and validation targets of a dataset (for the threshold editor)")
-async def get_targets(request: Request, state: StateDep, query: DatasetQueryDep,
-                      session_id: str | None = None) -> Response:
-    settings = dataset_settings(state, session_id, query.crop_size_m, query.duration_s, query.noise, **query.gate())
+async def get_targets(request: Request, state: StateDep, settings: DatasetDep) -> Response:
 
     def build() -> schemas.TargetsResponse:
         t = state.training_targets(settings)
