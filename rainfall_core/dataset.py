@@ -205,25 +205,35 @@ class DatasetResolver:
         self._lock = threading.Lock()
         self._resolved: dict[tuple, DatasetConfig] = {}
 
+    def __getstate__(self) -> dict[str, Any]:
+        # A session sent to a build process carries its resolver: without the lock and the memo.
+        return {k: v for k, v in self.__dict__.items() if k not in ("_lock", "_resolved")}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+        self._resolved = {}
+
     def default_settings(self, session_id: str | None = None) -> S.DatasetSettings:
         """The settings the manifest chooses (crop box, duration, step, noise; its gate is implied)."""
         return replace(self.defaults.settings, session_id=session_id)
 
     def resolve(self, settings: S.DatasetSettings, *, recordings: Sequence[str] | None = None,
-                frame_features: Sequence[str] | None = None) -> DatasetConfig:
+                frame_features: Sequence[str] | None = None, where: str = "dataset settings") -> DatasetConfig:
         """The checked dataset of ``settings`` on the session: the settings' crop size, duration,
         step, noise (None: the manifest's), platforms (every platform: the manifest's
         recordings) and gate keys (each one given replaces the manifest's, then the merged gate
         is checked) over the manifest's ``[features]``. ``recordings`` (by name) and
         ``frame_features`` replace the manifest's (a command line's or a model's choice).
         ConfigError naming the key and the rule (and the manifest, for a gate merged with its
-        own). Each distinct request is resolved and checked once (kept for the session's life)."""
+        own; ``where`` names who chose the settings, e.g. a command's options). Each distinct
+        request is resolved and checked once (kept for the session's life)."""
         key = (settings, None if recordings is None else tuple(recordings),
                None if frame_features is None else tuple(frame_features))
         with self._lock:
             found = self._resolved.get(key)
         if found is None:
-            found = self._resolve(settings, *key[1:])
+            found = self._resolve(settings, *key[1:], where)
             with self._lock:
                 if len(self._resolved) >= _MAX_RESOLVED:  # a long-running service sees many requests
                     self._resolved.pop(next(iter(self._resolved)))
@@ -231,15 +241,14 @@ class DatasetResolver:
         return found
 
     def _resolve(self, settings: S.DatasetSettings, recordings: tuple[str, ...] | None,
-                 frame_features: tuple[str, ...] | None) -> DatasetConfig:
-        d, where = self.defaults, "dataset settings"
+                 frame_features: tuple[str, ...] | None, where: str) -> DatasetConfig:
+        d = self.defaults
         chosen = d.recordings
         if recordings is not None:
             names = [r.name for r in self.session.recordings]
             unknown = [r for r in recordings if r not in names]
             if unknown:
-                raise ConfigError(f"{where}: unknown recording(s) {', '.join(unknown)} in {self.where} "
-                                  f"(known: {', '.join(names)})")
+                raise ConfigError(f"{where}: unknown recording(s) {', '.join(unknown)} (known: {', '.join(names)})")
             chosen = recordings
         if set(settings.platforms) != set(S.PLATFORMS):  # of the chosen ones, or of every recording
             chosen = tuple(r.name for r in self.session.recordings if r.platform in settings.platforms

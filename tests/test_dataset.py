@@ -85,3 +85,49 @@ def test_a_requests_fields_go_over_the_settings_in_force_by_one_rule() -> None:
     assert new == replace(base, duration_s=5.0, exclude_boxes=()) and new.intensity_min == 1.0
     with pytest.raises(ConfigError, match="intensity_min"):
         base.with_overrides(intensity_min=300.0)  # checked as any settings are
+
+
+def test_the_config_is_the_settings_resolved_and_each_request_is_resolved_once(session) -> None:
+    settings = S.DatasetSettings("s", crop_size_m=8.0, duration_s=5.0, step_s=2.0, noise=None)
+    cfg = resolver_for(session).resolve(settings)
+    assert cfg.settings is settings and (cfg.duration_s, cfg.step_s) == (5.0, 2.0)  # the settings', not copies
+    assert cfg.box.size_m == 8.0 and cfg.noise.mode == session.feature_defaults.get("noise", S.NOISE.default)
+    assert resolver_for(session).resolve(S.DatasetSettings("s", crop_size_m=8.0, duration_s=5.0, step_s=2.0,
+                                                           noise=None)) is cfg
+    # the labels do not make another dataset: equal configs make the same windows
+    assert cfg == resolver_for(session).resolve(replace(settings, session_id="other"))
+    assert cfg != resolver_for(session).resolve(replace(settings, duration_s=4.0))
+
+
+def test_a_command_line_chooses_recordings_and_a_model_its_frame_features(session) -> None:
+    resolver = resolver_for(session)
+    first = session.recordings[0].name
+    cfg = resolver.resolve(resolver.default_settings(), recordings=[first], frame_features=["count", "height"])
+    assert cfg.recordings == (first,) and cfg.feature_names == ("mean_count", "std_count", "mean_height",
+                                                                 "std_height")
+    with pytest.raises(ConfigError, match=r"unknown recording\(s\) nope"):
+        resolver.resolve(resolver.default_settings(), recordings=["nope"])
+    with pytest.raises(ConfigError, match="unknown per-frame feature"):
+        resolver.resolve(resolver.default_settings(), frame_features=["colour"])
+
+
+def test_a_model_files_dataset_is_read_by_one_rule() -> None:
+    base = S.DatasetSettings("s", crop_size_m=10.0)
+    extra = {"dataset": {"crop_size_m": 15.0, "duration_s": 5.0, "step_s": 2.0, "noise": "background",
+                         "intensity_min": 10.0}}
+    got = dataset.settings_of_model_extra(extra, base)
+    assert got == replace(base, crop_size_m=15.0, duration_s=5.0, step_s=2.0, noise="background", intensity_min=10.0)
+    # a gate equal to the base's own keeps the base's settings (their cache keys); unreadable values fall back
+    assert dataset.settings_of_model_extra(extra, base, base_gate={"intensity_min": 10.0}).intensity_min is None
+    assert dataset.settings_of_model_extra({"dataset": {"crop_size_m": "wide"}}, base) == base
+    assert dataset.settings_of_model_extra({"dataset": {"intensity_min": 999.0}}, base) == base
+    assert dataset.frame_features_of(["mean_count", "std_count", "mean_mst", "std_mst"]) == ("count", "mst")
+    assert dataset.frame_features_of(["x0", "x1"]) is None
+
+
+def test_a_session_with_its_resolver_goes_to_a_build_process(session) -> None:
+    import pickle
+
+    cfg = resolver_for(session).resolve(S.DatasetSettings("s", crop_size_m=6.0))
+    again = pickle.loads(pickle.dumps(cfg))  # the isolated build worker receives configs so
+    assert again == cfg and resolver_for(again.session).resolve(again.settings) == cfg

@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     resolver = resolver_for(load_session(args.dataset))
     settings = resolver.default_settings().with_overrides(crop_size_m=args.crop_size, duration_s=args.duration,
                                                           step_s=args.step, noise=args.noise)
-    cfg = resolver.resolve(settings, recordings=recordings)
+    cfg = resolver.resolve(settings, recordings=recordings, where="options")
     cfg = dataclasses.replace(cfg, cache=cfg.cache and not args.no_cache, allow_partial=args.allow_partial)
     # Again with every file the session names: the problem file may not replace a bag or a log.
     session = cfg.session

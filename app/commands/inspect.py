@@ -96,7 +96,8 @@ def run(args: argparse.Namespace) -> int:
     bags = [_describe(r.bag, allow_partial=args.allow_partial) | {"recording": r.name} for r in session.recordings]
     resolver = resolver_for(session)
     check = check_session(resolver.resolve(resolver.default_settings().with_overrides(duration_s=args.duration,
-                                                                                      step_s=args.step)))
+                                                                                      step_s=args.step),
+                                           where="options"))
     if args.json:
         print(json.dumps({"manifest": str(session.manifest_path), "bags": bags, "checks": check.to_dict()}, indent=2))
         return 0
