@@ -147,7 +147,7 @@ class SessionFoxglove:
             if w is not None and np.isfinite(timeline.posterior["prediction_mmh"][w]):
                 model = self.state.model(timeline.model_id).model
                 from rainfall_core.timeline import POSTERIOR_KEYS
-                row = {k: np.asarray(getattr(timeline, k))[w] for k in POSTERIOR_KEYS}
+                row = {k: np.asarray(timeline.posterior[k])[w] for k in POSTERIOR_KEYS}
                 fields = T.window_fields(row, thresholds_mmh=model.thresholds_,
                                          expert_ranges_mmh=model.expert_ranges_, support_mmh=tuple(model.support),
                                          window_center_s=float(timeline.window_t_s[w]),

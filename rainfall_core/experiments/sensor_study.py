@@ -159,15 +159,17 @@ def load_sensor_study(path: str | os.PathLike[str], *, cache_dir: str | os.PathL
 
 
 def _problem(session, cfg: SensorStudyConfig, frame_features: tuple[str, ...], progress: bool):
-    from rainfall_core.pipeline import DatasetConfig, build_problem
+    from dataclasses import replace
+
+    from rainfall_core.dataset import resolver_for
+    from rainfall_core.pipeline import build_problem
 
     f = cfg.features
-    overrides = {"crop_size_m": f["crop_size_m"], "duration_s": f["duration_s"], "step_s": f["step_s"],
-                 "frame_features": list(frame_features)}
-    if f["noise"] is not None:
-        overrides["noise"] = f["noise"]
-    recs = [r.name for r in session.recordings if r.platform in f["platforms"]]
-    dcfg = DatasetConfig.from_session(session, recordings=recs, **overrides)
+    resolver = resolver_for(session)
+    settings = resolver.default_settings().with_overrides(crop_size_m=f["crop_size_m"], duration_s=f["duration_s"],
+                                                          step_s=f["step_s"], noise=f["noise"])
+    settings = replace(settings, platforms=tuple(f["platforms"]))
+    dcfg = resolver.resolve(settings, frame_features=frame_features, where=f"{cfg.path} [features]")
     return build_problem(dcfg, progress=progress)
 
 

@@ -115,7 +115,7 @@ def session_facts(session_dir) -> dict[float, dict[str, Any]]:
     ``floor_mmh`` (RMS of a window's target minus its true rate, the pipeline's windows over the
     truth table's frames), ``setpoint_mean_mmh`` (mean true rate over the segments) and
     ``segments`` (how many). Read from the files, as a user's session would be."""
-    from rainfall_core.dataset import DatasetConfig
+    from rainfall_core.dataset import resolver_for
     from rainfall_core.io.session import load_session
     from rainfall_core.io.truth import read_truth_csv
     from rainfall_core.pipeline import ground_truth_for
@@ -124,7 +124,7 @@ def session_facts(session_dir) -> dict[float, dict[str, Any]]:
     if session.truth_csv is None:
         raise ValueError(f"{session.root}: the session has no truth table ([truth])")
     tt, lidar, _ = read_truth_csv(session.truth_csv)
-    cfg = DatasetConfig.from_session(session)
+    cfg = resolver_for(session).defaults
     J, S = cfg.frames_per_window, cfg.step_frames
     acc: dict[float, dict[str, list]] = {}
     for rec in session.recordings:

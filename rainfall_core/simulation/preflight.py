@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import tempfile
 from pathlib import Path
-from typing import Any
 
 from rainfall_core.errors import DataError
 from rainfall_core.preprocess.ground_truth import TRIM as TRIM_READINGS
@@ -25,8 +24,8 @@ __all__ = ["planned_check"]
 def planned_check(preset: SimPreset, *, duration_s: float | None = None, step_s: float | None = None) -> SessionCheck:
     """The session checks of the session ``preset`` would write, at the dataset defaults (or the
     given window length and step). Reads and writes no bag; takes a fraction of a second."""
+    from rainfall_core.dataset import resolver_for
     from rainfall_core.io.session import DisdrometerSource, Recording, Session, Topics
-    from rainfall_core.pipeline import DatasetConfig
     from rainfall_core.session_checks import check_session
     from rainfall_core.simulation.disdrometer import RATE_COLUMN, TIME_COLUMN, write_disdrometer_csv
     from rainfall_core.simulation.session import frame_times, manifest_segments, plan_session, session_rain
@@ -49,9 +48,10 @@ def planned_check(preset: SimPreset, *, duration_s: float | None = None, step_s:
                                            for p in plans),
                           segments=tuple(segments), validation=tuple(validation),
                           manifest=Path(preset.source or preset.name))
-        overrides: dict[str, Any] = {k: v for k, v in (("duration_s", duration_s), ("step_s", step_s)) if v is not None}
         try:
-            return check_session(DatasetConfig.from_session(session, **overrides), frame_times=times)
+            resolver = resolver_for(session)
+            cfg = resolver.resolve(resolver.default_settings().with_overrides(duration_s=duration_s, step_s=step_s))
+            return check_session(cfg, frame_times=times)
         except DataError:  # the filter's own message names the temporary log: say it for the preset
             interval = preset.disdrometer.interval_s
             raise DataError(f"{preset.source or preset.name}: the session would keep no ground truth: the filter "
