@@ -22,6 +22,7 @@ from pathlib import Path
 
 from app.commands.serve import add_server_options, check_ports, prepare_state, serve_state
 from rainfall_core.errors import ConfigError
+from rainfall_core.live.runner import DEFAULT_RING_S
 
 DEMO_PRESET = "sim_demo.toml"
 #: ``rainfall demo --help`` (plain words).
@@ -142,7 +143,7 @@ def _run_live(args: argparse.Namespace, session_dir: Path, preset: Path) -> int:
     stop = threading.Event()
     parsivel = SimulatedParsivel()
     live_args = argparse.Namespace(session=None, model=str(model), live=source, disdrometer=parsivel, record=None,
-                                   noise=None, ring_minutes=5.0, host=args.host, port=args.port,
+                                   noise=None, ring_minutes=DEFAULT_RING_S / 60.0, host=args.host, port=args.port,
                                    viser_port=args.viser_port, exit_after=args.exit_after, foxglove=args.foxglove,
                                    vehicle=load_session(session_dir).vehicle)
     try:

@@ -25,6 +25,7 @@ from pathlib import Path
 
 from app.ports import listen
 from rainfall_core.errors import ConfigError
+from rainfall_core.live.runner import DEFAULT_RING_S
 
 DEFAULT_HOST = "127.0.0.1"
 
@@ -77,8 +78,8 @@ def add_live_options(p: argparse.ArgumentParser) -> None:
     from rainfall_core.live.stream import ONLINE_NOISE_MODES
     g.add_argument("--noise", choices=ONLINE_NOISE_MODES, default=None,
                    help="noise extraction on the stream (default: background for packets, the model's for bags)")
-    g.add_argument("--ring-minutes", type=float, default=5.0, metavar="MIN",
-                   help="minutes of the stream kept to scrub back (default 5)")
+    g.add_argument("--ring-minutes", type=float, default=DEFAULT_RING_S / 60.0, metavar="MIN",
+                   help=f"minutes of the stream kept to scrub back (default {DEFAULT_RING_S / 60.0:g})")
 
 
 def add_server_options(p: argparse.ArgumentParser) -> None:

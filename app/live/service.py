@@ -14,6 +14,7 @@ from pathlib import Path
 
 from rainfall_core import settings as S
 from rainfall_core.errors import ConfigError
+from rainfall_core.live.runner import DEFAULT_RING_S
 from rainfall_core.model_match import mismatch_note
 
 PACKET_SOURCES = ("velodyne", "ouster", "pcap")
@@ -57,7 +58,7 @@ class LiveService:
 
     def __init__(self, source_spec: str, model, model_extra: dict | None, *, model_name: str = "model",
                  noise: str | None = None, disdrometer: str | None = None, record_dir: str | None = None,
-                 ring_s: float = 300.0, learn_s: float | None = None, frame_rate_hz: float = 10.0,
+                 ring_s: float = DEFAULT_RING_S, learn_s: float | None = None, frame_rate_hz: float = 10.0,
                  vehicle=None) -> None:
         from rainfall_core.live.disdrometer import open_disdrometer
         from rainfall_core.live.record import SessionRecorder
