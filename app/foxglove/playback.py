@@ -170,7 +170,7 @@ class SessionFoxglove:
                                        differing=[d.what for d in timeline.mismatch]), stamp)
             return
         model = self.state.model(model_id).model
-        row = {k: np.asarray(getattr(timeline, k))[w] for k in POSTERIOR_KEYS}
+        row = {k: np.asarray(timeline.posterior[k])[w] for k in POSTERIOR_KEYS}
         fields = T.window_fields(row, thresholds_mmh=model.thresholds_, expert_ranges_mmh=model.expert_ranges_,
                                  support_mmh=tuple(model.support), window_center_s=est.window_t_s,
                                  window_duration_s=settings.duration_s, cutoff=cutoff,
@@ -179,7 +179,7 @@ class SessionFoxglove:
         pub.status(T.status_fields(has_estimate=True, model_id=model_id), stamp)
 
     def _readings(self, timeline, t: float) -> None:
-        ts, raw = np.asarray(timeline.disdro_t_s, float), np.asarray(timeline.disdro_raw_mmh, float)
+        ts, raw = np.asarray(timeline.trace.t_s, float), np.asarray(timeline.trace.raw_mmh, float)
         hi = int(np.searchsorted(ts, t, side="right"))
         if hi == 0:
             return
