@@ -23,8 +23,9 @@ MAX_CACHED_FRAMES = 96
 #: Decoded frames kept of a recording the views share (InspectorViewer.frames_of): room for the
 #: blocks of several views watching different minutes, fewer than their own caches held.
 SHARED_CACHED_FRAMES = 4 * MAX_CACHED_FRAMES
-#: Frames decoded together on a miss (one bag opening for all: it costs ~0.2 s on a large bag).
-READ_AHEAD_FRAMES = 16
+#: Frames decoded together on a miss (one bag opening for all: it costs ~0.2 s on a large bag, and
+#: with eight views playing the openings were a fifth of the server's CPU at 16 frames a block).
+READ_AHEAD_FRAMES = 32
 
 
 class LazyFrames(Sequence):

@@ -8,6 +8,7 @@ complete window) and returns a ``plotly.graph_objects.Figure``; the viewer assig
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import lru_cache
 
 import numpy as np
 import plotly.graph_objects as go
@@ -24,6 +25,12 @@ _EXPERT_COLORS = ("#1f77b4", "#2ca02c", "#ff7f0e", "#d62728", "#9467bd", "#8c564
 
 def _fig(title: str) -> go.Figure:
     return go.Figure(layout=dict(title=dict(text=title, font=dict(size=11)), **_LAYOUT))
+
+
+@lru_cache(maxsize=64)
+def empty_figure(title: str, note: str) -> go.Figure:
+    """A panel that only says ``note`` (made once per title and note and shared by the views: do not change it)."""
+    return _empty(title, note)
 
 
 def _empty(title: str, note: str) -> go.Figure:

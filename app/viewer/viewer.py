@@ -30,6 +30,7 @@ from typing import Any
 import viser
 
 from app.state import InspectorState
+from app.viewer.drawing import EncodedClouds
 from app.viewer.frames import SHARED_CACHED_FRAMES, LazyFrames
 from app.viewer.playback import PlaybackView, available_fields_of
 from app.viewer.scene import SENSOR_HEIGHT_M
@@ -67,6 +68,8 @@ class InspectorViewer:
         #: The frames the views show, by (recording, settings): one decoded-frame cache for all.
         self._frames: dict[tuple[str, Any], LazyFrames] = {}
         self._frames_lock = threading.Lock()
+        #: The clouds the views draw, encoded once for all the views showing the same frame.
+        self.encoded_clouds = EncodedClouds()
         #: Plotly panels of the views by window and time (PlaybackView._update_panels), the newest last.
         self._panels: OrderedDict[tuple, tuple[Any, tuple]] = OrderedDict()
         self._panels_lock = threading.Lock()
@@ -342,6 +345,7 @@ class InspectorViewer:
         self._static_cache.clear()
         with self._frames_lock:
             self._frames.clear()
+        self.encoded_clouds.clear()
         with self._panels_lock:
             self._panels.clear()
         gc.collect()
