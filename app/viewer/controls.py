@@ -48,7 +48,8 @@ _figure_json_lock = threading.Lock()
 
 
 def set_figure(handle: Any, figure: Any) -> None:
-    """Show ``figure`` in the plotly ``handle``, its JSON made once for every handle with the same
+    """Show ``figure`` (a plotly figure, or plotly's JSON structure as a dict, e.g.
+    :func:`app.viewer.panels.trace_figure`) in the plotly ``handle``, its JSON made once for every handle with the same
     config (viser's own setter serialises it, parses it and serialises it again per assignment: a
     panel costs tens of ms of CPU that way). The figures are shared: never change one shown."""
     config = getattr(handle, "_config", None)
@@ -61,7 +62,7 @@ def set_figure(handle: Any, figure: Any) -> None:
         else:
             text = None
     if text is None:
-        plot = json.loads(figure.to_json())
+        plot = dict(figure) if isinstance(figure, dict) else json.loads(figure.to_json())
         if config is not None:
             plot["config"] = {**plot.get("config", {}), **config}
         text = json.dumps(plot)

@@ -7,6 +7,9 @@ complete window) and returns a ``plotly.graph_objects.Figure``; the viewer assig
 
 from __future__ import annotations
 
+import json
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
 from functools import lru_cache
 
@@ -196,14 +199,57 @@ KIND_SHADES = {"transition": ("rgba(255,152,0,0.28)", "set-point change"),
                "trimmed": ("rgba(120,120,120,0.14)", "ground truth trimmed")}
 
 
-def trace_figure(tl: Timeline, index: int | None, t_now_s: float, *, cutoff: float = CUTOFF.default) -> go.Figure:
+def trace_figure(tl: Timeline, index: int | None, t_now_s: float, *, cutoff: float = CUTOFF.default) -> dict:
     """Disdrometer raw (dots) and filtered (line), the predicted rain with its 5-95 % band over
     time, and a cursor at the current time. Times relative to the recording start, s.
 
     Only the windows the model stands behind (error probability below ``cutoff``) make the
     ``predicted`` line and its red band; the uncertain ones are drawn as a grey band (their 5-95 %
     range) and do not break or pull down the line. Windows that span a set-point change or lie in
-    the trimmed part of the ground truth are shaded (:data:`KIND_SHADES`)."""
+    the trimmed part of the ground truth are shaded (:data:`KIND_SHADES`).
+
+    Returned as plotly's JSON structure (``{"data": [...], "layout": {...}}``, what the browser
+    gets): everything but the cursor and the current window's marker is built once per timeline
+    and cutoff (:func:`_trace_base`, ~100 shapes: tens of ms through plotly), the moment is added to
+    it here, so a view playing at its own time costs a dict and not a figure per panel update."""
+    base = _trace_base(tl, cutoff)
+    t0 = float(tl.frame_t_s[0]) if len(tl.frame_t_s) else 0.0
+    data = list(base["data"])
+    layout = dict(base["layout"])
+    cursor = {"type": "line", "x0": t_now_s - t0, "x1": t_now_s - t0, "xref": "x", "y0": 0, "y1": 1,
+              "yref": "y domain", "line": {"color": "black", "width": 1.5}}
+    layout["shapes"] = [*layout.get("shapes", ()), cursor]
+    tw = tl.window_end_s - t0
+    if index is not None and len(tw) > index and bool(certain_mask(tl, cutoff)[index]):
+        data.append({"type": "scatter", "x": [float(tw[index])], "y": [float(tl.prediction_mmh[index])],
+                     "mode": "markers", "showlegend": False, "name": "current window",
+                     "marker": {"size": 8, "color": "#c62828", "line": {"color": "black", "width": 1}}})
+    return {"data": data, "layout": layout}
+
+
+#: Trace figures (without their moment) kept, by timeline and cutoff.
+TRACE_BASES = 16
+_trace_bases: OrderedDict[tuple[int, float], tuple[Timeline, dict]] = OrderedDict()
+_trace_bases_lock = threading.Lock()
+
+
+def _trace_base(tl: Timeline, cutoff: float) -> dict:
+    """The trace of ``tl`` at ``cutoff`` without cursor and marker, as plotly JSON (shared: read only)."""
+    key = (id(tl), float(cutoff))
+    with _trace_bases_lock:
+        hit = _trace_bases.get(key)
+        if hit is not None and hit[0] is tl:
+            _trace_bases.move_to_end(key)
+            return hit[1]
+    base = json.loads(_trace_base_figure(tl, cutoff).to_json())
+    with _trace_bases_lock:
+        _trace_bases[key] = (tl, base)  # the timeline kept alive with it: its id is not reused meanwhile
+        while len(_trace_bases) > TRACE_BASES:
+            _trace_bases.popitem(last=False)
+    return base
+
+
+def _trace_base_figure(tl: Timeline, cutoff: float) -> go.Figure:
     t0 = float(tl.frame_t_s[0]) if len(tl.frame_t_s) else 0.0
     fig = _fig("Rain rate over time")
     tw = tl.window_end_s - t0
@@ -230,11 +276,6 @@ def trace_figure(tl: Timeline, index: int | None, t_now_s: float, *, cutoff: flo
                                          hoverinfo="skip", name=name))
         fig.add_trace(go.Scatter(x=tw[certain], y=tl.prediction_mmh[certain], mode="lines",
                                  line=dict(color="#c62828", width=2), name="predicted"))
-    fig.add_vline(x=t_now_s - t0, line=dict(color="black", width=1.5))
-    if index is not None and len(certain) > index and certain[index]:
-        fig.add_trace(go.Scatter(x=[tw[index]], y=[tl.prediction_mmh[index]], mode="markers", showlegend=False,
-                                 marker=dict(size=8, color="#c62828", line=dict(color="black", width=1)),
-                                 name="current window"))
     span = max(float(tl.frame_t_s[-1] - t0) if len(tl.frame_t_s) else 1.0, 1.0)
     # Scale to the measured rain, not to the tails of very uncertain mixtures (the band may reach
     # the top of the support where the model knows nothing).

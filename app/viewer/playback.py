@@ -571,18 +571,21 @@ class PlaybackView:
             return
         cutoff = self.state.cutoff
         self.gui.model_fix.update(tl)
-        # Views at the same window and time (eight playing the same minutes, a browser that
-        # connects) share the figures: building the three plotly figures costs tens of ms of CPU.
-        key = (id(tl), tl.model_id, self.state.active_model_id, w, t, tuple(self._thresholds), tuple(self._support),
-               cutoff)
-        markdown, gates, mixture, trace = self.viewer.shared_panels(tl, key,
-                                                                    lambda: self._build_panels(tl, w, t, cutoff))
+        # Views at the same window (eight playing the same minutes, a browser that connects)
+        # share the gates and mixture figures (tens of ms of CPU each through plotly); the text and
+        # the trace's cursor follow each view's own time (the trace's body is shared, see
+        # panels.trace_figure), shared too by views at the same moment.
+        window = (id(tl), tl.model_id, self.state.active_model_id, w, tuple(self._thresholds), tuple(self._support),
+                  cutoff)
+        gates, mixture = self.viewer.shared_panels(tl, window, lambda: self._window_panels(tl, w, cutoff))
+        markdown, trace = self.viewer.shared_panels(
+            tl, ("moment", *window, t),
+            lambda: (panels.prediction_markdown(tl, w, t, cutoff=cutoff), panels.trace_figure(tl, w, t, cutoff=cutoff)))
         self.gui.show_panels(markdown, gates, mixture, trace)
         self.panel_updates += 1
 
-    def _build_panels(self, tl: Timeline, w: int | None, t: float, cutoff: float) -> tuple:
-        """(prediction markdown, gates, mixture and trace figures) of window ``w`` at time ``t``,
-        windows at or above ``cutoff`` shown as uncertain."""
+    def _window_panels(self, tl: Timeline, w: int | None, cutoff: float) -> tuple:
+        """(gates, mixture) figures of window ``w``, windows at or above ``cutoff`` shown as uncertain."""
         pdfs, grid = None, self._grid
         if w is not None and self.state.active_model_id is not None and tl.model_id is not None and not tl.mismatch:
             post = self.state.model(tl.model_id).model.posterior(tl.X[w:w + 1])
@@ -592,9 +595,8 @@ class PlaybackView:
                                  marks=(tl.prediction_mmh[w], tl.window_lo_mmh[w], tl.window_hi_mmh[w],
                                         tl.target_mmh[w]))
             pdfs = np.asarray(post.component_pdfs(grid), float)[0]
-        return (panels.prediction_markdown(tl, w, t, cutoff=cutoff), panels.gates_figure(tl, w, self._thresholds),
-                panels.mixture_figure(tl, w, grid_mmh=grid, support_mmh=self._support, pdfs=pdfs, cutoff=cutoff),
-                panels.trace_figure(tl, w, t, cutoff=cutoff))
+        return (panels.gates_figure(tl, w, self._thresholds),
+                panels.mixture_figure(tl, w, grid_mmh=grid, support_mmh=self._support, pdfs=pdfs, cutoff=cutoff))
 
     # ---- colouring and compare --------------------------------------------------------------
 

@@ -38,7 +38,7 @@ from app.viewer.scene import SENSOR_HEIGHT_M
 #: Recordings (under one setting each) whose decoded frames the views share at a time.
 MAX_SHARED_RECORDINGS = 4
 #: Panel sets (prediction, gates, mixture, trace of one window at one time) the views share.
-MAX_SHARED_PANELS = 64
+MAX_SHARED_PANELS = 128
 
 
 class InspectorViewer:
