@@ -367,6 +367,7 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
             b.start()
         stop = threading.Event()
         connections = [0]
+        watched = [0.0, 0]  # viewer-seconds watched, clouds received meanwhile
         viewer_errors: list[str] = []
 
         def viewer_loop(k: int) -> None:
@@ -377,7 +378,13 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
                     v.send_camera()  # as a browser does: viser registers the client, the viewer sends its clouds
                     v.wait_for(lambda m: m.get("type") == "PointCloudMessage", timeout_s=30)
                     connections[0] += 1
+                    start, t_watch = v.count(), time.perf_counter()
                     stop.wait(float(vr.uniform(2.0, 6.0)))  # watching the playback
+                    with v._lock:  # the clouds it got meanwhile: the views keep playing under the load
+                        clouds = sum(1 for m in v.messages[start:] if m.get("name") == "/noise"
+                                     and "points" in m.get("updates", {}))
+                    watched[0] += time.perf_counter() - t_watch
+                    watched[1] += clouds
                     v.close()
                 except Exception as exc:  # noqa: BLE001 - counted and reported
                     viewer_errors.append(f"viewer {k}: {type(exc).__name__}: {exc}")
@@ -429,6 +436,7 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
         for t in viewers:
             t.join(15)
         n_conn = connections[0]
+        cloud_rate = watched[1] / watched[0] if watched[0] else 0.0
         time.sleep(5.0)  # viewers gone: let the server release
         rss_after = _rss_mib(proc.pid)
         builder.join(timeout=seconds + 130)
@@ -438,9 +446,11 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
         figures.update(errors=len(errors), requests=len(results), rate=len(results) / elapsed,
                        p50_ms=np.percentile(ok, 50), p95_ms=np.percentile(ok, 95), p99_ms=np.percentile(ok, 99),
                        max_ms=max(ok), viewer_errors=len(viewer_errors), build_s=build["seconds"],
+                       clouds_per_s=cloud_rate,
                        load=load_avg_during)
         print(f"  {len(results)} requests in {elapsed:.1f} s ({len(results) / elapsed:.1f} req/s sent), "
-              f"{n_viewers} viewers: {n_conn} connections, {len(viewer_errors)} viewer errors; "
+              f"{n_viewers} viewers: {n_conn} connections, {len(viewer_errors)} viewer errors, "
+              f"{cloud_rate:.1f} clouds/s received per watching viewer; "
               f"{busy_cores} other process(es) spinning on a core each")
         print(f"  API: {len(errors)} errors; p50 {figures['p50_ms']:.1f} ms, p95 {figures['p95_ms']:.1f} ms, "
               f"p99 {figures['p99_ms']:.1f} ms, max {max(ok):.0f} ms   (target p95 <= 100 ms; baseline p95 "
