@@ -7,11 +7,14 @@ complete window) and returns a ``plotly.graph_objects.Figure``; the viewer assig
 
 from __future__ import annotations
 
+import base64
 import json
+import math
 import threading
 from collections import OrderedDict
 from collections.abc import Sequence
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 import plotly.graph_objects as go
@@ -241,12 +244,29 @@ def _trace_base(tl: Timeline, cutoff: float) -> dict:
         if hit is not None and hit[0] is tl:
             _trace_bases.move_to_end(key)
             return hit[1]
-    base = json.loads(_trace_base_figure(tl, cutoff).to_json())
+    base = _plain(json.loads(_trace_base_figure(tl, cutoff).to_json()))
     with _trace_bases_lock:
         _trace_bases[key] = (tl, base)  # the timeline kept alive with it: its id is not reused meanwhile
         while len(_trace_bases) > TRACE_BASES:
             _trace_bases.popitem(last=False)
     return base
+
+
+def _plain(obj: Any) -> Any:
+    """Plotly's JSON with its typed arrays (``{"dtype", "bdata"}``, base64) as plain lists, so that
+    the structure reads like a figure's (``fig["data"][k]["y"]`` are numbers)."""
+    if isinstance(obj, dict):
+        if set(obj) >= {"dtype", "bdata"} and isinstance(obj["bdata"], str):
+            values = np.frombuffer(base64.b64decode(obj["bdata"]), dtype=np.dtype(obj["dtype"]))
+            if "shape" in obj:
+                values = values.reshape([int(n) for n in str(obj["shape"]).split(",")])
+            if values.dtype.kind == "f":  # JSON has no NaN: null, as plotly writes it
+                return [v if math.isfinite(v) else None for v in values.tolist()]
+            return values.tolist()
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_plain(v) for v in obj]
+    return obj
 
 
 def _trace_base_figure(tl: Timeline, cutoff: float) -> go.Figure:
