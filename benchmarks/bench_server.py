@@ -502,6 +502,10 @@ def main() -> int:
     ap.add_argument("--baseline-code", metavar="DIR", default=None,
                     help="also run the load against a server from this checkout first (e.g. an older commit in a "
                          "git worktree): before and after in the same run")
+    ap.add_argument("--baseline-session", metavar="DIR", default=None,
+                    help="the session the --baseline-code server serves (default: the --load one); for an older "
+                         "checkout that refuses today's manifest keys: a copy of the session (bags linked) whose "
+                         "session.toml leaves them out (give it as --load too to serve the same to both)")
     args = ap.parse_args()
     if args.load:
         print(f"load average at start: {os.getloadavg()[0]:.1f} ({os.cpu_count()} CPUs)")
@@ -511,7 +515,8 @@ def main() -> int:
         runs = {}
         for label, code_dir in ((("before", args.baseline_code),) if args.baseline_code else ()) + (("now", here),):
             print(f"-- {label}: server from {code_dir}")
-            runs[label] = bench_load(args.load, code_dir=code_dir, seconds=min(args.load_seconds, 300.0),
+            session = args.baseline_session if label == "before" and args.baseline_session else args.load
+            runs[label] = bench_load(session, code_dir=code_dir, seconds=min(args.load_seconds, 300.0),
                                      rate=min(args.rate, 200.0), n_viewers=min(args.viewers, 16),
                                      new_crop=args.new_crop, busy_cores=min(args.busy_cores, 4))
         if len(runs) == 2 and all(r.get("errors") is not None for r in runs.values()):

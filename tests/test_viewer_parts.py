@@ -31,7 +31,8 @@ def test_the_state_tells_its_subscribers_each_change_once() -> None:
     s.index = 3  # the same value: no event (a widget set from the state does not loop back)
     s.update(speed=2.0, playing=True)
     s.colouring = Colouring(field="range")
-    assert [(c.name, c.old, c.new) for c in seen[:3]] == [("index", 0, 3), ("speed", 1.0, 2.0), ("playing", False, True)]
+    assert [(c.name, c.old, c.new) for c in seen[:3]] == [("index", 0, 3), ("speed", 1.0, 2.0),
+                                                          ("playing", False, True)]
     assert seen[3].new.field == "range"
     assert [c.name for c in only_speed] == ["speed"]
     with pytest.raises(AttributeError, match="no field"):

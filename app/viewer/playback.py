@@ -54,16 +54,13 @@ from app.viewer import panels
 from app.viewer.clock import PlaybackClock
 from app.viewer.colouring import Colouring, available_fields
 from app.viewer.compare import COMPARE_FRAMES, NONE, NOW, Slot, compare_options
-from app.viewer.controls import CROP_SLIDER_STEP_M, PANEL_MIN_INTERVAL_S, SPEEDS, ViewControls
-from app.viewer.drawing import MAX_STATIC_POINTS, SceneDrawing
+from app.viewer.controls import PANEL_MIN_INTERVAL_S, ViewControls
+from app.viewer.drawing import SceneDrawing
 from app.viewer.frames import LazyFrames
 from app.viewer.scene import box_edges
 from app.viewer.view_state import ViewState
 from rainfall_core.errors import RainfallError
 from rainfall_core.model.pdf_grid import adaptive_grid
-
-__all__ = ["CROP_SLIDER_STEP_M", "MAX_STATIC_POINTS", "PANEL_MIN_INTERVAL_S", "SPEEDS", "PlaybackView",
-           "available_fields_of"]
 
 
 def available_fields_of(session: Any) -> tuple[str, ...]:
