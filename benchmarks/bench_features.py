@@ -44,8 +44,10 @@ from scipy.spatial.distance import cdist
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from rainfall_core.features import mst  # noqa: E402
-from rainfall_core.features import FRAME_FEATURES, MstNormalizer, emst_length, frame_features  # noqa: E402
+from rainfall_core.features import (  # noqa: E402
+    emst_length,
+    mst,  # noqa: E402
+)
 from rainfall_core.io.pointcloud2 import decode_pointcloud2, encode_pointcloud2  # noqa: E402
 from rainfall_core.io.rostypes import ros2_typestore  # noqa: E402
 from rainfall_core.preprocess import CropBox, crop  # noqa: E402
@@ -109,11 +111,12 @@ def ensure_sessions(args) -> dict[str, Path]:
 def real_frames(session_dir: Path, target: int) -> tuple[list[np.ndarray], int]:
     """(P, 3) rain points in the 10 m box of every k-th frame of each recording (about
     ``target`` frames in all) and k."""
+    from rainfall_core.dataset import DatasetConfig
     from rainfall_core.io.bags import iter_clouds, topic_message_count
-    from rainfall_core.pipeline import DatasetConfig, _source_topic
+    from rainfall_core.pipeline.sources import source_topic
 
     cfg = DatasetConfig.load(session_dir, crop_size_m=BOX.size_m)
-    topic = _source_topic(cfg.session, cfg.noise)
+    topic = source_topic(cfg.session, cfg.noise)
     total = sum(topic_message_count(rec.bag, topic) for rec in cfg.session.recordings)
     every = max(1, total // target)
     out = []
@@ -203,9 +206,9 @@ def bench_dense(rng: np.random.Generator, baseline, quick: bool) -> None:
         pts = clustered(rng, n)
         assert abs(emst_length(pts) - csgraph_dense(pts)) <= 1e-9 * max(csgraph_dense(pts), 1e-12)
         number = max(1, int((2e4 if quick else 1e5) / (n * n) * 50)) if n > 100 else (200 if quick else 1000)
-        t_new = best_of(lambda: emst_length(pts), repeats=5, number=number)
-        t_dense = best_of(lambda: csgraph_dense(pts), repeats=3, number=max(1, number // 4))
-        t_old = best_of(lambda: baseline.emst_length(pts), repeats=3, number=max(1, number // 4))
+        t_new = best_of(lambda pts=pts: emst_length(pts), repeats=5, number=number)
+        t_dense = best_of(lambda pts=pts: csgraph_dense(pts), repeats=3, number=max(1, number // 4))
+        t_old = best_of(lambda pts=pts: baseline.emst_length(pts), repeats=3, number=max(1, number // 4))
         worst = min(worst, t_dense / t_new)
         print(f"  n={n:5d}: new {t_new * 1e3:8.3f} ms | dense {t_dense * 1e3:8.3f} ms (x{t_dense / t_new:6.1f}) | "
               f"today {t_old * 1e3:8.3f} ms (today vs dense x{t_dense / t_old:5.2f})")
@@ -247,8 +250,9 @@ def bench_crossover(rng: np.random.Generator, real: list[np.ndarray], quick: boo
 # ---------------------------------------------------------------------------------- pipeline
 
 def bench_all_in(primary: Path, baseline, quick: bool) -> None:
+    from rainfall_core.dataset import DatasetConfig
     from rainfall_core.features import frame as frame_module
-    from rainfall_core.pipeline import DatasetConfig, featurize_chunk
+    from rainfall_core.pipeline import featurize_chunk
 
     cfg = DatasetConfig.load(primary, cache=False)
     rate = cfg.session.frame_rate_hz
@@ -318,7 +322,8 @@ def available_parallelism(n: int = 20_000_000) -> float:
 
 
 def bench_workers(session_dir: Path, recording: str | None) -> None:
-    from rainfall_core.pipeline import DatasetConfig, _compute_all
+    from rainfall_core.dataset import DatasetConfig
+    from rainfall_core.pipeline.feature_build import featurize_recordings
 
     cfg = DatasetConfig.load(session_dir, cache=False)
     name = recording or cfg.session.recordings[0].name
@@ -333,7 +338,7 @@ def bench_workers(session_dir: Path, recording: str | None) -> None:
     for w in (1, 2):
         before = load_avg()
         t0, c0 = time.perf_counter(), cpu_s()
-        runs[w] = _compute_all(cfg, progress=False, scheduler=None, workers=w, names=(name,))[name]
+        runs[w] = featurize_recordings(cfg, progress=False, scheduler=None, workers=w, names=(name,))[name]
         runs[w]["_s"] = time.perf_counter() - t0
         print(f"  {w} worker(s): {runs[w]['_s']:.1f} s wall, {cpu_s() - c0:.1f} s CPU for {len(runs[w]['t_s'])} "
               f"frames (load average 1/5/15 min before: {before}; after: {load_avg()})")
@@ -343,15 +348,17 @@ def bench_workers(session_dir: Path, recording: str | None) -> None:
 
 
 def bench_skipped(sessions: dict[str, Path]) -> None:
-    from rainfall_core.pipeline import DatasetConfig, kept_ranges, topic_message_count, _source_topic
-    from rainfall_core.io.bags import cloud_times
+    from rainfall_core.dataset import DatasetConfig
+    from rainfall_core.io.bags import cloud_times, topic_message_count
+    from rainfall_core.pipeline import kept_ranges
+    from rainfall_core.pipeline.sources import source_topic
 
     print("== frames a problem file skips (outside the ground truth's kept ranges)")
     for label, path in sessions.items():
         cfg = DatasetConfig.load(path)
         total = kept = 0
         for rec in cfg.session.recordings:
-            topic = _source_topic(cfg.session, cfg.noise)
+            topic = source_topic(cfg.session, cfg.noise)
             t = cloud_times(rec.bag, topic) / 1e9
             ranges = kept_ranges(cfg.session, rec)
             total += topic_message_count(rec.bag, topic)

@@ -17,10 +17,8 @@ others (none of which it saw)::
     [model]                       # as in every experiment config
     depth = 2
 
-    [features]                    # the dataset of every session
-    duration_s = 10.0
-    crop_size_m = 10.0
-    step_s = 1.0
+    [features]                    # the dataset of every session: duration_s, crop_size_m, step_s
+    noise = "none"                # (unset: the defaults of rainfall_core.settings)
 
     [feature_sets]                # per-frame features: every run is done with each set
     all = ["count", "intensity", "range", "mst"]
@@ -159,7 +157,8 @@ def load_sensor_study(path: str | os.PathLike[str], *, cache_dir: str | os.PathL
 
 
 def _problem(session, cfg: SensorStudyConfig, frame_features: tuple[str, ...], progress: bool):
-    from rainfall_core.pipeline import DatasetConfig, build_problem
+    from rainfall_core.dataset import DatasetConfig
+    from rainfall_core.pipeline import build_problem
 
     f = cfg.features
     overrides = {"crop_size_m": f["crop_size_m"], "duration_s": f["duration_s"], "step_s": f["step_s"],
