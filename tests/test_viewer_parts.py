@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from netutil import free_port
+from helpers import free_port
 
 from app.viewer.clock import PlaybackClock
 from app.viewer.colouring import Colouring
