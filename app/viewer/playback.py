@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
@@ -96,10 +97,13 @@ class PlaybackView:
         client_id: the client's id (None for the shared view).
         recording: the recording to start with (default: the first one).
         start_playing: start playback at once.
+        on_created: called with the view once its GUI and scene exist, before it loads and draws
+            its first frame (the viewer registers it there: a seek from the page that comes while
+            the browser receives its first frame must reach the view).
     """
 
     def __init__(self, viewer: Any, target: Any, *, client_id: int | None = None, recording: str | None = None,
-                 start_playing: bool = False) -> None:
+                 start_playing: bool = False, on_created: Callable[[PlaybackView], None] | None = None) -> None:
         self.viewer = viewer
         self.target = target
         self.client_id = client_id
@@ -128,17 +132,24 @@ class PlaybackView:
         self.timeline: Timeline | None = None
         #: Set once the timeline of the recording on screen is loaded (or failed to).
         self.ready = threading.Event()
+        #: Set once the view is made (its first frame drawn, its clock running).
+        self.made = threading.Event()
         self._load_generation = 0
+        #: A time sought (unix s) before the frames were there, applied when they come.
+        self._pending_seek_s: float | None = None
         self.drawing = SceneDrawing(target, self.view_state, viewer.encoded_clouds, client_id=client_id,
                                     crop_edges=self._box_points())
         self.gui = ViewControls(self, target.gui, self.view_state, session=session,
                                 colour_fields=viewer.colour_fields, presenter=client_id is not None)
+        if on_created is not None:
+            on_created(self)
         self._load_recording(background=True)
         self.clock = PlaybackClock(
             self.view_state, frame_times=lambda: self._frame_t, show=self._clock_shows, busy=self.drawing.busy,
             frame_period_s=lambda: 1.0 / self.state.session(self.session_id).frame_rate_hz,
             on_error=self._playback_failed, idle=self._idle,
             name=f"rainfall-playback-{'shared' if client_id is None else client_id}")
+        self.made.set()
 
     def __getattr__(self, name: str) -> Any:
         # The GUI handles and scene nodes (view.status_md, view.noise_points, ...) of its two parts.
@@ -242,6 +253,9 @@ class PlaybackView:
             try:
                 self.frames = self.viewer.frames_of(self.recording, self.settings)
                 self._set_frame_times(self.frames.t_s)
+                if self._pending_seek_s is not None and len(self.frames):
+                    self.view_state.index = self._nearest_frame(self._pending_seek_s)
+                    self._first_load, self._pending_seek_s = False, None
                 self._static_cache.clear()
                 self.drawing.show_crop_box(self._box_points())
                 self._draw_exclusions()
@@ -468,12 +482,16 @@ class PlaybackView:
         """Show the frame nearest ``t_s`` (absolute time, s)."""
         with self._lock:
             if not self.frames:
+                self._pending_seek_s = float(t_s)  # the view is starting: there once its frames are
                 return
-            i = int(np.clip(np.searchsorted(self._frame_t, t_s), 0, len(self.frames) - 1))
-            if i > 0 and abs(self._frame_t[i - 1] - t_s) < abs(self._frame_t[i] - t_s):
-                i -= 1
             self._first_load = False  # the timeline arriving later must not move the view off this moment
-            self._show_frame(i, force_panels=True)
+            self._show_frame(self._nearest_frame(t_s), force_panels=True)
+
+    def _nearest_frame(self, t_s: float) -> int:
+        i = int(np.clip(np.searchsorted(self._frame_t, t_s), 0, len(self._frame_t) - 1))
+        if i > 0 and abs(self._frame_t[i - 1] - t_s) < abs(self._frame_t[i] - t_s):
+            i -= 1
+        return i
 
     def _clock_shows(self, i: int) -> None:
         """The playback clock's next frame (under the lock; nothing if playback stopped meanwhile)."""
@@ -733,4 +751,6 @@ class PlaybackView:
     def stop(self) -> None:
         """Stop this view's playback clock (its GUI and scene nodes go with its client)."""
         self._stop.set()
-        self.clock.stop()
+        clock = self.__dict__.get("clock")  # None while the view is still being made
+        if clock is not None:
+            clock.stop()

@@ -156,8 +156,9 @@ class InspectorViewer:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             with self._clients_lock:
-                if len(self.views) >= count:
-                    return list(self.views.values())
+                views = list(self.views.values())
+            if len(views) >= count and all(v.made.is_set() for v in views):  # registered while being made
+                return views
             time.sleep(0.02)
         raise TimeoutError(f"{count} viewers did not connect within {timeout_s} s")
 
@@ -304,13 +305,17 @@ class InspectorViewer:
             if cid not in self.clients:
                 return  # gone already
             presenter = self.presenter_id
-        view = PlaybackView(self, client, client_id=cid, recording=self._recording, start_playing=self._start_playing)
+        def register(view: PlaybackView) -> None:  # before its first frame: the page can move it from then on
+            with self._clients_lock:
+                if cid in self.clients:
+                    self.views[cid] = view
+
+        view = PlaybackView(self, client, client_id=cid, recording=self._recording, start_playing=self._start_playing,
+                            on_created=register)
         with self._clients_lock:
-            if cid not in self.clients:
-                gone = True
-            else:
-                gone = False
-                self.views[cid] = view
+            gone = cid not in self.clients
+            if gone:
+                self.views.pop(cid, None)
         if gone:
             view.stop()
         elif presenter is not None:
