@@ -104,7 +104,7 @@ def test_a_failed_start_is_reported_and_requests_get_404_naming_it(sim_session_d
 def test_lazy_frames_decode_on_demand_within_a_bounded_cache(sim_session_dir) -> None:
     import numpy as np
 
-    from app.viewer.frames import LazyFrames
+    from app.viewer.frames import READ_AHEAD_FRAMES, LazyFrames
     from rainfall_core.io.session import load_session
     from rainfall_core.pipeline import noise_frames
 
@@ -113,7 +113,8 @@ def test_lazy_frames_decode_on_demand_within_a_bounded_cache(sim_session_dir) ->
     assert settings.session_id is not None
     session = state.session(settings.session_id)
     rec = session.recordings[0]
-    frames = LazyFrames.open(session, rec, state.dataset_config(settings), max_cached=40)
+    block = READ_AHEAD_FRAMES
+    frames = LazyFrames.open(session, rec, state.dataset_config(settings), max_cached=3 * block)
     assert frames.decoded == 0 and len(frames) > 10
     all_frames = noise_frames(session, rec, state.dataset_config(settings))
     assert len(frames) == len(all_frames)
@@ -121,17 +122,18 @@ def test_lazy_frames_decode_on_demand_within_a_bounded_cache(sim_session_dir) ->
     for i in (0, 7, last, 7, 3):
         np.testing.assert_array_equal(frames[i].points, all_frames[i].points)
         assert frames[i].t_s == all_frames[i].t_s and frames[i].index == i
-    block = frames.block
+    assert frames.block == block
     # A miss decodes its aligned block in one pass; 7 and 3 were in the first block already.
     assert frames.decoded == block + (last + 1 - (last // block) * block)
-    for i in range(0, 80, 5):
+    for i in range(0, 5 * block, 5):
         frames[i]
-    # Past the middle of block 64..79 the next block is read ahead on a thread.
+    # Past the middle of the fifth block the next block is read ahead on a thread.
+    nxt = 5 * block
     deadline = __import__("time").monotonic() + 30
-    while (frames._prefetching or 80 not in frames._cache) and __import__("time").monotonic() < deadline:
+    while (frames._prefetching or nxt not in frames._cache) and __import__("time").monotonic() < deadline:
         __import__("time").sleep(0.02)
-    assert 80 in frames._cache and 95 in frames._cache
-    assert frames.cached <= 40
+    assert nxt in frames._cache and nxt + block - 1 in frames._cache
+    assert frames.cached <= 3 * block
     # The read-ahead gives exactly the frames random access gives (bounds between frames).
     assert frames._read_block is not None
     reader_block = frames._read_block(block, 2 * block)
