@@ -360,6 +360,7 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
             b.start()
         stop = threading.Event()
         connections = [0]
+        watched = [0.0, 0]  # viewer-seconds watched, clouds received meanwhile
         viewer_errors: list[str] = []
 
         def viewer_loop(k: int) -> None:
@@ -370,7 +371,13 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
                     v.send_camera()  # as a browser does: viser registers the client, the viewer sends its clouds
                     v.wait_for(lambda m: m.get("type") == "PointCloudMessage", timeout_s=30)
                     connections[0] += 1
+                    start, t_watch = v.count(), time.perf_counter()
                     stop.wait(float(vr.uniform(2.0, 6.0)))  # watching the playback
+                    with v._lock:  # the clouds it got meanwhile: the views keep playing under the load
+                        clouds = sum(1 for m in v.messages[start:] if m.get("name") == "/noise"
+                                     and "points" in m.get("updates", {}))
+                    watched[0] += time.perf_counter() - t_watch
+                    watched[1] += clouds
                     v.close()
                 except Exception as exc:  # noqa: BLE001 - counted and reported
                     viewer_errors.append(f"viewer {k}: {type(exc).__name__}: {exc}")
@@ -422,6 +429,7 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
         for t in viewers:
             t.join(15)
         n_conn = connections[0]
+        cloud_rate = watched[1] / watched[0] if watched[0] else 0.0
         time.sleep(5.0)  # viewers gone: let the server release
         rss_after = _rss_mib(proc.pid)
         builder.join(timeout=seconds + 130)
@@ -431,9 +439,11 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
         figures.update(errors=len(errors), requests=len(results), rate=len(results) / elapsed,
                        p50_ms=np.percentile(ok, 50), p95_ms=np.percentile(ok, 95), p99_ms=np.percentile(ok, 99),
                        max_ms=max(ok), viewer_errors=len(viewer_errors), build_s=build["seconds"],
+                       clouds_per_s=cloud_rate,
                        load=load_avg_during)
         print(f"  {len(results)} requests in {elapsed:.1f} s ({len(results) / elapsed:.1f} req/s sent), "
-              f"{n_viewers} viewers: {n_conn} connections, {len(viewer_errors)} viewer errors; "
+              f"{n_viewers} viewers: {n_conn} connections, {len(viewer_errors)} viewer errors, "
+              f"{cloud_rate:.1f} clouds/s received per watching viewer; "
               f"{busy_cores} other process(es) spinning on a core each")
         print(f"  API: {len(errors)} errors; p50 {figures['p50_ms']:.1f} ms, p95 {figures['p95_ms']:.1f} ms, "
               f"p99 {figures['p99_ms']:.1f} ms, max {max(ok):.0f} ms   (target p95 <= 100 ms; baseline p95 "
@@ -488,6 +498,10 @@ def main() -> int:
     ap.add_argument("--baseline-code", metavar="DIR", default=None,
                     help="also run the load against a server from this checkout first (e.g. an older commit in a "
                          "git worktree): before and after in the same run")
+    ap.add_argument("--baseline-session", metavar="DIR", default=None,
+                    help="the session the --baseline-code server serves (default: the --load one); for an older "
+                         "checkout that refuses today's manifest keys: a copy of the session (bags linked) whose "
+                         "session.toml leaves them out (give it as --load too to serve the same to both)")
     args = ap.parse_args()
     if args.load:
         print(f"load average at start: {os.getloadavg()[0]:.1f} ({os.cpu_count()} CPUs)")
@@ -497,7 +511,8 @@ def main() -> int:
         runs = {}
         for label, code_dir in ((("before", args.baseline_code),) if args.baseline_code else ()) + (("now", here),):
             print(f"-- {label}: server from {code_dir}")
-            runs[label] = bench_load(args.load, code_dir=code_dir, seconds=min(args.load_seconds, 300.0),
+            session = args.baseline_session if label == "before" and args.baseline_session else args.load
+            runs[label] = bench_load(session, code_dir=code_dir, seconds=min(args.load_seconds, 300.0),
                                      rate=min(args.rate, 200.0), n_viewers=min(args.viewers, 16),
                                      new_crop=args.new_crop, busy_cores=min(args.busy_cores, 4))
         if len(runs) == 2 and all(r.get("errors") is not None for r in runs.values()):

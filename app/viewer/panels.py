@@ -7,7 +7,14 @@ complete window) and returns a ``plotly.graph_objects.Figure``; the viewer assig
 
 from __future__ import annotations
 
+import base64
+import json
+import math
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
+from functools import lru_cache
+from typing import Any
 
 import numpy as np
 import plotly.graph_objects as go
@@ -24,6 +31,12 @@ _EXPERT_COLORS = ("#1f77b4", "#2ca02c", "#ff7f0e", "#d62728", "#9467bd", "#8c564
 
 def _fig(title: str) -> go.Figure:
     return go.Figure(layout=dict(title=dict(text=title, font=dict(size=11)), **_LAYOUT))
+
+
+@lru_cache(maxsize=64)
+def empty_figure(title: str, note: str) -> go.Figure:
+    """A panel that only says ``note`` (made once per title and note and shared by the views: do not change it)."""
+    return _empty(title, note)
 
 
 def _empty(title: str, note: str) -> go.Figure:
@@ -193,14 +206,74 @@ KIND_SHADES = {"transition": ("rgba(255,152,0,0.28)", "set-point change"),
 
 
 def trace_figure(tl: RecordingTimeline, index: int | None, t_now_s: float, *,
-                 cutoff: float = CUTOFF.default) -> go.Figure:
+                 cutoff: float = CUTOFF.default) -> dict:
     """Disdrometer raw (dots) and filtered (line), the predicted rain with its 5-95 % band over
     time, and a cursor at the current time. Times relative to the recording start, s.
 
     Only the windows the model stands behind (error probability below ``cutoff``) make the
     ``predicted`` line and its red band; the uncertain ones are drawn as a grey band (their 5-95 %
     range) and do not break or pull down the line. Windows that span a set-point change or lie in
-    the trimmed part of the ground truth are shaded (:data:`KIND_SHADES`)."""
+    the trimmed part of the ground truth are shaded (:data:`KIND_SHADES`).
+
+    Returned as plotly's JSON structure (``{"data": [...], "layout": {...}}``, what the browser
+    gets): everything but the cursor and the current window's marker is built once per timeline
+    and cutoff (:func:`_trace_base`, ~100 shapes: tens of ms through plotly), the moment is added to
+    it here, so a view playing at its own time costs a dict and not a figure per panel update."""
+    base = _trace_base(tl, cutoff)
+    t0 = float(tl.frame_t_s[0]) if len(tl.frame_t_s) else 0.0
+    data = list(base["data"])
+    layout = dict(base["layout"])
+    cursor = {"type": "line", "x0": t_now_s - t0, "x1": t_now_s - t0, "xref": "x", "y0": 0, "y1": 1,
+              "yref": "y domain", "line": {"color": "black", "width": 1.5}}
+    layout["shapes"] = [*layout.get("shapes", ()), cursor]
+    tw = tl.window_end_s - t0
+    if index is not None and len(tw) > index and bool(certain_mask(tl, cutoff)[index]):
+        data.append({"type": "scatter", "x": [float(tw[index])], "y": [float(tl.posterior["prediction_mmh"][index])],
+                     "mode": "markers", "showlegend": False, "name": "current window",
+                     "marker": {"size": 8, "color": "#c62828", "line": {"color": "black", "width": 1}}})
+    return {"data": data, "layout": layout}
+
+
+#: Trace figures (without their moment) kept, by timeline and cutoff.
+TRACE_BASES = 16
+_trace_bases: OrderedDict[tuple[int, float], tuple[RecordingTimeline, dict]] = OrderedDict()
+_trace_bases_lock = threading.Lock()
+
+
+def _trace_base(tl: RecordingTimeline, cutoff: float) -> dict:
+    """The trace of ``tl`` at ``cutoff`` without cursor and marker, as plotly JSON (shared: read only)."""
+    key = (id(tl), float(cutoff))
+    with _trace_bases_lock:
+        hit = _trace_bases.get(key)
+        if hit is not None and hit[0] is tl:
+            _trace_bases.move_to_end(key)
+            return hit[1]
+    base = _plain(json.loads(_trace_base_figure(tl, cutoff).to_json()))
+    with _trace_bases_lock:
+        _trace_bases[key] = (tl, base)  # the timeline kept alive with it: its id is not reused meanwhile
+        while len(_trace_bases) > TRACE_BASES:
+            _trace_bases.popitem(last=False)
+    return base
+
+
+def _plain(obj: Any) -> Any:
+    """Plotly's JSON with its typed arrays (``{"dtype", "bdata"}``, base64) as plain lists, so that
+    the structure reads like a figure's (``fig["data"][k]["y"]`` are numbers)."""
+    if isinstance(obj, dict):
+        if set(obj) >= {"dtype", "bdata"} and isinstance(obj["bdata"], str):
+            values = np.frombuffer(base64.b64decode(obj["bdata"]), dtype=np.dtype(obj["dtype"]))
+            if "shape" in obj:
+                values = values.reshape([int(n) for n in str(obj["shape"]).split(",")])
+            if values.dtype.kind == "f":  # JSON has no NaN: null, as plotly writes it
+                return [v if math.isfinite(v) else None for v in values.tolist()]
+            return values.tolist()
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+def _trace_base_figure(tl: RecordingTimeline, cutoff: float) -> go.Figure:
     t0 = float(tl.frame_t_s[0]) if len(tl.frame_t_s) else 0.0
     fig = _fig("Rain rate over time")
     tw = tl.window_end_s - t0
@@ -228,11 +301,6 @@ def trace_figure(tl: RecordingTimeline, index: int | None, t_now_s: float, *,
                                          hoverinfo="skip", name=name))
         fig.add_trace(go.Scatter(x=tw[certain], y=pred[certain], mode="lines",
                                  line=dict(color="#c62828", width=2), name="predicted"))
-    fig.add_vline(x=t_now_s - t0, line=dict(color="black", width=1.5))
-    if index is not None and len(certain) > index and certain[index]:
-        fig.add_trace(go.Scatter(x=[tw[index]], y=[pred[index]], mode="markers", showlegend=False,
-                                 marker=dict(size=8, color="#c62828", line=dict(color="black", width=1)),
-                                 name="current window"))
     span = max(float(tl.frame_t_s[-1] - t0) if len(tl.frame_t_s) else 1.0, 1.0)
     # Scale to the measured rain, not to the tails of very uncertain mixtures (the band may reach
     # the top of the support where the model knows nothing).

@@ -30,6 +30,7 @@ from typing import Any
 import viser
 
 from app.state import InspectorState
+from app.viewer.drawing import EncodedClouds
 from app.viewer.frames import SHARED_CACHED_FRAMES, LazyFrames
 from app.viewer.playback import PlaybackView, available_fields_of
 from app.viewer.scene import SENSOR_HEIGHT_M
@@ -37,7 +38,7 @@ from app.viewer.scene import SENSOR_HEIGHT_M
 #: Recordings (under one setting each) whose decoded frames the views share at a time.
 MAX_SHARED_RECORDINGS = 4
 #: Panel sets (prediction, gates, mixture, trace of one window at one time) the views share.
-MAX_SHARED_PANELS = 64
+MAX_SHARED_PANELS = 128
 
 
 class InspectorViewer:
@@ -67,6 +68,8 @@ class InspectorViewer:
         #: The frames the views show, by (recording, settings): one decoded-frame cache for all.
         self._frames: dict[tuple[str, Any], LazyFrames] = {}
         self._frames_lock = threading.Lock()
+        #: The clouds the views draw, encoded once for all the views showing the same frame.
+        self.encoded_clouds = EncodedClouds()
         #: Plotly panels of the views by window and time (PlaybackView._update_panels), the newest last.
         self._panels: OrderedDict[tuple, tuple[Any, tuple]] = OrderedDict()
         self._panels_lock = threading.Lock()
@@ -153,8 +156,9 @@ class InspectorViewer:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             with self._clients_lock:
-                if len(self.views) >= count:
-                    return list(self.views.values())
+                views = list(self.views.values())
+            if len(views) >= count and all(v.made.is_set() for v in views):  # registered while being made
+                return views
             time.sleep(0.02)
         raise TimeoutError(f"{count} viewers did not connect within {timeout_s} s")
 
@@ -301,13 +305,17 @@ class InspectorViewer:
             if cid not in self.clients:
                 return  # gone already
             presenter = self.presenter_id
-        view = PlaybackView(self, client, client_id=cid, recording=self._recording, start_playing=self._start_playing)
+        def register(view: PlaybackView) -> None:  # before its first frame: the page can move it from then on
+            with self._clients_lock:
+                if cid in self.clients:
+                    self.views[cid] = view
+
+        view = PlaybackView(self, client, client_id=cid, recording=self._recording, start_playing=self._start_playing,
+                            on_created=register)
         with self._clients_lock:
-            if cid not in self.clients:
-                gone = True
-            else:
-                gone = False
-                self.views[cid] = view
+            gone = cid not in self.clients
+            if gone:
+                self.views.pop(cid, None)
         if gone:
             view.stop()
         elif presenter is not None:
@@ -342,6 +350,7 @@ class InspectorViewer:
         self._static_cache.clear()
         with self._frames_lock:
             self._frames.clear()
+        self.encoded_clouds.clear()
         with self._panels_lock:
             self._panels.clear()
         gc.collect()
