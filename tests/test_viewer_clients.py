@@ -171,6 +171,23 @@ def test_a_closed_browser_releases_its_view(state) -> None:
         viewer.stop()
 
 
+def test_a_view_is_open_from_its_first_frame(state) -> None:
+    """A click on the page (and Foxglove) must find the view its browser already sees: from its
+    first frame on, the view is the primary one and a page target."""
+    viewer = InspectorViewer(state, port=free_port())
+    seen: list[tuple[bool, bool]] = []
+    viewer.on_view_moved.append(lambda v: seen.append((viewer.primary is v, v in viewer.page_targets())))
+    try:
+        c = ViserTestClient(viewer.port)
+        c.send_camera()
+        c.wait_for_points(timeout_s=60, min_points=0)
+        assert _wait(lambda: bool(seen)) and seen[0] == (True, True)
+        assert viewer.wait_ready(120)  # its timeline drawn before its browser goes
+        c.close()
+    finally:
+        viewer.stop()
+
+
 def test_the_api_reads_and_moves_the_views_linked_to_the_page(two, state) -> None:
     from fastapi.testclient import TestClient
 
