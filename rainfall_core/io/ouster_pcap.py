@@ -42,6 +42,7 @@ from rainfall_core.io.pcap_index import (
     CaptureIndex,
     _max_range,
     check_damage,
+    checked,
     damage_fields,
     damage_problems,
     in_span,
@@ -415,13 +416,7 @@ class _FrameReader:
 def checked_index(path, *, loss: ReadLoss | None = None, start_s: float | None = None,
                   stop_s: float | None = None) -> OusterIndex:
     """The index; damage raises :class:`PcapDamageError` unless ``loss`` is given (then filled)."""
-    index = ouster_index(path)
-    if loss is None:
-        index.check(path)
-    else:
-        for count, note in index.problems(path, start_s, stop_s):
-            loss.add(count, note)
-    return index
+    return checked(ouster_index(path), path, loss=loss, start_s=start_s, stop_s=stop_s)
 
 
 def iter_pcap_frames(path, start_s: float | None = None, stop_s: float | None = None, *, bounds=None,

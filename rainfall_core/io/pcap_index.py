@@ -626,7 +626,14 @@ def checked_index(path, *, loss: ReadLoss | None = None, start_s: float | None =
                   stop_s: float | None = None) -> PcapIndex:
     """The index of ``path``; damage raises :class:`PcapDamageError` unless ``loss`` is given, which
     then receives the damage and refused packets with time in ``[start_s, stop_s)``."""
-    index = pcap_index(path)
+    return checked(pcap_index(path), path, loss=loss, start_s=start_s, stop_s=stop_s)
+
+
+def checked(index, path, *, loss: ReadLoss | None = None, start_s: float | None = None,
+            stop_s: float | None = None):
+    """``index`` (a :class:`CaptureIndex` of ``path``, any sensor's) once its damage is dealt with:
+    :class:`PcapDamageError` for the first damaged place or refused packet, or, with ``loss``, each
+    problem with time in ``[start_s, stop_s)`` recorded there."""
     if loss is None:
         index.check(path)
     else:
