@@ -448,8 +448,7 @@ async function retrain() {
 function detailCells(d) {
   if (!d) return `<td class="detail" colspan="5">problem given directly</td>`;
   const g = d.gate;
-  const gate = [g.exclude_boxes.length ? `${g.exclude_boxes.length} excl. box${g.exclude_boxes.length > 1 ? "es" : ""}` : "",
-                g.intensity_range ? `int. ${g.intensity_range[0]}–${g.intensity_range[1]}` : ""].filter(Boolean).join(", ") || "none";
+  const gate = gateText(g);
   const boxes = g.exclude_boxes.map(b => `[${b.join(", ")}]`).join(" ");
   const w = (v) => v === null || v === undefined ? "?" : v;
   return `<td class="detail">${d.crop_size_m} · z ${d.z_min_m}..${d.z_max_m}</td>
@@ -592,9 +591,14 @@ async function renderCompare() {
   await drawComparePlots(ids, filters, split, cutoff, token);
 }
 
+// A dataset's gate in words: its exclusion boxes and kept intensity range (an open end, null,
+// reads as a one-sided bound: "int. ≥ 10", not "int. 10–null").
 function gateText(g) {
+  const r = g.intensity_range;
+  const lo = r && r[0] !== null && r[0] !== undefined, hi = r && r[1] !== null && r[1] !== undefined;
+  const range = lo && hi ? `int. ${r[0]}–${r[1]}` : lo ? `int. ≥ ${r[0]}` : hi ? `int. ≤ ${r[1]}` : "";
   const parts = [g.exclude_boxes.length ? `${g.exclude_boxes.length} excl. box${g.exclude_boxes.length > 1 ? "es" : ""}` : "",
-                 g.intensity_range ? `int. ${g.intensity_range[0]}–${g.intensity_range[1]}` : ""].filter(Boolean);
+                 range].filter(Boolean);
   return parts.join(", ") || "none";
 }
 

@@ -438,6 +438,11 @@ def test_an_exclusion_box_set_in_the_page_trains_a_model_that_records_it(page, s
     cell.wait_for(timeout=10_000)
     assert cell.inner_text() == "1 excl. box, int. 0–200"
     assert cell.get_attribute("title") == "[-5, 0, -1, 5, 5, 4]"
+    # an open end of the range reads as a one-sided bound (the one gate text of the table and the compare view)
+    assert page.evaluate("gateText({exclude_boxes: [], intensity_range: [null, 250]})") == "int. ≤ 250"
+    assert page.evaluate("gateText({exclude_boxes: [[0, 0, 0, 1, 1, 1]], intensity_range: [10, null]})") \
+        == "1 excl. box, int. ≥ 10"
+    assert page.evaluate("gateText({exclude_boxes: [], intensity_range: null})") == "none"
 
 
 def test_invalid_inputs_are_flagged_at_once_with_the_rule_of_the_config(page, served) -> None:
