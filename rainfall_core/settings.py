@@ -27,7 +27,8 @@ __all__ = [
     "NOISE", "NOISE_MODES", "RAIN_LABELS", "LABEL_FIELD", "VOXEL_M", "STATIC_FRACTION", "MAP_DISTANCE_M",
     "FRAME_FEATURES", "FRAME_FEATURE_NAMES", "DEPTH", "DEGREE", "MAX_ITER", "TOL", "MODEL_SEED", "PRIOR",
     "SUPPORT_MMH", "WINDOW_REL", "WINDOW_FLOOR_MMH", "CUTOFF", "DEFAULT_CUTOFFS", "MAX_THRESHOLDS", "PLATFORMS",
-    "DISDROMETER_STAMPS", "DEFAULT_DISDROMETER_STAMP", "DatasetSettings", "DATASET_PARAMS", "MODEL_PARAMS", "describe",
+    "DISDROMETER_STAMPS", "DEFAULT_DISDROMETER_STAMP", "DEFAULT_FRAME_RATE_HZ",
+    "DatasetSettings", "DATASET_PARAMS", "MODEL_PARAMS", "describe",
     "check_cutoffs", "INTENSITY_MIN", "INTENSITY_MAX", "EXCLUDE_BOX_M", "MAX_EXCLUDE_BOXES", "check_exclude_boxes",
     "check_intensity_range", "MAX_VOXELS", "MIN_WINDOW_FRAMES", "MIN_STEP_FRAMES", "window_frames", "step_frames",
     "check_voxel_grid", "GATE_KEYS",
@@ -246,6 +247,9 @@ PLATFORMS: tuple[str, ...] = ("stationary", "moving")
 #: stamp the end of the interval (a Parsivel telegram reports the interval before it).
 DISDROMETER_STAMPS = ("end", "start", "mid")
 DEFAULT_DISDROMETER_STAMP = "end"
+#: The frame rate of a recording whose manifest names none and of a live stream not told otherwise,
+#: Hz: automotive spinning lidars default to 600 rpm (Velodyne VLP/VLS, Ouster OS1 in 1024x10 mode).
+DEFAULT_FRAME_RATE_HZ = 10.0
 
 # ---- model settings ([model] of a model or experiment config) -------------------------------
 

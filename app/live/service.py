@@ -58,8 +58,8 @@ class LiveService:
 
     def __init__(self, source_spec: str, model, model_extra: dict | None, *, model_name: str = "model",
                  noise: str | None = None, disdrometer: str | None = None, record_dir: str | None = None,
-                 ring_s: float = DEFAULT_RING_S, learn_s: float | None = None, frame_rate_hz: float = 10.0,
-                 vehicle=None) -> None:
+                 ring_s: float = DEFAULT_RING_S, learn_s: float | None = None,
+                 frame_rate_hz: float = S.DEFAULT_FRAME_RATE_HZ, vehicle=None) -> None:
         from rainfall_core.live.disdrometer import open_disdrometer
         from rainfall_core.live.record import SessionRecorder
         from rainfall_core.live.runner import LiveRunner

@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from rainfall_core.errors import ConfigError
+from rainfall_core.settings import DEFAULT_FRAME_RATE_HZ
 
 LIDAR_PORT = 7502
 IMU_PORT = 7503
@@ -638,7 +639,8 @@ def encode_frame(grid: OusterGrid, meta: OusterMetadata, *, frame_id: int, frame
 
 
 def simulated_metadata(sensor: Any, *, profile: str = "RNG19_RFL8_SIG16_NIR16", columns_per_packet: int = 16,
-                       frame_rate_hz: float = 10.0, prod_sn: str = "122200000001", init_id: int = 7) -> OusterMetadata:
+                       frame_rate_hz: float = DEFAULT_FRAME_RATE_HZ, prod_sn: str = "122200000001",
+                       init_id: int = 7) -> OusterMetadata:
     """The metadata of the simulator's Ouster ``sensor`` (``simulation.SensorModel``): its beams'
     altitudes and azimuths (row ``l`` = laser ``l``), all from one origin (the simulator casts
     every beam from the sensor's origin, so no beam offset and an identity lidar-to-sensor

@@ -74,8 +74,11 @@ from rainfall_core.config import Section, load_toml
 from rainfall_core.errors import ConfigError
 from rainfall_core.fileio import atomic_write_text
 from rainfall_core.settings import DEFAULT_DISDROMETER_STAMP as DEFAULT_STAMP
+from rainfall_core.settings import (
+    DEFAULT_FRAME_RATE_HZ,
+    PLATFORMS,  # re-exported: a manifest's platforms
+)
 from rainfall_core.settings import DISDROMETER_STAMPS as STAMPS
-from rainfall_core.settings import PLATFORMS  # re-exported: a manifest's platforms
 
 MANIFEST_NAME = "session.toml"
 FORMAT = "lidar-rainfall-session"
@@ -213,7 +216,7 @@ def load_session(path: str | os.PathLike[str]) -> Session:
         raise ConfigError(f"{manifest}: unsupported session manifest version {version} (this tool reads {VERSION})")
     name = raw.str("name", root.name)
     sensor = raw.str("sensor", "unknown")
-    frame_rate = raw.float("frame_rate_hz", 10.0, positive=True)
+    frame_rate = raw.float("frame_rate_hz", DEFAULT_FRAME_RATE_HZ, positive=True)
 
     t = raw.sub("topics", required=True)
     topics = Topics(cloud=t.str("cloud"), noise=t.str("noise", None), odometry=t.str("odometry", None),

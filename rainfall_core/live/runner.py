@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rainfall_core.live.faults import FaultLog, describe_exception
+from rainfall_core.settings import DEFAULT_FRAME_RATE_HZ
 
 DEFAULT_RING_S = 300.0
 #: Seconds without a disdrometer reading after which the status says the disdrometer is silent
@@ -68,8 +69,8 @@ class Step:
 class LiveRunner:
     """See the module docstring. ``start()``, ``stop()``; thread-safe readers."""
 
-    def __init__(self, source, estimator, *, ring_s: float = DEFAULT_RING_S, frame_rate_hz: float = 10.0,
-                 disdrometer=None, recorder=None) -> None:
+    def __init__(self, source, estimator, *, ring_s: float = DEFAULT_RING_S,
+                 frame_rate_hz: float = DEFAULT_FRAME_RATE_HZ, disdrometer=None, recorder=None) -> None:
         self.source = source
         self.estimator = estimator
         self.disdrometer = disdrometer

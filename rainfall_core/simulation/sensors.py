@@ -74,6 +74,7 @@ import numpy as np
 
 from rainfall_core.config import Section
 from rainfall_core.errors import ConfigError
+from rainfall_core.settings import DEFAULT_FRAME_RATE_HZ
 
 SENSOR_NAMES = ("vls128", "vlp32c", "os1-64", "os1-128")
 RETURN_MODES = ("strongest", "last", "dual")
@@ -115,7 +116,7 @@ class SensorModel:
     elevation_rad: np.ndarray
     azimuth_offset_rad: np.ndarray
     azimuth_steps: int = 1800
-    frame_rate_hz: float = 10.0
+    frame_rate_hz: float = DEFAULT_FRAME_RATE_HZ
     min_range_m: float = 1.0
     max_range_m: float = 245.0
     aperture_m: float = 0.015
