@@ -83,6 +83,21 @@ def available_fields_of(session: Any) -> tuple[str, ...]:
     return fields or ("intensity", "range", "height")
 
 
+class _StateField:
+    """A read-only attribute of a view that is a field of its :class:`ViewState` (one copy: the state's)."""
+
+    def __init__(self, field: str) -> None:
+        self.field = field
+
+    def __get__(self, view: Any, owner: type | None = None) -> Any:
+        if view is None:
+            return self
+        return getattr(view.view_state, self.field)
+
+    def __set__(self, view: Any, value: Any) -> None:  # read only, as a property without a setter
+        raise AttributeError(f"'PlaybackView' attribute '{self.field}' is read only: use the view's commands")
+
+
 class PlaybackView:
     """One playback of the session: its state, GUI (playback, view, colour, compare and model
     panels), playback clock and scene, shown through ``target``.
@@ -163,17 +178,16 @@ class PlaybackView:
 
     # ---- the state, as the view's attributes ----------------------------------------------------
 
-    @property
-    def recording(self) -> str:
-        return self.view_state.recording
-
-    @property
-    def settings(self) -> DatasetSettings:
-        return self.view_state.settings
-
-    @property
-    def index(self) -> int:
-        return self.view_state.index
+    # The state's fields the view's callers read as its attributes (read only: changes go through
+    # the view's commands, which keep the GUI, the clock and the scene in step).
+    recording: str = _StateField("recording")  # type: ignore[assignment]
+    settings: DatasetSettings = _StateField("settings")  # type: ignore[assignment]
+    index: int = _StateField("index")  # type: ignore[assignment]
+    follow_live: bool = _StateField("follow_live")  # type: ignore[assignment]
+    show_static: bool = _StateField("show_static")  # type: ignore[assignment]
+    colouring: Colouring = _StateField("colouring")  # type: ignore[assignment]
+    #: Set while this view follows a presenter (its own playback controls are off).
+    following: int | None = _StateField("following")  # type: ignore[assignment]
 
     @property
     def playing(self) -> bool:
@@ -192,25 +206,8 @@ class PlaybackView:
         self.set_speed(speed)
 
     @property
-    def follow_live(self) -> bool:
-        return self.view_state.follow_live
-
-    @property
-    def show_static(self) -> bool:
-        return self.view_state.show_static
-
-    @property
-    def colouring(self) -> Colouring:
-        return self.view_state.colouring
-
-    @property
     def compare_slots(self) -> list[str]:
         return list(self.view_state.compare_slots)
-
-    @property
-    def following(self) -> int | None:
-        """Set while this view follows a presenter (its own playback controls are off)."""
-        return self.view_state.following
 
     @property
     def stopped(self) -> bool:
