@@ -1,8 +1,9 @@
 """The low-priority process heavy feature builds run in under ``rainfall serve``, and the way
 their progress comes back from it.
 
-:class:`BuildWorker` keeps one spawned worker process (``nice 10``, ending with the service) and
-a queue the worker's pipeline writes its progress to (:class:`_QueueProgress`, a picklable
+:class:`BuildWorker` keeps one spawned worker process (niced by
+:data:`rainfall_core.workers.BACKGROUND_NICE`, ending with the service) and a queue the
+worker's pipeline writes its progress to (:class:`_QueueProgress`, a picklable
 ``progress(done, total, stage)``); a thread of the service drains the queue onto an
 :class:`app.progress.ProgressBoard` under each build's key. A build submitted while another
 runs waits in the pool: its board entry stays *queued* until the worker says it starts.
@@ -124,12 +125,12 @@ def _worker_init(progress_queue: Any = None) -> None:
     its progress goes to."""
     import os
 
-    from rainfall_core.workers import watch_parent
+    from rainfall_core.workers import BACKGROUND_NICE, watch_parent
 
     global _PROGRESS_QUEUE
     _PROGRESS_QUEUE = progress_queue
     try:
-        os.nice(10)
+        os.nice(BACKGROUND_NICE)
     except OSError:
         pass
     watch_parent(os.getppid())

@@ -59,6 +59,7 @@ class ModelRegistry:
         self._models: dict[str, ModelEntry] = {}
         self._active_model_id: str | None = None
         self._active_listeners: list[Callable[[str | None], None]] = []
+        self._added_listeners: list[Callable[[ModelEntry], None]] = []
         counter = itertools.count(1)
         self._next_id = lambda: f"m{next(counter)}"
         self._eval_cache = bounded_cache("evaluation")
@@ -89,9 +90,24 @@ class ModelRegistry:
                                dataset_warnings=warnings, record=record)
             self._models[mid] = entry
             make_active = self._active_model_id is None if activate is None else activate
+            listeners = list(self._added_listeners)
+        for cb in listeners:  # before it becomes active: a listener learns of a model before its activation
+            cb(entry)
         if make_active:
             self.activate(mid)
         return entry
+
+    def adopt(self, entry: ModelEntry) -> None:
+        """Register a model another registry made, under its own id and as it is (no evaluation,
+        not made active): the 3D view process's copy of the API process's models
+        (:mod:`app.view_process`). An id known already is left as it is."""
+        with self._lock:
+            self._models.setdefault(entry.id, entry)
+
+    def on_model_added(self, callback: Callable[[ModelEntry], None]) -> None:
+        """Call ``callback(entry)`` whenever a model is registered (before it is made active)."""
+        with self._lock:
+            self._added_listeners.append(callback)
 
     def models(self) -> list[ModelEntry]:
         with self._lock:

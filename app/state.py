@@ -194,6 +194,9 @@ class InspectorState:
     def on_active_model_changed(self, callback: Callable[[str | None], None]) -> None:
         self.registry.on_active_model_changed(callback)
 
+    def on_model_added(self, callback: Callable[[ModelEntry], None]) -> None:
+        self.registry.on_model_added(callback)
+
     def load_model_file(self, session_id: str, relative: str, *, activate: bool = False) -> ModelEntry:
         return self.registry.load_model_file(session_id, relative, activate=activate)
 

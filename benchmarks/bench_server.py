@@ -14,7 +14,8 @@ runs in its own process as ``rainfall serve`` runs it (``serve_state``: its own 
 playing, builds isolated), from this checkout or from ``--baseline-code`` (another checkout, run
 first: before and after in the same run); this process sends ~50 req/s for ``--load-seconds``
 (frames, filter, predict, config, models; open loop, at most ``rate x seconds`` requests) while 8
-viewers connect, watch a few seconds and disconnect again and again, a feature build for a new
+viewers connect, watch a few seconds and disconnect again and again (in a process of their own, as
+browsers are: their decoding must not delay the clocks of the request threads), a feature build for a new
 crop box (``--new-crop``) is requested at 5 s, and ``--busy-cores`` other processes each hold a
 core (a busy host). Reported: 20 sequential keep-alive requests to /api/health on the quiet
 server (the regression check of issue 22: a median of 20 ms or more means the accepted
@@ -214,12 +215,16 @@ def bench_browsers(url: str, viser_url: str | None, n: int = 8) -> tuple[int, in
 #: state, viewer and app served by ``serve_state`` as ``rainfall serve`` does (its own API socket,
 #: builds isolated), the views playing so that the viewers get frames.
 SERVE_SNIPPET = """
-import functools, sys
+import functools, inspect, sys
 import app.viewer as viewer
 from app.commands.serve import prepare_state, serve_state
 state, _ = prepare_state(sys.argv[1], progress=False)
-viewer.InspectorViewer = functools.partial(viewer.InspectorViewer, start_playing=True)
-sys.exit(serve_state(state, host="127.0.0.1", port=int(sys.argv[2]), viser_port=int(sys.argv[3])))
+kw = dict(host="127.0.0.1", port=int(sys.argv[2]), viser_port=int(sys.argv[3]))
+if "viewer_options" in inspect.signature(serve_state).parameters:  # the views in their own process
+    kw["viewer_options"] = {"start_playing": True}
+else:  # older checkouts (--baseline-code): the viewer in this process
+    viewer.InspectorViewer = functools.partial(viewer.InspectorViewer, start_playing=True)
+sys.exit(serve_state(state, **kw))
 """
 
 
@@ -245,6 +250,47 @@ def _spin(stop) -> None:
     while not stop.is_set():
         for _ in range(100_000):
             pass
+
+
+def _viewers(vport: int, n_viewers: int, stop, results) -> None:
+    """In a process of its own: ``n_viewers`` viewers connect, watch 2-6 s and disconnect again
+    and again until ``stop``; puts (connections, seconds watched, clouds received meanwhile,
+    errors) on ``results``."""
+    from viser_probe import ViserTestClient  # tests/viser_probe.py
+
+    connections = [0]
+    watched = [0.0, 0]  # viewer-seconds watched, clouds received meanwhile
+    errors: list[str] = []
+    lock = threading.Lock()
+
+    def viewer_loop(k: int) -> None:
+        vr = np.random.default_rng(100 + k)
+        while not stop.is_set():
+            try:
+                v = ViserTestClient(vport)
+                v.send_camera()  # as a browser does: viser registers the client, the viewer sends its clouds
+                v.wait_for(lambda m: m.get("type") == "PointCloudMessage", timeout_s=30)
+                start, t_watch = v.count(), time.perf_counter()
+                stop.wait(float(vr.uniform(2.0, 6.0)))  # watching the playback
+                with v._lock:  # the clouds it got meanwhile: the views keep playing under the load
+                    clouds = sum(1 for m in v.messages[start:] if m.get("name") == "/noise"
+                                 and "points" in m.get("updates", {}))
+                with lock:
+                    connections[0] += 1
+                    watched[0] += time.perf_counter() - t_watch
+                    watched[1] += clouds
+                v.close()
+            except Exception as exc:  # noqa: BLE001 - counted and reported
+                with lock:
+                    errors.append(f"viewer {k}: {type(exc).__name__}: {exc}")
+                stop.wait(1.0)
+
+    threads = [threading.Thread(target=viewer_loop, args=(k,), daemon=True) for k in range(n_viewers)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(45)
+    results.put((connections[0], watched[0], watched[1], errors))
 
 
 def keepalive_ms(base_url: str, n: int = 20) -> list[float]:
@@ -275,7 +321,6 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
     from concurrent.futures import ThreadPoolExecutor
 
     import httpx
-    from viser_probe import ViserTestClient  # tests/viser_probe.py
 
     port, vport = free_port(), free_port()
     cache = tempfile.mkdtemp(prefix="bench-load-cache-")  # every run builds its new crop box cold
@@ -359,29 +404,12 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
         for b in busy:
             b.start()
         stop = threading.Event()
-        connections = [0]
-        watched = [0.0, 0]  # viewer-seconds watched, clouds received meanwhile
-        viewer_errors: list[str] = []
-
-        def viewer_loop(k: int) -> None:
-            vr = np.random.default_rng(100 + k)
-            while not stop.is_set():
-                try:
-                    v = ViserTestClient(vport)
-                    v.send_camera()  # as a browser does: viser registers the client, the viewer sends its clouds
-                    v.wait_for(lambda m: m.get("type") == "PointCloudMessage", timeout_s=30)
-                    connections[0] += 1
-                    start, t_watch = v.count(), time.perf_counter()
-                    stop.wait(float(vr.uniform(2.0, 6.0)))  # watching the playback
-                    with v._lock:  # the clouds it got meanwhile: the views keep playing under the load
-                        clouds = sum(1 for m in v.messages[start:] if m.get("name") == "/noise"
-                                     and "points" in m.get("updates", {}))
-                    watched[0] += time.perf_counter() - t_watch
-                    watched[1] += clouds
-                    v.close()
-                except Exception as exc:  # noqa: BLE001 - counted and reported
-                    viewer_errors.append(f"viewer {k}: {type(exc).__name__}: {exc}")
-                    stop.wait(1.0)
+        # The viewers in a process of their own, as browsers are: their decoding must not delay
+        # this process's request threads (whose clocks measure the API).
+        stop_viewers = ctx.Event()
+        viewer_results = ctx.Queue()
+        viewers_proc = ctx.Process(target=_viewers, args=(vport, n_viewers, stop_viewers, viewer_results), daemon=True)
+        viewers_proc.start()
 
         build = {"status": None, "seconds": None, "polls": 0}
 
@@ -406,10 +434,9 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
                 rss_peak[0] = max(rss_peak[0], _rss_mib(proc.pid))
                 stop.wait(0.5)
 
-        viewers = [threading.Thread(target=viewer_loop, args=(k,), daemon=True) for k in range(n_viewers)]
         builder = threading.Thread(target=build_loop, daemon=True)
         watcher = threading.Thread(target=rss_loop, daemon=True)
-        for t in (*viewers, builder, watcher):
+        for t in (builder, watcher):
             t.start()
         n_total = int(rate * seconds)
         futures = []
@@ -426,10 +453,13 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
             results = [f.result() for f in futures]
         elapsed = time.perf_counter() - t0
         stop.set()
-        for t in viewers:
-            t.join(15)
-        n_conn = connections[0]
-        cloud_rate = watched[1] / watched[0] if watched[0] else 0.0
+        stop_viewers.set()
+        try:
+            n_conn, watched_s, clouds, viewer_errors = viewer_results.get(timeout=60)
+        except Exception:  # noqa: BLE001 - the viewers' process did not report: counted as its error
+            n_conn, watched_s, clouds, viewer_errors = 0, 0.0, 0, ["the viewers' process did not report"]
+        viewers_proc.join(15)
+        cloud_rate = clouds / watched_s if watched_s else 0.0
         time.sleep(5.0)  # viewers gone: let the server release
         rss_after = _rss_mib(proc.pid)
         builder.join(timeout=seconds + 130)

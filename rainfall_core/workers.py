@@ -42,6 +42,9 @@ TERMINATE_WAIT_S = 5.0
 
 _PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
 #: The environment variables that size the BLAS / OpenMP thread pools; a worker sets each to 1.
+#: Niceness added to a service's background processes (the inspector's feature-build worker and its
+#: 3D views' process): the interactive API, at the normal priority, comes first on a busy host.
+BACKGROUND_NICE = 10
 BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 

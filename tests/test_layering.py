@@ -56,6 +56,8 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("live app", ("app.live",)),
     ("server", ("app.server",)),
     ("foxglove", ("app.foxglove",)),
+    # The 3D views in their own process (with their Foxglove playback), driven by the commands.
+    ("view process", ("app.view_process",)),
     ("commands", ("app.commands",)),
     ("cli", ("app.cli",)),
 )

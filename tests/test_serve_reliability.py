@@ -175,7 +175,7 @@ def test_exit_after_must_be_a_finite_number_of_seconds(small_session, model_file
     assert "--exit-after must be a finite number of seconds >= 0" in line and value in line
 
 
-def test_a_malformed_3d_view_message_is_one_line_in_the_log(small_session, model_file, caplog, capfd) -> None:
+def test_a_malformed_3d_view_message_is_one_line_in_the_log(small_session, model_file, capfd) -> None:
     """It was logged as "connection handler failed" with viser's traceback, once per message."""
     import msgspec
     import viser
@@ -206,16 +206,15 @@ def test_a_malformed_3d_view_message_is_one_line_in_the_log(small_session, model
 
     thread = threading.Thread(target=garbage, daemon=True)
     thread.start()
-    with caplog.at_level("WARNING"):
-        assert main(argv) == 0
+    assert main(argv) == 0
     thread.join(10)
     assert len(sent) == 3
-    records = [r for r in caplog.records if r.name.startswith("websockets")]
-    lines = [r.getMessage() for r in records]
+    # The views run in their own process (app.view_process): its log lines reach the service's stderr.
+    err = capfd.readouterr().err
+    lines = [ln for ln in err.splitlines() if "malformed" in ln or "connection handler" in ln]
     assert len(lines) == 3 and all(ln.startswith("3D view: closed a client connection that sent a malformed "
                                                  "message (") for ln in lines), lines
-    assert all(r.exc_info is None for r in records)
-    assert "Traceback" not in capfd.readouterr().err
+    assert "Traceback" not in err
 
 
 def test_sigterm_while_features_build_ends_serve_at_once(sim_session_dir, tmp_path) -> None:

@@ -213,47 +213,51 @@ def _run_uvicorn(app, sock: socket.socket, *, host: str, port: int, viser_port: 
     server.run(sockets=[sock])
 
 
-def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: float | None = None,
-                startup=None, foxglove: str | None = None) -> int:
-    """Run the viser viewer and uvicorn over ``state`` until interrupted (or ``exit_after_s``).
+def _small_requests_blas() -> None:
+    """BLAS on one thread in a service process: its requests are small (a posterior of 100 rows
+    multiplies a 100 x 45 matrix), and OpenBLAS's second thread only spin-waits after each call:
+    measured, a 100-row ``/api/predict`` cost 30 ms of server CPU with two threads, 7.5 ms with
+    one, and on a busy host that spinning takes the core the other requests wait for."""
+    from rainfall_core.workers import one_blas_thread
 
-    ``startup``: the background preparation (:func:`app.startup.start_in_background`) the page and
-    the view report on; None for a state prepared already. ``foxglove``: ``[HOST:]PORT`` of a
-    Foxglove WebSocket that the inspector's time cursor drives (:mod:`app.foxglove.playback`)."""
+    one_blas_thread()
+
+
+def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: float | None = None,
+                startup=None, foxglove: str | None = None, viewer_options: dict | None = None) -> int:
+    """Run the 3D views and uvicorn over ``state`` until interrupted (or ``exit_after_s``).
+
+    The views are served from their own lower-priority process (:class:`app.view_process.
+    ViewProcess`: the API answers at once however many browsers watch); this process answers
+    the API. ``startup``: the background preparation (:func:`app.startup.start_in_background`)
+    the page and the view report on; None for a state prepared already. ``foxglove``:
+    ``[HOST:]PORT`` of a Foxglove WebSocket that the inspector's time cursor drives
+    (:mod:`app.foxglove.playback`, run with the views). ``viewer_options``: further keywords of
+    :class:`app.viewer.InspectorViewer` (e.g. ``start_playing``)."""
 
     from app.server import create_app
-    from app.viewer import InspectorViewer
-    from app.viser_clients import quiet_malformed_messages
+    from app.view_process import ViewProcess
 
-    quiet_malformed_messages()
+    _small_requests_blas()
     fox = check_ports(host=host, port=port, viser_port=viser_port, foxglove=foxglove)
     # The API socket is bound here and handed to uvicorn: a port taken since the check above
     # is the usual one-line error (exit 2), not a uvicorn log line, exit 3 and URLs that do not work.
     sock = listen(host, port, "--port")
+    views = None
     try:
         # From here on, feature builds for a new crop box run in a low-priority worker process.
         state.isolate_builds()
-        viewer = InspectorViewer(state, host=host, port=viser_port, startup=startup)
-    except BaseException:
-        sock.close()
-        raise
-    playback = None
-    try:
-        app = create_app(state, viser_port=viewer.port, startup=startup, viewer=viewer)
-        if fox is not None:
-            from app.foxglove.playback import SessionFoxglove
-            from app.foxglove.publisher import FoxglovePublisher
-
-            playback = SessionFoxglove(state, FoxglovePublisher(*fox, playback=True), viewer=viewer).start()
-            app.state.foxglove = playback
-            print(f"Foxglove:        {playback.publisher.url} (Open connection -> Foxglove WebSocket)", flush=True)
-        _run_uvicorn(app, sock, host=host, port=port, viser_port=viewer.port, page=("inspector page:", "/"),
+        views = ViewProcess(state, host=host, port=viser_port, startup=startup, foxglove=fox,
+                            viewer_options=viewer_options)
+        app = create_app(state, viser_port=views.port, startup=startup, viewer=views)
+        if views.foxglove_url is not None:
+            print(f"Foxglove:        {views.foxglove_url} (Open connection -> Foxglove WebSocket)", flush=True)
+        _run_uvicorn(app, sock, host=host, port=port, viser_port=views.port, page=("inspector page:", "/"),
                      exit_after_s=exit_after_s)
     finally:
         sock.close()
-        if playback is not None:
-            playback.stop()
-        viewer.stop()
+        if views is not None:
+            views.stop()
         if startup is not None:
             startup.stopping = True
         state.close(abandon_builds=True)  # a build still running would only delay the exit
@@ -317,6 +321,7 @@ def serve_live(service, state, *, host: str, port: int, viser_port: int, exit_af
     from app.server.routers import live as live_router
     from app.viser_clients import quiet_malformed_messages
 
+    _small_requests_blas()
     quiet_malformed_messages()
     sock = listen(host, port, "--port")
     viewer = fox = None

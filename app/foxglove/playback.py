@@ -46,6 +46,7 @@ class SessionFoxglove:
         self.error: str | None = None
         if viewer is not None:
             viewer.on_view_moved.append(self._view_moved)
+            viewer.foxglove = self  # with no view open, the page's cursor moves this playback itself
 
     def start(self) -> SessionFoxglove:
         self._thread.start()
@@ -58,6 +59,8 @@ class SessionFoxglove:
         self._thread.join(5.0)
         if self.viewer is not None and self._view_moved in self.viewer.on_view_moved:
             self.viewer.on_view_moved.remove(self._view_moved)
+            if self.viewer.foxglove is self:
+                self.viewer.foxglove = None
         self.publisher.stop()
 
     def _post(self, item: tuple) -> None:

@@ -83,6 +83,8 @@ class InspectorViewer:
         self._presenter_moved = threading.Event()
         #: Called with a view each time it shows a frame, under the view's lock (take a note only).
         self.on_view_moved: list[Callable[[PlaybackView], None]] = []
+        #: The Foxglove playback the page's cursor drives when no view is open (``serve --foxglove``).
+        self.foxglove: Any = None
         self._stopping = threading.Event()
         self.colour_fields = available_fields_of(state.session(self.session_id))
 
@@ -208,6 +210,19 @@ class InspectorViewer:
             if self.presenter_id is not None and self.presenter_id in self.views:
                 return [self.views[self.presenter_id]]
             return [v for v in self.views.values() if v.linked_to_page and not v.stopped]
+
+    def views_state(self) -> dict[str, Any]:
+        """Where every view is (``GET /api/view``: :func:`app.viewer.page_link.views_state`)."""
+        from app.viewer.page_link import views_state
+
+        return views_state(self)
+
+    def move(self, *, recording: str | None = None, t_s: float | None = None,
+             colouring: dict[str, Any] | None = None) -> dict[str, Any]:
+        """A click on the page (``POST /api/view``: :func:`app.viewer.page_link.move_views`)."""
+        from app.viewer.page_link import move_views
+
+        return move_views(self, recording=recording, t_s=t_s, colouring=colouring)
 
     # ---- presenter ----------------------------------------------------------------------------
 

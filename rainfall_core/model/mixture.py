@@ -35,6 +35,7 @@ merged and each distinct candidate is checked (zero slope, not a minimum).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -164,6 +165,20 @@ def log_pdf_at(y: np.ndarray, weights: np.ndarray, means: np.ndarray, stds: np.n
     return top + np.log(np.sum(np.exp(terms - top[:, None]), axis=1))
 
 
+#: Gauss-Legendre nodes of the quadrature of :func:`truncated_moments` for wide components.
+_MOMENT_QUADRATURE_NODES = 64
+
+
+@functools.lru_cache(maxsize=4)
+def _gauss_legendre(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes and weights on [-1, 1] (computed once: ``leggauss`` solves an eigenproblem, ~1.5 ms,
+    about half of a one-row posterior)."""
+    nodes, weights = np.polynomial.legendre.leggauss(n)
+    nodes.setflags(write=False)
+    weights.setflags(write=False)
+    return nodes, weights
+
+
 def truncated_moments(weights: np.ndarray, means: np.ndarray, stds: np.ndarray, log_z: np.ndarray,
                       support: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
     """Mean and std of the support-renormalized mixture: (N, M) inputs -> ((N,), (N,))."""
@@ -183,7 +198,7 @@ def truncated_moments(weights: np.ndarray, means: np.ndarray, stds: np.ndarray, 
     # the support and Gauss-Legendre quadrature is accurate.
     wide = stds > (hi - lo)
     if np.any(wide):
-        nodes, gw = np.polynomial.legendre.leggauss(64)
+        nodes, gw = _gauss_legendre(_MOMENT_QUADRATURE_NODES)
         u = 0.5 * (hi - lo) * (nodes + 1.0) + lo  # (Q,)
         mu_w, sd_w = means[wide][:, None], stds[wide][:, None]
         logd = -0.5 * ((u - mu_w) / sd_w) ** 2
