@@ -30,6 +30,7 @@ from __future__ import annotations
 import itertools
 import multiprocessing as mp
 import os
+import queue
 import signal
 import sys
 import threading
@@ -70,11 +71,13 @@ def _say(message: str) -> None:
 
 
 class _Link:
-    """One end of the duplex pipe: ``note(op, **kw)`` (one way; handled in order) and
-    ``call(op, **kw)`` (answered; handled on a thread of its own at the other end).
+    """One end of the duplex pipe: ``note(op, **kw)`` (one way; handled in order, on one thread of
+    the other end) and ``call(op, **kw)`` (answered; handled on a thread of its own there).
 
     ``handlers``: op -> function of the keywords. A note's error is said on stderr and the link
-    goes on; a call's error is raised at the caller (as itself when it is one of ``_ERRORS``)."""
+    goes on; a call's error is raised at the caller (as itself when it is one of ``_ERRORS``).
+    The thread reading the pipe runs no handler: a note whose handler waits (a view's lock held
+    by a button waiting for its call's answer) can never keep an answer from being read."""
 
     def __init__(self, conn: Any, handlers: dict[str, Callable[..., Any]], *, name: str) -> None:
         self.conn = conn
@@ -85,6 +88,8 @@ class _Link:
         self._ids = itertools.count(1)
         self._replies: dict[int, Future] = {}
         self._replies_lock = threading.Lock()
+        self._notes: queue.SimpleQueue = queue.SimpleQueue()
+        threading.Thread(target=self._apply_notes, name=f"rainfall-{name}-notes", daemon=True).start()
         self._reader = threading.Thread(target=self._read, name=f"rainfall-{name}-link", daemon=True)
         self._reader.start()
 
@@ -127,11 +132,7 @@ class _Link:
                 break
             kind = message[0]
             if kind == "note":
-                _, op, kwargs = message
-                try:
-                    self.handlers[op](**kwargs)
-                except Exception as exc:  # noqa: BLE001 - one bad note must not end the link
-                    _say(f"{self.name}: {op}: {type(exc).__name__}: {exc}")
+                self._notes.put(message[1:])
             elif kind == "call":
                 threading.Thread(target=self._answer, args=message[1:], name=f"rainfall-{self.name}-call",
                                  daemon=True).start()
@@ -147,6 +148,14 @@ class _Link:
                         future.set_exception(_ERRORS.get(name, RainfallError)(text))
         self._close()
 
+    def _apply_notes(self) -> None:
+        while (item := self._notes.get()) is not None:
+            op, kwargs = item
+            try:
+                self.handlers[op](**kwargs)
+            except Exception as exc:  # noqa: BLE001 - one bad note must not end the link
+                _say(f"{self.name}: {op}: {type(exc).__name__}: {exc}")
+
     def _answer(self, call_id: int, op: str, kwargs: dict[str, Any]) -> None:
         try:
             reply: tuple = ("reply", call_id, True, self.handlers[op](**kwargs))
@@ -160,6 +169,7 @@ class _Link:
         if self.closed.is_set():
             return
         self.closed.set()
+        self._notes.put(None)  # the notes read so far are still applied, then their thread ends
         with self._replies_lock:
             waiting, self._replies = list(self._replies.values()), {}
         for future in waiting:
@@ -368,8 +378,15 @@ class ViewHostState(InspectorState):
     def activate(self, model_id: str):
         if self.link is None:
             return super().activate(model_id)
-        self.link.call("activate", model_id=model_id)  # its "active" note arrives (and applies) first
-        return self.model(model_id)
+        self.link.call("activate", model_id=model_id)  # its "model" and "active" notes come (and apply) too
+        deadline = time.monotonic() + CALL_TIMEOUT_S
+        while True:
+            try:
+                return self.model(model_id)
+            except UnknownIdError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.02)
 
     def submit_training(self, model_config: Any, settings: Any, *, name: str = "", activate: bool = False) -> Any:
         if self.link is None:

@@ -1,4 +1,5 @@
-"""One log line, not a traceback, for a 3D-view client whose message viser cannot decode.
+"""One log line, not a traceback, for a 3D-view client whose message viser cannot decode (or
+that hangs up before its WebSocket handshake: a port check, a scanner).
 
 viser decodes each websocket message of a client in the connection's handler; a message that is
 not viser's msgpack (a port scanner, a mistyped script, a client of another viser version that
@@ -18,6 +19,8 @@ from types import TracebackType
 
 #: The logger the websockets library's asyncio server reports handler failures on.
 WEBSOCKETS_LOGGER = "websockets.server"
+#: What it logs (with the traceback) when a connection ends or fails before its handshake.
+HANDSHAKE_FAILED = "opening handshake failed"
 
 
 def _decoding_in_viser(tb: TracebackType | None) -> bool:
@@ -37,12 +40,21 @@ class MalformedMessageFilter(logging.Filter):
     """Turns a "connection handler failed" record from viser's decoding into one line."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        if record.exc_info and record.exc_info[1] is not None and _decoding_in_viser(record.exc_info[2]):
-            exc = record.exc_info[1]
-            why = " ".join(str(exc).split())[:160]
+        if not record.exc_info or record.exc_info[1] is None:
+            return True
+        if _decoding_in_viser(record.exc_info[2]):
             record.msg = "3D view: closed a client connection that sent a malformed message (%s)"
-            record.args = (f"{type(exc).__name__}: {why}" if why else type(exc).__name__,)
-            record.exc_info, record.exc_text = None, None
+        elif record.getMessage() == HANDSHAKE_FAILED:
+            # a port check or scanner that connects and hangs up, or a client that is not a browser
+            record.msg = "3D view: a connection ended without a WebSocket handshake (%s)"
+        else:
+            return True
+        exc = record.exc_info[1]
+        while exc.__cause__ is not None:  # the handshake's own reason, not the wrapper around it
+            exc = exc.__cause__
+        why = " ".join(str(exc).split())[:160]
+        record.args = (f"{type(exc).__name__}: {why}" if why else type(exc).__name__,)
+        record.exc_info, record.exc_text = None, None
         return True
 
 

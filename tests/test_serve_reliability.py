@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import os
 import socket
 import threading
 import time
@@ -244,3 +245,60 @@ def test_sigterm_while_features_build_ends_serve_at_once(sim_session_dir, tmp_pa
     assert proc.returncode == 130, err
     assert err.strip().splitlines() == ["rainfall serve: interrupted"], err
     assert not any((cache / "frames").glob("*.npz"))  # the build was stopped, not finished
+
+
+def _descendants(pid: int) -> dict[int, int]:
+    """Process id -> niceness of every live descendant of ``pid`` (read from /proc)."""
+    parents: dict[int, int] = {}
+    nice: dict[int, int] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = open(f"/proc/{entry}/stat").read()
+            except OSError:
+                continue
+            fields = stat[stat.rindex(")") + 2:].split()
+            if fields[0] != "Z":  # a zombie has ended already (its parent has not reaped it yet)
+                parents[int(entry)], nice[int(entry)] = int(fields[1]), int(fields[16])
+    out, todo = {}, [pid]
+    while todo:
+        p = todo.pop()
+        for child, parent in parents.items():
+            if parent == p and child not in out:
+                out[child] = nice[child]
+                todo.append(child)
+    return out
+
+
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL"])
+def test_the_3d_views_process_is_niced_and_ends_with_serve(small_session, model_file, how) -> None:
+    """serve's 3D views run in a lower-priority process of their own, which ends with serve however
+    serve ends: SIGTERM (exit 130, no traceback) or SIGKILL (it notices its parent is gone)."""
+    from helpers import start_cli, stop_cli, wait_port, wait_until
+
+    from rainfall_core.workers import BACKGROUND_NICE
+
+    argv = _serve_argv(small_session, model_file)
+    proc = start_cli(argv)
+    try:
+        wait_port(proc, int(argv[argv.index("--viser-port") + 1]), timeout_s=120)
+        niced = wait_until(lambda: [p for p, n in _descendants(proc.pid).items() if n >= BACKGROUND_NICE], 30,
+                           "the niced 3D views' process")
+    finally:
+        if how == "SIGTERM":
+            err = stop_cli(proc, exit_code=130)  # no traceback
+        else:
+            proc.kill()
+            err = proc.communicate(timeout=30)[1]
+    wait_until(lambda: not any(_alive(p) for p in niced), 20, "the end of the 3D views' process")
+    # wait_port's connect-and-hang-up on the viser port (a port check) is one line, not a traceback
+    assert "3D view: a connection ended without a WebSocket handshake (EOFError" in err, err[-2000:]
+    assert "Traceback" not in err, err[-3000:]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = open(f"/proc/{pid}/stat").read()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2:].split()[0] != "Z"

@@ -1,4 +1,5 @@
-"""``rainfall serve SESSION``: the inspector (FastAPI page + API and the viser 3D view) in one process.
+"""``rainfall serve SESSION``: the inspector (FastAPI page + API, and the viser 3D view in a
+lower-priority process of its own: :mod:`app.view_process`).
 
 Without ``--model`` the model stored with the session (``SESSION/model.rfm``) is used; if there is
 none, the default model (depth 2, the paper's primary thresholds) is trained from the session's
@@ -32,8 +33,8 @@ DEFAULT_HOST = "127.0.0.1"
 
 #: ``rainfall serve --help`` (plain words).
 DESCRIPTION = """\
-Serve the inspector of a session: the web page with its API and the 3D view, in one process, on
-this machine only unless --host says otherwise.
+Serve the inspector of a session: the web page with its API and the 3D view (in a process of its
+own at a lower priority), on this machine only unless --host says otherwise.
 
 Without --model the model stored with the session (SESSION/model.rfm) is used; if there is none,
 the default model (depth 2, the paper's thresholds 20, 10, 40 mm/h) is trained from the
