@@ -39,11 +39,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 import argparse
+import functools
 import os
 import shutil
 import statistics
 import threading
 import time
+from typing import Any
 
 import numpy as np
 from helpers import free_port  # the tests' loopback helpers
@@ -176,6 +178,10 @@ def bench_retrain(state, settings, repeats: int = 3) -> tuple[float, float, int]
 
 # ---- 4. concurrent browsers ------------------------------------------------------------------
 
+def _note_page_error(errors: list[str], i: int, exc: Exception) -> None:
+    errors.append(f"page {i}: {exc}")
+
+
 def bench_browsers(url: str, viser_url: str | None, n: int = 8) -> tuple[int, int, float, list[str]]:
     """Open ``n`` pages at once (each its own browser context), wait until each is ready.
     Returns (ready pages, n, seconds, errors)."""
@@ -192,7 +198,7 @@ def bench_browsers(url: str, viser_url: str | None, n: int = 8) -> tuple[int, in
         for i in range(n):
             ctx = b.new_context(viewport={"width": 1200, "height": 900})
             pg = ctx.new_page()
-            pg.on("pageerror", lambda exc, i=i: errors.append(f"page {i}: {exc}"))
+            pg.on("pageerror", functools.partial(_note_page_error, errors, i))
             pg.goto(url, wait_until="commit")
             pages.append(pg)
         for i, pg in enumerate(pages):
@@ -411,7 +417,7 @@ def bench_load(session_dir: str, *, code_dir: str, seconds: float, rate: float, 
         viewers_proc = ctx.Process(target=_viewers, args=(vport, n_viewers, stop_viewers, viewer_results), daemon=True)
         viewers_proc.start()
 
-        build = {"status": None, "seconds": None, "polls": 0}
+        build: dict[str, Any] = {"status": None, "seconds": None, "polls": 0}
 
         def build_loop() -> None:
             stop.wait(5.0)
@@ -599,25 +605,25 @@ def main() -> int:
               f"{r['direct_1000_p95_ms']:6.2f} ms   ratio {r['api_1000_p95_ms'] / r['direct_1000_p95_ms']:.1f}")
 
         print("== retrain depth 2 from cached features (fit + evaluation + registration), median of 3")
-        full, bare, n = bench_retrain(state, synth)
-        print(f"  synthetic, {n} windows: {full:5.2f} s (target <= 2)   bare fit {bare:5.2f} s   "
+        full, bare, n_windows = bench_retrain(state, synth)
+        print(f"  synthetic, {n_windows} windows: {full:5.2f} s (target <= 2)   bare fit {bare:5.2f} s   "
               f"ratio {full / bare:.2f}")
         if sessions:
             settings = state.default_settings(state.session_ids[0])
             t0 = time.perf_counter()
             state.problem(settings)
             print(f"  session features built once in {time.perf_counter() - t0:.1f} s (then cached)")
-            full, bare, n = bench_retrain(state, settings)
-            print(f"  session, {n} windows: {full:5.2f} s (target <= 2)   bare fit {bare:5.2f} s   "
+            full, bare, n_windows = bench_retrain(state, settings)
+            print(f"  session, {n_windows} windows: {full:5.2f} s (target <= 2)   bare fit {bare:5.2f} s   "
                   f"ratio {full / bare:.2f}")
 
         if not args.skip_browsers:
             print("== 8 browser clients at once (page" + (" + embedded viser view" if viewer else "") + ")")
-            ready, n, secs, errors = bench_browsers(f"http://127.0.0.1:{port}/",
+            ready, n_pages, secs, errors = bench_browsers(f"http://127.0.0.1:{port}/",
                                                     f"http://127.0.0.1:{viewer.port}/" if viewer else None)
             _, _, one_secs, _ = bench_browsers(f"http://127.0.0.1:{port}/",
                                                f"http://127.0.0.1:{viewer.port}/" if viewer else None, n=1)
-            print(f"  {ready}/{n} ready in {secs:.1f} s, {len(errors)} errors   baseline 1 client {one_secs:.1f} s"
+            print(f"  {ready}/{n_pages} ready in {secs:.1f} s, {len(errors)} errors   baseline 1 client {one_secs:.1f} s"
                   f"   ratio {secs / one_secs:.1f}")
             for e in errors[:8]:
                 print("   ", e)
