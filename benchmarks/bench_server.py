@@ -623,8 +623,8 @@ def main() -> int:
                                                     f"http://127.0.0.1:{viewer.port}/" if viewer else None)
             _, _, one_secs, _ = bench_browsers(f"http://127.0.0.1:{port}/",
                                                f"http://127.0.0.1:{viewer.port}/" if viewer else None, n=1)
-            print(f"  {ready}/{n_pages} ready in {secs:.1f} s, {len(errors)} errors   baseline 1 client {one_secs:.1f} s"
-                  f"   ratio {secs / one_secs:.1f}")
+            print(f"  {ready}/{n_pages} ready in {secs:.1f} s, {len(errors)} errors   baseline 1 client "
+                  f"{one_secs:.1f} s   ratio {secs / one_secs:.1f}")
             for e in errors[:8]:
                 print("   ", e)
             health = __import__("httpx").get(f"http://127.0.0.1:{port}/api/health").json()
