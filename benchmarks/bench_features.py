@@ -77,6 +77,8 @@ def load_baseline(ref: str):
     path = Path(tempfile.mkdtemp(prefix="bench-baseline-")) / "baseline_mst.py"
     path.write_text(text)
     spec = importlib.util.spec_from_file_location("baseline_mst", path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot import the baseline EMST module written to {path}")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -334,16 +336,16 @@ def bench_workers(session_dir: Path, recording: str | None) -> None:
         own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
         return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
-    runs = {}
+    runs, wall_s = {}, {}
     for w in (1, 2):
         before = load_avg()
         t0, c0 = time.perf_counter(), cpu_s()
         runs[w] = featurize_recordings(cfg, progress=False, scheduler=None, workers=w, names=(name,))[name]
-        runs[w]["_s"] = time.perf_counter() - t0
-        print(f"  {w} worker(s): {runs[w]['_s']:.1f} s wall, {cpu_s() - c0:.1f} s CPU for {len(runs[w]['t_s'])} "
+        wall_s[w] = time.perf_counter() - t0
+        print(f"  {w} worker(s): {wall_s[w]:.1f} s wall, {cpu_s() - c0:.1f} s CPU for {len(runs[w]['t_s'])} "
               f"frames (load average 1/5/15 min before: {before}; after: {load_avg()})")
     same = all(np.array_equal(runs[1][k], runs[2][k]) for k in ("t_s", "values", "n_points"))
-    print(f"  speed-up x{runs[1]['_s'] / runs[2]['_s']:.2f}; tables identical: {same}; two pure-CPU processes "
+    print(f"  speed-up x{wall_s[1] / wall_s[2]:.2f}; tables identical: {same}; two pure-CPU processes "
           f"against one, just after: x{available_parallelism():.2f} (what the machine gave two processes)")
 
 

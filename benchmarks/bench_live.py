@@ -48,6 +48,14 @@ def rss_mb() -> float:
     return float("nan")
 
 
+def raw_cloud(frame) -> np.ndarray:
+    """The raw cloud of a simulated frame (``FrameOutput.raw``): the simulators here are made with
+    ``RawCloudOptions(mode="full")``, so it is always there."""
+    if frame.raw is None:
+        raise RuntimeError("the simulator made no raw cloud: give it RawCloudOptions(mode='full')")
+    return frame.raw
+
+
 def cpu_part(n_frames: int, model, rate_mmh: float) -> dict:
     from rainfall_core.features import MstNormalizer, frame_features
     from rainfall_core.io.packet_decoder import PacketDecoder
@@ -73,7 +81,7 @@ def cpu_part(n_frames: int, model, rate_mmh: float) -> dict:
         rng = np.random.default_rng(1)
         frames = []
         for k in range(n_frames):
-            pts = sim.frame(rng, rate_mmh, Stationary().pose(0.0)).raw
+            pts = raw_cloud(sim.frame(rng, rate_mmh, Stationary().pose(0.0)))
             pk, ts = encode_grid(frame_to_grid(pts, sensor, fmt, mode), fmt, mode, frame_start_s=1772582400.0 + 0.1 * k,
                                  frame_rate_hz=10.0)
             frames.append(([p.tobytes() for p in pk], ts))
@@ -149,7 +157,8 @@ def replay_sender(port: int, position_port: int, run_s: float) -> None:
     sim = FrameSimulator(sensor, make_scene("hall"), raw=RawCloudOptions(mode="full"))
     rng = np.random.default_rng(2)
     rates = np.linspace(5.0, 50.0, 20)
-    grids = [frame_to_grid(sim.frame(rng, float(r), Stationary().pose(0.0)).raw, sensor, fmt, "dual") for r in rates]
+    grids = [frame_to_grid(raw_cloud(sim.frame(rng, float(r), Stationary().pose(0.0))), sensor, fmt, "dual")
+             for r in rates]
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     t_wall0, t_sensor0 = time.monotonic(), time.time()
     k, next_pos = 0, 0.0
@@ -186,7 +195,8 @@ def run_part(run_s: float, model_path: str, preset: str, sender: str = "replay")
         cmd = [sys.executable, __file__, "--child-sender", str(udp), str(pos), str(run_s + 30)]
     sender_log = open(Path(os.environ.get("TMPDIR", "/tmp")) / f"bench_live_sender_{os.getpid()}.log", "w+")
     sim = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=sender_log, env=os.environ.copy())
-    lat, rss, since = [], [], -1
+    lat: list[float] = []  # frame-to-panel latency (s)
+    rss, since = [], -1
     t_end = time.monotonic() + run_s
     next_rss = time.monotonic()
     runner = svc.runner

@@ -85,6 +85,8 @@ def bench_training(X, y, repeats: int, baseline: bool) -> None:
     sets = []
     rng = np.random.default_rng(0)
     for g in model.gates_:
+        if g.basis is None:  # a dead gate (no windows in its range) has nothing to fit
+            continue
         lo, hi = g.range
         mask = (y >= lo) & (y < hi)
         labels = (y[mask] >= g.threshold).astype(float)

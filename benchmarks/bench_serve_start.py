@@ -85,7 +85,7 @@ def main() -> int:
                         status = json.loads(body)
                         break
                 if proc.poll() is not None:
-                    print(proc.stderr.read(), file=sys.stderr)
+                    print(proc.communicate()[1], file=sys.stderr)  # it has exited: the rest of its stderr
                     return 1
                 time.sleep(0.1)
         finally:

@@ -158,9 +158,13 @@ def main() -> int:
     sender = subprocess.Popen([sys.executable, str(HERE / "bench_live.py"), "--child-sender", str(udp), str(pos),
                                str(run_s + 60)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     drop_s = 30.0 * min(1.0, 10 * args.time_scale)
-    faults = [(2.0, "garbage telegrams", lambda: [parsivel.inject(g) for g in GARBAGE_TELEGRAMS[:2]]),
-              (3.0, "a year-0, a 31 February and an underscore telegram",
-               lambda: [parsivel.inject(g) for g in GARBAGE_TELEGRAMS[2:]]),
+
+    def inject(telegrams) -> None:
+        for g in telegrams:
+            parsivel.inject(g)
+
+    faults = [(2.0, "garbage telegrams", lambda: inject(GARBAGE_TELEGRAMS[:2])),
+              (3.0, "a year-0, a 31 February and an underscore telegram", lambda: inject(GARBAGE_TELEGRAMS[2:])),
               (4.0, f"{args.garbage} garbage packets", lambda: garbage_packets(args.garbage, udp)),
               (10.0, "TCP disdrometer drops for 30 s", lambda: parsivel.drop(drop_s)),
               (20.0, f"{args.garbage} garbage packets", lambda: garbage_packets(args.garbage, udp)),
@@ -168,7 +172,8 @@ def main() -> int:
     print(f"soak: {args.minutes:g} min, stream udp {udp}, Parsivel tcp {parsivel.port}, recording on a "
           f"{args.disk_mb} MB tmpfs; load {_load()}", flush=True)
     t0 = time.monotonic()
-    minute_log, rss, lat, since = [], [], [], -1
+    lat: list[float] = []  # frame-to-trace latency (s)
+    minute_log, rss, since = [], [], -1
     windows_before = 0
     disk_full_at = None
     step = 60.0 * min(1.0, max(args.time_scale, 0.1))
@@ -189,7 +194,7 @@ def main() -> int:
             with svc.runner._lock:
                 lat.extend(got - x.received_s for x in svc.runner.steps if x.seq in seqs)
             if sender.poll() is not None:
-                raise SystemExit(f"soak: the sender exited early: {sender.stderr.read()[-2000:]!r}")
+                raise SystemExit(f"soak: the sender exited early: {sender.communicate()[1][-2000:]!r}")
             if el >= next_minute:
                 st = svc.runner.status()
                 windows, windows_before = st["windows"] - windows_before, st["windows"]
