@@ -72,9 +72,16 @@ def browser():
         b.close()
 
 
-@pytest.fixture()
-def page(browser, served):
+#: What the page's 3D view frame gets where a test does not look at the view (see ``page``).
+NO_VIEW_DOCUMENT = "<!doctype html><title>3D view left out by the test</title>"
+
+
+@contextlib.contextmanager
+def _inspector_page(browser, served, with_view: bool) -> Iterator:
     pg = browser.new_page(viewport={"width": 1400, "height": 1000})
+    if not with_view:
+        pg.route(served["viser_url"] + "**", lambda route: route.fulfill(status=200, content_type="text/html",
+                                                                         body=NO_VIEW_DOCUMENT))
     errors: list[str] = []
     pg.on("pageerror", lambda exc: errors.append(str(exc)))
     external: list[str] = []
@@ -90,6 +97,26 @@ def page(browser, served):
     assert errors == [], errors
     assert external == [], f"the page loaded something from outside: {external}"
     pg.close()
+
+
+@pytest.fixture()
+def page(browser, served):
+    """The inspector page without its embedded 3D view, for the tests of the editor, the filter,
+    the models and the sweep. The view's frame shares the page's renderer process (another port
+    of the same host), and with the tests' software WebGL every frame of the page waits until the
+    view's canvas is read back: while the view draws its first frames (shader compiles) the page
+    does not run a timer or an animation frame for 8-10 s at a load of 5, longer on a busier
+    machine, and a click (which waits for animation frames) timed out. Tests of the view use
+    ``page_with_view``."""
+    with _inspector_page(browser, served, with_view=False) as pg:
+        yield pg
+
+
+@pytest.fixture()
+def page_with_view(browser, served):
+    """The inspector page with its embedded 3D view (the time cursor shared by page and view)."""
+    with _inspector_page(browser, served, with_view=True) as pg:
+        yield pg
 
 
 def _stats(pg) -> tuple[str, str, str]:
@@ -279,7 +306,9 @@ def _page_view(page, served):
     return view
 
 
-def test_clicks_on_the_trace_and_the_filter_curve_move_the_view_and_the_page_shows_its_time(page, served) -> None:
+def test_clicks_on_the_trace_and_the_filter_curve_move_the_view_and_the_page_shows_its_time(page_with_view,
+                                                                                            served) -> None:
+    page = page_with_view
     view = _page_view(page, served)
     view.set_playing(False)
     page.wait_for_selector("#trace .scatterlayer .point", timeout=30_000)

@@ -84,17 +84,26 @@ def test_the_embedded_view_draws_points_without_scrolling(page, served) -> None:
     assert len(view.frames[view.index].points) > 100
     box = page.locator("#viewer").bounding_box()
     assert box["y"] + box["height"] <= 1000  # wholly on screen as the page opens
-    page.wait_for_timeout(3000)
-    shot = page.screenshot(clip={"x": box["x"], "y": box["y"], "width": box["width"] * 0.6, "height": box["height"]})
     from io import BytesIO
 
     from PIL import Image
 
-    rgb = np.asarray(Image.open(BytesIO(shot)).convert("RGB")).astype(int)
-    # The paper's ramp colours points from red through yellow, green and blue to purple: vivid
-    # pixels; the scene around them (floor grid, crop box, vehicle) is grey, black or pale blue.
-    vivid = (rgb.max(axis=2) - rgb.min(axis=2)) > 120
-    assert vivid.sum() > 500, f"only {vivid.sum()} coloured pixels: no points drawn"
+    def vivid_pixels() -> int:
+        shot = page.screenshot(clip={"x": box["x"], "y": box["y"], "width": box["width"] * 0.6,
+                                     "height": box["height"]})
+        rgb = np.asarray(Image.open(BytesIO(shot)).convert("RGB")).astype(int)
+        # The paper's ramp colours points from red through yellow, green and blue to purple: vivid
+        # pixels; the scene around them (floor grid, crop box, vehicle) is grey, black or pale blue.
+        return int(((rgb.max(axis=2) - rgb.min(axis=2)) > 120).sum())
+
+    # Until the view has drawn the frame it was sent (software WebGL: seconds under load), not
+    # for a fixed time.
+    counts = [vivid_pixels()]
+    deadline = time.monotonic() + 60
+    while counts[-1] <= 500 and time.monotonic() < deadline:
+        page.wait_for_timeout(500)
+        counts.append(vivid_pixels())
+    assert counts[-1] > 500, f"coloured pixels {counts[-8:]}: no points drawn in 60 s"
 
 
 @pytest.fixture
