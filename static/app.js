@@ -832,12 +832,18 @@ function markViewTime() {
     if (p.recording && p.recording[i] !== v.recording) continue;
     if (best === null || Math.abs(p.t_s[i] - v.t_s) < Math.abs(p.t_s[best] - v.t_s)) best = i;
   }
-  const ring = { x: best === null ? [] : [p.target_mmh[best]], y: best === null ? [] : [p.prediction_mmh[best]],
-                 mode: "markers", name: "3D view's window", hoverinfo: "skip",
-                 marker: { size: 16, color: "rgba(0,0,0,0)", line: { color: "#000", width: 2.5 } } };
+  const x = best === null ? [] : [p.target_mmh[best]], y = best === null ? [] : [p.prediction_mmh[best]];
   const at = ui.scatter.data.findIndex(t => t.name === "3D view's window");
-  if (at >= 0) Plotly.deleteTraces(ui.scatter, at);
-  Plotly.addTraces(ui.scatter, ring);
+  if (at >= 0) {
+    // The ring moves: restyle only its trace (deleting and re-adding it redrew the whole WebGL
+    // scatter, a 0.2-0.6 s frame every second while the view played on a machine without a GPU).
+    const t = ui.scatter.data[at];
+    if (t.x.length === x.length && t.x[0] === x[0] && t.y[0] === y[0]) return;
+    Plotly.restyle(ui.scatter, { x: [x], y: [y] }, [at]);
+    return;
+  }
+  Plotly.addTraces(ui.scatter, { x, y, mode: "markers", name: "3D view's window", hoverinfo: "skip",
+                                 marker: { size: 16, color: "rgba(0,0,0,0)", line: { color: "#000", width: 2.5 } } });
 }
 
 async function pollView() {

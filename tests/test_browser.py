@@ -334,6 +334,14 @@ def test_clicks_on_the_trace_and_the_filter_curve_move_the_view_and_the_page_sho
     t2 = view.current_time_s() - view._t0
     page.wait_for_function(f"document.querySelector('#view-time').textContent.includes('t = {t2:.1f} s')",
                            timeout=10_000)
+    # The scatter's ring marks the window nearest the view's time, one trace moved in place.
+    split = page.evaluate("document.querySelector('#split').value")
+    shown = np.flatnonzero((p.split == split) | (split == "all"))
+    near = shown[np.argmin(np.abs(p.t_s[shown] - view.current_time_s()))]
+    ring = ("() => { const t = document.getElementById('scatter').data.filter(d => d.name === \"3D view's window\");"
+            " return t.length === 1 && t[0].x.length === 1 ? [t[0].x[0], t[0].y[0]] : null; }")
+    page.wait_for_function(f"(() => {{ const r = ({ring})(); return r && Math.abs(r[0] - {p.target_mmh[near]}) < 1e-9"
+                           f" && Math.abs(r[1] - {p.prediction_mmh[near]}) < 1e-9; }})()", timeout=10_000)
     # A point of the filter curve: that cutoff, and the view goes to the window it lets in last.
     # Attached, not "visible": when every window has the same error probability the RMSE line is
     # flat, and a path of zero height counts as invisible.
