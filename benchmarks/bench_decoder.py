@@ -19,8 +19,10 @@ import time
 import numpy as np
 
 
-def revolutions(mode: str, n: int):
-    """(format, sensor, [(packets as bytes, their times s)]) of ``n`` simulated revolutions."""
+def revolutions(mode: str, n: int, rate_mmh: float = 30.0):
+    """(format, sensor, [(packets as bytes, their times s)]) of ``n`` simulated full-resolution
+    VLS-128 revolutions (``mode``: strongest | dual) of the hall at ``rate_mmh``
+    (also the frames of ``bench_live.py``'s part 1)."""
     from rainfall_core.io.velodyne import encode_grid, format_for_sensor, frame_to_grid
     from rainfall_core.simulation import load_sensor
     from rainfall_core.simulation.frame import FrameSimulator, RawCloudOptions
@@ -33,7 +35,7 @@ def revolutions(mode: str, n: int):
     rng = np.random.default_rng(1)
     out = []
     for k in range(n):
-        pts = sim.frame(rng, 30.0, Stationary().pose(0.0)).raw
+        pts = sim.frame(rng, rate_mmh, Stationary().pose(0.0)).raw
         assert pts is not None  # RawCloudOptions(mode="full") makes the raw cloud
         packets, times = encode_grid(frame_to_grid(pts, sensor, fmt, mode), fmt, mode,
                                      frame_start_s=1772582400.0 + 0.1 * k, frame_rate_hz=10.0)

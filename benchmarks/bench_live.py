@@ -57,34 +57,18 @@ def raw_cloud(frame) -> np.ndarray:
 
 
 def cpu_part(n_frames: int, model, rate_mmh: float) -> dict:
+    from bench_decoder import revolutions  # benchmarks/bench_decoder.py: the same simulated revolutions
+
     from rainfall_core.features import MstNormalizer, frame_features
     from rainfall_core.io.packet_decoder import PacketDecoder
-    from rainfall_core.io.velodyne import (
-        encode_grid,
-        format_for_sensor,
-        frame_to_grid,
-        sensor_calibration,
-    )
+    from rainfall_core.io.velodyne import sensor_calibration
     from rainfall_core.live.stream import LIVE_STATIC_FRACTION, StreamingEstimator
     from rainfall_core.preprocess import CropBox, NoiseSettings, crop
-    from rainfall_core.simulation import load_sensor
-    from rainfall_core.simulation.frame import FrameSimulator, RawCloudOptions
-    from rainfall_core.simulation.scene import make_scene
-    from rainfall_core.simulation.trajectory import Stationary
 
     out = {}
     names = tuple(n[len("mean_"):] for n in model.feature_names_[0::2])
     for mode in ("strongest", "dual"):
-        sensor = dataclasses.replace(load_sensor("vls128"), return_mode=mode)
-        fmt = format_for_sensor(sensor)
-        sim = FrameSimulator(sensor, make_scene("hall"), raw=RawCloudOptions(mode="full"))
-        rng = np.random.default_rng(1)
-        frames = []
-        for k in range(n_frames):
-            pts = raw_cloud(sim.frame(rng, rate_mmh, Stationary().pose(0.0)))
-            pk, ts = encode_grid(frame_to_grid(pts, sensor, fmt, mode), fmt, mode, frame_start_s=1772582400.0 + 0.1 * k,
-                                 frame_rate_hz=10.0)
-            frames.append(([p.tobytes() for p in pk], ts))
+        fmt, sensor, frames = revolutions(mode, n_frames, rate_mmh)
         box = CropBox(size_m=10.0)
         est = StreamingEstimator(box=box, noise=NoiseSettings(mode="background", static_fraction=LIVE_STATIC_FRACTION),
                                  frame_features_names=names, frames_per_window=10, step_frames=1, frame_rate_hz=10.0,
