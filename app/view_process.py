@@ -62,6 +62,11 @@ _ERRORS: dict[str, type[Exception]] = {cls.__name__: cls for cls in (UnknownIdEr
                                                                      RainfallError)}
 
 
+def _error_name(exc: BaseException, default: str) -> str:
+    """The name ``exc`` crosses the pipe as: its nearest class in ``_ERRORS``, else ``default``."""
+    return next((c.__name__ for c in type(exc).__mro__ if c.__name__ in _ERRORS), default)
+
+
 class ViewProcessError(ViewUnavailableError):
     """The 3D view process did not start, has stopped or did not answer in time."""
 
@@ -160,9 +165,8 @@ class _Link:
         try:
             reply: tuple = ("reply", call_id, True, self.handlers[op](**kwargs))
         except Exception as exc:  # noqa: BLE001 - answered to the caller, who says it
-            name = next((c.__name__ for c in type(exc).__mro__ if c.__name__ in _ERRORS), "RainfallError")
             text = str(exc) if isinstance(exc, RainfallError) else f"{type(exc).__name__}: {exc}"
-            reply = ("reply", call_id, False, (name, text))
+            reply = ("reply", call_id, False, (_error_name(exc, "RainfallError"), text))
         self._send(reply)
 
     def _close(self) -> None:
@@ -469,9 +473,8 @@ class _ViewHost:
                     fox = SessionFoxglove(self.state, FoxglovePublisher(*foxglove, playback=True),
                                           viewer=self.viewer).start()
             except Exception as exc:  # noqa: BLE001 - said by the API process (one line, exit 2)
-                name = next((c.__name__ for c in type(exc).__mro__ if c.__name__ in _ERRORS), "ViewProcessError")
                 text = str(exc) if isinstance(exc, RainfallError) else f"3D view: {type(exc).__name__}: {exc}"
-                self.link.note("failed", error=name, message=text)
+                self.link.note("failed", error=_error_name(exc, "ViewProcessError"), message=text)
                 return
             self.link.note("ready", port=self.viewer.port, foxglove_url=None if fox is None else fox.publisher.url)
             while not self.stop.wait(0.5) and not self.link.closed.is_set():

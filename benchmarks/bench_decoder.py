@@ -43,6 +43,16 @@ def revolutions(mode: str, n: int, rate_mmh: float = 30.0):
     return fmt, sensor, out
 
 
+def feed_revolution(dec, packets, stamps):
+    """Feed one revolution's packets (bytes, host times s) to ``dec``; the revolution they closed
+    (the previous one: a revolution ends when the next one's first packet comes), or None."""
+    rev = None
+    for data, t in zip(packets, stamps):
+        got = dec.feed(float(t), data)
+        rev = got if got is not None else rev
+    return rev
+
+
 def decode_ms(fmt, sensor, frames, **options) -> tuple[float, int]:
     """Mean CPU ms and points of a revolution through a fresh ``PacketDecoder(**options)``."""
     from rainfall_core.io.packet_decoder import PacketDecoder
@@ -52,10 +62,7 @@ def decode_ms(fmt, sensor, frames, **options) -> tuple[float, int]:
     times, points = [], []
     for packets, stamps in frames:
         c0 = time.process_time()
-        rev = None
-        for data, t in zip(packets, stamps):
-            got = dec.feed(float(t), data)
-            rev = got if got is not None else rev
+        rev = feed_revolution(dec, packets, stamps)
         if rev is not None:
             times.append(time.process_time() - c0)
             points.append(len(rev[1]))

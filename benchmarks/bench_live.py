@@ -57,7 +57,7 @@ def raw_cloud(frame) -> np.ndarray:
 
 
 def cpu_part(n_frames: int, model, rate_mmh: float) -> dict:
-    from bench_decoder import revolutions  # benchmarks/bench_decoder.py: the same simulated revolutions
+    from bench_decoder import feed_revolution, revolutions  # benchmarks/bench_decoder.py: the same revolutions
 
     from rainfall_core.features import MstNormalizer, frame_features
     from rainfall_core.io.packet_decoder import PacketDecoder
@@ -78,10 +78,7 @@ def cpu_part(n_frames: int, model, rate_mmh: float) -> dict:
         t_dec, t_est, t_base, n_pts = [], [], [], []
         for raws, ts in frames:
             c0 = time.process_time()
-            rev = None
-            for r, t in zip(raws, ts):
-                got = dec.feed(float(t), r)
-                rev = got if got is not None else rev
+            rev = feed_revolution(dec, raws, ts)
             c1 = time.process_time()
             if rev is None:
                 continue
