@@ -496,7 +496,7 @@ def _view_process_main(conn: Any, session: Any, host: str, port: int, foxglove: 
     from rainfall_core.workers import BACKGROUND_NICE, one_blas_thread, watch_parent
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    one_blas_thread()  # as in the API process: small arrays, and a spinning second thread takes a core
+    one_blas_thread()  # a service process (see there)
     try:
         os.nice(BACKGROUND_NICE)
     except OSError:

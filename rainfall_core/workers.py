@@ -13,7 +13,7 @@ comes from :func:`process_pool` / :func:`make_pool`. Compared with a plain
 * every worker runs BLAS on one thread (:data:`BLAS_THREAD_VARS` set before any task, and
   threadpoolctl limiting the libraries already loaded): the pools run one worker per core, and
   two workers each starting a thread per core would fight over the cores (this is the one place
-  of that rule);
+  of that rule; the service processes follow it too, see :func:`one_blas_thread`);
 * when the block using the pool raises (an error, KeyboardInterrupt, SIGTERM turned into one by
   the CLI), queued tasks are cancelled and running workers are terminated at once, instead of
   waiting for their tasks to finish as ``ProcessPoolExecutor.__exit__`` does.
@@ -98,8 +98,14 @@ def watch_parent(parent_pid: int) -> None:
 
 
 def one_blas_thread() -> None:
-    """In a worker process: BLAS and OpenMP on one thread, for the libraries loaded now (threadpoolctl)
-    and those loaded later (the environment variables)."""
+    """In a worker or a service process: BLAS and OpenMP on one thread, for the libraries loaded
+    now (threadpoolctl) and those loaded later (the environment variables).
+
+    A service (``rainfall serve``, its 3D views' process, the live service) answers small
+    requests (a 100-row posterior multiplies a 100 x 45 matrix), and OpenBLAS's second thread
+    only spin-waits after each call: measured, a 100-row ``/api/predict`` cost 30 ms of server
+    CPU with two threads, 7.5 ms with one, and on a busy host that spinning takes the core the
+    other requests wait for."""
     os.environ.update({k: "1" for k in BLAS_THREAD_VARS})
     try:
         from threadpoolctl import threadpool_limits

@@ -214,16 +214,6 @@ def _run_uvicorn(app, sock: socket.socket, *, host: str, port: int, viser_port: 
     server.run(sockets=[sock])
 
 
-def _small_requests_blas() -> None:
-    """BLAS on one thread in a service process: its requests are small (a posterior of 100 rows
-    multiplies a 100 x 45 matrix), and OpenBLAS's second thread only spin-waits after each call:
-    measured, a 100-row ``/api/predict`` cost 30 ms of server CPU with two threads, 7.5 ms with
-    one, and on a busy host that spinning takes the core the other requests wait for."""
-    from rainfall_core.workers import one_blas_thread
-
-    one_blas_thread()
-
-
 def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: float | None = None,
                 startup=None, foxglove: str | None = None, viewer_options: dict | None = None) -> int:
     """Run the 3D views and uvicorn over ``state`` until interrupted (or ``exit_after_s``).
@@ -238,8 +228,9 @@ def serve_state(state, *, host: str, port: int, viser_port: int, exit_after_s: f
 
     from app.server import create_app
     from app.view_process import ViewProcess
+    from rainfall_core.workers import one_blas_thread
 
-    _small_requests_blas()
+    one_blas_thread()  # a service process too (see there)
     fox = check_ports(host=host, port=port, viser_port=viser_port, foxglove=foxglove)
     # The API socket is bound here and handed to uvicorn: a port taken since the check above
     # is the usual one-line error (exit 2), not a uvicorn log line, exit 3 and URLs that do not work.
@@ -321,8 +312,9 @@ def serve_live(service, state, *, host: str, port: int, viser_port: int, exit_af
     from app.server import create_app
     from app.server.routers import live as live_router
     from app.viser_clients import quiet_malformed_messages
+    from rainfall_core.workers import one_blas_thread
 
-    _small_requests_blas()
+    one_blas_thread()  # a service process too (see there)
     quiet_malformed_messages()
     sock = listen(host, port, "--port")
     viewer = fox = None

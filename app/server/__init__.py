@@ -40,6 +40,7 @@ from app.server.routers import (
 from app.server.routers import filter as filter_router
 from app.server.static_files import plotly_js_path, static_dir
 from app.state import ForbiddenPathError, InspectorState, ModelNotReadyError, UnknownIdError
+from app.viewer.page_link import ViewUnavailableError
 from rainfall_core import __version__
 from rainfall_core.errors import RainfallError
 
@@ -93,7 +94,9 @@ def create_app(state: InspectorState, *, viser_port: int | None = None,
 
     # Starlette picks the handler of the most specific class, so the subclasses come first here
     # only for the reader: every user-facing error gets its status and its own message.
-    for exc_type, status_code in ((UnknownIdError, 404), (ForbiddenPathError, 403), (RainfallError, 422)):
+    # ViewUnavailableError: the 3D views' process is not answering (stopped, or too busy).
+    for exc_type, status_code in ((UnknownIdError, 404), (ForbiddenPathError, 403), (ViewUnavailableError, 503),
+                                  (RainfallError, 422)):
         app.add_exception_handler(exc_type, _answer_with(status_code))
 
     @app.exception_handler(ModelMismatchError)

@@ -16,13 +16,11 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, Request
-from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 
 from app.server.deps import StateDep
 from app.state import UnknownIdError
 from app.viewer.colouring import COLOUR_MAPS, FIELDS, MAX_ACCUMULATE, RANGE_MODES
-from app.viewer.page_link import ViewUnavailableError
 
 router = APIRouter(prefix="/api/view", tags=["view"])
 
@@ -52,20 +50,13 @@ def _viewer(request: Request):
     return viewer
 
 
-def _unavailable(exc: ViewUnavailableError) -> JSONResponse:
-    return JSONResponse(status_code=503, headers={"Retry-After": "5"}, content={"detail": str(exc)})
-
-
 @router.get("", summary="Where the 3D view is: recording, time, colouring of each viewer")
-def get_view(request: Request) -> Any:
-    try:
-        return _viewer(request).views_state()
-    except ViewUnavailableError as exc:
-        return _unavailable(exc)
+def get_view(request: Request) -> dict[str, Any]:
+    return _viewer(request).views_state()
 
 
 @router.post("", summary="Move the 3D view (the views linked to the page, or the presenter's) to a time")
-def seek_view(req: SeekRequest, request: Request, state: StateDep) -> Any:
+def seek_view(req: SeekRequest, request: Request, state: StateDep) -> dict[str, Any]:
     viewer = _viewer(request)
     if req.recording is not None:
         state.recording(viewer.session_id, req.recording)  # 404 naming the recordings
@@ -80,7 +71,4 @@ def seek_view(req: SeekRequest, request: Request, state: StateDep) -> Any:
             from rainfall_core.errors import DataError
 
             raise DataError(f"colouring: {exc}") from None
-    try:
-        return viewer.move(recording=req.recording, t_s=req.t_s, colouring=colouring)
-    except ViewUnavailableError as exc:
-        return _unavailable(exc)
+    return viewer.move(recording=req.recording, t_s=req.t_s, colouring=colouring)
